@@ -13,10 +13,24 @@ One internal distortion model covers what Metashape and OpenCV write. On normali
     scale  = 1 + p3 r2 + p4 r2^2
     xd = x radial + (2 p1 x y + p2 (r2 + 2 x^2)) scale
     yd = y radial + (p1 (r2 + 2 y^2) + 2 p2 x y) scale
+    xd += sx1 r2,   yd += sy1 r2          (thin prism, COLMAP's THIN_PRISM_FISHEYE)
     u = cx + fx xd + skew yd,   v = cy + fy yd
 
 p1, p2 are in OpenCV's order; Metashape 1.4+'s P1 is this model's p2 and its P2 is p1.
 OpenCV's rational k4..k6 are d1..d3 here; Metashape's k4 is an r^8 numerator term (k4 here).
+
+`Intrinsics.projection` says how a camera-frame point (X, Y, Z) becomes (x, y) before the distortion.
+With rho = sqrt(X^2 + Y^2) and theta = atan2(rho, Z), the angle off the optical axis:
+
+    perspective  (x, y) = (X, Y) / Z                         radius tan(theta), theta < 90 deg
+    equidistant  (x, y) = (X, Y) / rho * theta               radius theta, theta < 180 deg
+    equisolid    (x, y) = (X, Y) / rho * 2 sin(theta / 2)    radius 2 sin(theta/2), theta < 180 deg
+
+Equidistant is Metashape's `fisheye` / `equidistant_fisheye` and COLMAP's and OpenCV's (cv2.fisheye)
+fisheye models: their polynomial theta (1 + k1 theta^2 + ...) is this model's radial term on radius theta.
+Equisolid is Metashape's `equisolid_fisheye`. The formulas are written in theta, so fisheye rays beyond
+90 degrees off-axis (Z < 0) project and unproject; the field of view ends where the radial distortion
+stops growing (`Intrinsics.max_valid_r2`) or at 180 degrees.
 """
 from __future__ import annotations
 
@@ -28,6 +42,10 @@ import numpy as np
 # Newton undistortion stops when the pixel residual is below this (the contract is 1e-6 px).
 _UNDISTORT_TOL_PX = 1e-9
 _UNDISTORT_MAX_ITER = 60
+PROJECTIONS = ("perspective", "equidistant", "equisolid")
+# Largest normalised radius each projection reaches (theta -> 180 degrees); perspective scans to 4
+# (76 deg), as before, when it has distortion.
+_PROJECTION_MAX_RADIUS = {"perspective": 4.0, "equidistant": np.pi, "equisolid": 2.0}
 
 
 @dataclass(frozen=True)
@@ -45,6 +63,8 @@ class Distortion:
     p2: float = 0.0
     p3: float = 0.0
     p4: float = 0.0
+    sx1: float = 0.0
+    sy1: float = 0.0
 
     def is_zero(self) -> bool:
         return not any(getattr(self, n) for n in self.__dataclass_fields__)
@@ -62,6 +82,9 @@ class Distortion:
         xy = x * y
         xd = x * radial + (2.0 * self.p1 * xy + self.p2 * (r2 + 2.0 * x * x)) * scale
         yd = y * radial + (self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * xy) * scale
+        if self.sx1 or self.sy1:
+            xd = xd + self.sx1 * r2
+            yd = yd + self.sy1 * r2
         return xd, yd
 
     def jacobian(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -85,6 +108,11 @@ class Distortion:
         b = 2.0 * x * y * dradial + dtx_dy * scale + 2.0 * y * tx * dscale
         c = 2.0 * x * y * dradial + dty_dx * scale + 2.0 * x * ty * dscale
         d = radial + 2.0 * y * y * dradial + dty_dy * scale + 2.0 * y * ty * dscale
+        if self.sx1 or self.sy1:
+            a = a + 2.0 * self.sx1 * x
+            b = b + 2.0 * self.sx1 * y
+            c = c + 2.0 * self.sy1 * x
+            d = d + 2.0 * self.sy1 * y
         return a, b, c, d
 
 
@@ -100,11 +128,56 @@ class Intrinsics:
     cy: float
     skew: float = 0.0
     distortion: Distortion = field(default_factory=Distortion)
+    projection: str = "perspective"
+
+    def __post_init__(self) -> None:
+        if self.projection not in PROJECTIONS:
+            raise ValueError(f"projection must be one of {PROJECTIONS}, found {self.projection!r}")
+
+    @property
+    def is_fisheye(self) -> bool:
+        return self.projection != "perspective"
 
     @property
     def K(self) -> np.ndarray:
         """(3, 3) float64 intrinsic matrix in the project's pixel convention."""
         return np.array([[self.fx, self.skew, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def normalise(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Camera-frame points (N, 3) -> undistorted normalised (x, y), each (N,), and valid (N,) bool.
+
+        Invalid: at or behind the camera plane (perspective), straight behind or at the centre
+        (fisheye), or beyond the lens's field of view (`max_valid_r2`).
+        """
+        X, Y, Z = points_cam[:, 0], points_cam[:, 1], points_cam[:, 2]
+        # Points on or behind the camera plane divide by ~0; they are marked invalid.
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            if self.projection == "perspective":
+                x, y = X / Z, Y / Z
+                valid = (Z > 0) & ~((x * x + y * y) > self.max_valid_r2)
+                return x, y, valid
+            rho = np.hypot(X, Y)
+            theta = np.arctan2(rho, Z)
+            radius = theta if self.projection == "equidistant" else 2.0 * np.sin(0.5 * theta)
+            on_axis = rho == 0
+            factor = np.where(on_axis, 0.0, radius / np.where(on_axis, 1.0, rho))
+            x, y = X * factor, Y * factor
+            valid = ((Z > 0) | ~on_axis) & (radius * radius <= self.max_valid_r2)
+        return x, y, valid
+
+    def directions(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Undistorted normalised (x, y), each (N,) -> camera-frame unit directions (N, 3); NaN in, NaN out.
+
+        The exact inverse of `normalise`'s projection.
+        """
+        if self.projection == "perspective":
+            d = np.stack([x, y, np.ones_like(x)], axis=-1)
+            return d / np.linalg.norm(d, axis=1, keepdims=True)
+        r = np.hypot(x, y)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            theta = r if self.projection == "equidistant" else 2.0 * np.arcsin(r / 2.0)
+            s = np.where(r > 0, np.sin(theta) / np.where(r > 0, r, 1.0), 1.0)
+        return np.stack([x * s, y * s, np.cos(theta)], axis=-1)
 
     def distort_pixels(self, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
         """Normalised undistorted coordinates (N,), (N,) -> pixels (N, 2)."""
@@ -122,6 +195,9 @@ class Intrinsics:
         xd = (pixels[:, 0] - self.cx - self.skew * yd) / self.fx
         dist = self.distortion
         if dist.is_zero():
+            if self.is_fisheye:  # past 180 degrees a fisheye radius has no ray
+                far = (xd * xd + yd * yd) > self.max_valid_r2
+                xd[far], yd[far] = np.nan, np.nan
             return xd, yd
         x, y = xd.copy(), yd.copy()
         tol = _UNDISTORT_TOL_PX / max(abs(self.fx), abs(self.fy))
@@ -174,9 +250,10 @@ class Intrinsics:
         into the image; such points are treated as not imaged.
         """
         dist = self.distortion
+        r_max = _PROJECTION_MAX_RADIUS[self.projection]
         if dist.is_zero():
-            return np.inf
-        r = np.linspace(0.0, 4.0, 8001)[1:]
+            return np.inf if self.projection == "perspective" else r_max**2
+        r = np.linspace(0.0, r_max, 8001)[1:]
         rd, _ = Distortion(dist.k1, dist.k2, dist.k3, dist.k4, dist.d1, dist.d2, dist.d3).apply(r, np.zeros_like(r))
         decreasing = np.flatnonzero(np.diff(rd) <= 0)
         return float(r[decreasing[0]] ** 2) if decreasing.size else float(r[-1] ** 2)
@@ -237,14 +314,10 @@ class Camera:
         camera plane and for points outside the lens model's valid field of view.
         """
         pc = self.world_to_camera(points_world)
-        z = pc[:, 2]
-        # Points on or behind the camera plane divide by ~0; they are set to NaN below.
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            xn = pc[:, 0] / z
-            yn = pc[:, 1] / z
+        xn, yn, valid = self.intrinsics.normalise(pc)
+        with np.errstate(invalid="ignore", over="ignore"):
             out = self.intrinsics.distort_pixels(xn, yn)
-            invalid = (z <= 0) | ((xn * xn + yn * yn) > self.intrinsics.max_valid_r2)
-        out[invalid] = np.nan
+        out[~valid] = np.nan
         return out
 
     def pixel_rays(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -254,9 +327,12 @@ class Camera:
         in world coordinates. Directions are NaN where the pixel has no valid ray.
         """
         xn, yn = self.intrinsics.undistort_pixels(pixels)
-        d_cam = np.stack([xn, yn, np.ones_like(xn)], axis=-1)
-        d_world = d_cam @ self.pose[:3, :3].T
-        d_world /= np.linalg.norm(d_world, axis=1, keepdims=True)
+        if self.intrinsics.projection == "perspective":
+            d_cam = np.stack([xn, yn, np.ones_like(xn)], axis=-1)
+            d_world = d_cam @ self.pose[:3, :3].T
+            d_world /= np.linalg.norm(d_world, axis=1, keepdims=True)
+        else:
+            d_world = self.intrinsics.directions(xn, yn) @ self.pose[:3, :3].T
         origins = np.broadcast_to(self.pose[:3, 3], d_world.shape).copy()
         return origins, d_world
 

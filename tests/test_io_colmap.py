@@ -9,7 +9,7 @@ import pytest
 from core.cameras import Camera, CameraSet, Distortion, Intrinsics, look_at
 from core.errors import InputError
 from core.io.cameras import load_cameras
-from core.io.colmap import (MODELS, qvec_to_rotation, read_colmap_model, rotation_to_qvec,
+from core.io.colmap import (FISHEYE_MODELS, MODELS, qvec_to_rotation, read_colmap_model, rotation_to_qvec,
                             write_colmap_model)
 
 CAMERAS_TXT = """# Camera list with one line of data per camera:
@@ -155,7 +155,7 @@ def test_write_read_round_trip(tmp_path, binary):
     back = load_cameras(tmp_path / "m")
     assert back.format == ("colmap-binary" if binary else "colmap-text") and len(back) == len(cams)
     models = {s["model"] for s in back.sensors.values()}
-    assert models == set(MODELS), "the simplest model for each intrinsics"
+    assert models == set(MODELS) - set(FISHEYE_MODELS), "the simplest model for each intrinsics"
     for cam in cams:
         got = back[cam.label]
         assert got.intrinsics == cam.intrinsics
@@ -193,16 +193,16 @@ def test_quaternion_round_trip():
 
 # -- bad input -------------------------------------------------------------------------------------------
 def test_unsupported_model_is_named(tmp_path):
-    m = _text_model(tmp_path / "t", cameras="1 OPENCV_FISHEYE 640 480 500 500 320 240 0.1 0 0 0\n",
+    m = _text_model(tmp_path / "t", cameras="1 FOV 640 480 500 500 320 240 0.9\n",
                     images="1 1 0 0 0 0 0 0 1 a.jpg\n\n")
     with pytest.raises(InputError) as exc:
         read_colmap_model(m)
-    assert "OPENCV_FISHEYE" in exc.value.problem and exc.value.element == "line 1: camera[id=1]"
+    assert "FOV" in exc.value.problem and exc.value.element == "line 1: camera[id=1]"
     assert exc.value.source == str(m / "cameras.txt")
-    b = _binary_model(tmp_path / "b", camera_rows=[(1, 5, 640, 480, [500, 500, 320, 240, 0.1, 0, 0, 0])])
+    b = _binary_model(tmp_path / "b", camera_rows=[(1, 7, 640, 480, [500, 500, 320, 240, 0.9])])
     with pytest.raises(InputError) as exc:
         read_colmap_model(b)
-    assert "OPENCV_FISHEYE" in exc.value.problem and exc.value.source == str(b / "cameras.bin")
+    assert "FOV" in exc.value.problem and exc.value.source == str(b / "cameras.bin")
 
 
 TEXT_BAD = {

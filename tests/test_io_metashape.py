@@ -249,11 +249,12 @@ def test_geographic_reference_up_is_ellipsoid_normal(tmp_path):
     assert abs(np.linalg.norm(cs.up) - 1) < 1e-12
 
 
-def test_unsupported_sensor_type_is_refused_naming_type_and_count(tmp_path):
-    text = _v2_document().replace('label="Sony" type="frame"', 'label="Sony" type="fisheye"')
+@pytest.mark.parametrize("stype", ["spherical", "cylindrical"])
+def test_unsupported_sensor_type_is_refused_naming_type_and_count(tmp_path, stype):
+    text = _v2_document().replace('label="Sony" type="frame"', f'label="Sony" type="{stype}"')
     with pytest.raises(InputError) as exc:
         read_metashape_xml(_write(tmp_path, text))
-    assert "fisheye" in str(exc.value) and "4 camera" in str(exc.value)
+    assert stype in str(exc.value) and "4 camera" in str(exc.value)
     assert str(tmp_path / "cameras.xml") in str(exc.value) and exc.value.element == "sensor[id=2]"
 
 

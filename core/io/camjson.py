@@ -13,21 +13,24 @@ from pathlib import Path
 
 import numpy as np
 
-from core.cameras import Camera, CameraSet, Distortion, Intrinsics
+from core.cameras import PROJECTIONS, Camera, CameraSet, Distortion, Intrinsics
 from core.errors import InputError
 
 FORMAT = "reeflift-cameras"
 VERSION = 1
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "d1", "d2", "d3", "p1", "p2", "p3", "p4")
+# Written only when non-zero, so files of lenses without them stay as they were.
+OPTIONAL_DISTORTION_KEYS = ("sx1", "sy1")
 # A pose's rotation part may differ from a rotation by text rounding, not by more.
 _ROTATION_TOL = 1e-6
 
 
 # -- shared helpers --------------------------------------------------------------------------------------
 def intrinsics_to_dict(intr: Intrinsics) -> dict:
-    """Intrinsics -> the JSON sensor object (all eleven distortion terms written, zeros included)."""
+    """Intrinsics -> the JSON sensor object (all eleven distortion terms written, zeros included; the
+    thin-prism sx1, sy1 and `projection` only when they are not zero / perspective)."""
     d = intr.distortion
-    return {
+    out = {
         "width": int(intr.width),
         "height": int(intr.height),
         "fx": float(intr.fx),
@@ -37,6 +40,10 @@ def intrinsics_to_dict(intr: Intrinsics) -> dict:
         "skew": float(intr.skew),
         "distortion": {k: float(getattr(d, k)) for k in DISTORTION_KEYS},
     }
+    out["distortion"].update({k: float(getattr(d, k)) for k in OPTIONAL_DISTORTION_KEYS if getattr(d, k)})
+    if intr.is_fisheye:
+        out["projection"] = intr.projection
+    return out
 
 
 def _number(value, source, element: str) -> float:
@@ -66,13 +73,18 @@ def intrinsics_from_dict(data, source, element: str) -> Intrinsics:
     dist_data = data.get("distortion", {}) or {}
     if not isinstance(dist_data, dict):
         raise InputError(source, f"{element}/distortion", "expected an object")
-    unknown = sorted(set(dist_data) - set(DISTORTION_KEYS))
+    known = DISTORTION_KEYS + OPTIONAL_DISTORTION_KEYS
+    unknown = sorted(set(dist_data) - set(known))
     if unknown:
-        raise InputError(source, f"{element}/distortion", f"unknown terms {unknown}; known: {list(DISTORTION_KEYS)}")
+        raise InputError(source, f"{element}/distortion", f"unknown terms {unknown}; known: {list(known)}")
+    projection = data.get("projection", "perspective")
+    if projection not in PROJECTIONS:
+        raise InputError(source, f"{element}/projection",
+                         f"expected one of {', '.join(PROJECTIONS)}, found {projection!r}")
     dist = Distortion(**{k: _number(v, source, f"{element}/distortion/{k}") for k, v in dist_data.items()})
     return Intrinsics(
         int(values["width"]), int(values["height"]), values["fx"], values["fy"], values["cx"], values["cy"],
-        skew, dist,
+        skew, dist, projection,
     )
 
 

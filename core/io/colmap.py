@@ -6,7 +6,11 @@ used as written. Camera label = image NAME with its extension stripped (subfolde
 "left/IMG_1.jpg" -> "left/IMG_1"). Camera.sensor = the COLMAP camera id as a string.
 
 Supported models and their parameters (FULL_OPENCV's k4..k6 are the rational denominators d1..d3 of the
-internal model, its k3 the r^6 numerator term):
+internal model, its k3 the r^6 numerator term). The *_FISHEYE models are the internal model with the
+equidistant projection (core/cameras.py): COLMAP's radius theta is the internal radius, its k1..k4 the
+radial terms in theta^2, THIN_PRISM_FISHEYE's p1, p2 the internal p1, p2 (same order) and sx1, sy1 the
+thin-prism terms. COLMAP itself rejects points at or behind the camera plane; reeflift keeps the lens's
+rays beyond 90 degrees off-axis (the same formula in theta).
 """
 from __future__ import annotations
 
@@ -28,11 +32,15 @@ MODELS: dict[str, tuple[int, tuple[str, ...]]] = {
     "RADIAL": (3, ("f", "cx", "cy", "k1", "k2")),
     "OPENCV": (4, ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")),
     "FULL_OPENCV": (6, ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")),
+    "OPENCV_FISHEYE": (5, ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")),
+    "SIMPLE_RADIAL_FISHEYE": (8, ("f", "cx", "cy", "k")),
+    "RADIAL_FISHEYE": (9, ("f", "cx", "cy", "k1", "k2")),
+    "THIN_PRISM_FISHEYE": (10, ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "sx1", "sy1")),
 }
+FISHEYE_MODELS = ("SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "OPENCV_FISHEYE", "THIN_PRISM_FISHEYE")
 # Models COLMAP defines that reeflift refuses (name, number of parameters) so the binary reader can
 # name them.
-_OTHER_MODELS = {5: ("OPENCV_FISHEYE", 8), 7: ("FOV", 5), 8: ("SIMPLE_RADIAL_FISHEYE", 4),
-                 9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12), 11: ("RAD_TAN_THIN_PRISM_FISHEYE", 16)}
+_OTHER_MODELS = {7: ("FOV", 5), 11: ("RAD_TAN_THIN_PRISM_FISHEYE", 16)}
 _MODEL_BY_ID = {mid: name for name, (mid, _) in MODELS.items()}
 __doc__ += "".join(f"\n- {name}: {', '.join(p)}" for name, (_, p) in MODELS.items()) + "\n"
 
@@ -55,23 +63,33 @@ def intrinsics_from_params(model: str, width: int, height: int, params, source="
     fy = p.get("fy", p.get("f"))
     if fx == 0 or fy == 0:
         raise InputError(source, element, "focal length is zero")
-    if model == "SIMPLE_RADIAL":
+    if model in ("SIMPLE_RADIAL", "SIMPLE_RADIAL_FISHEYE"):
         dist = Distortion(k1=p["k"])
     elif model == "FULL_OPENCV":
         dist = Distortion(k1=p["k1"], k2=p["k2"], k3=p["k3"], d1=p["k4"], d2=p["k5"], d3=p["k6"],
                           p1=p["p1"], p2=p["p2"])
     else:
-        dist = Distortion(**{k: p.get(k, 0.0) for k in ("k1", "k2", "p1", "p2")})
-    return Intrinsics(int(width), int(height), fx, fy, p["cx"], p["cy"], 0.0, dist)
+        dist = Distortion(**{k: p.get(k, 0.0) for k in ("k1", "k2", "k3", "k4", "p1", "p2", "sx1", "sy1")})
+    projection = "equidistant" if model in FISHEYE_MODELS else "perspective"
+    return Intrinsics(int(width), int(height), fx, fy, p["cx"], p["cy"], 0.0, dist, projection)
 
 
 def params_from_intrinsics(intr: Intrinsics, model: str | None = None, source="", element="") -> tuple[str, list[float]]:
     """Intrinsics -> (model name, parameters); the simplest model that holds them unless `model` is given."""
     d = intr.distortion
-    if intr.skew or d.k4 or d.p3 or d.p4:
-        raise InputError(source, element, "COLMAP cannot hold skew, k4, p3 or p4")
+    if intr.projection == "equisolid":
+        raise InputError(source, element, "COLMAP has no equisolid fisheye model")
+    if intr.skew or d.p3 or d.p4 or (d.k4 and not intr.is_fisheye):
+        raise InputError(source, element, "COLMAP cannot hold skew, p3, p4, or k4 of a perspective lens")
     square = intr.fx == intr.fy
-    if model is None:
+    if model is None and intr.is_fisheye:
+        if d.p1 or d.p2 or d.sx1 or d.sy1:
+            model = "THIN_PRISM_FISHEYE"
+        elif d.k3 or d.k4 or not square:
+            model = "OPENCV_FISHEYE"
+        else:
+            model = "RADIAL_FISHEYE" if d.k2 else "SIMPLE_RADIAL_FISHEYE"
+    elif model is None:
         if d.k3 or d.d1 or d.d2 or d.d3:
             model = "FULL_OPENCV"
         elif d.p1 or d.p2 or (not square and (d.k1 or d.k2)):
@@ -85,7 +103,8 @@ def params_from_intrinsics(intr: Intrinsics, model: str | None = None, source=""
     if model not in MODELS:
         raise InputError(source, element, f"camera model {model} is not supported")
     values = {"f": intr.fx, "fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy, "k": d.k1,
-              "k1": d.k1, "k2": d.k2, "k3": d.k3, "k4": d.d1, "k5": d.d2, "k6": d.d3, "p1": d.p1, "p2": d.p2}
+              "k1": d.k1, "k2": d.k2, "k3": d.k3, "k4": d.k4 if model in FISHEYE_MODELS else d.d1,
+              "k5": d.d2, "k6": d.d3, "p1": d.p1, "p2": d.p2, "sx1": d.sx1, "sy1": d.sy1}
     names = MODELS[model][1]
     back = intrinsics_from_params(model, intr.width, intr.height, [values[n] for n in names])
     if back != intr:

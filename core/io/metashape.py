@@ -1,6 +1,8 @@
 """Agisoft Metashape / PhotoScan camera XML ("Export Cameras"), versions 1.2 to 2.x: reader and writer.
 
 Reading rules (docs: /work/shared/notes/formats-and-conventions.md, "Agisoft Metashape"):
+- sensor types: `frame`, `fisheye` = `equidistant_fisheye`, `equisolid_fisheye` (the projection before the
+  frame distortion, core/cameras.py); others (`spherical`, `cylindrical`, `rpc`) are refused by name.
 - calibration: `class="adjusted"` preferred over `initial`. Before 1.4: fx, fy, absolute cx, cy, skew,
   k1..k4, p1, p2 in OpenCV's order. 1.4 and later: f, cx/cy offsets from the image centre, b1, b2,
   k1..k4, p1..p4, where Metashape's P1 is the internal model's p2 and P2 is p1; fx = f + b1, fy = f,
@@ -30,7 +32,13 @@ from core.cameras import Camera, CameraSet, Distortion, Intrinsics
 from core.errors import InputError
 from core.io.camjson import assign_sensors, sensor_description
 
-SUPPORTED_SENSOR_TYPES = ("frame",)
+# Sensor / calibration type -> Intrinsics.projection (core/cameras.py). `fisheye` is the name before 2.3
+# of what 2.3 calls `equidistant_fisheye`. Spherical, cylindrical and RPC sensors are refused by name.
+SENSOR_PROJECTIONS = {"frame": "perspective", "fisheye": "equidistant", "equidistant_fisheye": "equidistant",
+                      "equisolid_fisheye": "equisolid"}
+SUPPORTED_SENSOR_TYPES = tuple(SENSOR_PROJECTIONS)
+# What the writer writes for each projection (`fisheye` is read by every version).
+_TYPE_OF_PROJECTION = {"perspective": "frame", "equidistant": "fisheye", "equisolid": "equisolid_fisheye"}
 _WGS84_A = 6378137.0
 _WGS84_B = 6356752.314245179
 # Relative spread of singular values tolerated in a rotation / similarity block (text rounding).
@@ -150,7 +158,8 @@ def _pick_calibration(sensor: ET.Element) -> ET.Element | None:
     return calibs[0] if calibs else None
 
 
-def _calibration(calib: ET.Element, size: tuple[int, int], new_style: bool, source, element: str) -> Intrinsics:
+def _calibration(calib: ET.Element, size: tuple[int, int], new_style: bool, source, element: str,
+                 projection: str = "perspective") -> Intrinsics:
     """A `<calibration>` element -> Intrinsics in the project's convention (module docstring)."""
     w, h = size
     get = lambda name, default=0.0: _child_float(calib, name, source, element, default)  # noqa: E731
@@ -170,10 +179,11 @@ def _calibration(calib: ET.Element, size: tuple[int, int], new_style: bool, sour
         dist = Distortion(k1=get("k1"), k2=get("k2"), k3=get("k3"), k4=get("k4"), p1=get("p1"), p2=get("p2"))
     if fx == 0 or fy == 0:
         raise InputError(source, element, "focal length is zero")
-    return Intrinsics(w, h, fx, fy, cx, cy, skew, dist)
+    return Intrinsics(w, h, fx, fy, cx, cy, skew, dist, projection)
 
 
-def _sensor_without_calibration(sensor: ET.Element, size, source, element: str) -> Intrinsics | None:
+def _sensor_without_calibration(sensor: ET.Element, size, source, element: str,
+                                projection: str = "perspective") -> Intrinsics | None:
     """Nominal intrinsics from `focal_length` / `pixel_width` properties, or None."""
     props = {p.get("name"): p.get("value") for p in sensor.findall("property")}
     try:
@@ -185,7 +195,7 @@ def _sensor_without_calibration(sensor: ET.Element, size, source, element: str) 
     if not (f_mm > 0 and px_w > 0 and px_h > 0) or size is None:
         return None
     w, h = size
-    return Intrinsics(w, h, f_mm / px_w, f_mm / px_h, w / 2.0, h / 2.0)
+    return Intrinsics(w, h, f_mm / px_w, f_mm / px_h, w / 2.0, h / 2.0, projection=projection)
 
 
 # -- geometry --------------------------------------------------------------------------------------------
@@ -294,10 +304,15 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
         stype = s.get("type", "frame")
         calib = _pick_calibration(s)
         ctype = calib.get("type", stype) if calib is not None else stype
+        used = usage.get(sid, 0)
         for t in (stype, ctype):
-            if t not in SUPPORTED_SENSOR_TYPES and usage.get(sid, 0):
-                raise InputError(source, where, f"sensor type '{t}' is not supported (used by {usage[sid]} "
-                                 f"camera(s)); reeflift reads frame cameras only")
+            if t not in SUPPORTED_SENSOR_TYPES and used:
+                raise InputError(source, where, f"sensor type '{t}' is not supported (used by {used} "
+                                 f"camera(s)); reeflift reads {', '.join(SUPPORTED_SENSOR_TYPES)} sensors")
+        projection = SENSOR_PROJECTIONS.get(ctype, "perspective")
+        if used and SENSOR_PROJECTIONS.get(stype) != projection:
+            raise InputError(source, f"{where}/calibration/@type",
+                             f"calibration type '{ctype}' contradicts sensor type '{stype}'")
         size = _resolution(s.find("resolution"), source, f"{where}/resolution")
         intr = None
         if calib is not None:
@@ -307,9 +322,9 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
             if size is not None and csize != size:
                 raise InputError(source, f"{where}/calibration/resolution",
                                  f"{csize[0]}x{csize[1]} differs from the sensor's {size[0]}x{size[1]}")
-            intr = _calibration(calib, csize, new_style, source, f"{where}/calibration")
+            intr = _calibration(calib, csize, new_style, source, f"{where}/calibration", projection)
         elif stype in SUPPORTED_SENSOR_TYPES:
-            intr = _sensor_without_calibration(s, size, source, where)
+            intr = _sensor_without_calibration(s, size, source, where, projection)
         intrinsics[sid] = intr
         descs[str(sid)] = sensor_description(
             str(sid), intr, label=s.get("label", ""), type=stype, cameras=usage.get(sid, 0),
@@ -442,13 +457,15 @@ def metashape_xml_text(cameras: CameraSet | list[Camera], chunk_transform: np.nd
     labels = cameras.sensors if isinstance(cameras, CameraSet) else {}
     for sid, intr in sensors.items():
         d = intr.distortion
-        if d.d1 or d.d2 or d.d3:
+        if d.d1 or d.d2 or d.d3 or d.sx1 or d.sy1:
             raise InputError(source, f"sensor[{sid}]/distortion",
-                             "rational denominators d1..d3 cannot be written to Metashape XML")
+                             "rational denominators d1..d3 and thin-prism sx1, sy1 cannot be written to "
+                             "Metashape XML")
+        stype = _TYPE_OF_PROJECTION[intr.projection]
         s_el = ET.SubElement(sens_el, "sensor", id=str(xml_id[sid]),
-                             label=str(labels.get(sid, {}).get("label") or sid), type="frame")
+                             label=str(labels.get(sid, {}).get("label") or sid), type=stype)
         ET.SubElement(s_el, "resolution", width=str(intr.width), height=str(intr.height))
-        c_el = ET.SubElement(s_el, "calibration", type="frame", **{"class": "adjusted"})
+        c_el = ET.SubElement(s_el, "calibration", type=stype, **{"class": "adjusted"})
         ET.SubElement(c_el, "resolution", width=str(intr.width), height=str(intr.height))
         # fx != fy is written as f = fy, b1 = fx - fy (Metashape's affinity term); P1/P2 swapped.
         values = [("f", intr.fy), ("cx", intr.cx - intr.width / 2.0), ("cy", intr.cy - intr.height / 2.0),
