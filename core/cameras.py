@@ -381,11 +381,19 @@ class CameraSet(dict):
     `unaligned`: cameras the SfM could not place (no pose). `disabled`: cameras switched off in the project.
     `sensors`: sensor id -> description (for `reeflift cameras info`). `source`: the file read.
     `up`: the world "up" direction when the file's reference system defines one, else None.
+    `metres_per_unit`: metres per unit of the world frame the poses are in (which is the frame of a mesh
+    exported with them), None when the file does not say; `metres_per_unit_source` says where it came
+    from (a short phrase, for `reeflift cameras info` and the survey record).
     """
 
     def __init__(self, cameras=(), *, unaligned=(), disabled=(), sensors=None, source: str = "", up=None,
-                 format: str = "", format_version: str = ""):
+                 format: str = "", format_version: str = "", metres_per_unit: float | None = None,
+                 metres_per_unit_source: str = ""):
         super().__init__()
+        if metres_per_unit is not None and not (np.isfinite(metres_per_unit) and metres_per_unit > 0):
+            raise ValueError(f"metres_per_unit must be a finite number > 0 or None, found {metres_per_unit!r}")
+        self.metres_per_unit = None if metres_per_unit is None else float(metres_per_unit)
+        self.metres_per_unit_source = metres_per_unit_source
         self.format = format
         self.format_version = format_version
         for cam in cameras:

@@ -163,6 +163,9 @@ def cameras_to_json(cameras: CameraSet | list[Camera]) -> dict:
         out["unaligned"] = list(cameras.unaligned)
         if cameras.up is not None:
             out["up"] = [float(v) for v in cameras.up]
+        out["metres_per_unit"] = cameras.metres_per_unit
+        if cameras.metres_per_unit_source:
+            out["metres_per_unit_source"] = cameras.metres_per_unit_source
     return out
 
 
@@ -220,6 +223,16 @@ def cameras_from_json(data, source="") -> CameraSet:
         if up.shape != (3,) or not np.all(np.isfinite(up)) or not np.linalg.norm(up) > 0:
             raise InputError(source, "up", "expected three finite numbers, not all zero")
         up = up / np.linalg.norm(up)
+    mpu = data.get("metres_per_unit")
+    if mpu is not None:
+        mpu = _number(mpu, source, "metres_per_unit")
+        if mpu <= 0:
+            raise InputError(source, "metres_per_unit", f"expected a number > 0 or null, found {mpu!r}")
+    mpu_source = data.get("metres_per_unit_source")
+    if mpu_source is not None and not isinstance(mpu_source, str):
+        raise InputError(source, "metres_per_unit_source", f"expected a string, found {mpu_source!r}")
+    if mpu_source is None:
+        mpu_source = "camera JSON" if mpu is not None else "unknown: the camera JSON gives no metres_per_unit"
     counts = {sid: 0 for sid in sensors}
     for cam in cameras:
         counts[cam.sensor] += 1
@@ -227,7 +240,8 @@ def cameras_from_json(data, source="") -> CameraSet:
         sid: sensor_description(sid, intr, label=str(sensors_data[sid].get("label", "")), cameras=counts[sid])
         for sid, intr in sensors.items()
     }
-    cs = CameraSet(cameras, unaligned=unaligned, disabled=disabled, sensors=descs, source=str(source), up=up)
+    cs = CameraSet(cameras, unaligned=unaligned, disabled=disabled, sensors=descs, source=str(source), up=up,
+                   metres_per_unit=mpu, metres_per_unit_source=mpu_source)
     cs.format, cs.format_version = FORMAT, str(VERSION)
     return cs
 

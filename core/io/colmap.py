@@ -189,7 +189,8 @@ def _assemble(cams: dict[int, tuple[str, Intrinsics]], images: list[tuple[int, s
         out.append(Camera(label, cams[cid][1], pose_from_qt(q, t), str(cid)))
     descs = {str(cid): sensor_description(str(cid), intr, label=f"camera {cid}", cameras=usage[cid], model=model)
              for cid, (model, intr) in cams.items()}
-    cs = CameraSet(out, sensors=descs, source=str(source))
+    cs = CameraSet(out, sensors=descs, source=str(source),
+                   metres_per_unit_source="unknown: COLMAP models carry no scale")
     cs.format, cs.format_version = fmt, ""
     return cs
 

@@ -17,12 +17,18 @@ Reading rules (docs: /work/shared/notes/formats-and-conventions.md, "Agisoft Met
   master's frame, chunk units). Missing offset elements mean identity / zero.
 - `enabled="false"` or `"0"`: disabled; disabled cameras go to `.disabled` and not into the mapping.
   Enabled cameras without a pose go to `.unaligned`.
+- `.metres_per_unit`: metres per unit of the world frame of the poses (= a mesh exported in the chunk's
+  CRS). With a chunk/component transform the chunk is referenced or scaled and the world frame is metric
+  (geocentric metres, or a local CRS's UNIT factor; metres when the file has no CRS); the transform's own
+  scale s (metres per internal unit) is already applied to the poses, so it is reported, not used again.
+  Without one the poses are in Metashape's arbitrary internal units: None.
 - `.up`: None without a chunk `<reference>` CRS. A local CRS: +z. A geographic, projected or geocentric
   CRS whose chunk transform maps to geocentric coordinates (camera centroid over 1000 km from the origin):
   the WGS84 ellipsoid normal at the camera centroid; otherwise +z.
 """
 from __future__ import annotations
 
+import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -39,6 +45,7 @@ SENSOR_PROJECTIONS = {"frame": "perspective", "fisheye": "equidistant", "equidis
 SUPPORTED_SENSOR_TYPES = tuple(SENSOR_PROJECTIONS)
 # What the writer writes for each projection (`fisheye` is read by every version).
 _TYPE_OF_PROJECTION = {"perspective": "frame", "equidistant": "fisheye", "equisolid": "equisolid_fisheye"}
+_GEO_CRS_KINDS = ("GEOGCS", "PROJCS", "GEOCCS", "COMPD_CS", "GEOGCRS", "PROJCRS", "GEODCRS", "COMPOUNDCRS")
 _WGS84_A = 6378137.0
 _WGS84_B = 6356752.314245179
 # Relative spread of singular values tolerated in a rotation / similarity block (text rounding).
@@ -224,13 +231,44 @@ def _to_world(cam_to_chunk: np.ndarray, sim: tuple[np.ndarray, float, np.ndarray
     return pose
 
 
-def _up_vector(reference: ET.Element | None, geocentric_centroid: np.ndarray | None) -> np.ndarray | None:
+def _crs_kind(reference: ET.Element | None) -> tuple[str, str]:
+    """(WKT text, its first keyword upper-cased), both "" without a chunk `<reference>`."""
     crs = (reference.text or "").strip() if reference is not None else ""
+    return crs, crs.split("[", 1)[0].strip().upper()
+
+
+def _metres_per_unit(scaled: bool, chunk_scale: float | None, reference: ET.Element | None, source
+                     ) -> tuple[float | None, str]:
+    """Metres per unit of the world frame the poses are in, and where that came from.
+
+    A chunk (or component) transform exists once the chunk is referenced or scaled; the poses are then in
+    its CRS frame, which is metric: geocentric metres for geographic, projected and geocentric CRSs, the
+    local CRS's own UNIT for a local one (WKT `UNIT["name", metres per unit]`). Without a transform the
+    poses are in Metashape's arbitrary internal units: unknown.
+    """
+    if not scaled:
+        return None, "unknown: no chunk transform (the chunk is not referenced or scaled)"
+    crs, kind = _crs_kind(reference)
+    what = f"chunk transform (scale {chunk_scale:.9g})" if chunk_scale is not None else "chunk transform"
+    if not crs:
+        return 1.0, f"{what}; no CRS in the file: metres assumed"
+    if kind in _GEO_CRS_KINDS:
+        return 1.0, f"{what}, geocentric metres ({kind})"
+    units = re.findall(r'UNIT\[\s*"([^"]*)"\s*,\s*([-+0-9.eE]+)', crs)
+    if not units:
+        return 1.0, f"{what}, {kind or 'CRS'} without a UNIT: metres assumed"
+    name, factor = units[-1]
+    value = float(factor)
+    if not (np.isfinite(value) and value > 0):
+        raise InputError(source, "chunk/reference", f"CRS unit {name!r} has factor {factor!r}, expected > 0")
+    return value, f"{what}, CRS unit {name!r} ({value:.9g} m)"
+
+
+def _up_vector(reference: ET.Element | None, geocentric_centroid: np.ndarray | None) -> np.ndarray | None:
+    crs, kind = _crs_kind(reference)
     if not crs:
         return None
-    kind = crs.split("[", 1)[0].strip().upper()
-    geo = kind in ("GEOGCS", "PROJCS", "GEOCCS", "COMPD_CS", "GEOGCRS", "PROJCRS", "GEODCRS", "COMPOUNDCRS")
-    if geo and geocentric_centroid is not None and np.linalg.norm(geocentric_centroid) > 1e6:
+    if kind in _GEO_CRS_KINDS and geocentric_centroid is not None and np.linalg.norm(geocentric_centroid) > 1e6:
         x, y, z = geocentric_centroid
         # Gradient of the ellipsoid equation: its normal for points near the surface (heights << 6000 km).
         n = np.array([x / _WGS84_A**2, y / _WGS84_A**2, z / _WGS84_B**2])
@@ -392,7 +430,7 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
         if r["component_id"] is None:
             r["component_id"] = by_id[mid]["component_id"]
 
-    cameras, unaligned, disabled, world_centres = [], [], [], []
+    cameras, unaligned, disabled, world_centres, used_sims = [], [], [], [], []
     for r in records:
         if not r["enabled"]:
             disabled.append(r["label"])
@@ -404,12 +442,19 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
         if intr is None:
             raise InputError(source, f"sensor[id={r['sensor_id']}]/calibration",
                              f"missing, but aligned camera {r['label']} uses this sensor")
-        pose = _to_world(local[r["id"]], similarity_for(r))
+        sim = similarity_for(r)
+        used_sims.append(sim)
+        pose = _to_world(local[r["id"]], sim)
         world_centres.append(pose[:3, 3])
         cameras.append(Camera(r["label"], intr, pose, str(r["sensor_id"])))
     centroid = np.mean(world_centres, axis=0) if world_centres else None
     up = _up_vector(chunk.find("reference"), centroid if chunk_sim is not None or comp_sims else None)
-    cs = CameraSet(cameras, unaligned=unaligned, disabled=disabled, sensors=descs, source=str(source), up=up)
+    scaled = bool(used_sims) and all(sim is not None for sim in used_sims)
+    scales = sorted({round(sim[1], 12) for sim in used_sims if sim is not None})
+    mpu, mpu_source = _metres_per_unit(scaled, scales[0] if len(scales) == 1 else None, chunk.find("reference"),
+                                       source)
+    cs = CameraSet(cameras, unaligned=unaligned, disabled=disabled, sensors=descs, source=str(source), up=up,
+                   metres_per_unit=mpu, metres_per_unit_source=mpu_source)
     cs.format, cs.format_version = "metashape", version_text
     return cs
 
@@ -494,13 +539,19 @@ def metashape_xml_text(cameras: CameraSet | list[Camera], chunk_transform: np.nd
         n += len(cameras.unaligned)
         for j, label in enumerate(cameras.disabled):
             ET.SubElement(cams_el, "camera", id=str(n + j), sensor_id="0", label=label, enabled="false")
+    mpu = cameras.metres_per_unit if isinstance(cameras, CameraSet) else None
+    if sim is None and mpu is not None:
+        sim = (np.eye(3), 1.0, np.zeros(3))  # a known scale needs a transform to be read back as known
     if sim is not None:
         r, s, t = sim
         t_el = ET.SubElement(chunk, "transform")
         ET.SubElement(t_el, "rotation", locked="true").text = " ".join(_fmt(x) for x in r.ravel())
         ET.SubElement(t_el, "translation", locked="true").text = " ".join(_fmt(x) for x in t)
         ET.SubElement(t_el, "scale", locked="true").text = _fmt(s)
-    if isinstance(cameras, CameraSet) and cameras.up is not None:
+    if mpu is not None and mpu != 1.0:
+        ET.SubElement(chunk, "reference").text = (f'LOCAL_CS["Local Coordinates",LOCAL_DATUM["Local Datum",0],'
+                                                  f'UNIT["unit of {_fmt(mpu)} m",{_fmt(mpu)}]]')
+    elif mpu is not None or (isinstance(cameras, CameraSet) and cameras.up is not None):
         ET.SubElement(chunk, "reference").text = 'LOCAL_CS["Local Coordinates (m)",LOCAL_DATUM["Local Datum",0],' \
                                                  'UNIT["metre",1]]'
     ET.indent(doc, space="  ")
@@ -512,6 +563,8 @@ def write_metashape_xml(path: str | Path, cameras: CameraSet | list[Camera],
     """Write cameras as Metashape 1.4+ camera XML (f, cx/cy offsets, b1, b2, k1..k4, p1..p4).
 
     cameras : CameraSet or list of Camera (world poses). chunk_transform : (4, 4) [s R | t] or None.
+    A CameraSet's known `metres_per_unit` is written as a local CRS with that UNIT factor (and an identity
+    chunk transform when none is given), so it reads back; that local CRS also reads back `up` = +z.
     Raises InputError for distortion Metashape cannot hold (d1..d3) or a chunk transform that is not a
     similarity.
     """

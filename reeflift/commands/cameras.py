@@ -35,6 +35,8 @@ def summary(cs: CameraSet) -> dict:
         "disabled": list(cs.disabled),
         "image_sizes": dict(sizes),
         "up": None if cs.up is None else [float(v) for v in cs.up],
+        "metres_per_unit": cs.metres_per_unit,
+        "metres_per_unit_source": cs.metres_per_unit_source,
     }
 
 
@@ -71,6 +73,9 @@ def format_summary(s: dict) -> str:
         lines.append(f"image size: {next(iter(sizes))}")
     elif sizes:
         lines.append("image sizes: " + ", ".join(f"{k} ({n} cameras)" for k, n in sizes.items()))
+    scale = ("unknown (lengths in model units)" if s["metres_per_unit"] is None
+             else f"{s['metres_per_unit']:.9g} m per model unit")
+    lines.append(f"scale:    {scale}" + (f" [{s['metres_per_unit_source']}]" if s["metres_per_unit_source"] else ""))
     if s["up"] is not None:
         lines.append("up:       (" + ", ".join(f"{v:.6g}" for v in s["up"]) + ")")
     return "\n".join(lines)
