@@ -1,6 +1,8 @@
-"""Rays per second of RayCaster.cast next to raw Open3D cast_rays, measured in the same run.
+"""Rays per second of RayCaster.cast next to raw Open3D cast_rays, measured in the same run; then the
+cost of `Camera.project` with a rolling shutter next to the same camera's global shutter (same points,
+interleaved, best of N; goal: at most 3x).
 
-    .venv/bin/python bench/raycast.py [--faces 300000] [--rays 2000000] [--repeat 5]
+    .venv/bin/python bench/raycast.py [--faces 300000] [--rays 2000000] [--repeat 5] [--points 1000000]
 
 The mesh is a rugose plot at UTM-like coordinates; rays are a downward-looking camera's pixel rays.
 Raw Open3D gets a ready float32 (N, 6) tensor (its best case); RayCaster.cast takes float64 world rays
@@ -18,6 +20,7 @@ import open3d as o3d
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from core.cameras import Camera, Distortion, Intrinsics, RollingShutter, look_at  # noqa: E402
 from core.mesh import Mesh  # noqa: E402
 from core.raycast import RayCaster  # noqa: E402
 
@@ -37,6 +40,7 @@ def main() -> None:
     ap.add_argument("--faces", type=int, default=300_000)
     ap.add_argument("--rays", type=int, default=2_000_000)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--points", type=int, default=1_000_000)
     args = ap.parse_args()
     mesh = rugose_plot(args.faces)
     rng = np.random.default_rng(0)
@@ -68,6 +72,37 @@ def main() -> None:
     print(f"raw Open3D cast_rays : {raw_rate / 1e6:6.2f} M rays/s (best of {args.repeat})")
     print(f"RayCaster.cast       : {ours_rate / 1e6:6.2f} M rays/s (best of {args.repeat})")
     print(f"ratio                : {100 * ours_rate / raw_rate:5.1f} % of raw (goal >= 90 %)")
+    rolling_shutter_row(args.points, args.repeat)
+
+
+def rolling_shutter_row(n_points: int, repeat: int) -> None:
+    """Camera.project of the same points through a global- and a rolling-shutter camera."""
+    intr = Intrinsics(4000, 3000, 2900.0, 2905.0, 2011.5, 1493.0, 0.4,
+                      Distortion(k1=-0.12, k2=0.03, k3=-0.004, p1=0.0006, p2=-0.0004))
+    pose = look_at(np.array([0.0, 0.0, 10.0]), np.zeros(3), up=np.array([0.0, 1.0, 0.0]))
+    # A drone-like readout: ~1.5 degrees of turn and 5 cm of travel from the middle to the last row.
+    axis = np.array([0.012, -0.02, 0.008])
+    angle = np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]]) / angle
+    rot = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+    glob = Camera("g", intr, pose)
+    rolling = Camera("r", intr, pose, rolling_shutter=RollingShutter(rot, np.array([0.03, -0.04, 0.005])))
+    rng = np.random.default_rng(1)
+    pts = np.column_stack([rng.uniform(-6, 6, n_points), rng.uniform(-4.5, 4.5, n_points),
+                           rng.uniform(-1, 1, n_points)])
+    glob.project(pts[:1000]), rolling.project(pts[:1000])
+    g_t, r_t = [], []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        glob.project(pts)
+        g_t.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        px = rolling.project(pts)
+        r_t.append(time.perf_counter() - t0)
+    inside = np.isfinite(px[:, 0]).mean()
+    print(f"project, {n_points} points ({100 * inside:.0f} % in front and in view), best of {repeat}:")
+    print(f"  global shutter     : {min(g_t) * 1e3:8.1f} ms")
+    print(f"  rolling shutter    : {min(r_t) * 1e3:8.1f} ms  ({min(r_t) / min(g_t):.2f}x global; goal <= 3x)")
 
 
 if __name__ == "__main__":

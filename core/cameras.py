@@ -259,14 +259,71 @@ class Intrinsics:
         return float(r[decreasing[0]] ** 2) if decreasing.size else float(r[-1] ** 2)
 
 
+# Rolling-shutter projection: fixed-point then secant steps on the row until it moves less than this.
+_SHUTTER_TOL_PX = 1e-9
+_SHUTTER_MAX_ITER = 30
+
+
+@dataclass(frozen=True, eq=False)
+class RollingShutter:
+    """The camera's motion while the sensor is read out, row by row (Metashape's `<rolling_shutter>`).
+
+    rotation : (3, 3) R_rs, translation : (3,) t_rs in the camera frame, world units. The pose of image
+    row v is pose @ [R_rs^(-sigma) | sigma t_rs] with sigma = (v - h/2) / (h/2): the middle row has the
+    camera's own pose, the first and last rows sigma = -1, +1.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+
+    def __post_init__(self) -> None:
+        r = np.asarray(self.rotation, dtype=np.float64)
+        t = np.asarray(self.translation, dtype=np.float64).reshape(-1)
+        if r.shape != (3, 3) or t.shape != (3,) or not (np.all(np.isfinite(r)) and np.all(np.isfinite(t))):
+            raise ValueError("rolling shutter needs a finite (3, 3) rotation and (3,) translation")
+        if np.abs(r.T @ r - np.eye(3)).max() > 1e-6 or np.linalg.det(r) < 0:
+            raise ValueError("rolling shutter rotation is not a rotation (orthonormal, det +1)")
+        object.__setattr__(self, "rotation", r)
+        object.__setattr__(self, "translation", t)
+        # Axis-angle of R_rs (the principal logarithm), for fractional powers R_rs^sigma.
+        angle = float(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
+        w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+        if angle < 1e-12:
+            axis = np.zeros(3)
+        elif np.pi - angle < 1e-6:  # near 180 degrees w vanishes: the axis is the +1 eigenvector
+            vals, vecs = np.linalg.eigh(0.5 * (r + r.T))
+            axis = vecs[:, np.argmax(vals)]
+        else:
+            axis = w / (2.0 * np.sin(angle))
+        object.__setattr__(self, "_axis", axis)
+        object.__setattr__(self, "_angle", angle)
+
+    def is_zero(self) -> bool:
+        return self._angle == 0.0 and not np.any(self.translation)
+
+    def rotate(self, v: np.ndarray, power: np.ndarray) -> np.ndarray:
+        """R_rs^power applied to each row: v (N, 3), power (N,) -> (N, 3) (Rodrigues, per row)."""
+        if self._angle == 0.0:
+            return v.copy()
+        a = np.asarray(power, dtype=np.float64) * self._angle
+        k = self._axis
+        c, s = np.cos(a)[:, None], np.sin(a)[:, None]
+        return v * c + np.cross(k, v) * s + np.outer(v @ k, k) * (1.0 - c)
+
+
 @dataclass(frozen=True, eq=False)
 class Camera:
-    """One image's camera: `label` (image name without extension), intrinsics, camera-to-world pose (4, 4)."""
+    """One image's camera: `label` (image name without extension), intrinsics, camera-to-world pose (4, 4).
+
+    With `rolling_shutter` each image row has its own pose (`RollingShutter`); `pose`, `center` and
+    `rotation` are then the middle row's, and `project` / `pixel_rays` use the row's pose exactly.
+    """
 
     label: str
     intrinsics: Intrinsics
     pose: np.ndarray
     sensor: str = ""
+    rolling_shutter: RollingShutter | None = None
 
     def __post_init__(self) -> None:
         pose = np.asarray(self.pose, dtype=np.float64)
@@ -311,28 +368,85 @@ class Camera:
         """Project world points to pixels.
 
         points_world : (N, 3) float -> (N, 2) float64 pixel coordinates; NaN for points at or behind the
-        camera plane and for points outside the lens model's valid field of view.
+        camera plane and for points outside the lens model's valid field of view. With a rolling shutter
+        the row is solved for (the row whose pose images the point on that row, to 1e-9 px).
         """
         pc = self.world_to_camera(points_world)
+        out = self._camera_frame_to_pixels(pc)
+        if self.rolling_shutter is None or self.rolling_shutter.is_zero():
+            return out
+        return self._project_rolling(pc, out)
+
+    def _camera_frame_to_pixels(self, pc: np.ndarray) -> np.ndarray:
         xn, yn, valid = self.intrinsics.normalise(pc)
         with np.errstate(invalid="ignore", over="ignore"):
             out = self.intrinsics.distort_pixels(xn, yn)
         out[~valid] = np.nan
         return out
 
+    def _sigma(self, v: np.ndarray) -> np.ndarray:
+        half = 0.5 * self.height
+        return (v - half) / half
+
+    def _project_rolling(self, pc: np.ndarray, px0: np.ndarray) -> np.ndarray:
+        """Solve sigma = sigma(row of the point seen from the pose at sigma), per point, vectorised.
+
+        pc : (N, 3) camera-frame points of the middle row's pose; px0 : (N, 2) their projection there.
+        One fixed-point step from sigma = 0, then secant steps on r(sigma) = sigma(v(sigma)) - sigma.
+        """
+        rs = self.rolling_shutter
+        tol = _SHUTTER_TOL_PX / (0.5 * self.height)
+        n = len(pc)
+        out = np.full((n, 2), np.nan)
+        s_prev = np.zeros(n)
+        r_prev = self._sigma(px0[:, 1])
+        s_cur = r_prev.copy()
+        active = np.flatnonzero(np.isfinite(r_prev))
+        s_prev, r_prev, s_cur = s_prev[active], r_prev[active], s_cur[active]
+        for _ in range(_SHUTTER_MAX_ITER):
+            if active.size == 0:
+                break
+            p = pc[active]
+            px = self._camera_frame_to_pixels(rs.rotate(p - s_cur[:, None] * rs.translation, s_cur))
+            r_cur = self._sigma(px[:, 1]) - s_cur
+            done = np.abs(r_cur) < tol
+            out[active[done]] = px[done]
+            keep = ~done & np.isfinite(r_cur)
+            denom = r_cur - r_prev
+            with np.errstate(divide="ignore", invalid="ignore"):
+                secant = s_cur - r_cur * (s_cur - s_prev) / denom
+            s_next = np.where(np.isfinite(secant) & (denom != 0), secant, s_cur + r_cur)
+            active, s_prev, r_prev, s_cur = active[keep], s_cur[keep], r_cur[keep], s_next[keep]
+        return out
+
+    def centres_at_rows(self, v: np.ndarray) -> np.ndarray:
+        """Camera centre (N, 3) world at image rows v (N,) (the same centre for a global shutter)."""
+        v = np.asarray(v, dtype=np.float64).reshape(-1)
+        if self.rolling_shutter is None:
+            return np.broadcast_to(self.pose[:3, 3], (len(v), 3)).copy()
+        t = self._sigma(v)[:, None] * self.rolling_shutter.translation
+        return self.pose[:3, 3] + t @ self.pose[:3, :3].T
+
     def pixel_rays(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rays through pixels, undistorted exactly.
 
-        pixels : (N, 2) float -> origins (N, 3) float64 (the camera centre), directions (N, 3) float64 unit,
-        in world coordinates. Directions are NaN where the pixel has no valid ray.
+        pixels : (N, 2) float -> origins (N, 3) float64 (the camera centre; with a rolling shutter the
+        centre at the pixel's row), directions (N, 3) float64 unit, in world coordinates. Directions are
+        NaN where the pixel has no valid ray.
         """
         xn, yn = self.intrinsics.undistort_pixels(pixels)
+        rot = self.pose[:3, :3]
+        if self.rolling_shutter is not None:
+            # Row v's pose is pose @ [R_rs^(-sigma) | sigma t_rs]: the camera-frame ray turns by R_rs^(-sigma).
+            v = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)[:, 1]
+            d_cam = self.rolling_shutter.rotate(self.intrinsics.directions(xn, yn), -self._sigma(v))
+            return self.centres_at_rows(v), d_cam @ rot.T
         if self.intrinsics.projection == "perspective":
             d_cam = np.stack([xn, yn, np.ones_like(xn)], axis=-1)
-            d_world = d_cam @ self.pose[:3, :3].T
+            d_world = d_cam @ rot.T
             d_world /= np.linalg.norm(d_world, axis=1, keepdims=True)
         else:
-            d_world = self.intrinsics.directions(xn, yn) @ self.pose[:3, :3].T
+            d_world = self.intrinsics.directions(xn, yn) @ rot.T
         origins = np.broadcast_to(self.pose[:3, 3], d_world.shape).copy()
         return origins, d_world
 

@@ -110,7 +110,11 @@ class RayCaster:
         return RayHits(face_ids=face_ids, _t=t, _origins=origins, _directions=directions, _normals=nrm)
 
     def camera_rays(self, camera: Camera, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        """World rays through every `step`-th pixel centre (row-major), reusing the undistortion per sensor."""
+        """World rays through every `step`-th pixel centre (row-major), reusing the undistortion per sensor.
+
+        -> origins ((3,) for a global shutter, (N, 3) per row with a rolling shutter), directions (N, 3)."""
+        if camera.rolling_shutter is not None:
+            return camera.pixel_rays(camera.pixel_grid(step))
         d_cam = _camera_frame_grid(camera.intrinsics, step)
         return camera.center, rotate_directions(d_cam, camera.rotation)
 
@@ -136,7 +140,8 @@ class RayCaster:
         idx = np.flatnonzero(inside)
         if idx.size == 0:
             return out
-        c = camera.center
+        # With a rolling shutter the point was seen from the centre at its own row.
+        c = camera.center if camera.rolling_shutter is None else camera.centres_at_rows(px[idx, 1])
         vec = points[idx] - c
         dist = np.linalg.norm(vec, axis=1)
         hits = self.cast(np.broadcast_to(c, vec.shape), vec)

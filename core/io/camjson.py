@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.cameras import PROJECTIONS, Camera, CameraSet, Distortion, Intrinsics
+from core.cameras import PROJECTIONS, Camera, CameraSet, Distortion, Intrinsics, RollingShutter
 from core.errors import InputError
 
 FORMAT = "reeflift-cameras"
@@ -139,6 +139,28 @@ def check_pose(pose: np.ndarray, source, element: str) -> np.ndarray:
 
 
 # -- pure conversion -------------------------------------------------------------------------------------
+def _camera_to_dict(cam: Camera, sensor_id: str) -> dict:
+    out = {"label": cam.label, "sensor": sensor_id, "pose": cam.pose.tolist(), "enabled": True}
+    if cam.rolling_shutter is not None:
+        out["rolling_shutter"] = {"rotation": cam.rolling_shutter.rotation.tolist(),
+                                  "translation": cam.rolling_shutter.translation.tolist()}
+    return out
+
+
+def _rolling_shutter_from_dict(data, source, element: str) -> RollingShutter:
+    if not isinstance(data, dict) or set(data) - {"rotation", "translation"}:
+        raise InputError(source, element, 'expected {"rotation": 3x3, "translation": [3]}')
+    try:
+        rot = np.array(data.get("rotation", np.eye(3).tolist()), dtype=np.float64)
+        t = np.array(data.get("translation", [0.0, 0.0, 0.0]), dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(source, element, f"not numbers ({exc})") from None
+    if rot.shape != (3, 3) or t.shape != (3,) or not (np.all(np.isfinite(rot)) and np.all(np.isfinite(t))):
+        raise InputError(source, element, "rotation must be 3x3 and translation 3 finite numbers")
+    check_pose(np.block([[rot, t[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]), source, f"{element}/rotation")
+    return RollingShutter(rot, t)
+
+
 def cameras_to_json(cameras: CameraSet | list[Camera]) -> dict:
     """CameraSet or cameras -> the JSON document (a dict ready for `json.dump`)."""
     cams = list(cameras.values()) if isinstance(cameras, CameraSet) else list(cameras)
@@ -147,10 +169,7 @@ def cameras_to_json(cameras: CameraSet | list[Camera]) -> dict:
         "format": FORMAT,
         "version": VERSION,
         "sensors": {sid: intrinsics_to_dict(intr) for sid, intr in sensors.items()},
-        "cameras": [
-            {"label": cam.label, "sensor": sid, "pose": cam.pose.tolist(), "enabled": True}
-            for cam, sid in zip(cams, sensor_ids)
-        ],
+        "cameras": [_camera_to_dict(cam, sid) for cam, sid in zip(cams, sensor_ids)],
         "unaligned": [],
     }
     if isinstance(cameras, CameraSet):
@@ -210,7 +229,10 @@ def cameras_from_json(data, source="") -> CameraSet:
             raise InputError(source, f"{el}/pose", f"not a 4x4 array of numbers ({exc})") from None
         if pose.shape == (16,):
             pose = pose.reshape(4, 4)
-        cameras.append(Camera(label, sensors[str(sid)], check_pose(pose, source, f"{el}/pose"), str(sid)))
+        shutter = None
+        if c.get("rolling_shutter") is not None:
+            shutter = _rolling_shutter_from_dict(c["rolling_shutter"], source, f"{el}/rolling_shutter")
+        cameras.append(Camera(label, sensors[str(sid)], check_pose(pose, source, f"{el}/pose"), str(sid), shutter))
     unaligned = data.get("unaligned", [])
     if not isinstance(unaligned, list) or not all(isinstance(u, str) for u in unaligned):
         raise InputError(source, "unaligned", "expected a list of labels")

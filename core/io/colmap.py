@@ -367,6 +367,9 @@ def _prepare(cameras: CameraSet | list[Camera], model: str | None, image_ext: st
     by_intr: dict[Intrinsics, int] = {}
     cam_rows, img_rows = {}, []
     for i, cam in enumerate(cams, start=1):
+        if cam.rolling_shutter is not None and not cam.rolling_shutter.is_zero():
+            raise InputError(source, f"camera[label={cam.label}]/rolling_shutter",
+                             "COLMAP models cannot hold rolling-shutter motion")
         if cam.intrinsics not in by_intr:
             cid = len(by_intr) + 1
             by_intr[cam.intrinsics] = cid

@@ -17,6 +17,9 @@ Reading rules (docs: /work/shared/notes/formats-and-conventions.md, "Agisoft Met
   master's frame, chunk units). Missing offset elements mean identity / zero.
 - `enabled="false"` or `"0"`: disabled; disabled cameras go to `.disabled` and not into the mapping.
   Enabled cameras without a pose go to `.unaligned`.
+- rolling shutter: a camera's `<rolling_shutter>` (`<rotation>` 3x3, `<translation>` in the camera frame,
+  chunk units, scaled to world units here) becomes `Camera.rolling_shutter` (core/cameras.py for the
+  per-row pose); a sensor whose `rolling_shutter` property is false ignores its cameras' blocks.
 - `.metres_per_unit`: metres per unit of the world frame of the poses (= a mesh exported in the chunk's
   CRS). With a chunk/component transform the chunk is referenced or scaled and the world frame is metric
   (geocentric metres, or a local CRS's UNIT factor; metres when the file has no CRS); the transform's own
@@ -34,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.cameras import Camera, CameraSet, Distortion, Intrinsics
+from core.cameras import Camera, CameraSet, Distortion, Intrinsics, RollingShutter
 from core.errors import InputError
 from core.io.camjson import assign_sensors, sensor_description
 
@@ -219,6 +222,42 @@ def _camera_matrix(text: str | None, source, element: str) -> np.ndarray:
     return out
 
 
+def _rolling_shutter(el: ET.Element | None, source, element: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """A camera's `<rolling_shutter>` -> (R_rs (3, 3), t_rs (3,) chunk units, camera frame), or None.
+
+    Children `<rotation>` (9 numbers, row-major) and `<translation>` (3); either may be missing (identity,
+    zero). [Unconfirmed against a real export: the element layout follows Metashape's API, Shutter.rotation
+    (a matrix) and Shutter.translation (a vector).]
+    """
+    if el is None:
+        return None
+    rot_el, tr_el = el.find("rotation"), el.find("translation")
+    if rot_el is None and tr_el is None:
+        if (el.text or "").strip():
+            raise InputError(source, element, "expected <rotation> and <translation> children")
+        return None
+    r = np.eye(3)
+    if rot_el is not None:
+        r, scale = _polar(_floats(rot_el.text, 9, source, f"{element}/rotation").reshape(3, 3), source,
+                          f"{element}/rotation")
+        if abs(scale - 1.0) > _SIMILARITY_TOL:
+            raise InputError(source, f"{element}/rotation", f"scaled by {scale:.9g}, expected a rotation")
+    t = np.zeros(3) if tr_el is None else _floats(tr_el.text, 3, source, f"{element}/translation")
+    return r, t
+
+
+def _sensor_rolling_shutter(sensor: ET.Element) -> bool | None:
+    """The sensor's rolling-shutter switch: True, False, or None when the file does not say."""
+    props = {p.get("name"): p.get("value") for p in sensor.findall("property")}
+    value = props.get("rolling_shutter")
+    if value is None:
+        child = sensor.find("rolling_shutter")
+        if child is None:
+            return None
+        value = child.get("enabled", child.get("value", child.text or "true"))
+    return value.strip().lower() not in ("false", "0", "disabled", "none", "")
+
+
 def _to_world(cam_to_chunk: np.ndarray, sim: tuple[np.ndarray, float, np.ndarray] | None) -> np.ndarray:
     """camera-to-chunk (4, 4) -> camera-to-world (4, 4): rotation R @ Rc, centre s R c + t."""
     if sim is None:
@@ -336,6 +375,7 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
             raise InputError(source, f"{r['where']}/@sensor_id", f"refers to missing sensor {r['sensor_id']}")
         usage[r["sensor_id"]] = usage.get(r["sensor_id"], 0) + 1
     intrinsics: dict[int, Intrinsics | None] = {}
+    rs_switch: dict[int, bool | None] = {}
     descs: dict[str, dict] = {}
     for sid, s in sensor_els.items():
         where = f"sensor[id={sid}]"
@@ -364,10 +404,12 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
         elif stype in SUPPORTED_SENSOR_TYPES:
             intr = _sensor_without_calibration(s, size, source, where, projection)
         intrinsics[sid] = intr
+        rs_switch[sid] = _sensor_rolling_shutter(s)
         descs[str(sid)] = sensor_description(
             str(sid), intr, label=s.get("label", ""), type=stype, cameras=usage.get(sid, 0),
             calibration=(calib.get("class", "adjusted") if calib is not None else "none"),
             **({"master_id": s.get("master_id")} if s.get("master_id") is not None else {}),
+            **({"rolling_shutter": rs_switch[sid]} if rs_switch[sid] is not None else {}),
         )
 
     # Transforms: chunk, then components (a component's transform replaces the chunk's).
@@ -446,7 +488,13 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
         used_sims.append(sim)
         pose = _to_world(local[r["id"]], sim)
         world_centres.append(pose[:3, 3])
-        cameras.append(Camera(r["label"], intr, pose, str(r["sensor_id"])))
+        shutter = None
+        motion = _rolling_shutter(r["el"].find("rolling_shutter"), source, f"{r['where']}/rolling_shutter")
+        # A sensor switched off keeps stale per-camera values in some files: the switch wins.
+        if motion is not None and rs_switch[r["sensor_id"]] is not False:
+            # The motion is in the camera frame, so only its length takes the chunk's scale.
+            shutter = RollingShutter(motion[0], motion[1] * (sim[1] if sim is not None else 1.0))
+        cameras.append(Camera(r["label"], intr, pose, str(r["sensor_id"]), shutter))
     centroid = np.mean(world_centres, axis=0) if world_centres else None
     up = _up_vector(chunk.find("reference"), centroid if chunk_sim is not None or comp_sims else None)
     scaled = bool(used_sims) and all(sim is not None for sim in used_sims)
@@ -510,6 +558,8 @@ def metashape_xml_text(cameras: CameraSet | list[Camera], chunk_transform: np.nd
         s_el = ET.SubElement(sens_el, "sensor", id=str(xml_id[sid]),
                              label=str(labels.get(sid, {}).get("label") or sid), type=stype)
         ET.SubElement(s_el, "resolution", width=str(intr.width), height=str(intr.height))
+        if any(c.rolling_shutter is not None for c, i in zip(cams, sensor_ids) if i == sid):
+            ET.SubElement(s_el, "property", name="rolling_shutter", value="true")
         c_el = ET.SubElement(s_el, "calibration", type=stype, **{"class": "adjusted"})
         ET.SubElement(c_el, "resolution", width=str(intr.width), height=str(intr.height))
         # fx != fy is written as f = fy, b1 = fx - fy (Metashape's affinity term); P1/P2 swapped.
@@ -529,6 +579,12 @@ def metashape_xml_text(cameras: CameraSet | list[Camera], chunk_transform: np.nd
             local[:3, :3] = r.T @ cam.pose[:3, :3]
             local[:3, 3] = r.T @ (cam.pose[:3, 3] - t) / s
         ET.SubElement(c_el, "transform").text = " ".join(_fmt(x) for x in local.ravel())
+        if cam.rolling_shutter is not None:
+            rs = cam.rolling_shutter
+            rs_el = ET.SubElement(c_el, "rolling_shutter")
+            ET.SubElement(rs_el, "rotation").text = " ".join(_fmt(x) for x in rs.rotation.ravel())
+            t = rs.translation / (sim[1] if sim is not None else 1.0)
+            ET.SubElement(rs_el, "translation").text = " ".join(_fmt(x) for x in t)
     if isinstance(cameras, CameraSet) and (cameras.unaligned or cameras.disabled):
         # Poseless entries keep their state on read-back; they need some sensor id.
         if not sensors:
