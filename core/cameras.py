@@ -75,13 +75,21 @@ class Distortion:
     def apply(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distort normalised coordinates. x, y : (N,) float64 -> xd, yd : (N,) float64."""
         r2 = x * x + y * y
-        num = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * (self.k3 + r2 * self.k4)))
-        den = 1.0 + r2 * (self.d1 + r2 * (self.d2 + r2 * self.d3))
-        radial = num / den
-        scale = 1.0 + r2 * (self.p3 + r2 * self.p4)
-        xy = x * y
-        xd = x * radial + (2.0 * self.p1 * xy + self.p2 * (r2 + 2.0 * x * x)) * scale
-        yd = y * radial + (self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * xy) * scale
+        radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * (self.k3 + r2 * self.k4)))
+        # Terms that are zero are skipped: the result is bitwise the same (x / 1.0, x * 1.0), and faster.
+        if self.d1 or self.d2 or self.d3:
+            radial = radial / (1.0 + r2 * (self.d1 + r2 * (self.d2 + r2 * self.d3)))
+        xd = x * radial
+        yd = y * radial
+        if self.p1 or self.p2:
+            xy = x * y
+            tx = 2.0 * self.p1 * xy + self.p2 * (r2 + 2.0 * x * x)
+            ty = self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * xy
+            if self.p3 or self.p4:
+                scale = 1.0 + r2 * (self.p3 + r2 * self.p4)
+                tx, ty = tx * scale, ty * scale
+            xd = xd + tx
+            yd = yd + ty
         if self.sx1 or self.sy1:
             xd = xd + self.sx1 * r2
             yd = yd + self.sy1 * r2
@@ -149,7 +157,10 @@ class Intrinsics:
         Invalid: at or behind the camera plane (perspective), straight behind or at the centre
         (fisheye), or beyond the lens's field of view (`max_valid_r2`).
         """
-        X, Y, Z = points_cam[:, 0], points_cam[:, 1], points_cam[:, 2]
+        return self.normalise_xyz(points_cam[:, 0], points_cam[:, 1], points_cam[:, 2])
+
+    def normalise_xyz(self, X: np.ndarray, Y: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`normalise` on the coordinates as separate (N,) arrays."""
         # Points on or behind the camera plane divide by ~0; they are marked invalid.
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             if self.projection == "perspective":
@@ -303,12 +314,20 @@ class RollingShutter:
 
     def rotate(self, v: np.ndarray, power: np.ndarray) -> np.ndarray:
         """R_rs^power applied to each row: v (N, 3), power (N,) -> (N, 3) (Rodrigues, per row)."""
+        return np.stack(self.rotate_xyz(v[:, 0], v[:, 1], v[:, 2], power), axis=-1)
+
+    def rotate_xyz(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, power: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`rotate` on coordinates as separate (N,) arrays (numpy is slow on a 3-long inner axis)."""
         if self._angle == 0.0:
-            return v.copy()
+            return x.copy(), y.copy(), z.copy()
         a = np.asarray(power, dtype=np.float64) * self._angle
-        k = self._axis
-        c, s = np.cos(a)[:, None], np.sin(a)[:, None]
-        return v * c + np.cross(k, v) * s + np.outer(v @ k, k) * (1.0 - c)
+        kx, ky, kz = self._axis
+        c, s = np.cos(a), np.sin(a)
+        along = (kx * x + ky * y + kz * z) * (1.0 - c)
+        return (x * c + (ky * z - kz * y) * s + kx * along,
+                y * c + (kz * x - kx * z) * s + ky * along,
+                z * c + (kx * y - ky * x) * s + kz * along)
 
 
 @dataclass(frozen=True, eq=False)
@@ -388,35 +407,59 @@ class Camera:
         half = 0.5 * self.height
         return (v - half) / half
 
+    def _rolling_pixels(self, X, Y, Z, sigma) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (u, v), each (N,), of middle-row camera-frame points (X, Y, Z) seen from row poses sigma."""
+        rs, intr = self.rolling_shutter, self.intrinsics
+        tx, ty, tz = rs.translation
+        x, y, z = rs.rotate_xyz(X - sigma * tx, Y - sigma * ty, Z - sigma * tz, sigma)
+        xn, yn, valid = intr.normalise_xyz(x, y, z)
+        with np.errstate(invalid="ignore", over="ignore"):
+            xd, yd = intr.distortion.apply(xn, yn)
+        u = intr.cx + intr.fx * xd + intr.skew * yd
+        v = intr.cy + intr.fy * yd
+        u[~valid] = np.nan
+        v[~valid] = np.nan
+        return u, v
+
     def _project_rolling(self, pc: np.ndarray, px0: np.ndarray) -> np.ndarray:
         """Solve sigma = sigma(row of the point seen from the pose at sigma), per point, vectorised.
 
         pc : (N, 3) camera-frame points of the middle row's pose; px0 : (N, 2) their projection there.
-        One fixed-point step from sigma = 0, then secant steps on r(sigma) = sigma(v(sigma)) - sigma.
+        One fixed-point step from sigma = 0, then secant steps on r(sigma) = sigma(v(sigma)) - sigma. A point
+        is done when its pixel is within 1e-9 px of the solution, estimated as |d px / d sigma| times the
+        distance |r / (1 - dg/dsigma)| to the root, both from the last two steps (3-4 evaluations for a
+        drone's readout motion).
         """
-        rs = self.rolling_shutter
-        tol = _SHUTTER_TOL_PX / (0.5 * self.height)
+        half = 0.5 * self.height
         n = len(pc)
         out = np.full((n, 2), np.nan)
-        s_prev = np.zeros(n)
+        X, Y, Z = (np.ascontiguousarray(pc[:, i]) for i in range(3))
         r_prev = self._sigma(px0[:, 1])
-        s_cur = r_prev.copy()
         active = np.flatnonzero(np.isfinite(r_prev))
-        s_prev, r_prev, s_cur = s_prev[active], r_prev[active], s_cur[active]
-        for _ in range(_SHUTTER_MAX_ITER):
-            if active.size == 0:
-                break
-            p = pc[active]
-            px = self._camera_frame_to_pixels(rs.rotate(p - s_cur[:, None] * rs.translation, s_cur))
-            r_cur = self._sigma(px[:, 1]) - s_cur
-            done = np.abs(r_cur) < tol
-            out[active[done]] = px[done]
-            keep = ~done & np.isfinite(r_cur)
-            denom = r_cur - r_prev
-            with np.errstate(divide="ignore", invalid="ignore"):
-                secant = s_cur - r_cur * (s_cur - s_prev) / denom
-            s_next = np.where(np.isfinite(secant) & (denom != 0), secant, s_cur + r_cur)
-            active, s_prev, r_prev, s_cur = active[keep], s_cur[keep], r_cur[keep], s_next[keep]
+        s_prev, r_prev = np.zeros(active.size), r_prev[active]
+        u_prev, v_prev = px0[active, 0], px0[active, 1]
+        s_cur = r_prev.copy()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for _ in range(_SHUTTER_MAX_ITER):
+                if active.size == 0:
+                    break
+                pts = (X, Y, Z) if active.size == n else (X[active], Y[active], Z[active])
+                u, v = self._rolling_pixels(*pts, s_cur)
+                r_cur = (v - half) / half - s_cur
+                step = s_cur - s_prev
+                # Pixel motion per unit sigma and the residual's slope, from the last two evaluations.
+                motion = np.maximum(np.abs(u - u_prev), np.abs(v - v_prev)) / np.abs(step)
+                slope = (r_cur - r_prev) / step
+                error_px = motion * np.abs(r_cur / slope)
+                done = (error_px < _SHUTTER_TOL_PX) | (r_cur == 0) | (step == 0)
+                done &= np.isfinite(v)
+                out[active[done], 0] = u[done]
+                out[active[done], 1] = v[done]
+                keep = ~done & np.isfinite(r_cur)
+                secant = s_cur - r_cur / slope
+                s_next = np.where(np.isfinite(secant), secant, s_cur + r_cur)
+                active, s_prev, r_prev, s_cur = active[keep], s_cur[keep], r_cur[keep], s_next[keep]
+                u_prev, v_prev = u[keep], v[keep]
         return out
 
     def centres_at_rows(self, v: np.ndarray) -> np.ndarray:
