@@ -551,6 +551,12 @@ class CameraSet(dict):
             raise ValueError(f"metres_per_unit must be a finite number > 0 or None, found {metres_per_unit!r}")
         self.metres_per_unit = None if metres_per_unit is None else float(metres_per_unit)
         self.metres_per_unit_source = metres_per_unit_source
+        # Filled by readers that have them (core/markers.py): marker id -> Marker, [ScaleBar], the chunk's
+        # CRS as written (WKT), and what the reader wants the user to know.
+        self.markers: dict = {}
+        self.scale_bars: list = []
+        self.crs: str = ""
+        self.warnings: list[str] = []
         self.format = format
         self.format_version = format_version
         for cam in cameras:

@@ -25,6 +25,11 @@ Reading rules (docs: /work/shared/notes/formats-and-conventions.md, "Agisoft Met
   (geocentric metres, or a local CRS's UNIT factor; metres when the file has no CRS); the transform's own
   scale s (metres per internal unit) is already applied to the poses, so it is reported, not used again.
   Without one the poses are in Metashape's arbitrary internal units: None.
+- markers (`chunk/markers`, projections under `chunk/frames/frame/markers/marker/location`) are
+  triangulated through `Camera.pixel_rays` from their pinned projections (core/markers.py); scale bars
+  (`chunk/scalebars/scalebar`, endpoints `marker_ids` / `point0_id`+`point1_id` / `camera_ids`, `reference
+  distance accuracy enabled`; layout unconfirmed) give `metres_per_unit` when the chunk has no transform
+  (median of the bars, warning when two disagree by over 1 %), and are checked against it when it has one.
 - `.up`: None without a chunk `<reference>` CRS. A local CRS: +z. A geographic, projected or geocentric
   CRS whose chunk transform maps to geocentric coordinates (camera centroid over 1000 km from the origin):
   the WGS84 ellipsoid normal at the camera centroid; otherwise +z.
@@ -39,6 +44,7 @@ import numpy as np
 
 from core.cameras import Camera, CameraSet, Distortion, Intrinsics, RollingShutter
 from core.errors import InputError
+from core.markers import Marker, MarkerProjection, ScaleBar, scale_from_bars, triangulate_markers
 from core.io.camjson import assign_sensors, sensor_description
 
 # Sensor / calibration type -> Intrinsics.projection (core/cameras.py). `fisheye` is the name before 2.3
@@ -315,6 +321,89 @@ def _up_vector(reference: ET.Element | None, geocentric_centroid: np.ndarray | N
     return np.array([0.0, 0.0, 1.0])
 
 
+# -- markers and scale bars ------------------------------------------------------------------------------
+def _optional_float(el: ET.Element, name: str, source, element: str) -> float | None:
+    value = el.get(name)
+    if value is None or value == "":
+        return None
+    try:
+        out = float(value)
+    except ValueError:
+        raise InputError(source, f"{element}/@{name}", f"not a number: {value!r}") from None
+    if not np.isfinite(out):
+        raise InputError(source, f"{element}/@{name}", "NaN or infinity")
+    return out
+
+
+def _markers(chunk: ET.Element, camera_labels: dict[int, str], source) -> dict[int, Marker]:
+    """chunk/markers/marker (label, reference) and their projections under chunk/frames/frame/markers."""
+    markers: dict[int, Marker] = {}
+    for i, el in enumerate(chunk.findall("markers/marker")):
+        mid = _int_attr(el, "id", source, f"marker[{i}]")
+        where = f"marker[id={mid}]"
+        ref_el, ref, enabled = el.find("reference"), None, False
+        if ref_el is not None:
+            xyz = [_optional_float(ref_el, k, source, f"{where}/reference") for k in "xyz"]
+            if all(v is not None for v in xyz):
+                ref, enabled = np.array(xyz), _is_enabled(ref_el.get("enabled"))
+        markers[mid] = Marker(mid, el.get("label") or str(mid), ref, enabled)
+    for f_i, frame in enumerate(chunk.findall("frames/frame")):
+        for el in frame.findall("markers/marker"):
+            mid = _int_attr(el, "marker_id", source, f"frame[{f_i}]/marker")
+            where = f"frame[{f_i}]/marker[marker_id={mid}]"
+            if mid not in markers:
+                raise InputError(source, f"{where}/@marker_id", f"refers to missing marker {mid}")
+            for loc in el.findall("location"):
+                cid = _int_attr(loc, "camera_id", source, f"{where}/location")
+                if cid not in camera_labels:
+                    raise InputError(source, f"{where}/location/@camera_id", f"refers to missing camera {cid}")
+                u = _optional_float(loc, "x", source, f"{where}/location")
+                v = _optional_float(loc, "y", source, f"{where}/location")
+                if u is None or v is None:
+                    raise InputError(source, f"{where}/location", "missing x or y")
+                markers[mid].projections.append(
+                    MarkerProjection(camera_labels[cid], u, v, _is_enabled(loc.get("pinned", "true"))))
+    return markers
+
+
+# Attribute pairs naming a scale bar's endpoints [unconfirmed: no public export with scale bars was seen].
+_SCALE_BAR_ENDS = (("marker_ids", "marker"), ("point_ids", "marker"), ("camera_ids", "camera"))
+_SCALE_BAR_PAIRS = (("point0_id", "point1_id", "marker"), ("marker0_id", "marker1_id", "marker"),
+                    ("camera0_id", "camera1_id", "camera"))
+
+
+def _scale_bars(chunk: ET.Element, source) -> list[ScaleBar]:
+    bars = []
+    for i, el in enumerate(chunk.findall("scalebars/scalebar")):
+        sid = _int_attr(el, "id", source, f"scalebar[{i}]")
+        where = f"scalebar[id={sid}]"
+        ends, problem = None, ""
+        for attr, kind in _SCALE_BAR_ENDS:
+            if el.get(attr) is not None:
+                ids = el.get(attr).split()
+                try:
+                    a, b = (int(t) for t in ids)
+                    ends = ((kind, a), (kind, b))
+                except ValueError:
+                    raise InputError(source, f"{where}/@{attr}", f"expected two ids, found {el.get(attr)!r}") from None
+        for a_attr, b_attr, kind in _SCALE_BAR_PAIRS:
+            if el.get(a_attr) is not None and el.get(b_attr) is not None:
+                ends = ((kind, _int_attr(el, a_attr, source, where)), (kind, _int_attr(el, b_attr, source, where)))
+        if ends is None:
+            problem = f"endpoints not understood (attributes {sorted(el.attrib)})"
+        ref_el = el.find("reference")
+        distance = accuracy = None
+        enabled = True
+        if ref_el is not None:
+            distance = _optional_float(ref_el, "distance", source, f"{where}/reference")
+            accuracy = _optional_float(ref_el, "accuracy", source, f"{where}/reference")
+            enabled = _is_enabled(ref_el.get("enabled"))
+            if distance is not None and distance <= 0:
+                raise InputError(source, f"{where}/reference/@distance", f"must be positive, found {distance}")
+        bars.append(ScaleBar(sid, el.get("label") or str(sid), ends, distance, accuracy, enabled, problem=problem))
+    return bars
+
+
 # -- reader ----------------------------------------------------------------------------------------------
 def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
     """Metashape XML text -> CameraSet (pure; `read_metashape_xml` adds the file handling)."""
@@ -501,8 +590,26 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
     scales = sorted({round(sim[1], 12) for sim in used_sims if sim is not None})
     mpu, mpu_source = _metres_per_unit(scaled, scales[0] if len(scales) == 1 else None, chunk.find("reference"),
                                        source)
+    markers = _markers(chunk, {r["id"]: r["label"] for r in records}, source)
+    by_label = {c.label: c for c in cameras}
+    triangulate_markers(markers, by_label)
+    bars = _scale_bars(chunk, source)
+    centres = {r["id"]: by_label[r["label"]].center for r in records if r["label"] in by_label}
+    bar_mpu, bar_source, warnings = scale_from_bars(bars, markers, centres)
+    if mpu is None and bar_mpu is not None:
+        mpu, mpu_source = bar_mpu, bar_source
+    elif mpu is not None:
+        warnings = []  # the chunk's scale rules; bars are checked against it instead
+        for bar in bars:
+            if bar.length is not None and bar.distance is not None and bar.enabled:
+                err = bar.length * mpu / bar.distance - 1.0
+                if abs(err) > 0.01:
+                    warnings.append(f"scale bar {bar.label!r} measures {bar.length * mpu:.6g} m with the chunk's "
+                                    f"scale, {100 * err:+.2f} % from its reference {bar.distance:.6g} m")
     cs = CameraSet(cameras, unaligned=unaligned, disabled=disabled, sensors=descs, source=str(source), up=up,
                    metres_per_unit=mpu, metres_per_unit_source=mpu_source)
+    cs.markers, cs.scale_bars, cs.warnings = markers, bars, warnings
+    cs.crs = _crs_kind(chunk.find("reference"))[0]
     cs.format, cs.format_version = "metashape", version_text
     return cs
 

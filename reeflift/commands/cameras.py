@@ -37,6 +37,17 @@ def summary(cs: CameraSet) -> dict:
         "up": None if cs.up is None else [float(v) for v in cs.up],
         "metres_per_unit": cs.metres_per_unit,
         "metres_per_unit_source": cs.metres_per_unit_source,
+        "markers": [{"id": m.id, "label": m.label, "projections": len(m.projections), "used": m.used,
+                     "position": None if m.position is None else [float(v) for v in m.position],
+                     "rms_px": m.rms_px,
+                     "reference": None if m.reference is None else [float(v) for v in m.reference]}
+                    for m in cs.markers.values()],
+        "scale_bars": [{"id": b.id, "label": b.label, "reference_m": b.distance, "accuracy_m": b.accuracy,
+                        "enabled": b.enabled, "length_model_units": b.length,
+                        "length_m": (None if b.length is None or cs.metres_per_unit is None
+                                     else b.length * cs.metres_per_unit), "problem": b.problem}
+                       for b in cs.scale_bars],
+        "warnings": list(cs.warnings),
     }
 
 
@@ -76,6 +87,22 @@ def format_summary(s: dict) -> str:
     scale = ("unknown (lengths in model units)" if s["metres_per_unit"] is None
              else f"{s['metres_per_unit']:.9g} m per model unit")
     lines.append(f"scale:    {scale}" + (f" [{s['metres_per_unit_source']}]" if s["metres_per_unit_source"] else ""))
+    if s["markers"]:
+        done = [m for m in s["markers"] if m["position"] is not None]
+        lines.append(f"markers:  {len(s['markers'])}, {len(done)} triangulated")
+        for m in done:
+            lines.append(f"  {m['label']}: {m['used']} projection(s), reprojection RMS {m['rms_px']:.3g} px")
+    for b in s["scale_bars"]:
+        ref = "no reference" if b["reference_m"] is None else f"reference {b['reference_m']:.6g} m"
+        if b["length_m"] is not None:
+            got = f", measures {b['length_m']:.6g} m"
+        elif b["length_model_units"] is not None:
+            got = f", measures {b['length_model_units']:.6g} model units"
+        else:
+            got = ""
+        lines.append(f"scale bar {b['label']}: {ref}{got}" + (f" ({b['problem']})" if b["problem"] else ""))
+    for w in s["warnings"]:
+        lines.append(f"warning:  {w}")
     if s["up"] is not None:
         lines.append("up:       (" + ", ".join(f"{v:.6g}" for v in s["up"]) + ")")
     return "\n".join(lines)
