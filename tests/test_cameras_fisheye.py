@@ -340,3 +340,54 @@ def test_camera_json_unknown_projection_is_refused(tmp_path):
     with pytest.raises(InputError) as exc:
         read_camera_json(tmp_path / "c.json")
     assert exc.value.element == "sensors[0]/projection" and "spherical" in exc.value.problem
+
+
+# -- raycasting, rendering, survey planning through a fisheye -------------------------------------------
+def _box_room(half: float = 5.0):
+    """A closed cube around the origin (12 triangles), normals irrelevant: every ray from inside hits."""
+    from core.mesh import Mesh
+
+    v = np.array([[x, y, z] for x in (-half, half) for y in (-half, half) for z in (-half, half)], float)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    faces = [t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))]
+    return Mesh(v, np.array(faces))
+
+
+def test_raycasting_through_a_200_degree_lens_sees_behind_the_camera_plane():
+    from core.raycast import RayCaster
+
+    intr = Intrinsics(320, 320, 50.0, 50.0, 160.0, 160.0, 0.0, Distortion(k1=0.01), "equidistant")
+    cam = Camera("c", intr, look_at([0.3, -0.2, 0.1], [0.3, -0.2, 5.0], up=[0, 1.0, 0]))
+    rc = RayCaster(_box_room())
+    ids = rc.render_face_ids(cam)
+    o, d = cam.pixel_rays(cam.pixel_grid(1))
+    ok = np.isfinite(d[:, 0])
+    hits = rc.cast(o[ok], d[ok])
+    assert hits.hit.all(), "inside a closed box every ray hits"
+    assert np.array_equal(ids.ravel()[ok], hits.face_ids) and (ids.ravel()[~ok] == -1).all()
+    behind = (hits.points - cam.center) @ cam.forward < -0.5
+    assert behind.sum() > 100, "pixels past 90 degrees see the wall behind the camera plane"
+    back = cam.project(hits.points)
+    assert np.abs(back - cam.pixel_grid(1)[ok]).max() < 1e-3  # float32 hit points
+    assert rc.visible(cam, hits.points[behind][:50], margin=0.0).all()
+
+
+def test_synthetic_render_through_a_fisheye_matches_the_ray_cast():
+    from core.raycast import RayCaster
+    from core.synth.render import Appearance, Renderer
+    from core.synth.survey_plan import footprint, gopro_intrinsics
+
+    intr = gopro_intrinsics(200, 150, 0.45, (0.02, -0.003, 0.0, 0.0, 0.0), projection="equisolid")
+    assert intr.projection == "equisolid"
+    across, along = footprint(intr, 2.0)
+    persp_across, _ = footprint(gopro_intrinsics(200, 150, 0.45, (0.0,) * 5), 2.0)
+    assert across > persp_across, "a fisheye of the same focal length covers more ground"
+    mesh = _box_room()
+    f = mesh.n_faces
+    app = Appearance(np.full((f, 3), 0.5, np.float32), mesh.face_normals.astype(np.float32),
+                     np.argmax(np.abs(mesh.face_normals), axis=1).astype(np.int8), np.full(f, 0.3, np.float32))
+    cam = Camera("c", intr, look_at([0.0, 0.0, 2.0], [0.0, 0.0, -5.0], up=[1.0, 0, 0]))
+    rc = RayCaster(mesh)
+    rgb, fid = Renderer(mesh, app, np.random.default_rng(0), caster=rc, threads=1).render(cam, np.random.default_rng(1))
+    assert rgb.shape == (150, 200, 3) and rgb.std() > 0
+    np.testing.assert_array_equal(fid, rc.render_face_ids(cam))

@@ -9,14 +9,17 @@ from core.cameras import Camera, Distortion, Intrinsics, look_at
 
 def gopro_intrinsics(width: int, height: int, focal_fraction: float = 0.5,
                      distortion: tuple[float, ...] = (-0.25, 0.08, -0.004, 0.0006, -0.0004),
-                     principal_offset: tuple[float, float] = (3.7, -2.1)) -> Intrinsics:
+                     principal_offset: tuple[float, float] = (3.7, -2.1), projection: str = "perspective"
+                     ) -> Intrinsics:
     """Wide-angle action-camera intrinsics: fx = fy = focal_fraction * width, principal point a few px off
-    centre (scaled with the width), Brown-Conrady k1..k3, p1, p2 (OpenCV order)."""
+    centre (scaled with the width), Brown-Conrady k1..k3, p1, p2 (OpenCV order). `projection`
+    "equidistant" or "equisolid" makes a fisheye lens (core/cameras.py), the k terms then in theta^2."""
     k1, k2, k3, p1, p2 = distortion
     f = focal_fraction * width
     sc = width / 1352.0
     intr = Intrinsics(width=width, height=height, fx=f, fy=f, cx=width / 2 + principal_offset[0] * sc,
-                      cy=height / 2 + principal_offset[1] * sc, distortion=Distortion(k1=k1, k2=k2, k3=k3, p1=p1, p2=p2))
+                      cy=height / 2 + principal_offset[1] * sc, distortion=Distortion(k1=k1, k2=k2, k3=k3, p1=p1, p2=p2),
+                      projection=projection)
     corner = np.array([[0.0, 0.0], [width, height], [0.0, height], [width, 0.0]])
     x, y = intr.undistort_pixels(corner)
     if not np.all(np.isfinite(x)):
@@ -25,9 +28,19 @@ def gopro_intrinsics(width: int, height: int, focal_fraction: float = 0.5,
 
 
 def footprint(intr: Intrinsics, altitude: float) -> tuple[float, float]:
-    """Ground footprint (across = image x, along = image y) in metres of a nadir camera at `altitude`."""
+    """Ground footprint (across = image x, along = image y) in metres of a nadir camera at `altitude`.
+
+    A fisheye's footprint is taken out to 75 degrees off-axis at most (beyond, the ground recedes to the
+    horizon)."""
     x, _ = intr.undistort_pixels(np.array([[0.0, intr.cy], [intr.width, intr.cy]]))
     _, y = intr.undistort_pixels(np.array([[intr.cx, 0.0], [intr.cx, intr.height]]))
+    if intr.is_fisheye:
+        limit = np.tan(np.radians(75.0))
+        dx = intr.directions(x, np.zeros(2))
+        dy = intr.directions(np.zeros(2), y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = np.clip(np.where(dx[:, 2] > 0, dx[:, 0] / dx[:, 2], np.sign(dx[:, 0]) * limit), -limit, limit)
+            y = np.clip(np.where(dy[:, 2] > 0, dy[:, 1] / dy[:, 2], np.sign(dy[:, 1]) * limit), -limit, limit)
     return float((x[1] - x[0]) * altitude), float((y[1] - y[0]) * altitude)
 
 
