@@ -557,6 +557,9 @@ class CameraSet(dict):
         self.scale_bars: list = []
         self.crs: str = ""
         self.warnings: list[str] = []
+        # Metashape projects: camera label -> photo path as the project stores it; the mesh's member path.
+        self.photos: dict[str, str] = {}
+        self.mesh_member: str | None = None
         self.format = format
         self.format_version = format_version
         for cam in cameras:

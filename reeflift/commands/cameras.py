@@ -18,6 +18,7 @@ def register(subparsers) -> None:
     info = sub.add_parser("info", help="format, sensors and camera counts of a camera file or COLMAP folder")
     info.add_argument("path", metavar="FILE", help="Metashape XML, COLMAP model folder or file, reeflift JSON")
     info.add_argument("--json", action="store_true", help="machine-readable output")
+    info.add_argument("--chunk", metavar="LABEL", help="chunk of a Metashape project (default: the active one)")
     info.set_defaults(func=_info)
     group.set_defaults(func=lambda args: (group.print_help(), 2)[1])
 
@@ -109,6 +110,6 @@ def format_summary(s: dict) -> str:
 
 
 def _info(args: argparse.Namespace) -> int:
-    s = summary(load_cameras(args.path))
+    s = summary(load_cameras(args.path, chunk=args.chunk))
     print(json.dumps(s, indent=1) if args.json else format_summary(s))
     return 0

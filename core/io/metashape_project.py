@@ -1,0 +1,200 @@
+"""Metashape projects opened directly: `.psx` (with its `NAME.files/` folder) or `.psz` (one zip).
+
+Layout read [unconfirmed against a real project; written from Metashape's documented project structure,
+so every missing piece is refused by name]:
+
+    NAME.psx                 <document version=... path="{projectname}.files/project.zip"/>
+    NAME.files/project.zip   doc.xml: <document><chunks active_id=..><chunk id=.. path="0/chunk.zip"/>
+    NAME.files/0/chunk.zip   doc.xml: <chunk label=..> sensors, components, cameras, markers, scalebars,
+                             reference, transform, <frames><frame id=.. path="0/frame.zip"/></frames>
+    NAME.files/0/0/frame.zip doc.xml: <frame> cameras/camera[camera_id]/photo[path], markers/marker
+                             [marker_id]/location, model[path] (model.zip with the mesh as PLY)
+
+A `.psz` holds the same tree in one zip (doc.xml at its root). Paths inside are relative to the file
+that names them. The chunk document is read by the camera-XML reader (core/io/metashape.py) with the
+frame's marker projections put where an exported file has them.
+"""
+from __future__ import annotations
+
+import io
+import posixpath
+import xml.etree.ElementTree as ET
+import zipfile
+from pathlib import Path
+
+from core.cameras import CameraSet
+from core.errors import InputError
+from core.io.metashape import parse_metashape_xml
+
+PROJECT_SUFFIXES = (".psx", ".psz")
+# Document versions this reader accepts (the chunk layout of 1.x and 2.x camera exports).
+_MAX_MAJOR = 2
+
+
+class _Tree:
+    """Files of a project by posix path: a folder (`.psx`'s `.files`) or a zip (`.psz`)."""
+
+    def __init__(self, source: Path, folder: Path | None = None, archive: zipfile.ZipFile | None = None):
+        self.source, self.folder, self.archive = source, folder, archive
+
+    def read(self, name: str, what: str) -> bytes:
+        name = posixpath.normpath(name)
+        try:
+            if self.archive is not None:
+                return self.archive.read(name)
+            return (self.folder / name).read_bytes()
+        except (KeyError, FileNotFoundError, IsADirectoryError):
+            raise InputError(self.source, name, f"missing ({what})") from None
+        except (OSError, zipfile.BadZipFile) as exc:
+            raise InputError(self.source, name, f"cannot read ({what}): {exc}") from None
+
+
+def _doc_in_zip(tree: _Tree, name: str, what: str) -> ET.Element:
+    """The doc.xml inside the zip `name` of the tree."""
+    data = tree.read(name, what)
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            text = z.read("doc.xml")
+    except KeyError:
+        raise InputError(tree.source, f"{name}/doc.xml", f"missing ({what})") from None
+    except zipfile.BadZipFile:
+        raise InputError(tree.source, name, f"not a zip archive ({what})") from None
+    return _parse(text, tree.source, f"{name}/doc.xml")
+
+
+def _parse(text: bytes, source, element: str) -> ET.Element:
+    try:
+        return ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise InputError(source, element, f"not well-formed XML: {exc}") from None
+
+
+def _check_version(el: ET.Element, source, element: str) -> str:
+    version = el.get("version") or ""
+    try:
+        major = int(version.split(".")[0])
+    except ValueError:
+        raise InputError(source, f"{element}/@version", f"missing or not a version: {version!r}") from None
+    if major < 1 or major > _MAX_MAJOR:
+        raise InputError(source, f"{element}/@version", f"Metashape project version {version} is not supported "
+                         f"(1.x and 2.x are read)")
+    return version
+
+
+def _open(path: Path) -> tuple[_Tree, ET.Element]:
+    """-> (the project's file tree, its project doc.xml)."""
+    if not path.exists():
+        raise InputError(path, "file", "file not found")
+    suffix = path.suffix.lower()
+    if suffix == ".psz":
+        try:
+            archive = zipfile.ZipFile(path)
+        except zipfile.BadZipFile:
+            raise InputError(path, "file", "not a zip archive (a .psz is one)") from None
+        tree = _Tree(path, archive=archive)
+        return tree, _parse(tree.read("doc.xml", "the project document"), path, "doc.xml")
+    if suffix != ".psx":
+        raise InputError(path, "file", "not a Metashape project (.psx or .psz)")
+    root = _parse(path.read_bytes(), path, "document")
+    if root.tag != "document" or not root.get("path"):
+        raise InputError(path, "document/@path", "missing: a .psx names its project.zip")
+    _check_version(root, path, "document")
+    target = root.get("path").replace("{projectname}", path.stem)
+    files = (path.parent / target).parent
+    if not files.is_dir():
+        raise InputError(path, "document/@path", f"folder {files.name}/ missing next to the .psx (copy it too)")
+    tree = _Tree(path, folder=files)
+    return tree, _doc_in_zip(tree, Path(target).name, "the project document")
+
+
+def _chunk(tree: _Tree, project: ET.Element, chunk_label: str | None) -> tuple[str, ET.Element]:
+    """-> (the chunk zip's folder inside the tree, its chunk element)."""
+    _check_version(project, tree.source, "project doc.xml/document")
+    chunks_el = project.find("chunks")
+    entries = chunks_el.findall("chunk") if chunks_el is not None else []
+    if not entries:
+        raise InputError(tree.source, "doc.xml/chunks", "the project has no chunk")
+    docs = []
+    for e in entries:
+        if not e.get("path"):
+            raise InputError(tree.source, f"doc.xml/chunks/chunk[id={e.get('id')}]/@path", "missing")
+        docs.append((e, _doc_in_zip(tree, e.get("path"), f"chunk {e.get('id')}")))
+    if chunk_label is not None:
+        found = [(e, d) for e, d in docs if d.get("label") == chunk_label]
+        if not found:
+            labels = ", ".join(repr(d.get("label")) for _, d in docs)
+            raise InputError(tree.source, "chunk", f"no chunk labelled {chunk_label!r} (chunks: {labels})")
+        entry, doc = found[0]
+    else:
+        active = chunks_el.get("active_id")
+        match = [(e, d) for e, d in docs if e.get("id") == active]
+        entry, doc = match[0] if match else docs[0]
+    return posixpath.dirname(entry.get("path")), doc
+
+
+def read_metashape_project(path: str | Path, chunk_label: str | None = None) -> CameraSet:
+    """A `.psx` or `.psz` -> CameraSet of one chunk (`chunk_label`, default the active chunk).
+
+    Adds `photos` (camera label -> photo path as the project stores it) and `mesh_member` (the path of
+    the frame's model.zip inside the project tree, or None) to the returned set.
+    """
+    path = Path(path)
+    tree, project = _open(path)
+    try:
+        folder, chunk = _chunk(tree, project, chunk_label)
+        version = _check_version(chunk, path, "chunk")
+        photos: dict[int, str] = {}
+        mesh_member = None
+        frames_el = chunk.find("frames")
+        for frame in (frames_el.findall("frame") if frames_el is not None else [])[:1]:
+            if not frame.get("path"):
+                continue  # an exported chunk document already carries the frame inline
+            frame_path = posixpath.join(folder, frame.get("path"))
+            doc = _doc_in_zip(tree, frame_path, f"frame {frame.get('id')}")
+            for cam in doc.findall("cameras/camera"):
+                photo = cam.find("photo")
+                if photo is not None and photo.get("path") and cam.get("camera_id") is not None:
+                    photos[int(cam.get("camera_id"))] = photo.get("path")
+            # The exported layout: marker projections under chunk/frames/frame/markers.
+            del frame.attrib["path"]
+            markers = doc.find("markers")
+            if markers is not None:
+                frame.append(markers)
+            model = doc.find("model")
+            if model is None:
+                model = doc.find("models/model")
+            if model is not None and model.get("path"):
+                mesh_member = posixpath.join(posixpath.dirname(frame_path), model.get("path"))
+        document = ET.Element("document", version=version)
+        document.append(chunk)
+        cs = parse_metashape_xml(ET.tostring(document), str(path))
+    finally:
+        if tree.archive is not None:
+            tree.archive.close()
+    labels = {int(c.get("id")): c.get("label") for c in chunk.iter("camera") if c.get("id") and c.get("label")}
+    cs.photos = {labels[i]: p for i, p in photos.items() if i in labels}
+    cs.mesh_member = mesh_member
+    cs.format = "metashape-project"
+    return cs
+
+
+def read_project_mesh(path: str | Path, chunk_label: str | None = None) -> bytes:
+    """The chunk's mesh as PLY bytes (the .ply inside the frame's model.zip); InputError when absent."""
+    cs = read_metashape_project(path, chunk_label)
+    path = Path(path)
+    if cs.mesh_member is None:
+        raise InputError(path, "model", "the chunk has no mesh (build or import one, or upload a mesh file)")
+    tree, _ = _open(path)
+    try:
+        data = tree.read(cs.mesh_member, "the chunk's model")
+    finally:
+        if tree.archive is not None:
+            tree.archive.close()
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            plys = [n for n in z.namelist() if n.lower().endswith(".ply")]
+            if not plys:
+                raise InputError(path, cs.mesh_member, f"no .ply inside (found {z.namelist()})")
+            return z.read(plys[0])
+    except zipfile.BadZipFile:
+        raise InputError(path, cs.mesh_member, "not a zip archive") from None
