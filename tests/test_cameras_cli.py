@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 
 from core.cameras import Camera, CameraSet, Distortion, Intrinsics, look_at
 from core.io.colmap import write_colmap_model
@@ -64,3 +66,17 @@ def test_info_bad_input_reports_file_and_element(tmp_path, capsys):
     assert str(path) in err and "xml" in err and "not well-formed" in err
     assert main(["cameras", "info", str(tmp_path / "missing.xml")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_info_names_fisheye_projection_and_rolling_shutter(tmp_path, capsys):
+    from core.cameras import RollingShutter
+
+    fish = Intrinsics(2704, 2028, 900.0, 900.0, 1352.0, 1014.0, 0.0, Distortion(k1=0.03), "equisolid")
+    cams = [Camera("G1", fish, look_at([0, 0, 5], [0, 0, 0]), "f",
+                   RollingShutter(np.eye(3), np.array([0.01, 0.0, 0.0])))]
+    path = tmp_path / "cameras.xml"
+    write_metashape_xml(path, cams, version="2.1.0")
+    assert main(["cameras", "info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "(equisolid_fisheye), 1 camera(s)" in out and "projection: equisolid fisheye" in out
+    assert "rolling shutter: on" in out

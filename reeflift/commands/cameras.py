@@ -72,6 +72,10 @@ def format_summary(s: dict) -> str:
         lines.append(head)
         if sen.get("model"):
             lines.append(f"      model: {sen['model']}")
+        if sen.get("projection"):
+            lines.append(f"      projection: {sen['projection']} fisheye")
+        if sen.get("rolling_shutter") is not None:
+            lines.append(f"      rolling shutter: {'on' if sen['rolling_shutter'] else 'off'}")
         dist = sen.get("distortion") or {}
         lines.append("      distortion: " + (", ".join(f"{k}={v:.6g}" for k, v in dist.items()) or "none"))
     c = s["counts"]
