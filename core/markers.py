@@ -48,12 +48,12 @@ class Marker:
 
 @dataclass
 class ScaleBar:
-    """A scale bar between two endpoints, each ("marker", id) or ("camera", id), with a reference
+    """A scale bar between two endpoints, each ("marker", marker id) or ("camera", label), with a reference
     distance in metres (None when it has none), its accuracy in metres, and the enabled flag."""
 
     id: int
     label: str
-    endpoints: tuple[tuple[str, int], tuple[str, int]] | None
+    endpoints: tuple[tuple[str, int | str], tuple[str, int | str]] | None
     distance: float | None = None
     accuracy: float | None = None
     enabled: bool = True
@@ -126,7 +126,7 @@ def triangulate_markers(markers: dict[int, Marker], cameras: dict[str, Camera]) 
         m.position, m.rms_px, m.used = pos, rms, (len(use) if pos is not None else 0)
 
 
-def scale_from_bars(bars: list[ScaleBar], markers: dict[int, Marker], camera_centres: dict[int, np.ndarray]
+def scale_from_bars(bars: list[ScaleBar], markers: dict[int, Marker], camera_centres: dict[str, np.ndarray]
                     ) -> tuple[float | None, str, list[str]]:
     """Set each bar's `length` (world units) and `problem`; -> (metres_per_unit or None, source, warnings).
 
@@ -148,7 +148,7 @@ def scale_from_bars(bars: list[ScaleBar], markers: dict[int, Marker], camera_cen
             else:
                 p = camera_centres.get(ident)
                 if p is None:
-                    bar.problem = f"camera {ident} missing or not aligned"
+                    bar.problem = f"camera {ident} not aligned"
             ends.append(p)
         if bar.problem:
             continue

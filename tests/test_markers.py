@@ -178,3 +178,26 @@ def test_info_lists_markers_and_scale_bars(tmp_path, capsys):
     assert "markers:  5, 5 triangulated" in out
     assert f"scale bar bar 0: reference {0.5 * d12:.6g} m, measures {0.5 * d12:.6g} m" in out
     assert "scale:    0.5 m per model unit [1 scale bar(s)" in out
+
+
+def test_writer_round_trips_markers_and_scale_bars(tmp_path):
+    cams = _cameras()
+    d = float(np.linalg.norm(cams[0].center - cams[3].center))
+    d12 = float(np.linalg.norm(TARGETS[0] - TARGETS[1]))
+    bars = [("camera_ids", "0 3", 0.5 * d), ("marker_ids", "0 1", 0.5 * d12), ("marker_ids", "2 3", None)]
+    first = read_metashape_xml(_document(tmp_path, cams, bars=bars))
+    first.markers[2].reference, first.markers[2].reference_enabled = np.array([10.0, 20.0, -3.5]), True
+    first.markers[0].projections[1].pinned = False
+    write_metashape_xml(tmp_path / "again.xml", first)
+    back = read_metashape_xml(tmp_path / "again.xml")
+    assert back.metres_per_unit == pytest.approx(first.metres_per_unit, rel=1e-12)
+    assert [(b.label, b.endpoints, b.distance, b.problem) for b in back.scale_bars] == \
+        [(b.label, b.endpoints, b.distance, b.problem) for b in first.scale_bars]
+    assert back.scale_bars[0].endpoints == (("camera", "IMG_0"), ("camera", "IMG_3"))
+    for mid, m in first.markers.items():
+        got = back.markers[mid]
+        assert got.label == m.label and [(p.camera, p.u, p.v, p.pinned) for p in got.projections] == \
+            [(p.camera, p.u, p.v, p.pinned) for p in m.projections]
+        np.testing.assert_allclose(got.position, m.position, atol=1e-9)
+    np.testing.assert_array_equal(back.markers[2].reference, [10.0, 20.0, -3.5])
+    assert back.markers[2].reference_enabled and back.markers[0].used == 5

@@ -594,7 +594,14 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
     by_label = {c.label: c for c in cameras}
     triangulate_markers(markers, by_label)
     bars = _scale_bars(chunk, source)
-    centres = {r["id"]: by_label[r["label"]].center for r in records if r["label"] in by_label}
+    id_to_label = {r["id"]: r["label"] for r in records}
+    for bar in bars:  # camera endpoints by label, as everything else in a CameraSet
+        if bar.endpoints is not None and bar.endpoints[0][0] == "camera":
+            missing = [i for _, i in bar.endpoints if i not in id_to_label]
+            if missing:
+                raise InputError(source, f"scalebar[id={bar.id}]/@camera_ids", f"refers to missing camera {missing[0]}")
+            bar.endpoints = tuple(("camera", id_to_label[i]) for _, i in bar.endpoints)
+    centres = {c.label: c.center for c in cameras}
     bar_mpu, bar_source, warnings = scale_from_bars(bars, markers, centres)
     if mpu is None and bar_mpu is not None:
         mpu, mpu_source = bar_mpu, bar_source
@@ -702,6 +709,10 @@ def metashape_xml_text(cameras: CameraSet | list[Camera], chunk_transform: np.nd
         n += len(cameras.unaligned)
         for j, label in enumerate(cameras.disabled):
             ET.SubElement(cams_el, "camera", id=str(n + j), sensor_id="0", label=label, enabled="false")
+    if isinstance(cameras, CameraSet) and (cameras.markers or cameras.scale_bars):
+        ids = {cam.label: i for i, cam in enumerate(cams)}
+        ids.update({label: len(cams) + j for j, label in enumerate(list(cameras.unaligned) + list(cameras.disabled))})
+        _write_markers(chunk, cameras, ids, source)
     mpu = cameras.metres_per_unit if isinstance(cameras, CameraSet) else None
     if sim is None and mpu is not None:
         sim = (np.eye(3), 1.0, np.zeros(3))  # a known scale needs a transform to be read back as known
@@ -719,6 +730,42 @@ def metashape_xml_text(cameras: CameraSet | list[Camera], chunk_transform: np.nd
                                                  'UNIT["metre",1]]'
     ET.indent(doc, space="  ")
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(doc, encoding="unicode") + "\n"
+
+
+def _write_markers(chunk: ET.Element, cameras: CameraSet, camera_ids: dict[str, int], source) -> None:
+    """Markers, their projections (under frames/frame, as exports have them) and scale bars."""
+    markers_el = ET.SubElement(chunk, "markers", next_id=str(max(cameras.markers, default=-1) + 1))
+    frame_markers = ET.SubElement(ET.SubElement(ET.SubElement(chunk, "frames"), "frame", id="0"), "markers")
+    for mid, m in cameras.markers.items():
+        m_el = ET.SubElement(markers_el, "marker", id=str(mid), label=m.label)
+        if m.reference is not None:
+            x, y, z = (_fmt(v) for v in m.reference)
+            ET.SubElement(m_el, "reference", x=x, y=y, z=z, enabled="true" if m.reference_enabled else "false")
+        if m.projections:
+            f_el = ET.SubElement(frame_markers, "marker", marker_id=str(mid))
+            for p in m.projections:
+                if p.camera not in camera_ids:
+                    raise InputError(source, f"marker[id={mid}]", f"projection in unknown camera {p.camera!r}")
+                ET.SubElement(f_el, "location", camera_id=str(camera_ids[p.camera]),
+                              pinned="true" if p.pinned else "false", x=_fmt(p.u), y=_fmt(p.v))
+    if not cameras.scale_bars:
+        return
+    bars_el = ET.SubElement(chunk, "scalebars")
+    for bar in cameras.scale_bars:
+        if bar.endpoints is None:
+            continue  # its endpoints were never understood: nothing to write
+        (kind_a, a), (kind_b, b) = bar.endpoints
+        if kind_a != kind_b:
+            raise InputError(source, f"scalebar[id={bar.id}]", "mixed marker/camera endpoints cannot be written")
+        if kind_a == "camera":
+            a, b = camera_ids[a], camera_ids[b]
+        b_el = ET.SubElement(bars_el, "scalebar", id=str(bar.id), label=bar.label,
+                             **{f"{kind_a}_ids": f"{a} {b}"})
+        if bar.distance is not None:
+            ref = {"distance": _fmt(bar.distance), "enabled": "true" if bar.enabled else "false"}
+            if bar.accuracy is not None:
+                ref["accuracy"] = _fmt(bar.accuracy)
+            ET.SubElement(b_el, "reference", **ref)
 
 
 def write_metashape_xml(path: str | Path, cameras: CameraSet | list[Camera],
