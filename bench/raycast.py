@@ -91,18 +91,22 @@ def rolling_shutter_row(n_points: int, repeat: int) -> None:
     pts = np.column_stack([rng.uniform(-6, 6, n_points), rng.uniform(-4.5, 4.5, n_points),
                            rng.uniform(-1, 1, n_points)])
     glob.project(pts[:1000]), rolling.project(pts[:1000])
-    g_t, r_t = [], []
+    # CPU time as well as wall time: on a shared machine the wall clock also counts waiting for a core.
+    g_t, r_t, g_cpu, r_cpu = [], [], [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         glob.project(pts)
         g_t.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        g_cpu.append(time.process_time() - c0)
+        t0, c0 = time.perf_counter(), time.process_time()
         px = rolling.project(pts)
         r_t.append(time.perf_counter() - t0)
+        r_cpu.append(time.process_time() - c0)
     inside = np.isfinite(px[:, 0]).mean()
-    print(f"project, {n_points} points ({100 * inside:.0f} % in front and in view), best of {repeat}:")
-    print(f"  global shutter     : {min(g_t) * 1e3:8.1f} ms")
-    print(f"  rolling shutter    : {min(r_t) * 1e3:8.1f} ms  ({min(r_t) / min(g_t):.2f}x global; goal <= 3x)")
+    print(f"project, {n_points} points ({100 * inside:.0f} % in front and in view), best of {repeat}, wall / CPU:")
+    print(f"  global shutter     : {min(g_t) * 1e3:8.1f} / {min(g_cpu) * 1e3:8.1f} ms")
+    print(f"  rolling shutter    : {min(r_t) * 1e3:8.1f} / {min(r_cpu) * 1e3:8.1f} ms  "
+          f"({min(r_t) / min(g_t):.2f}x / {min(r_cpu) / min(g_cpu):.2f}x global; goal <= 3x)")
 
 
 if __name__ == "__main__":

@@ -270,6 +270,8 @@ class Intrinsics:
         return float(r[decreasing[0]] ** 2) if decreasing.size else float(r[-1] ** 2)
 
 
+# Points per block in Camera.project.
+_PROJECT_BLOCK = 1 << 16
 # Rolling-shutter projection: fixed-point then secant steps on the row until it moves less than this.
 _SHUTTER_TOL_PX = 1e-9
 _SHUTTER_MAX_ITER = 30
@@ -391,6 +393,16 @@ class Camera:
         the row is solved for (the row whose pose images the point on that row, to 1e-9 px).
         """
         pc = self.world_to_camera(points_world)
+        if len(pc) <= _PROJECT_BLOCK:
+            return self._project_camera_frame(pc)
+        # Blocks keep the many temporaries in cache (whole-array temporaries cost page faults on a busy
+        # machine); element-wise arithmetic gives the same values either way.
+        out = np.empty((len(pc), 2))
+        for start in range(0, len(pc), _PROJECT_BLOCK):
+            out[start:start + _PROJECT_BLOCK] = self._project_camera_frame(pc[start:start + _PROJECT_BLOCK])
+        return out
+
+    def _project_camera_frame(self, pc: np.ndarray) -> np.ndarray:
         out = self._camera_frame_to_pixels(pc)
         if self.rolling_shutter is None or self.rolling_shutter.is_zero():
             return out
@@ -427,39 +439,37 @@ class Camera:
         pc : (N, 3) camera-frame points of the middle row's pose; px0 : (N, 2) their projection there.
         One fixed-point step from sigma = 0, then secant steps on r(sigma) = sigma(v(sigma)) - sigma. A point
         is done when its pixel is within 1e-9 px of the solution, estimated as |d px / d sigma| times the
-        distance |r / (1 - dg/dsigma)| to the root, both from the last two steps (3-4 evaluations for a
-        drone's readout motion).
+        distance |r / (dr/dsigma)| to the root, both from the last two steps. A drone's readout needs three
+        evaluations for most points, so three run on every point before the first test (no bookkeeping),
+        and the rest only on the points that need more.
         """
         half = 0.5 * self.height
-        n = len(pc)
-        out = np.full((n, 2), np.nan)
         X, Y, Z = (np.ascontiguousarray(pc[:, i]) for i in range(3))
-        r_prev = self._sigma(px0[:, 1])
-        active = np.flatnonzero(np.isfinite(r_prev))
-        s_prev, r_prev = np.zeros(active.size), r_prev[active]
-        u_prev, v_prev = px0[active, 0], px0[active, 1]
+        s_prev, u_prev, v_prev = np.zeros(len(pc)), px0[:, 0], px0[:, 1]
+        r_prev = (v_prev - half) / half
         s_cur = r_prev.copy()
+        out = np.full((len(pc), 2), np.nan)
+        idx = np.arange(len(pc))
         with np.errstate(divide="ignore", invalid="ignore"):
-            for _ in range(_SHUTTER_MAX_ITER):
-                if active.size == 0:
-                    break
-                pts = (X, Y, Z) if active.size == n else (X[active], Y[active], Z[active])
-                u, v = self._rolling_pixels(*pts, s_cur)
+            for it in range(_SHUTTER_MAX_ITER):
+                u, v = self._rolling_pixels(X, Y, Z, s_cur)
                 r_cur = (v - half) / half - s_cur
                 step = s_cur - s_prev
-                # Pixel motion per unit sigma and the residual's slope, from the last two evaluations.
-                motion = np.maximum(np.abs(u - u_prev), np.abs(v - v_prev)) / np.abs(step)
                 slope = (r_cur - r_prev) / step
-                error_px = motion * np.abs(r_cur / slope)
-                done = (error_px < _SHUTTER_TOL_PX) | (r_cur == 0) | (step == 0)
-                done &= np.isfinite(v)
-                out[active[done], 0] = u[done]
-                out[active[done], 1] = v[done]
-                keep = ~done & np.isfinite(r_cur)
+                if it >= 2:
+                    motion = np.maximum(np.abs(u - u_prev), np.abs(v - v_prev)) / np.abs(step)
+                    done = (motion * np.abs(r_cur / slope) < _SHUTTER_TOL_PX) | (r_cur == 0) | (step == 0)
+                    done &= np.isfinite(v)
+                    out[idx[done], 0] = u[done]
+                    out[idx[done], 1] = v[done]
+                    keep = np.flatnonzero(~done & np.isfinite(r_cur))
+                    if keep.size == 0:
+                        break
+                    idx, X, Y, Z = idx[keep], X[keep], Y[keep], Z[keep]
+                    s_cur, r_cur, slope, u, v = s_cur[keep], r_cur[keep], slope[keep], u[keep], v[keep]
                 secant = s_cur - r_cur / slope
-                s_next = np.where(np.isfinite(secant), secant, s_cur + r_cur)
-                active, s_prev, r_prev, s_cur = active[keep], s_cur[keep], r_cur[keep], s_next[keep]
-                u_prev, v_prev = u[keep], v[keep]
+                s_prev, r_prev, u_prev, v_prev = s_cur, r_cur, u, v
+                s_cur = np.where(np.isfinite(secant), secant, s_cur + r_cur)
         return out
 
     def centres_at_rows(self, v: np.ndarray) -> np.ndarray:
