@@ -240,3 +240,14 @@ def test_render_and_visibility_use_the_row_poses():
     # Every hit point is visible from the camera that rendered it.
     pts = hits.points[hits.hit]
     assert rc.visible(cam, pts, margin=0.0).mean() > 0.97
+
+
+@pytest.mark.parametrize("shutter", [None, MOTION], ids=["global", "rolling"])
+def test_large_inputs_project_in_blocks_with_the_same_values(shutter):
+    cam = Camera("c", FRAME, _pose(), rolling_shutter=shutter)
+    rng = np.random.default_rng(8)
+    pts = np.column_stack([rng.uniform(-1, 5, 150_000), rng.uniform(-1, 3, 150_000), rng.uniform(-0.5, 0.5, 150_000)])
+    whole = cam.project(pts)
+    pieces = np.concatenate([cam.project(pts[i:i + 1000]) for i in range(0, len(pts), 1000)])
+    np.testing.assert_array_equal(whole, pieces)
+    assert np.isfinite(whole[:, 0]).mean() > 0.5
