@@ -299,15 +299,16 @@ class RollingShutter:
         object.__setattr__(self, "rotation", r)
         object.__setattr__(self, "translation", t)
         # Axis-angle of R_rs (the principal logarithm), for fractional powers R_rs^sigma.
-        angle = float(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
+        # atan2 of (sin, cos) stays accurate for the small angles of a readout (arccos would not).
         w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-        if angle < 1e-12:
+        angle = float(np.arctan2(0.5 * np.linalg.norm(w), 0.5 * (np.trace(r) - 1.0)))
+        if angle == 0.0:
             axis = np.zeros(3)
         elif np.pi - angle < 1e-6:  # near 180 degrees w vanishes: the axis is the +1 eigenvector
             vals, vecs = np.linalg.eigh(0.5 * (r + r.T))
             axis = vecs[:, np.argmax(vals)]
         else:
-            axis = w / (2.0 * np.sin(angle))
+            axis = w / np.linalg.norm(w)
         object.__setattr__(self, "_axis", axis)
         object.__setattr__(self, "_angle", angle)
 

@@ -251,3 +251,15 @@ def test_large_inputs_project_in_blocks_with_the_same_values(shutter):
     pieces = np.concatenate([cam.project(pts[i:i + 1000]) for i in range(0, len(pts), 1000)])
     np.testing.assert_array_equal(whole, pieces)
     assert np.isfinite(whole[:, 0]).mean() > 0.5
+
+
+def test_fractional_powers_match_scipy_for_small_and_large_turns():
+    rng = np.random.default_rng(11)
+    v = rng.normal(size=(50, 3))
+    power = rng.uniform(-1, 1, 50)
+    for angle in (1e-9, 1e-4, 0.02, 1.0, 3.1):
+        axis = rng.normal(size=3)
+        rotvec = angle * axis / np.linalg.norm(axis)
+        rs = RollingShutter(Rotation.from_rotvec(rotvec).as_matrix(), np.zeros(3))
+        want = np.array([Rotation.from_rotvec(p * rotvec).apply(x) for p, x in zip(power, v)])
+        np.testing.assert_allclose(rs.rotate(v, power), want, atol=1e-12)
