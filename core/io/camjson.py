@@ -171,6 +171,7 @@ def cameras_to_json(cameras: CameraSet | list[Camera]) -> dict:
         "sensors": {sid: intrinsics_to_dict(intr) for sid, intr in sensors.items()},
         "cameras": [_camera_to_dict(cam, sid) for cam, sid in zip(cams, sensor_ids)],
         "unaligned": [],
+        "metres_per_unit": None,
     }
     if isinstance(cameras, CameraSet):
         labels = {sid: cameras.sensors.get(sid, {}).get("label") for sid in sensors}
