@@ -450,7 +450,7 @@ class Camera:
         r_prev = (v_prev - half) / half
         s_cur = r_prev.copy()
         out = np.full((len(pc), 2), np.nan)
-        idx = np.arange(len(pc))
+        idx = None  # indices of the points still iterating, once some are done
         with np.errstate(divide="ignore", invalid="ignore"):
             for it in range(_SHUTTER_MAX_ITER):
                 u, v = self._rolling_pixels(X, Y, Z, s_cur)
@@ -461,8 +461,13 @@ class Camera:
                     motion = np.maximum(np.abs(u - u_prev), np.abs(v - v_prev)) / np.abs(step)
                     done = (motion * np.abs(r_cur / slope) < _SHUTTER_TOL_PX) | (r_cur == 0) | (step == 0)
                     done &= np.isfinite(v)
-                    out[idx[done], 0] = u[done]
-                    out[idx[done], 1] = v[done]
+                    if idx is None:  # the first test, on every point: contiguous writes, no gathers
+                        out[:, 0], out[:, 1] = u, v
+                        out[~done] = np.nan  # filled again if those converge later
+                        idx = np.arange(len(pc))
+                    else:
+                        out[idx[done], 0] = u[done]
+                        out[idx[done], 1] = v[done]
                     keep = np.flatnonzero(~done & np.isfinite(r_cur))
                     if keep.size == 0:
                         break
