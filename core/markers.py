@@ -173,3 +173,57 @@ def scale_from_bars(bars: list[ScaleBar], markers: dict[int, Marker], camera_cen
     value = float(np.median([e for e, _ in estimates]))
     names = ", ".join(f"{bar.label!r}" for _, bar in estimates)
     return value, f"{len(estimates)} scale bar(s) ({names}), median", warnings
+
+
+# WGS84, for marker references in a geographic CRS (longitude, latitude in degrees, height in metres).
+_WGS84_A = 6378137.0
+_WGS84_E2 = 6.69437999014e-3
+
+
+def geodetic_to_ecef(lon_deg: np.ndarray, lat_deg: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """WGS84 longitude, latitude (degrees), ellipsoidal height (m), each (N,) -> (N, 3) ECEF metres."""
+    lon, lat = np.radians(lon_deg), np.radians(lat_deg)
+    n = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * np.sin(lat) ** 2)
+    return np.column_stack([(n + h) * np.cos(lat) * np.cos(lon), (n + h) * np.cos(lat) * np.sin(lon),
+                            (n * (1.0 - _WGS84_E2) + h) * np.sin(lat)])
+
+
+def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, float]:
+    """Least-squares dst ~ s R src + t (Umeyama 1991). src, dst (K, 3), K >= 3 not collinear ->
+    (s, R (3, 3), t (3,), RMS residual in dst units)."""
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - mu_s, dst - mu_d
+    u, sv, vt = np.linalg.svd(b.T @ a / len(src))
+    d = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[2] = -1.0
+    r = u @ np.diag(d) @ vt
+    s = float((sv * d).sum() / (a * a).sum() * len(src))
+    t = mu_d - s * r @ mu_s
+    res = dst - (s * src @ r.T + t)
+    return s, r, t, float(np.sqrt((res * res).sum(axis=1).mean()))
+
+
+def scale_from_marker_references(markers: dict[int, Marker], crs_kind: str, metres_per_crs_unit: float
+                                 ) -> tuple[float | None, str]:
+    """metres_per_unit from a similarity between triangulated markers and their enabled references.
+
+    References are metres after `metres_per_crs_unit` (local or projected CRS) or WGS84 longitude,
+    latitude, height for a geographic CRS (converted to ECEF). Needs three or more markers, not collinear.
+    -> (None, why) when it cannot be had.
+    """
+    use = [m for m in markers.values() if m.reference_enabled and m.reference is not None and m.position is not None]
+    if len(use) < 3:
+        return None, f"{len(use)} triangulated marker(s) with enabled references (3 needed)"
+    pos = np.array([m.position for m in use])
+    ref = np.array([m.reference for m in use], dtype=np.float64)
+    if crs_kind in ("GEOGCS", "GEOGCRS"):
+        ref = geodetic_to_ecef(ref[:, 0], ref[:, 1], ref[:, 2])
+    else:
+        ref = ref * metres_per_crs_unit
+    centred = pos - pos.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    if sv[1] <= 1e-9 * max(sv[0], 1e-300):
+        return None, "marker references are collinear"
+    s, _, _, rms = similarity(pos, ref)
+    return s, f"{len(use)} marker references (similarity, RMS {rms:.3g} m)"

@@ -201,3 +201,57 @@ def test_writer_round_trips_markers_and_scale_bars(tmp_path):
         np.testing.assert_allclose(got.position, m.position, atol=1e-9)
     np.testing.assert_array_equal(back.markers[2].reference, [10.0, 20.0, -3.5])
     assert back.markers[2].reference_enabled and back.markers[0].used == 5
+
+
+def _with_references(refs, crs):
+    def edit(chunk):
+        for m_el, ref in zip(chunk.findall("markers/marker"), refs):
+            ET.SubElement(m_el, "reference", x=repr(float(ref[0])), y=repr(float(ref[1])), z=repr(float(ref[2])),
+                          enabled="true")
+        ET.SubElement(chunk, "reference").text = crs
+    return edit
+
+
+def test_marker_references_in_a_local_crs_give_the_scale(tmp_path):
+    r = Rotation.from_rotvec([0.1, -0.3, 0.7]).as_matrix()
+    refs = 0.25 * TARGETS @ r.T + [100.0, 200.0, 5.0]
+    crs = 'LOCAL_CS["Local Coordinates (m)",LOCAL_DATUM["Local Datum",0],UNIT["metre",1]]'
+    cs = read_metashape_xml(_document(tmp_path, _cameras(), extra=_with_references(refs, crs)))
+    assert cs.metres_per_unit == pytest.approx(0.25, rel=1e-9)
+    assert "5 marker references" in cs.metres_per_unit_source
+    # In feet, the same numbers mean 0.3048 times as many metres.
+    crs_ft = crs.replace('UNIT["metre",1]', 'UNIT["foot",0.3048]')
+    cs = read_metashape_xml(_document(tmp_path, _cameras(), extra=_with_references(refs, crs_ft)))
+    assert cs.metres_per_unit == pytest.approx(0.25 * 0.3048, rel=1e-9)
+
+
+def _ecef_to_geodetic(p):
+    """Bowring-style fixed point (independent of the reader's forward formula)."""
+    a, e2 = 6378137.0, 6.69437999014e-3
+    lon = np.arctan2(p[:, 1], p[:, 0])
+    rho = np.hypot(p[:, 0], p[:, 1])
+    lat = np.arctan2(p[:, 2], rho * (1 - e2))
+    for _ in range(10):
+        n = a / np.sqrt(1 - e2 * np.sin(lat) ** 2)
+        h = rho / np.cos(lat) - n
+        lat = np.arctan2(p[:, 2], rho * (1 - e2 * n / (n + h)))
+    return np.column_stack([np.degrees(lon), np.degrees(lat), h])
+
+
+def test_geographic_marker_references_give_the_scale_through_ecef(tmp_path):
+    lat, lon = np.radians(-16.9), np.radians(145.8)  # a reef off Cairns
+    up = np.array([np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)])
+    east = np.array([-np.sin(lon), np.cos(lon), 0.0])
+    north = np.cross(up, east)
+    origin = 6378137.0 * up * 0.9984  # near the surface
+    ecef = origin + 0.5 * TARGETS @ np.column_stack([east, north, up]).T
+    refs = _ecef_to_geodetic(ecef)
+    crs = 'GEOGCS["WGS 84",DATUM["World Geodetic System 1984",SPHEROID["WGS 84",6378137,298.257223563]]]'
+    cs = read_metashape_xml(_document(tmp_path, _cameras(), extra=_with_references(refs, crs)))
+    assert cs.metres_per_unit == pytest.approx(0.5, rel=1e-6)
+
+
+def test_fewer_than_three_references_leave_the_scale_unknown(tmp_path):
+    crs = 'LOCAL_CS["Local Coordinates (m)",LOCAL_DATUM["Local Datum",0],UNIT["metre",1]]'
+    cs = read_metashape_xml(_document(tmp_path, _cameras(), extra=_with_references(TARGETS[:2], crs)))
+    assert cs.metres_per_unit is None

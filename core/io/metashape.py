@@ -29,7 +29,9 @@ Reading rules (docs: /work/shared/notes/formats-and-conventions.md, "Agisoft Met
   triangulated through `Camera.pixel_rays` from their pinned projections (core/markers.py); scale bars
   (`chunk/scalebars/scalebar`, endpoints `marker_ids` / `point0_id`+`point1_id` / `camera_ids`, `reference
   distance accuracy enabled`; layout unconfirmed) give `metres_per_unit` when the chunk has no transform
-  (median of the bars, warning when two disagree by over 1 %), and are checked against it when it has one.
+  (median of the bars, warning when two disagree by over 1 %), and are checked against it when it has one;
+  without either, three or more markers with enabled references give it through a similarity
+  (Umeyama) from their triangulated positions to the references (WGS84 geodetic references via ECEF).
 - `.up`: None without a chunk `<reference>` CRS. A local CRS: +z. A geographic, projected or geocentric
   CRS whose chunk transform maps to geocentric coordinates (camera centroid over 1000 km from the origin):
   the WGS84 ellipsoid normal at the camera centroid; otherwise +z.
@@ -44,7 +46,8 @@ import numpy as np
 
 from core.cameras import Camera, CameraSet, Distortion, Intrinsics, RollingShutter
 from core.errors import InputError
-from core.markers import Marker, MarkerProjection, ScaleBar, scale_from_bars, triangulate_markers
+from core.markers import (Marker, MarkerProjection, ScaleBar, scale_from_bars, scale_from_marker_references,
+                          triangulate_markers)
 from core.io.camjson import assign_sensors, sensor_description
 
 # Sensor / calibration type -> Intrinsics.projection (core/cameras.py). `fisheye` is the name before 2.3
@@ -299,14 +302,23 @@ def _metres_per_unit(scaled: bool, chunk_scale: float | None, reference: ET.Elem
         return 1.0, f"{what}; no CRS in the file: metres assumed"
     if kind in _GEO_CRS_KINDS:
         return 1.0, f"{what}, geocentric metres ({kind})"
+    unit = _crs_unit(crs, source)
+    if unit is None:
+        return 1.0, f"{what}, {kind or 'CRS'} without a UNIT: metres assumed"
+    name, value = unit
+    return value, f"{what}, CRS unit {name!r} ({value:.9g} m)"
+
+
+def _crs_unit(crs: str, source) -> tuple[str, float] | None:
+    """The linear unit of a local or projected WKT CRS, its last `UNIT["name", metres]`, or None."""
     units = re.findall(r'UNIT\[\s*"([^"]*)"\s*,\s*([-+0-9.eE]+)', crs)
     if not units:
-        return 1.0, f"{what}, {kind or 'CRS'} without a UNIT: metres assumed"
+        return None
     name, factor = units[-1]
     value = float(factor)
     if not (np.isfinite(value) and value > 0):
         raise InputError(source, "chunk/reference", f"CRS unit {name!r} has factor {factor!r}, expected > 0")
-    return value, f"{what}, CRS unit {name!r} ({value:.9g} m)"
+    return name, value
 
 
 def _up_vector(reference: ET.Element | None, geocentric_centroid: np.ndarray | None) -> np.ndarray | None:
@@ -605,6 +617,14 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
     bar_mpu, bar_source, warnings = scale_from_bars(bars, markers, centres)
     if mpu is None and bar_mpu is not None:
         mpu, mpu_source = bar_mpu, bar_source
+    elif mpu is None:
+        crs, kind = _crs_kind(chunk.find("reference"))
+        unit = _crs_unit(crs, source) if crs and kind not in ("GEOGCS", "GEOGCRS") else None
+        # Geocentric and compound CRSs are not read as marker references (their axes are not parsed).
+        if crs and kind not in ("GEOCCS", "GEODCRS", "COMPD_CS", "COMPOUNDCRS"):
+            ref_mpu, ref_source = scale_from_marker_references(markers, kind, unit[1] if unit else 1.0)
+            if ref_mpu is not None:
+                mpu, mpu_source = ref_mpu, ref_source
     elif mpu is not None:
         warnings = []  # the chunk's scale rules; bars are checked against it instead
         for bar in bars:
