@@ -1,0 +1,156 @@
+"""What the web page draws, behind the same keys and lab checks as the rest of the API: who the key is, a decimated
+copy of the survey mesh (cached per mesh and labels), the camera positions, and image crops of a colony's
+detections."""
+from __future__ import annotations
+
+import io
+import math
+import os
+import threading
+
+from fastapi import APIRouter, HTTPException, Query, Response
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from services.api.deps import ColonyId, ReadKey, SessionDep, StoreDep, SurveyId, load_colony, load_survey
+from services.store.files import LocalFileStore, _suffix
+from services.store.models import Detection, DetectionLift, Lab, SurveyFile
+
+router = APIRouter(tags=["views"])
+_build_lock = threading.Lock()
+VIEW_FACES = 200_000
+
+
+def _latest(session: Session, survey_id: int, kind: str, name: str | None = None) -> SurveyFile | None:
+    q = select(SurveyFile).where(SurveyFile.survey_id == survey_id, SurveyFile.kind == kind)
+    if name is not None:
+        q = q.where(SurveyFile.name == name)
+    return session.scalars(q.order_by(SurveyFile.id.desc()).limit(1)).first()
+
+
+@router.get("/me", summary="The calling key's lab and role")
+def whoami(session: SessionDep, key: ReadKey) -> dict:
+    lab = session.get(Lab, key.lab_id)
+    return {"lab_id": key.lab_id, "lab": lab.name if lab else None, "role": key.role, "can_write": key.can_write}
+
+
+def _view_mesh_bytes(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile | None,
+                     vocabulary: SurveyFile | None, target: int) -> bytes:
+    from core.io.mesh import load_mesh
+    from core.io.viewmesh import pack_view_mesh
+    from core.meshview import decimate_for_view
+    from core.vocabulary import load_vocabulary
+
+    tag = f"{mesh.sha256}-{labels.sha256 if labels else 'none'}-{target}"
+    cache = store.root / "cache" / f"view-{tag}.bin"
+    if cache.is_file():
+        return cache.read_bytes()
+    with _build_lock:  # one build at a time: a second request for the same survey waits for the first's file
+        if cache.is_file():
+            return cache.read_bytes()
+        with store.materialize(mesh.sha256, _suffix(mesh.original_name) or ".ply") as mesh_path:
+            if labels is not None:
+                with store.materialize(labels.sha256, _suffix(labels.original_name) or ".txt") as labels_path:
+                    vocab = None
+                    if vocabulary is not None:
+                        with store.materialize(vocabulary.sha256, ".json") as vocab_path:
+                            vocab = load_vocabulary(vocab_path)
+                    m = load_mesh(mesh_path, labels=labels_path, vocabulary=vocab)
+            else:
+                m = load_mesh(mesh_path)
+        data = pack_view_mesh(decimate_for_view(m, target))
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, cache)
+        return data
+
+
+@router.get("/surveys/{survey_id}/view/mesh", summary="A decimated copy of the survey mesh for the 3D view",
+            response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}},
+            description="Binary, little-endian: `RLVM0001`, uint32 V, uint32 F, float64 origin[3] (mesh units), "
+                        "float32 vertices[V*3] relative to the origin, uint32 faces[F*3], uint8 class[F]. "
+                        "Built once per mesh and labels (Open3D quadric decimation) and cached.")
+def view_mesh(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: ReadKey,
+              faces: int = Query(VIEW_FACES, ge=1000, le=2_000_000, description="facet budget")) -> Response:
+    survey = load_survey(session, key, survey_id)
+    mesh = _latest(session, survey.id, "mesh")
+    if mesh is None:
+        raise HTTPException(404, detail=f"survey {survey.id} has no mesh uploaded")
+    data = _view_mesh_bytes(store, mesh, _latest(session, survey.id, "labels"),
+                            _latest(session, survey.id, "vocabulary"), faces)
+    return Response(data, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
+
+
+@router.get("/surveys/{survey_id}/view/cameras", summary="Camera positions and orientations for the 3D view")
+def view_cameras(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: ReadKey) -> dict:
+    from core.io.cameras import load_cameras
+
+    survey = load_survey(session, key, survey_id)
+    f = _latest(session, survey.id, "cameras")
+    if f is None:
+        return {"cameras": []}
+    with store.materialize(f.sha256, _suffix(f.original_name) or ".xml") as path:
+        cams = load_cameras(path)
+    out = []
+    for label, cam in sorted(cams.items()):
+        k = cam.intrinsics
+        out.append({"label": label, "pose": cam.pose.tolist(), "width": k.width, "height": k.height,
+                    "fov_y_deg": math.degrees(2 * math.atan2(k.height / 2, k.fy))})
+    return {"units": "mesh", "cameras": out}
+
+
+@router.get("/colonies/{colony_id}/crops/{detection_id}", summary="A JPEG crop of one of a colony's detections",
+            response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})
+def colony_crop(colony_id: ColonyId, detection_id: ColonyId, session: SessionDep, store: StoreDep, key: ReadKey,
+                margin: float = Query(0.15, ge=0, le=2, description="extra border, as a fraction of the box size"),
+                size: int = Query(384, ge=32, le=2048, description="longest side of the returned image, pixels")):
+    from PIL import Image
+
+    colony = load_colony(session, key, colony_id)
+    det = session.execute(
+        select(Detection).join(DetectionLift, DetectionLift.detection_id == Detection.id)
+        .where(DetectionLift.colony_id == colony.id, Detection.id == detection_id)).scalars().first()
+    if det is None:
+        raise HTTPException(404, detail=f"detection {detection_id} does not support colony {colony_id}")
+    img = _latest(session, colony.survey_id, "images", det.image_name)
+    if img is None or not store.exists(img.sha256):
+        raise HTTPException(404, detail=f"image {det.image_name!r} is not uploaded")
+    with Image.open(store.local_path(img.sha256)) as im:
+        w, h = det.x1 - det.x0, det.y1 - det.y0
+        box = (max(0, math.floor(det.x0 - margin * w)), max(0, math.floor(det.y0 - margin * h)),
+               min(im.width, math.ceil(det.x1 + margin * w)), min(im.height, math.ceil(det.y1 + margin * h)))
+        if box[2] <= box[0] or box[3] <= box[1]:
+            raise HTTPException(422, detail=f"detection {detection_id}'s box lies outside {det.image_name!r}")
+        crop = im.convert("RGB").crop(box)
+    crop.thumbnail((size, size))
+    buf = io.BytesIO()
+    crop.save(buf, "JPEG", quality=85)
+    return Response(buf.getvalue(), media_type="image/jpeg",
+                    headers={"X-Crop-Box": ",".join(str(v) for v in box), "Cache-Control": "private, max-age=3600"})
+
+
+@router.get("/surveys/{survey_id}/view/legend", summary="Class names and display colours of the survey's vocabulary")
+def view_legend(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: ReadKey) -> dict:
+    from core.vocabulary import Vocabulary, load_vocabulary
+
+    survey = load_survey(session, key, survey_id)
+    f = _latest(session, survey.id, "vocabulary")
+    if f is not None:
+        with store.materialize(f.sha256, ".json") as path:
+            vocab = load_vocabulary(path)
+    else:
+        vocab = Vocabulary.default()
+    mesh = _latest(session, survey.id, "mesh")
+    return {"classes": [{"id": 0, "name": "substrate", "colour": [140, 128, 107]}]
+            + [{"id": i, "name": vocab.name(i), "colour": list(vocab.colour(i))} for i in vocab.ids if i != 0],
+            "source_faces": (mesh.meta or {}).get("n_faces") if mesh is not None else None}
+
+
+@router.get("/job-kinds/{kind}/params", summary="JSON schema of a job kind's parameters (the page builds its form from it)")
+def job_params_schema(kind: str, key: ReadKey) -> dict:
+    from services.api.schemas import JobParams
+
+    if kind != "pipeline":
+        raise HTTPException(404, detail=f"no parameter schema for job kind {kind!r}")
+    return JobParams.model_json_schema()

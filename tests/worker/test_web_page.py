@@ -1,0 +1,195 @@
+"""The web page in a real browser (Debian's chromium driven by Playwright), against the real API and a real worker:
+sign in, create a site and a survey, upload the tiny synthetic survey by the page's file inputs, run a pipeline job
+to the end, open the colony table and a colony, draw the reef in WebGL, and check that a read key cannot submit.
+Screenshots of each page go to $REEFLIFT_SCREENSHOTS (default var/screenshots)."""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+SHOTS = Path(os.environ.get("REEFLIFT_SCREENSHOTS", ROOT / "var" / "screenshots"))
+STATIC = ROOT / "services" / "web" / "static"
+
+pytestmark = pytest.mark.slow
+
+
+def test_static_assets_name_no_outside_url_and_stay_small():
+    text = {p.name: p.read_text() for p in STATIC.iterdir() if p.suffix in (".js", ".css", ".html")}
+    for name, body in text.items():
+        urls = [u for u in re.findall(r"https?://[^\s\"'`)]+", body) if u != "http://www.w3.org/2000/svg"]
+        assert urls == [], f"{name} names outside URLs: {urls}"
+    assert sum(len(b.encode()) for b in text.values()) < 300_000
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if CHROMIUM is None:
+        (pytest.fail if os.environ.get("CI") else pytest.skip)("Debian's chromium is not installed (scripts/system-deps.sh)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=[
+            "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"])
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def stack(make_stack):
+    st = make_stack("sqlite")
+    st.start_api()
+    st.start_worker()
+    yield st
+    st.stop()
+
+
+def _shot(page, name: str) -> None:
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True)
+
+
+def _sign_in(page, url: str, key: str) -> None:
+    page.goto(url + "/")
+    page.wait_for_url(re.compile(r"#/signin$"))
+    page.get_by_label("API key").fill(key)
+    page.get_by_role("button", name="Sign in").click()
+    page.get_by_role("heading", name="Sites").wait_for()
+
+
+def test_a_lab_member_runs_a_survey_through_the_page(browser, stack, tiny_survey):
+    ctx = browser.new_context(viewport={"width": 1280, "height": 900})
+    page = ctx.new_page()
+    requests: list[str] = []
+    page.on("request", lambda r: requests.append(r.url))
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    url = stack.url
+
+    page.goto(url + "/")
+    page.wait_for_url(re.compile(r"#/signin$"))
+    _shot(page, "01-signin")
+    _sign_in(page, url, stack.key)
+
+    page.get_by_label("Name").fill("Looe Key")
+    page.get_by_label("Region").fill("Florida Keys")
+    page.get_by_role("button", name="Create site").click()
+    page.get_by_role("heading", name=re.compile("Looe Key")).wait_for()
+    page.get_by_label("Name").last.fill("2024 spring")
+    page.get_by_label("Date").last.fill("2024-05-01")
+    page.get_by_role("button", name="Create survey").click()
+    page.get_by_role("heading", name=re.compile("2024 spring")).wait_for()
+    survey_url = page.url
+    survey_id = int(re.search(r"#/surveys/(\d+)", survey_url).group(1))
+
+    d = Path(tiny_survey["dir"])
+    page.on("dialog", lambda dialog: dialog.accept("oracle"))
+    uploads = {"mesh": [d / "mesh.ply"], "cameras": [d / "cameras.xml"],
+               "images": sorted((d / "images").iterdir()), "annotations": [d / "annotations.json"],
+               "split": [d / "split.json"], "detections": [tiny_survey["detections"]]}
+    for kind, files in uploads.items():
+        zone = page.locator(f"label.drop[data-kind={kind}]")
+        zone.locator("input[type=file]").set_input_files([str(f) for f in files])
+        zone.locator(".ok, .error").first.wait_for(timeout=60_000)
+        assert zone.locator(".error").count() == 0, zone.inner_text()
+    # a bad upload shows the API's 4xx message as it came, and loses nothing stored
+    bad = d.parent / "broken-mesh.ply"
+    bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n0 0\n")
+    zone = page.locator("label.drop[data-kind=mesh]")
+    zone.locator("input[type=file]").set_input_files(str(bad))
+    zone.locator(".error").wait_for()
+    assert re.search(r"^4\d\d: ", zone.locator(".error").inner_text())
+    page.reload()
+    page.get_by_text("pipeline: ").wait_for()
+    assert "ready" in page.get_by_text("pipeline: ").inner_text()
+    _shot(page, "02-survey")
+
+    form = page.get_by_test_id("job-form")
+    form.locator("select[name=detections]").select_option("oracle")
+    form.get_by_role("button", name="Submit").click()
+    page.wait_for_url(re.compile(r"#/jobs/\d+$"))
+    page.get_by_test_id("job-state").filter(has_text=re.compile("succeeded|failed")).wait_for(timeout=180_000)
+    assert page.get_by_test_id("job-state").inner_text() == "succeeded", page.locator("pre.log").inner_text()
+    _shot(page, "03-job")
+
+    page.get_by_role("link", name="Colonies").last.click()
+    table = page.get_by_test_id("colonies")
+    table.locator("tbody tr").first.wait_for()
+    n_rows = table.locator("tbody tr").count()
+    assert n_rows == min(50, len(list(stack.client.colonies(survey_id=survey_id)))) > 0
+    assert "units" in table.locator("thead").inner_text()  # model units: the tiny survey has no scale
+    _shot(page, "04-colonies")
+    # sorting by planar area, descending on the second press, is the API's order
+    page.get_by_role("button", name=re.compile("^Planar area")).click()
+    page.get_by_role("button", name=re.compile("^Planar area")).click()
+    page.wait_for_url(re.compile("order=desc"))
+    table.locator("tbody tr").first.wait_for()
+    top = next(iter(stack.client.colonies(survey_id=survey_id, sort="planar_area", order="desc")))["id"]
+    assert table.locator("tbody tr").first.locator("a").inner_text() == f"#{top}"
+
+    table.locator("tbody tr a").first.click()
+    page.get_by_role("heading", name=re.compile(r"Colony #\d+")).wait_for()
+    crops = page.locator(".crops img")
+    crops.first.wait_for()
+    page.wait_for_function("() => [...document.querySelectorAll('.crops img')].some(i => i.naturalWidth > 0)")
+    _shot(page, "05-colony")
+    page.go_back()
+    page.get_by_test_id("colonies").wait_for()
+
+    page.goto(survey_url + "/3d")
+    page.wait_for_selector("#viewer[data-ready='1']", timeout=60_000)
+    page.wait_for_timeout(300)
+    drawn = page.evaluate("""() => {
+        const c = document.querySelector('#viewer canvas');
+        const t = document.createElement('canvas'); t.width = c.width; t.height = c.height;
+        const g = t.getContext('2d'); g.drawImage(c, 0, 0);
+        const px = g.getImageData(0, 0, t.width, t.height).data;
+        let other = 0, colours = new Set();
+        for (let i = 0; i < px.length; i += 4 * 7) {
+            if (Math.abs(px[i] - 11) + Math.abs(px[i + 1] - 37) + Math.abs(px[i + 2] - 48) > 30) other++;
+            colours.add((px[i] >> 4) << 8 | (px[i + 1] >> 4) << 4 | (px[i + 2] >> 4));
+        }
+        return {fraction: other / (px.length / 28), colours: colours.size};
+    }""")
+    assert drawn["fraction"] > 0.05 and drawn["colours"] > 10, drawn
+    _shot(page, "06-reef3d")
+
+    page.go_back()
+    page.get_by_role("heading", name=re.compile("2024 spring")).wait_for()
+    assert errors == [], errors
+    outside = [u for u in requests if not (u.startswith(url) or u.startswith("blob:") or u.startswith("data:"))]
+    assert outside == []
+    api_like = [u[len(url):] for u in requests if u.startswith(url)]
+    assert all(p == "/" or p.startswith(("/api/v1/", "/static/", "/vendor/three/")) for p in api_like), api_like
+    ctx.close()
+
+
+def test_a_read_key_sees_everything_and_cannot_submit(browser, stack, tiny_survey):
+    from services.store.keys import create_key
+
+    seeded = stack.seed_survey(tiny_survey, name="ro")
+    with stack.Session() as s:
+        read_key, _ = create_key(s, "testlab", "read")
+        s.commit()
+    ctx = browser.new_context()
+    page = ctx.new_page()
+    page.on("dialog", lambda dialog: dialog.dismiss())
+    _sign_in(page, stack.url, read_key)
+    assert page.locator("#who").inner_text().endswith("read key")
+    page.goto(f"{stack.url}/#/surveys/{seeded['survey']['id']}")
+    form = page.get_by_test_id("job-form")
+    form.wait_for()
+    assert form.get_by_role("button", name="Submit").is_disabled()
+    assert page.get_by_role("button", name="Create survey").count() == 0
+    assert page.locator("label.drop input[type=file]").first.is_disabled()
+    # the API refuses the read key whatever the page shows
+    status = page.evaluate("""async (sid) => (await fetch(`/api/v1/surveys/${sid}/jobs`, {method: 'POST',
+        headers: {'Authorization': `Bearer ${sessionStorage.getItem('reeflift.key')}`, 'Content-Type': 'application/json'},
+        body: JSON.stringify({kind: 'pipeline', params: {detections: 'oracle'}})})).status""", seeded["survey"]["id"])
+    assert status == 403
+    ctx.close()
