@@ -53,6 +53,11 @@ class Survey:
     split: dict[str, list[str]] = field(default_factory=dict)
     truth: Truth | None = None
     warnings: list[str] = field(default_factory=list)
+    # Metres per mesh unit (core/units.py): the caller's, else the camera file's; None = unknown.
+    metres_per_unit: float | None = None
+    # Every image id -> file name, also of images without an aligned camera (not in `images`): what
+    # detection files may name (core/io/detections.py).
+    image_names: dict[int, str] = field(default_factory=dict)
 
     def camera(self, image_id: int) -> Camera:
         return self.cameras[self.images[int(image_id)].camera_label]
@@ -97,8 +102,13 @@ def load_truth(root: Path) -> Truth | None:
 
 
 def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_path: str | Path | None = None,
-                labels_path: str | Path | None = None, geometry: bool = True) -> Survey:
+                labels_path: str | Path | None = None, geometry: bool = True,
+                metres_per_unit: float | None = None) -> Survey:
     """Load a survey folder. Images are matched to cameras by file stem == camera label.
+
+    Image ids: those of annotations.json, or without it the files of images/ sorted by name, ids 1..N
+    (the rule detection files that name images by `image_id` rely on; docs/interfaces.md).
+    metres_per_unit: the survey's scale (overrides the camera file's `CameraSet.metres_per_unit`).
 
     geometry=False reads only the image half (vocabulary, annotations, split, images/): no mesh, cameras
     or per-facet truth (Survey.mesh and .truth None, .cameras an empty CameraSet), so a 2D detector can
@@ -138,11 +148,13 @@ def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_p
         if image_dir.is_dir() else {}
     warnings: list[str] = []
     images: dict[int, ImageInfo] = {}
+    image_names: dict[int, str] = {}
     if annotations is not None:
         entries = [(int(im["id"]), str(im["file_name"]), im.get("width"), im.get("height")) for im in annotations.images]
     else:
         entries = [(i + 1, name, None, None) for i, name in enumerate(files)]
     for k, (image_id, name, w, h) in enumerate(entries):
+        image_names[image_id] = name
         path = files.get(name.rsplit("/", 1)[-1])
         if not geometry:
             w, h = _image_size(root, k, path, w, h, annotations is not None)
@@ -153,8 +165,16 @@ def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_p
             warnings.append(f"image {name}: no aligned camera")
             continue
         images[image_id] = ImageInfo(image_id, name, path, cam.label, int(w or cam.width), int(h or cam.height))
+    from core.units import check_metres_per_unit
+
+    try:
+        scale = check_metres_per_unit(metres_per_unit if metres_per_unit is not None
+                                      else getattr(cameras, "metres_per_unit", None))
+    except ValueError as exc:
+        raise InputError(root, "metres_per_unit", str(exc)) from None
     return Survey(root=root, mesh=mesh, cameras=cameras, vocabulary=vocab, images=images, annotations=annotations,
-                  split=split, truth=load_truth(root) if geometry else None, warnings=warnings)
+                  split=split, truth=load_truth(root) if geometry else None, warnings=warnings,
+                  metres_per_unit=scale, image_names=image_names)
 
 
 def _image_size(root: Path, k: int, path: Path | None, w, h, annotated: bool) -> tuple[int, int]:

@@ -95,9 +95,15 @@ class Client:
     def list_sites(self) -> list[dict]:
         return self.get("/sites")
 
-    def create_survey(self, site_id: int, name: str, date: str, notes: str | None = None) -> dict:
-        body = {"name": name, "date": date, **({"notes": notes} if notes else {})}
+    def create_survey(self, site_id: int, name: str, date: str, notes: str | None = None,
+                      metres_per_unit: float | None = None) -> dict:
+        body = {"name": name, "date": date, **({"notes": notes} if notes else {}),
+                **({"metres_per_unit": metres_per_unit} if metres_per_unit is not None else {})}
         return self.post(f"/sites/{site_id}/surveys", body)
+
+    def update_survey(self, survey_id: int, **fields) -> dict:
+        """PATCH /surveys/{id}, e.g. update_survey(3, metres_per_unit=0.25) (None clears the scale)."""
+        return self.request("PATCH", f"/surveys/{survey_id}", json=fields)
 
     def list_surveys(self, site_id: int | None = None) -> list[dict]:
         return self.get("/surveys", site_id=site_id)

@@ -2,7 +2,8 @@
 
     reeflift client --url URL --key KEY sites create NAME [--region R]      (or REEFLIFT_URL / REEFLIFT_API_KEY)
     reeflift client sites list
-    reeflift client surveys create SITE_ID NAME DATE | surveys list [--site-id ID] | surveys summary SURVEY_ID
+    reeflift client surveys create SITE_ID NAME DATE [--metres-per-unit S] | surveys list [--site-id ID]
+    reeflift client surveys summary SURVEY_ID | surveys scale SURVEY_ID (S | unknown)
     reeflift client upload SURVEY_ID [--mesh F --labels F --cameras F --images DIR|ARCHIVE --annotations F
                                       --detections NAME=FILE ... --truth DIR --split FILE]
     reeflift client jobs submit SURVEY_ID --kind K [--params JSON] [--wait]
@@ -68,7 +69,20 @@ def _sites_list(c, a):
 
 
 def _surveys_create(c, a):
-    _print(c.create_survey(a.site_id, a.name, a.date, notes=a.notes))
+    _print(c.create_survey(a.site_id, a.name, a.date, notes=a.notes, metres_per_unit=a.metres_per_unit))
+
+
+def _surveys_scale(c, a):
+    from core.units import check_metres_per_unit
+
+    try:
+        scale = None if a.metres_per_unit == "unknown" else check_metres_per_unit(a.metres_per_unit, "scale")
+    except ValueError as exc:
+        print(f"reeflift client: {exc}", file=sys.stderr)
+        return 2
+    s = c.update_survey(a.survey_id, metres_per_unit=scale)
+    print(f"survey {s['id']}: " + (f"{s['metres_per_unit']:g} m per mesh unit (colony figures in m)"
+                                   if s["metres_per_unit"] is not None else "scale unknown (colony figures in model units)"))
 
 
 def _surveys_list(c, a):
@@ -151,10 +165,18 @@ def _colonies_list(c, a):
     if a.json:
         _print(rows)
         return
-    print(f"{'id':>8} {'class':<22} {'score':>6} {'planar m2':>10} {'surface m2':>10} {'height m':>8}")
+    # Each row says its unit: colonies of surveys without a scale are in model units, never "m".
+    print(f"{'id':>8} {'class':<22} {'score':>6} {'planar':>10} {'surface':>10} {'height':>8}  units")
+    unknown = set()
     for r in rows:
+        units = r.get("units", "model")
+        if units != "m":
+            unknown.add(r["survey_id"])
         print(f"{r['id']:>8} {r['class_name'][:22]:<22} {r['score']:>6.2f} {r['planar_area']:>10.4f} "
-              f"{r['surface_area']:>10.4f} {r['height']:>8.3f}")
+              f"{r['surface_area']:>10.4f} {r['height']:>8.3f}  {units}^2, {units}^2, {units}")
+    for sid in sorted(unknown):
+        print(f"warning: survey {sid}: scale unknown: figures in model units, not metres "
+              f"(reeflift client surveys scale {sid} S)", file=sys.stderr)
 
 
 def _inventory(c, a):
@@ -194,6 +216,11 @@ def register(subparsers) -> None:
     q.add_argument("name")
     q.add_argument("date", help="YYYY-MM-DD")
     q.add_argument("--notes")
+    q.add_argument("--metres-per-unit", type=float, default=None, metavar="S",
+                   help="metres per mesh unit (default: the camera file's scale, else unknown)")
+    q = cmd(surveys, "scale", _surveys_scale, "set (or clear) a survey's metres per mesh unit")
+    q.add_argument("survey_id", type=int)
+    q.add_argument("metres_per_unit", metavar="S", help="metres per mesh unit, or `unknown`")
     q = cmd(surveys, "list", _surveys_list, "list surveys")
     q.add_argument("--site-id", type=int)
     q = cmd(surveys, "summary", _surveys_summary, "what a survey has and what each job kind still needs")

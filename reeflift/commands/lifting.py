@@ -28,24 +28,45 @@ def _progress_bar(desc: str):
 
 
 
-def write_colonies(out: Path, survey, colonies) -> None:
-    """OUT/colonies.json, .csv and .ply (facets coloured per colony; wireframe boxes for box-only colonies)."""
-    from core.io.ply import write_ply
+def colonies_in_units(colonies, metres_per_unit: float | None) -> list[dict]:
+    """colonies_to_json with the box and every measurement in output units (core/units.py), and `units`."""
     from core.lifting.colony import colonies_to_json
+    from core.units import scale_fields, units_name
 
+    out = []
+    for d in colonies_to_json(colonies):
+        d["box"] = scale_fields({"box": d["box"]}, metres_per_unit)["box"]
+        d["measurements"] = {k: v for k, v in scale_fields(d["measurements"], metres_per_unit).items() if k != "units"}
+        d["units"] = units_name(metres_per_unit)
+        out.append(d)
+    return out
+
+
+def write_colonies(out: Path, survey, colonies, metres_per_unit: float | None = None) -> None:
+    """OUT/colonies.json, .csv and .ply (facets coloured per colony; wireframe boxes for box-only colonies).
+
+    colonies.json and .csv carry every figure in metres when `metres_per_unit` (default: the survey's) is
+    known, in model units otherwise, and say which (`units`); colonies.ply stays in the mesh's own frame
+    so that it overlays the input mesh."""
+    from core.io.ply import write_ply
+    from core.units import units_name
+
+    scale = metres_per_unit if metres_per_unit is not None else getattr(survey, "metres_per_unit", None)
+    units = units_name(scale)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "colonies.json").write_text(json.dumps({"colonies": colonies_to_json(colonies)}))
+    rows = colonies_in_units(colonies, scale)
+    (out / "colonies.json").write_text(json.dumps({"units": units, "metres_per_unit": scale, "colonies": rows}))
     keys = ["surface_area", "planar_area", "height", "max_diameter", "width", "hemi_ellipsoid_volume",
             "convex_hull_volume", "rugosity", "equivalent_diameter", "n_faces", "n_views"]
     with open(out / "colonies.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["id", "class_id", "class_name", "score", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax",
-                    "cx", "cy", "cz"] + keys)
-        for c in colonies:
-            m = c.measurements
-            cen = m.get("centroid", list(0.5 * (c.box[:3] + c.box[3:])))
-            w.writerow([c.id, c.class_id, c.class_name, f"{c.score:.5f}", *[f"{v:.6g}" for v in c.box],
-                        *[f"{v:.6g}" for v in cen]] + [m.get(k, "") for k in keys])
+                    "cx", "cy", "cz"] + keys + ["units"])
+        for d in rows:
+            m, box = d["measurements"], d["box"]
+            cen = m.get("centroid", [0.5 * (box[i] + box[i + 3]) for i in range(3)])
+            w.writerow([d["id"], d["class_id"], d["class_name"], f"{d['score']:.5f}", *[f"{v:.6g}" for v in box],
+                        *[f"{v:.6g}" for v in cen]] + [m.get(k, "") for k in keys] + [units])
     rng = np.random.default_rng(0)
     mesh = survey.mesh
     if any(c.face_ids is not None for c in colonies):
@@ -78,13 +99,33 @@ def cmd_run(args) -> int:
     from core.pipeline import run_pipeline
     from core.survey import load_survey
 
-    survey = load_survey(args.survey)
+    survey = load_survey(args.survey, metres_per_unit=args.metres_per_unit)
     dets = read_coco_results(args.detections, survey.annotations)
     cb = _progress_bar(f"{args.method}")
     colonies = run_pipeline(survey, dets, args.method, args.tau_merge, overlap=args.overlap, progress=cb)
     write_colonies(Path(args.out), survey, colonies)
     print(f"{len(colonies)} colonies -> {args.out}/colonies.json, colonies.csv, colonies.ply")
+    print(_scale_line(survey))
     return 0
+
+
+def _scale_line(survey) -> str:
+    from core.units import unknown_scale_warning
+
+    if survey.metres_per_unit is None:
+        return "warning: " + unknown_scale_warning(str(survey.root)) + " (reeflift run --metres-per-unit X)"
+    return f"units: m ({survey.metres_per_unit:g} m per mesh unit)"
+
+
+def _metres_per_unit(text: str) -> float:
+    import argparse
+
+    from core.units import check_metres_per_unit
+
+    try:
+        return check_metres_per_unit(text, "--metres-per-unit")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def cmd_evaluate(args) -> int:
@@ -117,6 +158,9 @@ def register(subparsers) -> None:
     p.add_argument("--tau-merge", type=float, default=0.6)
     p.add_argument("--overlap", choices=["iou", "ios"], default=None, help="merge overlap (default iou)")
     p.add_argument("--out", required=True)
+    p.add_argument("--metres-per-unit", type=_metres_per_unit, default=None, metavar="S",
+                   help="metres per mesh unit (overrides the camera file's scale); without either, colony "
+                        "figures are in model units and say units \"model\"")
     p.set_defaults(func=cmd_run)
     e = subparsers.add_parser("evaluate", help="score every method like the thesis (Tables 3.2/3.3) and in true 3D")
     e.add_argument("survey")

@@ -26,6 +26,7 @@ from services.api.schemas import (
     SurveyComparison,
     SurveyInventory,
 )
+from core.units import scale_fields, scale_value, units_name, unknown_scale_warning
 from services.store.models import Colony, Detection, DetectionLift, Site, Survey
 
 router = APIRouter(tags=["colonies"])
@@ -154,6 +155,28 @@ def filtered_colonies(f: ColonyFilters, lab_id: int, session) -> Select:
     return select(Colony).where(*colony_conditions(f, lab_id, session))
 
 
+# ------------------------------------------------------------------------------------------ units
+def survey_scales(session, survey_ids) -> dict[int, float | None]:
+    """survey id -> its current metres_per_unit (None = unknown)."""
+    ids = sorted(set(int(i) for i in survey_ids))
+    out: dict[int, float | None] = {}
+    for i in range(0, len(ids), 500):
+        out.update(session.execute(select(Survey.id, Survey.metres_per_unit)
+                                   .where(Survey.id.in_(ids[i:i + 500]))).all())
+    return out
+
+
+def colony_fields(row: Colony, metres_per_unit: float | None) -> dict:
+    """A stored colony (mesh units) as output fields in its survey's current units (core/units.py)."""
+    out = scale_fields(ColonyOut.model_validate(row).model_dump(exclude={"units", "metres_per_unit"}), metres_per_unit)
+    out["metres_per_unit"] = metres_per_unit
+    return out
+
+
+def colony_out(row: Colony, metres_per_unit: float | None) -> ColonyOut:
+    return ColonyOut(**colony_fields(row, metres_per_unit))
+
+
 # -------------------------------------------------------------------------------------- pagination
 def encode_cursor(sort: str, order: str, value, ident: int) -> str:
     raw = json.dumps({"s": sort, "o": order, "v": value, "i": ident}, separators=(",", ":")).encode()
@@ -205,13 +228,15 @@ def list_colonies(session: SessionDep, key: ReadKey, f: ColonyFilters = Filters,
     if more and rows:
         last = rows[-1]
         nxt = encode_cursor(sort, order, getattr(last, sort), last.id)
-    return ColonyPage(items=[ColonyOut.model_validate(r) for r in rows], next_cursor=nxt)
+    scales = survey_scales(session, {r.survey_id for r in rows})
+    return ColonyPage(items=[colony_out(r, scales.get(r.survey_id)) for r in rows], next_cursor=nxt)
 
 
 @router.get("/colonies/{colony_id}", response_model=ColonyDetail,
             summary="One colony, with its supporting detections and image-crop coordinates")
 def get_colony(colony_id: ColonyId, session: SessionDep, key: ReadKey) -> ColonyDetail:
     colony = load_colony(session, key, colony_id)
+    mpu = survey_scales(session, [colony.survey_id]).get(colony.survey_id)
     rows = session.execute(
         select(Detection, DetectionLift).join(DetectionLift, DetectionLift.detection_id == Detection.id)
         .where(DetectionLift.colony_id == colony.id).order_by(Detection.score.desc(), Detection.id)
@@ -220,9 +245,10 @@ def get_colony(colony_id: ColonyId, session: SessionDep, key: ReadKey) -> Colony
         detection_id=d.id, set_name=d.set_name, image_name=d.image_name, class_id=d.class_id, class_name=d.class_name,
         score=d.score, bbox=[d.x0, d.y0, d.x1, d.y1],
         crop=[max(0, math.floor(d.x0)), max(0, math.floor(d.y0)), max(0, math.ceil(d.x1)), max(0, math.ceil(d.y1))],
-        lift_job_id=lift.job_id, lift_box=[lift.xmin, lift.ymin, lift.zmin, lift.xmax, lift.ymax, lift.zmax])
+        lift_job_id=lift.job_id,
+        lift_box=scale_value("box", [lift.xmin, lift.ymin, lift.zmin, lift.xmax, lift.ymax, lift.zmax], mpu))
         for d, lift in rows]
-    return ColonyDetail(**ColonyOut.model_validate(colony).model_dump(), detections=dets)
+    return ColonyDetail(**colony_fields(colony, mpu), detections=dets)
 
 
 # ------------------------------------------------------------------------------------- inventory
@@ -254,14 +280,21 @@ def site_inventory(site_id: SiteId, session: SessionDep, key: ReadKey, method: M
     totals = _class_totals(session, [s.id for s in surveys], method, job_id) if surveys else {}
     items = []
     for s in surveys:
-        cls = totals.get(s.id, {})
+        cls = _scaled_totals(totals.get(s.id, {}), s.metres_per_unit)
         classes = [ClassTotals(class_name=c, count=n, planar_area=pa, surface_area=sa)
                    for c, (n, pa, sa) in sorted(cls.items())]
         items.append(SurveyInventory(survey_id=s.id, name=s.name, date=s.date, archived=s.archived,
                                      count=sum(c.count for c in classes),
                                      planar_area=sum(c.planar_area for c in classes),
-                                     surface_area=sum(c.surface_area for c in classes), classes=classes))
+                                     surface_area=sum(c.surface_area for c in classes),
+                                     units=units_name(s.metres_per_unit), classes=classes))
     return SiteInventory(site_id=site.id, surveys=items)
+
+
+def _scaled_totals(cls: dict[str, tuple[int, float, float]], metres_per_unit: float | None):
+    """Per-class (count, planar area, surface area) sums in the survey's output units."""
+    return {c: (n, scale_value("planar_area", pa, metres_per_unit), scale_value("surface_area", sa, metres_per_unit))
+            for c, (n, pa, sa) in cls.items()}
 
 
 def _change(name: str, a: tuple[int, float, float], b: tuple[int, float, float], years: float) -> ClassChange:
@@ -285,10 +318,18 @@ def compare_surveys(site_id: SiteId, session: SessionDep, key: ReadKey,
         if s.site_id != site.id:
             raise field_error(["query", name], f"survey {s.id} is not a survey of site {site.id}")
     totals = _class_totals(session, [sa.id, sb.id], method, None)
-    ta, tb = totals.get(sa.id, {}), totals.get(sb.id, {})
+    # Metres only when both scales are known; otherwise both in model units, which compare only when
+    # the two surveys share one frame and scale (said in `warnings`).
+    both = sa.metres_per_unit is not None and sb.metres_per_unit is not None
+    ta = _scaled_totals(totals.get(sa.id, {}), sa.metres_per_unit if both else None)
+    tb = _scaled_totals(totals.get(sb.id, {}), sb.metres_per_unit if both else None)
+    warnings = [] if both else [unknown_scale_warning(f"survey {s.id}") for s in (sa, sb) if s.metres_per_unit is None]
+    if not both and (sa.metres_per_unit is not None or sb.metres_per_unit is not None):
+        warnings.append("one survey has a scale and the other not: both are compared in model units")
     years = (sb.date - sa.date).days / 365.25
     zero = (0, 0.0, 0.0)
     classes = [_change(c, ta.get(c, zero), tb.get(c, zero), years) for c in sorted(set(ta) | set(tb))]
     tot = lambda t: (sum(v[0] for v in t.values()), sum(v[1] for v in t.values()), sum(v[2] for v in t.values()))  # noqa: E731
     return SurveyComparison(site_id=site.id, survey_a=sa.id, survey_b=sb.id, date_a=sa.date, date_b=sb.date,
-                            years=years, classes=classes, total=_change("all", tot(ta), tot(tb), years))
+                            years=years, units="m" if both else "model", warnings=warnings, classes=classes,
+                            total=_change("all", tot(ta), tot(tb), years))

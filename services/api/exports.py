@@ -1,5 +1,8 @@
 """Exports of the filtered colonies (same filters as GET /colonies, no paging), streamed:
-CSV, GeoJSON (footprint polygons, site coordinates) and ASCII PLY (world boxes as wireframe edges)."""
+CSV, GeoJSON (footprint polygons, site coordinates) and ASCII PLY (world boxes as wireframe edges).
+
+Every figure is converted with its survey's current scale (core/units.py) and says its `units`:
+"m" when the survey's metres_per_unit is known, "model" (mesh units) when not."""
 from __future__ import annotations
 
 import csv
@@ -11,7 +14,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy import func, select
 
-from services.api.colonies import ColonyFilters, Filters, colony_conditions
+from services.api.colonies import ColonyFilters, Filters, colony_conditions, colony_fields, survey_scales
 from services.api.deps import ReadKey
 from services.store.models import Colony
 
@@ -20,11 +23,12 @@ router = APIRouter(tags=["exports"])
 CSV_FIELDS = ["id", "survey_id", "site_id", "job_id", "method", "class_id", "class_name", "score",
               "xmin", "ymin", "zmin", "xmax", "ymax", "zmax", "cx", "cy", "cz", "surface_area", "planar_area",
               "height", "max_diameter", "perpendicular_width", "hemi_ellipsoid_volume", "convex_hull_volume",
-              "rugosity", "n_views", "n_faces"]
+              "rugosity", "n_views", "n_faces", "units", "metres_per_unit"]
 
 
-def _rows(request: Request, f: ColonyFilters, lab_id: int) -> Iterator[Colony]:
-    """Colonies in id order, in batches, from a session of its own (the response outlives the route)."""
+def _rows(request: Request, f: ColonyFilters, lab_id: int) -> Iterator[dict]:
+    """Colonies in id order as output fields (in their survey's units), in batches, from a session of its
+    own (the response outlives the route)."""
     session = request.app.state.session_factory()
     try:
         q = select(Colony).where(*colony_conditions(f, lab_id, session)).order_by(Colony.id)
@@ -33,7 +37,9 @@ def _rows(request: Request, f: ColonyFilters, lab_id: int) -> Iterator[Colony]:
             batch = list(session.scalars(q.where(Colony.id > last).limit(2000)))
             if not batch:
                 break
-            yield from batch
+            scales = survey_scales(session, {c.survey_id for c in batch})
+            for c in batch:
+                yield colony_fields(c, scales.get(c.survey_id))
             last = batch[-1].id
             session.expunge_all()
     finally:
@@ -53,7 +59,7 @@ def export_csv(request: Request, key: ReadKey, f: ColonyFilters = Filters):
         w = csv.writer(buf)
         w.writerow(CSV_FIELDS)
         for i, c in enumerate(_rows(request, f, key.lab_id)):
-            w.writerow(["" if getattr(c, k) is None else getattr(c, k) for k in CSV_FIELDS])
+            w.writerow(["" if c.get(k) is None else c[k] for k in CSV_FIELDS])
             if i % 500 == 499:
                 yield buf.getvalue()
                 buf.seek(0)
@@ -64,10 +70,10 @@ def export_csv(request: Request, key: ReadKey, f: ColonyFilters = Filters):
                              headers={"Content-Disposition": 'attachment; filename="colonies.csv"'})
 
 
-def _ring(c: Colony) -> list[list[float]]:
-    ring = [list(map(float, p[:2])) for p in (c.footprint or []) if isinstance(p, (list, tuple)) and len(p) >= 2]
+def _ring(c: dict) -> list[list[float]]:
+    ring = [list(map(float, p[:2])) for p in (c["footprint"] or []) if isinstance(p, (list, tuple)) and len(p) >= 2]
     if len(ring) < 3:
-        ring = [[c.xmin, c.ymin], [c.xmax, c.ymin], [c.xmax, c.ymax], [c.xmin, c.ymax]]
+        ring = [[c["xmin"], c["ymin"]], [c["xmax"], c["ymin"]], [c["xmax"], c["ymax"]], [c["xmin"], c["ymax"]]]
     if ring[0] != ring[-1]:
         ring.append(ring[0])
     return ring
@@ -75,14 +81,15 @@ def _ring(c: Colony) -> list[list[float]]:
 
 @router.get("/exports/colonies.geojson", summary="Colony footprints as GeoJSON polygons (site coordinates)",
             description="A FeatureCollection; each colony's footprint polygon (its world box's top-down rectangle "
-                        "when it has no footprint). Coordinates are site-local world units, not WGS84.",
+                        "when it has no footprint). Coordinates are site-local, not WGS84: metres when the colony's "
+                        "`units` property is \"m\", mesh units when it is \"model\".",
             response_class=StreamingResponse, responses={200: {"content": {"application/geo+json": {}}}})
 def export_geojson(request: Request, key: ReadKey, f: ColonyFilters = Filters):
     def gen():
         yield '{"type":"FeatureCollection","crs":{"type":"name","properties":{"name":"reeflift:site-local"}},"features":['
         for i, c in enumerate(_rows(request, f, key.lab_id)):
-            props = {k: getattr(c, k) for k in CSV_FIELDS}
-            feat = {"type": "Feature", "id": c.id, "geometry": {"type": "Polygon", "coordinates": [_ring(c)]},
+            props = {k: c[k] for k in CSV_FIELDS}
+            feat = {"type": "Feature", "id": c["id"], "geometry": {"type": "Polygon", "coordinates": [_ring(c)]},
                     "properties": props}
             yield ("," if i else "") + json.dumps(feat, separators=(",", ":"))
         yield "]}"
@@ -95,13 +102,16 @@ _EDGES = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4)
 
 
 @router.get("/exports/colonies.ply", summary="Colony world boxes as an ASCII PLY wireframe",
-            description="8 vertices and 12 edges per colony; vertex property `colony` carries the colony id.",
+            description="8 vertices and 12 edges per colony; vertex property `colony` carries the colony id. "
+                        "Coordinates in metres for surveys with a known scale, mesh units otherwise (see the "
+                        "CSV's `units`).",
             response_class=StreamingResponse, responses={200: {"content": {"application/octet-stream": {}}}})
 def export_ply(request: Request, key: ReadKey, f: ColonyFilters = Filters):
     n = _count(request, f, key.lab_id)
 
     def gen():
-        yield ("ply\nformat ascii 1.0\ncomment reeflift colony boxes (world coordinates)\n"
+        yield ("ply\nformat ascii 1.0\ncomment reeflift colony boxes (world coordinates; metres where the survey's "
+               "scale is known, mesh units otherwise: see colonies.csv units)\n"
                f"element vertex {8 * n}\nproperty double x\nproperty double y\nproperty double z\nproperty int colony\n"
                f"element edge {12 * n}\nproperty int vertex1\nproperty int vertex2\nend_header\n")
         edges = io.StringIO()
@@ -112,10 +122,10 @@ def export_ply(request: Request, key: ReadKey, f: ColonyFilters = Filters):
             base = 8 * written
             lines = []
             for k in range(8):
-                x = c.xmax if k & 1 else c.xmin
-                y = c.ymax if k & 2 else c.ymin
-                z = c.zmax if k & 4 else c.zmin
-                lines.append(f"{x!r} {y!r} {z!r} {c.id}\n")
+                x = c["xmax"] if k & 1 else c["xmin"]
+                y = c["ymax"] if k & 2 else c["ymin"]
+                z = c["zmax"] if k & 4 else c["zmin"]
+                lines.append(f"{x!r} {y!r} {z!r} {c['id']}\n")
             yield "".join(lines)
             edges.write("".join(f"{base + a} {base + b}\n" for a, b in _EDGES))
             written += 1

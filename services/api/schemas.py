@@ -4,7 +4,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, computed_field
 
 JobKind = Literal["pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate"]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
@@ -64,14 +64,19 @@ class SiteOut(_Out):
 
 # ---------------------------------------------------------------------------------------- surveys
 _date = Annotated[dt.date, Field(ge=dt.date(1900, 1, 1), le=dt.date(2999, 12, 31))]
+MetresPerUnit = Annotated[float | None, Field(
+    gt=0, allow_inf_nan=False,
+    description="metres per mesh (model) unit; null = unknown (outputs then say units \"model\"). "
+                "Overrides the scale read from the camera file.")]
 
 
 class SurveyCreate(_In):
     model_config = ConfigDict(extra="forbid", json_schema_extra={
-        "examples": [{"name": "2024 spring", "date": "2024-05-01", "notes": "plot 3, 12 m"}]})
+        "examples": [{"name": "2024 spring", "date": "2024-05-01", "notes": "plot 3, 12 m", "metres_per_unit": 0.25}]})
     name: Name
     date: _date
     notes: Text(10000) | None = None
+    metres_per_unit: MetresPerUnit = None
 
 
 class SurveyUpdate(_In):
@@ -80,11 +85,13 @@ class SurveyUpdate(_In):
     date: _date | None = None
     notes: Text(10000) | None = None
     archived: bool | None = None
+    metres_per_unit: MetresPerUnit = None
 
 
 class SurveyOut(_Out):
     model_config = ConfigDict(from_attributes=True, json_schema_extra={"examples": [{
         "id": 3, "site_id": 1, "name": "2024 spring", "date": "2024-05-01", "notes": None, "archived": False,
+        "metres_per_unit": 0.25, "metres_per_unit_source": "user", "units": "m",
         "created_at": "2024-05-01T12:00:00Z"}]})
     id: int
     site_id: int
@@ -92,7 +99,15 @@ class SurveyOut(_Out):
     date: dt.date
     notes: str | None
     archived: bool
+    metres_per_unit: float | None = Field(None, description="metres per mesh unit; null = unknown")
+    metres_per_unit_source: str | None = Field(
+        None, description='"user" (set on the API), "cameras:..." (read from the camera file) or null')
     created_at: dt.datetime
+
+    @computed_field(description='"m" when the scale is known, "model" when not: the unit of every colony figure')
+    @property
+    def units(self) -> Literal["m", "model"]:
+        return "m" if self.metres_per_unit is not None else "model"
 
 
 class SurveyDeleted(BaseModel):
@@ -139,7 +154,11 @@ class SurveySummary(BaseModel):
     mesh_has_labels: bool
     n_faces: int | None
     detection_sets: list[str]
-    missing: dict[str, list[str]]
+    metres_per_unit: float | None = Field(None, description="metres per mesh unit; null = unknown")
+    metres_per_unit_source: str | None = None
+    units: Literal["m", "model"] = Field("model", description="unit of the survey's colony figures")
+    missing: dict[str, list[str]] = Field(description="per job kind, what is missing or unusable (the reasons "
+                                                      "`ready` is false)")
     ready: dict[str, bool]
     warnings: list[str]
 
@@ -196,7 +215,8 @@ class ColonyOut(_Out):
         "class_name": "Orbicella", "score": 0.91, "xmin": 1.0, "ymin": 2.0, "zmin": -0.2, "xmax": 1.6, "ymax": 2.5,
         "zmax": 0.3, "cx": 1.3, "cy": 2.25, "cz": 0.05, "surface_area": 0.41, "planar_area": 0.27, "height": 0.5,
         "max_diameter": 0.7, "perpendicular_width": 0.5, "hemi_ellipsoid_volume": 0.09, "convex_hull_volume": 0.07,
-        "rugosity": 1.52, "n_views": 14, "n_faces": 812, "footprint": [[1.0, 2.0], [1.6, 2.0], [1.6, 2.5], [1.0, 2.5]]}]})
+        "rugosity": 1.52, "n_views": 14, "n_faces": 812, "footprint": [[1.0, 2.0], [1.6, 2.0], [1.6, 2.5], [1.0, 2.5]],
+        "units": "m", "metres_per_unit": 0.25}]})
     id: int
     survey_id: int
     site_id: int
@@ -225,6 +245,10 @@ class ColonyOut(_Out):
     n_views: int | None
     n_faces: int | None
     footprint: list[list[float]] | None = None
+    units: Literal["m", "model"] = Field(
+        "model", description='unit of the coordinates and lengths (areas: its square, volumes: its cube): "m" '
+                             'when the survey\'s scale is known, "model" (mesh units) when not')
+    metres_per_unit: float | None = Field(None, description="the survey's scale the figures were converted with")
 
 
 class ColonyPage(BaseModel):
@@ -243,7 +267,8 @@ class SupportingDetection(BaseModel):
     bbox: list[float] = Field(description="[x0, y0, x1, y1] pixels, top-left origin")
     crop: list[int] = Field(description="integer crop window [left, top, right, bottom] covering the box")
     lift_job_id: int
-    lift_box: list[float] = Field(description="3D box [xmin, ymin, zmin, xmax, ymax, zmax] the job lifted it to")
+    lift_box: list[float] = Field(description="3D box [xmin, ymin, zmin, xmax, ymax, zmax] the job lifted it to "
+                                              "(in the colony's `units`)")
 
 
 class ColonyDetail(ColonyOut):
@@ -265,6 +290,8 @@ class SurveyInventory(BaseModel):
     count: int
     planar_area: float
     surface_area: float
+    units: Literal["m", "model"] = Field("model", description='areas are in units^2: "m" when the survey\'s '
+                                                             'scale is known, "model" when not')
     classes: list[ClassTotals]
 
 
@@ -299,6 +326,9 @@ class SurveyComparison(BaseModel):
     date_a: dt.date
     date_b: dt.date
     years: float
+    units: Literal["m", "model"] = Field("model", description='areas in units^2: "m" only when both surveys\' '
+                                                             'scales are known')
+    warnings: list[str] = []
     classes: list[ClassChange]
     total: ClassChange
 

@@ -76,7 +76,8 @@ def delete_site(site_id: SiteId, session: SessionDep, store: StoreDep, key: Writ
 @router.post("/sites/{site_id}/surveys", response_model=SurveyOut, status_code=201, summary="Create a survey of a site")
 def create_survey(site_id: SiteId, body: SurveyCreate, session: SessionDep, key: WriteKey) -> Survey:
     site = load_site(session, key, site_id)
-    survey = Survey(site_id=site.id, **body.model_dump())
+    survey = Survey(site_id=site.id, **body.model_dump(),
+                    metres_per_unit_source="user" if body.metres_per_unit is not None else None)
     session.add(survey)
     session.commit()
     return survey

@@ -8,6 +8,7 @@ from fastapi.responses import FileResponse
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
+from core.units import units_name, unknown_scale_warning
 from services.api.deps import INT32_MAX, DbDep, ReadKey, SessionDep, StoreDep, SurveyId, WriteKey, load_survey
 from services.api.requirements import all_missing, survey_contents
 from services.api.schemas import SurveyDeleted, SurveyFileOut, SurveyOut, SurveySummary, SurveyUpdate
@@ -60,6 +61,8 @@ def update_survey(survey_id: SurveyId, body: SurveyUpdate, session: SessionDep, 
         if v is None and k in ("name", "date", "archived"):
             continue
         setattr(survey, k, v)
+        if k == "metres_per_unit":  # null clears the scale (back to unknown, model units)
+            survey.metres_per_unit_source = "user" if v is not None else None
     session.commit()
     return survey
 
@@ -90,10 +93,14 @@ def survey_summary(survey_id: SurveyId, session: SessionDep, key: ReadKey) -> Su
     survey = load_survey(session, key, survey_id)
     c = survey_contents(session, survey.id)
     missing = all_missing(c)
+    warnings = list(c.warnings)
+    if survey.metres_per_unit is None:
+        warnings.append(unknown_scale_warning(f"survey {survey.id}"))
     return SurveySummary(
         survey_id=survey.id, present={k: c.counts.get(k, 0) for k in FILE_KINDS}, mesh_has_labels=c.mesh_has_labels,
-        n_faces=c.n_faces, detection_sets=c.detection_sets, missing=missing,
-        ready={k: not v for k, v in missing.items()}, warnings=c.warnings)
+        n_faces=c.n_faces, detection_sets=c.detection_sets, metres_per_unit=survey.metres_per_unit,
+        metres_per_unit_source=survey.metres_per_unit_source, units=units_name(survey.metres_per_unit),
+        missing=missing, ready={k: not v for k, v in missing.items()}, warnings=warnings)
 
 
 @router.get("/surveys/{survey_id}/files", response_model=list[SurveyFileOut], summary="The survey's uploaded files")

@@ -115,9 +115,27 @@ def put_mesh(survey: WritableSurvey, form: UploadForm, session: SessionDep, stor
 def put_cameras(survey: WritableSurvey, form: UploadForm, session: SessionDep, store: StoreDep) -> UploadOut:
     part = form.one("file")
     meta, warnings = v.validate_cameras(part.temp.path, part.filename, _image_names(session, survey.id))
+    scale_note = _take_camera_scale(survey, meta, part.filename)  # not stored: the scale may change later
     rows = [(_row(survey, "cameras", "cameras", part.temp, part.filename, meta, warnings), part.temp)]
     objs, replaced = _save(session, store, survey, rows, [SurveyFile.kind == "cameras"])
-    return _out(survey, objs, replaced, warnings)
+    return _out(survey, objs, replaced, warnings + scale_note)
+
+
+def _take_camera_scale(survey: Survey, meta: dict, filename: str) -> list[str]:
+    """The survey's scale follows its camera file, unless the user set one (PATCH / POST metres_per_unit).
+    New cameras without a scale drop a scale that came from the old camera file (a new alignment has its
+    own frame)."""
+    from core.units import unknown_scale_warning
+
+    scale = meta.get("metres_per_unit")
+    if survey.metres_per_unit_source == "user":
+        if scale is not None and scale != survey.metres_per_unit:
+            return [f"{filename}: carries {scale:g} m per unit; the survey keeps the {survey.metres_per_unit:g} "
+                    "set by the user (PATCH metres_per_unit to change it)"]
+        return []
+    survey.metres_per_unit = scale
+    survey.metres_per_unit_source = meta.get("metres_per_unit_source") if scale is not None else None
+    return [] if scale is not None else [unknown_scale_warning(filename)]
 
 
 # ----------------------------------------------------------------------------------------- images

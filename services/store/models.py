@@ -90,6 +90,9 @@ class Survey(Base):
     date: Mapped[dt.date] = mapped_column(Date)
     notes: Mapped[str | None] = mapped_column(Text)
     archived: Mapped[bool] = mapped_column(Boolean, default=False)
+    # Metres per mesh unit (core/units.py); None = unknown. Source: "user", or "cameras" (the camera file's).
+    metres_per_unit: Mapped[float | None] = mapped_column(Float)
+    metres_per_unit_source: Mapped[str | None] = mapped_column(String(64))
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     site: Mapped[Site] = relationship()
 

@@ -122,7 +122,25 @@ def validate_cameras(path: Path, name: str, image_names: list[str]) -> tuple[dic
     orphans = [n for n in image_names if camera_for(n, known) is None]
     if orphans:
         warnings.append(f"{name}: {len(orphans)} uploaded image(s) that no camera names: {_limited(orphans)}")
-    return {"labels": labels, "unaligned": unaligned, "disabled": disabled, "n_aligned": len(labels)}, warnings
+    meta = {"labels": labels, "unaligned": unaligned, "disabled": disabled, "n_aligned": len(labels),
+            "sizes": {lab: [int(cams[lab].width), int(cams[lab].height)] for lab in labels},
+            "format": str(getattr(cams, "format", "")), **camera_scale(cams, name)}
+    return meta, warnings
+
+
+def camera_scale(cams, name: str) -> dict:
+    """{"metres_per_unit": s or None, "metres_per_unit_source": where the camera file got it, or None}.
+
+    Read with getattr: CameraSet.metres_per_unit (and _source) are set by the camera readers that can find a
+    scale (Metashape chunk transform / scale bars, camera JSON); older readers have neither."""
+    from core.units import check_metres_per_unit
+
+    try:
+        s = check_metres_per_unit(getattr(cams, "metres_per_unit", None), f"{name}: scale")
+    except ValueError as exc:
+        raise UploadError(name, "scale", str(exc)) from exc
+    src = getattr(cams, "metres_per_unit_source", None) if s is not None else None
+    return {"metres_per_unit": s, "metres_per_unit_source": (f"cameras:{src}" if src else "cameras") if s else None}
 
 
 # ------------------------------------------------------------------------------------------- images

@@ -267,3 +267,107 @@ def test_reports(client, ar, keys, new_survey, session_factory, settings):
     assert client.get(f"{API}/reports/{other}", headers=ar).status_code == 404
     assert client.get(f"{API}/reports/{jid}", headers=H(keys["b_read"])).status_code == 404
     assert [x["job_id"] for x in client.get(f"{API}/reports", params={"survey_id": sid}, headers=ar).json()] == [jid]
+
+
+def _one(client, h, sid):
+    items, _ = _all(client, h, {"survey_id": sid})
+    assert len(items) == 1
+    return items[0]
+
+
+def test_units_follow_the_survey_scale_with_no_rerun(client, aw, ar, session_factory):
+    """Stored in mesh units; every output converts with the survey's current scale and says its units."""
+    from services.store.models import Colony, Detection, DetectionLift, Job
+
+    site = client.post(f"{API}/sites", json={"name": "units-site"}, headers=aw).json()["id"]
+    sid = client.post(f"{API}/sites/{site}/surveys", json={"name": "u", "date": "2024-06-01"}, headers=aw).json()
+    assert sid["metres_per_unit"] is None and sid["units"] == "model"
+    sid = sid["id"]
+    stored = dict(xmin=2.0, ymin=4.0, zmin=-1.0, xmax=6.0, ymax=8.0, zmax=3.0, cx=4.0, cy=6.0, cz=1.0,
+                  surface_area=32.0, planar_area=16.0, height=4.0, max_diameter=5.0, perpendicular_width=3.0,
+                  hemi_ellipsoid_volume=64.0, convex_hull_volume=48.0, rugosity=2.0, n_views=3, n_faces=10,
+                  footprint=[[2.0, 4.0], [6.0, 4.0], [6.0, 8.0], [2.0, 8.0]])
+    with session_factory() as s:
+        job = Job(survey_id=sid, kind="pipeline", params={}, state="succeeded")
+        s.add(job)
+        s.flush()
+        col = Colony(survey_id=sid, site_id=site, job_id=job.id, method="consensus", class_id=2,
+                     class_name="Orbicella", score=0.9, **stored)
+        det = Detection(survey_id=sid, set_name="d", image_name="a.jpg", class_id=2, class_name="Orbicella",
+                        x0=1, y0=1, x1=5, y1=5, score=0.9)
+        s.add_all([col, det])
+        s.flush()
+        s.add(DetectionLift(detection_id=det.id, job_id=job.id, colony_id=col.id, xmin=2.0, ymin=4.0, zmin=-1.0,
+                            xmax=6.0, ymax=8.0, zmax=3.0))
+        s.commit()
+        cid = col.id
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["units"] == "model" and sum("scale unknown" in w for w in summ["warnings"]) == 1
+
+    def outputs():
+        page = _one(client, ar, sid)
+        detail = client.get(f"{API}/colonies/{cid}", headers=ar).json()
+        csv_text = client.get(f"{API}/exports/colonies.csv", params={"survey_id": sid}, headers=ar).text
+        import csv as _csv
+        import io as _io
+
+        csv_row = list(_csv.DictReader(_io.StringIO(csv_text)))[0]
+        feat = json.loads(client.get(f"{API}/exports/colonies.geojson", params={"survey_id": sid}, headers=ar).text)
+        inv = client.get(f"{API}/sites/{site}/inventory", headers=ar).json()["surveys"][0]
+        return page, detail, csv_row, feat["features"][0], inv
+
+    page, detail, row, feat, inv = outputs()
+    for k, v in stored.items():
+        assert page[k] == v, k
+    assert page["units"] == detail["units"] == row["units"] == feat["properties"]["units"] == inv["units"] == "model"
+    assert float(row["planar_area"]) == 16.0 and detail["detections"][0]["lift_box"] == [2.0, 4.0, -1.0, 6.0, 8.0, 3.0]
+
+    r = client.patch(f"{API}/surveys/{sid}", json={"metres_per_unit": 0.25}, headers=aw)
+    assert r.status_code == 200 and r.json()["units"] == "m" and r.json()["metres_per_unit_source"] == "user"
+    page, detail, row, feat, inv = outputs()
+    assert page["units"] == detail["units"] == row["units"] == feat["properties"]["units"] == inv["units"] == "m"
+    for k in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax", "cx", "cy", "cz", "height", "max_diameter",
+              "perpendicular_width"):
+        assert page[k] == pytest.approx(stored[k] * 0.25) and float(row[k]) == pytest.approx(stored[k] * 0.25), k
+    for k in ("surface_area", "planar_area"):
+        assert page[k] == pytest.approx(stored[k] * 0.0625) and detail[k] == pytest.approx(stored[k] * 0.0625), k
+    for k in ("hemi_ellipsoid_volume", "convex_hull_volume"):
+        assert page[k] == pytest.approx(stored[k] * 0.25 ** 3), k
+    assert page["rugosity"] == 2.0 and page["n_faces"] == 10 and page["score"] == 0.9
+    assert page["footprint"][1] == [1.5, 1.0]
+    assert feat["geometry"]["coordinates"][0][2] == [1.5, 2.0]
+    assert detail["detections"][0]["lift_box"] == [0.5, 1.0, -0.25, 1.5, 2.0, 0.75]
+    assert inv["planar_area"] == pytest.approx(1.0) and inv["classes"][0]["surface_area"] == pytest.approx(2.0)
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["units"] == "m" and not any("scale unknown" in w for w in summ["warnings"])
+    with session_factory() as s:  # stored figures untouched
+        assert s.get(Colony, cid).planar_area == 16.0
+    # null clears the scale: model units again
+    assert client.patch(f"{API}/surveys/{sid}", json={"metres_per_unit": None}, headers=aw).json()["units"] == "model"
+    assert _one(client, ar, sid)["planar_area"] == 16.0
+
+
+@pytest.mark.parametrize("bad", [0, -1.5, "x", "Infinity"])
+def test_bad_scale_is_422(client, aw, new_survey, bad):
+    site, sid = new_survey()
+    r = client.post(f"{API}/sites/{site}/surveys", json={"name": "s", "date": "2024-01-01", "metres_per_unit": bad},
+                    headers=aw)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "metres_per_unit"
+    body = '{"metres_per_unit": %s}' % (bad if isinstance(bad, (int, float)) else json.dumps(bad))
+    r = client.patch(f"{API}/surveys/{sid}", content=body, headers={**aw, "Content-Type": "application/json"})
+    assert r.status_code == 422, r.text
+
+
+def test_scale_on_create_and_comparison_units(client, aw, ar):
+    site = client.post(f"{API}/sites", json={"name": "units-compare"}, headers=aw).json()["id"]
+    a = client.post(f"{API}/sites/{site}/surveys", json={"name": "a", "date": "2023-01-01", "metres_per_unit": 0.5},
+                    headers=aw).json()
+    b = client.post(f"{API}/sites/{site}/surveys", json={"name": "b", "date": "2024-01-01"}, headers=aw).json()
+    assert a["metres_per_unit"] == 0.5 and a["units"] == "m" and a["metres_per_unit_source"] == "user"
+    cmp = client.get(f"{API}/sites/{site}/compare", params={"survey_a": a["id"], "survey_b": b["id"]},
+                     headers=ar).json()
+    assert cmp["units"] == "model" and any("scale unknown" in w for w in cmp["warnings"])
+    client.patch(f"{API}/surveys/{b['id']}", json={"metres_per_unit": 0.5}, headers=aw)
+    cmp = client.get(f"{API}/sites/{site}/compare", params={"survey_a": a["id"], "survey_b": b["id"]},
+                     headers=ar).json()
+    assert cmp["units"] == "m" and cmp["warnings"] == []

@@ -318,3 +318,37 @@ def test_split_upload_validates_and_replaces(client, aw, ar, new_survey):
     assert _put(client, ar, sid, "split", {"file": ("split.json", b'{"test": ["b.jpg"]}')}).status_code == 403
     r = _put(client, aw, sid, "split", {"file": ("s2.json", b'{"test": ["b.jpg"]}')})
     assert r.status_code == 200 and r.json()["replaced"] == 1
+
+
+def off_mesh_unlabelled(n: int = 4) -> bytes:
+    """A PhotoScan-style OFF mesh: an n x n grid of quads split into triangles, no facet labels."""
+    verts = [f"{x} {y} 0" for y in range(n + 1) for x in range(n + 1)]
+    faces = []
+    for y in range(n):
+        for x in range(n):
+            a = y * (n + 1) + x
+            faces += [f"3 {a} {a + 1} {a + n + 2}", f"3 {a} {a + n + 2} {a + n + 1}"]
+    return ("OFF\n" + f"{len(verts)} {len(faces)} 0\n" + "\n".join(verts + faces) + "\n").encode()
+
+
+def test_unlabelled_off_mesh_and_unscaled_metashape_give_model_units(client, aw, ar, new_survey):
+    _, sid = new_survey()
+    r = _put(client, aw, sid, "mesh", {"file": ("model.off", off_mesh_unlabelled())})
+    assert r.status_code == 200, r.text
+    meta = r.json()["files"][0]["meta"]
+    assert meta["has_labels"] is False and meta["n_faces"] == 32
+    r = _put(client, aw, sid, "cameras", {"file": ("doc.xml", data.metashape_xml())})
+    assert r.status_code == 200, r.text
+    assert sum("scale unknown" in w for w in r.json()["warnings"]) == 1
+    meta = r.json()["files"][0]["meta"]
+    assert meta["metres_per_unit"] is None and meta["sizes"] == {"img_000": [640, 480], "img_001": [640, 480]}
+    sv = client.get(f"{API}/surveys/{sid}", headers=ar).json()
+    assert sv["units"] == "model" and sv["metres_per_unit"] is None and sv["metres_per_unit_source"] is None
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["units"] == "model" and sum("scale unknown" in w for w in summ["warnings"]) == 1
+    assert client.patch(f"{API}/surveys/{sid}", json={"metres_per_unit": 0.25}, headers=aw).json()["units"] == "m"
+    # a later camera upload without a scale keeps the user's
+    r = _put(client, aw, sid, "cameras", {"file": ("doc.xml", data.metashape_xml())})
+    assert r.status_code == 200 and not any("scale unknown" in w for w in r.json()["warnings"])
+    sv = client.get(f"{API}/surveys/{sid}", headers=ar).json()
+    assert sv["metres_per_unit"] == 0.25 and sv["units"] == "m"

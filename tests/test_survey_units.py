@@ -1,0 +1,98 @@
+"""Survey scale: core/units.py conversions, and `reeflift run` outputs in metres or model units."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from core.units import POWERS, check_metres_per_unit, scale_fields, scale_value, unit_label, units_name
+from test_lifting_helpers import POSITIONS, TWO_BLOBS, make_survey
+
+
+def test_scale_powers_by_kind():
+    f = {"height": 2.0, "planar_area": 8.0, "convex_hull_volume": 16.0, "rugosity": 1.5, "n_faces": 7,
+         "centroid": [1.0, 2.0, 3.0], "footprint": [[1.0, 2.0], [3.0, 4.0]], "score": 0.5, "max_diameter": None}
+    out = scale_fields(f, 0.5)
+    assert out["height"] == 1.0 and out["planar_area"] == 2.0 and out["convex_hull_volume"] == 2.0
+    assert out["rugosity"] == 1.5 and out["n_faces"] == 7 and out["score"] == 0.5 and out["max_diameter"] is None
+    assert out["centroid"] == [0.5, 1.0, 1.5] and out["footprint"] == [[0.5, 1.0], [1.5, 2.0]]
+    assert out["units"] == "m" and f["height"] == 2.0  # a copy
+    same = scale_fields(f, None)
+    assert same["units"] == "model" and {k: same[k] for k in f} == f
+    assert scale_value("box", np.array([1.0, 2.0]), 2.0) == [2.0, 4.0]
+    assert unit_label(2, 0.1) == "m^2" and unit_label(3, None) == "model^3" and units_name(None) == "model"
+    assert {POWERS[k] for k in ("surface_area", "planar_area")} == {2}
+
+
+@pytest.mark.parametrize("bad", [0, -1, float("nan"), float("inf"), "abc"])
+def test_bad_scales_are_refused(bad):
+    with pytest.raises(ValueError, match="metres_per_unit"):
+        check_metres_per_unit(bad)
+    assert check_metres_per_unit(None) is None and check_metres_per_unit("0.25") == 0.25
+
+
+def write_survey_folder(root, dets_of=None):
+    """The hand-built two-blob survey on disk (PLY with labels, Metashape XML without a scale, COCO)."""
+    from core.io.coco import write_coco, write_coco_results
+    from core.io.mesh import save_mesh
+    from core.io.metashape import write_metashape_xml
+
+    survey, dets = make_survey(TWO_BLOBS, POSITIONS[:5])
+    root.mkdir(parents=True)
+    save_mesh(root / "mesh.ply", survey.mesh)
+    write_metashape_xml(root / "cameras.xml", survey.cameras)
+    write_coco(root / "annotations.json", survey.annotations)
+    write_coco_results(root / "dets.json", dets)
+    return survey, dets
+
+
+def _run(root, out, *extra):
+    from reeflift.cli import main
+
+    return main(["run", str(root), "--detections", str(root / "dets.json"), "--method", "refine1",
+                 "--out", str(out), *extra])
+
+
+def test_run_outputs_model_units_then_metres(tmp_path, capsys):
+    root = tmp_path / "s"
+    write_survey_folder(root)
+    assert _run(root, tmp_path / "model") == 0
+    printed = capsys.readouterr().out
+    assert printed.count("scale unknown") == 1
+    model = json.loads((tmp_path / "model" / "colonies.json").read_text())
+    assert model["units"] == "model" and model["metres_per_unit"] is None and model["colonies"]
+    assert all(c["units"] == "model" for c in model["colonies"])
+    assert _run(root, tmp_path / "m", "--metres-per-unit", "0.25") == 0
+    assert "units: m (0.25 m per mesh unit)" in capsys.readouterr().out
+    metric = json.loads((tmp_path / "m" / "colonies.json").read_text())
+    assert metric["units"] == "m" and metric["metres_per_unit"] == 0.25
+    assert len(metric["colonies"]) == len(model["colonies"])
+    for a, b in zip(model["colonies"], metric["colonies"]):
+        assert b["units"] == "m"
+        assert b["box"] == pytest.approx([0.25 * v for v in a["box"]])
+        ma, mb = a["measurements"], b["measurements"]
+        for k in ("height", "max_diameter", "width", "equivalent_diameter"):
+            assert mb[k] == pytest.approx(0.25 * ma[k]), k
+        for k in ("surface_area", "planar_area"):
+            assert mb[k] == pytest.approx(0.0625 * ma[k]), k
+        for k in ("hemi_ellipsoid_volume", "convex_hull_volume"):
+            assert mb[k] == pytest.approx(0.25 ** 3 * ma[k]), k
+        assert mb["rugosity"] == ma["rugosity"] and mb["n_faces"] == ma["n_faces"]
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "m" / "colonies.csv")))
+    assert {r["units"] for r in rows} == {"m"} and not any("m2" in k or k.endswith("_m") for k in rows[0])
+    assert float(rows[0]["planar_area"]) == pytest.approx(metric["colonies"][0]["measurements"]["planar_area"],
+                                                          rel=1e-5)
+    rows = list(csv.DictReader(open(tmp_path / "model" / "colonies.csv")))
+    assert {r["units"] for r in rows} == {"model"}
+
+
+@pytest.mark.parametrize("bad", ["0", "-2", "nan", "x"])
+def test_run_refuses_a_bad_scale(tmp_path, bad, capsys):
+    root = tmp_path / "s"
+    write_survey_folder(root)
+    with pytest.raises(SystemExit) as e:
+        _run(root, tmp_path / "o", "--metres-per-unit", bad)
+    assert e.value.code == 2 and "--metres-per-unit" in capsys.readouterr().err
