@@ -94,13 +94,25 @@ def write_colonies(out: Path, survey, colonies, metres_per_unit: float | None = 
         write_ply(out / "colonies.ply", cor, np.zeros((0, 3), dtype=np.int64), vertex_colors=colours, edges=edges)
 
 
+def read_survey_detections(path, survey):
+    """A detection file checked against the survey (core/io/detections.py): InputError (exit 2) naming the
+    file, the entry and the field for unknown images or classes, boxes outside the image, bad scores."""
+    from core.io.detections import ImageTable, read_detections
+
+    return read_detections(path, ImageTable.from_survey(survey), survey.vocabulary.ids)
+
+
 def cmd_run(args) -> int:
-    from core.io.coco import read_coco_results
+    from core.io.detections import require_liftable
     from core.pipeline import run_pipeline
     from core.survey import load_survey
 
     survey = load_survey(args.survey, metres_per_unit=args.metres_per_unit)
-    dets = read_coco_results(args.detections, survey.annotations)
+    dets = read_survey_detections(args.detections, survey)
+    n = require_liftable(dets, survey, args.detections)
+    if n < len(dets):
+        print(f"warning: {len(dets) - n} of {len(dets)} detections are on images without an aligned camera "
+              "and are not lifted")
     cb = _progress_bar(f"{args.method}")
     colonies = run_pipeline(survey, dets, args.method, args.tau_merge, overlap=args.overlap, progress=cb)
     write_colonies(Path(args.out), survey, colonies)
@@ -130,7 +142,6 @@ def _metres_per_unit(text: str) -> float:
 
 def cmd_evaluate(args) -> int:
     from core.evaluation.report import run_evaluation
-    from core.io.coco import read_coco_results
     from core.survey import load_survey
 
     survey = load_survey(args.survey)
@@ -139,7 +150,7 @@ def cmd_evaluate(args) -> int:
         name = Path(path).stem
         for suffix in (".detections", "_detections", "-detections"):
             name = name.replace(suffix, "")
-        sets[name] = read_coco_results(path, survey.annotations)
+        sets[name] = read_survey_detections(path, survey)
     methods = tuple(args.methods.split(","))
     taus = tuple(float(t) for t in args.tau_merge.split(","))
     report = run_evaluation(survey, sets, args.out, methods=methods, taus=taus, overlap=args.overlap,
@@ -153,7 +164,9 @@ def cmd_evaluate(args) -> int:
 def register(subparsers) -> None:
     p = subparsers.add_parser("run", help="lift 2D detections to 3D colonies")
     p.add_argument("survey")
-    p.add_argument("--detections", required=True, help="COCO results file")
+    p.add_argument("--detections", required=True,
+                   help="COCO results file; entries name images by file_name/image_name or image_id "
+                        "(docs/interfaces.md)")
     p.add_argument("--method", default="consensus", choices=["base", "refine1", "refine2", "consensus"])
     p.add_argument("--tau-merge", type=float, default=0.6)
     p.add_argument("--overlap", choices=["iou", "ios"], default=None, help="merge overlap (default iou)")

@@ -258,11 +258,14 @@ def post_detections(survey: WritableSurvey, form: UploadForm, session: SessionDe
     if used is not None:
         raise HTTPException(409, detail=f"detection set {name!r} was used by a job; upload under a new name")
     ann = _latest(session, survey.id, "annotations")
+    cams = _latest(session, survey.id, "cameras")
+    images = _image_names(session, survey.id)
+    cam_meta = cams.meta if cams is not None else None
     if ann is not None and store.exists(ann.sha256):
         with store.materialize(ann.sha256, ".json") as ann_path:
-            meta, warnings, dets = v.validate_detections(part.temp.path, part.filename, ann_path)
+            meta, warnings, dets = v.validate_detections(part.temp.path, part.filename, ann_path, images, cam_meta)
     else:
-        meta, warnings, dets = v.validate_detections(part.temp.path, part.filename, None)
+        meta, warnings, dets = v.validate_detections(part.temp.path, part.filename, None, images, cam_meta)
     rows = [(_row(survey, "detections", name, part.temp, part.filename, meta, warnings), part.temp)]
     session.execute(delete(Detection).where(Detection.survey_id == survey.id, Detection.set_name == name))
     if dets:

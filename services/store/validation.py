@@ -343,62 +343,61 @@ class DetectionRow:
     score: float
 
 
-def validate_detections(path: Path, name: str, annotations_path: Path | None) -> tuple[dict, list[str], list[DetectionRow]]:
-    """COCO results. Image ids map to names through the survey's annotations (or a `file_name` per result)."""
-    try:
-        from core.io.coco import read_coco, read_coco_results
-    except ImportError as exc:
-        raise UploadError(name, "detections", f"COCO reader unavailable on the server: {exc}", status=503) from exc
-    ds = None
-    warnings: list[str] = []
+def detection_image_table(annotations_path: Path | None, image_names: list[str], camera_meta: dict | None):
+    """The images a detection set may name (core.io.detections.ImageTable): the annotations' images and ids
+    when annotations are uploaded, else the uploaded images with the documented ids (sorted by file name,
+    1..N). Sizes from the annotations, else from the cameras naming the images."""
+    from core.io.coco import read_coco
+    from core.io.detections import ImageTable
+
+    cam_sizes = (camera_meta or {}).get("sizes") or {}
+    sizes = {}
+    for n in image_names:
+        cam = camera_for(n, set(cam_sizes))
+        if cam is not None:
+            sizes[n] = tuple(cam_sizes[cam])
     if annotations_path is not None:
-        try:
-            ds = read_coco(annotations_path)
-        except Exception:  # the annotations were validated on upload; fall back to raw ids
-            ds = None
+        ds = read_coco(annotations_path)  # validated on upload
+        return ImageTable.from_coco_images(ds.images, sizes), ds
+    return ImageTable.by_name_rule(image_names, sizes), None
+
+
+def validate_detections(path: Path, name: str, annotations_path: Path | None, image_names: list[str] = (),
+                        camera_meta: dict | None = None) -> tuple[dict, list[str], list[DetectionRow]]:
+    """A detection set (COCO results) read by core.io.detections.read_detections against the survey's images
+    (see detection_image_table) and classes (the vocabulary the worker uses). Refused (422 naming the file,
+    `detections[i].field` and the problem): unknown images or class ids, boxes outside their image, scores
+    NaN or outside [0, 1]; also a file that names images when none are uploaded yet."""
     try:
-        dets = read_coco_results(path, dataset=ds)
+        from core.io.detections import read_detections
+        from core.vocabulary import Vocabulary
+    except ImportError as exc:
+        raise UploadError(name, "detections", f"detection reader unavailable on the server: {exc}", status=503) from exc
+    image_names = list(image_names)
+    if annotations_path is None and not image_names:
+        raise UploadError(name, "detections", "upload the images (or annotations.json) first: detections are "
+                          "checked against the survey's images, and image ids resolve through them")
+    table, ds = detection_image_table(annotations_path, image_names, camera_meta)
+    voc = Vocabulary.default()
+    try:
+        dets = read_detections(path, table, voc.ids)
     except Exception as exc:
         raise _as_upload_error(exc, name, "detections") from exc
-    id_names = _coco_images(ds) if ds is not None else {}
-    cats = _coco_categories(ds) if ds is not None else {}
-    try:
-        with open(path, "rb") as fh:
-            raw = json.load(fh)
-        if isinstance(raw, dict):
-            raw = raw.get("annotations") or raw.get("results") or []
-        for r in raw if isinstance(raw, list) else []:
-            if isinstance(r, dict) and "file_name" in r and "image_id" in r:
-                id_names.setdefault(int(r["image_id"]), str(r["file_name"]))
-    except Exception:
-        pass
-    if not cats:
-        try:
-            from core.vocabulary import Vocabulary
-
-            voc = Vocabulary.default()
-            cats = {int(i): n for i, n in zip(voc.ids, voc.names)}
-        except Exception:
-            cats = {}
-    import numpy as np
-
-    image_ids = np.asarray(dets.image_ids).astype(np.int64)
-    class_ids = np.asarray(dets.class_ids).astype(np.int64)
-    boxes = np.asarray(dets.boxes, dtype=np.float64).reshape(-1, 4)
-    scores = np.asarray(dets.scores, dtype=np.float64)
-    if not np.all(np.isfinite(boxes)) or not np.all(np.isfinite(scores)):
-        raise UploadError(name, "bbox", "non-finite box or score")
-    unmapped = sorted({int(i) for i in image_ids if int(i) not in id_names})
-    if unmapped:
-        warnings.append(f"{name}: {len(unmapped)} image id(s) with no known file name (upload annotations first): "
-                        f"{_limited(map(str, unmapped))}")
-    rows = [
-        DetectionRow(id_names.get(int(i), f"image_id:{int(i)}"), int(c), cats.get(int(c)), tuple(map(float, b)), float(s))
-        for i, c, b, s in zip(image_ids, class_ids, boxes, scores)
-    ]
+    cats = {int(i): n for i, n in zip(voc.ids, voc.names)}
+    warnings: list[str] = []
+    have = {n.rsplit("/", 1)[-1] for n in image_names}
+    rows = []
+    for i, c, b, sc in zip(dets.image_ids, dets.class_ids, dets.boxes, dets.scores):
+        rows.append(DetectionRow(table.by_id[int(i)].file_name, int(c), cats.get(int(c)), tuple(map(float, b)),
+                                 float(sc)))
+    named = {r.image_name for r in rows}
+    absent = sorted(n for n in named if camera_for(n, have) is None)
+    if absent:
+        warnings.append(f"{name}: {len(absent)} image(s) with detections not uploaded (yet): {_limited(absent)}")
     if not rows:
         warnings.append(f"{name}: the detection set is empty")
-    return {"n_detections": len(rows), "n_images": int(len(set(image_ids.tolist())))}, warnings, rows
+    meta = {"n_detections": len(rows), "n_images": len(named), "image_ids": table.id_rule}
+    return meta, warnings, rows
 
 
 # -------------------------------------------------------------------------------------- checkpoints

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import json
 import tarfile
 import zipfile
 
@@ -352,3 +353,64 @@ def test_unlabelled_off_mesh_and_unscaled_metashape_give_model_units(client, aw,
     assert r.status_code == 200 and not any("scale unknown" in w for w in r.json()["warnings"])
     sv = client.get(f"{API}/surveys/{sid}", headers=ar).json()
     assert sv["metres_per_unit"] == 0.25 and sv["units"] == "m"
+
+
+def _survey_with_images(client, aw, new_survey, names=("img_001.jpg", "img_000.jpg")):
+    """Cameras img_000/img_001 (640x480) and their images, no annotations: ids by sorted file name."""
+    _, sid = new_survey()
+    assert _put(client, aw, sid, "cameras", {"file": ("cameras.xml", data.metashape_xml())}).status_code == 200
+    r = _put(client, aw, sid, "images", [("files", (n, data.JPEG)) for n in names], method="post")
+    assert r.status_code == 201, r.text
+    return sid
+
+
+def _dets(entries) -> bytes:
+    return json.dumps(entries).encode()
+
+
+GOOD = {"image_id": 1, "category_id": 1, "bbox": [10, 10, 20, 20], "score": 0.5}
+
+
+def test_detections_by_id_without_annotations_resolve_by_sorted_file_names(client, aw, new_survey, session_factory):
+    from services.store.models import Detection
+
+    sid = _survey_with_images(client, aw, new_survey)
+    entries = [GOOD, {**GOOD, "image_id": 2, "category_id": 2}, {"file_name": "img_001", "category_id": 1, "bbox": [1, 1, 5, 5]},
+               {"image_name": "img_000.jpg", "category_id": 3, "bbox": [600, 440, 40, 40]}]
+    r = _put(client, aw, sid, "detections", {"file": ("d.json", _dets(entries))}, method="post", params={"name": "x"})
+    assert r.status_code == 201, r.text
+    with session_factory() as s:
+        rows = s.scalars(select(Detection).where(Detection.survey_id == sid).order_by(Detection.id)).all()
+    assert [d.image_name for d in rows] == ["img_000.jpg", "img_001.jpg", "img_001.jpg", "img_000.jpg"]
+    assert rows[3].score == 1.0 and rows[3].x1 == 640.0
+
+
+BAD_API = [
+    ({**GOOD, "image_id": 3}, "detections[1].image_id", "unknown image id 3"),
+    ({"file_name": "ghost.jpg", "category_id": 1, "bbox": [1, 1, 5, 5]}, "detections[1].file_name", "names no image"),
+    ({**GOOD, "category_id": 12}, "detections[1].category_id", "not in the survey's vocabulary"),
+    ({**GOOD, "bbox": [630, 10, 100, 20]}, "detections[1].bbox", "outside image"),
+    ({**GOOD, "score": float("nan")}, "detections[1].score", "non-finite"),
+    ({**GOOD, "score": 7}, "detections[1].score", "outside [0, 1]"),
+]
+
+
+@pytest.mark.parametrize("entry,element,problem", BAD_API)
+def test_bad_detections_are_refused_naming_entry_and_field(client, aw, new_survey, session_factory, entry, element,
+                                                          problem):
+    from services.store.models import Detection
+
+    sid = _survey_with_images(client, aw, new_survey)
+    r = _put(client, aw, sid, "detections", {"file": ("bad.json", _dets([GOOD, entry]))}, method="post",
+             params={"name": "x"})
+    assert r.status_code == 422, r.text
+    d = r.json()["detail"]
+    assert d["file"] == "bad.json" and d["element"] == element and problem in d["problem"]
+    with session_factory() as s:  # nothing stored
+        assert s.scalars(select(Detection).where(Detection.survey_id == sid)).first() is None
+
+
+def test_detections_before_any_image_are_refused(client, aw, new_survey):
+    _, sid = new_survey()
+    r = _put(client, aw, sid, "detections", {"file": ("d.json", _dets([GOOD]))}, method="post", params={"name": "x"})
+    assert r.status_code == 422 and "upload the images" in r.json()["detail"]["problem"]
