@@ -80,7 +80,8 @@ def validate_mesh(path: Path, name: str, labels_path: Path | None = None, labels
         if classes == [0]:
             warnings.append(f"{labels_name or name}: every face is labelled 0 (substrate): no coral to find")
     else:
-        warnings.append(f"{name}: the mesh carries no per-face labels (upload `labels`): the pipeline needs them")
+        warnings.append(f"{name}: the mesh carries no per-face labels (upload `labels`): methods base and consensus "
+                        "take colony extents from the mesh geometry; refine1 and refine2 need the labels")
     return meta, warnings
 
 

@@ -58,7 +58,8 @@ def test_mesh_with_sidecar_labels_and_unlabelled_mesh_warning(client, aw, ar, ne
     r = _put(client, aw, sid, "mesh", {"file": ("tri.ply", data.PLY_UNLABELLED)})
     assert r.status_code == 200 and r.json()["warnings"]  # usable, stored with a warning
     summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
-    assert not summ["mesh_has_labels"] and "mesh labels" in summ["missing"]["pipeline"] and summ["warnings"]
+    assert not summ["mesh_has_labels"] and "mesh labels" not in summ["missing"]["pipeline"] and summ["warnings"]
+    assert "mesh labels" in summ["missing"]["evaluate"]
     r = _put(client, aw, sid, "mesh", {"file": ("reef.ply", data.PLY_LABELLED), "labels": ("l.txt", data.LABELS_OK)})
     assert r.status_code == 200, r.text
     assert {f["kind"] for f in r.json()["files"]} == {"mesh", "labels"} and r.json()["replaced"] == 1
@@ -414,3 +415,51 @@ def test_detections_before_any_image_are_refused(client, aw, new_survey):
     _, sid = new_survey()
     r = _put(client, aw, sid, "detections", {"file": ("d.json", _dets([GOOD]))}, method="post", params={"name": "x"})
     assert r.status_code == 422 and "upload the images" in r.json()["detail"]["problem"]
+
+
+def test_not_ready_when_no_aligned_camera_names_an_uploaded_image(client, aw, ar, new_survey):
+    _, sid = new_survey()
+    assert _put(client, aw, sid, "mesh", {"file": ("reef.ply", data.PLY_LABELLED)}).status_code == 200
+    r = _put(client, aw, sid, "images", [("files", ("DSC_1.jpg", data.JPEG)), ("files", ("DSC_2.jpg", data.JPEG))],
+             method="post")
+    assert r.status_code == 201
+    r = _put(client, aw, sid, "detections", {"file": ("d.json", _dets([{**GOOD, "file_name": "DSC_1.jpg"}]))},
+             method="post", params={"name": "yolo"})
+    assert r.status_code == 201, r.text
+    r = _put(client, aw, sid, "cameras", {"file": ("cameras.xml", data.metashape_xml())})  # img_000, img_001
+    assert r.status_code == 200
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["ready"]["pipeline"] is False
+    reasons = summ["missing"]["pipeline"]
+    assert any("aligned camera naming an uploaded image" in g for g in reasons)
+    assert any("detection set 'yolo' names no uploaded image" in g for g in reasons)
+    r = client.post(f"{API}/surveys/{sid}/jobs", json={"kind": "pipeline"}, headers=aw)
+    assert r.status_code == 422 and "aligned camera" in r.text
+    # the images the cameras name arrive: ready once a detection set names them
+    r = _put(client, aw, sid, "images", [("files", ("img_000.jpg", data.JPEG))], method="post")
+    assert r.status_code == 201
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["missing"]["pipeline"] == ["detection set 'yolo' names no uploaded image with an aligned camera"]
+    r = _put(client, aw, sid, "detections", {"file": ("d.json", _dets([{**GOOD, "file_name": "img_000.jpg"}]))},
+             method="post", params={"name": "yolo"})
+    assert r.status_code == 201
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["ready"]["pipeline"] is True and summ["missing"]["pipeline"] == []
+
+
+def test_not_ready_when_the_detection_set_names_no_uploaded_image(client, aw, ar, new_survey):
+    _, sid = new_survey()
+    assert _put(client, aw, sid, "mesh", {"file": ("reef.ply", data.PLY_LABELLED)}).status_code == 200
+    assert _put(client, aw, sid, "cameras", {"file": ("c.xml", data.metashape_xml())}).status_code == 200
+    assert _put(client, aw, sid, "annotations", {"file": ("a.json", data.coco_annotations())}).status_code == 200
+    assert _put(client, aw, sid, "images", [("files", ("img_000.jpg", data.JPEG))], method="post").status_code == 201
+    r = _put(client, aw, sid, "detections", {"file": ("d.json", _dets([{**GOOD, "image_id": 2}]))}, method="post",
+             params={"name": "only-second"})
+    assert r.status_code == 201 and any("not uploaded" in w for w in r.json()["warnings"])
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["missing"]["pipeline"] == ["detection set 'only-second' names no uploaded image with an aligned camera"]
+    r = client.post(f"{API}/surveys/{sid}/jobs", json={"kind": "pipeline", "params": {"detections": "only-second"}},
+                    headers=aw)
+    assert r.status_code == 422 and "only-second" in r.text
+    assert _put(client, aw, sid, "images", [("files", ("img_001.jpg", data.JPEG))], method="post").status_code == 201
+    assert client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()["ready"]["pipeline"] is True
