@@ -117,7 +117,18 @@ class Client:
                                                                   "labels": Path(labels) if labels else None})
 
     def upload_cameras(self, survey_id: int, path: str | Path) -> dict:
-        return self._files("PUT", f"/surveys/{survey_id}/cameras", {"file": Path(path)})
+        """A camera file (Metashape XML, camera JSON, or a zip/tar of a COLMAP model), or a COLMAP model
+        folder (cameras + images, .txt or .bin, in it or in sparse/0), sent as a tar archive."""
+        path = Path(path)
+        if not path.is_dir():
+            return self._files("PUT", f"/surveys/{survey_id}/cameras", {"file": path})
+        files = colmap_model_files(path)
+        with tempfile.TemporaryDirectory() as tmp:
+            arc = Path(tmp) / f"{path.resolve().name or 'colmap'}.tar"
+            with tarfile.open(arc, "w") as tf:
+                for p in files:
+                    tf.add(p, arcname=p.name)
+            return self._files("PUT", f"/surveys/{survey_id}/cameras", {"file": arc})
 
     def upload_images(self, survey_id: int, source: str | Path, batch: int = 200) -> list[dict]:
         """A folder (sent as one tar archive per `batch` images) or an archive file."""
@@ -236,6 +247,18 @@ class Client:
 
     def report_markdown(self, job_id: int) -> str:
         return self.get(f"/reports/{job_id}/markdown")
+
+
+def colmap_model_files(folder: Path) -> list[Path]:
+    """cameras.X and images.X (X = txt or bin) of the COLMAP model in `folder`, `folder/sparse/0` or
+    `folder/sparse`; FileNotFoundError naming what is missing."""
+    for d in (folder, folder / "sparse" / "0", folder / "sparse"):
+        for ext in ("txt", "bin"):
+            pair = [d / f"cameras.{ext}", d / f"images.{ext}"]
+            if all(p.is_file() for p in pair):
+                return pair
+    raise FileNotFoundError(f"{folder}: no COLMAP model (cameras.txt + images.txt or cameras.bin + images.bin) "
+                            "in it, in sparse/0 or in sparse")
 
 
 def progress_bar(job: dict, width: int = 30) -> str:

@@ -4,7 +4,7 @@
     reeflift client sites list
     reeflift client surveys create SITE_ID NAME DATE [--metres-per-unit S] | surveys list [--site-id ID]
     reeflift client surveys summary SURVEY_ID | surveys scale SURVEY_ID (S | unknown)
-    reeflift client upload SURVEY_ID [--mesh F --labels F --cameras F --images DIR|ARCHIVE --annotations F
+    reeflift client upload SURVEY_ID [--mesh F --labels F --cameras F|DIR --images DIR|ARCHIVE --annotations F
                                       --detections NAME=FILE ... --truth DIR --split FILE]
     reeflift client jobs submit SURVEY_ID --kind K [--params JSON] [--wait]
     reeflift client jobs wait JOB_ID | jobs get JOB_ID | jobs list | jobs cancel JOB_ID | jobs retry JOB_ID
@@ -99,7 +99,11 @@ def _upload(c, a):
     if a.mesh:
         done.append(("mesh", c.upload_mesh(sid, a.mesh, a.labels)))
     if a.cameras:
-        done.append(("cameras", c.upload_cameras(sid, a.cameras)))
+        try:
+            done.append(("cameras", c.upload_cameras(sid, a.cameras)))
+        except FileNotFoundError as exc:
+            print(f"reeflift client: {exc}", file=sys.stderr)
+            return 2
     if a.images:
         for r in c.upload_images(sid, a.images):
             done.append(("images", r))
@@ -230,7 +234,8 @@ def register(subparsers) -> None:
     q.add_argument("survey_id", type=int)
     q.add_argument("--mesh")
     q.add_argument("--labels")
-    q.add_argument("--cameras")
+    q.add_argument("--cameras", help="Metashape XML, camera JSON, a zip/tar of a COLMAP model, or a COLMAP model "
+                                     "folder (sent as an archive)")
     q.add_argument("--images", help="a folder of images or one zip/tar archive")
     q.add_argument("--annotations")
     q.add_argument("--detections", action="append", metavar="NAME=FILE", help="a COCO results file (repeatable)")

@@ -98,16 +98,47 @@ def camera_for(image_name: str, labels: set[str]) -> str | None:
 
 
 def validate_cameras(path: Path, name: str, image_names: list[str]) -> tuple[dict, list[str]]:
-    """Load with `load_cameras`. Meta {labels, unaligned, disabled, n_aligned}; warnings for unusable cameras
-    and for already-uploaded images that no camera names."""
+    """Load with `load_cameras`: a Metashape XML, reeflift camera JSON, or a zip/tar of a COLMAP model
+    (extract_colmap_archive). Meta {labels, unaligned, disabled, n_aligned, sizes, format, metres_per_unit,
+    metres_per_unit_source}; warnings for unusable cameras and for already-uploaded images no camera names."""
     try:
         from core.io.cameras import load_cameras
     except ImportError as exc:
         raise UploadError(name, "cameras", f"camera loader unavailable on the server: {exc}", status=503) from exc
+    if is_archive(path):
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="reeflift-colmap-") as tmp:
+            model, members = _extract_colmap(path, name, Path(tmp) / "model")
+            cams = _load_extracted(load_cameras, model, members, name)
+            meta, warnings = _camera_meta(cams, name, image_names)
+        meta["format"] = "colmap-archive"
+        return meta, warnings
     try:
         cams = load_cameras(path)
     except Exception as exc:
         raise _as_upload_error(exc, name, "cameras") from exc
+    return _camera_meta(cams, name, image_names)
+
+
+def _load_extracted(load_cameras, model: Path, members: dict[str, str], name: str):
+    """load_cameras on an extracted model; errors name the archive and its member, not the temporary folder."""
+    from core.errors import InputError
+
+    try:
+        return load_cameras(model)
+    except InputError as exc:
+        member = members.get(Path(str(exc.source)).name)
+        problem = exc.problem
+        for extracted, original in members.items():
+            problem = problem.replace(str(model / extracted), original)
+        problem = problem.replace(str(model), "the model")
+        raise UploadError(f"{name}:{member}" if member else name, exc.element, problem) from exc
+    except Exception as exc:
+        raise _as_upload_error(exc, name, "cameras") from exc
+
+
+def _camera_meta(cams, name: str, image_names: list[str]) -> tuple[dict, list[str]]:
     labels = sorted(str(k) for k in cams.keys())
     unaligned = [str(x) for x in getattr(cams, "unaligned", [])]
     disabled = [str(x) for x in getattr(cams, "disabled", [])]
@@ -203,10 +234,10 @@ def _check_member_name(archive_name: str, raw: str) -> str:
     return name
 
 
-def open_image_archive(path: Path, archive_name: str) -> Archive:
-    """Open a zip or tar (any compression) of images; refuses absolute paths, '..', links, special files and
-    duplicate image names before anything is stored. Non-image entries (and OS junk) are skipped."""
-    seen: dict[str, str] = {}
+def _archive_members(path: Path, archive_name: str) -> tuple[Archive, list[tuple[str, Any, int]]]:
+    """Open a zip or tar (any compression): the Archive and its regular files as (name, member, size).
+    Refuses absolute paths, '..', NUL, links and special files before anything is extracted."""
+    out = []
     if zipfile.is_zipfile(path):
         try:
             zf = zipfile.ZipFile(path)
@@ -223,8 +254,8 @@ def open_image_archive(path: Path, archive_name: str) -> Archive:
                 continue
             if stat.S_IFMT(mode) and not stat.S_ISREG(mode):
                 raise UploadError(archive_name, info.filename, "special file in archive")
-            _add_entry(arc, archive_name, name, info, info.file_size, seen)
-        return arc
+            out.append((name, info, info.file_size))
+        return arc, out
     try:
         tf = tarfile.open(path, "r:*")
         members = tf.getmembers()
@@ -239,19 +270,100 @@ def open_image_archive(path: Path, archive_name: str) -> Archive:
             continue
         if not m.isfile():
             raise UploadError(archive_name, m.name, "special file in archive")
-        _add_entry(arc, archive_name, name, m, m.size, seen)
+        out.append((name, m, m.size))
+    return arc, out
+
+
+def open_image_archive(path: Path, archive_name: str) -> Archive:
+    """Open a zip or tar (any compression) of images; refuses absolute paths, '..', links, special files and
+    duplicate image names before anything is stored. Non-image entries (and OS junk) are skipped."""
+    seen: dict[str, str] = {}
+    arc, members = _archive_members(path, archive_name)
+    try:
+        for name, member, size in members:
+            _add_entry(arc, archive_name, name, member, size, seen)
+    except BaseException:
+        arc.close()
+        raise
     return arc
 
 
-def _add_entry(arc: Archive, archive_name: str, name: str, member, size: int, seen: dict[str, str]) -> None:
-    if _JUNK.search(name) or Path(name).suffix.lower() not in IMAGE_SUFFIXES:
-        arc.skipped.append(name)
-        return
-    base = name.rsplit("/", 1)[-1]
-    if base in seen:
-        raise UploadError(archive_name, name, f"duplicate image name {base!r} (also {seen[base]!r})")
-    seen[base] = name
-    arc.entries.append(ArchiveEntry(check_image_name(base), member, size))
+def is_archive(path: Path) -> bool:
+    """A zip or a tar (any compression) by content."""
+    if zipfile.is_zipfile(path):
+        return True
+    try:
+        return tarfile.is_tarfile(path)
+    except (OSError, ValueError):
+        return False
+
+
+COLMAP_MODEL_FILES = ("cameras", "images")  # each .txt or .bin; points3D is not needed and not extracted
+MAX_MODEL_BYTES = 4 << 30  # a COLMAP cameras+images pair far beyond any survey's: a decompression bomb
+
+
+def _colmap_model_dir(archive_name: str, names: list[str]) -> tuple[str, str]:
+    """(folder inside the archive, extension) of the one COLMAP model: cameras.X + images.X side by side."""
+    found: dict[tuple[str, str], set[str]] = {}
+    for n in names:
+        if _JUNK.search(n):
+            continue
+        folder, _, base = n.rpartition("/")
+        stem, _, ext = base.rpartition(".")
+        if stem in COLMAP_MODEL_FILES and ext in ("txt", "bin"):
+            found.setdefault((folder, ext), set()).add(stem)
+    models = sorted(k for k, v in found.items() if v == set(COLMAP_MODEL_FILES))
+    if not models:
+        partial = sorted(f"{f + '/' if f else ''}{s}.{e}" for (f, e), v in found.items() for s in v)
+        raise UploadError(archive_name, "archive",
+                          "no COLMAP model: the archive needs cameras.txt + images.txt (or cameras.bin + "
+                          "images.bin) at its root or under sparse/0/" + (f"; found only {', '.join(partial)}"
+                                                                          if partial else ""))
+    if len(models) > 1:
+        preferred = [m for m in models if m[0] in ("", "sparse/0")]
+        if len(preferred) != 1:
+            shown = ", ".join(f"{f or '(root)'} ({e})" for f, e in models)
+            raise UploadError(archive_name, "archive", f"several COLMAP models in the archive: {shown}; send one")
+        models = preferred
+    return models[0]
+
+
+def extract_colmap_archive(path: Path, archive_name: str, dest: Path) -> Path:
+    """Extract the COLMAP model (cameras + images, .txt or .bin) of a zip/tar into `dest` (created) with the
+    archive checks of image uploads; returns `dest`, a folder `core.io.cameras.load_cameras` reads.
+    The model may lie at the archive's root, under sparse/0/, or in any one folder."""
+    return _extract_colmap(path, archive_name, dest)[0]
+
+
+def _extract_colmap(path: Path, archive_name: str, dest: Path) -> tuple[Path, dict[str, str]]:
+    """(dest, extracted file name -> archive member name)."""
+    arc, members = _archive_members(path, archive_name)
+    try:
+        folder, ext = _colmap_model_dir(archive_name, [n for n, _, _ in members])
+        wanted = {f"{folder + '/' if folder else ''}{stem}.{ext}": stem for stem in COLMAP_MODEL_FILES}
+        picked = [(n, m, size) for n, m, size in members if n in wanted]
+        if sum(size for _, _, size in picked) > MAX_MODEL_BYTES:
+            raise UploadError(archive_name, "archive", f"the COLMAP model is over {MAX_MODEL_BYTES >> 30} GiB unpacked")
+        dest.mkdir(parents=True, exist_ok=True)
+        for n, m, size in picked:
+            written = 0
+            fh = arc.open(ArchiveEntry(n, m, size))
+            try:
+                with open(dest / f"{wanted[n]}.{ext}", "wb") as out:
+                    while chunk := fh.read(1 << 20):
+                        written += len(chunk)
+                        if written > max(size, 0) or written > MAX_MODEL_BYTES:
+                            raise UploadError(archive_name, n, "member larger than its declared size")
+                        out.write(chunk)
+            except UploadError:
+                raise
+            except Exception as exc:
+                raise UploadError(archive_name, n, f"could not extract: {exc}"[:300]) from exc
+            finally:
+                fh.close()
+        return dest, {f"{stem}.{ext}": n for n, stem in wanted.items()}
+    finally:
+        arc.close()
 
 
 # -------------------------------------------------------------------------------------- annotations

@@ -463,3 +463,91 @@ def test_not_ready_when_the_detection_set_names_no_uploaded_image(client, aw, ar
     assert r.status_code == 422 and "only-second" in r.text
     assert _put(client, aw, sid, "images", [("files", ("img_001.jpg", data.JPEG))], method="post").status_code == 201
     assert client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()["ready"]["pipeline"] is True
+
+
+COLMAP_CAMERAS_TXT = b"# Camera list with one line of data per camera:\n1 PINHOLE 640 480 500 500 320 240\n"
+COLMAP_IMAGES_TXT = (b"# Image list with two lines of data per image:\n"
+                     b"1 1 0 0 0 0 0 5 1 img_000.jpg\n\n"
+                     b"2 1 0 0 0 -0.5 0 5 1 img_001.jpg\n\n")
+
+
+@pytest.mark.parametrize("fmt,prefix", [("zip", ""), ("zip", "sparse/0/"), ("tar", "sparse/0/"), ("tar", "")])
+def test_colmap_text_model_archive_is_accepted(client, aw, ar, new_survey, fmt, prefix):
+    _, sid = new_survey()
+    entries = {f"{prefix}cameras.txt": COLMAP_CAMERAS_TXT, f"{prefix}images.txt": COLMAP_IMAGES_TXT,
+               f"{prefix}points3D.txt": b"# empty\n", "__MACOSX/._cameras.txt": b"junk"}
+    blob = _zip(entries) if fmt == "zip" else _tar(entries)
+    r = _put(client, aw, sid, "cameras", {"file": (f"model.{fmt}", blob)})
+    assert r.status_code == 200, r.text
+    f = r.json()["files"][0]
+    assert f["original_name"] == f"model.{fmt}" and f["meta"]["format"] == "colmap-archive"
+    assert f["meta"]["labels"] == ["img_000", "img_001"] and f["meta"]["sizes"]["img_000"] == [640, 480]
+    # the images the model names are accepted, others refused
+    assert _put(client, aw, sid, "images", {"files": ("img_001.jpg", data.JPEG)}, method="post").status_code == 201
+    assert _put(client, aw, sid, "images", {"files": ("other.jpg", data.JPEG)}, method="post").status_code == 422
+
+
+def test_colmap_binary_model_archive_matches_the_text_one(client, aw, new_survey, tmp_path):
+    from core.io.colmap import read_colmap_model, write_colmap_model
+
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "cameras.txt").write_bytes(COLMAP_CAMERAS_TXT)
+    (tmp_path / "t" / "images.txt").write_bytes(COLMAP_IMAGES_TXT)
+    write_colmap_model(tmp_path / "b", read_colmap_model(tmp_path / "t"), binary=True)
+    blob = _zip({f"sparse/0/{n}": (tmp_path / "b" / n).read_bytes() for n in ("cameras.bin", "images.bin")})
+    _, sid = new_survey()
+    r = _put(client, aw, sid, "cameras", {"file": ("model.zip", blob)})
+    assert r.status_code == 200, r.text
+    assert r.json()["files"][0]["meta"]["labels"] == ["img_000", "img_001"]
+
+
+@pytest.mark.parametrize("entries,file,words", [
+    ({"sparse/0/cameras.txt": b"1 PINHOLE 640 480 five 500 320 240\n", "sparse/0/images.txt": COLMAP_IMAGES_TXT},
+     "model.zip:sparse/0/cameras.txt", ""),
+    ({"cameras.txt": COLMAP_CAMERAS_TXT, "images.txt": b"1 1 0 0 0 0 0 5 7 img_000.jpg\n\n"},
+     "model.zip:images.txt", ""),
+    ({"cameras.txt": COLMAP_CAMERAS_TXT}, "model.zip", "no COLMAP model"),
+    ({"a/cameras.txt": COLMAP_CAMERAS_TXT, "a/images.txt": COLMAP_IMAGES_TXT,
+      "b/cameras.txt": COLMAP_CAMERAS_TXT, "b/images.txt": COLMAP_IMAGES_TXT}, "model.zip", "several COLMAP models"),
+    ({"../cameras.txt": COLMAP_CAMERAS_TXT, "images.txt": COLMAP_IMAGES_TXT}, "model.zip", "'..'"),
+])
+def test_broken_colmap_archive_is_refused_naming_the_member(client, aw, new_survey, session_factory, entries, file,
+                                                            words):
+    from services.store.models import SurveyFile
+
+    _, sid = new_survey()
+    r = _put(client, aw, sid, "cameras", {"file": ("model.zip", _zip(entries))})
+    assert r.status_code == 422, r.text
+    d = r.json()["detail"]
+    assert d["file"] == file and words in d["problem"], d
+    assert "reeflift-colmap-" not in r.text  # no temporary paths
+    with session_factory() as s:
+        assert s.scalars(select(SurveyFile).where(SurveyFile.survey_id == sid)).first() is None
+
+
+def test_colmap_archive_with_a_link_is_refused(client, aw, new_survey):
+    blob = _tar({"cameras.txt": COLMAP_CAMERAS_TXT}, link=("images.txt", "/etc/passwd"))
+    _, sid = new_survey()
+    r = _put(client, aw, sid, "cameras", {"file": ("model.tar", blob)})
+    assert r.status_code == 422 and "link" in r.json()["detail"]["problem"]
+
+
+def _api_client(client, token):
+    from services.client import Client
+
+    return Client(str(client.base_url), token, transport=client._transport)
+
+
+def test_client_sends_a_colmap_folder_as_an_archive(client, keys, new_survey, tmp_path):
+    model = tmp_path / "proj" / "sparse" / "0"
+    model.mkdir(parents=True)
+    (model / "cameras.txt").write_bytes(COLMAP_CAMERAS_TXT)
+    (model / "images.txt").write_bytes(COLMAP_IMAGES_TXT)
+    (model / "points3D.txt").write_bytes(b"")
+    _, sid = new_survey()
+    with _api_client(client, keys["a_write"]) as c:
+        r = c.upload_cameras(sid, tmp_path / "proj")
+        assert r["files"][0]["meta"]["format"] == "colmap-archive"
+        assert r["files"][0]["meta"]["labels"] == ["img_000", "img_001"]
+        with pytest.raises(FileNotFoundError, match="no COLMAP model"):
+            c.upload_cameras(sid, tmp_path)
