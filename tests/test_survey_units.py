@@ -96,3 +96,38 @@ def test_run_refuses_a_bad_scale(tmp_path, bad, capsys):
     with pytest.raises(SystemExit) as e:
         _run(root, tmp_path / "o", "--metres-per-unit", bad)
     assert e.value.code == 2 and "--metres-per-unit" in capsys.readouterr().err
+
+
+def _write_off(path, mesh) -> None:
+    lines = ["OFF", f"{len(mesh.vertices)} {len(mesh.faces)} 0"]
+    lines += [" ".join(f"{v:.9g}" for v in p) for p in mesh.vertices]
+    lines += ["3 " + " ".join(str(int(i)) for i in f) for f in mesh.faces]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_run_on_an_unlabelled_off_mesh_with_unscaled_cameras(tmp_path, capsys):
+    """A PhotoScan-style export: OFF mesh without facet labels, Metashape XML without a scale, images/ and
+    detections naming images by file name (no annotations): colonies in model units, then x0.25 with a scale."""
+    from core.io.coco import detections_to_coco_results
+    from core.io.metashape import write_metashape_xml
+    from reeflift.cli import main
+
+    survey, dets = make_survey(TWO_BLOBS, POSITIONS[:5])
+    root = tmp_path / "reef"
+    (root / "images").mkdir(parents=True)
+    _write_off(root / "mesh.off", survey.mesh)
+    write_metashape_xml(root / "cameras.xml", survey.cameras)
+    for im in survey.images.values():
+        (root / "images" / im.file_name).write_bytes(b"\xff\xd8\xff")
+    names = {i: im.file_name for i, im in survey.images.items()}
+    entries = [{"file_name": names[e.pop("image_id")], **e} for e in detections_to_coco_results(dets)]
+    (root / "dets.json").write_text(json.dumps(entries))
+    runs = {}
+    for tag, extra in (("model", []), ("m", ["--metres-per-unit", "0.25"])):
+        assert main(["run", str(root), "--detections", str(root / "dets.json"), "--method", "base",
+                     "--out", str(tmp_path / tag), *extra]) == 0
+        runs[tag] = json.loads((tmp_path / tag / "colonies.json").read_text())
+    assert capsys.readouterr().out.count("scale unknown") == 1
+    assert runs["model"]["units"] == "model" and runs["m"]["units"] == "m" and runs["model"]["colonies"]
+    for a, b in zip(runs["model"]["colonies"], runs["m"]["colonies"]):
+        assert b["box"] == pytest.approx([0.25 * v for v in a["box"]])

@@ -371,3 +371,27 @@ def test_scale_on_create_and_comparison_units(client, aw, ar):
     cmp = client.get(f"{API}/sites/{site}/compare", params={"survey_a": a["id"], "survey_b": b["id"]},
                      headers=ar).json()
     assert cmp["units"] == "m" and cmp["warnings"] == []
+
+
+def test_client_colony_table_says_units_and_never_calls_model_units_metres(client, aw, keys, session_factory,
+                                                                           capsys):
+    import argparse
+
+    from reeflift.commands.client import _colonies_list
+    from services.client import Client
+
+    site = client.post(f"{API}/sites", json={"name": "client-units"}, headers=aw).json()["id"]
+    sid = client.post(f"{API}/sites/{site}/surveys", json={"name": "c", "date": "2024-01-01"}, headers=aw).json()["id"]
+    with session_factory() as s:
+        s.add(colony(sid, site, 0, random.Random(3), planar_area=4.0, surface_area=8.0, height=2.0))
+        s.commit()
+    args = argparse.Namespace(survey_id=sid, class_name=None, job_id=None, limit=0, json=False)
+    with Client(str(client.base_url), keys["a_read"], transport=client._transport) as c:
+        _colonies_list(c, args)
+        out = capsys.readouterr()
+        assert "m2" not in out.out and " m " not in out.out and "model^2, model^2, model" in out.out
+        assert "4.0000" in out.out and f"survey {sid}: scale unknown" in out.err
+        client.patch(f"{API}/surveys/{sid}", json={"metres_per_unit": 0.5}, headers=aw)
+        _colonies_list(c, args)
+        out = capsys.readouterr()
+        assert "1.0000" in out.out and "m^2, m^2, m" in out.out and "scale unknown" not in out.err
