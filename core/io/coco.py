@@ -127,44 +127,24 @@ def write_coco(path: str | Path, dataset: CocoDataset) -> None:
 
 
 def read_coco_results(path: str | Path, dataset: CocoDataset | None = None) -> Detections2D:
-    """Read a COCO results file (a list of {image_id, category_id, bbox, score}); with `dataset`, check
-    that every image and category exists and that boxes lie inside their image."""
-    path = Path(path)
-    data = _load_json(path)
-    if isinstance(data, dict) and isinstance(data.get("annotations"), list):
-        data = data["annotations"]
-    if not isinstance(data, list):
-        raise InputError(path, "root", "a COCO results file is a JSON list of detections")
-    images = dataset.image_by_id() if dataset is not None else None
-    cats = {int(c["id"]) for c in dataset.categories} if dataset is not None else None
-    ids, cls, boxes, scores = [], [], [], []
-    for i, d in enumerate(data):
-        where = f"[{i}]"
-        if not isinstance(d, dict):
-            raise InputError(path, where, "not an object")
-        for key in ("image_id", "category_id", "bbox"):
-            if key not in d:
-                raise InputError(path, where, f"missing '{key}'")
-        try:
-            image_id, cat = int(d["image_id"]), int(d["category_id"])
-            score = float(d.get("score", 1.0))
-        except (TypeError, ValueError):
-            raise InputError(path, where, "image_id, category_id and score must be numbers") from None
-        im = None
-        if images is not None:
-            im = images.get(image_id)
-            if im is None:
-                raise InputError(path, f"{where}.image_id", f"names unknown image {image_id}")
-            if cat not in cats:
-                raise InputError(path, f"{where}.category_id", f"unknown category {cat}")
-        _check_box(path, where, d["bbox"], None if im is None else im.get("width"),
-                   None if im is None else im.get("height"), tol=0.02 * max(im.get("width", 0), im.get("height", 0)) + 2 if im else 2.0)
-        if not np.isfinite(score):
-            raise InputError(path, f"{where}.score", "non-finite score")
-        ids.append(image_id); cls.append(cat); boxes.append(d["bbox"]); scores.append(score)
-    if not ids:
-        return Detections2D.empty()
-    return Detections2D(ids, cls, xywh_to_xyxy(np.array(boxes, dtype=np.float64)), scores)
+    """A COCO results file through the one detection reader (core.io.detections.read_detections).
+
+    With `dataset`: images resolve through its ids and file names, categories must be its categories, and
+    boxes must lie inside their image. Without: integer image ids are taken as they are (nothing to check
+    them against) and any category is accepted. Surveys should use `ImageTable.from_survey`."""
+    from core.io.detections import ImageRef, ImageTable, load_detection_entries, check_detections
+
+    entries = load_detection_entries(path)
+    if dataset is not None:
+        table = ImageTable.from_coco_images(dataset.images)
+        return check_detections(entries, table, [int(c["id"]) for c in dataset.categories], Path(path))
+    ids = set()
+    for d in entries:
+        raw = d.get("image_id") if isinstance(d, dict) else None
+        if isinstance(raw, int) and not isinstance(raw, bool):
+            ids.add(raw)
+    table = ImageTable((ImageRef(i, str(i)) for i in ids), "the file's own image ids (no annotations)")
+    return check_detections(entries, table, None, Path(path))
 
 
 def detections_to_coco_results(dets: Detections2D) -> list[dict]:

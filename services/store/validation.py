@@ -366,6 +366,17 @@ def _extract_colmap(path: Path, archive_name: str, dest: Path) -> tuple[Path, di
         arc.close()
 
 
+def _add_entry(arc: Archive, archive_name: str, name: str, member, size: int, seen: dict[str, str]) -> None:
+    if _JUNK.search(name) or Path(name).suffix.lower() not in IMAGE_SUFFIXES:
+        arc.skipped.append(name)
+        return
+    base = name.rsplit("/", 1)[-1]
+    if base in seen:
+        raise UploadError(archive_name, name, f"duplicate image name {base!r} (also {seen[base]!r})")
+    seen[base] = name
+    arc.entries.append(ArchiveEntry(check_image_name(base), member, size))
+
+
 # -------------------------------------------------------------------------------------- annotations
 def _coco_images(ds) -> dict[int, str]:
     """COCO image id -> file name, whatever shape the dataset keeps its images in."""
