@@ -168,7 +168,7 @@ def camera_scale(cams, name: str) -> dict:
     from core.units import check_metres_per_unit
 
     try:
-        s = check_metres_per_unit(getattr(cams, "metres_per_unit", None), f"{name}: scale")
+        s = check_metres_per_unit(getattr(cams, "metres_per_unit", None), "the camera file's metres_per_unit")
     except ValueError as exc:
         raise UploadError(name, "scale", str(exc)) from exc
     src = getattr(cams, "metres_per_unit_source", None) if s is not None else None
