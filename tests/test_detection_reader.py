@@ -134,3 +134,21 @@ def test_run_refuses_detections_that_leave_nothing_to_lift(folder, tmp_path, cap
     (tmp_path / "empty.json").write_text("[]")
     assert _run(root, tmp_path / "empty.json", tmp_path / "o") == 2
     assert "nothing to lift" in capsys.readouterr().err
+
+
+def test_stored_detection_sets_are_checked_like_files(folder):
+    from core.io.detections import check_stored_detections
+    from core.survey import load_survey
+
+    root, _, dets = folder
+    survey = load_survey(root)
+    names = [survey.images[int(i)].file_name for i in dets.image_ids]
+    got = check_stored_detections(names, dets.class_ids, dets.boxes, dets.scores, survey, "detection set 'x'")
+    np.testing.assert_array_equal(got.image_ids, dets.image_ids)
+    np.testing.assert_allclose(got.boxes, dets.boxes)
+    with pytest.raises(InputError) as e:
+        check_stored_detections(["ghost.jpg", *names[1:]], dets.class_ids, dets.boxes, dets.scores, survey,
+                                "detection set 'x'")
+    assert e.value.source == "detection set 'x'" and e.value.element == "detections[0].image_name"
+    with pytest.raises(InputError, match="nothing to lift"):
+        check_stored_detections([], [], np.zeros((0, 4)), [], survey, "detection set 'x'")

@@ -257,3 +257,17 @@ def require_liftable(dets: Detections2D, survey, source: str | Path) -> int:
         raise InputError(source, "detections", f"none of the {len(dets)} detections is on an image with an aligned "
                          "camera: nothing to lift")
     return n
+
+
+def check_stored_detections(image_names, class_ids, boxes_xyxy, scores, survey, source: str) -> Detections2D:
+    """A stored detection set (the API's `detections` rows: image name, class id, xyxy box, score) checked
+    against a loaded survey like a file: InputError(source, "detections[i].field", ...) for an image or class
+    the survey lacks, a box outside its image, a bad score; then require_liftable. For the worker.
+
+    image_names : (N,) str; class_ids : (N,) int; boxes_xyxy : (N, 4) float pixels; scores : (N,) float."""
+    boxes = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)
+    entries = [{"image_name": str(n), "category_id": int(c), "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]],
+                "score": float(s)} for n, c, b, s in zip(image_names, class_ids, boxes.tolist(), scores)]
+    dets = check_detections(entries, ImageTable.from_survey(survey), survey.vocabulary.ids, source)
+    require_liftable(dets, survey, source)
+    return dets
