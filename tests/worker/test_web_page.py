@@ -128,6 +128,7 @@ def test_a_lab_member_runs_a_survey_through_the_page(browser, stack, tiny_survey
     page.get_by_role("button", name=re.compile("^Planar area")).click()
     page.get_by_role("button", name=re.compile("^Planar area")).click()
     page.wait_for_url(re.compile("order=desc"))
+    page.locator("th[aria-sort=descending]").wait_for()
     table.locator("tbody tr").first.wait_for()
     top = next(iter(stack.client.colonies(survey_id=survey_id, sort="planar_area", order="desc")))["id"]
     assert table.locator("tbody tr").first.locator("a").inner_text() == f"#{top}"
@@ -159,8 +160,8 @@ def test_a_lab_member_runs_a_survey_through_the_page(browser, stack, tiny_survey
     assert drawn["fraction"] > 0.05 and drawn["colours"] > 10, drawn
     _shot(page, "06-reef3d")
 
-    page.go_back()
-    page.get_by_role("heading", name=re.compile("2024 spring")).wait_for()
+    page.go_back()  # the browser's back button returns to the colony table
+    page.get_by_test_id("colonies").wait_for()
     assert errors == [], errors
     outside = [u for u in requests if not (u.startswith(url) or u.startswith("blob:") or u.startswith("data:"))]
     assert outside == []

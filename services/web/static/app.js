@@ -446,7 +446,7 @@ async function colony(id) {
     ["hemi-ellipsoid volume", c.hemi_ellipsoid_volume, unitOf(u, 3)], ["convex hull volume", c.convex_hull_volume, unitOf(u, 3)],
     ["rugosity", c.rugosity, ""], ["views", c.n_views, ""], ["facets", c.n_faces, ""], ["method", c.method, ""], ["job", c.job_id, ""]]
     .filter(([, v]) => v !== undefined && v !== null);
-  main.append(el("div", { class: "grid" },
+  main.append(el("div", { class: "split" },
     el("table", {}, el("tbody", {}, ...rows.map(([k, v, unit]) => el("tr", {}, el("th", {}, k), el("td", { class: "num" }, typeof v === "number" ? `${fmt(v, 4)} ${unit}` : String(v)))))),
     outlineSvg(c)));
   main.append(el("h2", {}, `Detections (${c.detections.length})`));
