@@ -12,11 +12,12 @@ export OMP_WAIT_POLICY ?= PASSIVE
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml services/web/package-lock.json
 	@bash scripts/system-deps.sh
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip wheel setuptools
 	$(BIN)/pip install -q -e '.[dev]'
+	npm ci --prefix services/web --no-audit --no-fund --loglevel=error
 	@touch $(STAMP)
 
 test: install

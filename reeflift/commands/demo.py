@@ -97,6 +97,7 @@ def _demo(args: argparse.Namespace) -> int:
                     _say("the service did not start; see " + str(service / "serve.log"))
                     return 1
                 time.sleep(0.1)
+        _say(f"the web page: {url}/  (sign in with the API key {key})")
         site = client.create_site("Demo reef", region="synthetic")
         survey = client.create_survey(site["id"], f"{args.preset} survey", "2024-05-01", notes="reeflift demo")
         _say(f"uploading {survey_dir.name} to survey {survey['id']} over HTTP ...")
@@ -116,7 +117,8 @@ def _demo(args: argparse.Namespace) -> int:
         except Exception as exc:  # noqa: BLE001
             _say(f"no evaluation report: {exc}")
         _say(f"done: job {job['id']} finished at {job['finished_at']}; service state kept in {service} "
-             f"(`reeflift serve --var {service}` serves it again)")
+             f"(`reeflift serve --var {service}` serves it again, the web page at http://127.0.0.1:8000/; "
+             f"sign in with the API key {key})")
         return 0
     finally:
         client.close()
