@@ -80,7 +80,8 @@ def validate_mesh(path: Path, name: str, labels_path: Path | None = None, labels
         if classes == [0]:
             warnings.append(f"{labels_name or name}: every face is labelled 0 (substrate): no coral to find")
     else:
-        warnings.append(f"{name}: the mesh carries no per-face labels (upload `labels`): the pipeline needs them")
+        warnings.append(f"{name}: the mesh carries no per-face labels (upload `labels`): methods base and consensus "
+                        "take colony extents from the mesh geometry; refine1 and refine2 need the labels")
     return meta, warnings
 
 
@@ -97,16 +98,47 @@ def camera_for(image_name: str, labels: set[str]) -> str | None:
 
 
 def validate_cameras(path: Path, name: str, image_names: list[str]) -> tuple[dict, list[str]]:
-    """Load with `load_cameras`. Meta {labels, unaligned, disabled, n_aligned}; warnings for unusable cameras
-    and for already-uploaded images that no camera names."""
+    """Load with `load_cameras`: a Metashape XML, reeflift camera JSON, or a zip/tar of a COLMAP model
+    (extract_colmap_archive). Meta {labels, unaligned, disabled, n_aligned, sizes, format, metres_per_unit,
+    metres_per_unit_source}; warnings for unusable cameras and for already-uploaded images no camera names."""
     try:
         from core.io.cameras import load_cameras
     except ImportError as exc:
         raise UploadError(name, "cameras", f"camera loader unavailable on the server: {exc}", status=503) from exc
+    if is_archive(path):
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="reeflift-colmap-") as tmp:
+            model, members = _extract_colmap(path, name, Path(tmp) / "model")
+            cams = _load_extracted(load_cameras, model, members, name)
+            meta, warnings = _camera_meta(cams, name, image_names)
+        meta["format"] = "colmap-archive"
+        return meta, warnings
     try:
         cams = load_cameras(path)
     except Exception as exc:
         raise _as_upload_error(exc, name, "cameras") from exc
+    return _camera_meta(cams, name, image_names)
+
+
+def _load_extracted(load_cameras, model: Path, members: dict[str, str], name: str):
+    """load_cameras on an extracted model; errors name the archive and its member, not the temporary folder."""
+    from core.errors import InputError
+
+    try:
+        return load_cameras(model)
+    except InputError as exc:
+        member = members.get(Path(str(exc.source)).name)
+        problem = exc.problem
+        for extracted, original in members.items():
+            problem = problem.replace(str(model / extracted), original)
+        problem = problem.replace(str(model), "the model")
+        raise UploadError(f"{name}:{member}" if member else name, exc.element, problem) from exc
+    except Exception as exc:
+        raise _as_upload_error(exc, name, "cameras") from exc
+
+
+def _camera_meta(cams, name: str, image_names: list[str]) -> tuple[dict, list[str]]:
     labels = sorted(str(k) for k in cams.keys())
     unaligned = [str(x) for x in getattr(cams, "unaligned", [])]
     disabled = [str(x) for x in getattr(cams, "disabled", [])]
@@ -122,7 +154,25 @@ def validate_cameras(path: Path, name: str, image_names: list[str]) -> tuple[dic
     orphans = [n for n in image_names if camera_for(n, known) is None]
     if orphans:
         warnings.append(f"{name}: {len(orphans)} uploaded image(s) that no camera names: {_limited(orphans)}")
-    return {"labels": labels, "unaligned": unaligned, "disabled": disabled, "n_aligned": len(labels)}, warnings
+    meta = {"labels": labels, "unaligned": unaligned, "disabled": disabled, "n_aligned": len(labels),
+            "sizes": {lab: [int(cams[lab].width), int(cams[lab].height)] for lab in labels},
+            "format": str(getattr(cams, "format", "")), **camera_scale(cams, name)}
+    return meta, warnings
+
+
+def camera_scale(cams, name: str) -> dict:
+    """{"metres_per_unit": s or None, "metres_per_unit_source": where the camera file got it, or None}.
+
+    Read with getattr: CameraSet.metres_per_unit (and _source) are set by the camera readers that can find a
+    scale (Metashape chunk transform / scale bars, camera JSON); older readers have neither."""
+    from core.units import check_metres_per_unit
+
+    try:
+        s = check_metres_per_unit(getattr(cams, "metres_per_unit", None), "the camera file's metres_per_unit")
+    except ValueError as exc:
+        raise UploadError(name, "scale", str(exc)) from exc
+    src = getattr(cams, "metres_per_unit_source", None) if s is not None else None
+    return {"metres_per_unit": s, "metres_per_unit_source": (f"cameras:{src}" if src else "cameras") if s else None}
 
 
 # ------------------------------------------------------------------------------------------- images
@@ -184,10 +234,10 @@ def _check_member_name(archive_name: str, raw: str) -> str:
     return name
 
 
-def open_image_archive(path: Path, archive_name: str) -> Archive:
-    """Open a zip or tar (any compression) of images; refuses absolute paths, '..', links, special files and
-    duplicate image names before anything is stored. Non-image entries (and OS junk) are skipped."""
-    seen: dict[str, str] = {}
+def _archive_members(path: Path, archive_name: str) -> tuple[Archive, list[tuple[str, Any, int]]]:
+    """Open a zip or tar (any compression): the Archive and its regular files as (name, member, size).
+    Refuses absolute paths, '..', NUL, links and special files before anything is extracted."""
+    out = []
     if zipfile.is_zipfile(path):
         try:
             zf = zipfile.ZipFile(path)
@@ -204,8 +254,8 @@ def open_image_archive(path: Path, archive_name: str) -> Archive:
                 continue
             if stat.S_IFMT(mode) and not stat.S_ISREG(mode):
                 raise UploadError(archive_name, info.filename, "special file in archive")
-            _add_entry(arc, archive_name, name, info, info.file_size, seen)
-        return arc
+            out.append((name, info, info.file_size))
+        return arc, out
     try:
         tf = tarfile.open(path, "r:*")
         members = tf.getmembers()
@@ -220,8 +270,100 @@ def open_image_archive(path: Path, archive_name: str) -> Archive:
             continue
         if not m.isfile():
             raise UploadError(archive_name, m.name, "special file in archive")
-        _add_entry(arc, archive_name, name, m, m.size, seen)
+        out.append((name, m, m.size))
+    return arc, out
+
+
+def open_image_archive(path: Path, archive_name: str) -> Archive:
+    """Open a zip or tar (any compression) of images; refuses absolute paths, '..', links, special files and
+    duplicate image names before anything is stored. Non-image entries (and OS junk) are skipped."""
+    seen: dict[str, str] = {}
+    arc, members = _archive_members(path, archive_name)
+    try:
+        for name, member, size in members:
+            _add_entry(arc, archive_name, name, member, size, seen)
+    except BaseException:
+        arc.close()
+        raise
     return arc
+
+
+def is_archive(path: Path) -> bool:
+    """A zip or a tar (any compression) by content."""
+    if zipfile.is_zipfile(path):
+        return True
+    try:
+        return tarfile.is_tarfile(path)
+    except (OSError, ValueError):
+        return False
+
+
+COLMAP_MODEL_FILES = ("cameras", "images")  # each .txt or .bin; points3D is not needed and not extracted
+MAX_MODEL_BYTES = 4 << 30  # a COLMAP cameras+images pair far beyond any survey's: a decompression bomb
+
+
+def _colmap_model_dir(archive_name: str, names: list[str]) -> tuple[str, str]:
+    """(folder inside the archive, extension) of the one COLMAP model: cameras.X + images.X side by side."""
+    found: dict[tuple[str, str], set[str]] = {}
+    for n in names:
+        if _JUNK.search(n):
+            continue
+        folder, _, base = n.rpartition("/")
+        stem, _, ext = base.rpartition(".")
+        if stem in COLMAP_MODEL_FILES and ext in ("txt", "bin"):
+            found.setdefault((folder, ext), set()).add(stem)
+    models = sorted(k for k, v in found.items() if v == set(COLMAP_MODEL_FILES))
+    if not models:
+        partial = sorted(f"{f + '/' if f else ''}{s}.{e}" for (f, e), v in found.items() for s in v)
+        raise UploadError(archive_name, "archive",
+                          "no COLMAP model: the archive needs cameras.txt + images.txt (or cameras.bin + "
+                          "images.bin) at its root or under sparse/0/" + (f"; found only {', '.join(partial)}"
+                                                                          if partial else ""))
+    if len(models) > 1:
+        preferred = [m for m in models if m[0] in ("", "sparse/0")]
+        if len(preferred) != 1:
+            shown = ", ".join(f"{f or '(root)'} ({e})" for f, e in models)
+            raise UploadError(archive_name, "archive", f"several COLMAP models in the archive: {shown}; send one")
+        models = preferred
+    return models[0]
+
+
+def extract_colmap_archive(path: Path, archive_name: str, dest: Path) -> Path:
+    """Extract the COLMAP model (cameras + images, .txt or .bin) of a zip/tar into `dest` (created) with the
+    archive checks of image uploads; returns `dest`, a folder `core.io.cameras.load_cameras` reads.
+    The model may lie at the archive's root, under sparse/0/, or in any one folder."""
+    return _extract_colmap(path, archive_name, dest)[0]
+
+
+def _extract_colmap(path: Path, archive_name: str, dest: Path) -> tuple[Path, dict[str, str]]:
+    """(dest, extracted file name -> archive member name)."""
+    arc, members = _archive_members(path, archive_name)
+    try:
+        folder, ext = _colmap_model_dir(archive_name, [n for n, _, _ in members])
+        wanted = {f"{folder + '/' if folder else ''}{stem}.{ext}": stem for stem in COLMAP_MODEL_FILES}
+        picked = [(n, m, size) for n, m, size in members if n in wanted]
+        if sum(size for _, _, size in picked) > MAX_MODEL_BYTES:
+            raise UploadError(archive_name, "archive", f"the COLMAP model is over {MAX_MODEL_BYTES >> 30} GiB unpacked")
+        dest.mkdir(parents=True, exist_ok=True)
+        for n, m, size in picked:
+            written = 0
+            fh = arc.open(ArchiveEntry(n, m, size))
+            try:
+                with open(dest / f"{wanted[n]}.{ext}", "wb") as out:
+                    while chunk := fh.read(1 << 20):
+                        written += len(chunk)
+                        if written > max(size, 0) or written > MAX_MODEL_BYTES:
+                            raise UploadError(archive_name, n, "member larger than its declared size")
+                        out.write(chunk)
+            except UploadError:
+                raise
+            except Exception as exc:
+                raise UploadError(archive_name, n, f"could not extract: {exc}"[:300]) from exc
+            finally:
+                fh.close()
+        return dest, {f"{stem}.{ext}": n for n, stem in wanted.items()}
+    finally:
+        arc.close()
 
 
 def _add_entry(arc: Archive, archive_name: str, name: str, member, size: int, seen: dict[str, str]) -> None:
@@ -325,62 +467,61 @@ class DetectionRow:
     score: float
 
 
-def validate_detections(path: Path, name: str, annotations_path: Path | None) -> tuple[dict, list[str], list[DetectionRow]]:
-    """COCO results. Image ids map to names through the survey's annotations (or a `file_name` per result)."""
-    try:
-        from core.io.coco import read_coco, read_coco_results
-    except ImportError as exc:
-        raise UploadError(name, "detections", f"COCO reader unavailable on the server: {exc}", status=503) from exc
-    ds = None
-    warnings: list[str] = []
+def detection_image_table(annotations_path: Path | None, image_names: list[str], camera_meta: dict | None):
+    """The images a detection set may name (core.io.detections.ImageTable): the annotations' images and ids
+    when annotations are uploaded, else the uploaded images with the documented ids (sorted by file name,
+    1..N). Sizes from the annotations, else from the cameras naming the images."""
+    from core.io.coco import read_coco
+    from core.io.detections import ImageTable
+
+    cam_sizes = (camera_meta or {}).get("sizes") or {}
+    sizes = {}
+    for n in image_names:
+        cam = camera_for(n, set(cam_sizes))
+        if cam is not None:
+            sizes[n] = tuple(cam_sizes[cam])
     if annotations_path is not None:
-        try:
-            ds = read_coco(annotations_path)
-        except Exception:  # the annotations were validated on upload; fall back to raw ids
-            ds = None
+        ds = read_coco(annotations_path)  # validated on upload
+        return ImageTable.from_coco_images(ds.images, sizes), ds
+    return ImageTable.by_name_rule(image_names, sizes), None
+
+
+def validate_detections(path: Path, name: str, annotations_path: Path | None, image_names: list[str] = (),
+                        camera_meta: dict | None = None) -> tuple[dict, list[str], list[DetectionRow]]:
+    """A detection set (COCO results) read by core.io.detections.read_detections against the survey's images
+    (see detection_image_table) and classes (the vocabulary the worker uses). Refused (422 naming the file,
+    `detections[i].field` and the problem): unknown images or class ids, boxes outside their image, scores
+    NaN or outside [0, 1]; also a file that names images when none are uploaded yet."""
     try:
-        dets = read_coco_results(path, dataset=ds)
+        from core.io.detections import read_detections
+        from core.vocabulary import Vocabulary
+    except ImportError as exc:
+        raise UploadError(name, "detections", f"detection reader unavailable on the server: {exc}", status=503) from exc
+    image_names = list(image_names)
+    if annotations_path is None and not image_names:
+        raise UploadError(name, "detections", "upload the images (or annotations.json) first: detections are "
+                          "checked against the survey's images, and image ids resolve through them")
+    table, ds = detection_image_table(annotations_path, image_names, camera_meta)
+    voc = Vocabulary.default()
+    try:
+        dets = read_detections(path, table, voc.ids)
     except Exception as exc:
         raise _as_upload_error(exc, name, "detections") from exc
-    id_names = _coco_images(ds) if ds is not None else {}
-    cats = _coco_categories(ds) if ds is not None else {}
-    try:
-        with open(path, "rb") as fh:
-            raw = json.load(fh)
-        if isinstance(raw, dict):
-            raw = raw.get("annotations") or raw.get("results") or []
-        for r in raw if isinstance(raw, list) else []:
-            if isinstance(r, dict) and "file_name" in r and "image_id" in r:
-                id_names.setdefault(int(r["image_id"]), str(r["file_name"]))
-    except Exception:
-        pass
-    if not cats:
-        try:
-            from core.vocabulary import Vocabulary
-
-            voc = Vocabulary.default()
-            cats = {int(i): n for i, n in zip(voc.ids, voc.names)}
-        except Exception:
-            cats = {}
-    import numpy as np
-
-    image_ids = np.asarray(dets.image_ids).astype(np.int64)
-    class_ids = np.asarray(dets.class_ids).astype(np.int64)
-    boxes = np.asarray(dets.boxes, dtype=np.float64).reshape(-1, 4)
-    scores = np.asarray(dets.scores, dtype=np.float64)
-    if not np.all(np.isfinite(boxes)) or not np.all(np.isfinite(scores)):
-        raise UploadError(name, "bbox", "non-finite box or score")
-    unmapped = sorted({int(i) for i in image_ids if int(i) not in id_names})
-    if unmapped:
-        warnings.append(f"{name}: {len(unmapped)} image id(s) with no known file name (upload annotations first): "
-                        f"{_limited(map(str, unmapped))}")
-    rows = [
-        DetectionRow(id_names.get(int(i), f"image_id:{int(i)}"), int(c), cats.get(int(c)), tuple(map(float, b)), float(s))
-        for i, c, b, s in zip(image_ids, class_ids, boxes, scores)
-    ]
+    cats = {int(i): n for i, n in zip(voc.ids, voc.names)}
+    warnings: list[str] = []
+    have = {n.rsplit("/", 1)[-1] for n in image_names}
+    rows = []
+    for i, c, b, sc in zip(dets.image_ids, dets.class_ids, dets.boxes, dets.scores):
+        rows.append(DetectionRow(table.by_id[int(i)].file_name, int(c), cats.get(int(c)), tuple(map(float, b)),
+                                 float(sc)))
+    named = {r.image_name for r in rows}
+    absent = sorted(n for n in named if camera_for(n, have) is None)
+    if absent:
+        warnings.append(f"{name}: {len(absent)} image(s) with detections not uploaded (yet): {_limited(absent)}")
     if not rows:
         warnings.append(f"{name}: the detection set is empty")
-    return {"n_detections": len(rows), "n_images": int(len(set(image_ids.tolist())))}, warnings, rows
+    meta = {"n_detections": len(rows), "n_images": len(named), "image_ids": table.id_rule}
+    return meta, warnings, rows
 
 
 # -------------------------------------------------------------------------------------- checkpoints

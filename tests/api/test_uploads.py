@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import json
 import tarfile
 import zipfile
 
@@ -57,7 +58,8 @@ def test_mesh_with_sidecar_labels_and_unlabelled_mesh_warning(client, aw, ar, ne
     r = _put(client, aw, sid, "mesh", {"file": ("tri.ply", data.PLY_UNLABELLED)})
     assert r.status_code == 200 and r.json()["warnings"]  # usable, stored with a warning
     summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
-    assert not summ["mesh_has_labels"] and "mesh labels" in summ["missing"]["pipeline"] and summ["warnings"]
+    assert not summ["mesh_has_labels"] and "mesh labels" not in summ["missing"]["pipeline"] and summ["warnings"]
+    assert "mesh labels" in summ["missing"]["evaluate"]
     r = _put(client, aw, sid, "mesh", {"file": ("reef.ply", data.PLY_LABELLED), "labels": ("l.txt", data.LABELS_OK)})
     assert r.status_code == 200, r.text
     assert {f["kind"] for f in r.json()["files"]} == {"mesh", "labels"} and r.json()["replaced"] == 1
@@ -318,3 +320,234 @@ def test_split_upload_validates_and_replaces(client, aw, ar, new_survey):
     assert _put(client, ar, sid, "split", {"file": ("split.json", b'{"test": ["b.jpg"]}')}).status_code == 403
     r = _put(client, aw, sid, "split", {"file": ("s2.json", b'{"test": ["b.jpg"]}')})
     assert r.status_code == 200 and r.json()["replaced"] == 1
+
+
+def off_mesh_unlabelled(n: int = 4) -> bytes:
+    """A PhotoScan-style OFF mesh: an n x n grid of quads split into triangles, no facet labels."""
+    verts = [f"{x} {y} 0" for y in range(n + 1) for x in range(n + 1)]
+    faces = []
+    for y in range(n):
+        for x in range(n):
+            a = y * (n + 1) + x
+            faces += [f"3 {a} {a + 1} {a + n + 2}", f"3 {a} {a + n + 2} {a + n + 1}"]
+    return ("OFF\n" + f"{len(verts)} {len(faces)} 0\n" + "\n".join(verts + faces) + "\n").encode()
+
+
+def test_unlabelled_off_mesh_and_unscaled_metashape_give_model_units(client, aw, ar, new_survey):
+    _, sid = new_survey()
+    r = _put(client, aw, sid, "mesh", {"file": ("model.off", off_mesh_unlabelled())})
+    assert r.status_code == 200, r.text
+    meta = r.json()["files"][0]["meta"]
+    assert meta["has_labels"] is False and meta["n_faces"] == 32
+    r = _put(client, aw, sid, "cameras", {"file": ("doc.xml", data.metashape_xml())})
+    assert r.status_code == 200, r.text
+    assert sum("scale unknown" in w for w in r.json()["warnings"]) == 1
+    meta = r.json()["files"][0]["meta"]
+    assert meta["metres_per_unit"] is None and meta["sizes"] == {"img_000": [640, 480], "img_001": [640, 480]}
+    sv = client.get(f"{API}/surveys/{sid}", headers=ar).json()
+    assert sv["units"] == "model" and sv["metres_per_unit"] is None and sv["metres_per_unit_source"] is None
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["units"] == "model" and sum("scale unknown" in w for w in summ["warnings"]) == 1
+    assert client.patch(f"{API}/surveys/{sid}", json={"metres_per_unit": 0.25}, headers=aw).json()["units"] == "m"
+    # a later camera upload without a scale keeps the user's
+    r = _put(client, aw, sid, "cameras", {"file": ("doc.xml", data.metashape_xml())})
+    assert r.status_code == 200 and not any("scale unknown" in w for w in r.json()["warnings"])
+    sv = client.get(f"{API}/surveys/{sid}", headers=ar).json()
+    assert sv["metres_per_unit"] == 0.25 and sv["units"] == "m"
+
+
+def _survey_with_images(client, aw, new_survey, names=("img_001.jpg", "img_000.jpg")):
+    """Cameras img_000/img_001 (640x480) and their images, no annotations: ids by sorted file name."""
+    _, sid = new_survey()
+    assert _put(client, aw, sid, "cameras", {"file": ("cameras.xml", data.metashape_xml())}).status_code == 200
+    r = _put(client, aw, sid, "images", [("files", (n, data.JPEG)) for n in names], method="post")
+    assert r.status_code == 201, r.text
+    return sid
+
+
+def _dets(entries) -> bytes:
+    return json.dumps(entries).encode()
+
+
+GOOD = {"image_id": 1, "category_id": 1, "bbox": [10, 10, 20, 20], "score": 0.5}
+
+
+def test_detections_by_id_without_annotations_resolve_by_sorted_file_names(client, aw, new_survey, session_factory):
+    from services.store.models import Detection
+
+    sid = _survey_with_images(client, aw, new_survey)
+    entries = [GOOD, {**GOOD, "image_id": 2, "category_id": 2}, {"file_name": "img_001", "category_id": 1, "bbox": [1, 1, 5, 5]},
+               {"image_name": "img_000.jpg", "category_id": 3, "bbox": [600, 440, 40, 40]}]
+    r = _put(client, aw, sid, "detections", {"file": ("d.json", _dets(entries))}, method="post", params={"name": "x"})
+    assert r.status_code == 201, r.text
+    with session_factory() as s:
+        rows = s.scalars(select(Detection).where(Detection.survey_id == sid).order_by(Detection.id)).all()
+    assert [d.image_name for d in rows] == ["img_000.jpg", "img_001.jpg", "img_001.jpg", "img_000.jpg"]
+    assert rows[3].score == 1.0 and rows[3].x1 == 640.0
+
+
+BAD_API = [
+    ({**GOOD, "image_id": 3}, "detections[1].image_id", "unknown image id 3"),
+    ({"file_name": "ghost.jpg", "category_id": 1, "bbox": [1, 1, 5, 5]}, "detections[1].file_name", "names no image"),
+    ({**GOOD, "category_id": 12}, "detections[1].category_id", "not in the survey's vocabulary"),
+    ({**GOOD, "bbox": [630, 10, 100, 20]}, "detections[1].bbox", "outside image"),
+    ({**GOOD, "score": float("nan")}, "detections[1].score", "non-finite"),
+    ({**GOOD, "score": 7}, "detections[1].score", "outside [0, 1]"),
+]
+
+
+@pytest.mark.parametrize("entry,element,problem", BAD_API)
+def test_bad_detections_are_refused_naming_entry_and_field(client, aw, new_survey, session_factory, entry, element,
+                                                          problem):
+    from services.store.models import Detection
+
+    sid = _survey_with_images(client, aw, new_survey)
+    r = _put(client, aw, sid, "detections", {"file": ("bad.json", _dets([GOOD, entry]))}, method="post",
+             params={"name": "x"})
+    assert r.status_code == 422, r.text
+    d = r.json()["detail"]
+    assert d["file"] == "bad.json" and d["element"] == element and problem in d["problem"]
+    with session_factory() as s:  # nothing stored
+        assert s.scalars(select(Detection).where(Detection.survey_id == sid)).first() is None
+
+
+def test_detections_before_any_image_are_refused(client, aw, new_survey):
+    _, sid = new_survey()
+    r = _put(client, aw, sid, "detections", {"file": ("d.json", _dets([GOOD]))}, method="post", params={"name": "x"})
+    assert r.status_code == 422 and "upload the images" in r.json()["detail"]["problem"]
+
+
+def test_not_ready_when_no_aligned_camera_names_an_uploaded_image(client, aw, ar, new_survey):
+    _, sid = new_survey()
+    assert _put(client, aw, sid, "mesh", {"file": ("reef.ply", data.PLY_LABELLED)}).status_code == 200
+    r = _put(client, aw, sid, "images", [("files", ("DSC_1.jpg", data.JPEG)), ("files", ("DSC_2.jpg", data.JPEG))],
+             method="post")
+    assert r.status_code == 201
+    r = _put(client, aw, sid, "detections", {"file": ("d.json", _dets([{**GOOD, "file_name": "DSC_1.jpg"}]))},
+             method="post", params={"name": "yolo"})
+    assert r.status_code == 201, r.text
+    r = _put(client, aw, sid, "cameras", {"file": ("cameras.xml", data.metashape_xml())})  # img_000, img_001
+    assert r.status_code == 200
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["ready"]["pipeline"] is False
+    reasons = summ["missing"]["pipeline"]
+    assert any("aligned camera naming an uploaded image" in g for g in reasons)
+    assert any("detection set 'yolo' names no uploaded image" in g for g in reasons)
+    r = client.post(f"{API}/surveys/{sid}/jobs", json={"kind": "pipeline"}, headers=aw)
+    assert r.status_code == 422 and "aligned camera" in r.text
+    # the images the cameras name arrive: ready once a detection set names them
+    r = _put(client, aw, sid, "images", [("files", ("img_000.jpg", data.JPEG))], method="post")
+    assert r.status_code == 201
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["missing"]["pipeline"] == ["detection set 'yolo' names no uploaded image with an aligned camera"]
+    r = _put(client, aw, sid, "detections", {"file": ("d.json", _dets([{**GOOD, "file_name": "img_000.jpg"}]))},
+             method="post", params={"name": "yolo"})
+    assert r.status_code == 201
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["ready"]["pipeline"] is True and summ["missing"]["pipeline"] == []
+
+
+def test_not_ready_when_the_detection_set_names_no_uploaded_image(client, aw, ar, new_survey):
+    _, sid = new_survey()
+    assert _put(client, aw, sid, "mesh", {"file": ("reef.ply", data.PLY_LABELLED)}).status_code == 200
+    assert _put(client, aw, sid, "cameras", {"file": ("c.xml", data.metashape_xml())}).status_code == 200
+    assert _put(client, aw, sid, "annotations", {"file": ("a.json", data.coco_annotations())}).status_code == 200
+    assert _put(client, aw, sid, "images", [("files", ("img_000.jpg", data.JPEG))], method="post").status_code == 201
+    r = _put(client, aw, sid, "detections", {"file": ("d.json", _dets([{**GOOD, "image_id": 2}]))}, method="post",
+             params={"name": "only-second"})
+    assert r.status_code == 201 and any("not uploaded" in w for w in r.json()["warnings"])
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["missing"]["pipeline"] == ["detection set 'only-second' names no uploaded image with an aligned camera"]
+    r = client.post(f"{API}/surveys/{sid}/jobs", json={"kind": "pipeline", "params": {"detections": "only-second"}},
+                    headers=aw)
+    assert r.status_code == 422 and "only-second" in r.text
+    assert _put(client, aw, sid, "images", [("files", ("img_001.jpg", data.JPEG))], method="post").status_code == 201
+    assert client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()["ready"]["pipeline"] is True
+
+
+COLMAP_CAMERAS_TXT = b"# Camera list with one line of data per camera:\n1 PINHOLE 640 480 500 500 320 240\n"
+COLMAP_IMAGES_TXT = (b"# Image list with two lines of data per image:\n"
+                     b"1 1 0 0 0 0 0 5 1 img_000.jpg\n\n"
+                     b"2 1 0 0 0 -0.5 0 5 1 img_001.jpg\n\n")
+
+
+@pytest.mark.parametrize("fmt,prefix", [("zip", ""), ("zip", "sparse/0/"), ("tar", "sparse/0/"), ("tar", "")])
+def test_colmap_text_model_archive_is_accepted(client, aw, ar, new_survey, fmt, prefix):
+    _, sid = new_survey()
+    entries = {f"{prefix}cameras.txt": COLMAP_CAMERAS_TXT, f"{prefix}images.txt": COLMAP_IMAGES_TXT,
+               f"{prefix}points3D.txt": b"# empty\n", "__MACOSX/._cameras.txt": b"junk"}
+    blob = _zip(entries) if fmt == "zip" else _tar(entries)
+    r = _put(client, aw, sid, "cameras", {"file": (f"model.{fmt}", blob)})
+    assert r.status_code == 200, r.text
+    f = r.json()["files"][0]
+    assert f["original_name"] == f"model.{fmt}" and f["meta"]["format"] == "colmap-archive"
+    assert f["meta"]["labels"] == ["img_000", "img_001"] and f["meta"]["sizes"]["img_000"] == [640, 480]
+    # the images the model names are accepted, others refused
+    assert _put(client, aw, sid, "images", {"files": ("img_001.jpg", data.JPEG)}, method="post").status_code == 201
+    assert _put(client, aw, sid, "images", {"files": ("other.jpg", data.JPEG)}, method="post").status_code == 422
+
+
+def test_colmap_binary_model_archive_matches_the_text_one(client, aw, new_survey, tmp_path):
+    from core.io.colmap import read_colmap_model, write_colmap_model
+
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "cameras.txt").write_bytes(COLMAP_CAMERAS_TXT)
+    (tmp_path / "t" / "images.txt").write_bytes(COLMAP_IMAGES_TXT)
+    write_colmap_model(tmp_path / "b", read_colmap_model(tmp_path / "t"), binary=True)
+    blob = _zip({f"sparse/0/{n}": (tmp_path / "b" / n).read_bytes() for n in ("cameras.bin", "images.bin")})
+    _, sid = new_survey()
+    r = _put(client, aw, sid, "cameras", {"file": ("model.zip", blob)})
+    assert r.status_code == 200, r.text
+    assert r.json()["files"][0]["meta"]["labels"] == ["img_000", "img_001"]
+
+
+@pytest.mark.parametrize("entries,file,words", [
+    ({"sparse/0/cameras.txt": b"1 PINHOLE 640 480 five 500 320 240\n", "sparse/0/images.txt": COLMAP_IMAGES_TXT},
+     "model.zip:sparse/0/cameras.txt", ""),
+    ({"cameras.txt": COLMAP_CAMERAS_TXT, "images.txt": b"1 1 0 0 0 0 0 5 7 img_000.jpg\n\n"},
+     "model.zip:images.txt", ""),
+    ({"cameras.txt": COLMAP_CAMERAS_TXT}, "model.zip", "no COLMAP model"),
+    ({"a/cameras.txt": COLMAP_CAMERAS_TXT, "a/images.txt": COLMAP_IMAGES_TXT,
+      "b/cameras.txt": COLMAP_CAMERAS_TXT, "b/images.txt": COLMAP_IMAGES_TXT}, "model.zip", "several COLMAP models"),
+    ({"../cameras.txt": COLMAP_CAMERAS_TXT, "images.txt": COLMAP_IMAGES_TXT}, "model.zip", "'..'"),
+])
+def test_broken_colmap_archive_is_refused_naming_the_member(client, aw, new_survey, session_factory, entries, file,
+                                                            words):
+    from services.store.models import SurveyFile
+
+    _, sid = new_survey()
+    r = _put(client, aw, sid, "cameras", {"file": ("model.zip", _zip(entries))})
+    assert r.status_code == 422, r.text
+    d = r.json()["detail"]
+    assert d["file"] == file and words in d["problem"], d
+    assert "reeflift-colmap-" not in r.text  # no temporary paths
+    with session_factory() as s:
+        assert s.scalars(select(SurveyFile).where(SurveyFile.survey_id == sid)).first() is None
+
+
+def test_colmap_archive_with_a_link_is_refused(client, aw, new_survey):
+    blob = _tar({"cameras.txt": COLMAP_CAMERAS_TXT}, link=("images.txt", "/etc/passwd"))
+    _, sid = new_survey()
+    r = _put(client, aw, sid, "cameras", {"file": ("model.tar", blob)})
+    assert r.status_code == 422 and "link" in r.json()["detail"]["problem"]
+
+
+def _api_client(client, token):
+    from services.client import Client
+
+    return Client(str(client.base_url), token, transport=client._transport)
+
+
+def test_client_sends_a_colmap_folder_as_an_archive(client, keys, new_survey, tmp_path):
+    model = tmp_path / "proj" / "sparse" / "0"
+    model.mkdir(parents=True)
+    (model / "cameras.txt").write_bytes(COLMAP_CAMERAS_TXT)
+    (model / "images.txt").write_bytes(COLMAP_IMAGES_TXT)
+    (model / "points3D.txt").write_bytes(b"")
+    _, sid = new_survey()
+    with _api_client(client, keys["a_write"]) as c:
+        r = c.upload_cameras(sid, tmp_path / "proj")
+        assert r["files"][0]["meta"]["format"] == "colmap-archive"
+        assert r["files"][0]["meta"]["labels"] == ["img_000", "img_001"]
+        with pytest.raises(FileNotFoundError, match="no COLMAP model"):
+            c.upload_cameras(sid, tmp_path)
