@@ -1,4 +1,4 @@
-"""A light copy of a survey mesh for viewing: quadric decimation, with each kept facet's class carried over from
+"""A light copy of a survey mesh for viewing: decimation, with each kept facet's class carried over from
 the original facet nearest to it (Open3D's decimation drops per-face attributes)."""
 from __future__ import annotations
 
@@ -23,10 +23,13 @@ class ViewMesh:
 
 
 def decimate_for_view(mesh: Mesh, target_faces: int = 200_000) -> ViewMesh:
-    """Quadric-decimate `mesh` to at most `target_faces` facets (a mesh already that small is kept as it is).
+    """A copy of `mesh` with at most `target_faces` facets (a mesh already that small is kept as it is).
 
-    Classes move by nearest source facet: the closest point on the original surface to each decimated facet's
-    centroid (Open3D's exact closest-point query) names the facet whose label it takes."""
+    Vertex clustering on a voxel grid sized from the surface area (about 1 s for 914K facets here, where
+    Open3D's quadric decimation takes 40 s: bench/web.py), a second pass with the voxel rescaled when the first
+    overshoots, then quadric decimation of the small remainder down to the budget. Classes move by nearest source
+    facet: the closest point on the original surface to each kept facet's centroid (Open3D's exact closest-point
+    query) names the facet whose label it takes."""
     import open3d as o3d
 
     if target_faces < 1:
@@ -38,7 +41,16 @@ def decimate_for_view(mesh: Mesh, target_faces: int = 200_000) -> ViewMesh:
     else:
         src = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(local),
                                         o3d.utility.Vector3iVector(mesh.faces.astype(np.int32)))
-        small = src.simplify_quadric_decimation(target_number_of_triangles=int(target_faces))
+        voxel = float(np.sqrt(2.0 * src.get_surface_area() / target_faces))
+        small = src
+        for _ in range(3):
+            small = src.simplify_vertex_clustering(voxel_size=voxel)
+            n = len(small.triangles)
+            if n <= 1.05 * target_faces:
+                break
+            voxel *= float(np.sqrt(n / target_faces))
+        if len(small.triangles) > target_faces:
+            small = small.simplify_quadric_decimation(target_number_of_triangles=int(target_faces))
         small.remove_degenerate_triangles()
         small.remove_unreferenced_vertices()
         vertices = np.asarray(small.vertices)

@@ -70,7 +70,7 @@ def _view_mesh_bytes(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile
             response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}},
             description="Binary, little-endian: `RLVM0001`, uint32 V, uint32 F, float64 origin[3] (mesh units), "
                         "float32 vertices[V*3] relative to the origin, uint32 faces[F*3], uint8 class[F]. "
-                        "Built once per mesh and labels (Open3D quadric decimation) and cached.")
+                        "Built once per mesh and labels (Open3D vertex clustering, then quadric decimation) and cached.")
 def view_mesh(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: ReadKey,
               faces: int = Query(VIEW_FACES, ge=1000, le=2_000_000, description="facet budget")) -> Response:
     survey = load_survey(session, key, survey_id)
