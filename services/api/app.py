@@ -2,10 +2,13 @@
 `uvicorn --factory services.api.app:create_app`."""
 from __future__ import annotations
 
+import math
 import time
 
 import anyio
 from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DataError, IntegrityError
 
@@ -47,6 +50,18 @@ class ServerTiming:
         await self.app(scope, receive, timed_send)
 
 
+def json_safe(value):
+    """`value` with every non-finite float replaced by its JSON5 spelling ("NaN", "Infinity", "-Infinity"): a 422
+    body echoes the offending input, and strict JSON cannot carry the float itself."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     app = FastAPI(title="reeflift API", version="1.0.0", description=DESCRIPTION)
@@ -66,6 +81,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.auth_cache = {}
 
     from core.errors import InputError
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_: Request, exc: RequestValidationError):
+        return JSONResponse({"detail": json_safe(jsonable_encoder(exc.errors()))}, status_code=422)
 
     @app.exception_handler(UploadError)
     async def _upload_error(_: Request, exc: UploadError):

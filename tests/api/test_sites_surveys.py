@@ -137,3 +137,27 @@ def test_revoked_key_is_refused(client, session_factory):
         row.revoked = True
         s.commit()
     assert client.get(f"{API}/sites", headers=H(token)).status_code == 401
+
+
+def _raw_json(client, method, url, body: str, headers):
+    """A JSON body as written (Python's JSON reader, like the server's, accepts NaN and Infinity)."""
+    return client.request(method, url, content=body.encode(), headers={**headers, "Content-Type": "application/json"})
+
+
+def test_non_finite_numbers_are_422_naming_the_field(client, aw, new_survey):
+    site_id, sid = new_survey()
+    cases = [
+        ("POST", f"{API}/sites", '{"name": "nan-site", "latitude": NaN}', "latitude"),
+        ("POST", f"{API}/sites", '{"name": "inf-site", "longitude": -Infinity}', "longitude"),
+        ("POST", f"{API}/sites", '{"name": NaN}', "name"),
+        ("PATCH", f"{API}/sites/{site_id}", '{"latitude": Infinity}', "latitude"),
+        ("POST", f"{API}/sites/{site_id}/surveys", '{"name": "s", "date": NaN}', "date"),
+        ("PATCH", f"{API}/surveys/{sid}", '{"date": Infinity}', "date"),
+        ("POST", f"{API}/surveys/{sid}/jobs", '{"kind": "pipeline", "params": {"tau_merge": NaN}}', "tau_merge"),
+    ]
+    for method, url, body, field in cases:
+        r = _raw_json(client, method, url, body, aw)
+        assert r.status_code == 422, (method, url, body, r.status_code, r.text)
+        detail = r.json()["detail"]
+        assert any(field in d["loc"] for d in detail), (body, detail)
+    assert client.get(f"{API}/sites/{site_id}", headers=aw).json()["latitude"] is None  # nothing stored
