@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 from fastapi import APIRouter, Request
@@ -13,10 +14,22 @@ from services.api.schemas import Health, Ready
 
 router = APIRouter(tags=["health"])
 
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.:/])/(?:[^\s'\"/:,;()\[\]]+/)*[^\s'\"/:,;()\[\]]*")
+
+
+def without_paths(text: str) -> str:
+    """`text` with absolute filesystem paths removed: a probe's message must not show the server's layout."""
+    return _ABSOLUTE_PATH.sub("(server path)", text)
+
 
 @router.get("/health", response_model=Health, summary="The process is up")
 def health() -> Health:
     return Health(status="ok")
+
+
+def _first_line(exc: Exception) -> str:
+    """The driver's own message (SQLAlchemy appends the SQL and a help link on further lines)."""
+    return str(getattr(exc, "orig", None) or exc).strip().split("\n", 1)[0]
 
 
 def check_broker(url: str, timeout: float) -> tuple[bool, str]:
@@ -32,21 +45,21 @@ def check_broker(url: str, timeout: float) -> tuple[bool, str]:
                 client.close()
             return True, "redis ping ok"
         except Exception as exc:  # noqa: BLE001 - any failure means not ready
-            return False, f"redis: {type(exc).__name__}: {exc}"
+            return False, without_paths(f"redis: {type(exc).__name__}: {exc}")[:300]
     if scheme.startswith("sqla+"):
         inner = url[len("sqla+"):]
         try:
             u = make_url(inner)
         except Exception as exc:  # noqa: BLE001
-            return False, f"bad broker URL: {exc}"
+            return False, without_paths(f"bad broker URL: {exc}")[:300]
         if u.get_backend_name() == "sqlite":
             path = Path(u.database or "")
             if path.is_file():
-                return True, f"sqlite broker file {path} exists"
+                return True, "sqlite broker file exists"
             parent = path.parent if str(path.parent) else Path(".")
             if parent.is_dir() and os.access(parent, os.W_OK):
-                return True, f"sqlite broker file {path} absent; its folder is writable (created on first use)"
-            return False, f"sqlite broker file {path} absent and its folder is not writable"
+                return True, "sqlite broker file absent; its folder is writable (created on first use)"
+            return False, "sqlite broker file absent and its folder is not writable"
         from sqlalchemy import create_engine
 
         try:
@@ -57,7 +70,7 @@ def check_broker(url: str, timeout: float) -> tuple[bool, str]:
             eng.dispose()
             return True, "broker database reachable"
         except Exception as exc:  # noqa: BLE001
-            return False, f"broker database: {type(exc).__name__}: {exc}"[:300]
+            return False, without_paths(f"broker database: {type(exc).__name__}: {_first_line(exc)}")[:300]
     if scheme == "memory":
         return True, "in-memory broker"
     return False, f"unsupported broker scheme {scheme!r}"
@@ -73,7 +86,7 @@ def ready(request: Request):
             conn.execute(text("SELECT 1"))
         checks["database"] = {"ok": True}
     except Exception as exc:  # noqa: BLE001
-        checks["database"] = {"ok": False, "detail": f"{type(exc).__name__}: {exc}"[:300]}
+        checks["database"] = {"ok": False, "detail": without_paths(f"{type(exc).__name__}: {_first_line(exc)}")[:300]}
     ok, detail = check_broker(settings.broker_url, settings.ready_timeout_seconds)
     checks["broker"] = {"ok": ok, "detail": detail}
     checks["store"] = {"ok": bool(request.app.state.store.ping())}

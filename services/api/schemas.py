@@ -4,7 +4,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PlainSerializer
 
 JobKind = Literal["pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate"]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
@@ -22,6 +22,17 @@ def Text(max_length: int, min_length: int = 0):  # noqa: N802 - a type factory
 
 
 Name = Text(200, 1)
+
+
+def utc_iso(value: dt.datetime) -> str:
+    """ISO 8601 in UTC with `Z`. A naive value is UTC already (SQLite keeps no zone; the store writes UTC)."""
+    if value.tzinfo is None:
+        value = value.replace(tzinfo=dt.timezone.utc)
+    return value.astimezone(dt.timezone.utc).isoformat().replace("+00:00", "Z")
+
+
+# Every timestamp a response carries: UTC, `Z`, whichever database it came from.
+UtcDateTime = Annotated[dt.datetime, PlainSerializer(utc_iso, return_type=str, when_used="json")]
 
 
 class _In(BaseModel):
@@ -59,7 +70,7 @@ class SiteOut(_Out):
     region: str | None
     latitude: float | None
     longitude: float | None
-    created_at: dt.datetime
+    created_at: UtcDateTime
 
 
 # ---------------------------------------------------------------------------------------- surveys
@@ -92,7 +103,7 @@ class SurveyOut(_Out):
     date: dt.date
     notes: str | None
     archived: bool
-    created_at: dt.datetime
+    created_at: UtcDateTime
 
 
 class SurveyDeleted(BaseModel):
@@ -110,7 +121,7 @@ class SurveyFileOut(_Out):
     size: int
     warnings: list[str]
     meta: dict[str, Any] = {}
-    created_at: dt.datetime
+    created_at: UtcDateTime
 
 
 class UploadOut(BaseModel):
@@ -179,9 +190,9 @@ class JobOut(_Out):
     attempts: int
     cancel_requested: bool
     worker_id: str | None = None
-    created_at: dt.datetime
-    started_at: dt.datetime | None
-    finished_at: dt.datetime | None
+    created_at: UtcDateTime
+    started_at: UtcDateTime | None
+    finished_at: UtcDateTime | None
 
 
 class JobList(BaseModel):
@@ -319,7 +330,7 @@ class ReportOut(_Out):
     report: dict[str, Any]
     has_markdown: bool = False
     plots: list[str] = []
-    created_at: dt.datetime
+    created_at: UtcDateTime
 
 
 class Health(BaseModel):
