@@ -108,11 +108,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _data_error(_: Request, exc: DataError):
         return JSONResponse({"detail": "a value is out of the database's range"}, status_code=422)
 
-    from services.api import colonies, exports, health, jobs, reports, sites, surveys, uploads
+    from services.api import colonies, current, exports, health, jobs, reports, sites, surveys, uploads
 
     app.include_router(health.router)
     app.include_router(health.router, prefix=API, include_in_schema=False)
-    for module in (sites, surveys, uploads, jobs, colonies, reports, exports):
+    for module in (sites, surveys, current, uploads, jobs, colonies, reports, exports):
         app.include_router(module.router, prefix=API)
     if settings.server_timing:
         app.add_middleware(ServerTiming)

@@ -13,6 +13,7 @@ from typing import Literal
 from fastapi import APIRouter, Depends, HTTPException, Query
 from sqlalchemy import Select, false, func, select, tuple_
 
+from services.api.current import current_job_column, current_jobs, result_condition
 from services.api.deps import INT32_MAX, ColonyId, ReadKey, SessionDep, SiteId, load_colony, load_site, load_survey
 from services.api.schemas import (
     ClassChange,
@@ -26,7 +27,7 @@ from services.api.schemas import (
     SurveyComparison,
     SurveyInventory,
 )
-from services.store.models import Colony, Detection, DetectionLift, Site, Survey
+from services.store.models import Colony, Detection, DetectionLift, Job, Site, Survey
 
 router = APIRouter(tags=["colonies"])
 
@@ -73,7 +74,8 @@ def _fq(description: str):
 def colony_filters(
     site_id: int | None = Query(None, ge=1, le=INT32_MAX, description="only this site"),
     survey_id: int | None = Query(None, ge=1, le=INT32_MAX, description="only this survey"),
-    job_id: int | None = Query(None, ge=1, le=INT32_MAX, description="only colonies this job produced"),
+    job_id: int | None = Query(None, ge=1, le=INT32_MAX, description="only colonies this job produced (default: "
+                               "each survey's current result)"),
     method: Method | None = Query(None, description="only colonies of this method"),
     date_from: dt.date | None = Query(None, description="surveys on or after this date"),
     date_to: dt.date | None = Query(None, description="surveys on or before this date"),
@@ -113,9 +115,11 @@ Filters = Depends(colony_filters)
 
 
 def colony_conditions(f: ColonyFilters, lab_id: int, session) -> list:
-    """WHERE clauses for the filters. The lab/site/date/archive filters are resolved to a list of survey ids
-    first (a small query), so the planner sees literal ids and can walk the (sort key, id) indexes."""
-    surveys = select(Survey.id).join(Site, Site.id == Survey.site_id).where(Site.lab_id == lab_id)
+    """WHERE clauses for the filters. The lab/site/date/archive filters are resolved to a list of survey ids and
+    their current results' job ids first (a small query), so the planner sees literal ids and can walk the
+    (sort key, id) indexes. Only the current result's colonies of each survey count unless `job_id` asks."""
+    surveys = (select(Survey.id, current_job_column()).join(Site, Site.id == Survey.site_id)
+               .where(Site.lab_id == lab_id))
     if f.site_id is not None:
         surveys = surveys.where(Survey.site_id == f.site_id)
     if f.survey_id is not None:
@@ -126,12 +130,12 @@ def colony_conditions(f: ColonyFilters, lab_id: int, session) -> list:
         surveys = surveys.where(Survey.date <= f.date_to)
     if not f.include_archived:
         surveys = surveys.where(Survey.archived.is_(False))
-    ids = sorted(session.scalars(surveys))
+    rows = session.execute(surveys).all()
+    ids = sorted(sid for sid, _ in rows)
     if not ids:
         return [false()]
-    conds = [Colony.survey_id == ids[0] if len(ids) == 1 else Colony.survey_id.in_(ids)]
-    if f.job_id is not None:
-        conds.append(Colony.job_id == f.job_id)
+    conds = [Colony.survey_id == ids[0] if len(ids) == 1 else Colony.survey_id.in_(ids),
+             result_condition([jid for _, jid in rows], f.job_id)]
     if f.method is not None:
         conds.append(Colony.method == f.method)
     if f.class_name:
@@ -226,14 +230,17 @@ def get_colony(colony_id: ColonyId, session: SessionDep, key: ReadKey) -> Colony
 
 
 # ------------------------------------------------------------------------------------- inventory
-def _class_totals(session, survey_ids: list[int], method: str | None, job_id: int | None):
+def _class_totals(session, survey_ids: list[int], method: str | None, job_ids: dict[int, int | None]):
+    """Per survey, per class: (count, planar area, surface area) of the colonies of `job_ids[survey]` (a survey
+    whose job is None counts nothing)."""
+    jobs = sorted({j for j in job_ids.values() if j is not None})
+    if not jobs:
+        return {}
     q = (select(Colony.survey_id, Colony.class_name, func.count(), func.coalesce(func.sum(Colony.planar_area), 0.0),
                 func.coalesce(func.sum(Colony.surface_area), 0.0))
-         .where(Colony.survey_id.in_(survey_ids)).group_by(Colony.survey_id, Colony.class_name))
+         .where(Colony.survey_id.in_(survey_ids), Colony.job_id.in_(jobs)).group_by(Colony.survey_id, Colony.class_name))
     if method is not None:
         q = q.where(Colony.method == method)
-    if job_id is not None:
-        q = q.where(Colony.job_id == job_id)
     out: dict[int, dict[str, tuple[int, float, float]]] = defaultdict(dict)
     for sid, cname, n, pa, sa in session.execute(q):
         out[sid][cname] = (int(n), float(pa), float(sa))
@@ -242,16 +249,19 @@ def _class_totals(session, survey_ids: list[int], method: str | None, job_id: in
 
 @router.get("/sites/{site_id}/inventory", response_model=SiteInventory,
             summary="Per-site inventory: colony counts and total planar/surface area per class per survey",
-            description="Counts every colony of each survey unless `method` or `job_id` narrows it "
-                        "(several jobs of one survey would otherwise be added up).")
+            description="Counts the colonies of each survey's current result (`GET /surveys/{id}/current`); "
+                        "`job_id` counts that job's colonies instead (for its survey; the others count nothing).")
 def site_inventory(site_id: SiteId, session: SessionDep, key: ReadKey, method: Method | None = None,
-                   job_id: int | None = Query(None, ge=1, le=INT32_MAX), include_archived: bool = False) -> SiteInventory:
+                   job_id: int | None = Query(None, ge=1, le=INT32_MAX, description="count this job's colonies"),
+                   include_archived: bool = False) -> SiteInventory:
     site = load_site(session, key, site_id)
     q = select(Survey).where(Survey.site_id == site.id)
     if not include_archived:
         q = q.where(Survey.archived.is_(False))
     surveys = list(session.scalars(q.order_by(Survey.date, Survey.id)))
-    totals = _class_totals(session, [s.id for s in surveys], method, job_id) if surveys else {}
+    ids = [s.id for s in surveys]
+    jobs = current_jobs(session, ids) if job_id is None else {sid: job_id for sid in ids}
+    totals = _class_totals(session, ids, method, jobs) if surveys else {}
     items = []
     for s in surveys:
         cls = totals.get(s.id, {})
@@ -278,14 +288,25 @@ def _change(name: str, a: tuple[int, float, float], b: tuple[int, float, float],
 def compare_surveys(site_id: SiteId, session: SessionDep, key: ReadKey,
                     survey_a: int = Query(..., ge=1, le=INT32_MAX, description="the earlier survey"),
                     survey_b: int = Query(..., ge=1, le=INT32_MAX, description="the later survey"),
-                    method: Method | None = None) -> SurveyComparison:
+                    method: Method | None = None,
+                    job_a: int | None = Query(None, ge=1, le=INT32_MAX,
+                                              description="a job of survey_a (default: its current result)"),
+                    job_b: int | None = Query(None, ge=1, le=INT32_MAX,
+                                              description="a job of survey_b (default: its current result)"),
+                    ) -> SurveyComparison:
     site = load_site(session, key, site_id)
     sa, sb = load_survey(session, key, survey_a), load_survey(session, key, survey_b)
     for name, s in (("survey_a", sa), ("survey_b", sb)):
         if s.site_id != site.id:
             raise field_error(["query", name], f"survey {s.id} is not a survey of site {site.id}")
-    totals = _class_totals(session, [sa.id, sb.id], method, None)
-    ta, tb = totals.get(sa.id, {}), totals.get(sb.id, {})
+    current = current_jobs(session, [sa.id, sb.id])
+    sides = []  # a survey may be compared with itself: two jobs (methods) of one survey
+    for name, s, job_id in (("job_a", sa, job_a), ("job_b", sb, job_b)):
+        if job_id is not None and session.scalar(select(Job.id).where(Job.id == job_id, Job.survey_id == s.id)) is None:
+            raise field_error(["query", name], f"job {job_id} is not a job of survey {s.id}")
+        job = job_id if job_id is not None else current[s.id]
+        sides.append(_class_totals(session, [s.id], method, {s.id: job}).get(s.id, {}))
+    ta, tb = sides
     years = (sb.date - sa.date).days / 365.25
     zero = (0, 0.0, 0.0)
     classes = [_change(c, ta.get(c, zero), tb.get(c, zero), years) for c in sorted(set(ta) | set(tb))]

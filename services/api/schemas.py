@@ -106,6 +106,21 @@ class SurveyOut(_Out):
     created_at: UtcDateTime
 
 
+class CurrentResultChoice(_In):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"job_id": 7}]})
+    job_id: int | None = Field(..., ge=1, le=2**31 - 1,
+                               description="a succeeded pipeline job of the survey; null: its latest (the default)")
+
+
+class CurrentResult(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{"survey_id": 3, "job_id": 7, "chosen": False,
+                                                               "n_colonies": 44}]})
+    survey_id: int
+    job_id: int | None = Field(description="the job whose colonies are the survey's result; null: no result yet")
+    chosen: bool = Field(description="true: picked with PUT; false: the latest succeeded pipeline job")
+    n_colonies: int
+
+
 class SurveyDeleted(BaseModel):
     id: int
     deleted: bool = Field(description="true: removed; false: archived because the survey has finished jobs")

@@ -63,8 +63,14 @@ class Base(DeclarativeBase):
     type_annotation_map = {dict: JSON, list: JSON}
 
 
+# Ids are never handed out twice (job params and API clients refer to rows by id): SQLite's AUTOINCREMENT
+# (without it a deleted row's id comes back); PostgreSQL's SERIAL/BIGSERIAL sequences already never go back.
+NEVER_REUSE_IDS = {"sqlite_autoincrement": True}
+
+
 class Lab(Base):
     __tablename__ = "labs"
+    __table_args__ = NEVER_REUSE_IDS
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
     created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
@@ -72,6 +78,7 @@ class Lab(Base):
 
 class ApiKey(Base):
     __tablename__ = "api_keys"
+    __table_args__ = NEVER_REUSE_IDS
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     lab_id: Mapped[int] = mapped_column(ForeignKey("labs.id", ondelete="CASCADE"), index=True)
     key_hash: Mapped[str] = mapped_column(String(64), unique=True)  # sha256 hex of the token
@@ -85,7 +92,7 @@ class ApiKey(Base):
 
 class Site(Base):
     __tablename__ = "sites"
-    __table_args__ = (UniqueConstraint("lab_id", "name", name="uq_sites_lab_name"),)
+    __table_args__ = (UniqueConstraint("lab_id", "name", name="uq_sites_lab_name"), NEVER_REUSE_IDS)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     lab_id: Mapped[int] = mapped_column(ForeignKey("labs.id", ondelete="CASCADE"), index=True)
     name: Mapped[str] = mapped_column(String(200))
@@ -97,13 +104,17 @@ class Site(Base):
 
 class Survey(Base):
     __tablename__ = "surveys"
-    __table_args__ = (Index("ix_surveys_site_date", "site_id", "date"),)
+    __table_args__ = (Index("ix_surveys_site_date", "site_id", "date"), NEVER_REUSE_IDS)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
     name: Mapped[str] = mapped_column(String(200))
     date: Mapped[dt.date] = mapped_column(Date)
     notes: Mapped[str | None] = mapped_column(Text)
     archived: Mapped[bool] = mapped_column(Boolean, default=False)
+    # The job whose colonies are the survey's result, chosen with PUT /surveys/{id}/current; NULL: the latest
+    # succeeded colony-producing job (services/api/current.py). (use_alter: surveys and jobs refer to each other.)
+    current_job_id: Mapped[int | None] = mapped_column(
+        ForeignKey("jobs.id", ondelete="SET NULL", use_alter=True, name="fk_surveys_current_job_id"))
     created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
     site: Mapped[Site] = relationship()
 
@@ -115,6 +126,7 @@ class SurveyFile(Base):
     __table_args__ = (
         Index("ix_survey_files_survey_kind", "survey_id", "kind", "name"),
         Index("ix_survey_files_sha256", "sha256"),
+        NEVER_REUSE_IDS,
     )
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
     survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
@@ -134,6 +146,7 @@ class Job(Base):
     __table_args__ = (
         Index("ix_jobs_survey_created", "survey_id", "id"),
         Index("ix_jobs_state", "state"),
+        NEVER_REUSE_IDS,
     )
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
@@ -171,6 +184,7 @@ class Colony(Base):
         Index("ix_colonies_height_id", "height", "id"),
         Index("ix_colonies_survey_class", "survey_id", "class_name"),
         Index("ix_colonies_job", "job_id"),
+        NEVER_REUSE_IDS,
     )
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
     survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
@@ -207,7 +221,7 @@ class Detection(Base):
     """A 2D detection of a named detection set (uploaded COCO results, or written by a detect job)."""
 
     __tablename__ = "detections"
-    __table_args__ = (Index("ix_detections_survey_set", "survey_id", "set_name"),)
+    __table_args__ = (Index("ix_detections_survey_set", "survey_id", "set_name"), NEVER_REUSE_IDS)
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
     survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
     set_name: Mapped[str] = mapped_column(String(200))
@@ -229,6 +243,7 @@ class DetectionLift(Base):
         Index("ix_lifts_colony", "colony_id"),
         Index("ix_lifts_detection", "detection_id"),
         Index("ix_lifts_job", "job_id"),
+        NEVER_REUSE_IDS,
     )
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
     detection_id: Mapped[int] = mapped_column(ForeignKey("detections.id", ondelete="CASCADE"))
@@ -244,6 +259,7 @@ class DetectionLift(Base):
 
 class EvaluationReport(Base):
     __tablename__ = "evaluation_reports"
+    __table_args__ = NEVER_REUSE_IDS
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), unique=True)
     survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"), index=True)

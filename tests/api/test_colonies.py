@@ -26,6 +26,16 @@ def colony(survey_id, site_id, i, rng, **kw):
     return Colony(**vals)
 
 
+def result_job(session, survey_id, kind="pipeline", state="succeeded") -> int:
+    """A finished job of the survey (the colonies a test inserts are this job's: its result)."""
+    from services.store.models import Job
+
+    job = Job(survey_id=survey_id, kind=kind, params={}, state=state, progress=1.0, log="")
+    session.add(job)
+    session.flush()
+    return job.id
+
+
 @pytest.fixture(scope="module")
 def inventory(client, keys, session_factory):
     """Lab a: one site with two surveys (2023, 2024), 120 + 80 colonies; lab b: a site with 10 colonies."""
@@ -37,9 +47,10 @@ def inventory(client, keys, session_factory):
     bs = client.post(f"{API}/sites/{bsite}/surveys", json={"name": "b", "date": "2024-01-01"}, headers=bw).json()["id"]
     rng = random.Random(1)
     with session_factory() as s:
-        s.add_all([colony(s1, site, i, rng) for i in range(120)])
-        s.add_all([colony(s2, site, i, rng) for i in range(80)])
-        s.add_all([colony(bs, bsite, i, rng) for i in range(10)])
+        j1, j2, jb = result_job(s, s1), result_job(s, s2), result_job(s, bs)
+        s.add_all([colony(s1, site, i, rng, job_id=j1) for i in range(120)])
+        s.add_all([colony(s2, site, i, rng, job_id=j2) for i in range(80)])
+        s.add_all([colony(bs, bsite, i, rng, job_id=jb) for i in range(10)])
         s.commit()
     return {"site": site, "s1": s1, "s2": s2, "bsite": bsite, "bs": bs}
 
@@ -112,7 +123,8 @@ def test_pagination_is_stable_while_rows_are_added(client, aw, ar, new_survey, s
     site, sid = new_survey()
     rng = random.Random(7)
     with session_factory() as s:
-        s.add_all([colony(sid, site, i, rng) for i in range(50)])
+        job = result_job(s, sid)
+        s.add_all([colony(sid, site, i, rng, job_id=job) for i in range(50)])
         s.commit()
     for sort in ("id", "score"):
         seen, cursor, added = [], None, 0
@@ -124,7 +136,7 @@ def test_pagination_is_stable_while_rows_are_added(client, aw, ar, new_survey, s
             if cursor is None:
                 break
             with session_factory() as s:  # rows land between page requests
-                s.add_all([colony(sid, site, 1000 + added + k, rng) for k in range(3)])
+                s.add_all([colony(sid, site, 1000 + added + k, rng, job_id=job) for k in range(3)])
                 s.commit()
             added += 3
         assert len(seen) == len(set(seen)), "a row was returned twice"
@@ -267,3 +279,68 @@ def test_reports(client, ar, keys, new_survey, session_factory, settings):
     assert client.get(f"{API}/reports/{other}", headers=ar).status_code == 404
     assert client.get(f"{API}/reports/{jid}", headers=H(keys["b_read"])).status_code == 404
     assert [x["job_id"] for x in client.get(f"{API}/reports", params={"survey_id": sid}, headers=ar).json()] == [jid]
+
+
+def test_each_survey_has_one_current_result(client, aw, ar, keys, new_survey, session_factory):
+    """Two identical pipeline jobs no longer double the inventory; PUT /current picks the one that counts."""
+    site, sid = new_survey(date="2023-01-01")
+    _, other_survey = new_survey()
+    with session_factory() as s:
+        first, second = result_job(s, sid), result_job(s, sid)
+        failed = result_job(s, sid, state="failed")
+        evaluate = result_job(s, sid, kind="evaluate")
+        foreign = result_job(s, other_survey)
+        for job, n in ((first, 30), (second, 30), (failed, 5)):  # a failed job's partial rows count for nothing
+            s.add_all([colony(sid, site, i, random.Random(job), job_id=job) for i in range(n)])
+        s.add_all([colony(sid, site, i, random.Random(9), job_id=second, class_name="Extra") for i in range(4)])
+        s.commit()
+    inv = lambda **p: next(x for x in client.get(f"{API}/sites/{site}/inventory", params=p,  # noqa: E731
+                                                 headers=ar).json()["surveys"] if x["survey_id"] == sid)
+    listed = lambda **p: _all(client, ar, {"survey_id": sid, "limit": 1000, **p})[0]  # noqa: E731
+    csv_rows = lambda **p: len(client.get(f"{API}/exports/colonies.csv", params={"survey_id": sid, **p},  # noqa: E731
+                                          headers=ar).text.strip().splitlines()) - 1
+
+    # default: the latest succeeded pipeline job
+    cur = client.get(f"{API}/surveys/{sid}/current", headers=ar).json()
+    assert cur == {"survey_id": sid, "job_id": second, "chosen": False, "n_colonies": 34}
+    assert inv()["count"] == 34 and {c["job_id"] for c in listed()} == {second} and csv_rows() == 34
+
+    # choose the first job: every view follows
+    r = client.put(f"{API}/surveys/{sid}/current", json={"job_id": first}, headers=aw)
+    assert r.status_code == 200, r.text
+    assert r.json() == {"survey_id": sid, "job_id": first, "chosen": True, "n_colonies": 30}
+    assert inv()["count"] == 30 and {c["job_id"] for c in listed()} == {first} and csv_rows() == 30
+    geo = client.get(f"{API}/exports/colonies.geojson", params={"survey_id": sid}, headers=ar).json()
+    assert {f["properties"]["job_id"] for f in geo["features"]} == {first}
+    ply = client.get(f"{API}/exports/colonies.ply", params={"survey_id": sid}, headers=ar).text
+    assert f"element vertex {8 * 30}" in ply
+    # `?job_id=` asks for another job's colonies
+    assert inv(job_id=second)["count"] == 34 and len(listed(job_id=second)) == 34 and csv_rows(job_id=second) == 34
+    # comparison of the survey with itself: its current result against another job of it
+    cmp = client.get(f"{API}/sites/{site}/compare", params={"survey_a": sid, "survey_b": sid, "job_b": second},
+                     headers=ar).json()
+    assert cmp["total"]["count_a"] == 30 and cmp["total"]["count_b"] == 34
+    bad = client.get(f"{API}/sites/{site}/compare", params={"survey_a": sid, "survey_b": sid, "job_b": foreign},
+                     headers=ar)
+    assert bad.status_code == 422 and bad.json()["detail"][0]["loc"][-1] == "job_b"
+
+    # only a succeeded colony-producing job of this survey can be the current result
+    for job, status in ((failed, 409), (evaluate, 422), (foreign, 422), (999999, 422)):
+        r = client.put(f"{API}/surveys/{sid}/current", json={"job_id": job}, headers=aw)
+        assert r.status_code == status, (job, r.text)
+    assert client.get(f"{API}/surveys/{sid}/current", headers=ar).json()["job_id"] == first  # unchanged
+    assert client.put(f"{API}/surveys/{sid}/current", json={"job_id": first}, headers=ar).status_code == 403
+    assert client.put(f"{API}/surveys/{sid}/current", json={"job_id": first},
+                      headers=H(keys["b_write"])).status_code == 404
+    # back to the default
+    r = client.put(f"{API}/surveys/{sid}/current", json={"job_id": None}, headers=aw)
+    assert r.status_code == 200 and r.json()["job_id"] == second and not r.json()["chosen"]
+
+    # a survey with no succeeded pipeline job has no result
+    empty_site, empty = new_survey()
+    with session_factory() as s:
+        j = result_job(s, empty, state="failed")
+        s.add_all([colony(empty, empty_site, i, random.Random(1), job_id=j) for i in range(3)])
+        s.commit()
+    assert client.get(f"{API}/surveys/{empty}/current", headers=ar).json()["job_id"] is None
+    assert _all(client, ar, {"survey_id": empty})[0] == []

@@ -161,3 +161,23 @@ def test_non_finite_numbers_are_422_naming_the_field(client, aw, new_survey):
         detail = r.json()["detail"]
         assert any(field in d["loc"] for d in detail), (body, detail)
     assert client.get(f"{API}/sites/{site_id}", headers=aw).json()["latitude"] is None  # nothing stored
+
+
+def test_ids_are_never_reused(client, aw, ar, new_survey):
+    """SQLite reuses the largest id after a delete unless the table is AUTOINCREMENT; job params and clients
+    refer to rows by id, so a deleted row's id must never name a new row (of this lab or another)."""
+    import data
+
+    first = client.post(f"{API}/sites", json={"name": "reuse-1"}, headers=aw).json()["id"]
+    assert client.delete(f"{API}/sites/{first}", headers=aw).status_code == 204
+    second = client.post(f"{API}/sites", json={"name": "reuse-2"}, headers=aw).json()["id"]
+    assert second > first
+    _, sid = new_survey()
+    put = lambda: client.put(f"{API}/surveys/{sid}/mesh", files={"file": ("m.ply", data.PLY_LABELLED)},  # noqa: E731
+                             headers=aw).json()["id"]
+    ids = [put() for _ in range(3)]  # each upload replaces (deletes) the previous row
+    assert ids == sorted(set(ids)), ids
+    sv = client.post(f"{API}/sites/{second}/surveys", json={"name": "x", "date": "2024-01-01"}, headers=aw).json()["id"]
+    assert client.delete(f"{API}/surveys/{sv}", headers=aw).json()["deleted"]
+    sv2 = client.post(f"{API}/sites/{second}/surveys", json={"name": "y", "date": "2024-01-01"}, headers=aw).json()["id"]
+    assert sv2 > sv

@@ -1,0 +1,84 @@
+"""Each survey's *current* result: the one job whose colonies the inventory, the colony listings, the survey
+comparison and the exports count. By default the survey's latest succeeded colony-producing job; `PUT
+/surveys/{id}/current {"job_id": N}` picks another of its succeeded jobs (`{"job_id": null}`: back to the
+default). Every listing's `?job_id=` still asks for one job's colonies instead."""
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException
+from sqlalchemy import false, func, select
+from sqlalchemy.orm import Session
+
+from services.api.deps import DbDep, ReadKey, SessionDep, SurveyId, WriteKey, load_survey
+from services.api.schemas import CurrentResult, CurrentResultChoice
+from services.store.models import Colony, Job, Survey
+
+router = APIRouter(tags=["surveys"])
+
+# The job kinds that write colonies (the 2D->3D pipeline, and the Frustum PointNet pipeline).
+RESULT_KINDS = ("pipeline", "fpointnet")
+
+
+def latest_result_job():
+    """A correlated scalar subquery: the id of `Survey`'s latest succeeded colony-producing job (NULL: none)."""
+    return (select(func.max(Job.id))
+            .where(Job.survey_id == Survey.id, Job.kind.in_(RESULT_KINDS), Job.state == "succeeded")
+            .correlate(Survey).scalar_subquery())
+
+
+def current_job_column():
+    """The current result's job id as a column of a query over `Survey`."""
+    return func.coalesce(Survey.current_job_id, latest_result_job())
+
+
+def current_jobs(session: Session, survey_ids: list[int]) -> dict[int, int | None]:
+    """survey id -> the job id of its current result (None: the survey has no result yet)."""
+    if not survey_ids:
+        return {}
+    rows = session.execute(select(Survey.id, current_job_column()).where(Survey.id.in_(survey_ids)))
+    return {sid: jid for sid, jid in rows}
+
+
+def result_condition(job_ids, job_id: int | None):
+    """The WHERE clause for the colonies of the surveys' results: `job_id`'s when asked for, else the current
+    ones (`job_ids`: the current job id of each survey in scope, None for a survey with no result)."""
+    if job_id is not None:
+        return Colony.job_id == job_id
+    ids = sorted({j for j in job_ids if j is not None})
+    if not ids:
+        return false()
+    return Colony.job_id == ids[0] if len(ids) == 1 else Colony.job_id.in_(ids)
+
+
+def _current(session: Session, survey: Survey) -> CurrentResult:
+    job_id = current_jobs(session, [survey.id])[survey.id]
+    n = 0
+    if job_id is not None:
+        n = int(session.scalar(select(func.count()).select_from(Colony).where(Colony.job_id == job_id)))
+    return CurrentResult(survey_id=survey.id, job_id=job_id, chosen=survey.current_job_id is not None, n_colonies=n)
+
+
+@router.get("/surveys/{survey_id}/current", response_model=CurrentResult, summary="The survey's current result")
+async def get_current(survey_id: SurveyId, db: DbDep, key: ReadKey) -> CurrentResult:
+    return await db.run(lambda session: _current(session, load_survey(session, key, survey_id)))
+
+
+@router.put("/surveys/{survey_id}/current", response_model=CurrentResult,
+            summary="Choose the survey's current result (a succeeded pipeline job of the survey)",
+            responses={409: {"description": "the job has not succeeded"},
+                       422: {"description": "the job is not a colony-producing job of this survey"}})
+def put_current(survey_id: SurveyId, body: CurrentResultChoice, session: SessionDep, key: WriteKey) -> CurrentResult:
+    survey = load_survey(session, key, survey_id)
+    if body.job_id is not None:
+        job = session.get(Job, body.job_id)
+        if job is None or job.survey_id != survey.id:
+            raise HTTPException(422, detail=[{"loc": ["body", "job_id"], "type": "value_error",
+                                              "msg": f"job {body.job_id} is not a job of survey {survey.id}"}])
+        if job.kind not in RESULT_KINDS:
+            raise HTTPException(422, detail=[{"loc": ["body", "job_id"], "type": "value_error",
+                                              "msg": f"job {job.id} is a {job.kind} job; it found no colonies "
+                                                     f"(expected one of {list(RESULT_KINDS)})"}])
+        if job.state != "succeeded":
+            raise HTTPException(409, detail=f"job {job.id} is {job.state}; only a succeeded job can be the result")
+    survey.current_job_id = body.job_id
+    session.commit()
+    return _current(session, survey)
