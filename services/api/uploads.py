@@ -13,7 +13,7 @@ from fastapi import APIRouter, HTTPException, Query
 from sqlalchemy import delete, insert, select
 from sqlalchemy.orm import Session
 
-from services.api.deps import SessionDep, StoreDep, UploadForm, WritableSurvey
+from services.api.deps import SessionDep, SettingsDep, StoreDep, UploadForm, WritableSurvey
 from services.api.schemas import UploadOut
 from services.api.surveys import gc_blobs
 from services.api.uploading import UploadedPart
@@ -129,11 +129,6 @@ def _camera_labels(session: Session, survey_id: int) -> set[str] | None:
     return set(m.get("labels", [])) | set(m.get("unaligned", [])) | set(m.get("disabled", []))
 
 
-def _head(path) -> bytes:
-    with open(path, "rb") as fh:
-        return fh.read(16)
-
-
 @router.post("/surveys/{survey_id}/images", response_model=UploadOut, status_code=201,
              summary="Upload images: repeated `files`, or one zip/tar `archive`",
              description="Image names are file base names; a camera must name each image (label == name or stem) "
@@ -142,7 +137,8 @@ def _head(path) -> bytes:
              responses=_ERRORS, openapi_extra=multipart_body(
                  {"files": "image files (JPEG, PNG, TIFF)", "archive": "one zip or tar(.gz/.bz2/.xz) of images"},
                  [], arrays=("files",)))
-def post_images(survey: WritableSurvey, form: UploadForm, session: SessionDep, store: StoreDep) -> UploadOut:
+def post_images(survey: WritableSurvey, form: UploadForm, session: SessionDep, store: StoreDep,
+                settings: SettingsDep) -> UploadOut:
     parts: list[UploadedPart] = form.files.get("files", [])
     archive = form.one("archive", required=False)
     if not parts and archive is None:
@@ -154,6 +150,7 @@ def post_images(survey: WritableSurvey, form: UploadForm, session: SessionDep, s
     staged: list[tuple[str, TempBlob, str, str | None]] = []  # (name, temp, original, camera)
     skipped: list[str] = []
     extracted: list[TempBlob] = []
+    images: dict[str, dict] = {}  # name -> {format, width, height}, decoded before anything is stored
     try:
         if parts:
             seen: set[str] = set()
@@ -162,7 +159,7 @@ def post_images(survey: WritableSurvey, form: UploadForm, session: SessionDep, s
                 if name in seen:
                     raise v.UploadError(name, "filename", "the same image name twice in one upload")
                 seen.add(name)
-                v.check_image_head(name, _head(p.temp.path))
+                images[name] = v.check_image(p.temp.path, name)
                 staged.append((name, p.temp, p.filename, v.check_image_camera(name, labels)))
         else:
             arc = v.open_image_archive(archive.temp.path, archive.filename)
@@ -171,22 +168,20 @@ def post_images(survey: WritableSurvey, form: UploadForm, session: SessionDep, s
                 if not arc.entries:
                     raise v.UploadError(archive.filename, "archive", "no image entries in the archive")
                 cams = {e.name: v.check_image_camera(e.name, labels) for e in arc.entries}
+                limit = v.expansion_limit(arc, archive.filename, archive.temp.size, settings.max_upload_bytes)
+                budget = limit
                 for e in arc.entries:
                     temp = store.new_temp(e.name)
                     extracted.append(temp)
-                    try:
-                        with arc.open(e) as fh:
-                            while chunk := fh.read(1 << 20):
-                                temp.write(chunk)
-                    except Exception as exc:
-                        raise v.UploadError(archive.filename, e.name, f"could not extract: {exc}"[:300]) from exc
+                    budget -= v.extract_entry(arc, e, archive.filename, temp, budget, limit)
                     temp.close()
-                    v.check_image_head(e.name, _head(temp.path))
+                    images[e.name] = v.check_image(temp.path, e.name)
                     staged.append((e.name, temp, f"{archive.filename}:{e.name}", cams[e.name]))
             finally:
                 arc.close()
         names = [s[0] for s in staged]
-        rows = [(_row(survey, "images", n, t, o, {"camera": c} if c else {}, []), t) for n, t, o, c in staged]
+        rows = [(_row(survey, "images", n, t, o, {**images[n], **({"camera": c} if c else {})}, []), t)
+                for n, t, o, c in staged]
         objs, replaced = _save_images(session, store, survey, rows, names)
     except BaseException:
         for t in extracted:

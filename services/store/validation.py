@@ -141,6 +141,37 @@ def check_image_head(name: str, head: bytes) -> None:
         raise UploadError(name, "content", "not a JPEG, PNG or TIFF image")
 
 
+def check_image(path: Path, name: str) -> dict:
+    """Decode the image cheaply before it is stored: the header (format, size) and, for JPEG, the whole entropy-
+    coded stream at 1/8 scale (DCT scaling: about 1/64 of a full decode, yet every byte is read, so a truncated or
+    corrupt file fails here, not in a job); PNG and TIFF are verified (chunk CRCs) and decoded. Returns meta
+    {format, width, height}; raises UploadError naming `name` (never the server's temporary path)."""
+    from PIL import Image, ImageFile, UnidentifiedImageError
+
+    with open(path, "rb") as fh:
+        check_image_head(name, fh.read(16))
+    ImageFile.LOAD_TRUNCATED_IMAGES = False
+    try:
+        with Image.open(path) as im:
+            fmt, (width, height) = im.format, im.size
+            if width < 1 or height < 1:
+                raise UploadError(name, "size", f"image of {width} x {height} pixels")
+            if fmt == "JPEG":
+                im.draft(im.mode, (max(1, width // 8), max(1, height // 8)))
+                im.load()
+            else:
+                im.verify()
+        if fmt != "JPEG":
+            with Image.open(path) as im:  # verify() leaves the image unusable: decode from a fresh handle
+                im.load()
+    except UploadError:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+        problem = str(exc).replace(str(path), name).replace(Path(path).name, name)
+        raise UploadError(name, "content", f"not a readable image: {problem}"[:300]) from exc
+    return {"format": fmt, "width": int(width), "height": int(height)}
+
+
 def check_image_camera(name: str, camera_labels: set[str] | None) -> str | None:
     if camera_labels is None:
         return None
@@ -222,6 +253,46 @@ def open_image_archive(path: Path, archive_name: str) -> Archive:
             raise UploadError(archive_name, m.name, "special file in archive")
         _add_entry(arc, archive_name, name, m, m.size, seen)
     return arc
+
+
+# Expanded archive members count against the upload limit too, and may be at most this many times the archive's
+# size: photographs barely compress (a zip or tar.gz of JPEGs is about 1:1), a zip bomb expands a thousandfold.
+MAX_EXPANSION_RATIO = 50
+
+
+def _too_expanded(archive_name: str, element: str, limit: int, why: str) -> UploadError:
+    return UploadError(archive_name, element, f"the archive expands past {limit} bytes ({why})", status=413)
+
+
+def expansion_limit(arc: Archive, archive_name: str, archive_size: int, max_bytes: int) -> int:
+    """The bytes the archive's image entries may expand to: the upload limit, and MAX_EXPANSION_RATIO times the
+    archive's size. Declared sizes over it are refused before anything is extracted (413)."""
+    by_ratio = MAX_EXPANSION_RATIO * max(archive_size, 1)
+    limit = min(max_bytes, by_ratio)
+    why = (f"the upload limit of {max_bytes} bytes" if max_bytes <= by_ratio
+           else f"{MAX_EXPANSION_RATIO} times the archive's {archive_size} bytes")
+    declared = sum(e.size for e in arc.entries)
+    if declared > limit:
+        raise _too_expanded(archive_name, "archive", limit, f"{declared} bytes declared; limit: {why}")
+    return limit
+
+
+def extract_entry(arc: Archive, entry: ArchiveEntry, archive_name: str, out, budget: int, limit: int) -> int:
+    """Copy one entry into `out` (anything with `write`), counting what really comes out (a zip may declare less
+    than it holds). Returns the bytes written; 413 once the archive's expansion passes `budget` of `limit`."""
+    written = 0
+    try:
+        with arc.open(entry) as fh:
+            while chunk := fh.read(1 << 20):
+                written += len(chunk)
+                if written > budget:
+                    raise _too_expanded(archive_name, entry.name, limit, "counted while extracting")
+                out.write(chunk)
+    except UploadError:
+        raise
+    except Exception as exc:  # a corrupt member: the archive's problem, named
+        raise UploadError(archive_name, entry.name, f"could not extract: {exc}"[:300]) from exc
+    return written
 
 
 def _add_entry(arc: Archive, archive_name: str, name: str, member, size: int, seen: dict[str, str]) -> None:

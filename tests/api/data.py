@@ -78,7 +78,18 @@ def metashape_xml(labels=("img_000", "img_001"), unaligned=()) -> bytes:
 """.encode()
 
 
-JPEG = b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + b"\x00" * 64 + b"\xff\xd9"
+def jpeg(width: int = 64, height: int = 48, quality: int = 90) -> bytes:
+    """A real (decodable) JPEG of a smooth gradient."""
+    from PIL import Image
+
+    x = np.linspace(0, 255, width, dtype=np.uint8)[None, :].repeat(height, 0)
+    rgb = np.stack([x, x[::-1], np.full_like(x, 128)], axis=-1)
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+JPEG = jpeg()
 
 CATEGORIES = [{"id": 1, "name": "Acropora palmata"}, {"id": 2, "name": "Orbicella"}]
 

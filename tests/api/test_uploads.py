@@ -318,3 +318,77 @@ def test_split_upload_validates_and_replaces(client, aw, ar, new_survey):
     assert _put(client, ar, sid, "split", {"file": ("split.json", b'{"test": ["b.jpg"]}')}).status_code == 403
     r = _put(client, aw, sid, "split", {"file": ("s2.json", b'{"test": ["b.jpg"]}')})
     assert r.status_code == 200 and r.json()["replaced"] == 1
+
+
+def _stored_images(client, h, sid) -> dict[str, bytes]:
+    files = client.get(f"{API}/surveys/{sid}/files", headers=h).json()
+    return {f["name"]: client.get(f"{API}/surveys/{sid}/files/{f['id']}/content", headers=h).content
+            for f in files if f["kind"] == "images"}
+
+
+@pytest.mark.parametrize("how", ["files", "zip", "tar"])
+def test_truncated_image_is_422_and_the_stored_image_stays(client, aw, ar, new_survey, app, how):
+    _, sid = new_survey()
+    good = data.jpeg(320, 240)
+    r = _put(client, aw, sid, "images", {"files": ("img_000.jpg", good)}, method="post")
+    assert r.status_code == 201, r.text
+    meta = r.json()["files"][0]["meta"]
+    truncated = good[:200]  # the JPEG magic bytes and headers are there; the image is not
+    assert truncated.startswith(b"\xff\xd8\xff")
+    part = {"files": ("img_000.jpg", truncated)} if how == "files" else \
+        {"archive": (f"x.{how}", (_zip if how == "zip" else _tar)({"img_000.jpg": truncated}))}
+    r = _put(client, aw, sid, "images", part, method="post")
+    assert r.status_code == 422, r.text
+    d = r.json()["detail"]
+    assert d["element"] in ("content", "img_000.jpg") and "img_000.jpg" in (d["file"] + d["problem"])
+    assert str(app.state.store.root) not in r.text and "/tmp" not in r.text  # the user's file, not the server's
+    assert _stored_images(client, ar, sid) == {"img_000.jpg": good}
+    assert {k: meta.get(k) for k in ("format", "width", "height")} == {"format": "JPEG", "width": 320, "height": 240}
+    # a corrupt PNG (bad chunk CRC) is refused too; a good one is kept with its size
+    import io as _io
+
+    from PIL import Image
+
+    buf = _io.BytesIO()
+    Image.new("RGB", (10, 7), (1, 2, 3)).save(buf, format="PNG")
+    png = buf.getvalue()
+    broken = png[:40] + bytes([png[40] ^ 0xFF]) + png[41:]
+    assert _put(client, aw, sid, "images", {"files": ("p.png", broken)}, method="post").status_code == 422
+    r = _put(client, aw, sid, "images", {"files": ("p.png", png)}, method="post")
+    assert r.status_code == 201 and r.json()["files"][0]["meta"]["width"] == 10
+
+
+def _zip_deflated(entries: dict[str, bytes]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, content in entries.items():
+            zf.writestr(name, content)
+    return buf.getvalue()
+
+
+def test_archive_expansion_is_limited_413(client, aw, ar, new_survey, app):
+    import random
+
+    _, sid = new_survey()
+    good = data.JPEG
+    assert _put(client, aw, sid, "images", {"files": ("img_000.jpg", good)}, method="post").status_code == 201
+    before = sorted(p.name for p in app.state.store.blobs.rglob("*") if p.is_file())
+    # a zip bomb: a few hundred bytes that expand a thousandfold (under the upload limit once expanded)
+    bomb = _zip_deflated({"img_000.jpg": b"\xff\xd8\xff" + b"\x00" * (TEST_MAX_UPLOAD // 2)})
+    assert len(bomb) * 50 < TEST_MAX_UPLOAD // 2
+    # an archive under the upload limit whose members expand past it (2:1 compressible, so the ratio is fine)
+    rng = random.Random(0)
+    hexish = "".join(rng.choice("0123456789abcdef") for _ in range(TEST_MAX_UPLOAD + 50_000)).encode()
+    big = _zip_deflated({"img_001.jpg": b"\xff\xd8\xff" + hexish})
+    assert len(big) < TEST_MAX_UPLOAD
+    tar_big = _tar({"img_001.jpg": b"\xff\xd8\xff" + hexish})
+    assert len(tar_big) < TEST_MAX_UPLOAD
+    for name, blob, why in (("bomb.zip", bomb, "50 times"), ("big.zip", big, "upload limit"),
+                            ("big.tar.gz", tar_big, "upload limit")):
+        r = _put(client, aw, sid, "images", {"archive": (name, blob)}, method="post")
+        assert r.status_code == 413, (name, r.text)
+        d = r.json()["detail"]
+        assert d["file"] == name and why in d["problem"], d
+    assert _stored_images(client, ar, sid) == {"img_000.jpg": good}
+    after = sorted(p.name for p in app.state.store.blobs.rglob("*") if p.is_file())
+    assert before == after and not [p for p in app.state.store.tmp.rglob("*") if p.is_file()]
