@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import time
 
 import anyio
@@ -62,6 +63,12 @@ def json_safe(value):
     return value
 
 
+def without_store_paths(text: str, store_root, name: str) -> str:
+    """`text` with paths inside the file store (temporary upload files, blobs) replaced by `name`, the user's own
+    file name: an error names the file the user sent, never the server's layout."""
+    return re.sub(re.escape(str(store_root)) + r"[^\s'\":,;()\[\]]*", name, text)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     app = FastAPI(title="reeflift API", version="1.0.0", description=DESCRIPTION)
@@ -86,13 +93,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _validation_error(_: Request, exc: RequestValidationError):
         return JSONResponse({"detail": json_safe(jsonable_encoder(exc.errors()))}, status_code=422)
 
+    store_root = app.state.store.root
+
+    def public(detail: dict, name: str) -> dict:
+        return {k: without_store_paths(v, store_root, name) if isinstance(v, str) else v for k, v in detail.items()}
+
     @app.exception_handler(UploadError)
     async def _upload_error(_: Request, exc: UploadError):
-        return JSONResponse({"detail": exc.to_dict()}, status_code=exc.status)
+        return JSONResponse({"detail": public(exc.to_dict(), exc.file)}, status_code=exc.status)
 
     @app.exception_handler(InputError)
     async def _input_error(_: Request, exc: InputError):
-        return JSONResponse({"detail": exc.to_dict()}, status_code=422)
+        return JSONResponse({"detail": public(exc.to_dict(), "(uploaded file)")}, status_code=422)
 
     @app.exception_handler(TooLarge)
     async def _too_large(_: Request, exc: TooLarge):

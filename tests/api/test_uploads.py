@@ -342,6 +342,9 @@ def test_truncated_image_is_422_and_the_stored_image_stays(client, aw, ar, new_s
     d = r.json()["detail"]
     assert d["element"] in ("content", "img_000.jpg") and "img_000.jpg" in (d["file"] + d["problem"])
     assert str(app.state.store.root) not in r.text and "/tmp" not in r.text  # the user's file, not the server's
+    junk = _put(client, aw, sid, "images", {"files": ("img_000.jpg", b"\xff\xd8\xff" + b"junk" * 50)}, method="post")
+    assert junk.status_code == 422 and "img_000.jpg" in junk.json()["detail"]["problem"], junk.text
+    assert str(app.state.store.root) not in junk.text and ".jpg'" not in junk.text.replace("img_000.jpg'", "")
     assert _stored_images(client, ar, sid) == {"img_000.jpg": good}
     assert {k: meta.get(k) for k in ("format", "width", "height")} == {"format": "JPEG", "width": 320, "height": 240}
     # a corrupt PNG (bad chunk CRC) is refused too; a good one is kept with its size
