@@ -225,6 +225,13 @@ class Client:
     def inventory(self, site_id: int, **params) -> dict:
         return self.get(f"/sites/{site_id}/inventory", **params)
 
+    def current_result(self, survey_id: int) -> dict:
+        return self.get(f"/surveys/{survey_id}/current")
+
+    def set_current_result(self, survey_id: int, job_id: int | None) -> dict:
+        """Make `job_id` (a succeeded pipeline job of the survey) its current result; None: back to the latest."""
+        return self.request("PUT", f"/surveys/{survey_id}/current", json={"job_id": job_id})
+
     def report(self, job_id: int) -> dict:
         return self.get(f"/reports/{job_id}")
 

@@ -8,12 +8,17 @@
     reeflift client jobs submit SURVEY_ID --kind K [--params JSON] [--wait]
     reeflift client jobs wait JOB_ID | jobs get JOB_ID | jobs list | jobs cancel JOB_ID | jobs retry JOB_ID
     reeflift client colonies list --survey-id ID [--class-name N] [--job-id J] [--limit N]
-    reeflift client inventory SITE_ID
+    reeflift client surveys current SURVEY_ID [--job-id J | --latest]   (the job whose colonies count)
+    reeflift client inventory SITE_ID [--job-id J]
+
+Exit status: 0 done; 1 the API refused the request (its answer is printed); 2 a problem on this side (the API
+unreachable, bad --params JSON, a missing file, a closed output pipe), in one line.
     reeflift client report JOB_ID [--markdown]
 """
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 
@@ -25,6 +30,16 @@ def _client(args):
 
 def _print(obj) -> None:
     print(json.dumps(obj, indent=2, default=str))
+    sys.stdout.flush()  # a closed pipe fails here, inside `_run`, not at interpreter exit
+
+
+def _fail(message: str) -> int:
+    print(f"reeflift client: {message}", file=sys.stderr)
+    return 2
+
+
+class UsageError(Exception):
+    """A bad argument value, found before anything is sent."""
 
 
 def wait_with_bar(c, job_id: int, poll: float = 0.5, stream=sys.stderr) -> dict:
@@ -47,6 +62,8 @@ def wait_with_bar(c, job_id: int, poll: float = 0.5, stream=sys.stderr) -> dict:
 
 
 def _run(args) -> int:
+    import httpx
+
     from services.client import ApiError
 
     c = _client(args)
@@ -55,6 +72,17 @@ def _run(args) -> int:
     except ApiError as exc:
         print(f"reeflift client: {exc}", file=sys.stderr)
         return 1
+    except UsageError as exc:
+        return _fail(str(exc))
+    except httpx.TransportError as exc:  # refused, unresolvable, timed out, dropped
+        return _fail(f"cannot reach the API at {c.url}: {type(exc).__name__}: {exc}".rstrip(": "))
+    except BrokenPipeError:
+        # the reader went away (`| head`): nothing more can be written; stop Python's own flush at exit failing too
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return _fail("output closed before everything was written (broken pipe)")
+    except OSError as exc:  # a file named on the command line
+        name = exc.filename if exc.filename is not None else ""
+        return _fail(f"{name}: {exc.strerror or exc}" if name else f"{type(exc).__name__}: {exc}")
     finally:
         c.close()
 
@@ -111,7 +139,12 @@ def _upload(c, a):
 
 
 def _jobs_submit(c, a):
-    params = json.loads(a.params) if a.params else {}
+    try:
+        params = json.loads(a.params) if a.params else {}
+    except ValueError as exc:
+        raise UsageError(f"--params is not JSON: {exc}") from None
+    if not isinstance(params, dict):
+        raise UsageError(f"--params must be a JSON object, not {type(params).__name__}")
     job = c.submit_job(a.survey_id, a.kind, params)
     if a.wait:
         job = wait_with_bar(c, job["id"])
@@ -158,7 +191,16 @@ def _colonies_list(c, a):
 
 
 def _inventory(c, a):
-    _print(c.inventory(a.site_id))
+    _print(c.inventory(a.site_id, job_id=a.job_id))
+
+
+def _surveys_current(c, a):
+    if a.latest:
+        _print(c.set_current_result(a.survey_id, None))
+    elif a.job_id is not None:
+        _print(c.set_current_result(a.survey_id, a.job_id))
+    else:
+        _print(c.current_result(a.survey_id))
 
 
 def _report(c, a):
@@ -198,6 +240,12 @@ def register(subparsers) -> None:
     q.add_argument("--site-id", type=int)
     q = cmd(surveys, "summary", _surveys_summary, "what a survey has and what each job kind still needs")
     q.add_argument("survey_id", type=int)
+    q = cmd(surveys, "current", _surveys_current,
+            "the survey's current result (the job whose colonies the inventory counts); --job-id picks another")
+    q.add_argument("survey_id", type=int)
+    pick = q.add_mutually_exclusive_group()
+    pick.add_argument("--job-id", type=int, help="make this succeeded pipeline job the current result")
+    pick.add_argument("--latest", action="store_true", help="back to the default: the latest succeeded job")
 
     q = cmd(sub, "upload", _upload, "upload survey files")
     q.add_argument("survey_id", type=int)
@@ -230,13 +278,14 @@ def register(subparsers) -> None:
     colonies = sub.add_parser("colonies", help="colonies").add_subparsers(metavar="ACTION")
     q = cmd(colonies, "list", _colonies_list, "list colonies")
     q.add_argument("--survey-id", type=int)
-    q.add_argument("--job-id", type=int)
+    q.add_argument("--job-id", type=int, help="this job's colonies (default: the survey's current result)")
     q.add_argument("--class-name")
     q.add_argument("--limit", type=int, default=0)
     q.add_argument("--json", action="store_true")
 
-    q = cmd(sub, "inventory", _inventory, "per-site inventory")
+    q = cmd(sub, "inventory", _inventory, "per-site inventory (each survey's current result)")
     q.add_argument("site_id", type=int)
+    q.add_argument("--job-id", type=int, help="count this job's colonies instead of the current results")
     q = cmd(sub, "report", _report, "a job's evaluation report")
     q.add_argument("job_id", type=int)
     q.add_argument("--markdown", action="store_true")
