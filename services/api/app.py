@@ -86,6 +86,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db_limiter = anyio.CapacityLimiter(settings.db_pool_size)
     app.state.store = LocalFileStore(settings.storage_dir)
     app.state.auth_cache = {}
+    app.state.auth_revocation_stamp = 0  # see services/store/keys.py: REVOCATION_MARKER
 
     from core.errors import InputError
 

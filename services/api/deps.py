@@ -16,7 +16,7 @@ from sqlalchemy.orm import Session
 from services.api.uploading import ParsedForm, parse_multipart
 from services.settings import Settings
 from services.store.files import LocalFileStore
-from services.store.keys import hash_token
+from services.store.keys import hash_token, revocation_stamp
 from services.store.models import ApiKey, Colony, Job, Site, Survey
 
 INT32_MAX = 2**31 - 1
@@ -121,13 +121,21 @@ async def current_key(
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
 ) -> Principal:
     """The caller's key. 401 without a valid, unrevoked key. Resolved keys are cached briefly in-process; a cache
-    hit costs no database session, no thread hop."""
+    hit costs no database session, no thread hop (one stat() of the revocation marker: a revocation through
+    `reeflift keys revoke` holds from the next request)."""
     if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
         raise _unauthorized("missing API key (Authorization: Bearer ...)")
     digest = hash_token(credentials.credentials)
-    cache: dict = request.app.state.auth_cache
-    ttl = request.app.state.settings.auth_cache_seconds
+    state = request.app.state
+    cache: dict = state.auth_cache
+    ttl = state.settings.auth_cache_seconds
     now = time.monotonic()
+    if ttl > 0:
+        # read before any lookup below, so an entry cached now is never older than the stamp it is kept under
+        stamp = revocation_stamp(state.store.root)
+        if stamp != state.auth_revocation_stamp:  # `reeflift keys revoke` ran: forget every cached key
+            cache.clear()
+            state.auth_revocation_stamp = stamp
     hit = cache.get(digest)
     if hit is not None and hit[1] > now:
         return hit[0]
@@ -136,7 +144,7 @@ async def current_key(
         cache.pop(digest, None)
         raise _unauthorized("invalid API key")
     principal = Principal(row.id, row.lab_id, row.role)
-    if ttl > 0:
+    if ttl > 0 and stamp == state.auth_revocation_stamp:  # no revocation seen while the lookup ran
         if len(cache) > 10_000:
             cache.clear()
         cache[digest] = (principal, now + ttl)
