@@ -71,7 +71,14 @@ def without_store_paths(text: str, store_root, name: str) -> str:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
-    app = FastAPI(title="reeflift API", version="1.0.0", description=DESCRIPTION)
+    # /docs (Swagger UI) and /redoc with their scripts and styles served by the API itself (the fastapi-offline
+    # package ships them): the documentation works with no internet access.
+    from fastapi_offline import FastAPIOffline
+
+    app: FastAPI = FastAPIOffline(title="reeflift API", version="1.0.0", description=DESCRIPTION,
+                                  static_url="/docs-assets",
+                                  # no badge fetched from validator.swagger.io
+                                  swagger_ui_parameters={"validatorUrl": None})
     app.state.settings = settings
     app.state.engine = make_engine(settings.database_url, pool_size=settings.db_pool_size, echo=settings.db_echo)
     app.state.session_factory = make_session_factory(app.state.engine)
