@@ -80,8 +80,10 @@ def seed(url: str, n_colonies: int) -> dict:
     """Two labs; lab A: 5 sites x 4 surveys, `n_colonies` colonies (COPY); lab B a little."""
     from services.store.db import make_engine, make_session_factory
     from services.store.keys import create_key
-    from services.store.models import Site, Survey
+    from services.store.models import Job, Site, Survey
     import datetime as dt
+
+    jobs: dict[int, int] = {}
 
     eng = make_engine(url)
     sf = make_session_factory(eng)
@@ -105,7 +107,12 @@ def seed(url: str, n_colonies: int) -> dict:
                     sv = Survey(site_id=site.id, name=f"{2020 + y}", date=dt.date(2020 + y, 6, 1))
                     s.add(sv)
                     s.flush()
+                    # the survey's current result: the colonies below are this job's
+                    job = Job(survey_id=sv.id, kind="pipeline", params={}, state="succeeded", progress=1.0, log="")
+                    s.add(job)
+                    s.flush()
                     surveys.append((lab, site.id, sv.id))
+                    jobs[sv.id] = job.id
         s.commit()
     eng.dispose()
     a_surveys = [x for x in surveys if x[0] == lab_a]
@@ -113,7 +120,7 @@ def seed(url: str, n_colonies: int) -> dict:
     classes = ["Acropora palmata", "Orbicella", "Siderastrea", "Porites astreoides", "Gorgonia ventalina",
                "Sea Rods", "Antillogorgia"]
     rng = random.Random(0)
-    cols = ("survey_id,site_id,method,class_id,class_name,score,box_xmin,box_ymin,box_zmin,box_xmax,box_ymax,box_zmax,"
+    cols = ("survey_id,site_id,job_id,method,class_id,class_name,score,box_xmin,box_ymin,box_zmin,box_xmax,box_ymax,box_zmax,"
             "cx,cy,cz,surface_area,planar_area,height,n_views,n_faces,created_at")
     conn = psycopg2.connect(f"host=127.0.0.1 port=5432 user=postgres dbname={DB}")
     t0 = time.perf_counter()
@@ -130,7 +137,7 @@ def seed(url: str, n_colonies: int) -> dict:
                 w, h = rng.uniform(0.05, 2.0), rng.uniform(0.05, 2.0)
                 hh = rng.uniform(0.02, 1.5)
                 pa = w * h
-                buf.write(f"{sv}\t{site}\tconsensus\t{c + 1}\t{classes[c]}\t{rng.random():.4f}\t{x}\t{y}\t0\t{x + w}\t"
+                buf.write(f"{sv}\t{site}\t{jobs[sv]}\tconsensus\t{c + 1}\t{classes[c]}\t{rng.random():.4f}\t{x}\t{y}\t0\t{x + w}\t"
                           f"{y + h}\t{hh}\t{x + w / 2}\t{y + h / 2}\t{hh / 2}\t{pa * rng.uniform(1.1, 2.5)}\t{pa}\t{hh}\t"
                           f"{rng.randrange(1, 30)}\t{rng.randrange(10, 5000)}\t2024-01-01T00:00:00Z\n")
             buf.seek(0)
