@@ -35,6 +35,12 @@ def run_migrations_online() -> None:
     engine = make_engine(url)
     try:
         with engine.connect() as connection:
+            if connection.dialect.name == "sqlite":
+                # SQLite rebuilds tables to alter them (batch "recreate"): with foreign keys on, dropping the old
+                # parent table would run its children's ON DELETE CASCADE. Off for this connection only (the
+                # pragma is a no-op inside a transaction, hence before the migrations' transaction begins).
+                connection.exec_driver_sql("PRAGMA foreign_keys=OFF")
+                connection.commit()
             context.configure(connection=connection, target_metadata=target_metadata,
                               render_as_batch=connection.dialect.name == "sqlite")
             with context.begin_transaction():

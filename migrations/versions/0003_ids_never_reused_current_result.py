@@ -28,15 +28,20 @@ def _sqlite() -> bool:
     return op.get_bind().dialect.name == 'sqlite'
 
 
-def _foreign_keys(on: bool) -> None:
-    # DROP TABLE with foreign keys on would run the children's ON DELETE CASCADE: the rebuild would empty them.
-    # (The pragma is honoured only outside a transaction: the first statement of the migration.)
-    op.execute(f"PRAGMA foreign_keys={'ON' if on else 'OFF'}")
+def _foreign_keys_off() -> None:
+    """DROP TABLE with foreign keys on would run the children's ON DELETE CASCADE: the rebuild would empty them.
+    migrations/env.py turns them off before the transaction (inside one the pragma is ignored); refuse to go on
+    if they are still on (a caller with its own connection and transaction)."""
+    bind = op.get_bind()
+    bind.exec_driver_sql('PRAGMA foreign_keys=OFF')
+    if bind.exec_driver_sql('PRAGMA foreign_keys').scalar():
+        raise RuntimeError('migration 0003 rebuilds the SQLite tables and needs foreign keys off '
+                           '(PRAGMA foreign_keys=OFF before the migration transaction): refusing to lose rows')
 
 
 def upgrade() -> None:
     if _sqlite():
-        _foreign_keys(False)
+        _foreign_keys_off()
         for table in TABLES:
             with op.batch_alter_table(table, recreate='always',
                                       table_kwargs={'sqlite_autoincrement': True}) as batch_op:
@@ -55,7 +60,7 @@ def upgrade() -> None:
 
 def downgrade() -> None:
     if _sqlite():
-        _foreign_keys(False)
+        _foreign_keys_off()
         with op.batch_alter_table('surveys', recreate='always') as batch_op:
             batch_op.drop_constraint('fk_surveys_current_job_id', type_='foreignkey')
             batch_op.drop_column('current_job_id')
