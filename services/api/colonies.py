@@ -13,7 +13,7 @@ from typing import Literal
 from fastapi import APIRouter, Depends, HTTPException, Query
 from sqlalchemy import Select, false, func, select, tuple_
 
-from services.api.current import current_job_column, current_jobs, result_condition
+from services.api.current import current_job_column, current_jobs, result_conditions
 from services.api.deps import INT32_MAX, ColonyId, ReadKey, SessionDep, SiteId, load_colony, load_site, load_survey
 from services.api.schemas import (
     ClassChange,
@@ -115,8 +115,8 @@ Filters = Depends(colony_filters)
 
 
 def colony_conditions(f: ColonyFilters, lab_id: int, session) -> list:
-    """WHERE clauses for the filters. The lab/site/date/archive filters are resolved to a list of survey ids and
-    their current results' job ids first (a small query), so the planner sees literal ids and can walk the
+    """WHERE clauses for the filters. The lab/site/date/archive filters are resolved to the surveys in scope and
+    their current results' job ids first (a small query), so the planner sees literal job ids and can walk the
     (sort key, id) indexes. Only the current result's colonies of each survey count unless `job_id` asks."""
     surveys = (select(Survey.id, current_job_column()).join(Site, Site.id == Survey.site_id)
                .where(Site.lab_id == lab_id))
@@ -130,12 +130,10 @@ def colony_conditions(f: ColonyFilters, lab_id: int, session) -> list:
         surveys = surveys.where(Survey.date <= f.date_to)
     if not f.include_archived:
         surveys = surveys.where(Survey.archived.is_(False))
-    rows = session.execute(surveys).all()
-    ids = sorted(sid for sid, _ in rows)
-    if not ids:
+    scope = [tuple(r) for r in session.execute(surveys)]
+    if not scope:
         return [false()]
-    conds = [Colony.survey_id == ids[0] if len(ids) == 1 else Colony.survey_id.in_(ids),
-             result_condition([jid for _, jid in rows], f.job_id)]
+    conds = result_conditions(session, scope, f.job_id)  # selects the surveys too
     if f.method is not None:
         conds.append(Colony.method == f.method)
     if f.class_name:

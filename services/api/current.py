@@ -38,15 +38,20 @@ def current_jobs(session: Session, survey_ids: list[int]) -> dict[int, int | Non
     return {sid: jid for sid, jid in rows}
 
 
-def result_condition(job_ids, job_id: int | None):
-    """The WHERE clause for the colonies of the surveys' results: `job_id`'s when asked for, else the current
-    ones (`job_ids`: the current job id of each survey in scope, None for a survey with no result)."""
+def result_conditions(session: Session, scope: list[tuple[int, int | None]], job_id: int | None) -> list:
+    """WHERE clauses for the colonies of the surveys in `scope` ((survey id, current job id) per survey): the
+    current results' colonies, or `job_id`'s when asked for (nothing when that job is not of a survey in scope).
+
+    Only job ids, no survey ids: a job's colonies all belong to its survey, so the job ids select the surveys too.
+    (Both predicates together look far more selective to PostgreSQL's planner than they are, and it leaves the
+    (sort key, id) index walk for a bitmap scan and a sort: 2-10x slower per page.)"""
     if job_id is not None:
-        return Colony.job_id == job_id
-    ids = sorted({j for j in job_ids if j is not None})
+        owner = session.scalar(select(Job.survey_id).where(Job.id == job_id))
+        return [Colony.job_id == job_id] if owner in {sid for sid, _ in scope} else [false()]
+    ids = sorted({j for _, j in scope if j is not None})
     if not ids:
-        return false()
-    return Colony.job_id == ids[0] if len(ids) == 1 else Colony.job_id.in_(ids)
+        return [false()]
+    return [Colony.job_id == ids[0] if len(ids) == 1 else Colony.job_id.in_(ids)]
 
 
 def _current(session: Session, survey: Survey) -> CurrentResult:

@@ -157,7 +157,12 @@ def test_other_lab_colonies_are_invisible(client, ar, keys, inventory, session_f
     assert client.get(f"{API}/colonies", params={"site_id": inventory["bsite"]}, headers=ar).json()["items"] == []
     with session_factory() as s:
         bid = s.scalar(select(Colony.id).where(Colony.survey_id == inventory["bs"]).limit(1))
+        b_job = s.scalar(select(Colony.job_id).where(Colony.survey_id == inventory["bs"]).limit(1))
     assert client.get(f"{API}/colonies/{bid}", headers=ar).status_code == 404
+    # naming another lab's job shows none of its colonies (listings, exports)
+    assert _all(client, ar, {"job_id": b_job})[0] == []
+    csv = client.get(f"{API}/exports/colonies.csv", params={"job_id": b_job}, headers=ar).text.strip().splitlines()
+    assert len(csv) == 1
     assert client.get(f"{API}/colonies/{bid}", headers=H(keys["b_read"])).status_code == 200
     assert client.get(f"{API}/sites/{inventory['site']}/inventory", headers=H(keys["b_read"])).status_code == 404
 
