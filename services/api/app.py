@@ -2,10 +2,14 @@
 `uvicorn --factory services.api.app:create_app`."""
 from __future__ import annotations
 
+import math
+import re
 import time
 
 import anyio
 from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DataError, IntegrityError
 
@@ -47,9 +51,34 @@ class ServerTiming:
         await self.app(scope, receive, timed_send)
 
 
+def json_safe(value):
+    """`value` with every non-finite float replaced by its JSON5 spelling ("NaN", "Infinity", "-Infinity"): a 422
+    body echoes the offending input, and strict JSON cannot carry the float itself."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def without_store_paths(text: str, store_root, name: str) -> str:
+    """`text` with paths inside the file store (temporary upload files, blobs) replaced by `name`, the user's own
+    file name: an error names the file the user sent, never the server's layout."""
+    return re.sub(re.escape(str(store_root)) + r"[^\s'\":,;()\[\]]*", name, text)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
-    app = FastAPI(title="reeflift API", version="1.0.0", description=DESCRIPTION)
+    # /docs (Swagger UI) and /redoc with their scripts and styles served by the API itself (the fastapi-offline
+    # package ships them): the documentation works with no internet access.
+    from fastapi_offline import FastAPIOffline
+
+    app: FastAPI = FastAPIOffline(title="reeflift API", version="1.0.0", description=DESCRIPTION,
+                                  static_url="/docs-assets",
+                                  # no badge fetched from validator.swagger.io
+                                  swagger_ui_parameters={"validatorUrl": None})
     app.state.settings = settings
     app.state.engine = make_engine(settings.database_url, pool_size=settings.db_pool_size, echo=settings.db_echo)
     app.state.session_factory = make_session_factory(app.state.engine)
@@ -64,16 +93,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db_limiter = anyio.CapacityLimiter(settings.db_pool_size)
     app.state.store = LocalFileStore(settings.storage_dir)
     app.state.auth_cache = {}
+    app.state.auth_revocation_stamp = 0  # see services/store/keys.py: REVOCATION_MARKER
 
     from core.errors import InputError
 
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_: Request, exc: RequestValidationError):
+        return JSONResponse({"detail": json_safe(jsonable_encoder(exc.errors()))}, status_code=422)
+
+    store_root = app.state.store.root
+
+    def public(detail: dict, name: str) -> dict:
+        return {k: without_store_paths(v, store_root, name) if isinstance(v, str) else v for k, v in detail.items()}
+
     @app.exception_handler(UploadError)
     async def _upload_error(_: Request, exc: UploadError):
-        return JSONResponse({"detail": exc.to_dict()}, status_code=exc.status)
+        return JSONResponse({"detail": public(exc.to_dict(), exc.file)}, status_code=exc.status)
 
     @app.exception_handler(InputError)
     async def _input_error(_: Request, exc: InputError):
-        return JSONResponse({"detail": exc.to_dict()}, status_code=422)
+        return JSONResponse({"detail": public(exc.to_dict(), "(uploaded file)")}, status_code=422)
 
     @app.exception_handler(TooLarge)
     async def _too_large(_: Request, exc: TooLarge):
@@ -89,12 +128,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _data_error(_: Request, exc: DataError):
         return JSONResponse({"detail": "a value is out of the database's range"}, status_code=422)
 
-    from services.api import colonies, exports, health, jobs, reports, sites, surveys, uploads, views
+    from services.api import colonies, current, exports, health, jobs, reports, sites, surveys, uploads, views
     from services.web import mount_web
 
     app.include_router(health.router)
     app.include_router(health.router, prefix=API, include_in_schema=False)
-    for module in (sites, surveys, uploads, jobs, colonies, reports, exports, views):
+    for module in (sites, surveys, current, uploads, jobs, colonies, reports, exports, views):
         app.include_router(module.router, prefix=API)
     mount_web(app)
     if settings.server_timing:

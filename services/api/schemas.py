@@ -4,7 +4,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, computed_field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PlainSerializer, computed_field
 
 JobKind = Literal["pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate"]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
@@ -22,6 +22,17 @@ def Text(max_length: int, min_length: int = 0):  # noqa: N802 - a type factory
 
 
 Name = Text(200, 1)
+
+
+def utc_iso(value: dt.datetime) -> str:
+    """ISO 8601 in UTC with `Z`. A naive value is UTC already (SQLite keeps no zone; the store writes UTC)."""
+    if value.tzinfo is None:
+        value = value.replace(tzinfo=dt.timezone.utc)
+    return value.astimezone(dt.timezone.utc).isoformat().replace("+00:00", "Z")
+
+
+# Every timestamp a response carries: UTC, `Z`, whichever database it came from.
+UtcDateTime = Annotated[dt.datetime, PlainSerializer(utc_iso, return_type=str, when_used="json")]
 
 
 class _In(BaseModel):
@@ -59,7 +70,7 @@ class SiteOut(_Out):
     region: str | None
     latitude: float | None
     longitude: float | None
-    created_at: dt.datetime
+    created_at: UtcDateTime
 
 
 # ---------------------------------------------------------------------------------------- surveys
@@ -102,12 +113,27 @@ class SurveyOut(_Out):
     metres_per_unit: float | None = Field(None, description="metres per mesh unit; null = unknown")
     metres_per_unit_source: str | None = Field(
         None, description='"user" (set on the API), "cameras:..." (read from the camera file) or null')
-    created_at: dt.datetime
+    created_at: UtcDateTime
 
     @computed_field(description='"m" when the scale is known, "model" when not: the unit of every colony figure')
     @property
     def units(self) -> Literal["m", "model"]:
         return "m" if self.metres_per_unit is not None else "model"
+
+
+class CurrentResultChoice(_In):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"job_id": 7}]})
+    job_id: int | None = Field(..., ge=1, le=2**31 - 1,
+                               description="a succeeded pipeline job of the survey; null: its latest (the default)")
+
+
+class CurrentResult(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{"survey_id": 3, "job_id": 7, "chosen": False,
+                                                               "n_colonies": 44}]})
+    survey_id: int
+    job_id: int | None = Field(description="the job whose colonies are the survey's result; null: no result yet")
+    chosen: bool = Field(description="true: picked with PUT; false: the latest succeeded pipeline job")
+    n_colonies: int
 
 
 class SurveyDeleted(BaseModel):
@@ -125,7 +151,7 @@ class SurveyFileOut(_Out):
     size: int
     warnings: list[str]
     meta: dict[str, Any] = {}
-    created_at: dt.datetime
+    created_at: UtcDateTime
 
 
 class UploadOut(BaseModel):
@@ -198,9 +224,9 @@ class JobOut(_Out):
     attempts: int
     cancel_requested: bool
     worker_id: str | None = None
-    created_at: dt.datetime
-    started_at: dt.datetime | None
-    finished_at: dt.datetime | None
+    created_at: UtcDateTime
+    started_at: UtcDateTime | None
+    finished_at: UtcDateTime | None
 
 
 class JobList(BaseModel):
@@ -349,7 +375,7 @@ class ReportOut(_Out):
     report: dict[str, Any]
     has_markdown: bool = False
     plots: list[str] = []
-    created_at: dt.datetime
+    created_at: UtcDateTime
 
 
 class Health(BaseModel):

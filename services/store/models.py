@@ -17,6 +17,7 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
 )
+from sqlalchemy.types import TypeDecorator
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 # BIGINT ids in PostgreSQL; INTEGER (rowid alias, autoincrement) in SQLite.
@@ -45,19 +46,39 @@ def utcnow() -> dt.datetime:
     return dt.datetime.now(dt.timezone.utc)
 
 
+class UtcDateTime(TypeDecorator):
+    """`DateTime(timezone=True)` that stores every aware value as UTC: SQLite keeps no zone and would otherwise
+    keep a +10:00 wall-clock time as if it were UTC. (Naive values are taken as UTC already.)"""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value, dialect):
+        if isinstance(value, dt.datetime) and value.tzinfo is not None:
+            return value.astimezone(dt.timezone.utc)
+        return value
+
+
 class Base(DeclarativeBase):
     type_annotation_map = {dict: JSON, list: JSON}
 
 
+# Ids are never handed out twice (job params and API clients refer to rows by id): SQLite's AUTOINCREMENT
+# (without it a deleted row's id comes back); PostgreSQL's SERIAL/BIGSERIAL sequences already never go back.
+NEVER_REUSE_IDS = {"sqlite_autoincrement": True}
+
+
 class Lab(Base):
     __tablename__ = "labs"
+    __table_args__ = NEVER_REUSE_IDS
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
-    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
 
 
 class ApiKey(Base):
     __tablename__ = "api_keys"
+    __table_args__ = NEVER_REUSE_IDS
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     lab_id: Mapped[int] = mapped_column(ForeignKey("labs.id", ondelete="CASCADE"), index=True)
     key_hash: Mapped[str] = mapped_column(String(64), unique=True)  # sha256 hex of the token
@@ -65,25 +86,25 @@ class ApiKey(Base):
     role: Mapped[str] = mapped_column(String(8))
     name: Mapped[str | None] = mapped_column(String(200))
     revoked: Mapped[bool] = mapped_column(Boolean, default=False)
-    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
     lab: Mapped[Lab] = relationship()
 
 
 class Site(Base):
     __tablename__ = "sites"
-    __table_args__ = (UniqueConstraint("lab_id", "name", name="uq_sites_lab_name"),)
+    __table_args__ = (UniqueConstraint("lab_id", "name", name="uq_sites_lab_name"), NEVER_REUSE_IDS)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     lab_id: Mapped[int] = mapped_column(ForeignKey("labs.id", ondelete="CASCADE"), index=True)
     name: Mapped[str] = mapped_column(String(200))
     region: Mapped[str | None] = mapped_column(String(200))
     latitude: Mapped[float | None] = mapped_column(Float)
     longitude: Mapped[float | None] = mapped_column(Float)
-    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
 
 
 class Survey(Base):
     __tablename__ = "surveys"
-    __table_args__ = (Index("ix_surveys_site_date", "site_id", "date"),)
+    __table_args__ = (Index("ix_surveys_site_date", "site_id", "date"), NEVER_REUSE_IDS)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
     name: Mapped[str] = mapped_column(String(200))
@@ -93,7 +114,11 @@ class Survey(Base):
     # Metres per mesh unit (core/units.py); None = unknown. Source: "user", or "cameras" (the camera file's).
     metres_per_unit: Mapped[float | None] = mapped_column(Float)
     metres_per_unit_source: Mapped[str | None] = mapped_column(String(64))
-    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # The job whose colonies are the survey's result, chosen with PUT /surveys/{id}/current; NULL: the latest
+    # succeeded colony-producing job (services/api/current.py). (use_alter: surveys and jobs refer to each other.)
+    current_job_id: Mapped[int | None] = mapped_column(
+        ForeignKey("jobs.id", ondelete="SET NULL", use_alter=True, name="fk_surveys_current_job_id"))
+    created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
     site: Mapped[Site] = relationship()
 
 
@@ -104,6 +129,7 @@ class SurveyFile(Base):
     __table_args__ = (
         Index("ix_survey_files_survey_kind", "survey_id", "kind", "name"),
         Index("ix_survey_files_sha256", "sha256"),
+        NEVER_REUSE_IDS,
     )
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
     survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
@@ -115,7 +141,7 @@ class SurveyFile(Base):
     size: Mapped[int] = mapped_column(BigInteger)
     warnings: Mapped[list] = mapped_column(JSON, default=list)
     meta: Mapped[dict] = mapped_column(JSON, default=dict)
-    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
 
 
 class Job(Base):
@@ -123,6 +149,7 @@ class Job(Base):
     __table_args__ = (
         Index("ix_jobs_survey_created", "survey_id", "id"),
         Index("ix_jobs_state", "state"),
+        NEVER_REUSE_IDS,
     )
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
@@ -137,10 +164,10 @@ class Job(Base):
     attempts: Mapped[int] = mapped_column(Integer, default=1)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     worker_id: Mapped[str | None] = mapped_column(String(200))
-    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    started_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
-    finished_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
-    updated_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
+    created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
+    started_at: Mapped[dt.datetime | None] = mapped_column(UtcDateTime)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(UtcDateTime)
+    updated_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow, onupdate=utcnow)
 
 
 class Colony(Base):
@@ -160,6 +187,7 @@ class Colony(Base):
         Index("ix_colonies_height_id", "height", "id"),
         Index("ix_colonies_survey_class", "survey_id", "class_name"),
         Index("ix_colonies_job", "job_id"),
+        NEVER_REUSE_IDS,
     )
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
     survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
@@ -189,14 +217,14 @@ class Colony(Base):
     n_views: Mapped[int | None] = mapped_column(Integer)
     n_faces: Mapped[int | None] = mapped_column(Integer)
     footprint: Mapped[list | None] = mapped_column(JSON)  # [[x, y], ...] ring in site coordinates
-    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
 
 
 class Detection(Base):
     """A 2D detection of a named detection set (uploaded COCO results, or written by a detect job)."""
 
     __tablename__ = "detections"
-    __table_args__ = (Index("ix_detections_survey_set", "survey_id", "set_name"),)
+    __table_args__ = (Index("ix_detections_survey_set", "survey_id", "set_name"), NEVER_REUSE_IDS)
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
     survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
     set_name: Mapped[str] = mapped_column(String(200))
@@ -218,6 +246,7 @@ class DetectionLift(Base):
         Index("ix_lifts_colony", "colony_id"),
         Index("ix_lifts_detection", "detection_id"),
         Index("ix_lifts_job", "job_id"),
+        NEVER_REUSE_IDS,
     )
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
     detection_id: Mapped[int] = mapped_column(ForeignKey("detections.id", ondelete="CASCADE"))
@@ -233,6 +262,7 @@ class DetectionLift(Base):
 
 class EvaluationReport(Base):
     __tablename__ = "evaluation_reports"
+    __table_args__ = NEVER_REUSE_IDS
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), unique=True)
     survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"), index=True)
@@ -244,4 +274,4 @@ class EvaluationReport(Base):
     # Paths of the Markdown report and PNG plots: absolute, or relative to the storage dir.
     md_path: Mapped[str | None] = mapped_column(String(1000))
     png_paths: Mapped[list] = mapped_column(JSON, default=list)
-    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)

@@ -137,3 +137,47 @@ def test_revoked_key_is_refused(client, session_factory):
         row.revoked = True
         s.commit()
     assert client.get(f"{API}/sites", headers=H(token)).status_code == 401
+
+
+def _raw_json(client, method, url, body: str, headers):
+    """A JSON body as written (Python's JSON reader, like the server's, accepts NaN and Infinity)."""
+    return client.request(method, url, content=body.encode(), headers={**headers, "Content-Type": "application/json"})
+
+
+def test_non_finite_numbers_are_422_naming_the_field(client, aw, new_survey):
+    site_id, sid = new_survey()
+    cases = [
+        ("POST", f"{API}/sites", '{"name": "nan-site", "latitude": NaN}', "latitude"),
+        ("POST", f"{API}/sites", '{"name": "inf-site", "longitude": -Infinity}', "longitude"),
+        ("POST", f"{API}/sites", '{"name": NaN}', "name"),
+        ("PATCH", f"{API}/sites/{site_id}", '{"latitude": Infinity}', "latitude"),
+        ("POST", f"{API}/sites/{site_id}/surveys", '{"name": "s", "date": NaN}', "date"),
+        ("PATCH", f"{API}/surveys/{sid}", '{"date": Infinity}', "date"),
+        ("POST", f"{API}/surveys/{sid}/jobs", '{"kind": "pipeline", "params": {"tau_merge": NaN}}', "tau_merge"),
+    ]
+    for method, url, body, field in cases:
+        r = _raw_json(client, method, url, body, aw)
+        assert r.status_code == 422, (method, url, body, r.status_code, r.text)
+        detail = r.json()["detail"]
+        assert any(field in d["loc"] for d in detail), (body, detail)
+    assert client.get(f"{API}/sites/{site_id}", headers=aw).json()["latitude"] is None  # nothing stored
+
+
+def test_ids_are_never_reused(client, aw, ar, new_survey):
+    """SQLite reuses the largest id after a delete unless the table is AUTOINCREMENT; job params and clients
+    refer to rows by id, so a deleted row's id must never name a new row (of this lab or another)."""
+    import data
+
+    first = client.post(f"{API}/sites", json={"name": "reuse-1"}, headers=aw).json()["id"]
+    assert client.delete(f"{API}/sites/{first}", headers=aw).status_code == 204
+    second = client.post(f"{API}/sites", json={"name": "reuse-2"}, headers=aw).json()["id"]
+    assert second > first
+    _, sid = new_survey()
+    put = lambda: client.put(f"{API}/surveys/{sid}/mesh", files={"file": ("m.ply", data.PLY_LABELLED)},  # noqa: E731
+                             headers=aw).json()["id"]
+    ids = [put() for _ in range(3)]  # each upload replaces (deletes) the previous row
+    assert ids == sorted(set(ids)), ids
+    sv = client.post(f"{API}/sites/{second}/surveys", json={"name": "x", "date": "2024-01-01"}, headers=aw).json()["id"]
+    assert client.delete(f"{API}/surveys/{sv}", headers=aw).json()["deleted"]
+    sv2 = client.post(f"{API}/sites/{second}/surveys", json={"name": "y", "date": "2024-01-01"}, headers=aw).json()["id"]
+    assert sv2 > sv
