@@ -15,3 +15,10 @@ class InputError(ValueError):
 
     def to_dict(self) -> dict:
         return {"file": self.source, "element": self.element, "problem": self.problem}
+
+
+class Cancelled(RuntimeError):
+    """The caller's `should_cancel()` returned True: work stopped between batches (nothing half-written).
+
+    The one cancellation exception of the project: core stages (pipeline, consensus, detector training and
+    prediction, Frustum PointNet) raise it and the worker's job context raises a subclass."""

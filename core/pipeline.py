@@ -8,13 +8,10 @@ from typing import Callable
 import numpy as np
 
 from core.boxes import Detections2D
+from core.errors import Cancelled
 from core.lifting.colony import Colony
 
 METHODS = ("base", "refine1", "refine2", "consensus")
-
-
-class Cancelled(Exception):
-    """Raised when `should_cancel()` returns True between batches."""
 
 
 def _score(scores: np.ndarray, n_views: int) -> float:

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from core.errors import InputError
+from core.errors import Cancelled, InputError  # noqa: F401 - Cancelled re-exported for callers
 
 from .checkpoint import (
     checkpoint_vocabulary, check_vocabulary, load_checkpoint, resolve_device, save_checkpoint, vocabulary_dict,
@@ -30,10 +30,6 @@ from .surveyview import SurveyLike, split_image_ids
 
 ProgressFn = Callable[[float, str], None]
 CancelFn = Callable[[], bool]
-
-
-class Cancelled(RuntimeError):
-    """Raised between batches when `should_cancel()` returns True. The last checkpoint written stays valid."""
 
 
 @dataclass

@@ -22,15 +22,12 @@ from core.fpointnet.encoding import box_corners
 from core.fpointnet.frustum import FrustumBuilder, frame_azimuth, from_frame, point_label_index
 from core.fpointnet.model import FrustumPointNetV1, decode_boxes
 from core.fpointnet.pointcloud import PointCloud, mesh_point_cloud
+from core.errors import Cancelled  # noqa: F401 - raised here, re-exported for callers
 from core.fpointnet.train import pick_device
 
 ProgressFn = Callable[[float, str], None]
 CancelFn = Callable[[], bool]
 METHOD_NAME = "fpointnet"
-
-
-class Cancelled(Exception):
-    """should_cancel() returned True."""
 
 
 @dataclass

@@ -35,6 +35,7 @@ from scipy.sparse import csgraph
 
 from core.boxes import Detections2D
 from core.cameras import Camera
+from core.errors import Cancelled
 from core.lifting.lift import cast_box_samples, grid_offsets
 from core.lifting.refine import faces_aabb
 from core.mesh import Mesh
@@ -316,7 +317,6 @@ def consensus_colonies(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Came
     params = params or ConsensusParams()
     prog = progress or (lambda f, s: None)
     cancel = should_cancel or (lambda: False)
-    from core.pipeline import Cancelled
 
     n = len(dets)
     if n == 0:

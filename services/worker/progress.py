@@ -10,7 +10,7 @@ the job over (or it was cancelled / finished), the write matches no row and the 
 `lost`, which makes `should_cancel()` true so the stale execution stops.
 
 A heartbeat thread bumps `jobs.updated_at` every `heartbeat` seconds while the job runs; a job whose
-heartbeat is older than REEFLIFT_JOB_STALE_SECONDS is re-queued by the reaper (tasks.reap_stale_jobs).
+heartbeat is older than REEFLIFT_JOB_STALE_SECONDS is re-queued by the reaper (services.worker.reaper).
 """
 from __future__ import annotations
 
@@ -21,11 +21,12 @@ from typing import Callable
 
 from sqlalchemy import select, update
 
+from core.errors import Cancelled
 from services.store.models import Job, utcnow
 from services.worker import db
 
 
-class JobCancelled(Exception):
+class JobCancelled(Cancelled):
     """Raised by `ctx.check()` / progress callbacks when the job's cancellation was requested."""
 
 
@@ -33,7 +34,7 @@ class OwnershipLost(Exception):
     """Another execution owns the job now (redelivery after this one was presumed dead)."""
 
 
-def _stamp() -> str:
+def stamp() -> str:
     return dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
 
 
@@ -114,7 +115,7 @@ class JobContext:
 
     def log(self, message: str, flush: bool = False) -> None:
         with self._lock:
-            self._pending_log.append(f"{_stamp()} {message.rstrip()}\n")
+            self._pending_log.append(f"{stamp()} {message.rstrip()}\n")
         if flush:
             self.flush(force=True)
 
@@ -135,14 +136,24 @@ class JobContext:
         if self._stage is not None and self._stage not in self.stage_times:
             self.stage_times[self._stage] = time.perf_counter() - self._stage_started
 
-    def stage(self, name: str, start: float, end: float, check_cancel: bool = True) -> Callable:
-        """Enter stage `name` spanning [start, end] of the overall fraction; returns its progress callable."""
+    def rename_stage(self, name: str) -> None:
+        """Call the current stage `name` from now on (sub-stages a core function reports), fraction unchanged."""
         self._close_stage()
         with self._lock:
             self._stage = name
             self._stage_dirty = True
             self._stage_started = time.perf_counter()
-            self._pending_log.append(f"{_stamp()} stage {name}\n")
+            self._pending_log.append(f"{stamp()} stage {name}\n")
+
+    def resume_at(self, fraction: float) -> None:
+        """Continue a job another execution context advanced (fan-out chunks) from its stored fraction."""
+        with self._lock:
+            self._fraction = max(self._fraction, float(fraction))
+            self._written_fraction = max(self._written_fraction, self._fraction)
+
+    def stage(self, name: str, start: float, end: float, check_cancel: bool = True) -> Callable:
+        """Enter stage `name` spanning [start, end] of the overall fraction; returns its progress callable."""
+        self.rename_stage(name)
         self.set_progress(start)
         self.flush(force=True)
         if check_cancel:

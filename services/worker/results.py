@@ -17,7 +17,7 @@ from sqlalchemy import delete, insert, update
 from sqlalchemy.orm import Session
 
 from services.store.models import Colony, Detection, DetectionLift, EvaluationReport, Job, utcnow
-from services.worker.progress import OwnershipLost, _stamp
+from services.worker.progress import OwnershipLost, stamp
 
 # Colony column <- accepted measurement keys (first present wins).
 _MEASURES = {
@@ -117,7 +117,7 @@ def finish_job(session: Session, job_id: int, token: str, *, survey_id: int, sit
             update(Job).where(Job.id == job_id, Job.worker_id == token, Job.state == "running",
                               Job.cancel_requested.is_(False))
             .values(state="succeeded", progress=1.0, stage="done", finished_at=utcnow(), updated_at=utcnow(),
-                    error=None, traceback=None, log=Job.log + f"{_stamp()} {message}\n"))
+                    error=None, traceback=None, log=Job.log + f"{stamp()} {message}\n"))
         if res.rowcount != 1:
             raise OwnershipLost(f"job {job_id}: not running under this execution any more")
         if colonies is not None:

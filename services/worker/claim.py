@@ -1,0 +1,155 @@
+"""Claiming a job and fencing its writes.
+
+Claiming is a compare-and-swap on the job row (state, worker_id): the winner writes a fresh execution
+token into `worker_id`, and every later write of the execution (progress, results, final state) is
+fenced by that token. So:
+
+- a job that already succeeded / failed / was cancelled is acknowledged without work;
+- a job with `cancel_requested` is marked cancelled;
+- a redelivered message whose job is `running` with a fresh heartbeat (another execution is alive)
+  is retried later (it takes over once the heartbeat is stale, or finds the job finished);
+- a job whose worker died (heartbeat older than REEFLIFT_JOB_STALE_SECONDS) is taken over: by the
+  broker's redelivery (acks_late) or by the reaper thread every worker runs (services.worker.reaper).
+"""
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import os
+import socket
+import traceback
+import uuid
+from typing import Callable
+
+from celery.exceptions import SoftTimeLimitExceeded
+from sqlalchemy import update
+
+from core.errors import Cancelled, InputError
+from services.store.models import Job, utcnow
+from services.worker import db
+from services.worker.app import stale_seconds
+from services.worker.progress import JobContext, OwnershipLost, stamp
+
+log = logging.getLogger("reeflift.worker")
+
+FINISHED = ("succeeded", "failed", "cancelled")
+
+
+def aware(t: dt.datetime | None) -> dt.datetime | None:
+    """SQLite hands back naive datetimes; every stored time is UTC."""
+    if t is not None and t.tzinfo is None:
+        return t.replace(tzinfo=dt.timezone.utc)
+    return t
+
+
+def age_s(t: dt.datetime | None, now: dt.datetime | None = None) -> float:
+    return ((now or utcnow()) - aware(t)).total_seconds() if t is not None else 1e9
+
+
+def new_token(hostname: str | None) -> str:
+    return f"{hostname or socket.gethostname()}/{os.getpid()}/{uuid.uuid4().hex[:8]}"[:200]
+
+
+def claim(job_id: int, hostname: str | None = None) -> tuple[str, str | None, Job | None]:
+    """("run", token, job) when this execution now owns the job; ("done", None, job) when there is
+    nothing to do; ("busy", None, job) when another live execution holds it."""
+    with db.session() as s:
+        job = s.get(Job, job_id)
+        if job is None:
+            return "done", None, None
+        if job.state in FINISHED:
+            return "done", None, job
+        if job.cancel_requested:
+            s.execute(update(Job).where(Job.id == job_id, Job.state.notin_(FINISHED)).values(
+                state="cancelled", finished_at=utcnow(), updated_at=utcnow(),
+                log=Job.log + f"{stamp()} cancelled before it started\n"))
+            s.commit()
+            return "done", None, job
+        redelivered = job.state == "running"
+        if redelivered and age_s(job.updated_at) < stale_seconds():
+            return "busy", None, job
+        token = new_token(hostname)
+        cond = [Job.id == job_id, Job.state == job.state, Job.cancel_requested.is_(False)]
+        cond.append(Job.worker_id.is_(None) if job.worker_id is None else Job.worker_id == job.worker_id)
+        note = (f"worker {job.worker_id} lost; resumed by {token}" if redelivered else f"started on {token}")
+        values = dict(state="running", worker_id=token, updated_at=utcnow(), log=Job.log + f"{stamp()} {note}\n")
+        if not redelivered or job.started_at is None:
+            values["started_at"] = utcnow()
+        if redelivered:
+            values["stage"] = "restarting"
+        res = s.execute(update(Job).where(*cond).values(**values))
+        s.commit()
+        if res.rowcount != 1:
+            return "busy", None, job
+        s.refresh(job)
+        s.expunge(job)
+        return "run", token, job
+
+
+def mark_end(job_id: int, token: str, state: str, error: str | None = None, tb: str | None = None,
+             message: str | None = None) -> bool:
+    """Final state of a failed or cancelled execution, fenced by its token. True when it was written."""
+    values = dict(state=state, finished_at=utcnow(), updated_at=utcnow())
+    if error is not None:
+        values["error"] = error[:10000]
+    if tb is not None:
+        values["traceback"] = tb[-50000:]
+    text = message or (f"{state}: {error}" if error else state)
+    values["log"] = Job.log + f"{stamp()} {text}\n" + (tb if tb else "")
+    with db.session() as s:
+        res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == token, Job.state == "running")
+                        .values(**values))
+        s.commit()
+    return res.rowcount == 1
+
+
+def is_cancel(exc: BaseException) -> bool:
+    return isinstance(exc, Cancelled)
+
+
+def error_text(exc: BaseException) -> str:
+    if isinstance(exc, InputError):
+        return f"input error: {exc}"
+    if isinstance(exc, SoftTimeLimitExceeded):
+        return "time limit exceeded"
+    msg = str(exc) or repr(exc)
+    return f"{type(exc).__name__}: {msg}"
+
+
+def heartbeat_s() -> float:
+    return max(0.5, min(10.0, stale_seconds() / 4))
+
+
+def new_context(job_id: int, token: str) -> JobContext:
+    return JobContext(job_id, token, heartbeat=heartbeat_s())
+
+
+def run_guarded(job_id: int, token: str, fn: Callable[[JobContext], None], *, ctx: JobContext | None = None,
+                cleanup: Callable[[], None] | None = None) -> str:
+    """Run fn(ctx) and turn its outcome into the job's final state (fenced by token): "succeeded",
+    "failed", "cancelled" or "lost" (another execution owns the job; nothing written)."""
+    ctx = ctx or new_context(job_id, token)
+    outcome = "succeeded"
+    try:
+        with ctx:
+            fn(ctx)
+    except OwnershipLost as exc:
+        log.warning("job %s: %s", job_id, exc)
+        outcome = "lost"
+    except BaseException as exc:  # noqa: BLE001 - every failure must land in the job row
+        if is_cancel(exc) or ctx.cancel_seen or (ctx.should_cancel() and not ctx.lost):
+            ctx.flush(force=True)
+            mark_end(job_id, token, "cancelled", message="cancelled")
+            outcome = "cancelled"
+        elif ctx.lost:
+            outcome = "lost"
+        else:
+            ctx.flush(force=True)
+            mark_end(job_id, token, "failed", error=error_text(exc), tb=traceback.format_exc())
+            outcome = "failed"
+            if not isinstance(exc, Exception):
+                raise
+    finally:
+        if cleanup is not None:
+            cleanup()
+    return outcome

@@ -1,0 +1,134 @@
+"""What several job handlers share: the survey folder, stored detection sets, checkpoints, results."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy import delete, select
+
+from core.errors import InputError
+from services.store.models import Detection, Job, Survey, SurveyFile
+from services.worker import db
+from services.worker.materialize import load_materialized, materialize_survey
+from services.worker.progress import JobContext
+from services.worker.results import finish_job
+
+
+def survey_site(job: Job) -> tuple[int, int]:
+    """(survey id, site id) of the job; InputError when the survey is gone."""
+    with db.session() as s:
+        site_id = s.scalar(select(Survey.site_id).where(Survey.id == job.survey_id))
+    if site_id is None:
+        raise InputError("survey", str(job.survey_id), "the survey no longer exists")
+    return job.survey_id, site_id
+
+
+def materialize(ctx: JobContext, job: Job, scratch: Path, load: bool = True):
+    """(Materialized folder, loaded core Survey or None) of the job's survey under `scratch`."""
+    p = ctx.stage("materialize", ctx.fraction, ctx.fraction + 0.05)
+    with db.session() as s:
+        m = materialize_survey(s, db.store(), job.survey_id, scratch / "survey")
+    ctx.log(f"survey folder: {len(m.images)} images at {m.root}")
+    if not load:
+        return m, None
+    survey = load_materialized(m)
+    for w in survey.warnings[:20]:
+        ctx.log(f"warning: {w}")
+    p(1.0)
+    return m, survey
+
+
+def image_index(survey) -> dict[str, int]:
+    """image name / base name / stem -> image id of the survey."""
+    out: dict[str, int] = {}
+    for iid, info in survey.images.items():
+        name = str(info.file_name)
+        base = name.replace("\\", "/").rsplit("/", 1)[-1]
+        for key in (Path(base).stem, base, name):
+            out[key] = int(iid)
+    return out
+
+
+def load_detection_set(survey_id: int, set_name: str, survey):
+    """(Detections2D, detection row ids (N,), n_unmatched) of a stored detection set.
+
+    Rows are read in a canonical order (image name, score descending, box) so that the set, not the
+    order in which its rows were written (fan-out chunks finish in any order), decides the result."""
+    from core.boxes import Detections2D
+
+    with db.session() as s:
+        rows = s.execute(select(Detection.id, Detection.image_name, Detection.class_id, Detection.x0, Detection.y0,
+                                Detection.x1, Detection.y1, Detection.score)
+                         .where(Detection.survey_id == survey_id, Detection.set_name == set_name)
+                         .order_by(Detection.image_name, Detection.score.desc(), Detection.x0, Detection.y0,
+                                   Detection.x1, Detection.y1, Detection.class_id, Detection.id)).all()
+    idx = image_index(survey)
+    keep, unmatched = [], 0
+    for r in rows:
+        name = str(r.image_name)
+        base = name.replace("\\", "/").rsplit("/", 1)[-1]
+        iid = idx.get(name, idx.get(base, idx.get(Path(base).stem)))
+        if iid is None:
+            unmatched += 1
+            continue
+        keep.append((r.id, iid, r.class_id, r.x0, r.y0, r.x1, r.y1, r.score))
+    if not keep:
+        return Detections2D.empty(), np.zeros(0, np.int64), unmatched
+    a = np.array(keep, dtype=np.float64)
+    dets = Detections2D(a[:, 1].astype(np.int64), a[:, 2].astype(np.int64), a[:, 3:7], a[:, 7])
+    return dets, np.array([k[0] for k in keep], dtype=np.int64), unmatched
+
+
+def pipeline_progress(ctx: JobContext, start: float, end: float):
+    """progress(fraction, stage) for core.pipeline: its stage names become the job's stage."""
+    sub = ctx.stage("lift", start, end)
+    state = {"stage": "lift"}
+
+    def progress(fraction: float, message: str | None = None) -> None:
+        name = (message or "").split(" ")[0] if message else None
+        if name and name != state["stage"] and name.isidentifier() and len(name) < 40:
+            state["stage"] = name
+            ctx.rename_stage(name)
+        sub(fraction, message)
+
+    return progress
+
+
+def lifts(colonies, det_ids: np.ndarray) -> list[tuple[int, list[float], int]]:
+    """(detection row id, box, colony index) for every detection that supports a colony.
+    core.pipeline returns no per-detection lifted boxes, so the colony's box is recorded."""
+    out = []
+    for ci, c in enumerate(colonies):
+        for di in np.asarray(c.detection_indices, dtype=np.int64):
+            if 0 <= di < len(det_ids):
+                out.append((int(det_ids[di]), [float(v) for v in c.box], ci))
+    return out
+
+
+def checkpoint_file(job: Job, kind: str, param: str, ident) -> SurveyFile:
+    """The survey's `kind` file with id `ident` (None: the latest one); `param` names it in errors."""
+    with db.session() as s:
+        q = select(SurveyFile).where(SurveyFile.survey_id == job.survey_id, SurveyFile.kind == kind)
+        if ident is not None:
+            try:
+                q = q.where(SurveyFile.id == int(ident))
+            except (TypeError, ValueError):
+                raise InputError("params", param, f"not a file id: {ident!r}") from None
+        f = s.scalars(q.order_by(SurveyFile.id.desc()).limit(1)).first()
+    if f is None:
+        raise InputError("params", param, f"the survey has no {kind} file" + (f" with id {ident}" if ident else ""))
+    return f
+
+
+def store_checkpoint(ctx: JobContext, job: Job, path: Path, kind: str) -> None:
+    """Store a trained checkpoint as the survey's `kind` file and finish the job."""
+    ctx.check()
+    store = db.store()
+    sha, size = store.put_file(path, path.name)
+    survey_id, site_id = survey_site(job)
+    with db.session() as s:
+        s.execute(delete(SurveyFile).where(SurveyFile.survey_id == job.survey_id, SurveyFile.kind == kind))
+        s.add(SurveyFile(survey_id=job.survey_id, kind=kind, name=kind, original_name=f"job{job.id}-{path.name}",
+                         sha256=sha, size=size, warnings=[], meta={"job_id": job.id}))
+        finish_job(s, job.id, ctx.token, survey_id=survey_id, site_id=site_id,
+                   message=f"finished: {kind} stored ({size} bytes)")

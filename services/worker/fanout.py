@@ -1,0 +1,210 @@
+"""Detection over many images fans out: a chord of `reeflift.detect_chunk` tasks (gpu queue), each writing
+its images' detection rows (idempotently: delete that chunk's images' rows, insert), then
+`reeflift.detect_done` (cpu queue) finishes the job or continues the pipeline. Every write is fenced by
+the execution token of the job that fanned out."""
+from __future__ import annotations
+
+import json
+import os
+import traceback
+import uuid
+from pathlib import Path
+
+from celery import chord
+from sqlalchemy import delete, func, insert, select, update
+
+from services.store.models import Detection, Job, SurveyFile, utcnow
+from services.worker import db
+from services.worker.app import app
+from services.worker.claim import error_text, is_cancel, mark_end, new_context, run_guarded
+from services.worker.common import checkpoint_file, image_index, materialize, survey_site
+from services.worker.materialize import job_scratch, load_materialized, materialize_survey, remove_scratch
+from services.worker.progress import JobContext, OwnershipLost, stamp
+from services.worker.results import finish_job
+
+
+def chunk_size() -> int:
+    return max(1, int(os.environ.get("REEFLIFT_DETECT_CHUNK", "16")))
+
+
+def set_name_for(job: Job) -> str:
+    return str((job.params or {}).get("name") or f"job{job.id}-detector")[:200]
+
+
+def _detect_end(then: str) -> float:
+    return 0.5 if then == "pipeline" else 0.95
+
+
+def start_detection(ctx: JobContext, job: Job, scratch: Path, then: str):
+    """Detect on the survey's images (params.split: test/train/all, default all), in parallel chunks.
+    then: "detect" (finish the job with the set) or "pipeline" (lift the new set)."""
+    ckpt = checkpoint_file(job, "detector_checkpoint", "detector", (job.params or {}).get("detector"))
+    _, survey = materialize(ctx, job, scratch)
+    from core.detection.surveyview import split_image_ids
+
+    split = (job.params or {}).get("split", "all")
+    ids = split_image_ids(survey, split) if split != "all" else sorted(survey.images)
+    names = [survey.images[i].file_name for i in ids]
+    set_name = set_name_for(job)
+    with db.session() as s:
+        s.execute(delete(Detection).where(Detection.survey_id == job.survey_id, Detection.set_name == set_name))
+        s.commit()
+    size = chunk_size()
+    chunks = [names[i:i + size] for i in range(0, len(names), size)] or [[]]
+    ctx.log(f"detection on {len(names)} images in {len(chunks)} chunk(s) of up to {size}, set {set_name!r}")
+    p = ctx.stage("detect", 0.1, _detect_end(then))
+    if len(chunks) == 1:
+        n = detect_images(job, ckpt, survey, names, set_name, progress=p, should_cancel=ctx.should_cancel)
+        ctx.log(f"{n} detections")
+        return finish_detection(ctx, job, survey, set_name, then)
+    ctx.flush(force=True)
+    header = [app.signature("reeflift.detect_chunk", args=(job.id, ctx.token, i, len(chunks), chunk, set_name, then),
+                            immutable=True, queue="gpu") for i, chunk in enumerate(chunks)]
+    chord(header)(app.signature("reeflift.detect_done", args=(job.id, ctx.token, set_name, then), immutable=True,
+                                queue="cpu"))
+    ctx.log(f"fan-out: {len(chunks)} chunk tasks queued", flush=True)
+    ctx.close()
+    return "fanout"
+
+
+def detect_images(job: Job, ckpt: SurveyFile, survey, names: list[str], set_name: str, progress=None,
+                  should_cancel=None) -> int:
+    """Run the detector on `names` and replace those images' rows of the set. Returns the rows written."""
+    from core.detection.checkpoint import load_detector
+    from core.detection.predict import predict_images
+
+    idx = image_index(survey)
+    ids = [idx[n] for n in names if n in idx]
+    with db.store().materialize(ckpt.sha256, Path(ckpt.original_name).suffix or ".pt") as path:
+        detector = load_detector(path, vocabulary=survey.vocabulary)
+        p = job.params or {}
+        dets = predict_images(detector, [(i, survey.images[i]) for i in ids],
+                              score_threshold=float(p.get("score_threshold", 0.05)), progress=progress,
+                              should_cancel=should_cancel)
+    vocab = survey.vocabulary
+    rows = []
+    for k in range(len(dets)):
+        info = survey.images[int(dets.image_ids[k])]
+        cid = int(dets.class_ids[k])
+        try:
+            cname = vocab.name(cid)
+        except Exception:
+            cname = None
+        b = dets.boxes[k]
+        rows.append({"survey_id": job.survey_id, "set_name": set_name, "image_name": str(info.file_name)[:500],
+                     "class_id": cid, "class_name": cname, "x0": float(b[0]), "y0": float(b[1]),
+                     "x1": float(b[2]), "y1": float(b[3]), "score": float(dets.scores[k])})
+    with db.session() as s:  # idempotent per chunk: this chunk's images' rows are replaced
+        for i in range(0, len(names), 500):
+            s.execute(delete(Detection).where(Detection.survey_id == job.survey_id, Detection.set_name == set_name,
+                                              Detection.image_name.in_(names[i:i + 500])))
+        for i in range(0, len(rows), 5000):
+            s.execute(insert(Detection), rows[i:i + 5000])
+        s.commit()
+    return len(rows)
+
+
+def register_detection_set(s, job: Job, set_name: str) -> None:
+    """A COCO results blob + `detections` survey file for the set, so later jobs can name it."""
+    rows = s.execute(select(Detection.image_name, Detection.class_id, Detection.x0, Detection.y0, Detection.x1,
+                            Detection.y1, Detection.score).where(Detection.survey_id == job.survey_id,
+                                                                Detection.set_name == set_name)).all()
+    results = [{"image_name": r.image_name, "category_id": r.class_id,
+                "bbox": [r.x0, r.y0, r.x1 - r.x0, r.y1 - r.y0], "score": r.score} for r in rows]
+    store = db.store()
+    temp = store.new_temp(f"{set_name}.json")
+    temp.write(json.dumps(results).encode())
+    temp.close()
+    sha = store.commit(temp)
+    s.execute(delete(SurveyFile).where(SurveyFile.survey_id == job.survey_id, SurveyFile.kind == "detections",
+                                       SurveyFile.name == set_name))
+    s.add(SurveyFile(survey_id=job.survey_id, kind="detections", name=set_name, original_name=f"{set_name}.json",
+                     sha256=sha, size=temp.size, warnings=[], meta={"n_detections": len(rows), "job_id": job.id}))
+
+
+def finish_detection(ctx: JobContext, job: Job, survey, set_name: str, then: str):
+    ctx.check()
+    if then == "pipeline":
+        from services.worker.handlers.pipeline import lift_and_store
+
+        with db.session() as s:
+            register_detection_set(s, job, set_name)
+            s.commit()
+        return lift_and_store(ctx, job, survey, set_name)
+    survey_id, site_id = survey_site(job)
+    with db.session() as s:
+        register_detection_set(s, job, set_name)
+        n = s.scalar(select(func.count()).select_from(Detection).where(
+            Detection.survey_id == job.survey_id, Detection.set_name == set_name))
+        finish_job(s, job.id, ctx.token, survey_id=survey_id, site_id=site_id,
+                   message=f"finished: {n} detections in set {set_name!r}")
+
+
+def _fenced_job(job_id: int, token: str) -> Job | None:
+    with db.session() as s:
+        job = s.get(Job, job_id)
+        if job is None or job.worker_id != token or job.state != "running":
+            return None
+        s.expunge(job)
+    return job
+
+
+def run_chunk(job_id: int, token: str, index: int, n_chunks: int, names: list[str], set_name: str,
+              then: str) -> dict:
+    """One chunk of a fanned-out detection: writes its images' detection rows. Fenced by token."""
+    job = _fenced_job(job_id, token)
+    if job is None:
+        return {"index": index, "skipped": True}
+    ctx = new_context(job_id, token)
+    scratch = job_scratch(db.store().root, job_id).with_name(f"job-{job_id}-chunk-{index}-{uuid.uuid4().hex[:6]}")
+    out = {"index": index, "n": 0}
+
+    def body(c: JobContext) -> None:
+        with db.session() as s:
+            m = materialize_survey(s, db.store(), job.survey_id, scratch)
+        survey = load_materialized(m)
+        ckpt = checkpoint_file(job, "detector_checkpoint", "detector", (job.params or {}).get("detector"))
+        out["n"] = detect_images(job, ckpt, survey, names, set_name, should_cancel=c.should_cancel)
+        c.check()
+        span = _detect_end(then) - 0.1
+        with db.session() as s:  # atomic increment: monotonic, independent of chunk order
+            least = func.min if s.bind.dialect.name == "sqlite" else func.least
+            s.execute(update(Job).where(Job.id == job_id, Job.worker_id == token, Job.state == "running").values(
+                progress=least(Job.progress + span / n_chunks, 0.95), updated_at=utcnow(),
+                log=Job.log + f"{stamp()} chunk {index + 1}/{n_chunks}: {out['n']} detections\n"))
+            s.commit()
+
+    try:
+        with ctx:
+            body(ctx)
+    except OwnershipLost:
+        return {"index": index, "skipped": True}
+    except BaseException as exc:  # noqa: BLE001
+        if is_cancel(exc) or ctx.cancel_seen:
+            mark_end(job_id, token, "cancelled", message=f"cancelled during detection chunk {index + 1}")
+        elif not ctx.lost:
+            mark_end(job_id, token, "failed", error=error_text(exc), tb=traceback.format_exc())
+        if not isinstance(exc, Exception):
+            raise
+        return {"index": index, "failed": True}
+    finally:
+        remove_scratch(scratch)
+    return out
+
+
+def run_done(job_id: int, token: str, set_name: str, then: str) -> str:
+    """After every chunk: register the set, then finish the job or lift the set (pipeline)."""
+    job = _fenced_job(job_id, token)
+    if job is None:
+        return "noop"
+    scratch = job_scratch(db.store().root, job_id)
+
+    def body(ctx: JobContext) -> None:
+        ctx.resume_at(job.progress or 0.0)
+        ctx.log("detection chunks done")
+        survey = None
+        if then == "pipeline":
+            _, survey = materialize(ctx, job, scratch)
+        finish_detection(ctx, job, survey, set_name, then)
+
+    return run_guarded(job_id, token, body, cleanup=lambda: remove_scratch(scratch))

@@ -1,0 +1,12 @@
+"""`detect`: run a stored detector checkpoint over the survey's images into a new detection set."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from services.store.models import Job
+from services.worker.fanout import start_detection
+from services.worker.progress import JobContext
+
+
+def run_detect(ctx: JobContext, job: Job, scratch: Path):
+    return start_detection(ctx, job, scratch, then="detect")

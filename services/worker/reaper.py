@@ -1,0 +1,83 @@
+"""The reaper: every worker runs a thread that re-queues running jobs whose heartbeat is stale (their
+worker died) and fails those past their hard time limit or recovered too often."""
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+
+from sqlalchemy import select, update
+
+from services.store.models import Job, utcnow
+from services.worker import db
+from services.worker.app import stale_seconds, time_limits
+from services.worker.claim import age_s
+from services.worker.progress import stamp
+
+log = logging.getLogger("reeflift.worker")
+
+
+def reap_stale_jobs(max_recoveries: int = 3) -> list[int]:
+    """Re-queue running jobs whose heartbeat is stale (their worker died); fail those past their hard
+    time limit or recovered `max_recoveries` times already. Safe to run on every worker at once
+    (compare-and-swap on the job row). Returns the re-queued job ids."""
+    from services.worker.tasks import enqueue
+
+    stale = stale_seconds()
+    now = utcnow()
+    requeued: list[int] = []
+    limits = time_limits()
+    with db.session() as s:
+        rows = s.execute(select(Job.id, Job.kind, Job.params, Job.worker_id, Job.stage, Job.updated_at, Job.started_at,
+                                Job.log).where(Job.state == "running")).all()
+        for r in rows:
+            age = age_s(r.updated_at, now)
+            limit = stale * (10 if r.stage == "detect" else 1)
+            if age < limit:
+                continue
+            hard = limits.get(r.kind, limits["pipeline"])[1]
+            ran = age_s(r.started_at, now) if r.started_at else 0
+            recoveries = (r.log or "").count("re-queued: worker lost")
+            cond = [Job.id == r.id, Job.state == "running", Job.worker_id == r.worker_id]
+            if ran > hard or recoveries >= max_recoveries:
+                why = (f"time limit of {hard} s exceeded" if ran > hard
+                       else f"worker lost {recoveries + 1} times (last {r.worker_id})")
+                s.execute(update(Job).where(*cond).values(
+                    state="failed", error=why, finished_at=now, updated_at=now, log=Job.log + f"{stamp()} failed: {why}\n"))
+                s.commit()
+                continue
+            res = s.execute(update(Job).where(*cond).values(
+                state="queued", worker_id=None, updated_at=now,
+                log=Job.log + f"{stamp()} re-queued: worker lost (no heartbeat for {age:.0f} s from {r.worker_id})\n"))
+            s.commit()
+            if res.rowcount == 1:
+                requeued.append(r.id)
+                try:
+                    enqueue(r.id, r.kind, r.params)
+                except Exception as exc:  # noqa: BLE001
+                    log.error("reaper: could not re-queue job %s: %s", r.id, exc)
+    return requeued
+
+
+_started = threading.Event()
+
+
+def _loop(interval: float) -> None:
+    while True:
+        time.sleep(interval)
+        try:
+            ids = reap_stale_jobs()
+            if ids:
+                log.warning("reaper: re-queued stale jobs %s", ids)
+        except Exception as exc:  # noqa: BLE001
+            log.error("reaper: %s", exc)
+
+
+def start_reaper() -> None:
+    """Start the reaper thread once per worker process (REEFLIFT_REAPER=0 turns it off)."""
+    if os.environ.get("REEFLIFT_REAPER", "1") == "0" or _started.is_set():
+        return
+    _started.set()
+    interval = max(1.0, stale_seconds() / 3)
+    threading.Thread(target=_loop, args=(interval,), name="reeflift-reaper", daemon=True).start()
