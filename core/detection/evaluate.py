@@ -21,6 +21,7 @@ import numpy as np
 
 from core.boxes import Detections2D
 from core.evaluation.ap import evaluate_2d
+from core.evaluation.thesis import table_2d
 from core.vocabulary import Vocabulary
 
 from .data import collect_targets
@@ -29,18 +30,7 @@ from .surveyview import SurveyLike, split_image_ids
 THESIS_IOUS: tuple[float, ...] = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 
 # Kathirvelu, Bhandarkar & Hopkinson (2021), Tables 3.1 and 3.3 (2D rows), percent; Florida Keys data.
-THESIS_2D: dict[str, dict] = {
-    "retinanet_r50": {
-        "map": [66.69, 65.54, 63.82, 60.44, 53.34, 43.19, 24.57],
-        "ap50": {"Acropora palmata": 87.43, "Orbicella": 46.16, "Siderastrea": 63.51, "Porites astreoides": 62.95,
-                 "Gorgonia ventalina": 61.59, "Sea Rods": 36.00, "Antillogorgia": 65.45},
-    },
-    "fasterrcnn_r50": {
-        "map": [59.91, 59.10, 57.42, 54.23, 50.34, 41.29, 23.39],
-        "ap50": {"Acropora palmata": 79.24, "Orbicella": 23.70, "Siderastrea": 72.81, "Porites astreoides": 53.50,
-                 "Gorgonia ventalina": 55.27, "Sea Rods": 27.20, "Antillogorgia": 67.87},
-    },
-}
+THESIS_2D: dict[str, dict] = {arch: table_2d(arch) for arch in ("retinanet_r50", "fasterrcnn_r50")}
 
 
 @dataclass

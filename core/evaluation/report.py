@@ -14,12 +14,11 @@ import numpy as np
 from core.boxes import Detections2D
 from core.evaluation.ap import evaluate_2d
 from core.evaluation.protocol import evaluate_protocol
+from core.evaluation.thesis import THESIS_MODEL, thesis_tables
 from core.evaluation.truth3d import evaluate_truth3d
 
-THESIS_TABLES = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" / "thesis-tables.json"
+THESIS_TABLES = Path(__file__).resolve().with_name("thesis_tables.json")  # read through core.evaluation.thesis
 THESIS_METHOD = {"base": "3D0", "refine1": "3D1", "refine2": "3D2"}
-# detection profile name -> thesis table key
-THESIS_MODEL = {"thesis-retinanet": "retinanet_r50", "thesis-faster-rcnn": "faster_rcnn_r50"}
 
 
 def eval_image_ids(survey) -> list[int]:
@@ -83,9 +82,11 @@ def evaluate_colonies(survey, colonies, detections_name: str, method_name: str, 
 
 
 def load_thesis_tables(path: Path | None = None) -> dict | None:
-    path = Path(path) if path else THESIS_TABLES
+    """The project's copy of the thesis tables (core.evaluation.thesis), or the file at `path`."""
+    if path is None:
+        return thesis_tables()
     try:
-        return json.loads(path.read_text())
+        return json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
 
@@ -94,9 +95,14 @@ def _f(v) -> str:
     return "-" if v is None else f"{v:.2f}"
 
 
-def markdown_report(rows: list[dict], thesis: dict | None, class_names: list[str], timings: dict | None = None) -> str:
-    """Tables laid out like the thesis's Tables 3.2 and 3.3, with the consensus rows and thesis numbers."""
-    out = ["# reeflift evaluation", "",
+def markdown_report(rows: list[dict], thesis: dict | None, class_names: list[str], timings: dict | None = None,
+                    scope: dict | None = None) -> str:
+    """Tables laid out like the thesis's Tables 3.2 and 3.3, with the consensus rows and thesis numbers.
+    scope: what was lifted and scored (core.evaluation.evaluate.scope_of), shown first."""
+    out = ["# reeflift evaluation", ""]
+    if scope is not None:
+        out += [scope.get("line") or f"Scope: lift_scope {scope.get('lift_scope')}", ""]
+    out += [
            "Thesis protocol: projected 3D boxes vs annotated 2D boxes on the test images, 11-point AP, "
            "tau_IoU 0.5 (2D) / 0.25 (3D). `occl`: occlusion-aware projection. True 3D: AP at 3D IoU 0.25/0.5 "
            "against the true colonies' aabbs.", ""]
@@ -119,10 +125,12 @@ def markdown_report(rows: list[dict], thesis: dict | None, class_names: list[str
             out.append(f"| {d} | {t} | {_f(m2)} | " + " | ".join(_f((get(m) or {}).get("map_3d")) for m in ("base", "refine1", "refine2"))
                        + f" | {_f(cons.get('map_3d')) if cons else '-'} | {th} |")
     out += ["", "## All rows (thesis protocol, occlusion-aware, true 3D)", ""]
-    out.append("| detections | method | tau_merge | mAP_2D | mAP_3D (11pt) | mAP_3D all-pt | mAP_3D occl | AP3D@0.25 | AP3D@0.5 | n_pred | n_true | count err % |")
-    out.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    out.append("| detections | method | tau_merge | lift_scope | images lifted / scored | split | mAP_2D | mAP_3D (11pt) | mAP_3D all-pt | mAP_3D occl | AP3D@0.25 | AP3D@0.5 | n_pred | n_true | count err % |")
+    out.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        out.append(f"| {r['detections']} | {r['method']} | {r['tau_merge'] if r['tau_merge'] is not None else '-'} | {_f(r.get('map_2d'))} | "
+        out.append(f"| {r['detections']} | {r['method']} | {r['tau_merge'] if r['tau_merge'] is not None else '-'} | "
+                   f"{r.get('lift_scope', '-')} | {r.get('n_lifted_images', '-')} / {r.get('n_eval_images', '-')} | "
+                   f"{r.get('split', '-')} | {_f(r.get('map_2d'))} | "
                    f"{_f(r.get('map_3d'))} | {_f(r.get('map_3d_allpoint'))} | {_f(r.get('map_3d_occl'))} | {_f(r.get('ap3d_iou25'))} | "
                    f"{_f(r.get('ap3d_iou50'))} | {r.get('n_pred', '-')} | {r.get('n_true', '-')} | {_f(r.get('count_error'))} |")
     out += ["", "## Table 3.3 layout: AP per class (thesis protocol)", ""]
@@ -165,68 +173,12 @@ def markdown_report(rows: list[dict], thesis: dict | None, class_names: list[str
     if timings:
         out += ["", "## Timings (s)", ""] + [f"- {k}: {v:.2f}" for k, v in timings.items()]
     if thesis is None:
-        out += ["", "(thesis tables not found: ../shared/reference/thesis-tables.json)"]
+        out += ["", "(no thesis tables given)"]
     return "\n".join(out) + "\n"
 
 
-def run_evaluation(survey, detection_sets: dict[str, Detections2D], out_dir, methods=("base", "refine1", "refine2", "consensus"),
-                   taus=(0.4, 0.6, 0.8), overlap: str | None = None, lift_scope: str = "test", plots: bool = True,
-                   n_overlays: int = 3, progress=None, ceiling: bool = True,
-                   fpointnet_checkpoint: str | Path | None = None, fpointnet_taus=(0.5,)) -> dict:
-    """Run every method x tau on every detection set; write report.json, report.md and PNGs to out_dir.
+def run_evaluation(survey, detection_sets: dict[str, Detections2D], out_dir, **kwargs) -> dict:
+    """`core.evaluation.evaluate.evaluate_survey` (kept for callers of this older name)."""
+    from core.evaluation.evaluate import evaluate_survey
 
-    lift_scope "test": lift only the detections of the evaluation (test) images, as the thesis did;
-    "all": lift every detection. ceiling: add a row scoring the true colonies themselves (synthetic
-    surveys), the best any method can get under each protocol. fpointnet_checkpoint: add Frustum
-    PointNet rows (method "fpointnet", one per tau in fpointnet_taus; the thesis merged at 0.5)."""
-    import time
-
-    from core.pipeline import run_pipeline
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    image_ids = eval_image_ids(survey)
-    rows, timings, curves, overlay_sets = [], {}, {}, {}
-    for name, dets in detection_sets.items():
-        lift_dets = dets.for_images(image_ids) if lift_scope == "test" else dets
-        scope = image_ids if lift_scope == "test" else None
-        for method in methods:
-            for tau in (taus if method != "consensus" else (None,)):
-                t0 = time.perf_counter()
-                cols = run_pipeline(survey, lift_dets, method, tau if tau is not None else 0.6, overlap=overlap,
-                                    scope_image_ids=scope, measure=False)
-                timings[f"{name} {method} {tau}"] = time.perf_counter() - t0
-                row = evaluate_colonies(survey, cols, name, method, tau, detections=dets, image_ids=image_ids, keep_curves=plots)
-                curves[(name, method, tau)] = row.pop("_curves", None)
-                overlay_sets[(name, method, tau)] = cols
-                rows.append(row)
-                if progress:
-                    progress(f"{name} {method} tau={tau}: mAP_3D {row.get('map_3d')}")
-        if fpointnet_checkpoint is not None:
-            from core.fpointnet.evaluate import fpointnet_rows
-
-            t0 = time.perf_counter()
-            fp_rows = fpointnet_rows(survey, dets, name, fpointnet_checkpoint, taus=fpointnet_taus,
-                                     lift_scope=lift_scope, overlap=overlap)
-            timings[f"{name} fpointnet"] = time.perf_counter() - t0
-            rows += fp_rows
-            if progress:
-                progress(f"{name} fpointnet: mAP_3D {[r.get('map_3d') for r in fp_rows]}")
-    if ceiling and survey.truth is not None and survey.annotations is not None:
-        from core.evaluation.truth3d import truth_colonies
-
-        ids = survey.annotations.colony_ids(image_ids)
-        cols = truth_colonies(survey.truth, np.unique(ids[ids >= 0]))
-        rows.append(evaluate_colonies(survey, cols, "truth", "truth (ceiling)", None, image_ids=image_ids))
-    thesis = load_thesis_tables()
-    class_names = list(survey.vocabulary.names)
-    report = {"survey": str(survey.root), "n_eval_images": len(image_ids), "lift_scope": lift_scope, "rows": rows,
-              "thesis_tables": str(THESIS_TABLES.resolve()) if thesis else None}
-    (out_dir / "report.json").write_text(json.dumps(report, indent=1))
-    (out_dir / "report.md").write_text(markdown_report(rows, thesis, class_names, timings))
-    if plots:
-        from core.evaluation.plots import overlay_figures, pr_curve_figures
-
-        pr_curve_figures(curves, survey, out_dir)
-        overlay_figures(survey, detection_sets, overlay_sets, image_ids, out_dir, n_overlays)
-    return report
+    return evaluate_survey(survey, detection_sets, out_dir, **kwargs)

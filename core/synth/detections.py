@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from core.boxes import Detections2D
+from core.evaluation.thesis import ap2d_per_class
 from core.synth.labels import SIMILAR
 
 N_CLASSES = 7
@@ -54,10 +55,7 @@ class Profile:
 # `reeflift synth --preset standard --seed 0` (detections seed 0) matched the thesis's Table 3.3 row.
 THESIS_RETINANET = (0.081, 0.442, 0.254, 0.291, 0.443, 0.669, 0.323)
 THESIS_FASTER_RCNN = (0.117, 1.815, 0.0, 0.501, 0.466, 0.745, 0.318)
-THESIS_AP2D = {
-    "thesis-retinanet": (87.43, 46.16, 63.51, 62.95, 61.59, 36.00, 65.45),
-    "thesis-faster-rcnn": (79.24, 23.70, 72.81, 53.50, 55.27, 27.20, 67.87),
-}
+THESIS_AP2D = {name: ap2d_per_class(name) for name in ("thesis-retinanet", "thesis-faster-rcnn")}
 
 PROFILES: dict[str, Profile | None] = {
     "oracle": None,

@@ -88,7 +88,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from core.evaluation.report import run_evaluation
+    from core.evaluation.evaluate import evaluate_survey
     from core.io.coco import read_coco_results
     from core.survey import load_survey
 
@@ -101,10 +101,11 @@ def cmd_evaluate(args) -> int:
         sets[name] = read_coco_results(path, survey.annotations)
     methods = tuple(args.methods.split(","))
     taus = tuple(float(t) for t in args.tau_merge.split(","))
-    report = run_evaluation(survey, sets, args.out, methods=methods, taus=taus, overlap=args.overlap,
+    report = evaluate_survey(survey, sets, args.out, methods=methods, taus=taus, overlap=args.overlap,
                             lift_scope=args.lift_scope, plots=not args.no_plots, progress=print,
                             fpointnet_checkpoint=args.fpointnet,
                             fpointnet_taus=tuple(float(t) for t in args.fpointnet_tau_merge.split(",")))
+    print(report["scope"]["line"])
     print(f"{len(report['rows'])} rows -> {args.out}/report.json, report.md")
     return 0
 

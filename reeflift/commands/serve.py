@@ -4,6 +4,12 @@ Starts the API (uvicorn) and a job worker (Celery) as child processes with SQLit
 (VAR/reeflift.db), kombu's SQLAlchemy transport on a SQLite file as broker (VAR/broker.db) and the
 local file store (VAR/store); runs the migrations first. REEFLIFT_* variables already set win.
 SIGINT / SIGTERM stop both children (SIGTERM, then SIGKILL after --grace seconds).
+
+Supervision: a worker that dies (kill -9, OOM) is restarted (at most --max-restarts times in a row within
+a minute) while the API stays up; the job it ran is re-queued by the new worker's reaper once its
+heartbeat is stale (REEFLIFT_JOB_STALE_SECONDS, 60 by default). The API dying stops everything. The
+children die with serve even when it is SIGKILLed: each gets the Linux parent-death signal (prctl
+PR_SET_PDEATHSIG), and the worker's pool processes set it too (services.worker.tasks).
 """
 from __future__ import annotations
 
@@ -23,6 +29,13 @@ def embedded_env(var: Path, base: dict | None = None) -> dict:
     env.setdefault("REEFLIFT_BROKER_URL", f"sqla+sqlite:///{var}/broker.db")
     env.setdefault("REEFLIFT_STORAGE_DIR", str(var / "store"))
     return env
+
+
+def _child_setup() -> None:
+    from services.worker.lifetime import die_with_parent
+
+    os.setsid()  # its own process group: _stop signals the child and everything it started
+    die_with_parent(signal.SIGTERM)
 
 
 def _stop(children: list[subprocess.Popen], grace: float) -> None:
@@ -59,12 +72,16 @@ def _serve(args: argparse.Namespace) -> int:
     out = open(var / "serve.log", "ab") if args.quiet else None
     api = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "services.api.app:create_app",
                             "--host", args.host, "--port", str(args.port), "--log-level", "warning"],
-                           env=env, cwd=root, start_new_session=True, stdout=out, stderr=out)
+                           env=env, cwd=root, preexec_fn=_child_setup, stdout=out, stderr=out)
     wargs = [sys.executable, "-m", "celery", "-A", "services.worker.app", "worker", "-Q", "cpu,gpu",
              "-c", str(args.concurrency), "-n", f"embedded-{os.getpid()}@%h", "--without-gossip", "--without-mingle",
              "--without-heartbeat", "-l", "warning"]
-    worker = subprocess.Popen(wargs, env=env, cwd=root, start_new_session=True, stdout=out, stderr=out)
+    def start_worker() -> subprocess.Popen:
+        return subprocess.Popen(wargs, env=env, cwd=root, preexec_fn=_child_setup, stdout=out, stderr=out)
+
+    worker = start_worker()
     children = [api, worker]
+    restarts: list[float] = []
     stopping = {"sig": None}
 
     def handler(signum, _frame):
@@ -76,11 +93,24 @@ def _serve(args: argparse.Namespace) -> int:
     rc = 0
     try:
         while stopping["sig"] is None:
-            dead = [p for p in children if p.poll() is not None]
-            if dead:
-                log(f"a child exited ({'api' if dead[0] is api else 'worker'}, rc {dead[0].returncode}); stopping")
+            if api.poll() is not None:
+                log(f"the API exited (rc {api.returncode}); stopping")
                 rc = 1
                 break
+            if worker.poll() is not None:
+                now = time.monotonic()
+                restarts = [t for t in restarts if now - t < 60] + [now]
+                if len(restarts) > args.max_restarts:
+                    log(f"the worker died {len(restarts)} times within a minute (rc {worker.returncode}); stopping")
+                    rc = 1
+                    break
+                log(f"the worker exited (rc {worker.returncode}); restarting it (the API stays up)")
+                try:
+                    os.killpg(worker.pid, signal.SIGKILL)  # pool processes it left behind
+                except ProcessLookupError:
+                    pass
+                worker = start_worker()
+                children[1] = worker
             time.sleep(0.2)
     finally:
         log("stopping")
@@ -98,4 +128,5 @@ def register(subparsers) -> None:
     p.add_argument("--concurrency", type=int, default=2, help="worker processes (2)")
     p.add_argument("--grace", type=float, default=20.0, help="seconds children get to stop before SIGKILL")
     p.add_argument("--quiet", action="store_true", help="children's output to VAR/serve.log")
+    p.add_argument("--max-restarts", type=int, default=5, help="worker restarts allowed within a minute (5)")
     p.set_defaults(func=_serve)

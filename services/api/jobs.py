@@ -2,54 +2,95 @@
 the commit that creates or re-queues one."""
 from __future__ import annotations
 
-import json
-
 from fastapi import APIRouter, HTTPException, Query
 from sqlalchemy import select
 
 from services.api import jobs_dispatch
 from services.api.deps import INT32_MAX, DbDep, JobId, ReadKey, SessionDep, SurveyId, WriteKey, load_job, load_survey
 from services.api.requirements import missing_for, survey_contents
-from services.api.schemas import JobCreate, JobKind, JobList, JobOut, JobState
-from services.store.models import Job, Site, Survey, utcnow
+from services.api.schemas import JobKind, JobList, JobOut, JobState
+from services.job_params import JobCreate, stored
+from services.store.models import Job, Site, Survey, SurveyFile, utcnow
 
 router = APIRouter(tags=["jobs"])
 
-_NEEDS_DETECTIONS = {"pipeline", "evaluate", "fpointnet"}
+_LIFTS = ("pipeline", "evaluate")
+_CHECKPOINT_PARAM = {"detector": "detector_checkpoint", "checkpoint": "fpointnet_checkpoint"}
 
 
 def _gap(field: str, msg: str, **extra) -> HTTPException:
     return HTTPException(422, detail=[{"loc": ["body", *field.split(".")], "msg": msg, "type": "value_error", **extra}])
 
 
+def _check_file_ids(session, survey_id: int, params) -> None:
+    """A checkpoint named by id must be that kind of file of this survey."""
+    for param, kind in _CHECKPOINT_PARAM.items():
+        ident = getattr(params, param, None)
+        if ident is None:
+            continue
+        f = session.get(SurveyFile, ident)
+        if f is None or f.survey_id != survey_id or f.kind != kind:
+            raise _gap(f"params.{param}", f"survey {survey_id} has no {kind} file with id {ident}")
+
+
+def _resolve_inputs(kind: str, params, contents, survey_id: int):
+    """Fill the defaults that depend on the survey (the latest detection set) and refuse a job that
+    cannot run. Returns the params to store."""
+    if kind in _LIFTS and params.detections is None and params.detector is None:
+        if not contents.detection_sets:
+            hint = (" (the survey has a detector checkpoint: pass its file id as `detector` to detect first)"
+                    if contents.has("detector_checkpoint") else "")
+            raise _gap("params.detections", f"survey {survey_id} has no detection set to lift; upload one or name "
+                       f"a detector checkpoint (`detector`){hint}")
+        params = params.model_copy(update={"detections": contents.detection_sets[-1]})  # the latest uploaded set
+    if kind == "fpointnet" and params.detections is None:
+        if not contents.detection_sets:
+            raise _gap("params.detections", f"survey {survey_id} has no detection set for Frustum PointNet's proposals")
+        params = params.model_copy(update={"detections": contents.detection_sets[-1]})
+    detects = kind == "detect" or (kind in _LIFTS and params.detector is not None and params.detections is None)
+    if detects and not contents.has("detector_checkpoint"):
+        raise _gap("params.detector", f"survey {survey_id} has no detector checkpoint")
+    if detects and params.name is not None and params.name in contents.detection_sets:
+        # job outputs never overwrite inputs (the upload route refuses a replacement the same way)
+        raise HTTPException(409, detail=f"survey {survey_id} already has a detection set {params.name!r}; "
+                                        "name the new set something else")
+    return params, detects
+
+
+def _free_set_name(base: str, taken: list[str]) -> str:
+    name, k = base, 1
+    while name in taken:
+        k += 1
+        name = f"{base}-{k}"
+    return name
+
+
 @router.post("/surveys/{survey_id}/jobs", response_model=JobOut, status_code=202, summary="Submit a job",
-             description="Checks that the survey has what the kind needs (422 naming the gap) and queues the job.",
-             responses={409: {"description": "the survey is archived"},
+             description="Checks the kind's typed params (unknown keys 422) and that the survey has what the job "
+                         "needs (422 naming the gap), then queues the job.",
+             responses={409: {"description": "the survey is archived, or a detect job names an existing set"},
                         422: {"description": "bad params, or the survey lacks inputs the kind needs"}})
 def submit_job(survey_id: SurveyId, body: JobCreate, session: SessionDep, key: WriteKey) -> Job:
     survey = load_survey(session, key, survey_id)
     if survey.archived:
         raise HTTPException(409, detail=f"survey {survey_id} is archived")
-    params = body.params.model_dump(exclude_none=True)
-    try:
-        json.dumps(params, allow_nan=False)
-    except (TypeError, ValueError) as exc:
-        raise _gap("params", f"params must be plain JSON: {exc}") from exc
+    kind, params = body.kind, body.params
     contents = survey_contents(session, survey.id)
-    name = params.get("detections")
+    name = getattr(params, "detections", None)
     if name is not None and name not in contents.detection_sets:
         raise _gap("params.detections", f"the survey has no detection set {name!r}",
                    available=contents.detection_sets)
-    gaps = missing_for(body.kind, contents, name)
+    gaps = missing_for(kind, contents, name)
     if gaps:
-        raise _gap("kind", f"survey {survey.id} lacks what a {body.kind} job needs: {', '.join(gaps)}", missing=gaps)
-    if body.kind in _NEEDS_DETECTIONS and name is None and contents.detection_sets and \
-            not (body.kind != "fpointnet" and contents.has("detector_checkpoint")):
-        params["detections"] = contents.detection_sets[-1]  # the latest uploaded set
-    if body.kind == "fpointnet":
-        params.setdefault("method", "fpointnet")
-    job = Job(survey_id=survey.id, kind=body.kind, params=params, state="queued", progress=0.0, log="", attempts=1)
+        raise _gap("kind", f"survey {survey.id} lacks what a {kind} job needs: {', '.join(gaps)}", missing=gaps)
+    _check_file_ids(session, survey.id, params)
+    params, detects = _resolve_inputs(kind, params, contents, survey.id)
+    job = Job(survey_id=survey.id, kind=kind, params=stored(params), state="queued", progress=0.0, log="", attempts=1)
     session.add(job)
+    session.flush()
+    if detects and params.name is None:
+        job.params = stored(params.model_copy(update={
+            "name": _free_set_name(f"job{job.id}-detector", contents.detection_sets)}))
     session.commit()
     jobs_dispatch.dispatch_job(job.id)
     return job
@@ -111,6 +152,7 @@ def retry_job(job_id: JobId, session: SessionDep, key: WriteKey) -> Job:
         raise HTTPException(409, detail=f"survey {survey.id} is archived")
     job.state = "queued"
     job.attempts = (job.attempts or 0) + 1
+    job.recoveries = 0
     job.cancel_requested = False
     job.error = None
     job.traceback = None

@@ -145,20 +145,7 @@ class SurveySummary(BaseModel):
 
 
 # ------------------------------------------------------------------------------------------- jobs
-class JobParams(BaseModel):
-    """Known parameters are checked; others are kept for the worker."""
-
-    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
-    method: Method | None = None
-    tau_merge: float | None = Field(None, gt=0, le=1)
-    detections: Text(100, 1) | None = Field(None, description="name of the survey's detection set to use")
-
-
-class JobCreate(_In):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"kind": "pipeline", "params": {"method": "consensus", "tau_merge": 0.5, "detections": "yolo"}}]})
-    kind: JobKind
-    params: JobParams = Field(default_factory=JobParams)
+from services.job_params import JobCreate  # noqa: E402,F401 - one typed params model per job kind
 
 
 class JobOut(_Out):
@@ -177,6 +164,7 @@ class JobOut(_Out):
     error: str | None
     traceback: str | None = None
     attempts: int
+    recoveries: int = Field(0, description="times the job was re-queued after its worker was lost")
     cancel_requested: bool
     worker_id: str | None = None
     created_at: dt.datetime

@@ -8,7 +8,8 @@ Configuration (environment, prefix `REEFLIFT_`; see docs/jobs.md):
     REEFLIFT_VISIBILITY_TIMEOUT    Redis: seconds before an unacknowledged message is delivered again
                                    (default: the longest hard time limit + 1 h)
     REEFLIFT_TIME_LIMITS           JSON {"kind": [soft, hard], ...} overriding TIME_LIMITS
-    REEFLIFT_JOB_STALE_SECONDS     a running job whose heartbeat is older is re-queued by any worker (120)
+    REEFLIFT_JOB_STALE_SECONDS     a running job whose heartbeat is older is re-queued by any worker (60; the
+                                   reaper looks every third of it, so a lost job is re-queued within 80 s)
     REEFLIFT_REDIS_PREFIX          global key prefix on Redis (tests use a unique one)
     REEFLIFT_DETECT_CHUNK          images per detection chunk task (16)
 """
@@ -51,7 +52,7 @@ def time_limits() -> dict[str, tuple[int, int]]:
 
 
 def stale_seconds() -> float:
-    return env_float("REEFLIFT_JOB_STALE_SECONDS", 120.0)
+    return env_float("REEFLIFT_JOB_STALE_SECONDS", 60.0)
 
 
 def queue_for(kind: str, params: dict | None = None) -> str:

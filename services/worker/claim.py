@@ -73,10 +73,13 @@ def claim(job_id: int, hostname: str | None = None) -> tuple[str, str | None, Jo
         cond.append(Job.worker_id.is_(None) if job.worker_id is None else Job.worker_id == job.worker_id)
         note = (f"worker {job.worker_id} lost; resumed by {token}" if redelivered else f"started on {token}")
         values = dict(state="running", worker_id=token, updated_at=utcnow(), log=Job.log + f"{stamp()} {note}\n")
-        if not redelivered or job.started_at is None:
+        if job.started_at is None:
             values["started_at"] = utcnow()
+        else:  # an execution was lost (re-queued by the reaper, or redelivered): a new one, the first start kept
+            values["attempts"] = Job.attempts + 1
         if redelivered:
             values["stage"] = "restarting"
+            values["recoveries"] = Job.recoveries + 1
         res = s.execute(update(Job).where(*cond).values(**values))
         s.commit()
         if res.rowcount != 1:

@@ -13,12 +13,14 @@ from pathlib import Path
 from celery import chord
 from sqlalchemy import delete, func, insert, select, update
 
+from core.errors import InputError
+from services.job_params import parse_params
 from services.store.models import Detection, Job, SurveyFile, utcnow
 from services.worker import db
 from services.worker.app import app
 from services.worker.claim import error_text, is_cancel, mark_end, new_context, run_guarded
 from services.worker.common import checkpoint_file, image_index, materialize, survey_site
-from services.worker.materialize import job_scratch, load_materialized, materialize_survey, remove_scratch
+from services.worker.materialize import job_scratch, link_blob, load_materialized, materialize_survey, remove_scratch
 from services.worker.progress import JobContext, OwnershipLost, stamp
 from services.worker.results import finish_job
 
@@ -27,25 +29,37 @@ def chunk_size() -> int:
     return max(1, int(os.environ.get("REEFLIFT_DETECT_CHUNK", "16")))
 
 
-def set_name_for(job: Job) -> str:
-    return str((job.params or {}).get("name") or f"job{job.id}-detector")[:200]
+def set_name_for(job: Job, params) -> str:
+    return params.name or f"job{job.id}-detector"
+
+
+def refuse_existing_set(job: Job, set_name: str) -> None:
+    """Job outputs never overwrite inputs: a set that is not this job's own is refused."""
+    with db.session() as s:
+        owners = [(f.meta or {}).get("job_id") for f in s.scalars(select(SurveyFile).where(
+            SurveyFile.survey_id == job.survey_id, SurveyFile.kind == "detections", SurveyFile.name == set_name))]
+    if any(o != job.id for o in owners):
+        raise InputError("params", "name", f"the survey already has a detection set {set_name!r}; "
+                                           "a detect job writes a new set")
 
 
 def _detect_end(then: str) -> float:
     return 0.5 if then == "pipeline" else 0.95
 
 
-def start_detection(ctx: JobContext, job: Job, scratch: Path, then: str):
-    """Detect on the survey's images (params.split: test/train/all, default all), in parallel chunks.
-    then: "detect" (finish the job with the set) or "pipeline" (lift the new set)."""
-    ckpt = checkpoint_file(job, "detector_checkpoint", "detector", (job.params or {}).get("detector"))
+def start_detection(ctx: JobContext, job: Job, params, scratch: Path, then: str):
+    """Detect on the survey's images (params.split: test/train/all), in parallel chunks, into a new set.
+    params: DetectParams, or the LiftParams of a pipeline that detects first. then: "detect" (finish
+    the job with the set) or "pipeline" (lift the new set)."""
+    ckpt = checkpoint_file(job, "detector_checkpoint", "detector", params.detector)
     _, survey = materialize(ctx, job, scratch)
     from core.detection.surveyview import split_image_ids
 
-    split = (job.params or {}).get("split", "all")
+    split = params.split
     ids = split_image_ids(survey, split) if split != "all" else sorted(survey.images)
     names = [survey.images[i].file_name for i in ids]
-    set_name = set_name_for(job)
+    set_name = set_name_for(job, params)
+    refuse_existing_set(job, set_name)
     with db.session() as s:
         s.execute(delete(Detection).where(Detection.survey_id == job.survey_id, Detection.set_name == set_name))
         s.commit()
@@ -54,9 +68,10 @@ def start_detection(ctx: JobContext, job: Job, scratch: Path, then: str):
     ctx.log(f"detection on {len(names)} images in {len(chunks)} chunk(s) of up to {size}, set {set_name!r}")
     p = ctx.stage("detect", 0.1, _detect_end(then))
     if len(chunks) == 1:
-        n = detect_images(job, ckpt, survey, names, set_name, progress=p, should_cancel=ctx.should_cancel)
+        n = detect_images(job, ckpt, survey, names, set_name, params.score_threshold, scratch, progress=p,
+                          should_cancel=ctx.should_cancel)
         ctx.log(f"{n} detections")
-        return finish_detection(ctx, job, survey, set_name, then)
+        return finish_detection(ctx, job, params, survey, set_name, then)
     ctx.flush(force=True)
     header = [app.signature("reeflift.detect_chunk", args=(job.id, ctx.token, i, len(chunks), chunk, set_name, then),
                             immutable=True, queue="gpu") for i, chunk in enumerate(chunks)]
@@ -67,20 +82,20 @@ def start_detection(ctx: JobContext, job: Job, scratch: Path, then: str):
     return "fanout"
 
 
-def detect_images(job: Job, ckpt: SurveyFile, survey, names: list[str], set_name: str, progress=None,
-                  should_cancel=None) -> int:
+def detect_images(job: Job, ckpt: SurveyFile, survey, names: list[str], set_name: str, score_threshold: float,
+                  scratch: Path, progress=None, should_cancel=None) -> int:
     """Run the detector on `names` and replace those images' rows of the set. Returns the rows written."""
     from core.detection.checkpoint import load_detector
     from core.detection.predict import predict_images
 
     idx = image_index(survey)
     ids = [idx[n] for n in names if n in idx]
-    with db.store().materialize(ckpt.sha256, Path(ckpt.original_name).suffix or ".pt") as path:
-        detector = load_detector(path, vocabulary=survey.vocabulary)
-        p = job.params or {}
-        dets = predict_images(detector, [(i, survey.images[i]) for i in ids],
-                              score_threshold=float(p.get("score_threshold", 0.05)), progress=progress,
-                              should_cancel=should_cancel)
+    # the checkpoint is linked under the job's scratch folder, so a killed job's copy is cleaned with it
+    path = scratch / f"detector-{ckpt.id}{Path(ckpt.original_name).suffix or '.pt'}"
+    link_blob(db.store(), ckpt.sha256, path)
+    detector = load_detector(path, vocabulary=survey.vocabulary)
+    dets = predict_images(detector, [(i, survey.images[i]) for i in ids], score_threshold=score_threshold,
+                          progress=progress, should_cancel=should_cancel)
     vocab = survey.vocabulary
     rows = []
     for k in range(len(dets)):
@@ -116,21 +131,24 @@ def register_detection_set(s, job: Job, set_name: str) -> None:
     temp.write(json.dumps(results).encode())
     temp.close()
     sha = store.commit(temp)
-    s.execute(delete(SurveyFile).where(SurveyFile.survey_id == job.survey_id, SurveyFile.kind == "detections",
-                                       SurveyFile.name == set_name))
+    for f in s.scalars(select(SurveyFile).where(SurveyFile.survey_id == job.survey_id, SurveyFile.kind == "detections",
+                                                SurveyFile.name == set_name)):
+        if (f.meta or {}).get("job_id") == job.id:  # an earlier execution of this job registered it
+            s.delete(f)
     s.add(SurveyFile(survey_id=job.survey_id, kind="detections", name=set_name, original_name=f"{set_name}.json",
                      sha256=sha, size=temp.size, warnings=[], meta={"n_detections": len(rows), "job_id": job.id}))
 
 
-def finish_detection(ctx: JobContext, job: Job, survey, set_name: str, then: str):
+def finish_detection(ctx: JobContext, job: Job, params, survey, set_name: str, then: str):
     ctx.check()
+    refuse_existing_set(job, set_name)
     if then == "pipeline":
         from services.worker.handlers.pipeline import lift_and_store
 
         with db.session() as s:
             register_detection_set(s, job, set_name)
             s.commit()
-        return lift_and_store(ctx, job, survey, set_name)
+        return lift_and_store(ctx, job, params, survey, set_name)
     survey_id, site_id = survey_site(job)
     with db.session() as s:
         register_detection_set(s, job, set_name)
@@ -155,16 +173,18 @@ def run_chunk(job_id: int, token: str, index: int, n_chunks: int, names: list[st
     job = _fenced_job(job_id, token)
     if job is None:
         return {"index": index, "skipped": True}
+    params = parse_params(job.kind, job.params)
     ctx = new_context(job_id, token)
     scratch = job_scratch(db.store().root, job_id).with_name(f"job-{job_id}-chunk-{index}-{uuid.uuid4().hex[:6]}")
     out = {"index": index, "n": 0}
 
     def body(c: JobContext) -> None:
         with db.session() as s:
-            m = materialize_survey(s, db.store(), job.survey_id, scratch)
+            m = materialize_survey(s, db.store(), job.survey_id, scratch / "survey")
         survey = load_materialized(m)
-        ckpt = checkpoint_file(job, "detector_checkpoint", "detector", (job.params or {}).get("detector"))
-        out["n"] = detect_images(job, ckpt, survey, names, set_name, should_cancel=c.should_cancel)
+        ckpt = checkpoint_file(job, "detector_checkpoint", "detector", params.detector)
+        out["n"] = detect_images(job, ckpt, survey, names, set_name, params.score_threshold, scratch,
+                                 should_cancel=c.should_cancel)
         c.check()
         span = _detect_end(then) - 0.1
         with db.session() as s:  # atomic increment: monotonic, independent of chunk order
@@ -198,6 +218,7 @@ def run_done(job_id: int, token: str, set_name: str, then: str) -> str:
     if job is None:
         return "noop"
     scratch = job_scratch(db.store().root, job_id)
+    params = parse_params(job.kind, job.params)
 
     def body(ctx: JobContext) -> None:
         ctx.resume_at(job.progress or 0.0)
@@ -205,6 +226,6 @@ def run_done(job_id: int, token: str, set_name: str, then: str) -> str:
         survey = None
         if then == "pipeline":
             _, survey = materialize(ctx, job, scratch)
-        finish_detection(ctx, job, survey, set_name, then)
+        finish_detection(ctx, job, params, survey, set_name, then)
 
     return run_guarded(job_id, token, body, cleanup=lambda: remove_scratch(scratch))

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import threading
 import time
+from pathlib import Path
 
 from sqlalchemy import select, update
 
@@ -13,9 +15,11 @@ from services.store.models import Job, utcnow
 from services.worker import db
 from services.worker.app import stale_seconds, time_limits
 from services.worker.claim import age_s
+from services.worker.materialize import remove_scratch, scratch_root
 from services.worker.progress import stamp
 
 log = logging.getLogger("reeflift.worker")
+_SCRATCH = re.compile(r"job-(\d+)(?:-|$)")
 
 
 def reap_stale_jobs(max_recoveries: int = 3) -> list[int]:
@@ -30,7 +34,7 @@ def reap_stale_jobs(max_recoveries: int = 3) -> list[int]:
     limits = time_limits()
     with db.session() as s:
         rows = s.execute(select(Job.id, Job.kind, Job.params, Job.worker_id, Job.stage, Job.updated_at, Job.started_at,
-                                Job.log).where(Job.state == "running")).all()
+                                Job.recoveries).where(Job.state == "running")).all()
         for r in rows:
             age = age_s(r.updated_at, now)
             limit = stale * (10 if r.stage == "detect" else 1)
@@ -38,7 +42,7 @@ def reap_stale_jobs(max_recoveries: int = 3) -> list[int]:
                 continue
             hard = limits.get(r.kind, limits["pipeline"])[1]
             ran = age_s(r.started_at, now) if r.started_at else 0
-            recoveries = (r.log or "").count("re-queued: worker lost")
+            recoveries = r.recoveries or 0
             cond = [Job.id == r.id, Job.state == "running", Job.worker_id == r.worker_id]
             if ran > hard or recoveries >= max_recoveries:
                 why = (f"time limit of {hard} s exceeded" if ran > hard
@@ -48,7 +52,7 @@ def reap_stale_jobs(max_recoveries: int = 3) -> list[int]:
                 s.commit()
                 continue
             res = s.execute(update(Job).where(*cond).values(
-                state="queued", worker_id=None, updated_at=now,
+                state="queued", worker_id=None, updated_at=now, recoveries=Job.recoveries + 1,
                 log=Job.log + f"{stamp()} re-queued: worker lost (no heartbeat for {age:.0f} s from {r.worker_id})\n"))
             s.commit()
             if res.rowcount == 1:
@@ -57,7 +61,42 @@ def reap_stale_jobs(max_recoveries: int = 3) -> list[int]:
                     enqueue(r.id, r.kind, r.params)
                 except Exception as exc:  # noqa: BLE001
                     log.error("reaper: could not re-queue job %s: %s", r.id, exc)
+    clean_scratch()
     return requeued
+
+
+def clean_scratch() -> list[Path]:
+    """Remove the scratch folders (survey folders, checkpoint links, reports in the making) of jobs that
+    are not running, and store temporaries older than the longest hard time limit (no writer lives that
+    long). Run at worker start and after every reaper pass. Returns what was removed."""
+    store = db.store()
+    root = scratch_root(store.root)
+    removed: list[Path] = []
+    if root.is_dir():
+        by_job: dict[int, list[Path]] = {}
+        for p in root.iterdir():
+            m = _SCRATCH.match(p.name)
+            if m:
+                by_job.setdefault(int(m.group(1)), []).append(p)
+        if by_job:
+            with db.session() as s:
+                running = set(s.scalars(select(Job.id).where(Job.id.in_(list(by_job)), Job.state == "running")))
+            for job_id, paths in by_job.items():
+                if job_id not in running:
+                    for p in paths:
+                        remove_scratch(p) if p.is_dir() else p.unlink(missing_ok=True)
+                        removed.append(p)
+    horizon = time.time() - max(h for _, h in time_limits().values()) - 3600
+    for p in store.tmp.iterdir() if store.tmp.is_dir() else ():
+        try:
+            if p.stat().st_mtime < horizon:
+                remove_scratch(p) if p.is_dir() else p.unlink(missing_ok=True)
+                removed.append(p)
+        except FileNotFoundError:
+            pass
+    if removed:
+        log.info("scratch: removed %d leftover(s) of finished or lost jobs", len(removed))
+    return removed
 
 
 _started = threading.Event()

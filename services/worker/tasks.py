@@ -9,15 +9,18 @@ from __future__ import annotations
 import json
 
 from celery import signals
+from pydantic import ValidationError
 
+from services.job_params import parse_params
 from services.worker import db
 from services.worker.app import app, queue_for, stale_seconds, time_limits
 from services.worker.claim import claim, mark_end, run_guarded
 from services.worker.fanout import run_chunk, run_done
+from services.worker.lifetime import die_with_parent
 from services.worker.handlers import HANDLERS
 from services.worker.materialize import job_scratch, remove_scratch
 from services.worker.progress import JobContext
-from services.worker.reaper import start_reaper
+from services.worker.reaper import clean_scratch, start_reaper
 
 
 def enqueue(job_id: int, kind: str, params: dict | None = None) -> None:
@@ -39,13 +42,19 @@ def run_job(self, job_id: int) -> str:
     if handler is None:
         mark_end(job.id, token, "failed", error=f"unknown job kind {job.kind!r}")
         return "failed"
+    try:
+        params = parse_params(job.kind, job.params)
+    except ValidationError as exc:  # a row written around the API, or by an older version
+        mark_end(job.id, token, "failed", error="input error: params: " + "; ".join(
+            f"{'.'.join(str(x) for x in e['loc'][2:])}: {e['msg']}" for e in exc.errors()))
+        return "failed"
     scratch = job_scratch(db.store().root, job.id)
     fanned_out = False
 
     def body(ctx: JobContext) -> None:
         nonlocal fanned_out
         ctx.log(f"{job.kind} job, params {json.dumps(job.params or {}, sort_keys=True)}")
-        fanned_out = handler(ctx, job, scratch) == "fanout"
+        fanned_out = handler(ctx, job, params, scratch) == "fanout"
 
     def cleanup() -> None:
         if not fanned_out:  # the chunks and detect_done still need the survey folder
@@ -68,9 +77,11 @@ def detect_done(self, job_id: int, token: str, set_name: str, then: str) -> str:
 
 @signals.worker_ready.connect
 def _start_reaper(sender=None, **_):
+    clean_scratch()  # what killed jobs left behind
     start_reaper()
 
 
 @signals.worker_process_init.connect
 def _fresh_engine(**_):
+    die_with_parent()  # a pool process whose worker was SIGKILLed must not run on, orphaned
     db.engine()  # per-child engine (inherited connections are never reused)

@@ -3,10 +3,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from services.job_params import DetectParams
 from services.store.models import Job
 from services.worker.fanout import start_detection
 from services.worker.progress import JobContext
 
 
-def run_detect(ctx: JobContext, job: Job, scratch: Path):
-    return start_detection(ctx, job, scratch, then="detect")
+def run_detect(ctx: JobContext, job: Job, params: DetectParams, scratch: Path):
+    return start_detection(ctx, job, params, scratch, then="detect")

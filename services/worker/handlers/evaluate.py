@@ -1,12 +1,13 @@
-"""`evaluate`: score a method on the survey's annotations; writes the report only (no colonies)."""
+"""`evaluate`: score a method on the survey's annotations like `reeflift evaluate`; writes the report only."""
 from __future__ import annotations
 
 from pathlib import Path
 
+from services.job_params import EvaluateParams
 from services.store.models import Job
 from services.worker.handlers.pipeline import run_pipeline_job
 from services.worker.progress import JobContext
 
 
-def run_evaluate(ctx: JobContext, job: Job, scratch: Path):
-    return run_pipeline_job(ctx, job, scratch, store_colonies=False)
+def run_evaluate(ctx: JobContext, job: Job, params: EvaluateParams, scratch: Path):
+    return run_pipeline_job(ctx, job, params, scratch)

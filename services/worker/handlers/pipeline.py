@@ -1,81 +1,110 @@
-"""`pipeline`: lift a stored detection set (or detect first, with `detector`) into colonies, store them,
-and score them when the survey has annotations or truth."""
+"""`pipeline` and `evaluate`: lift a stored detection set (or detect first, with `detector`) into colonies.
+
+A pipeline job keeps the colonies of every image's detections (the inventory a lab wants). When the survey
+has annotations it also scores the thesis protocol exactly as `reeflift evaluate` does, by calling
+core.evaluation.evaluate.evaluate_survey with the same arguments (lift_scope "test": the test images'
+detections lifted, merged and projected into the test images), so the two figures agree; the whole-survey
+colonies are scored too, in a row named as such. An evaluate job writes the report only.
+The report's report.md and PNGs are kept under STORAGE/reports/job-<id>/.
+"""
 from __future__ import annotations
 
 import logging
+import shutil
 from pathlib import Path
 
 from core.errors import InputError
+from services.job_params import EvaluateParams, LiftParams, PipelineParams, consensus_params
 from services.store.models import Job
 from services.worker import db
-from services.worker.common import (
-    lifts, load_detection_set, materialize, pipeline_progress, survey_site,
-)
+from services.worker.common import lifts, load_detection_set, materialize, pipeline_progress, survey_site
+from services.worker.materialize import job_scratch
 from services.worker.progress import JobContext
 from services.worker.results import Report, finish_job
 
 log = logging.getLogger("reeflift.worker")
 
-DEFAULT_METHOD = "consensus"
-DEFAULT_TAU = 0.6
+WHOLE_SURVEY = "whole survey (every image's detections lifted)"
 
 
-def method_params(job: Job) -> tuple[str, float]:
-    p = job.params or {}
-    method = p.get("method") or DEFAULT_METHOD
-    tau = float(p.get("tau_merge") if p.get("tau_merge") is not None else DEFAULT_TAU)
-    return method, tau
-
-
-def run_pipeline_job(ctx: JobContext, job: Job, scratch: Path, *, store_colonies: bool = True):
-    params = job.params or {}
-    if params.get("detector") is not None and params.get("detections") is None:
+def run_pipeline_job(ctx: JobContext, job: Job, params: LiftParams, scratch: Path):
+    if params.detector is not None and params.detections is None:
         from services.worker.fanout import start_detection
 
-        return start_detection(ctx, job, scratch, then="pipeline")
-    set_name = params.get("detections")
-    if set_name is None:
+        return start_detection(ctx, job, params, scratch, then="pipeline")
+    if params.detections is None:
         raise InputError("params", "detections", "name a detection set (`detections`) or a detector checkpoint (`detector`)")
     _, survey = materialize(ctx, job, scratch)
-    return lift_and_store(ctx, job, survey, set_name, store_colonies=store_colonies)
+    return lift_and_store(ctx, job, params, survey, params.detections)
 
 
-def evaluate(ctx: JobContext, survey, colonies, dets, set_name: str, method: str, tau) -> Report | None:
-    if survey.annotations is None and survey.truth is None:
-        return None
-    ctx.stage("evaluate", 0.92, 0.98)
+def report_dir(job_id: int) -> Path:
+    return Path(db.store().root) / "reports" / f"job-{job_id}"
+
+
+def _stored_report(job: Job, out: Path, report: dict, method: str, tau: float | None) -> Report:
+    """Move report.md and the PNGs where the API serves them from; the thesis-protocol row's figures."""
+    dest = report_dir(job.id)
+    shutil.rmtree(dest, ignore_errors=True)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(out, dest)
+    root = Path(db.store().root)
+    md = dest / "report.md"
+    pngs = sorted(str(p.relative_to(root)) for p in dest.glob("*.png"))
+    main = next((r for r in report["rows"] if r.get("method") == method and r.get("lift_scope") == report["lift_scope"]),
+                None)
+    counts = {k: main.get(k) for k in ("n_pred", "n_true", "n_eval_images", "n_lifted_images")
+              if main is not None and main.get(k) is not None}
+    return Report(method=method, tau_values=[tau] if tau is not None else [], report=report,
+                  map=main.get("map_3d") if main else None, counts=counts,
+                  md_path=str(md.relative_to(root)) if md.is_file() else None, png_paths=pngs)
+
+
+def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_name: str):
+    from core.evaluation.evaluate import evaluate_survey, scope_of
     from core.evaluation.report import evaluate_colonies
-
-    row = evaluate_colonies(survey, colonies, set_name, method, tau, detections=dets)
-    m = row.get("map_3d")
-    counts = {k: row.get(k) for k in ("n_pred", "n_true", "n_eval_images") if row.get(k) is not None}
-    return Report(method=method, tau_values=[tau] if tau is not None else [], report={"rows": [row]},
-                  map=m, counts=counts)
-
-
-def lift_and_store(ctx: JobContext, job: Job, survey, set_name: str, *, store_colonies: bool = True):
     from core.pipeline import run_pipeline
 
-    method, tau = method_params(job)
+    method, tau = params.method, params.tau_merge
+    row_tau = tau if method != "consensus" else None
+    cparams = consensus_params(params.consensus)
+    is_pipeline = isinstance(params, PipelineParams)
     ctx.stage("load_detections", max(ctx.fraction, 0.1), 0.15)
     dets, det_ids, unmatched = load_detection_set(job.survey_id, set_name, survey)
     if unmatched:
         ctx.log(f"warning: {unmatched} detections name images the survey does not have; ignored")
     ctx.log(f"{len(dets)} detections of set {set_name!r}; method {method}, tau_merge {tau}")
-    if len(dets) == 0 and not (job.params or {}).get("allow_empty", True):
-        raise InputError("detections", set_name, "the detection set is empty")
-    colonies = run_pipeline(survey, dets, method, tau, progress=pipeline_progress(ctx, 0.15, 0.9),
-                            should_cancel=ctx.should_cancel)
-    ctx.check()
-    report = evaluate(ctx, survey, colonies, dets, set_name, method, tau)
+    colonies, extra_rows = None, []
+    if is_pipeline:
+        colonies = run_pipeline(survey, dets, method, tau, overlap=params.overlap, consensus_params=cparams,
+                                progress=pipeline_progress(ctx, 0.15, 0.7), should_cancel=ctx.should_cancel)
+        ctx.check()
+        if survey.annotations is not None or survey.truth is not None:
+            whole = evaluate_colonies(survey, colonies, set_name, method, row_tau, detections=dets,
+                                      extra=dict(scope_of(survey, dets, "all"), protocol=WHOLE_SURVEY))
+            extra_rows.append(whole)
+    report = None
+    if survey.annotations is not None:
+        lift_scope = params.lift_scope if isinstance(params, EvaluateParams) else "test"
+        plots = params.plots if isinstance(params, EvaluateParams) else True
+        ctx.stage("evaluate", 0.7 if is_pipeline else 0.15, 0.97)
+        out = job_scratch(db.store().root, job.id) / "report"
+        rep = evaluate_survey(survey, {set_name: dets}, out, methods=(method,), taus=(tau,), overlap=params.overlap,
+                              lift_scope=lift_scope, plots=plots, consensus_params=cparams, extra_rows=extra_rows,
+                              should_cancel=ctx.should_cancel)
+        report = _stored_report(job, out, rep, method, row_tau)
+    elif extra_rows:  # truth without annotations: the whole-survey true-3D row only
+        report = Report(method=method, tau_values=[row_tau] if row_tau is not None else [],
+                        report={"rows": extra_rows, "scope": dict(extra_rows[0], line=WHOLE_SURVEY)},
+                        map=None, counts={"n_pred": extra_rows[0].get("n_pred")})
     ctx.check()
     ctx.stage("store", 0.98, 1.0)
     survey_id, site_id = survey_site(job)
     with db.session() as s:
-        counts = finish_job(s, job.id, ctx.token, survey_id=survey_id, site_id=site_id,
-                            colonies=colonies if store_colonies else None, method=method,
-                            lifts=lifts(colonies, det_ids) if store_colonies else None, report=report,
-                            message=f"finished: {len(colonies)} colonies"
-                                    + (f", mAP3D {report.map}" if report is not None and report.map is not None else ""))
+        counts = finish_job(s, job.id, ctx.token, survey_id=survey_id, site_id=site_id, colonies=colonies,
+                            method=method, lifts=lifts(colonies, det_ids) if colonies is not None else None,
+                            report=report,
+                            message=(f"finished: {len(colonies)} colonies" if colonies is not None else "finished")
+                                    + (f", thesis-protocol mAP_3D {report.map}" if report is not None and report.map is not None else ""))
     log.info("job %s: %s", job.id, counts)
     return counts

@@ -4,12 +4,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from services.job_params import TrainDetectorParams
 from services.store.models import Job
 from services.worker.common import materialize, store_checkpoint
 from services.worker.progress import JobContext
 
 
-def run_train_detector(ctx: JobContext, job: Job, scratch: Path) -> None:
+def run_train_detector(ctx: JobContext, job: Job, params: TrainDetectorParams, scratch: Path) -> None:
     from core.detection.surveyview import load_image_survey
     from core.detection.train import TrainConfig, train_detector
 
@@ -17,7 +18,7 @@ def run_train_detector(ctx: JobContext, job: Job, scratch: Path) -> None:
     if "split" not in m.files:  # derived split (all test) is useless for training: train on all
         (m.root / "split.json").write_text(json.dumps({"train": sorted(m.images), "test": []}))
     survey = load_image_survey(m.root)
-    cfg = TrainConfig.from_dict(dict((job.params or {}).get("config", {})))
+    cfg = TrainConfig.from_dict(params.config)
     out = scratch / "detector.pt"
     p = ctx.stage("train_detector", 0.05, 0.95)
     train_detector(survey, cfg, out, progress=p, should_cancel=ctx.should_cancel, show_progress_bar=False)

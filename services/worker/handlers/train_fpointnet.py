@@ -4,12 +4,13 @@ from __future__ import annotations
 from pathlib import Path
 
 from core.errors import InputError
+from services.job_params import TrainFpointnetParams
 from services.store.models import Job
 from services.worker.common import materialize, store_checkpoint
 from services.worker.progress import JobContext
 
 
-def run_train_fpointnet(ctx: JobContext, job: Job, scratch: Path) -> None:
+def run_train_fpointnet(ctx: JobContext, job: Job, params: TrainFpointnetParams, scratch: Path) -> None:
     try:
         from core.fpointnet.train import train_fpointnet  # type: ignore[import-not-found]
     except ImportError as exc:
@@ -17,6 +18,6 @@ def run_train_fpointnet(ctx: JobContext, job: Job, scratch: Path) -> None:
     _, survey = materialize(ctx, job, scratch)
     out = scratch / "fpointnet.pt"
     p = ctx.stage("train_fpointnet", 0.05, 0.95)
-    train_fpointnet(survey, out=out, **dict((job.params or {}).get("config", {})), progress=p,
+    train_fpointnet(survey, out=out, **params.config, progress=p,
                     should_cancel=ctx.should_cancel)
     store_checkpoint(ctx, job, out, "fpointnet_checkpoint")

@@ -1,0 +1,224 @@
+"""Typed job parameters: one pydantic model per job kind, a discriminated union on `kind`.
+
+The API validates a submission with `JobCreate` (unknown keys, wrong types and values out of range are
+422 naming the field) and stores `params` as the model's JSON; the worker parses the stored params
+again with `parse_params(kind, params)` and hands the handler the typed model, so the two agree on
+every name and default. Heavy core modules (torch, Open3D) are imported only to check training and
+consensus options, when those are given.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, field_validator
+
+LiftMethod = Literal["base", "refine1", "refine2", "consensus"]
+Split = Literal["all", "test", "train"]
+DEFAULT_METHOD = "consensus"
+DEFAULT_TAU = 0.6
+DEFAULT_SCORE_THRESHOLD = 0.05
+
+
+def _no_nul(v: str) -> str:
+    if "\x00" in v:
+        raise ValueError("NUL characters are not allowed")
+    return v
+
+
+SetName = Annotated[str, Field(min_length=1, max_length=100), AfterValidator(_no_nul)]
+FileId = Annotated[int, Field(ge=1, le=2**31 - 1, description="id of one of the survey's files")]
+
+
+class _Params(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def _check_dataclass_options(values: dict[str, Any], cls, what: str) -> dict[str, Any]:
+    """Names must be fields of the dataclass `cls`; numbers and booleans must match its defaults' types."""
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ValueError(f"unknown {what} option(s) {', '.join(unknown)}; known: {', '.join(known)}")
+    for name, v in values.items():
+        default = known[name].default
+        if isinstance(default, bool):
+            if not isinstance(v, bool):
+                raise ValueError(f"{what} option {name} must be true or false, not {v!r}")
+        elif isinstance(default, (int, float)) and default is not None:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError(f"{what} option {name} must be a number, not {v!r}")
+            if isinstance(default, int) and not isinstance(default, bool) and isinstance(v, float) and not v.is_integer():
+                raise ValueError(f"{what} option {name} must be a whole number, not {v!r}")
+    return values
+
+
+def _consensus_options(v: dict[str, Any]) -> dict[str, Any]:
+    from core.lifting.consensus import ConsensusParams
+
+    return _check_dataclass_options(v, ConsensusParams, "consensus")
+
+
+def consensus_params(options: dict[str, Any] | None):
+    """core.lifting.consensus.ConsensusParams of validated options (None: the defaults)."""
+    from core.lifting.consensus import ConsensusParams
+
+    if not options:
+        return None
+    known = {f.name: f for f in dataclasses.fields(ConsensusParams)}
+    return ConsensusParams(**{k: type(known[k].default)(v) for k, v in options.items()})
+
+
+class LiftParams(_Params):
+    """How detections become colonies (pipeline and evaluate jobs)."""
+
+    detections: SetName | None = Field(None, description="name of the survey's detection set to lift")
+    detector: FileId | None = Field(None, description="detector_checkpoint file id: detect first, then lift")
+    name: SetName | None = Field(None, description="name of the set the detector writes (default job<ID>-detector)")
+    split: Split = Field("all", description="images the detector runs on")
+    score_threshold: float = Field(DEFAULT_SCORE_THRESHOLD, ge=0, le=1, description="detector score threshold")
+    method: LiftMethod = DEFAULT_METHOD
+    tau_merge: float = Field(DEFAULT_TAU, gt=0, le=1, description="merge threshold of the thesis methods")
+    overlap: Literal["iou", "ios"] | None = Field(None, description="merge overlap measure (default iou)")
+    consensus: Annotated[dict[str, Any], AfterValidator(_consensus_options)] | None = Field(
+        None, description="core.lifting.consensus.ConsensusParams fields, e.g. {\"grid\": 16}")
+
+    @field_validator("method", mode="before")
+    @classmethod
+    def _not_fpointnet(cls, v):
+        if v == "fpointnet":
+            raise ValueError("Frustum PointNet is its own job kind: submit kind `fpointnet`")
+        return v
+
+
+class PipelineParams(LiftParams):
+    """Colonies from every image (the inventory); the thesis protocol scored on the test images."""
+
+
+class EvaluateParams(LiftParams):
+    """A report only (no colonies stored). lift_scope "test": lift the test images' detections, as the
+    thesis did (and `reeflift evaluate`); "all": lift every detection."""
+
+    lift_scope: Literal["test", "all"] = "test"
+    plots: bool = True
+
+
+class DetectParams(_Params):
+    detector: FileId | None = Field(None, description="detector_checkpoint file id (default: the latest)")
+    name: SetName | None = Field(None, description="name of the new detection set (default job<ID>-detector)")
+    split: Split = "all"
+    score_threshold: float = Field(DEFAULT_SCORE_THRESHOLD, ge=0, le=1)
+
+
+def _detector_config(v: dict[str, Any]) -> dict[str, Any]:
+    from core.detection.train import TrainConfig
+    from core.errors import InputError
+
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(v) - known)
+    if unknown:
+        raise ValueError(f"unknown training option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    try:
+        TrainConfig.from_dict(v).validate()
+    except InputError as exc:
+        raise ValueError(f"{exc.element}: {exc.problem}") from None
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"invalid training options: {exc}") from None
+    return v
+
+
+def _fpointnet_config(v: dict[str, Any]) -> dict[str, Any]:
+    from core.fpointnet.train import TrainConfig
+
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(v) - known)
+    if unknown:
+        raise ValueError(f"unknown Frustum PointNet training option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    try:
+        TrainConfig.from_dict(v)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"invalid training options: {exc}") from None
+    return v
+
+
+class TrainDetectorParams(_Params):
+    config: Annotated[dict[str, Any], AfterValidator(_detector_config)] = Field(
+        default_factory=dict, description="core.detection.train.TrainConfig fields")
+
+
+class TrainFpointnetParams(_Params):
+    config: Annotated[dict[str, Any], AfterValidator(_fpointnet_config)] = Field(
+        default_factory=dict, description="core.fpointnet.train.TrainConfig fields")
+
+
+class FpointnetParams(_Params):
+    detections: SetName | None = Field(None, description="detection set whose boxes are the proposals")
+    checkpoint: FileId | None = Field(None, description="fpointnet_checkpoint file id (default: the latest)")
+    method: Literal["fpointnet"] = "fpointnet"
+
+
+class ProbeParams(_Params):
+    """Internal diagnostic kind (tests, bench); the API does not accept it."""
+
+    steps: int = Field(10, ge=1, le=100_000)
+    seconds: float = Field(0.0, ge=0, le=3600)
+    fail: str | None = None
+
+
+class _Job(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class PipelineJob(_Job):
+    kind: Literal["pipeline"]
+    params: PipelineParams = Field(default_factory=PipelineParams)
+
+
+class EvaluateJob(_Job):
+    kind: Literal["evaluate"]
+    params: EvaluateParams = Field(default_factory=EvaluateParams)
+
+
+class DetectJob(_Job):
+    kind: Literal["detect"]
+    params: DetectParams = Field(default_factory=DetectParams)
+
+
+class TrainDetectorJob(_Job):
+    kind: Literal["train_detector"]
+    params: TrainDetectorParams = Field(default_factory=TrainDetectorParams)
+
+
+class TrainFpointnetJob(_Job):
+    kind: Literal["train_fpointnet"]
+    params: TrainFpointnetParams = Field(default_factory=TrainFpointnetParams)
+
+
+class FpointnetJob(_Job):
+    kind: Literal["fpointnet"]
+    params: FpointnetParams = Field(default_factory=FpointnetParams)
+
+
+class ProbeJob(_Job):
+    kind: Literal["probe"]
+    params: ProbeParams = Field(default_factory=ProbeParams)
+
+
+_PUBLIC = Union[PipelineJob, EvaluateJob, DetectJob, TrainDetectorJob, TrainFpointnetJob, FpointnetJob]
+JobCreate = Annotated[_PUBLIC, Field(discriminator="kind", json_schema_extra={"examples": [
+    {"kind": "pipeline", "params": {"method": "consensus", "tau_merge": 0.5, "detections": "yolo"}}]})]
+"""The body of POST /surveys/{id}/jobs."""
+
+AnyJobParams = Union[PipelineParams, EvaluateParams, DetectParams, TrainDetectorParams, TrainFpointnetParams,
+                     FpointnetParams, ProbeParams]
+_STORED = TypeAdapter(Annotated[Union[_PUBLIC, ProbeJob], Field(discriminator="kind")])
+
+
+def parse_params(kind: str, params: dict | None) -> AnyJobParams:
+    """The typed params of a stored job (pydantic.ValidationError when they do not fit the kind)."""
+    return _STORED.validate_python({"kind": kind, "params": dict(params or {})}).params
+
+
+def stored(params: BaseModel) -> dict:
+    """What the job row keeps: the JSON of the model, without unset optional values."""
+    return params.model_dump(mode="json", exclude_none=True)
