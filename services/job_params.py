@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, TypeAdapter, field_validator
 
 LiftMethod = Literal["base", "refine1", "refine2", "consensus"]
 Split = Literal["all", "test", "train"]
@@ -204,14 +204,32 @@ class ProbeJob(_Job):
     params: ProbeParams = Field(default_factory=ProbeParams)
 
 
-_PUBLIC = Union[PipelineJob, EvaluateJob, DetectJob, TrainDetectorJob, TrainFpointnetJob, FpointnetJob]
-JobCreate = Annotated[_PUBLIC, Field(discriminator="kind", json_schema_extra={"examples": [
-    {"kind": "pipeline", "params": {"method": "consensus", "tau_merge": 0.5, "detections": "yolo"}}]})]
+_KINDS = {"pipeline": PipelineJob, "evaluate": EvaluateJob, "detect": DetectJob, "train_detector": TrainDetectorJob,
+          "train_fpointnet": TrainFpointnetJob, "fpointnet": FpointnetJob}
+
+
+class _UnknownKind(_Job):
+    """Matched when `kind` is missing or unknown, so that the error names the `kind` field."""
+
+    kind: Literal["pipeline", "evaluate", "detect", "train_detector", "train_fpointnet", "fpointnet"]
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+def _kind_tag(v: Any) -> str:
+    kind = v.get("kind") if isinstance(v, dict) else getattr(v, "kind", None)
+    return kind if isinstance(kind, str) and kind in _KINDS else "unknown"
+
+
+_PUBLIC = Union[tuple(Annotated[m, Tag(k)] for k, m in _KINDS.items())]
+JobCreate = Annotated[Union[_PUBLIC, Annotated[_UnknownKind, Tag("unknown")]], Discriminator(_kind_tag),
+                      Field(json_schema_extra={"examples": [
+                          {"kind": "pipeline", "params": {"method": "consensus", "tau_merge": 0.5, "detections": "yolo"}}]})]
 """The body of POST /surveys/{id}/jobs."""
 
 AnyJobParams = Union[PipelineParams, EvaluateParams, DetectParams, TrainDetectorParams, TrainFpointnetParams,
                      FpointnetParams, ProbeParams]
-_STORED = TypeAdapter(Annotated[Union[_PUBLIC, ProbeJob], Field(discriminator="kind")])
+_STORED = TypeAdapter(Annotated[Union[PipelineJob, EvaluateJob, DetectJob, TrainDetectorJob, TrainFpointnetJob,
+                                       FpointnetJob, ProbeJob], Field(discriminator="kind")])
 
 
 def parse_params(kind: str, params: dict | None) -> AnyJobParams:

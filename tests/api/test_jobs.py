@@ -109,3 +109,78 @@ def test_other_lab_cannot_see_jobs(client, aw, bw, keys, ready_survey):
     assert client.post(f"{API}/jobs/{job['id']}/cancel", headers=bw).status_code == 404
     assert client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": "pipeline"}, headers=bw).status_code == 404
     assert job["id"] not in [j["id"] for j in client.get(f"{API}/jobs", headers=bw).json()["items"]]
+
+
+def _add_checkpoint(session_factory, sid: int) -> int:
+    """A detector_checkpoint row (submission checks read the row only; no worker runs here)."""
+    from services.store.models import SurveyFile
+
+    with session_factory() as s:
+        f = SurveyFile(survey_id=sid, kind="detector_checkpoint", name="detector_checkpoint",
+                       original_name="det.pt", sha256="0" * 64, size=1, warnings=[], meta={})
+        s.add(f)
+        s.commit()
+        return f.id
+
+
+@pytest.mark.parametrize("kind,params,field", [
+    ("pipeline", {"overlap": "bogus"}, "overlap"), ("detect", {"score_threshold": -5}, "score_threshold"),
+    ("evaluate", {"methods": "bogus"}, "methods"), ("train_detector", {"config": "x"}, "config"),
+    ("train_detector", {"config": {"epochs": 0}}, "config"), ("train_detector", {"config": {"epoch": 3}}, "config"),
+    ("pipeline", {"method": "fpointnet"}, "method"), ("pipeline", {"consensus": {"gridd": 8}}, "consensus"),
+    ("pipeline", {"consensus": {"grid": "many"}}, "consensus"), ("pipeline", {"detector": 0}, "detector"),
+])
+def test_typed_params_refuse_unknown_and_invalid(client, aw, ready_survey, dispatched, kind, params, field):
+    """Issue 12 row 7: one typed model per kind; unknown keys and bad values are 422 naming the field."""
+    r = client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": kind, "params": params}, headers=aw)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"][-1] == field, r.json()
+    assert dispatched == []
+
+
+def test_stored_params_are_the_typed_models(client, aw, ready_survey, dispatched):
+    r = client.post(f"{API}/surveys/{ready_survey}/jobs",
+                    json={"kind": "pipeline", "params": {"consensus": {"grid": 8}}}, headers=aw)
+    assert r.status_code == 202, r.text
+    p = r.json()["params"]
+    assert p["method"] == "consensus" and p["tau_merge"] == 0.6 and p["consensus"] == {"grid": 8}
+    assert p["detections"] == "yolo"
+    from services.job_params import PipelineParams, parse_params
+
+    assert isinstance(parse_params("pipeline", p), PipelineParams)
+
+
+def test_pipeline_without_detections_is_422_even_with_a_checkpoint(client, aw, new_survey, session_factory, dispatched):
+    """Issue 12 row 5: a pipeline job that cannot run is refused at submission, not failed later."""
+    _, sid = new_survey()
+    put = lambda what, files: client.put(f"{API}/surveys/{sid}/{what}", files=files, headers=aw)  # noqa: E731
+    assert put("mesh", {"file": ("reef.ply", data.PLY_LABELLED)}).status_code == 200
+    assert put("cameras", {"file": ("cameras.xml", data.metashape_xml())}).status_code == 200
+    assert client.post(f"{API}/surveys/{sid}/images", files=[("files", ("img_000.jpg", data.JPEG))],
+                       headers=aw).status_code == 201
+    ckpt = _add_checkpoint(session_factory, sid)
+    r = client.post(f"{API}/surveys/{sid}/jobs", json={"kind": "pipeline"}, headers=aw)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"][-1] == "detections" and "detector" in r.json()["detail"][0]["msg"]
+    r = client.post(f"{API}/surveys/{sid}/jobs", json={"kind": "pipeline", "params": {"detector": ckpt + 1000}},
+                    headers=aw)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "detector"
+    assert dispatched == []
+    r = client.post(f"{API}/surveys/{sid}/jobs", json={"kind": "pipeline", "params": {"detector": ckpt}}, headers=aw)
+    assert r.status_code == 202, r.text
+    assert r.json()["params"]["name"] == f"job{r.json()['id']}-detector"
+
+
+def test_detect_job_writes_a_new_set_and_refuses_an_existing_one(client, aw, ready_survey, session_factory, dispatched):
+    """Issue 12 row 4: job outputs never overwrite inputs."""
+    _add_checkpoint(session_factory, ready_survey)
+    r = client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": "detect", "params": {"name": "yolo"}},
+                    headers=aw)
+    assert r.status_code == 409 and "yolo" in r.json()["detail"]
+    assert dispatched == []
+    r = client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": "detect"}, headers=aw)
+    assert r.status_code == 202, r.text
+    assert r.json()["params"]["name"] == f"job{r.json()['id']}-detector"
+    r = client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": "detect", "params": {"name": "fresh"}},
+                    headers=aw)
+    assert r.status_code == 202 and r.json()["params"]["name"] == "fresh"
