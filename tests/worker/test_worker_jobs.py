@@ -2,6 +2,7 @@
 PostgreSQL + Redis and on the embedded default (SQLite + SQLAlchemy broker)."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -159,14 +160,65 @@ def test_corrupt_input_fails_with_message(stack, tiny_survey, tmp_path):
 
 def test_worker_killed_mid_job_is_replaced(stack, survey, expected_colonies):
     job = stack.client.submit_job(survey["survey"]["id"], "pipeline", PIPELINE)
-    stack.wait_stage(job["id"], lambda j: j["state"] == "running" and (j["stage"] or "") in PIPELINE_STAGES[:5])
+    first = stack.wait_stage(job["id"], lambda j: j["state"] == "running" and (j["stage"] or "") in PIPELINE_STAGES[:5])
     for w in list(stack.workers):
         stack.kill(w)  # SIGKILL to the whole worker: main process and pool children
+    # what killed jobs leave behind: a finished job's scratch folder with a checkpoint copy, an old temporary
+    from services.store.files import LocalFileStore
+
+    store = LocalFileStore(stack.env["REEFLIFT_STORAGE_DIR"])
+    left = store.root / "scratch" / "job-999999-chunk-0-abcdef"
+    left.mkdir(parents=True, exist_ok=True)
+    (left / "detector-1.pt").write_bytes(b"x" * 1000)
+    old_tmp = store.tmp / "stale.pt"
+    old_tmp.write_bytes(b"x")
+    os.utime(old_tmp, (time.time() - 40 * 86400, time.time() - 40 * 86400))
     stack.start_worker(concurrency=1)
+    assert not left.exists() and not old_tmp.exists()  # cleaned at worker start (issue 12 row 10)
     j = stack.wait(job["id"], timeout=150)
     assert j["state"] == "succeeded", j["log"] + stack.worker_logs()
     assert "resumed by" in j["log"] or "re-queued" in j["log"], j["log"]
     _check_colonies(stack, job["id"], expected_colonies)  # one set, no duplicates
+    # issue 19: two executions counted, the first start kept; the reaper counts its recoveries in a column
+    assert j["attempts"] == 2, j["log"]
+    assert j["started_at"] == first["started_at"]
+    assert j["recoveries"] == 1
+    assert not (store.root / "scratch" / f"job-{job['id']}").exists()
+
+
+def test_pipeline_report_equals_reeflift_evaluate(stack, survey, tiny_survey, tmp_path):
+    """Issue 17: the job's thesis-protocol row is `reeflift evaluate`'s (same survey, detections, method);
+    issue 12 row 12: the job stores report.md and its PNGs, served by the API."""
+    import json
+
+    job = stack.client.submit_job(survey["survey"]["id"], "pipeline", PIPELINE)
+    j = stack.wait(job["id"], timeout=180)
+    assert j["state"] == "succeeded", j["log"]
+    out = tmp_path / "cli"
+    subprocess.run([PY, "-m", "reeflift", "evaluate", str(tiny_survey["dir"]), "--detections",
+                    str(tiny_survey["detections"]), "--methods", "consensus", "--tau-merge", "0.6", "--out", str(out)],
+                   cwd=ROOT, env=stack.env, check=True, timeout=300, capture_output=True)
+    cli = json.loads((out / "report.json").read_text())
+    cli_row = next(r for r in cli["rows"] if r["method"] == "consensus")
+    rep = stack.client.report(job["id"])
+    rows = rep["report"]["rows"]
+    row = next(r for r in rows if r["method"] == "consensus" and r.get("protocol") is None)
+    for k in ("map_2d", "map_3d", "map_3d_occl"):
+        assert cli_row[k] is not None and abs(row[k] - cli_row[k]) <= 0.01, (k, row[k], cli_row[k])
+    for r in rows:
+        assert {"lift_scope", "n_lifted_images", "n_eval_images", "split"} <= set(r), r
+    assert row["lift_scope"] == "test" and rep["report"]["scope"]["lift_scope"] == "test"
+    whole = [r for r in rows if r.get("protocol")]
+    assert len(whole) == 1 and whole[0]["lift_scope"] == "all" and "whole survey" in whole[0]["protocol"]
+    assert rep["map"] == row["map_3d"]
+    import httpx
+
+    h = {"Authorization": f"Bearer {stack.key}"}
+    md = httpx.get(f"{stack.url}/api/v1/reports/{job['id']}/markdown", headers=h, timeout=30)
+    assert md.status_code == 200 and md.text.startswith("# reeflift evaluation\n\nScope: lift_scope test"), md.text[:300]
+    assert rep["has_markdown"] and rep["plots"], rep
+    png = httpx.get(f"{stack.url}/api/v1/reports/{job['id']}/plots/{rep['plots'][0]}", headers=h, timeout=30)
+    assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="session")
