@@ -165,7 +165,10 @@ def _report(c, a):
     if a.markdown:
         print(c.report_markdown(a.job_id))
     else:
-        _print(c.report(a.job_id))
+        rep = c.report(a.job_id)
+        scope = ((rep.get("report") or {}).get("scope") or {}).get("line")
+        print(scope or "Scope: not recorded (a report from before scopes were kept)")
+        _print(rep)
 
 
 def register(subparsers) -> None:

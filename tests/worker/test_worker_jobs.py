@@ -219,6 +219,10 @@ def test_pipeline_report_equals_reeflift_evaluate(stack, survey, tiny_survey, tm
     assert rep["has_markdown"] and rep["plots"], rep
     png = httpx.get(f"{stack.url}/api/v1/reports/{job['id']}/plots/{rep['plots'][0]}", headers=h, timeout=30)
     assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+    shown = subprocess.run([PY, "-m", "reeflift", "client", "--url", stack.url, "--key", stack.key, "report",
+                            str(job["id"])], cwd=ROOT, env=stack.env, check=True, timeout=60, capture_output=True,
+                           text=True).stdout
+    assert shown.splitlines()[0].startswith("Scope: lift_scope test"), shown[:300]
 
 
 @pytest.fixture(scope="session")
