@@ -1,4 +1,5 @@
-"""jobs.recoveries: how often the reaper re-queued a job whose worker was lost
+"""jobs.recoveries: how often the reaper re-queued a job whose worker was lost; detection_lifts loses its
+box columns (no per-detection 3D box is computed: the colony's box is the lifted geometry)
 
 Revision ID: 0004
 Revises: 0001
@@ -14,12 +15,20 @@ down_revision = '0001'
 branch_labels = None
 depends_on = None
 
+_BOX = ('box_xmin', 'box_ymin', 'box_zmin', 'box_xmax', 'box_ymax', 'box_zmax')
+
 
 def upgrade() -> None:
     with op.batch_alter_table('jobs') as batch:
         batch.add_column(sa.Column('recoveries', sa.Integer(), nullable=False, server_default='0'))
+    with op.batch_alter_table('detection_lifts') as batch:
+        for col in _BOX:
+            batch.drop_column(col)
 
 
 def downgrade() -> None:
+    with op.batch_alter_table('detection_lifts') as batch:
+        for col in _BOX:  # the boxes are gone; zeros keep the NOT NULL columns valid
+            batch.add_column(sa.Column(col, sa.Float(), nullable=False, server_default='0'))
     with op.batch_alter_table('jobs') as batch:
         batch.drop_column('recoveries')

@@ -220,7 +220,7 @@ def get_colony(colony_id: ColonyId, session: SessionDep, key: ReadKey) -> Colony
         detection_id=d.id, set_name=d.set_name, image_name=d.image_name, class_id=d.class_id, class_name=d.class_name,
         score=d.score, bbox=[d.x0, d.y0, d.x1, d.y1],
         crop=[max(0, math.floor(d.x0)), max(0, math.floor(d.y0)), max(0, math.ceil(d.x1)), max(0, math.ceil(d.y1))],
-        lift_job_id=lift.job_id, lift_box=[lift.xmin, lift.ymin, lift.zmin, lift.xmax, lift.ymax, lift.zmax])
+        lift_job_id=lift.job_id)
         for d, lift in rows]
     return ColonyDetail(**ColonyOut.model_validate(colony).model_dump(), detections=dets)
 

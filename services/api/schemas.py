@@ -231,7 +231,6 @@ class SupportingDetection(BaseModel):
     bbox: list[float] = Field(description="[x0, y0, x1, y1] pixels, top-left origin")
     crop: list[int] = Field(description="integer crop window [left, top, right, bottom] covering the box")
     lift_job_id: int
-    lift_box: list[float] = Field(description="3D box [xmin, ymin, zmin, xmax, ymax, zmax] the job lifted it to")
 
 
 class ColonyDetail(ColonyOut):

@@ -209,7 +209,8 @@ class Detection(Base):
 
 
 class DetectionLift(Base):
-    """The 3D box a job lifted a 2D detection to, and the colony it was merged into (if any)."""
+    """Which colony of a job a 2D detection supports (core.pipeline returns no per-detection 3D box, so
+    none is stored: the colony's box is the lifted geometry)."""
 
     __tablename__ = "detection_lifts"
     __table_args__ = (
@@ -220,12 +221,6 @@ class DetectionLift(Base):
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
     detection_id: Mapped[int] = mapped_column(ForeignKey("detections.id", ondelete="CASCADE"))
     job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
-    xmin: Mapped[float] = mapped_column("box_xmin", Float)
-    ymin: Mapped[float] = mapped_column("box_ymin", Float)
-    zmin: Mapped[float] = mapped_column("box_zmin", Float)
-    xmax: Mapped[float] = mapped_column("box_xmax", Float)
-    ymax: Mapped[float] = mapped_column("box_ymax", Float)
-    zmax: Mapped[float] = mapped_column("box_zmax", Float)
     colony_id: Mapped[int | None] = mapped_column(ForeignKey("colonies.id", ondelete="SET NULL"))
 
 

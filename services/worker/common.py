@@ -94,14 +94,13 @@ def pipeline_progress(ctx: JobContext, start: float, end: float):
     return progress
 
 
-def lifts(colonies, det_ids: np.ndarray) -> list[tuple[int, list[float], int]]:
-    """(detection row id, box, colony index) for every detection that supports a colony.
-    core.pipeline returns no per-detection lifted boxes, so the colony's box is recorded."""
+def lifts(colonies, det_ids: np.ndarray) -> list[tuple[int, int]]:
+    """(detection row id, colony index) for every detection that supports a colony."""
     out = []
     for ci, c in enumerate(colonies):
         for di in np.asarray(c.detection_indices, dtype=np.int64):
             if 0 <= di < len(det_ids):
-                out.append((int(det_ids[di]), [float(v) for v in c.box], ci))
+                out.append((int(det_ids[di]), ci))
     return out
 
 

@@ -100,13 +100,13 @@ def colony_row(c, *, survey_id: int, site_id: int, job_id: int, method: str) -> 
 
 def finish_job(session: Session, job_id: int, token: str, *, survey_id: int, site_id: int,
                colonies: Sequence | None = None, method: str | None = None,
-               lifts: Sequence[tuple[int, Sequence[float], int | None]] | None = None,
+               lifts: Sequence[tuple[int, int | None]] | None = None,
                report: Report | None = None, detections: tuple[str, list[dict]] | None = None,
                message: str = "finished") -> dict:
     """Replace the job's results and mark it succeeded, atomically. Returns counts written.
 
     colonies: core Colony objects (None: leave the job's colonies alone).
-    lifts: (detection row id, box (6,), index into `colonies` or None) per lifted detection.
+    lifts: (detection row id, index into `colonies` or None) per detection supporting a colony.
     detections: (set_name, rows) to replace a detection set's rows (detect jobs); rows carry
         image_name, class_id, class_name, x0, y0, x1, y1, score.
     Raises OwnershipLost when the job is no longer this execution's (nothing written).
@@ -130,10 +130,8 @@ def finish_job(session: Session, job_id: int, token: str, *, survey_id: int, sit
             counts["colonies"] = len(objs)
             if lifts:
                 batch = []
-                for det_id, box, ci in lifts:
-                    b = [float(v) for v in box]
+                for det_id, ci in lifts:
                     batch.append({"detection_id": int(det_id), "job_id": job_id,
-                                  "xmin": b[0], "ymin": b[1], "zmin": b[2], "xmax": b[3], "ymax": b[4], "zmax": b[5],
                                   "colony_id": objs[ci].id if ci is not None and 0 <= ci < len(objs) else None})
                 for i in range(0, len(batch), 5000):
                     session.execute(insert(DetectionLift), batch[i:i + 5000])

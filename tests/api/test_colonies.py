@@ -166,16 +166,16 @@ def test_colony_detail_with_supporting_detections(client, aw, ar, new_survey, se
                       x0=10.4, y0=20.6, x1=50.2, y1=70.9, score=0.8)
         s.add(d)
         s.flush()
-        s.add(DetectionLift(detection_id=d.id, job_id=job.id, xmin=1, ymin=2, zmin=0, xmax=2, ymax=3, zmax=1,
-                            colony_id=c.id))
+        s.add(DetectionLift(detection_id=d.id, job_id=job.id, colony_id=c.id))
         s.commit()
-        cid = c.id
+        cid, job_id = c.id, job.id
     r = client.get(f"{API}/colonies/{cid}", headers=ar)
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["id"] == cid and body["class_name"] == "Orbicella" and len(body["detections"]) == 1
     det = body["detections"][0]
-    assert det["image_name"] == "img_000.jpg" and det["crop"] == [10, 20, 51, 71] and det["lift_box"][3] == 2
+    assert det["image_name"] == "img_000.jpg" and det["crop"] == [10, 20, 51, 71] and det["lift_job_id"] == job_id
+    assert "lift_box" not in det  # no per-detection 3D box is computed, so none is promised
     assert client.get(f"{API}/colonies/999999999", headers=ar).status_code == 404
 
 
