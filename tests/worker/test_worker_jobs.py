@@ -191,20 +191,32 @@ def test_pipeline_report_equals_reeflift_evaluate(stack, survey, tiny_survey, tm
     issue 12 row 12: the job stores report.md and its PNGs, served by the API."""
     import json
 
+    stack.client.upload_truth(survey["survey"]["id"], tiny_survey["dir"] / "truth")  # true-3D rows too
     job = stack.client.submit_job(survey["survey"]["id"], "pipeline", PIPELINE)
     j = stack.wait(job["id"], timeout=180)
     assert j["state"] == "succeeded", j["log"]
+    # The worker reads a stored set in canonical order (image name, score desc, box); consensus still depends
+    # on input order (issue 19), so the CLI gets the same set in that order until it sorts by itself.
+    ann = json.loads((tiny_survey["dir"] / "annotations.json").read_text())
+    names = {im["id"]: im["file_name"] for im in ann["images"]}
+    res = json.loads(Path(tiny_survey["detections"]).read_text())
+    res.sort(key=lambda r: (names[r["image_id"]], -r["score"], r["bbox"][0], r["bbox"][1], r["bbox"][0] + r["bbox"][2],
+                            r["bbox"][1] + r["bbox"][3], r["category_id"]))
+    dets = tmp_path / "oracle.json"
+    dets.write_text(json.dumps(res))
     out = tmp_path / "cli"
     subprocess.run([PY, "-m", "reeflift", "evaluate", str(tiny_survey["dir"]), "--detections",
-                    str(tiny_survey["detections"]), "--methods", "consensus", "--tau-merge", "0.6", "--out", str(out)],
+                    str(dets), "--methods", "consensus", "--tau-merge", "0.6", "--out", str(out)],
                    cwd=ROOT, env=stack.env, check=True, timeout=300, capture_output=True)
     cli = json.loads((out / "report.json").read_text())
     cli_row = next(r for r in cli["rows"] if r["method"] == "consensus")
     rep = stack.client.report(job["id"])
     rows = rep["report"]["rows"]
     row = next(r for r in rows if r["method"] == "consensus" and r.get("protocol") is None)
-    for k in ("map_2d", "map_3d", "map_3d_occl"):
+    for k in ("map_2d", "map_3d", "map_3d_occl", "ap3d_iou25", "ap3d_iou50"):
         assert cli_row[k] is not None and abs(row[k] - cli_row[k]) <= 0.01, (k, row[k], cli_row[k])
+    assert row["n_pred"] == cli_row["n_pred"] and row["n_true"] == cli_row["n_true"]
+    assert any(r["method"] == "truth (ceiling)" for r in rows)
     for r in rows:
         assert {"lift_scope", "n_lifted_images", "n_eval_images", "split"} <= set(r), r
     assert row["lift_scope"] == "test" and rep["report"]["scope"]["lift_scope"] == "test"
