@@ -87,6 +87,29 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _consensus_params(text: str | None):
+    """ConsensusParams from --consensus JSON (None: the defaults); InputError naming the bad field."""
+    import dataclasses
+    import json
+
+    from core.errors import InputError
+    from core.lifting.consensus import ConsensusParams
+
+    if text is None:
+        return None
+    try:
+        d = json.loads(text)
+    except ValueError as exc:
+        raise InputError("--consensus", "JSON", f"not JSON: {exc}") from None
+    if not isinstance(d, dict):
+        raise InputError("--consensus", "JSON", "must be an object of ConsensusParams fields")
+    known = {f.name for f in dataclasses.fields(ConsensusParams)}
+    for k in d:
+        if k not in known:
+            raise InputError("--consensus", k, f"unknown field; known: {', '.join(sorted(known))}")
+    return ConsensusParams(**d)
+
+
 def cmd_evaluate(args) -> int:
     from core.evaluation.evaluate import evaluate_survey
     from core.io.coco import read_coco_results
@@ -100,9 +123,11 @@ def cmd_evaluate(args) -> int:
             name = name.replace(suffix, "")
         sets[name] = read_coco_results(path, survey.annotations)
     methods = tuple(args.methods.split(","))
+    consensus = _consensus_params(args.consensus)
     taus = tuple(float(t) for t in args.tau_merge.split(","))
     report = evaluate_survey(survey, sets, args.out, methods=methods, taus=taus, overlap=args.overlap,
                             lift_scope=args.lift_scope, plots=not args.no_plots, progress=print,
+                            consensus_params=consensus,
                             fpointnet_checkpoint=args.fpointnet,
                             fpointnet_taus=tuple(float(t) for t in args.fpointnet_tau_merge.split(",")))
     print(report["scope"]["line"])
@@ -132,4 +157,6 @@ def register(subparsers) -> None:
     e.add_argument("--fpointnet", metavar="CKPT", default=None,
                    help="a Frustum PointNet checkpoint: add its rows (Table 4.2) beside the mesh-based methods")
     e.add_argument("--fpointnet-tau-merge", default="0.5", help="tau_merge for Frustum PointNet (thesis: 0.5)")
+    e.add_argument("--consensus", metavar="JSON", default=None,
+                   help='ConsensusParams fields as a JSON object, e.g. \'{"grid": 8}\' (a job\'s params.consensus)')
     e.set_defaults(func=cmd_evaluate)

@@ -38,15 +38,25 @@ def materialize(ctx: JobContext, job: Job, scratch: Path, load: bool = True):
     return m, survey
 
 
+def _base(name: str) -> str:
+    return name.replace("\\", "/").rsplit("/", 1)[-1]
+
+
 def image_index(survey) -> dict[str, int]:
-    """image name / base name / stem -> image id of the survey."""
+    """image name / base name / stem -> image id of the survey (look names up with `find_image`)."""
     out: dict[str, int] = {}
     for iid, info in survey.images.items():
         name = str(info.file_name)
-        base = name.replace("\\", "/").rsplit("/", 1)[-1]
+        base = _base(name)
         for key in (Path(base).stem, base, name):
             out[key] = int(iid)
     return out
+
+
+def find_image(index: dict[str, int], name: str) -> int | None:
+    """The image id an image name (or its base name, or its stem) refers to, else None."""
+    base = _base(str(name))
+    return index.get(name, index.get(base, index.get(Path(base).stem)))
 
 
 def load_detection_set(survey_id: int, set_name: str, survey):
@@ -65,9 +75,7 @@ def load_detection_set(survey_id: int, set_name: str, survey):
     idx = image_index(survey)
     keep, unmatched = [], 0
     for r in rows:
-        name = str(r.image_name)
-        base = name.replace("\\", "/").rsplit("/", 1)[-1]
-        iid = idx.get(name, idx.get(base, idx.get(Path(base).stem)))
+        iid = find_image(idx, str(r.image_name))
         if iid is None:
             unmatched += 1
             continue

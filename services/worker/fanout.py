@@ -19,7 +19,7 @@ from services.store.models import Detection, Job, SurveyFile, utcnow
 from services.worker import db
 from services.worker.app import app
 from services.worker.claim import error_text, is_cancel, mark_end, new_context, run_guarded
-from services.worker.common import checkpoint_file, image_index, materialize, survey_site
+from services.worker.common import checkpoint_file, find_image, image_index, materialize, survey_site
 from services.worker.materialize import job_scratch, link_blob, load_materialized, materialize_survey, remove_scratch
 from services.worker.progress import JobContext, OwnershipLost, stamp
 from services.worker.results import finish_job
@@ -56,7 +56,7 @@ def start_detection(ctx: JobContext, job: Job, params, scratch: Path, then: str)
     from core.detection.surveyview import split_image_ids
 
     split = params.split
-    ids = split_image_ids(survey, split) if split != "all" else sorted(survey.images)
+    ids = split_image_ids(survey, split)
     names = [survey.images[i].file_name for i in ids]
     set_name = set_name_for(job, params)
     refuse_existing_set(job, set_name)
@@ -89,7 +89,7 @@ def detect_images(job: Job, ckpt: SurveyFile, survey, names: list[str], set_name
     from core.detection.predict import predict_images
 
     idx = image_index(survey)
-    ids = [idx[n] for n in names if n in idx]
+    ids = [i for i in (find_image(idx, n) for n in names) if i is not None]
     # the checkpoint is linked under the job's scratch folder, so a killed job's copy is cleaned with it
     path = scratch / f"detector-{ckpt.id}{Path(ckpt.original_name).suffix or '.pt'}"
     link_blob(db.store(), ckpt.sha256, path)

@@ -131,6 +131,22 @@ def test_cancel_queued_and_probe_job(stack, survey):
     assert 0.01 < j["progress"] < 0.5
 
 
+def test_stored_params_are_validated_by_the_worker(stack, survey):
+    """The worker parses a row's params with the kind's typed model: a row written around the API fails
+    with the field named, instead of running with a wrong value."""
+    from services.store.models import Job
+
+    with stack.Session() as s:
+        row = Job(survey_id=survey["survey"]["id"], kind="probe", params={"steps": "many", "bogus": 1},
+                  state="queued", progress=0.0, log="", attempts=1)
+        s.add(row)
+        s.commit()
+        jid = row.id
+    _enqueue_again(stack, jid, "probe")
+    j = stack.wait(jid, timeout=30)
+    assert j["state"] == "failed" and "steps" in j["error"] and "bogus" in j["error"], j["error"]
+
+
 def test_corrupt_input_fails_with_message(stack, tiny_survey, tmp_path):
     """A survey whose stored mesh is damaged: the job ends `failed`, error readable, traceback in the log."""
     c = stack.client
