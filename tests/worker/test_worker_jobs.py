@@ -253,6 +253,24 @@ def test_pipeline_report_equals_reeflift_evaluate(stack, survey, tiny_survey, tm
     assert shown.splitlines()[0].startswith("Scope: lift_scope test"), shown[:300]
 
 
+def test_evaluate_job_stores_a_scoped_report_only(stack, survey):
+    import httpx
+
+    job = stack.client.submit_job(survey["survey"]["id"], "evaluate",
+                                  {"detections": "oracle", "method": "refine2", "tau_merge": 0.4, "lift_scope": "all",
+                                   "plots": False})
+    j = stack.wait(job["id"], timeout=180)
+    assert j["state"] == "succeeded", j["log"]
+    assert stack.colonies_of(job["id"]) == []
+    rep = stack.client.report(job["id"])
+    assert rep["report"]["scope"]["lift_scope"] == "all" and rep["has_markdown"] and rep["plots"] == []
+    row = next(r for r in rep["report"]["rows"] if r["method"] == "refine2")
+    assert row["tau_merge"] == 0.4 and row["lift_scope"] == "all" and row["map_3d"] is not None
+    md = httpx.get(f"{stack.url}/api/v1/reports/{job['id']}/markdown",
+                   headers={"Authorization": f"Bearer {stack.key}"}, timeout=30)
+    assert md.status_code == 200 and "Scope: lift_scope all" in md.text.splitlines()[2]
+
+
 @pytest.fixture(scope="session")
 def untrained_detector(tmp_path_factory):
     """A randomly initialised light detector checkpoint: exercises the detection machinery, not accuracy."""
