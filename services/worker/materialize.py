@@ -97,9 +97,14 @@ def materialize_survey(session: Session, store: LocalFileStore, survey_id: int, 
         link_blob(store, f.sha256, m.labels)
     if "cameras" in m.files:
         f = m.files["cameras"]
-        suffix = _suffix(f.original_name) or ".xml"
-        m.cameras = root / f"cameras{suffix}"
-        link_blob(store, f.sha256, m.cameras)
+        if (f.meta or {}).get("format") == "colmap-archive":  # a zip/tar of a COLMAP model: its folder
+            from services.store.validation import extract_colmap_archive
+
+            m.cameras = extract_colmap_archive(store.local_path(f.sha256), f.original_name, root / "cameras")
+        else:
+            suffix = _suffix(f.original_name) or ".xml"
+            m.cameras = root / f"cameras{suffix}"
+            link_blob(store, f.sha256, m.cameras)
     placed: dict[str, Path] = {}
     for name, r in m.images.items():
         dest = root / "images" / _safe_name(name)

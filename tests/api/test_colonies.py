@@ -183,16 +183,16 @@ def test_colony_detail_with_supporting_detections(client, aw, ar, new_survey, se
                       x0=10.4, y0=20.6, x1=50.2, y1=70.9, score=0.8)
         s.add(d)
         s.flush()
-        s.add(DetectionLift(detection_id=d.id, job_id=job.id, xmin=1, ymin=2, zmin=0, xmax=2, ymax=3, zmax=1,
-                            colony_id=c.id))
+        s.add(DetectionLift(detection_id=d.id, job_id=job.id, colony_id=c.id))
         s.commit()
-        cid = c.id
+        cid, job_id = c.id, job.id
     r = client.get(f"{API}/colonies/{cid}", headers=ar)
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["id"] == cid and body["class_name"] == "Orbicella" and len(body["detections"]) == 1
     det = body["detections"][0]
-    assert det["image_name"] == "img_000.jpg" and det["crop"] == [10, 20, 51, 71] and det["lift_box"][3] == 2
+    assert det["image_name"] == "img_000.jpg" and det["crop"] == [10, 20, 51, 71] and det["lift_job_id"] == job_id
+    assert "lift_box" not in det  # no per-detection 3D box is computed, so none is promised
     assert client.get(f"{API}/colonies/999999999", headers=ar).status_code == 404
 
 
@@ -314,8 +314,7 @@ def test_units_follow_the_survey_scale_with_no_rerun(client, aw, ar, session_fac
                         x0=1, y0=1, x1=5, y1=5, score=0.9)
         s.add_all([col, det])
         s.flush()
-        s.add(DetectionLift(detection_id=det.id, job_id=job.id, colony_id=col.id, xmin=2.0, ymin=4.0, zmin=-1.0,
-                            xmax=6.0, ymax=8.0, zmax=3.0))
+        s.add(DetectionLift(detection_id=det.id, job_id=job.id, colony_id=col.id))
         s.commit()
         cid = col.id
     summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
@@ -337,7 +336,7 @@ def test_units_follow_the_survey_scale_with_no_rerun(client, aw, ar, session_fac
     for k, v in stored.items():
         assert page[k] == v, k
     assert page["units"] == detail["units"] == row["units"] == feat["properties"]["units"] == inv["units"] == "model"
-    assert float(row["planar_area"]) == 16.0 and detail["detections"][0]["lift_box"] == [2.0, 4.0, -1.0, 6.0, 8.0, 3.0]
+    assert float(row["planar_area"]) == 16.0
 
     r = client.patch(f"{API}/surveys/{sid}", json={"metres_per_unit": 0.25}, headers=aw)
     assert r.status_code == 200 and r.json()["units"] == "m" and r.json()["metres_per_unit_source"] == "user"
@@ -353,7 +352,6 @@ def test_units_follow_the_survey_scale_with_no_rerun(client, aw, ar, session_fac
     assert page["rugosity"] == 2.0 and page["n_faces"] == 10 and page["score"] == 0.9
     assert page["footprint"][1] == [1.5, 1.0]
     assert feat["geometry"]["coordinates"][0][2] == [1.5, 2.0]
-    assert detail["detections"][0]["lift_box"] == [0.5, 1.0, -0.25, 1.5, 2.0, 0.75]
     assert inv["planar_area"] == pytest.approx(1.0) and inv["classes"][0]["surface_area"] == pytest.approx(2.0)
     summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
     assert summ["units"] == "m" and not any("scale unknown" in w for w in summ["warnings"])

@@ -2,6 +2,7 @@
 PostgreSQL + Redis and on the embedded default (SQLite + SQLAlchemy broker)."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -130,6 +131,22 @@ def test_cancel_queued_and_probe_job(stack, survey):
     assert 0.01 < j["progress"] < 0.5
 
 
+def test_stored_params_are_validated_by_the_worker(stack, survey):
+    """The worker parses a row's params with the kind's typed model: a row written around the API fails
+    with the field named, instead of running with a wrong value."""
+    from services.store.models import Job
+
+    with stack.Session() as s:
+        row = Job(survey_id=survey["survey"]["id"], kind="probe", params={"steps": "many", "bogus": 1},
+                  state="queued", progress=0.0, log="", attempts=1)
+        s.add(row)
+        s.commit()
+        jid = row.id
+    _enqueue_again(stack, jid, "probe")
+    j = stack.wait(jid, timeout=30)
+    assert j["state"] == "failed" and "steps" in j["error"] and "bogus" in j["error"], j["error"]
+
+
 def test_corrupt_input_fails_with_message(stack, tiny_survey, tmp_path):
     """A survey whose stored mesh is damaged: the job ends `failed`, error readable, traceback in the log."""
     c = stack.client
@@ -159,14 +176,99 @@ def test_corrupt_input_fails_with_message(stack, tiny_survey, tmp_path):
 
 def test_worker_killed_mid_job_is_replaced(stack, survey, expected_colonies):
     job = stack.client.submit_job(survey["survey"]["id"], "pipeline", PIPELINE)
-    stack.wait_stage(job["id"], lambda j: j["state"] == "running" and (j["stage"] or "") in PIPELINE_STAGES[:5])
+    first = stack.wait_stage(job["id"], lambda j: j["state"] == "running" and (j["stage"] or "") in PIPELINE_STAGES[:5])
     for w in list(stack.workers):
         stack.kill(w)  # SIGKILL to the whole worker: main process and pool children
+    # what killed jobs leave behind: a finished job's scratch folder with a checkpoint copy, an old temporary
+    from services.store.files import LocalFileStore
+
+    store = LocalFileStore(stack.env["REEFLIFT_STORAGE_DIR"])
+    left = store.root / "scratch" / "job-999999-chunk-0-abcdef"
+    left.mkdir(parents=True, exist_ok=True)
+    (left / "detector-1.pt").write_bytes(b"x" * 1000)
+    old_tmp = store.tmp / "stale.pt"
+    old_tmp.write_bytes(b"x")
+    os.utime(old_tmp, (time.time() - 40 * 86400, time.time() - 40 * 86400))
     stack.start_worker(concurrency=1)
+    assert not left.exists() and not old_tmp.exists()  # cleaned at worker start (issue 12 row 10)
     j = stack.wait(job["id"], timeout=150)
     assert j["state"] == "succeeded", j["log"] + stack.worker_logs()
     assert "resumed by" in j["log"] or "re-queued" in j["log"], j["log"]
     _check_colonies(stack, job["id"], expected_colonies)  # one set, no duplicates
+    # issue 19: two executions counted, the first start kept; the reaper counts its recoveries in a column
+    assert j["attempts"] == 2, j["log"]
+    assert j["started_at"] == first["started_at"]
+    assert j["recoveries"] == 1
+    assert not (store.root / "scratch" / f"job-{job['id']}").exists()
+
+
+def test_pipeline_report_equals_reeflift_evaluate(stack, survey, tiny_survey, tmp_path):
+    """Issue 17: the job's thesis-protocol row is `reeflift evaluate`'s (same survey, detections, method);
+    issue 12 row 12: the job stores report.md and its PNGs, served by the API."""
+    import json
+
+    stack.client.upload_truth(survey["survey"]["id"], tiny_survey["dir"] / "truth")  # true-3D rows too
+    job = stack.client.submit_job(survey["survey"]["id"], "pipeline", PIPELINE)
+    j = stack.wait(job["id"], timeout=180)
+    assert j["state"] == "succeeded", j["log"]
+    # The worker reads a stored set in canonical order (image name, score desc, box); consensus still depends
+    # on input order (issue 19), so the CLI gets the same set in that order until it sorts by itself.
+    ann = json.loads((tiny_survey["dir"] / "annotations.json").read_text())
+    names = {im["id"]: im["file_name"] for im in ann["images"]}
+    res = json.loads(Path(tiny_survey["detections"]).read_text())
+    res.sort(key=lambda r: (names[r["image_id"]], -r["score"], r["bbox"][0], r["bbox"][1], r["bbox"][0] + r["bbox"][2],
+                            r["bbox"][1] + r["bbox"][3], r["category_id"]))
+    dets = tmp_path / "oracle.json"
+    dets.write_text(json.dumps(res))
+    out = tmp_path / "cli"
+    subprocess.run([PY, "-m", "reeflift", "evaluate", str(tiny_survey["dir"]), "--detections",
+                    str(dets), "--methods", "consensus", "--tau-merge", "0.6", "--out", str(out)],
+                   cwd=ROOT, env=stack.env, check=True, timeout=300, capture_output=True)
+    cli = json.loads((out / "report.json").read_text())
+    cli_row = next(r for r in cli["rows"] if r["method"] == "consensus")
+    rep = stack.client.report(job["id"])
+    rows = rep["report"]["rows"]
+    row = next(r for r in rows if r["method"] == "consensus" and r.get("protocol") is None)
+    for k in ("map_2d", "map_3d", "map_3d_occl", "ap3d_iou25", "ap3d_iou50"):
+        assert cli_row[k] is not None and abs(row[k] - cli_row[k]) <= 0.01, (k, row[k], cli_row[k])
+    assert row["n_pred"] == cli_row["n_pred"] and row["n_true"] == cli_row["n_true"]
+    assert any(r["method"] == "truth (ceiling)" for r in rows)
+    for r in rows:
+        assert {"lift_scope", "n_lifted_images", "n_eval_images", "split"} <= set(r), r
+    assert row["lift_scope"] == "test" and rep["report"]["scope"]["lift_scope"] == "test"
+    whole = [r for r in rows if r.get("protocol")]
+    assert len(whole) == 1 and whole[0]["lift_scope"] == "all" and "whole survey" in whole[0]["protocol"]
+    assert rep["map"] == row["map_3d"]
+    import httpx
+
+    h = {"Authorization": f"Bearer {stack.key}"}
+    md = httpx.get(f"{stack.url}/api/v1/reports/{job['id']}/markdown", headers=h, timeout=30)
+    assert md.status_code == 200 and md.text.startswith("# reeflift evaluation\n\nScope: lift_scope test"), md.text[:300]
+    assert rep["has_markdown"] and rep["plots"], rep
+    png = httpx.get(f"{stack.url}/api/v1/reports/{job['id']}/plots/{rep['plots'][0]}", headers=h, timeout=30)
+    assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+    shown = subprocess.run([PY, "-m", "reeflift", "client", "--url", stack.url, "--key", stack.key, "report",
+                            str(job["id"])], cwd=ROOT, env=stack.env, check=True, timeout=60, capture_output=True,
+                           text=True).stdout
+    assert shown.splitlines()[0].startswith("Scope: lift_scope test"), shown[:300]
+
+
+def test_evaluate_job_stores_a_scoped_report_only(stack, survey):
+    import httpx
+
+    job = stack.client.submit_job(survey["survey"]["id"], "evaluate",
+                                  {"detections": "oracle", "method": "refine2", "tau_merge": 0.4, "lift_scope": "all",
+                                   "plots": False})
+    j = stack.wait(job["id"], timeout=180)
+    assert j["state"] == "succeeded", j["log"]
+    assert stack.colonies_of(job["id"]) == []
+    rep = stack.client.report(job["id"])
+    assert rep["report"]["scope"]["lift_scope"] == "all" and rep["has_markdown"] and rep["plots"] == []
+    row = next(r for r in rep["report"]["rows"] if r["method"] == "refine2")
+    assert row["tau_merge"] == 0.4 and row["lift_scope"] == "all" and row["map_3d"] is not None
+    md = httpx.get(f"{stack.url}/api/v1/reports/{job['id']}/markdown",
+                   headers={"Authorization": f"Bearer {stack.key}"}, timeout=30)
+    assert md.status_code == 200 and "Scope: lift_scope all" in md.text.splitlines()[2]
 
 
 @pytest.fixture(scope="session")
