@@ -45,7 +45,35 @@ def register(subparsers) -> None:
     det.add_argument("--out", required=True, help="COCO results file to write")
     det.add_argument("--split", default="all", choices=("all", "train", "test"), help="images to detect on")
     det.set_defaults(func=_detections)
+    evo = sub.add_parser("evolve", help="a later survey of the same plots: growth, mortality, fission, fusion, "
+                                        "recruits, misregistered (truth/transitions.json)")
+    evo.add_argument("survey", metavar="SURVEY")
+    evo.add_argument("--years", type=float, required=True)
+    evo.add_argument("--seed", type=int, default=0)
+    evo.add_argument("--out", required=True)
+    evo.add_argument("--shift-m", type=float, default=0.10, help="misregistration: shift (m)")
+    evo.add_argument("--rotation-deg", type=float, default=2.0, help="misregistration: rotation (degrees)")
+    evo.add_argument("--scale", type=float, default=0.01, help="misregistration: relative scale error")
+    evo.set_defaults(func=_evolve)
     group.set_defaults(func=_generate)
+
+
+def _evolve(args) -> int:
+    from core.errors import InputError
+    from core.synth.evolve import evolve_survey
+
+    if args.years <= 0:
+        print(f"reeflift synth evolve: --years must be positive (got {args.years})", file=sys.stderr)
+        return 2
+    try:
+        stats = evolve_survey(args.survey, args.years, args.seed, args.out, args.shift_m, args.rotation_deg,
+                              args.scale)
+    except InputError as exc:
+        print(f"reeflift synth evolve: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}: {stats['n_colonies']} colonies, {stats['n_images']} images; transitions "
+          + ", ".join(f"{k} {v}" for k, v in sorted(stats["transitions"].items())))
+    return 0
 
 
 def _generate(args) -> int:

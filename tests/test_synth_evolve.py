@@ -1,0 +1,103 @@
+"""`reeflift synth evolve`: a later survey of the same plots with every true transition known."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from core.survey import load_survey
+from core.synth import generate_survey
+from core.synth.evolve import TRANSITION_THRESHOLD, build_state_reef, evolve_survey, load_state
+
+
+@pytest.fixture(scope="module")
+def surveys(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evolve")
+    generate_survey("tiny", 0, root / "a", progress=False)
+    evolve_survey(root / "a", 2.0, 3, root / "b")
+    evolve_survey(root / "b", 1.0, 5, root / "c")
+    return root
+
+
+def _transitions(path):
+    return json.loads((path / "truth" / "transitions.json").read_text())["transitions"]
+
+
+def test_base_state_rebuilds_the_first_survey_exactly(surveys):
+    reef = build_state_reef(load_state(surveys / "a"))
+    a = load_survey(surveys / "a")
+    assert np.array_equal(reef.colony, a.truth.face_colony)
+    assert np.array_equal(reef.mesh.vertices, a.mesh.vertices)
+
+
+def test_transitions_account_for_every_colony_once(surveys):
+    for before, after in (("a", "b"), ("b", "c")):
+        ta = {c["id"] for c in json.loads((surveys / before / "truth" / "colonies.json").read_text())}
+        tb = {c["id"] for c in json.loads((surveys / after / "truth" / "colonies.json").read_text())}
+        trans = _transitions(surveys / after)
+        left = [k for t in trans for k in t["a"]]
+        right = [k for t in trans for k in t["b"]]
+        assert sorted(left) == sorted(ta) and sorted(right) == sorted(tb)
+        kinds = {t["type"] for t in trans}
+        assert kinds <= {"same", "grow", "shrink", "born", "dead", "fission", "fusion"}
+        for t in trans:
+            n = {"born": (0, 1), "dead": (1, 0), "fission": (1, 2), "fusion": (2, 1)}.get(t["type"], (1, 1))
+            assert (len(t["a"]), len(t["b"])) == n, t
+            if t["type"] in ("same", "grow", "shrink"):
+                r = t["area_b"][0] / t["area_a"][0]
+                expect = "grow" if r > TRANSITION_THRESHOLD else "shrink" if r < 1 / TRANSITION_THRESHOLD else "same"
+                assert t["type"] == expect
+    kinds = {t["type"] for t in _transitions(surveys / "b")}
+    assert {"fission", "fusion", "dead", "born", "shrink"} <= kinds  # seed 3 over two years has them all
+
+
+def test_same_colonies_keep_their_facets_and_fission_children_partition_the_parent(surveys):
+    a = load_survey(surveys / "a").truth
+    b = load_survey(surveys / "b").truth
+    na = {c["id"]: c["n_faces"] for c in a.colonies}
+    nb = {c["id"]: c["n_faces"] for c in b.colonies}
+    for t in _transitions(surveys / "b"):
+        if t["type"] == "same":
+            assert nb[t["b"][0]] == na[t["a"][0]]
+        if t["type"] == "fission":
+            kids = [nb[k] for k in t["b"]]
+            assert min(kids) > 0 and sum(kids) < na[t["a"][0]] * max(1.0, 1.6 ** 2)
+            assert sum(t["area_b"]) < t["area_a"][0]  # the dead band between them
+
+
+def test_misregistration_moves_the_substrate_by_the_stated_similarity(surveys):
+    a = load_survey(surveys / "a")
+    b = load_survey(surveys / "b")
+    m = np.array(json.loads((surveys / "b" / "truth" / "misregistration.json").read_text())["world_to_survey"])
+    s = np.cbrt(np.linalg.det(m[:3, :3]))
+    assert abs(abs(s - 1) - 0.01) < 1e-9
+    rot = m[:3, :3] / s
+    assert np.degrees(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1, 1))) == pytest.approx(2.0, abs=1e-6)
+    # the terrain comes first in both meshes, the same vertices in the world
+    n = int(np.flatnonzero(a.truth.face_colony >= 0)[0])
+    va = a.mesh.vertices[np.unique(a.mesh.faces[:n])]
+    vb = b.mesh.vertices[np.unique(b.mesh.faces[:n])]
+    assert np.abs(va @ m[:3, :3].T + m[:3, 3] - vb).max() < 1e-9
+    centre = 0.5 * (a.mesh.bounds[0] + a.mesh.bounds[1])
+    assert np.linalg.norm(centre @ m[:3, :3].T + m[:3, 3] - centre) == pytest.approx(0.10, abs=0.02)
+
+
+def test_evolved_survey_is_a_survey_and_deterministic(surveys, tmp_path):
+    b = load_survey(surveys / "b")
+    assert b.annotations is not None and len(b.annotations.annotations) > 0
+    ids = {c["id"] for c in b.truth.colonies}
+    assert {a["colony_id"] for a in b.annotations.annotations} <= ids
+    evolve_survey(surveys / "a", 2.0, 3, tmp_path / "again")
+    for rel in ("truth/transitions.json", "truth/colonies.json", "mesh.ply", "annotations.json", "cameras.xml"):
+        assert (tmp_path / "again" / rel).read_bytes() == (surveys / "b" / rel).read_bytes(), rel
+
+
+def test_cli_refuses_bad_input(tmp_path):
+    run = [sys.executable, "-m", "reeflift", "synth", "evolve", str(tmp_path), "--years", "1", "--out", str(tmp_path / "o")]
+    r = subprocess.run(run, capture_output=True, text=True)
+    assert r.returncode == 2 and "synth.json" in r.stderr
+    r = subprocess.run(run[:6] + ["-1"] + run[7:], capture_output=True, text=True)
+    assert r.returncode == 2 and "--years" in r.stderr
