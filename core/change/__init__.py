@@ -1,0 +1,1 @@
+"""Change between surveys of a site: registration, colony matching, transitions, tracks (docs/change.md)."""

@@ -1,0 +1,109 @@
+"""Change between two surveys' colonies: register, match in 3D, classify; score against truth.
+
+Inputs are loaded surveys (`core.survey.Survey`, with mesh) and their colonies (`Colony` with facets,
+e.g. from `reeflift run`). Everything is expressed in the first survey's frame and mesh units; areas
+of the second survey are rescaled by the registration's scale^2.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from core.change.evaluate import score_transitions, stand_for
+from core.change.matching import (DEFAULT_THRESHOLD, DEFAULT_TOL, classify_links, colony_points, link_colonies,
+                                  near_fractions)
+from core.change.surface_change import DELTA, SurfaceIndex, pair_change
+from core.change.registration import Registration, register_meshes, transform_error, transform_mesh
+from core.errors import InputError
+
+
+def _area(mesh, colony) -> float:
+    return float(mesh.face_areas[colony.face_ids].sum())
+
+
+def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: float = DEFAULT_THRESHOLD,
+                     tol: float = DEFAULT_TOL, seed: int = 0, registration: Registration | None = None,
+                     method: str = "surface") -> dict:
+    """{"registration": Registration, "mesh_b": survey b's mesh in a's frame, "transitions": [{"type",
+    "a": [colony ids], "b": [colony ids], "area_a": [u^2], "area_b": [u^2]}], "links": [(id a, id b)]}.
+
+    Areas are 3D surface areas of the colonies' facets (an upright gorgonian's footprint is a thin strip
+    that hardly measures its change). method: "surface" (default) decides same/grow/shrink from the
+    registered surfaces and labels (core/change/surface_change.py); "area": from the area ratio of the
+    colonies' facets against `threshold` (TagLab's rule, as noisy as the facet sets)."""
+    if method not in ("surface", "area"):
+        raise ValueError(f"method must be 'surface' or 'area', not {method!r}")
+    for name, survey, cols in (("first", survey_a, colonies_a), ("second", survey_b, colonies_b)):
+        bad = [c.id for c in cols if c.face_ids is None]
+        if bad:
+            raise InputError(survey.root, "colonies", f"{len(bad)} colonies of the {name} survey have no facets "
+                             "(box-only method): compare needs facets (run with consensus, refine1 or refine2)")
+    reg = registration or register_meshes(survey_b.mesh, survey_a.mesh, seed=seed)
+    mesh_b = transform_mesh(survey_b.mesh, reg.transform)
+    rng = np.random.default_rng(seed)
+    pa = [colony_points(survey_a.mesh, c.face_ids, rng) for c in colonies_a]
+    pb = [colony_points(mesh_b, c.face_ids, rng) for c in colonies_b]
+    area_a = np.array([_area(survey_a.mesh, c) for c in colonies_a])
+    area_b = np.array([_area(mesh_b, c) for c in colonies_b])
+    ca = np.array([c.class_id for c in colonies_a], dtype=np.int64)
+    cb = np.array([c.class_id for c in colonies_b], dtype=np.int64)
+    near_ab, near_ba = near_fractions(pa, pb, tol)
+    links = link_colonies(near_ab, near_ba, area_a, area_b, ca, cb)
+    trans = classify_links(len(colonies_a), len(colonies_b), links, area_a, area_b, threshold)
+    if method == "surface":
+        ia, ib = SurfaceIndex(survey_a.mesh), SurfaceIndex(mesh_b)
+        for t in trans:
+            if len(t["a"]) == 1 and len(t["b"]) == 1:
+                i, j = t["a"][0], t["b"][0]
+                t.update(pair_change(ia, ib, colonies_a[i].face_ids, colonies_b[j].face_ids, int(ca[i]), rng,
+                                     max(DELTA, 3 * reg.residual_p90)))
+    out = []
+    for t in trans:
+        out.append({"type": t["type"], "a": [int(colonies_a[i].id) for i in t["a"]],
+                    "b": [int(colonies_b[j].id) for j in t["b"]],
+                    "class_name": (colonies_a[t["a"][0]] if t["a"] else colonies_b[t["b"][0]]).class_name,
+                    "area_a": [float(area_a[i]) for i in t["a"]], "area_b": [float(area_b[j]) for j in t["b"]],
+                    **{k: t[k] for k in ("moved_a", "moved_b", "label_ratio") if k in t},
+                    "_ia": t["a"], "_ib": t["b"]})
+    return {"registration": reg, "mesh_b": mesh_b, "transitions": out,
+            "links": [(int(colonies_a[i].id), int(colonies_b[j].id)) for i, j in links]}
+
+
+def _world_to_survey(root: Path) -> np.ndarray:
+    p = Path(root) / "truth" / "misregistration.json"
+    if p.exists():
+        return np.array(json.loads(p.read_text())["world_to_survey"], dtype=np.float64)
+    return np.eye(4)
+
+
+def truth_report(survey_a, colonies_a, survey_b, colonies_b, result: dict) -> dict | None:
+    """report dict (transition_precision, transition_recall, registration error against the true
+    transform) when survey b was evolved from survey a and both carry truth; None otherwise."""
+    meta_b = Path(survey_b.root) / "truth" / "synth.json"
+    trans_b = Path(survey_b.root) / "truth" / "transitions.json"
+    if survey_a.truth is None or survey_b.truth is None or not trans_b.exists() or not meta_b.exists():
+        return None
+    origin = json.loads(meta_b.read_text()).get("evolved_from")
+    if origin is None or Path(origin).resolve() != Path(survey_a.root).resolve():
+        return None
+    truth = json.loads(trans_b.read_text())["transitions"]
+
+    def reps(survey, cols):
+        t = survey.truth
+        boxes = {int(c["id"]): np.array(c["aabb"], dtype=np.float64) for c in t.colonies}
+        classes = {int(c["id"]): int(c["class_id"]) for c in t.colonies}
+        return stand_for([c.face_ids for c in cols], np.array([c.box for c in cols]).reshape(-1, 6), t.face_colony,
+                         survey.mesh.face_areas, boxes, np.array([c.class_id for c in cols]), classes)
+
+    ra, rb = reps(survey_a, colonies_a), reps(survey_b, colonies_b)
+    pred = [{"type": t["type"], "a": t["_ia"], "b": t["_ib"]} for t in result["transitions"]]
+    rep = score_transitions(pred, truth, ra, rb)
+    true_b_to_a = _world_to_survey(survey_a.root) @ np.linalg.inv(_world_to_survey(survey_b.root))
+    err = transform_error(result["registration"].transform, true_b_to_a, survey_b.mesh.vertices)
+    before = transform_error(np.eye(4), true_b_to_a, survey_b.mesh.vertices)
+    rep["registration_error_rms_m"] = err["rms"]
+    rep["registration_error_max_m"] = err["max"]
+    rep["misregistration_before_rms_m"] = before["rms"]
+    return rep

@@ -1,0 +1,108 @@
+"""Colonies of two registered surveys matched in 3D, and the matches classified as TagLab and NOAA do.
+
+Each colony is a cloud of points sampled over its facets' area. Colony a of the first survey and b of the
+second (same class) are linked when most of the smaller one lies on the other (within `tol`) and the
+link covers a part of the larger one: `near(small -> large) >= MIN_SMALL` and `near(large -> small) >=
+MIN_LARGE`. TagLab links a pair on mask overlap >= 0.6 x the smaller region; points on the surface are
+the 3D form of that rule, and the second condition keeps a stray fragment lying on a big colony from
+reading as a fission.
+
+Connected components of the links give the transitions: 1 -> 0 dead, 0 -> 1 born, 1 -> 1 same / grow /
+shrink by the area ratio (grow if A_b > threshold A_a, shrink if A_b < A_a / threshold), 1 -> k fission,
+k -> 1 fusion, and k -> m "fusion" (TagLab: fuse wins; NOAA calls it FUSION_FISSION).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from core.change.registration import sample_surface
+from core.mesh import Mesh
+
+MIN_SMALL = 0.5
+MIN_LARGE = 0.1
+DEFAULT_TOL = 0.03          # mesh units (3 cm on a metric mesh): registration error plus SfM surface noise
+DEFAULT_THRESHOLD = 1.05    # TagLab's
+POINTS_PER_UNIT2 = 20000    # samples per unit^2 of surface (2 per cm^2 on a metric mesh)
+MAX_POINTS = 20000
+
+
+def colony_points(mesh: Mesh, face_ids: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) points over the facets' area, N proportional to it (at least 50, at most MAX_POINTS)."""
+    face_ids = np.asarray(face_ids, dtype=np.int64)
+    area = float(mesh.face_areas[face_ids].sum()) if len(face_ids) else 0.0
+    n = int(np.clip(area * POINTS_PER_UNIT2, 50, MAX_POINTS)) if len(face_ids) else 0
+    return sample_surface(mesh, face_ids, n, rng)
+
+
+def near_fractions(points_a: list[np.ndarray], points_b: list[np.ndarray], tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """near_ab[i, j]: fraction of a_i's points within tol of b_j's; near_ba[i, j]: of b_j's within tol of a_i's."""
+    na, nb = len(points_a), len(points_b)
+    near_ab, near_ba = np.zeros((na, nb)), np.zeros((na, nb))
+    if na == 0 or nb == 0:
+        return near_ab, near_ba
+    lo_a = np.array([p.min(axis=0) if len(p) else np.full(3, np.inf) for p in points_a]) - tol
+    hi_a = np.array([p.max(axis=0) if len(p) else np.full(3, -np.inf) for p in points_a]) + tol
+    lo_b = np.array([p.min(axis=0) if len(p) else np.full(3, np.inf) for p in points_b])
+    hi_b = np.array([p.max(axis=0) if len(p) else np.full(3, -np.inf) for p in points_b])
+    touch = np.all((lo_a[:, None] <= hi_b[None]) & (lo_b[None] <= hi_a[:, None]), axis=2)
+    trees_b = {}
+    trees_a = {}
+    for i, j in zip(*np.nonzero(touch)):
+        if j not in trees_b:
+            trees_b[j] = cKDTree(points_b[j])
+        if i not in trees_a:
+            trees_a[i] = cKDTree(points_a[i])
+        da, _ = trees_b[j].query(points_a[i], distance_upper_bound=tol)
+        db, _ = trees_a[i].query(points_b[j], distance_upper_bound=tol)
+        near_ab[i, j] = float(np.mean(np.isfinite(da)))
+        near_ba[i, j] = float(np.mean(np.isfinite(db)))
+    return near_ab, near_ba
+
+
+def link_colonies(near_ab: np.ndarray, near_ba: np.ndarray, area_a: np.ndarray, area_b: np.ndarray,
+                  class_a: np.ndarray, class_b: np.ndarray) -> list[tuple[int, int]]:
+    """Pairs (i, j) of same-class colonies linked by the overlap rule of this module's docstring."""
+    links = []
+    for i, j in zip(*np.nonzero((near_ab > 0) | (near_ba > 0))):
+        if class_a[i] != class_b[j]:
+            continue
+        small, large = (near_ab[i, j], near_ba[i, j]) if area_a[i] <= area_b[j] else (near_ba[i, j], near_ab[i, j])
+        if small >= MIN_SMALL and large >= MIN_LARGE:
+            links.append((int(i), int(j)))
+    return links
+
+
+def classify_links(n_a: int, n_b: int, links: list[tuple[int, int]], area_a: np.ndarray, area_b: np.ndarray,
+                   threshold: float = DEFAULT_THRESHOLD) -> list[dict]:
+    """Transitions {"type", "a": [indices], "b": [indices]} from the links' connected components."""
+    parent = list(range(n_a + n_b))
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for i, j in links:
+        parent[find(i)] = find(n_a + j)
+    comps: dict[int, tuple[list, list]] = {}
+    for k in range(n_a + n_b):
+        side = comps.setdefault(find(k), ([], []))
+        (side[0].append(k) if k < n_a else side[1].append(k - n_a))
+    out = []
+    for a, b in comps.values():
+        if not a:
+            kind = "born"
+        elif not b:
+            kind = "dead"
+        elif len(a) == 1 and len(b) == 1:
+            r = float(area_b[b[0]]) / max(float(area_a[a[0]]), 1e-300)
+            kind = "grow" if r > threshold else "shrink" if r < 1.0 / threshold else "same"
+        elif len(a) == 1:
+            kind = "fission"
+        else:
+            kind = "fusion"
+        out.append({"type": kind, "a": sorted(a), "b": sorted(b)})
+    out.sort(key=lambda t: (min(t["a"]) if t["a"] else n_a + min(t["b"]), t["type"]))
+    return out
