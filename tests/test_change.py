@@ -1,0 +1,145 @@
+"""Change between surveys: registration, matching, transitions, tracks, scoring, and `reeflift compare`."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from core.change.evaluate import score_transitions
+from core.change.matching import classify_links, link_colonies, near_fractions
+from core.change.registration import apply, register_meshes, transform_error
+from core.change.tracks import assign_tracks
+from core.mesh import Mesh
+
+
+def test_classify_links_gives_every_kind():
+    # a0 -> b0 (1:1, bigger), a1 -> b1 + b2 (fission), a2 + a3 -> b3 (fusion), a4 dead, b4 born
+    links = [(0, 0), (1, 1), (1, 2), (2, 3), (3, 3)]
+    area_a = np.array([1.0, 1.0, 1.0, 1.0, 1.0])
+    area_b = np.array([1.2, 0.4, 0.4, 2.0, 0.1])
+    t = classify_links(5, 5, links, area_a, area_b, 1.05)
+    got = {(x["type"], tuple(x["a"]), tuple(x["b"])) for x in t}
+    assert got == {("grow", (0,), (0,)), ("fission", (1,), (1, 2)), ("fusion", (2, 3), (3,)),
+                   ("dead", (4,), ()), ("born", (), (4,))}
+    t = classify_links(1, 1, [(0, 0)], np.array([1.0]), np.array([1.04]), 1.05)
+    assert t[0]["type"] == "same"
+    t = classify_links(1, 1, [(0, 0)], np.array([1.0]), np.array([0.9]), 1.05)
+    assert t[0]["type"] == "shrink"
+
+
+def test_link_rule_needs_the_smaller_on_the_larger_and_same_class():
+    rng = np.random.default_rng(0)
+    big = rng.uniform(0, 1, (4000, 3)) * [1, 1, 0]
+    part = big[big[:, 0] < 0.4]                    # 40 % of big, entirely on it
+    speck = big[(big[:, 0] < 0.03) & (big[:, 1] < 0.03)]  # < 1 % of big
+    far = big + [5, 0, 0]
+    near_ab, near_ba = near_fractions([big], [part, speck, far], tol=0.03)
+    assert near_ba[0, 0] == 1.0 and near_ba[0, 2] == 0.0
+    links = link_colonies(near_ab, near_ba, np.array([1.0]), np.array([0.4, 0.001, 1.0]), np.array([3]),
+                          np.array([3, 3, 3]))
+    assert links == [(0, 0)]  # the speck covers too little of the big one; the far one nothing
+    assert link_colonies(near_ab, near_ba, np.array([1.0]), np.array([0.4, 0.001, 1.0]), np.array([3]),
+                         np.array([4, 4, 4])) == []
+
+
+def test_tracks_persist_over_three_surveys_and_join_at_fusion():
+    ids = [[0, 1, 2], [10, 11, 12], [20, 21]]
+    links = [[(0, 10), (1, 11)], [(10, 20), (11, 21), (12, 21)]]  # 2 dies... no: 2 -> none, 12 born, 11+12 fuse
+    tr = assign_tracks(ids, links)
+    assert tr[0][0] == tr[1][10] == tr[2][20]
+    assert tr[0][1] == tr[1][11] == tr[2][21] == tr[1][12]
+    assert tr[0][2] not in {tr[0][0], tr[0][1]}
+    assert len({tr[0][0], tr[0][1], tr[0][2]}) == 3
+    with pytest.raises(ValueError):
+        assign_tracks(ids, links[:1])
+
+
+def test_score_transitions_counts_type_and_sides():
+    truth = [{"type": "grow", "a": [1], "b": [1]}, {"type": "fission", "a": [2], "b": [5, 6]},
+             {"type": "born", "a": [], "b": [7]}]
+    rep_a = [1, 2, None]
+    rep_b = [1, 5, 6, 7]
+    pred = [{"type": "grow", "a": [0], "b": [0]}, {"type": "fission", "a": [1], "b": [1, 2]},
+            {"type": "born", "a": [], "b": [3]}, {"type": "dead", "a": [2], "b": []}]
+    s = score_transitions(pred, truth, rep_a, rep_b)
+    assert s["transition_recall"] == 1.0 and s["transition_precision"] == 0.75
+    pred[0]["type"] = "same"  # wrong type: not recovered
+    pred[1]["b"] = [1]        # one child missing: not recovered
+    s = score_transitions(pred, truth, rep_a, rep_b)
+    assert s["n_recovered"] == 1
+
+
+def _terrain(n=120, seed=0):
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.linspace(0, 6, n), np.linspace(0, 4, n))
+    z = 0.15 * np.sin(1.3 * x) * np.cos(1.7 * y) + 0.05 * np.sin(4.1 * x + 1) + 0.03 * rng.standard_normal(x.shape)
+    from core.synth.terrain import grid_faces
+
+    return Mesh(np.stack([x.ravel(), y.ravel(), z.ravel()], 1), grid_faces(n, n), face_labels=np.zeros(2 * (n - 1) ** 2))
+
+
+def test_registration_recovers_a_known_similarity():
+    fixed = _terrain()
+    m = np.eye(4)
+    m[:3, :3] = 1.01 * Rotation.from_rotvec(np.radians(2.0) * np.array([0.3, -0.5, 0.81]) / np.linalg.norm([0.3, -0.5, 0.81])).as_matrix()
+    centre = fixed.vertices.mean(axis=0)
+    m[:3, 3] = centre - m[:3, :3] @ centre + [0.06, -0.07, 0.04]
+    moving = Mesh(apply(m, fixed.vertices), fixed.faces, face_labels=fixed.face_labels)
+    reg = register_meshes(moving, fixed, n_samples=20000)
+    err = transform_error(reg.transform, np.linalg.inv(m), moving.vertices)
+    assert err["rms"] < 0.005
+    assert reg.residual_rms < 0.005 and abs(reg.scale - 1 / 1.01) < 2e-3
+    assert transform_error(np.eye(4), np.linalg.inv(m), moving.vertices)["rms"] > 0.08
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    from core.synth.evolve import evolve_survey
+    from core.synth import generate_survey
+
+    root = tmp_path_factory.mktemp("change")
+    generate_survey("tiny", 0, root / "a", progress=False)
+    evolve_survey(root / "a", 2.0, 3, root / "b")
+    py = [sys.executable, "-m", "reeflift"]
+    for s in ("a", "b"):
+        subprocess.run(py + ["synth", "detections", str(root / s), "--profile", "oracle", "--out",
+                             str(root / s / "dets.json")], check=True, capture_output=True)
+        subprocess.run(py + ["run", str(root / s), "--detections", str(root / s / "dets.json"), "--method",
+                             "consensus", "--tau-merge", "0.8", "--out", str(root / f"run_{s}")], check=True,
+                       capture_output=True)
+    return root
+
+
+def test_compare_cli_on_an_evolved_tiny_survey(runs, tmp_path):
+    out = tmp_path / "cmp"
+    r = subprocess.run([sys.executable, "-m", "reeflift", "compare", str(runs / "run_a"), str(runs / "run_b"),
+                        "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    changes = json.loads((out / "changes.json").read_text())
+    pair = changes["pairs"][0]
+    assert pair["registration"]["residual_rms"] < 0.01 and changes["units"]["length"] == "m"
+    kinds = {t["type"] for t in pair["transitions"]}
+    assert {"born", "dead"} <= kinds
+    report = json.loads((out / "report.json").read_text())
+    assert report["registration_error_rms_m"] < 0.01 < report["misregistration_before_rms_m"]
+    # nearly every structural true transition (fission, fusion, born, dead) is found (5 of 7 measured)
+    structural = {k: v for k, v in report["per_type"].items() if k in ("fission", "fusion", "born", "dead")}
+    assert sum(v["recovered"] for v in structural.values()) >= sum(v["n_true"] for v in structural.values()) - 2
+    assert report["transition_precision"] > 0.5 and report["transition_recall"] > 0.5
+    assert (out / "overlay_0_1.png").stat().st_size > 10000
+    ids_a = {c["id"] for c in json.loads((runs / "run_a" / "colonies.json").read_text())["colonies"]}
+    assert set(map(int, changes["tracks"][0]["track_of_colony"])) == ids_a
+
+
+def test_compare_cli_refuses_bad_runs(runs, tmp_path):
+    py = [sys.executable, "-m", "reeflift", "compare"]
+    r = subprocess.run(py + [str(tmp_path), str(runs / "run_b"), "--out", str(tmp_path / "o")], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and "colonies.json" in r.stderr
+    r = subprocess.run(py + [str(runs / "run_a"), str(runs / "run_b"), "--survey", str(runs / "a"), "--out",
+                             str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 2 and "--survey" in r.stderr
