@@ -1,0 +1,294 @@
+"""TagLab projects (github cnr-isti-vclab/TagLab): written field by field as its loader reads them, and
+read back by `read_taglab_project`, a reader written from that format (the checks TagLab's loader makes).
+
+Format (TagLab source/Project.py, Image.py, Blob.py, Label.py, Correspondences.py; docs/change.md):
+- top level: only Project's keys (an unknown key makes TagLab's Project(**data) fail);
+- `labels`: {class name: {id, name, fill [r,g,b], border, visible, description}};
+- `images`: one map per survey: id, name, acquisition_date "YYYY-MM-DD", map_px_to_mm_factor (mm per
+  pixel, a string), width, height, channels [{filename, type "RGB"}], georef_filename "", annotations
+  {"regions": [...], "points": []};
+- region: bbox [top, left, width, height] (contour extent padded 4 px), centroid [x, y], area (pixels of
+  the mask), perimeter (outer + hole polylines, px), contour (N, 2) (x, y) with pixel centres at integers,
+  "inner contours", "class name", "class color", "instance name", "blob name", id, note,
+  deep_extreme_points (older TagLab reads it), data;
+- `correspondences`: {"<src>-<tgt>": {source, target, correspondences: rows}}, row = [genet, blob1, blob2,
+  area1 cm^2, area2 cm^2, class, action (born|dead|grow|shrink|same), split/fuse (none|split|fuse)].
+"""
+from __future__ import annotations
+
+import json
+import math
+import zipfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+from shapely.geometry import MultiPolygon, Polygon
+
+from core.errors import InputError
+
+PROJECT_KEYS = {"filename", "labels", "images", "correspondences", "working_area", "dictionary_name",
+                "dictionary_description", "genet", "region_attributes", "spatial_reference_system", "metadata",
+                "image_metadata_template", "markers"}
+IMAGE_KEYS = {"rect", "map_px_to_mm_factor", "width", "height", "annotations", "layers", "channels", "id", "name",
+              "workspace", "export_dataset_area", "acquisition_date", "georef_filename", "metadata",
+              "sampling_areas", "grid"}
+REGION_REQUIRED = ("bbox", "centroid", "area", "perimeter", "contour", "inner contours", "class name",
+                   "instance name", "blob name", "id", "note")
+LABEL_KEYS = {"id", "name", "description", "fill", "border", "visible"}
+ACTIONS = {"born", "dead", "grow", "shrink", "same", "n/s"}
+SPLIT_FUSE = {"none", "split", "fuse", "n/s"}
+BBOX_PAD = 4
+GROW_THRESHOLD = 1.05  # TagLab re-derives grow/shrink/same from the areas with it
+
+
+def _ring_length(ring: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(np.vstack([ring, ring[:1]]), axis=0), axis=1).sum())
+
+
+def region_from_polygon(polygon: Polygon, grid, region_id: int, class_name: str, class_color, name: str,
+                        note: str = "", data: dict | None = None) -> dict:
+    """A TagLab region of one ground-plane polygon (outer ring and holes) on an OrthoGrid's pixels."""
+    outer = grid.to_pixels(np.asarray(polygon.exterior.coords)[:-1])
+    holes = [grid.to_pixels(np.asarray(r.coords)[:-1]) for r in polygon.interiors]
+    lo, hi = outer.min(axis=0), outer.max(axis=0)
+    bbox = [int(lo[1] - BBOX_PAD), int(lo[0] - BBOX_PAD), int(hi[0] - lo[0] + 2 * BBOX_PAD),
+            int(hi[1] - lo[1] + 2 * BBOX_PAD)]
+    # the mask as TagLab's Blob.getMask draws it: rounded contour points filled, holes cleared
+    top, left, w, h = bbox
+    mask = np.zeros((h + 2, w + 2), np.uint8)
+    org = np.array([left, top])
+    cv2.fillPoly(mask, [np.round(outer).astype(np.int32) - org], 1)
+    for hole in holes:
+        cv2.fillPoly(mask, [np.round(hole).astype(np.int32) - org], 0)
+    area = float(mask.sum())
+    ys, xs = np.nonzero(mask)
+    cx, cy = (xs.mean() + left, ys.mean() + top) if len(xs) else tuple(outer.mean(axis=0))
+    return {
+        "bbox": bbox, "centroid": [math.trunc(cx * 10) / 10, math.trunc(cy * 10) / 10], "area": area,
+        "perimeter": _ring_length(outer) + sum(_ring_length(hh) for hh in holes),
+        "contour": np.round(outer, 2).tolist(), "inner contours": [np.round(hh, 2).tolist() for hh in holes],
+        "deep_extreme_points": np.zeros((4, 2)).tolist(), "class name": class_name,
+        "class color": [int(v) for v in class_color], "instance name": name,
+        "blob name": f"c-{region_id:d}-{cx:.1f}x-{cy:.1f}y", "id": int(region_id), "note": note,
+        "data": data or {},
+    }
+
+
+def colony_regions(outlines: dict[int, MultiPolygon], class_of: dict[int, tuple[str, tuple]], grid,
+                   extra: dict[int, dict] | None = None) -> tuple[list[dict], list[str]]:
+    """Regions of colonies {id: outline}; one region per colony (TagLab's blob has one outer contour),
+    its largest part. Returns (regions, notes on the parts left out)."""
+    regions, notes = [], []
+    for cid in sorted(outlines):
+        poly = outlines[cid]
+        if poly.is_empty:
+            notes.append(f"colony {cid}: no outline (no facet seen from above)")
+            continue
+        parts = sorted(poly.geoms, key=lambda p: -p.area)
+        note = ""
+        if len(parts) > 1:
+            rest = sum(p.area for p in parts[1:]) / poly.area
+            note = f"{len(parts) - 1} smaller outline parts ({100 * rest:.1f}% of the area) not drawn"
+            notes.append(f"colony {cid}: {note}")
+        name, colour = class_of[cid]
+        regions.append(region_from_polygon(parts[0], grid, cid, name, colour, f"colony {cid}", note,
+                                           (extra or {}).get(cid)))
+    return regions, notes
+
+
+def labels_block(vocabulary) -> dict:
+    out = {"Empty": {"id": "Empty", "name": "Empty", "fill": [255, 255, 255], "border": [200, 200, 200],
+                     "visible": True, "description": ""}}
+    for cid in vocabulary.ids:
+        n = vocabulary.name(cid)
+        out[n] = {"id": n, "name": n, "fill": [int(v) for v in vocabulary.colour(cid)], "border": [200, 200, 200],
+                  "visible": True, "description": f"reeflift class id {cid}"}
+    return out
+
+
+def image_block(map_id: str, name: str, date: str, png_name: str, width: int, height: int, mm_per_px: float,
+                regions: list[dict]) -> dict:
+    return {"rect": [0.0, 0.0, float(width), float(height)], "map_px_to_mm_factor": f"{mm_per_px:.6g}",
+            "width": int(width), "height": int(height), "annotations": {"regions": regions, "points": []},
+            "layers": [], "channels": [{"filename": png_name, "type": "RGB"}], "id": map_id, "name": name,
+            "acquisition_date": date, "georef_filename": "", "metadata": {}}
+
+
+def correspondence_rows(transitions: list[dict], area_cm2_a: dict[int, float], area_cm2_b: dict[int, float],
+                        class_name: dict[int, str]) -> list[list]:
+    """TagLab rows [genet, blob1, blob2, area1, area2, class, action, split/fuse] of reeflift transitions
+    (colony ids = blob ids; a fission gives one row per fragment, a fusion one per parent)."""
+    rows = []
+
+    def action(a1, a2):
+        return "grow" if a2 > GROW_THRESHOLD * a1 else "shrink" if a2 < a1 / GROW_THRESHOLD else "same"
+
+    for t in transitions:
+        a, b, kind = t["a"], t["b"], t["type"]
+        if kind == "born":
+            rows += [[-1, -1, j, 0.0, area_cm2_b[j], class_name[j], "born", "none"] for j in b]
+        elif kind == "dead":
+            rows += [[-1, i, -1, area_cm2_a[i], 0.0, class_name[i], "dead", "none"] for i in a]
+        else:
+            flag = "fuse" if len(a) > 1 else "split" if len(b) > 1 else "none"
+            whole = action(sum(area_cm2_a[i] for i in a), sum(area_cm2_b[j] for j in b))
+            for i in a:
+                for j in b:
+                    rows.append([-1, i, j, area_cm2_a[i], area_cm2_b[j], class_name[i],
+                                 action(area_cm2_a[i], area_cm2_b[j]) if flag == "none" else whole, flag])
+    return rows
+
+
+def project_dict(images: list[dict], labels: dict, correspondences: dict, name: str = "reeflift export") -> dict:
+    return {"filename": f"{name}.json", "labels": labels, "images": images, "correspondences": correspondences,
+            "dictionary_name": "reeflift", "dictionary_description": "classes of the reeflift vocabulary",
+            "spatial_reference_system": None, "metadata": {"generator": "reeflift"}}
+
+
+def write_project_zip(path: str | Path, project: dict, pngs: dict[str, bytes], extra_files: dict[str, bytes] | None = None,
+                      project_name: str = "project.json") -> None:
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr(project_name, json.dumps(project, indent=1))
+        for n, b in pngs.items():
+            z.writestr(n, b)
+        for n, b in (extra_files or {}).items():
+            z.writestr(n, b)
+
+
+# -- the reader -----------------------------------------------------------------------------------------
+def _contour(v, where: str, source: str) -> np.ndarray:
+    if isinstance(v, str):  # TagLab's packed form: first point x10, then deltas x10
+        nums = np.array([int(x) for x in v.split()], dtype=np.float64)
+        return (np.cumsum(nums.reshape(-1, 2), axis=0) / 10.0) if len(nums) % 2 == 0 else _bad(source, where, "odd count")
+    arr = np.asarray(v, dtype=np.float64)
+    if arr.ndim == 1:
+        return np.cumsum(arr.reshape(-1, 2), axis=0) / 10.0
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        _bad(source, where, f"contour must be N x 2, got shape {arr.shape}")
+    return arr
+
+
+def _bad(source, where, problem):
+    raise InputError(source, where, problem)
+
+
+def read_taglab_project(path: str | Path) -> dict:
+    """Read a TagLab project (.json, or a .zip holding one and its images) checking what TagLab's loader
+    needs; returns {"project": dict, "maps": {id: {"regions": {id: {"contour" (N, 2), "holes", ...}},
+    "width", "height", "mm_per_px", "date", "image": (H, W, 3) uint8 or None}}, "correspondences": {key: rows}}.
+    Raises InputError naming the field on anything TagLab would reject or mis-read."""
+    path = Path(path)
+    files: dict[str, bytes] = {}
+    if path.suffix == ".zip":
+        with zipfile.ZipFile(path) as z:
+            files = {n: z.read(n) for n in z.namelist()}
+        js = [n for n in files if n.endswith(".json")]
+        if len(js) != 1:
+            _bad(path, "zip", f"expected one project .json, found {len(js)}")
+        data = json.loads(files[js[0]])
+    else:
+        data = json.loads(path.read_text())
+    src = str(path)
+    if "Map File" in data:
+        _bad(src, "Map File", "legacy project (TagLab's loadOldProject): not supported here")
+    unknown = set(data) - PROJECT_KEYS
+    if unknown:
+        _bad(src, "top level", f"unknown keys {sorted(unknown)} (TagLab's Project(**data) raises TypeError)")
+    labels = data.get("labels", {})
+    for k, lab in labels.items():
+        if set(lab) - LABEL_KEYS or not {"id", "name"} <= set(lab):
+            _bad(src, f"labels.{k}", f"keys {sorted(lab)}: id and name required, only {sorted(LABEL_KEYS)} allowed")
+    maps = {}
+    for n, img in enumerate(data.get("images", [])):
+        where = f"images[{n}]"
+        if set(img) - IMAGE_KEYS:
+            _bad(src, where, f"unknown keys {sorted(set(img) - IMAGE_KEYS)} (TagLab's Image(**img) raises)")
+        for k in ("id", "width", "height", "channels", "acquisition_date", "map_px_to_mm_factor"):
+            if k not in img:
+                _bad(src, f"{where}.{k}", "missing")
+        try:
+            import datetime
+
+            datetime.date.fromisoformat(img["acquisition_date"])
+        except (TypeError, ValueError):
+            _bad(src, f"{where}.acquisition_date", f"{img['acquisition_date']!r} is not YYYY-MM-DD "
+                 "(TagLab silently replaces it with 1955-11-05)")
+        try:
+            mm = float(img["map_px_to_mm_factor"]) if img["map_px_to_mm_factor"] != "" else 1.0
+        except ValueError:
+            _bad(src, f"{where}.map_px_to_mm_factor", "not a number")
+        if img.get("georef_filename", "") not in ("", None) and img["georef_filename"] not in files:
+            _bad(src, f"{where}.georef_filename", "names a file that is not there (TagLab opens it on load)")
+        rgb = [c for c in img["channels"] if c.get("type") == "RGB"]
+        if not img["channels"]:
+            _bad(src, f"{where}.channels", "empty: TagLab displays channel 0")
+        picture = None
+        if files:
+            fn = img["channels"][0]["filename"]
+            if fn not in files:
+                _bad(src, f"{where}.channels[0].filename", f"{fn} not in the zip")
+            picture = cv2.imdecode(np.frombuffer(files[fn], np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
+            if picture.shape[1] != img["width"] or picture.shape[0] != img["height"]:
+                _bad(src, f"{where}.width/height", f"{img['width']}x{img['height']} but the image is "
+                     f"{picture.shape[1]}x{picture.shape[0]}")
+        ann = img.get("annotations", {"regions": []})
+        regions_in = ann if isinstance(ann, list) else ann.get("regions", [])
+        regions = {}
+        for r_i, reg in enumerate(regions_in):
+            rw = f"{where}.annotations.regions[{r_i}]"
+            for k in REGION_REQUIRED:
+                if k not in reg:
+                    _bad(src, f"{rw}.{k}", "missing (TagLab's Blob.fromDict needs it)")
+            if int(reg["id"]) in regions:
+                _bad(src, f"{rw}.id", f"duplicate id {reg['id']} (TagLab silently renumbers it)")
+            if reg["class name"] not in labels and reg["class name"] != "Empty":
+                _bad(src, f"{rw}.class name", f"{reg['class name']!r} not in labels (drawn as an unknown red class)")
+            bbox = reg["bbox"]
+            if len(bbox) != 4 or any(int(v) != v for v in bbox):
+                _bad(src, f"{rw}.bbox", "must be 4 integers [top, left, width, height]")
+            regions[int(reg["id"])] = {
+                "contour": _contour(reg["contour"], f"{rw}.contour", src),
+                "holes": [_contour(h, f"{rw}.inner contours", src) for h in reg["inner contours"]],
+                "class": reg["class name"], "area_px": float(reg["area"]), "perimeter_px": float(reg["perimeter"]),
+                "bbox": [int(v) for v in bbox], "centroid": [float(v) for v in reg["centroid"]],
+                "data": reg.get("data", {}), "note": reg["note"]}
+        if img["id"] in maps:
+            _bad(src, f"{where}.id", f"duplicate map id {img['id']!r}")
+        maps[img["id"]] = {"regions": regions, "width": int(img["width"]), "height": int(img["height"]),
+                           "mm_per_px": mm, "date": img["acquisition_date"], "image": picture, "name": img.get("name")}
+    corr = {}
+    for key, table in data.get("correspondences", {}).items():
+        s, t = table.get("source"), table.get("target")
+        if key != f"{s}-{t}":
+            _bad(src, f"correspondences.{key}", f"key must be '<source>-<target>' ({s}-{t})")
+        if s not in maps or t not in maps:
+            _bad(src, f"correspondences.{key}", "source or target is not a map id")
+        rows = []
+        for r_i, row in enumerate(table.get("correspondences", [])):
+            row = [-1] + list(row) if len(row) == 7 else list(row)
+            if len(row) != 8:
+                _bad(src, f"correspondences.{key}[{r_i}]", f"{len(row)} columns (7 or 8)")
+            b1, b2 = int(row[1]), int(row[2])
+            if b1 == -1 and b2 == -1:
+                continue  # TagLab drops these
+            for b, m in ((b1, s), (b2, t)):
+                if b != -1 and b not in maps[m]["regions"]:
+                    _bad(src, f"correspondences.{key}[{r_i}]", f"blob {b} not a region of map {m} (crashes TagLab's genets)")
+            if row[6] not in ACTIONS or row[7] not in SPLIT_FUSE:
+                _bad(src, f"correspondences.{key}[{r_i}]", f"action {row[6]!r} / split-fuse {row[7]!r} unknown")
+            rows.append(row)
+        corr[key] = rows
+    return {"project": data, "maps": maps, "correspondences": corr}
+
+
+def area_cm2(area_px: float, mm_per_px: float) -> float:
+    """TagLab's area in cm^2 of a region of area_px pixels."""
+    return area_px * mm_per_px * mm_per_px / 100.0
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
