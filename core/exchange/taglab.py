@@ -184,6 +184,7 @@ def read_taglab_project(path: str | Path) -> dict:
         with zipfile.ZipFile(path) as z:
             files = {n: z.read(n) for n in z.namelist()}
         js = [n for n in files if n.endswith(".json")]
+        js = ["project.json"] if "project.json" in files else js
         if len(js) != 1:
             _bad(path, "zip", f"expected one project .json, found {len(js)}")
         data = json.loads(files[js[0]])
