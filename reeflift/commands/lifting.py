@@ -37,7 +37,7 @@ def write_colonies(out: Path, survey, colonies) -> None:
     # the survey's folder is recorded so that `reeflift compare` can find the mesh behind the colonies
     (out / "colonies.json").write_text(json.dumps({"survey": str(Path(survey.root).resolve()),
                                                    "colonies": colonies_to_json(colonies)}))
-    keys = ["surface_area", "planar_area", "height", "max_diameter", "width", "hemi_ellipsoid_volume",
+    keys = ["surface_area", "planar_area", "outline_area", "perimeter", "height", "max_diameter", "width", "hemi_ellipsoid_volume",
             "convex_hull_volume", "rugosity", "equivalent_diameter", "n_faces", "n_views"]
     with open(out / "colonies.csv", "w", newline="") as fh:
         w = csv.writer(fh)
