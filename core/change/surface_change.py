@@ -9,7 +9,7 @@ Two steadier signals are used instead:
    tissue). Repeat surfaces of an unchanged colony coincide within the registration residual, so a
    fraction above MOVED_MIN is change: grow if moved_b >= moved_a, else shrink.
 2. Labels, where the geometry stayed (partial mortality leaves the skeleton standing): the area of
-   facets labelled the colony's class in one fixed region (both colonies' surfaces dilated by
+   facets labelled coral (any class) in one fixed region (both colonies' surfaces dilated by
    REGION_TOL), in each survey. Their ratio beyond LABEL_RATIO is grow / shrink.
 """
 from __future__ import annotations
@@ -50,14 +50,16 @@ class SurfaceIndex:
         d = np.linalg.norm(r["points"].numpy().astype(np.float64) + self.origin - points, axis=1)
         return d, r["primitive_ids"].numpy().astype(np.int64)
 
-    def region_label_area(self, points: np.ndarray, class_id: int, tol: float) -> float:
-        """Area of facets labelled class_id whose centroid lies within tol of any of points (N, 3)."""
+    def region_label_area(self, points: np.ndarray, class_id: int | None, tol: float) -> float:
+        """Area of facets labelled class_id (any coral class for None) whose centroid lies within tol of
+        any of points (N, 3)."""
         m = self.mesh
         if len(points) == 0 or m.face_labels is None:
             return 0.0
         lo, hi = points.min(axis=0) - tol, points.max(axis=0) + tol
         cen = m.face_centroids
-        sel = np.flatnonzero(np.all((cen >= lo) & (cen <= hi), axis=1) & (m.face_labels == class_id))
+        labelled = (m.face_labels != 0) if class_id is None else (m.face_labels == class_id)
+        sel = np.flatnonzero(np.all((cen >= lo) & (cen <= hi), axis=1) & labelled)
         if len(sel) == 0:
             return 0.0
         d, _ = cKDTree(points).query(cen[sel], distance_upper_bound=tol)
@@ -81,8 +83,10 @@ def pair_change(index_a: SurfaceIndex, index_b: SurfaceIndex, faces_a: np.ndarra
     moved_a = float(np.mean(da > delta)) if len(da) else 0.0
     moved_b = float(np.mean(db > delta)) if len(db) else 0.0
     both = np.concatenate([pa, pb])
-    area_a = index_a.region_label_area(both, class_id, REGION_TOL)
-    area_b = index_b.region_label_area(both, class_id, REGION_TOL)
+    # any coral label, not only the colony's class: a labeller's confusions between similar classes
+    # are not tissue loss, while dead tissue reads as substrate
+    area_a = index_a.region_label_area(both, None, REGION_TOL)
+    area_b = index_b.region_label_area(both, None, REGION_TOL)
     ratio = area_b / area_a if area_a > 0 else float("inf")
     if max(moved_a, moved_b) >= MOVED_MIN:
         kind = "grow" if moved_b >= moved_a else "shrink"
