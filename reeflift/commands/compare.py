@@ -96,8 +96,8 @@ def cmd_compare(args) -> int:
         rep = truth_report(sa, ca, sb, cb, res)
         if rep is not None:
             reports.append({"from": str(runs[k]), "to": str(runs[k + 1]), **rep})
-        print(f"{runs[k].name} -> {runs[k + 1].name}: registration residual {1000 * reg.residual_rms:.2f} m{unit} "
-              f"RMS; " + ", ".join(f"{n} {t}" for t, n in sorted(counts.items()))
+        residual = f"{1000 * reg.residual_rms:.2f} mm" if unit == "m" else f"{reg.residual_rms:.5f} {unit}"
+        print(f"{runs[k].name} -> {runs[k + 1].name}: registration residual {residual} RMS; " + ", ".join(f"{n} {t}" for t, n in sorted(counts.items()))
               + (f"; transition precision {rep['transition_precision']:.3f} recall {rep['transition_recall']:.3f}"
                  f" (registration error {1000 * rep['registration_error_rms_m']:.2f} mm RMS)" if rep else ""))
     tracks = assign_tracks([[c.id for c in cols] for _, cols in loaded], links)
