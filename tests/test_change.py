@@ -143,3 +143,12 @@ def test_compare_cli_refuses_bad_runs(runs, tmp_path):
     r = subprocess.run(py + [str(runs / "run_a"), str(runs / "run_b"), "--survey", str(runs / "a"), "--out",
                              str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode == 2 and "--survey" in r.stderr
+
+
+def test_small_fragments_do_not_make_a_fusion_or_fission():
+    # a0 (big) + a1 (a 5 % fragment) -> b0: one colony that grew, with a fragment riding along
+    t = classify_links(2, 1, [(0, 0), (1, 0)], np.array([1.0, 0.05]), np.array([1.3]), 1.05)
+    assert t == [{"type": "grow", "a": [0], "b": [0], "fragments_a": [1], "fragments_b": []}]
+    # two real parents of similar size still fuse
+    t = classify_links(2, 1, [(0, 0), (1, 0)], np.array([1.0, 0.4]), np.array([1.5]), 1.05)
+    assert t[0]["type"] == "fusion" and "fragments_a" not in t[0]

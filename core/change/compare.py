@@ -66,6 +66,8 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
                     "class_name": (colonies_a[t["a"][0]] if t["a"] else colonies_b[t["b"][0]]).class_name,
                     "area_a": [float(area_a[i]) for i in t["a"]], "area_b": [float(area_b[j]) for j in t["b"]],
                     **{k: t[k] for k in ("moved_a", "moved_b", "label_ratio") if k in t},
+                    **{k: [int((colonies_a if k.endswith("a") else colonies_b)[x].id) for x in t[k]]
+                       for k in ("fragments_a", "fragments_b") if k in t},
                     "_ia": t["a"], "_ib": t["b"]})
     return {"registration": reg, "mesh_b": mesh_b, "transitions": out,
             "links": [(int(colonies_a[i].id), int(colonies_b[j].id)) for i, j in links]}

@@ -9,7 +9,10 @@ reading as a fission.
 
 Connected components of the links give the transitions: 1 -> 0 dead, 0 -> 1 born, 1 -> 1 same / grow /
 shrink by the area ratio (grow if A_b > threshold A_a, shrink if A_b < A_a / threshold), 1 -> k fission,
-k -> 1 fusion, and k -> m "fusion" (TagLab: fuse wins; NOAA calls it FUSION_FISSION).
+k -> 1 fusion, and k -> m "fusion" (TagLab: fuse wins; NOAA calls it FUSION_FISSION). In a component of
+three or more, a colony under FRAGMENT x the area of the largest on its side is taken for a fragment of
+the segmentation: it is listed in the transition's fragments_a / fragments_b and does not make the
+transition a fission or fusion.
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ from core.mesh import Mesh
 
 MIN_SMALL = 0.5
 MIN_LARGE = 0.1
+FRAGMENT = 0.15             # of the largest colony on its side of a component
 DEFAULT_TOL = 0.03          # mesh units (3 cm on a metric mesh): registration error plus SfM surface noise
 DEFAULT_THRESHOLD = 1.05    # TagLab's
 POINTS_PER_UNIT2 = 20000    # samples per unit^2 of surface (2 per cm^2 on a metric mesh)
@@ -92,6 +96,16 @@ def classify_links(n_a: int, n_b: int, links: list[tuple[int, int]], area_a: np.
         (side[0].append(k) if k < n_a else side[1].append(k - n_a))
     out = []
     for a, b in comps.values():
+        frag_a, frag_b = [], []
+        if len(a) + len(b) > 2:
+            # a member far smaller than the largest on its side is a segmentation fragment, not a colony
+            # that fused or split off: it rides along with the transition instead of changing its type
+            for side, areas, frag in ((a, area_a, frag_a), (b, area_b, frag_b)):
+                if len(side) > 1:
+                    big = max(float(areas[k]) for k in side)
+                    frag += [k for k in side if float(areas[k]) < FRAGMENT * big]
+            a = [k for k in a if k not in frag_a]
+            b = [k for k in b if k not in frag_b]
         if not a:
             kind = "born"
         elif not b:
@@ -103,6 +117,9 @@ def classify_links(n_a: int, n_b: int, links: list[tuple[int, int]], area_a: np.
             kind = "fission"
         else:
             kind = "fusion"
-        out.append({"type": kind, "a": sorted(a), "b": sorted(b)})
+        t = {"type": kind, "a": sorted(a), "b": sorted(b)}
+        if frag_a or frag_b:
+            t["fragments_a"], t["fragments_b"] = sorted(frag_a), sorted(frag_b)
+        out.append(t)
     out.sort(key=lambda t: (min(t["a"]) if t["a"] else n_a + min(t["b"]), t["type"]))
     return out
