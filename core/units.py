@@ -19,6 +19,7 @@ POWERS: dict[str, int] = {
     "xmin": 1, "ymin": 1, "zmin": 1, "xmax": 1, "ymax": 1, "zmax": 1, "cx": 1, "cy": 1, "cz": 1,
     "box": 1, "centroid": 1, "footprint": 1,
     # lengths
+    "outline": 1, "perimeter": 1, "outline_area": 2,
     "height": 1, "max_diameter": 1, "width": 1, "perpendicular_width": 1, "equivalent_diameter": 1,
     # areas
     "surface_area": 2, "planar_area": 2,
@@ -59,6 +60,8 @@ def _scaled(value: Any, factor: float) -> Any:
         return float(value) * factor
     if isinstance(value, (list, tuple)):
         return [_scaled(v, factor) for v in value]
+    if isinstance(value, dict) and "coordinates" in value:  # a GeoJSON geometry (a colony's outline)
+        return {**value, "coordinates": _scaled(value["coordinates"], factor)}
     if hasattr(value, "tolist"):  # numpy arrays and scalars
         return _scaled(value.tolist(), factor)
     return value

@@ -55,8 +55,11 @@ def write_colonies(out: Path, survey, colonies, metres_per_unit: float | None = 
     units = units_name(scale)
     out.mkdir(parents=True, exist_ok=True)
     rows = colonies_in_units(colonies, scale)
-    (out / "colonies.json").write_text(json.dumps({"units": units, "metres_per_unit": scale, "colonies": rows}))
-    keys = ["surface_area", "planar_area", "height", "max_diameter", "width", "hemi_ellipsoid_volume",
+    # the survey's folder is recorded so that `reeflift compare` can find the mesh behind the colonies
+    (out / "colonies.json").write_text(json.dumps({"survey": str(Path(survey.root).resolve()), "units": units,
+                                                   "metres_per_unit": scale, "colonies": rows}))
+    keys = ["surface_area", "planar_area", "outline_area", "perimeter", "height", "max_diameter", "width",
+            "hemi_ellipsoid_volume",
             "convex_hull_volume", "rugosity", "equivalent_diameter", "n_faces", "n_views"]
     with open(out / "colonies.csv", "w", newline="") as fh:
         w = csv.writer(fh)
