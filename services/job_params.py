@@ -240,3 +240,9 @@ def parse_params(kind: str, params: dict | None) -> AnyJobParams:
 def stored(params: BaseModel) -> dict:
     """What the job row keeps: the JSON of the model, without unset optional values."""
     return params.model_dump(mode="json", exclude_none=True)
+
+
+def params_model(kind: str) -> type[BaseModel] | None:
+    """The typed params model of a public job kind (None for an unknown kind)."""
+    job = _KINDS.get(kind)
+    return None if job is None else job.model_fields["params"].annotation

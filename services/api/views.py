@@ -147,10 +147,12 @@ def view_legend(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: 
             "source_faces": (mesh.meta or {}).get("n_faces") if mesh is not None else None}
 
 
-@router.get("/job-kinds/{kind}/params", summary="JSON schema of a job kind's parameters (the page builds its form from it)")
+@router.get("/job-kinds/{kind}/params", summary="JSON schema of a job kind's typed parameters",
+            description="The page builds its job form from it; the same model validates a submission.")
 def job_params_schema(kind: str, key: ReadKey) -> dict:
-    from services.api.schemas import JobParams
+    from services.job_params import params_model
 
-    if kind != "pipeline":
-        raise HTTPException(404, detail=f"no parameter schema for job kind {kind!r}")
-    return JobParams.model_json_schema()
+    model = params_model(kind)
+    if model is None:
+        raise HTTPException(404, detail=f"no job kind {kind!r}")
+    return model.model_json_schema()
