@@ -398,7 +398,8 @@ def test_client_colony_table_says_units_and_never_calls_model_units_metres(clien
     site = client.post(f"{API}/sites", json={"name": "client-units"}, headers=aw).json()["id"]
     sid = client.post(f"{API}/sites/{site}/surveys", json={"name": "c", "date": "2024-01-01"}, headers=aw).json()["id"]
     with session_factory() as s:
-        s.add(colony(sid, site, 0, random.Random(3), planar_area=4.0, surface_area=8.0, height=2.0))
+        s.add(colony(sid, site, 0, random.Random(3), planar_area=4.0, surface_area=8.0, height=2.0,
+                     job_id=result_job(s, sid)))
         s.commit()
     args = argparse.Namespace(survey_id=sid, class_name=None, job_id=None, limit=0, json=False)
     with Client(str(client.base_url), keys["a_read"], transport=client._transport) as c:

@@ -250,7 +250,7 @@ async function survey(id) {
     el("a", { href: `#/colonies?survey_id=${id}` }, "Colonies of this survey")));
 
   main.append(el("h2", {}, "What is uploaded"));
-  main.append(el("table", {}, el("tbody", {}, ...Object.entries(summary.present).map(([k, n]) => el("tr", {}, el("th", {}, k), el("td", { class: "num" }, String(n)))),
+  main.append(el("table", { class: "kv" }, el("tbody", {}, ...Object.entries(summary.present).map(([k, n]) => el("tr", {}, el("th", {}, k), el("td", { class: "num" }, String(n)))),
     el("tr", {}, el("th", {}, "facets"), el("td", { class: "num" }, summary.n_faces == null ? "" : String(summary.n_faces))),
     el("tr", {}, el("th", {}, "facet labels"), el("td", {}, summary.mesh_has_labels ? "yes" : "no")),
     el("tr", {}, el("th", {}, "detection sets"), el("td", {}, summary.detection_sets.join(", "))))));
