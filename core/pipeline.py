@@ -23,6 +23,13 @@ def _score(scores: np.ndarray, n_views: int) -> float:
     return float(scores.max() * n_views / (n_views + 1.0))
 
 
+def _colony_key(c: Colony) -> tuple:
+    """Output order: score descending, ties by class, box and facet set (a total order on distinct colonies,
+    so ids do not depend on the order the method found them in)."""
+    faces = () if c.face_ids is None else tuple(c.face_ids.tolist())
+    return (-c.score, c.class_id, tuple(c.box.tolist()), faces)
+
+
 def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float = 0.6, overlap: str | None = None,
                  progress: Callable[[float, str], None] | None = None,
                  should_cancel: Callable[[], bool] | None = None, measure: bool = True,
@@ -67,10 +74,8 @@ def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float
 
         found = consensus_colonies(mesh, caster, cameras, dets, consensus_params, scope_image_ids,
                                    progress=lambda f, s: prog(0.9 * f, s), should_cancel=cancel)
-        order = sorted(range(len(found)), key=lambda k: -found[k].score)
-        for new_id, k in enumerate(order):
-            c = found[k]
-            colonies.append(Colony(id=new_id, class_id=c.class_id, class_name=name(c.class_id), score=c.score,
+        for c in found:
+            colonies.append(Colony(id=0, class_id=c.class_id, class_name=name(c.class_id), score=c.score,
                                    box=c.box, face_ids=c.face_ids, detection_indices=det_index[c.detection_indices],
                                    image_ids=np.unique(c.image_ids),
                                    measurements={"n_seen_views": c.n_seen, "n_detected_views": c.n_detected}))
@@ -99,9 +104,9 @@ def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float
                                    detection_indices=det_index[members], image_ids=imgs))
             if k % 256 == 255:
                 check()
-        colonies.sort(key=lambda c: -c.score)
-        for k, c in enumerate(colonies):
-            c.id = k
+    colonies.sort(key=_colony_key)
+    for k, c in enumerate(colonies):
+        c.id = k
     check()
     if measure:
         prog(0.9, "measure")

@@ -35,6 +35,7 @@ from scipy.sparse import csgraph
 
 from core.boxes import Detections2D
 from core.cameras import Camera
+from core.lifting.canonical import content_order
 from core.lifting.lift import cast_box_samples, grid_offsets
 from core.lifting.refine import faces_aabb
 from core.mesh import Mesh
@@ -312,8 +313,24 @@ def consensus_colonies(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Came
                        progress: Callable[[float, str], None] | None = None,
                        should_cancel: Callable[[], bool] | None = None) -> list[ConsensusColony]:
     """Run steps 1-4 of the module docstring. scope_image_ids: images that could have produced
-    detections (default: every image with a camera among `cameras`)."""
-    params = params or ConsensusParams()
+    detections (default: every image with a camera among `cameras`).
+
+    The result depends on the set of detections only: they are processed in `content_order` (every
+    index tie-break below, link order, cluster numbering, contested facets, follows it), and each
+    colony's detection_indices refer to rows of `dets` as given, sorted.
+    """
+    perm = content_order(dets, cameras)
+    found = _consensus(mesh, caster, cameras, dets.subset(perm), params or ConsensusParams(), scope_image_ids,
+                       progress, should_cancel)
+    for c in found:
+        rows = perm[c.detection_indices]
+        o = np.argsort(rows)
+        c.detection_indices, c.image_ids = rows[o], c.image_ids[o]
+    return found
+
+
+def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], dets: Detections2D,
+               params: ConsensusParams, scope_image_ids, progress, should_cancel) -> list[ConsensusColony]:
     prog = progress or (lambda f, s: None)
     cancel = should_cancel or (lambda: False)
     from core.pipeline import Cancelled

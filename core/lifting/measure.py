@@ -23,7 +23,7 @@ def estimate_up(cameras: Iterable[Camera] | None = None, override=None, camera_s
     if cameras is not None:
         f = np.array([c.forward for c in cameras])
         if len(f):
-            m = -f.mean(axis=0)
+            m = -np.sort(f, axis=0).mean(axis=0)  # summed in value order: the same for any camera order
             if np.linalg.norm(m) > 1e-9:
                 return m / np.linalg.norm(m)
     return np.array([0.0, 0.0, 1.0])

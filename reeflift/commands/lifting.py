@@ -78,8 +78,13 @@ def cmd_run(args) -> int:
     from core.pipeline import run_pipeline
     from core.survey import load_survey
 
+    from core.lifting.canonical import canonical_detections
+
     survey = load_survey(args.survey)
     dets = read_coco_results(args.detections, survey.annotations)
+    # The set in its canonical order: colonies.json (detection_indices included) is the same for any
+    # order of the file's entries.
+    dets, _ = canonical_detections(dets, {i: im.file_name for i, im in survey.images.items()})
     cb = _progress_bar(f"{args.method}")
     colonies = run_pipeline(survey, dets, args.method, args.tau_merge, overlap=args.overlap, progress=cb)
     write_colonies(Path(args.out), survey, colonies)
