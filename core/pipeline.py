@@ -30,6 +30,23 @@ def _colony_key(c: Colony) -> tuple:
     return (-c.score, c.class_id, tuple(c.box.tolist()), faces)
 
 
+def _check_refinable(survey, dets: Detections2D, method: str) -> None:
+    """refine1/refine2 select facets by their class label: refuse a mesh without labels, or detections none of
+    whose classes any facet carries (the result would silently be the base boxes)."""
+    from core.errors import InputError
+
+    labels = survey.mesh.face_labels
+    fix = "give the mesh per-facet class labels (PLY face property 'label' or labels.npy|txt|csv) or use " \
+          "--method base or consensus"
+    if labels is None:
+        raise InputError(survey.root, "mesh labels", f"{method} needs mesh labels and this mesh has none: {fix}")
+    if len(dets) and not np.isin(dets.class_ids, labels).any():
+        classes = ", ".join(str(int(c)) for c in np.unique(dets.class_ids))
+        raise InputError(survey.root, "mesh labels",
+                         f"{method} needs mesh labels of the detected classes; no facet is labelled with "
+                         f"class {classes}: {fix}")
+
+
 def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float = 0.6, overlap: str | None = None,
                  progress: Callable[[float, str], None] | None = None,
                  should_cancel: Callable[[], bool] | None = None, measure: bool = True,
@@ -40,6 +57,9 @@ def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float
     ("iou" default, or "ios") apply to the thesis methods. progress(fraction in [0, 1], stage name);
     should_cancel() is checked between stages and batches (raises Cancelled). `up` overrides the
     measurement up direction. scope_image_ids: images the detector ran on (consensus's view test).
+    refine1/refine2 raise `InputError` ("mesh labels") on a mesh without facet labels or when no facet
+    carries a detected class; base and consensus run on any mesh (consensus claims facets by geometry for
+    classes no facet carries).
     """
     from core.lifting.lift import lift_base, survey_cameras
     from core.lifting.measure import estimate_up, measure_colonies
@@ -53,11 +73,14 @@ def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float
         if cancel():
             raise Cancelled()
 
-    mesh, caster, vocab = survey.mesh, survey.caster, survey.vocabulary
+    mesh, vocab = survey.mesh, survey.vocabulary
     cameras = survey_cameras(survey)
     keep = np.array([int(i) in cameras for i in detections.image_ids], dtype=bool)
     det_index = np.flatnonzero(keep)
     dets = detections.subset(det_index)
+    if method in ("refine1", "refine2"):
+        _check_refinable(survey, dets, method)
+    caster = survey.caster
 
     def name(cid: int) -> str:
         try:

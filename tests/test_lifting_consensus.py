@@ -18,8 +18,9 @@ def test_faces_in_box_matches_brute_force():
         hi = lo + rng.uniform(0.0, 2.5, 3)
         lo[2], hi[2] = -1.0, 1.0 if rng.random() < 0.5 else 0.2
         box = np.r_[lo, hi]
-        for cls in (1, 2, 5):
-            want = np.flatnonzero((mesh.face_labels == cls) & np.all((cen >= lo) & (cen <= hi), axis=1))
+        for cls in (1, 2, 5, None):
+            of_class = np.ones(mesh.n_faces, bool) if cls is None else mesh.face_labels == cls
+            want = np.flatnonzero(of_class & np.all((cen >= lo) & (cen <= hi), axis=1))
             np.testing.assert_array_equal(faces_in_box(mesh, box, cls), want)
     assert faces_in_box(mesh, np.r_[10, 10, 0, 11, 11, 1.0], 1).size == 0
 

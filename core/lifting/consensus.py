@@ -117,6 +117,10 @@ def claim_facets(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], d
     labels = mesh.face_labels if mesh.face_labels is not None else np.zeros(f, dtype=np.int64)
     safe = np.where(fid >= 0, fid, 0)
     seed_ok = (fid >= 0) & (labels[safe] == dets.class_ids[:, None]) & in_ell[None, :]
+    # Detections of a class no facet carries (or any class, on an unlabelled mesh) claim by geometry.
+    by_geometry = ~np.isin(dets.class_ids, np.unique(labels[labels > 0]))
+    geo_seeds = (fid >= 0) & in_ell[None, :] & by_geometry[:, None]
+    facet_size = float(np.sqrt(2.0 * np.median(mesh.face_areas))) if by_geometry.any() else 0.0
     # Faces grouped by component, for region growing.
     labelled = np.flatnonzero(comp >= 0)
     order = labelled[np.argsort(comp[labelled], kind="stable")]
@@ -129,6 +133,11 @@ def claim_facets(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], d
         idx = np.flatnonzero(dets.image_ids == image_id)
         if cam is None:
             continue
+        for i in idx[by_geometry[idx]]:
+            got = _geometry_claim(mesh, cam, dets.boxes[i], np.unique(fid[i][geo_seeds[i]]), params.ellipse_scale,
+                                  facet_size)
+            rows.append(np.full(len(got), i, dtype=np.int64))
+            cols.append(got)
         det_comps = [np.unique(comp[fid[i][seed_ok[i]]]) for i in idx]
         all_comps = np.unique(np.concatenate(det_comps)) if det_comps else np.zeros(0, np.int64)
         if all_comps.size == 0:
@@ -166,6 +175,33 @@ def claim_facets(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], d
     out.sum_duplicates()
     out.data[:] = 1.0
     return out
+
+
+def _geometry_claim(mesh: Mesh, cam: Camera, box: np.ndarray, seeds: np.ndarray, ellipse_scale: float,
+                    facet_size: float) -> np.ndarray:
+    """(K,) int64 facets a detection claims without facet labels: the edge-connected region of facets
+    whose centroid projects into the box's ellipse that holds its seed hits (seeds : (S,) int64 facets
+    hit inside the ellipse). Candidates are the facets in the seeds' aabb padded by a tenth of its
+    diagonal and two facet sizes (typical edge length; the ellipse's cone reaches every depth, the region
+    stays near the hits)."""
+    if seeds.size == 0:
+        return seeds
+    from core.lifting.refine import faces_in_box
+
+    cen = mesh.face_centroids
+    lo, hi = cen[seeds].min(axis=0), cen[seeds].max(axis=0)
+    pad = 0.1 * float(np.linalg.norm(hi - lo)) + 2.0 * facet_size
+    cand = faces_in_box(mesh, np.r_[lo - pad, hi + pad], None)
+    c = 0.5 * (box[:2] + box[2:])
+    h = np.maximum(0.5 * (box[2:] - box[:2]), 1e-6) * ellipse_scale
+    with np.errstate(invalid="ignore"):
+        q = (cam.project(cen[cand]) - c) / h
+        inside = (q * q).sum(axis=1) <= 1.0
+    region = np.union1d(cand[inside], seeds)
+    n, lab = mesh.component_labels(region)
+    if n > 1:
+        region = region[np.isin(lab, lab[np.searchsorted(region, seeds)])]
+    return region
 
 
 def _in_frame_fraction(mesh: Mesh, cameras: Mapping[int, Camera], claims: sparse.csr_matrix,
@@ -347,6 +383,9 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
     if cancel():
         raise Cancelled()
     prog(0.7, "facets")
+    if claims.nnz == 0:  # no detection claimed a facet (every ray missed): nothing to group
+        prog(1.0, "consensus done")
+        return []
     sizes = np.diff(claims.indptr)
     has = sizes > 0
     # cluster x facet vote counts

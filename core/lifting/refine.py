@@ -24,12 +24,14 @@ _INDEX: "weakref.WeakKeyDictionary[Mesh, dict]" = weakref.WeakKeyDictionary()
 _CELLS = 256  # grid cells along the longer horizontal side of the mesh (class index)
 
 
-def _class_index(mesh: Mesh, class_id: int):
-    """Per-class 2D bucket index over (x, y) of the facet centroids (built once per mesh and class):
-    (face ids sorted by cell, cell starts (nx*ny+1,), lo (2,), cell size, nx, ny)."""
+def _class_index(mesh: Mesh, class_id: int | None):
+    """Per-class 2D bucket index over (x, y) of the facet centroids (built once per mesh and class; None:
+    every facet, labelled or not): (face ids sorted by cell, cell starts (nx*ny+1,), lo (2,), cell size, nx, ny)."""
     per = _INDEX.setdefault(mesh, {})
     if class_id not in per:
-        if mesh.face_labels is None:
+        if class_id is None:
+            ids = np.arange(mesh.n_faces, dtype=np.int64)
+        elif mesh.face_labels is None:
             ids = np.zeros(0, dtype=np.int64)
         else:
             ids = np.flatnonzero(mesh.face_labels == class_id)
@@ -49,11 +51,7 @@ def _class_index(mesh: Mesh, class_id: int):
 def faces_in_box(mesh: Mesh, box: np.ndarray, class_id: int | None) -> np.ndarray:
     """Sorted (K,) int64 ids of facets with label `class_id` (any label if None) whose centroid is in `box`."""
     box = np.asarray(box, dtype=np.float64).reshape(6)
-    if class_id is None:
-        c = mesh.face_centroids
-        m = np.all((c >= box[:3]) & (c <= box[3:]), axis=1)
-        return np.flatnonzero(m)
-    ids, starts, lo, h, nx, ny = _class_index(mesh, int(class_id))
+    ids, starts, lo, h, nx, ny = _class_index(mesh, None if class_id is None else int(class_id))
     if ids.size == 0 or not np.all(np.isfinite(box)):
         return np.zeros(0, dtype=np.int64)
     x0, x1 = (np.clip(np.floor((box[[0, 3]] - lo[0]) / h), 0, nx - 1)).astype(np.int64)

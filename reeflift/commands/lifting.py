@@ -11,10 +11,11 @@ import numpy as np
 def _progress_bar(desc: str):
     from tqdm import tqdm
 
-    bar = tqdm(total=100, desc=desc, unit="%", leave=True)
-    state = {"last": 0}
+    state = {"last": 0, "bar": None}
 
     def cb(frac: float, stage: str) -> None:
+        # made on the first report, so input refused before any work prints only the error line
+        bar = state["bar"] = state["bar"] or tqdm(total=100, desc=desc, unit="%", leave=True)
         v = int(round(100 * min(max(frac, 0.0), 1.0)))
         if v > state["last"]:
             bar.update(v - state["last"])
