@@ -13,13 +13,18 @@ Per detection (all detections of all images cast together):
    D @ D.T. Links are applied strongest first, and never join two clusters that both hold a detection
    of the same image (two boxes in one view are two colonies): touching same-class neighbours share a
    label component and overlap in other views, so plain union-find (`one_per_view=False`) chains them.
+   Exception: two boxes of one image whose claims overlap by Jaccard >= `same_view_iou` (one colony boxed
+   twice) are joined first and count as one detection of their image.
 3. colony facets: a cluster keeps the facets claimed by at least `facet_vote` x its best-voted facet;
-   a facet claimed by several clusters goes to the one where it has the highest relative vote; each
+   a facet claimed by several clusters goes to the one where it has the highest relative vote (ties: the
+   most votes); each
    cluster is split into edge-connected components (a chain of links cannot join two separate colonies),
    and components most of whose claiming detections claim both are regrouped (colonies of several parts).
 4. view consensus: every image in scope that sees at least half of a colony's sampled facets (in frame,
    unoccluded by the mesh) is a view that could have detected it; a colony detected in fewer than
-   `min_view_ratio` of those views is dropped (a detector's one-off false positive).
+   `min_view_ratio` of those views is dropped (a detector's one-off false positive), unless
+   `keep_single_view` and it was detected in one view only and nothing contradicts it (no detection of
+   another view claims a quarter of its facets without supporting it).
 Score = mean score of the supporting detections x detected/seen view ratio.
 """
 from __future__ import annotations
@@ -54,6 +59,59 @@ class ConsensusParams:
     n_samples: int = 16
     one_per_view: bool = True
     min_kept: float = 0.0
+    same_view_iou: float = 2.0
+    keep_single_view: bool = False
+
+
+# Valid range of each numeric field: (low, high, low inclusive); high None = unbounded.
+_RANGES = {
+    "grid": (1, 256, True), "inset": (0.0, 0.5, True), "ellipse_scale": (0.0, None, False),
+    "min_share": (0.0, None, True), "facet_vote": (0.0, 1.0, True), "min_faces": (1, None, True),
+    "min_view_ratio": (0.0, 1.0, True), "n_samples": (1, 4096, True), "min_kept": (0.0, 1.0, True),
+    "same_view_iou": (0.0, None, False),
+}
+_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
+
+
+def consensus_params_from_dict(values: Mapping[str, object], source: str = "params.consensus") -> ConsensusParams:
+    """ConsensusParams from {field name: value}, every field optional. Values are JSON values (int, float,
+    bool) or strings as typed on a command line ("0.8", "true"). An unknown name, a value of the wrong
+    type or out of range raises InputError(source, name, problem)."""
+    from dataclasses import fields
+
+    from core.errors import InputError
+
+    kinds = {f.name: f.type for f in fields(ConsensusParams)}
+    out = {}
+    for name, raw in values.items():
+        if name not in kinds:
+            raise InputError(source, str(name), f"unknown consensus parameter (known: {', '.join(kinds)})")
+        kind = kinds[name]
+        bad = InputError(source, name, f"expected {'an integer' if kind == 'int' else 'a number' if kind == 'float' else 'true or false'}, got {raw!r}")
+        if kind == "bool":
+            if isinstance(raw, bool):
+                value = raw
+            elif isinstance(raw, str) and raw.strip().lower() in _TRUE + _FALSE:
+                value = raw.strip().lower() in _TRUE
+            else:
+                raise bad
+        else:
+            if isinstance(raw, bool) or not isinstance(raw, (int, float, str)):
+                raise bad
+            try:
+                value = (int if kind == "int" else float)(raw.strip() if isinstance(raw, str) else raw)
+            except (TypeError, ValueError, OverflowError):
+                raise bad from None
+            if kind == "int" and isinstance(raw, float) and raw != value:
+                raise bad
+            if not np.isfinite(value):
+                raise InputError(source, name, f"must be finite, got {raw!r}")
+            lo, hi, lo_incl = _RANGES[name]
+            if (value < lo if lo_incl else value <= lo) or (hi is not None and value > hi):
+                rng = f"{'>=' if lo_incl else '>'} {lo}" + ("" if hi is None else f" and <= {hi}")
+                raise InputError(source, name, f"must be {rng}, got {raw!r}")
+        out[name] = value
+    return ConsensusParams(**out)
 
 
 @dataclass
@@ -239,9 +297,16 @@ def associate(mesh: Mesh, cameras: Mapping[int, Camera], dets: Detections2D, cla
     n = len(dets)
     shared = (claims @ claims.T).tocoo()
     i, j, s = shared.row, shared.col, shared.data
-    keep = (i < j) & (dets.class_ids[i] == dets.class_ids[j]) & (dets.image_ids[i] != dets.image_ids[j])
-    i, j, s = i[keep], j[keep], s[keep]
     sizes = np.diff(claims.indptr).astype(np.float64)
+    pair = (i < j) & (dets.class_ids[i] == dets.class_ids[j])
+    one_view = pair & (dets.image_ids[i] == dets.image_ids[j])
+    # Two boxes of one image join when their claims are nearly the same facets (one colony boxed twice).
+    with np.errstate(invalid="ignore", divide="ignore"):
+        jac = s / (sizes[i] + sizes[j] - s)
+    twin = one_view & (jac >= params.same_view_iou)
+    ti, tj = i[twin], j[twin]
+    keep = pair & ~one_view
+    i, j, s = i[keep], j[keep], s[keep]
     if len(i):
         fi = _in_frame_fraction(mesh, cameras, claims, dets, i, j, params.n_samples)
         fj = _in_frame_fraction(mesh, cameras, claims, dets, j, i, params.n_samples)
@@ -252,18 +317,27 @@ def associate(mesh: Mesh, cameras: Mapping[int, Camera], dets: Detections2D, cla
     else:
         ratio = np.zeros(0)
     if not params.one_per_view:
-        g = sparse.coo_matrix((np.ones(len(i), dtype=np.int8), (i, j)), shape=(n, n))
+        g = sparse.coo_matrix((np.ones(len(i) + len(ti), dtype=np.int8), (np.r_[i, ti], np.r_[j, tj])), shape=(n, n))
         _, lab = csgraph.connected_components(g, directed=False)
         return lab.astype(np.int64)
-    return _constrained_union(n, dets.image_ids, i, j, ratio)
+    return _constrained_union(n, dets.image_ids, i, j, ratio, twins=(ti, tj))
 
 
-def _constrained_union(n: int, image_ids: np.ndarray, i: np.ndarray, j: np.ndarray, w: np.ndarray) -> np.ndarray:
+def _constrained_union(n: int, image_ids: np.ndarray, i: np.ndarray, j: np.ndarray, w: np.ndarray,
+                       twins: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Agglomerate detections along links, strongest first, never putting two detections of one image
     into one cluster (two boxes in one view are two colonies: touching same-class neighbours share a
-    label component and overlap in the other views, so plain union-find chains them together)."""
+    label component and overlap in the other views, so plain union-find chains them together).
+    twins: (ti, tj) pairs of detections of one image joined before any link (one colony boxed twice);
+    each such group then counts as one detection of its image."""
     parent = np.arange(n)
-    imgs: dict[int, set] = {k: {int(image_ids[k])} for k in range(n)}
+    if twins is not None and len(twins[0]):
+        g = sparse.coo_matrix((np.ones(len(twins[0]), dtype=np.int8), twins), shape=(n, n))
+        _, grp = csgraph.connected_components(g, directed=False)
+        first = np.full(grp.max() + 1, n)
+        np.minimum.at(first, grp, np.arange(n))
+        parent = first[grp]
+    imgs: dict[int, set] = {k: {int(image_ids[k])} for k in range(n) if parent[k] == k}
 
     def find(a: int) -> int:
         while parent[a] != a:
@@ -344,6 +418,26 @@ def _group_components(sup: np.ndarray) -> np.ndarray:
     return lab.astype(np.int64)
 
 
+def _contradicted(claims: sparse.csr_matrix, dets: Detections2D, pre: list) -> np.ndarray:
+    """(M,) bool: a detection of another image that does not support colony m claims at least a quarter of
+    its facets (another view boxed the place and it went to a different colony or class)."""
+    m = len(pre)
+    if m == 0:
+        return np.zeros(0, dtype=bool)
+    rows = np.concatenate([p[1] for p in pre])
+    cols = np.repeat(np.arange(m), [len(p[1]) for p in pre])
+    member = sparse.csr_matrix((np.ones(len(rows), dtype=np.float32), (rows, cols)), shape=(claims.shape[1], m))
+    overlap = (claims @ member).tocoo()
+    out = np.zeros(m, dtype=bool)
+    for k in range(m):
+        sel = overlap.col == k
+        d, v = overlap.row[sel], overlap.data[sel]
+        imgs = set(dets.image_ids[pre[k][2]].tolist())
+        other = ~np.isin(d, pre[k][2]) & ~np.isin(dets.image_ids[d], list(imgs))
+        out[k] = bool((v[other] >= 0.25 * len(pre[k][1])).any())
+    return out
+
+
 def consensus_colonies(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], dets: Detections2D,
                        params: ConsensusParams | None = None, scope_image_ids=None,
                        progress: Callable[[float, str], None] | None = None,
@@ -398,10 +492,12 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
     vc = votes.tocoo()
     rel = vc.data / np.maximum(vmax[vc.row], 1)
     keep = rel >= params.facet_vote
-    r, c, rel = vc.row[keep], vc.col[keep], rel[keep]
+    r, c, rel, nv = vc.row[keep], vc.col[keep], rel[keep], vc.data[keep]
     raw_count = np.bincount(r, minlength=len(uniq))
-    # A facet claimed by several clusters goes to its highest relative vote (ties: lowest cluster).
-    o = np.lexsort((r, -rel, c))
+    # A facet claimed by several clusters goes to its highest relative vote; ties go to the cluster with
+    # more votes for it (a lone duplicate box must not take a colony's facets from its 9 views), then the
+    # lowest cluster.
+    o = np.lexsort((r, -nv, -rel, c))
     r, c = r[o], c[o]
     first = np.r_[True, c[1:] != c[:-1]]
     r, c = r[first], c[first]
@@ -442,6 +538,7 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
     scope = np.array([i for i in scope if int(i) in cameras], dtype=np.int64)
     seen = seen_views(caster, cameras, scope, [p[1] for p in pre], k=params.n_samples).tocsr()
     col_of = {int(v): k for k, v in enumerate(scope)}
+    contradicted = _contradicted(claims, dets, pre) if params.keep_single_view else None
     out: list[ConsensusColony] = []
     for m, (cls, cf, sup) in enumerate(pre):
         det_imgs = np.unique(dets.image_ids[sup])
@@ -449,7 +546,7 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
         seen_cols |= {col_of[int(i)] for i in det_imgs if int(i) in col_of}
         n_seen, n_det = max(len(seen_cols), 1), len(det_imgs)
         ratio = min(1.0, n_det / n_seen)
-        if ratio < params.min_view_ratio:
+        if ratio < params.min_view_ratio and not (n_det == 1 and contradicted is not None and not contradicted[m]):
             continue
         out.append(ConsensusColony(class_id=cls, face_ids=cf, box=faces_aabb(mesh, cf), detection_indices=np.sort(sup),
                                    image_ids=dets.image_ids[np.sort(sup)], score=float(dets.scores[sup].mean() * ratio),

@@ -74,6 +74,24 @@ def write_colonies(out: Path, survey, colonies) -> None:
         write_ply(out / "colonies.ply", cor, np.zeros((0, 3), dtype=np.int64), vertex_colors=colours, edges=edges)
 
 
+def _consensus_params(items: list[str], method: str):
+    """ConsensusParams from repeated `--param NAME=VALUE` (None when there are none)."""
+    from core.errors import InputError
+    from core.lifting.consensus import consensus_params_from_dict
+
+    if not items:
+        return None
+    values = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise InputError("--param", item, "expected NAME=VALUE")
+        values[name.strip()] = value
+    if method != "consensus":
+        raise InputError("--param", ", ".join(values), f"consensus parameters do not apply to --method {method}")
+    return consensus_params_from_dict(values, source="--param")
+
+
 def cmd_run(args) -> int:
     from core.io.coco import read_coco_results
     from core.pipeline import run_pipeline
@@ -81,13 +99,15 @@ def cmd_run(args) -> int:
 
     from core.lifting.canonical import canonical_detections
 
+    params = _consensus_params(args.param or [], args.method)
     survey = load_survey(args.survey)
     dets = read_coco_results(args.detections, survey.annotations)
     # The set in its canonical order: colonies.json (detection_indices included) is the same for any
     # order of the file's entries.
     dets, _ = canonical_detections(dets, {i: im.file_name for i, im in survey.images.items()})
     cb = _progress_bar(f"{args.method}")
-    colonies = run_pipeline(survey, dets, args.method, args.tau_merge, overlap=args.overlap, progress=cb)
+    colonies = run_pipeline(survey, dets, args.method, args.tau_merge, overlap=args.overlap, progress=cb,
+                            consensus_params=params)
     write_colonies(Path(args.out), survey, colonies)
     print(f"{len(colonies)} colonies -> {args.out}/colonies.json, colonies.csv, colonies.ply")
     return 0
@@ -122,6 +142,8 @@ def register(subparsers) -> None:
     p.add_argument("--method", default="consensus", choices=["base", "refine1", "refine2", "consensus"])
     p.add_argument("--tau-merge", type=float, default=0.6)
     p.add_argument("--overlap", choices=["iou", "ios"], default=None, help="merge overlap (default iou)")
+    p.add_argument("--param", action="append", metavar="NAME=VALUE",
+                   help="a consensus parameter (repeatable), e.g. --param min_view_ratio=0.25; see docs/lifting.md")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_run)
     e = subparsers.add_parser("evaluate", help="score every method like the thesis (Tables 3.2/3.3) and in true 3D")
