@@ -18,7 +18,7 @@ from test_lifting_helpers import POSITIONS, make_survey
 OTHER = {"grid": (12, "12"), "inset": (0.1, "0.1"), "ellipse_scale": (0.9, "0.9"), "min_share": (0.4, "0.4"),
          "facet_vote": (0.25, "0.25"), "min_faces": (5, "5"), "min_view_ratio": (0.2, "0.2"),
          "n_samples": (24, "24"), "one_per_view": (False, "false"), "min_kept": (0.5, "0.5"),
-         "same_view_iou": (0.6, "0.6"), "keep_single_view": (True, "true")}
+         "same_view_iou": (0.8, "0.8"), "keep_single_view": (True, "true")}
 
 
 def test_every_field_is_settable_from_json_values_and_strings():
@@ -65,18 +65,18 @@ def test_two_boxes_of_one_colony_in_one_image_join_when_they_claim_the_same_face
     twin = dets.boxes[k] + np.array([3.0, 3.0, -3.0, -3.0])
     d = Detections2D(np.r_[dets.image_ids, 5], np.r_[dets.class_ids, 1], np.r_[dets.boxes, twin[None]],
                      np.r_[dets.scores, 0.8])
-    joined = run_pipeline(survey, d, "consensus", consensus_params=ConsensusParams(same_view_iou=0.6))
+    joined = run_pipeline(survey, d, "consensus")  # default same_view_iou 0.6
     assert len(joined) == 3
     host = [c for c in joined if c.class_id == 1][0]
     assert {k, len(dets)} <= set(host.detection_indices.tolist())
-    assert run_pipeline(survey, d, "consensus")[0].detection_indices.size  # the default joins them too
+    assert host.measurements["n_detected_views"] == 9
     # off (> 1), the second box stays apart from the colony (and its lone claim steals the colony's facets:
     # the failure this rule removes)
     apart = run_pipeline(survey, d, "consensus", consensus_params=ConsensusParams(same_view_iou=2.0))
     assert not any({k, len(dets)} <= set(c.detection_indices.tolist()) for c in apart)
     # two touching neighbours boxed in one image claim different facets: never joined
     survey2, d2 = make_survey(((1.6, 2.0, 0.5, 0.4, 1), (2.4, 2.0, 0.5, 0.35, 1)), POSITIONS)
-    assert len(run_pipeline(survey2, d2, "consensus", consensus_params=ConsensusParams(same_view_iou=0.6))) == 2
+    assert len(run_pipeline(survey2, d2, "consensus")) == 2
 
 
 def _single_view_scene(contradict: bool):

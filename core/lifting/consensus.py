@@ -59,7 +59,7 @@ class ConsensusParams:
     n_samples: int = 16
     one_per_view: bool = True
     min_kept: float = 0.0
-    same_view_iou: float = 2.0
+    same_view_iou: float = 0.6
     keep_single_view: bool = False
 
 
