@@ -51,12 +51,14 @@ def _assert_same(a, b, rows_b: np.ndarray, names_a: dict, names_b: dict, dets: D
         else:
             np.testing.assert_array_equal(ca.face_ids, cb.face_ids)
         # exact duplicates are interchangeable: compare the supporting detections by what they are
-        assert sorted(content[i] for i in ca.detection_indices) == sorted(content[i] for i in rows_b[cb.detection_indices])
+        support_a = sorted(content[i] for i in ca.detection_indices)
+        assert support_a == sorted(content[i] for i in rows_b[cb.detection_indices])
         assert sorted(names_a[int(i)] for i in ca.image_ids) == sorted(names_b[int(i)] for i in cb.image_ids)
         assert ca.measurements.keys() == cb.measurements.keys()
         for k, v in ca.measurements.items():
-            np.testing.assert_allclose(np.asarray(v, dtype=np.float64), np.asarray(cb.measurements[k], dtype=np.float64),
-                                       rtol=1e-9, atol=1e-12, err_msg=k)
+            np.testing.assert_allclose(np.asarray(v, dtype=np.float64),
+                                       np.asarray(cb.measurements[k], dtype=np.float64), rtol=1e-9, atol=1e-12,
+                                       err_msg=k)
 
 
 def _check_order_independence(survey: Survey, dets: Detections2D, method: str) -> None:

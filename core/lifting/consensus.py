@@ -81,13 +81,15 @@ def consensus_params_from_dict(values: Mapping[str, object], source: str = "para
 
     from core.errors import InputError
 
-    kinds = {f.name: f.type for f in fields(ConsensusParams)}
+    # field types are strings under `from __future__ import annotations`, classes without it
+    kinds = {f.name: f.type if isinstance(f.type, str) else f.type.__name__ for f in fields(ConsensusParams)}
     out = {}
     for name, raw in values.items():
         if name not in kinds:
             raise InputError(source, str(name), f"unknown consensus parameter (known: {', '.join(kinds)})")
         kind = kinds[name]
-        bad = InputError(source, name, f"expected {'an integer' if kind == 'int' else 'a number' if kind == 'float' else 'true or false'}, got {raw!r}")
+        expected = {"int": "an integer", "float": "a number", "bool": "true or false"}[kind]
+        bad = InputError(source, name, f"expected {expected}, got {raw!r}")
         if kind == "bool":
             if isinstance(raw, bool):
                 value = raw
