@@ -34,39 +34,22 @@ class _Params(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
-def _check_dataclass_options(values: dict[str, Any], cls, what: str) -> dict[str, Any]:
-    """Names must be fields of the dataclass `cls`; numbers and booleans must match its defaults' types."""
-    known = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - set(known))
-    if unknown:
-        raise ValueError(f"unknown {what} option(s) {', '.join(unknown)}; known: {', '.join(known)}")
-    for name, v in values.items():
-        default = known[name].default
-        if isinstance(default, bool):
-            if not isinstance(v, bool):
-                raise ValueError(f"{what} option {name} must be true or false, not {v!r}")
-        elif isinstance(default, (int, float)) and default is not None:
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise ValueError(f"{what} option {name} must be a number, not {v!r}")
-            if isinstance(default, int) and not isinstance(default, bool) and isinstance(v, float) and not v.is_integer():
-                raise ValueError(f"{what} option {name} must be a whole number, not {v!r}")
-    return values
-
-
 def _consensus_options(v: dict[str, Any]) -> dict[str, Any]:
-    from core.lifting.consensus import ConsensusParams
+    from core.errors import InputError
+    from core.lifting.consensus import consensus_params_from_dict
 
-    return _check_dataclass_options(v, ConsensusParams, "consensus")
+    try:
+        consensus_params_from_dict(v)
+    except InputError as exc:
+        raise ValueError(f"{exc.element}: {exc.problem}") from None
+    return v
 
 
 def consensus_params(options: dict[str, Any] | None):
     """core.lifting.consensus.ConsensusParams of validated options (None: the defaults)."""
-    from core.lifting.consensus import ConsensusParams
+    from core.lifting.consensus import consensus_params_from_dict
 
-    if not options:
-        return None
-    known = {f.name: f for f in dataclasses.fields(ConsensusParams)}
-    return ConsensusParams(**{k: type(known[k].default)(v) for k, v in options.items()})
+    return consensus_params_from_dict(options) if options else None
 
 
 class LiftParams(_Params):

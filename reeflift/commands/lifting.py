@@ -11,10 +11,11 @@ import numpy as np
 def _progress_bar(desc: str):
     from tqdm import tqdm
 
-    bar = tqdm(total=100, desc=desc, unit="%", leave=True)
-    state = {"last": 0}
+    state = {"last": 0, "bar": None}
 
     def cb(frac: float, stage: str) -> None:
+        # made on the first report, so input refused before any work prints only the error line
+        bar = state["bar"] = state["bar"] or tqdm(total=100, desc=desc, unit="%", leave=True)
         v = int(round(100 * min(max(frac, 0.0), 1.0)))
         if v > state["last"]:
             bar.update(v - state["last"])
@@ -98,11 +99,34 @@ def write_colonies(out: Path, survey, colonies, metres_per_unit: float | None = 
 
 
 def read_survey_detections(path, survey):
-    """A detection file checked against the survey (core/io/detections.py): InputError (exit 2) naming the
-    file, the entry and the field for unknown images or classes, boxes outside the image, bad scores."""
+    """A detection file checked against the survey (core/io/detections.py), in canonical order: InputError
+    (exit 2) naming the file, the entry and the field for unknown images or classes, boxes outside the image,
+    bad scores."""
     from core.io.detections import ImageTable, read_detections
+    from core.lifting.canonical import canonical_detections
 
-    return read_detections(path, ImageTable.from_survey(survey), survey.vocabulary.ids)
+    dets = read_detections(path, ImageTable.from_survey(survey), survey.vocabulary.ids)
+    # in the canonical order the worker reads stored sets in: colonies.json (detection_indices included) is
+    # the same for any order of the file's entries
+    return canonical_detections(dets, {i: im.file_name for i, im in survey.images.items()})[0]
+
+
+def _param_options(items: list[str], method: str):
+    """ConsensusParams from repeated `--param NAME=VALUE` (None when there are none)."""
+    from core.errors import InputError
+    from core.lifting.consensus import consensus_params_from_dict
+
+    if not items:
+        return None
+    values = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise InputError("--param", item, "expected NAME=VALUE")
+        values[name.strip()] = value
+    if method != "consensus":
+        raise InputError("--param", ", ".join(values), f"consensus parameters do not apply to --method {method}")
+    return consensus_params_from_dict(values, source="--param")
 
 
 def cmd_run(args) -> int:
@@ -110,6 +134,7 @@ def cmd_run(args) -> int:
     from core.pipeline import run_pipeline
     from core.survey import load_survey
 
+    params = _param_options(args.param or [], args.method)
     survey = load_survey(args.survey, metres_per_unit=args.metres_per_unit)
     dets = read_survey_detections(args.detections, survey)
     n = require_liftable(dets, survey, args.detections)
@@ -117,7 +142,8 @@ def cmd_run(args) -> int:
         print(f"warning: {len(dets) - n} of {len(dets)} detections are on images without an aligned camera "
               "and are not lifted")
     cb = _progress_bar(f"{args.method}")
-    colonies = run_pipeline(survey, dets, args.method, args.tau_merge, overlap=args.overlap, progress=cb)
+    colonies = run_pipeline(survey, dets, args.method, args.tau_merge, overlap=args.overlap, progress=cb,
+                            consensus_params=params)
     write_colonies(Path(args.out), survey, colonies)
     print(f"{len(colonies)} colonies -> {args.out}/colonies.json, colonies.csv, colonies.ply")
     print(_scale_line(survey))
@@ -146,11 +172,10 @@ def _metres_per_unit(text: str) -> float:
 
 def _consensus_params(text: str | None):
     """ConsensusParams from --consensus JSON (None: the defaults); InputError naming the bad field."""
-    import dataclasses
     import json
 
     from core.errors import InputError
-    from core.lifting.consensus import ConsensusParams
+    from core.lifting.consensus import consensus_params_from_dict
 
     if text is None:
         return None
@@ -160,11 +185,7 @@ def _consensus_params(text: str | None):
         raise InputError("--consensus", "JSON", f"not JSON: {exc}") from None
     if not isinstance(d, dict):
         raise InputError("--consensus", "JSON", "must be an object of ConsensusParams fields")
-    known = {f.name for f in dataclasses.fields(ConsensusParams)}
-    for k in d:
-        if k not in known:
-            raise InputError("--consensus", k, f"unknown field; known: {', '.join(sorted(known))}")
-    return ConsensusParams(**d)
+    return consensus_params_from_dict(d, source="--consensus")
 
 
 def cmd_evaluate(args) -> int:
@@ -200,6 +221,8 @@ def register(subparsers) -> None:
     p.add_argument("--method", default="consensus", choices=["base", "refine1", "refine2", "consensus"])
     p.add_argument("--tau-merge", type=float, default=0.6)
     p.add_argument("--overlap", choices=["iou", "ios"], default=None, help="merge overlap (default iou)")
+    p.add_argument("--param", action="append", metavar="NAME=VALUE",
+                   help="a consensus parameter (repeatable), e.g. --param min_view_ratio=0.25; see docs/lifting.md")
     p.add_argument("--out", required=True)
     p.add_argument("--metres-per-unit", type=_metres_per_unit, default=None, metavar="S",
                    help="metres per mesh unit (overrides the camera file's scale); without either, colony "
