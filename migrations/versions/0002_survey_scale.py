@@ -19,7 +19,7 @@ depends_on = None
 def upgrade() -> None:
     with op.batch_alter_table('surveys', schema=None) as batch_op:
         batch_op.add_column(sa.Column('metres_per_unit', sa.Float(), nullable=True))
-        batch_op.add_column(sa.Column('metres_per_unit_source', sa.String(length=64), nullable=True))
+        batch_op.add_column(sa.Column('metres_per_unit_source', sa.String(length=200), nullable=True))
 
 
 def downgrade() -> None:

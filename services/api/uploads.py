@@ -134,7 +134,8 @@ def _take_camera_scale(survey: Survey, meta: dict, filename: str) -> list[str]:
                     "set by the user (PATCH metres_per_unit to change it)"]
         return []
     survey.metres_per_unit = scale
-    survey.metres_per_unit_source = meta.get("metres_per_unit_source") if scale is not None else None
+    source = meta.get("metres_per_unit_source") if scale is not None else None
+    survey.metres_per_unit_source = source[:200] if source else None
     return [] if scale is not None else [unknown_scale_warning(filename)]
 
 

@@ -113,7 +113,7 @@ class Survey(Base):
     archived: Mapped[bool] = mapped_column(Boolean, default=False)
     # Metres per mesh unit (core/units.py); None = unknown. Source: "user", or "cameras" (the camera file's).
     metres_per_unit: Mapped[float | None] = mapped_column(Float)
-    metres_per_unit_source: Mapped[str | None] = mapped_column(String(64))
+    metres_per_unit_source: Mapped[str | None] = mapped_column(String(200))
     # The job whose colonies are the survey's result, chosen with PUT /surveys/{id}/current; NULL: the latest
     # succeeded colony-producing job (services/api/current.py). (use_alter: surveys and jobs refer to each other.)
     current_job_id: Mapped[int | None] = mapped_column(

@@ -149,3 +149,10 @@ def new_survey(client, aw):
         return site.json()["id"], sv.json()["id"]
 
     return make
+
+
+@pytest.fixture
+def database_factory():
+    """make_database(kind, tmp) for tests that build their own database (a fixture, not an import: the suite has
+    two conftest modules and `from conftest import ...` would find whichever loaded first)."""
+    return make_database

@@ -18,11 +18,10 @@ ROWS = [
 
 
 @pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
-def test_upgrade_keeps_rows_and_stops_id_reuse(kind, tmp_path):
-    from conftest import make_database
+def test_upgrade_keeps_rows_and_stops_id_reuse(kind, tmp_path, database_factory):
     from services.store.db import make_engine, run_migrations
 
-    url, drop = make_database(kind, tmp_path)  # at head; go back to 0001 and forward again with data in
+    url, drop = database_factory(kind, tmp_path)  # at head; go back to 0001 and forward again with data in
     engine = make_engine(url)
     try:
         from alembic import command

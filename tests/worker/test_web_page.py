@@ -122,7 +122,9 @@ def test_a_lab_member_runs_a_survey_through_the_page(browser, stack, tiny_survey
     table.locator("tbody tr").first.wait_for()
     n_rows = table.locator("tbody tr").count()
     assert n_rows == min(50, len(list(stack.client.colonies(survey_id=survey_id)))) > 0
-    assert "units" in table.locator("thead").inner_text()  # model units: the tiny survey has no scale
+    # every figure says its unit: metres when the survey's camera file carries a scale, model units if not
+    units = next(iter(stack.client.colonies(survey_id=survey_id)))["units"]
+    assert ("Planar area (m²)" if units == "m" else "Planar area (model units²)") in table.locator("thead").inner_text()
     _shot(page, "04-colonies")
     # sorting by planar area, descending on the second press, is the API's order
     page.get_by_role("button", name=re.compile("^Planar area")).click()
