@@ -6,7 +6,9 @@ Layout (all plain Python / tensors, so `torch.load(weights_only=True)` reads it)
     vocabulary: {"ids": [...], "names": [...]}  (model label k+1 is class ids[k])
     model: state_dict
     train: {"config", "epochs_done", "iterations_done", "total_iterations", "seed", "history",
-            "optimizer", "scheduler", "survey", "n_train_images", "finished"}
+            "optimizer", "scheduler", "scaler", "survey", "n_train_images", "finished",
+            "images": [file names of the training images],
+            "weights": pretrained.WeightsReport.to_dict() (source coco|imagenet|none|path, file, sha256, ...)}
     created, torch_version
 """
 from __future__ import annotations
@@ -149,26 +151,49 @@ def detector_from_state(
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
-    """CUDA when present, else the CPU with every core (torch defaults to the physical-core count)."""
-    if device is not None:
-        return torch.device(device)
+    """None / "auto": CUDA when present, else the CPU with every core (torch defaults to the physical-core
+    count). "cuda" without a CUDA device is an InputError, not a crash in the first forward pass."""
+    if device is not None and str(device) != "auto":
+        try:
+            dev = torch.device(device)
+        except (RuntimeError, TypeError) as exc:
+            raise InputError("arguments", "device", f"auto, cpu or cuda, not {device!r}") from exc
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise InputError("arguments", "device", "cuda was asked for but torch sees no CUDA device")
+        if dev.type not in ("cpu", "cuda"):
+            raise InputError("arguments", "device", f"auto, cpu or cuda, not {device!r}")
+        return dev
     if torch.cuda.is_available():
         return torch.device("cuda")
     torch.set_num_threads(os.cpu_count() or 1)
     return torch.device("cpu")
 
 
+def training_images(state: dict) -> list[str] | None:
+    """File names of the images the checkpoint's model trained on; None for checkpoints older than the record."""
+    images = state.get("train", {}).get("images")
+    return None if images is None else [str(n) for n in images]
+
+
 def describe(state: dict) -> dict[str, Any]:
-    """A short summary for logs and the API: arch, classes, input size, epochs, last loss."""
+    """A short summary for logs, the API and `reeflift detector info`: arch, layout, weights origin,
+    vocabulary, input size, epochs, last loss, training images."""
     train = state.get("train", {})
     hist = train.get("history", [])
+    voc = state["vocabulary"]
     return {
         "arch": state["spec"]["arch"],
-        "classes": list(state["vocabulary"]["names"]),
+        "norm": state["spec"].get("norm", "group"),
+        "weights": train.get("weights"),
+        "classes": list(voc["names"]),
+        "vocabulary": [{"id": int(i), "name": str(n)} for i, n in zip(voc["ids"], voc["names"])],
         "min_size": state["spec"]["min_size"],
         "max_size": state["spec"]["max_size"],
         "epochs_done": train.get("epochs_done"),
         "epochs": train.get("config", {}).get("epochs"),
         "last_loss": hist[-1]["loss"] if hist else None,
         "finished": train.get("finished"),
+        "survey": train.get("survey"),
+        "n_train_images": train.get("n_train_images"),
+        "training_images": training_images(state),
     }

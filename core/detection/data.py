@@ -178,14 +178,17 @@ class DetectionDataset(torch.utils.data.Dataset):
             self._cache[image_id] = item
         return item
 
-    def __getitem__(self, index: int) -> tuple[torch.Tensor, dict[str, torch.Tensor], int]:
+    def __getitem__(self, key: int | tuple[int, int]) -> tuple[torch.Tensor, dict[str, torch.Tensor], int]:
+        """key: an index (augmented for `self.epoch`) or (epoch, index): the form `EpochBatches` sends to
+        DataLoader worker processes, whose copies of the dataset never see set_epoch."""
+        epoch, index = (int(key[0]), int(key[1])) if isinstance(key, tuple) else (self.epoch, int(key))
         image_id = self.image_ids[index]
         img, s = self._load(image_id)
         boxes, class_ids = self.targets.get(image_id, (np.zeros((0, 4)), np.zeros((0,), np.int64)))
         boxes = boxes * s
         labels = np.array([self.label_map.label(c) for c in class_ids], dtype=np.int64)
         if self.augment is not None:
-            rng = np.random.default_rng([self.seed, self.epoch, index])
+            rng = np.random.default_rng([self.seed, epoch, index])
             img, boxes, labels = augment_sample(img, boxes, labels, self.augment, rng)
         target = {
             "boxes": torch.as_tensor(boxes, dtype=torch.float32).reshape(-1, 4),
@@ -197,6 +200,34 @@ class DetectionDataset(torch.utils.data.Dataset):
 def collate(batch: list) -> tuple[list[torch.Tensor], list[dict], list[int]]:
     images, targets, ids = zip(*batch)
     return list(images), list(targets), list(ids)
+
+
+class EpochBatches(torch.utils.data.Sampler):
+    """Batch sampler: the batches of one epoch as lists of (epoch, index) keys, images in the order
+    np.random.default_rng([seed, epoch]).permutation(n). It runs in the main process (DataLoader sends
+    the keys to its workers), so `set_epoch` reaches persistent workers and every sample is the same with
+    or without them."""
+
+    def __init__(self, n: int, batch_size: int, seed: int):
+        self.n, self.batch_size, self.seed = int(n), int(batch_size), int(seed)
+        self.epoch, self.n_batches = 0, -(-self.n // self.batch_size)
+
+    def set_epoch(self, epoch: int, n_batches: int) -> None:
+        self.epoch, self.n_batches = int(epoch), int(n_batches)
+
+    def __len__(self) -> int:
+        return self.n_batches
+
+    def __iter__(self):
+        order = np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
+        for b in range(self.n_batches):
+            yield [(self.epoch, int(i)) for i in order[b * self.batch_size:(b + 1) * self.batch_size]]
+
+
+def worker_init(_: int) -> None:
+    """DataLoader workers decode and augment one image at a time: one thread each, or they fight the trainer."""
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
 
 
 # ---------------------------------------------------------------------------------------------- augmentation

@@ -6,10 +6,20 @@ Reproducibility and exact resume rest on three rules:
   the image order is np.random.default_rng([seed, e]); augmentation uses default_rng([seed, e, index]);
 - checkpoints are written at epoch ends only, with optimizer and scheduler state.
 So resuming from the checkpoint of epoch e replays epochs e+1.. exactly as an uninterrupted run would.
+DataLoader worker processes (`num_workers`) change nothing: the batch sampler (main process) hands them
+(epoch, index) keys, and augmentation depends on those alone.
+
+Starting weights (`weights`, core/detection/pretrained.py): coco | imagenet | none | a file | auto (coco
+when torchvision's file is in the hub cache, else none). Pretrained models fine-tune: half the scratch
+learning rate, warm-up, torchvision's three trainable trunk stages (conv1 and layer1 stay frozen), an
+optional fully frozen trunk for the first `freeze_backbone_epochs` epochs or for all of them.
+On CUDA: automatic mixed precision (float16 autocast + GradScaler) and, with batch_size None, the batch
+size that fits the GPU's free memory (`probe_batch_size`).
 """
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -21,15 +31,26 @@ from tqdm import tqdm
 
 from core.errors import InputError
 
+from core.vocabulary import Vocabulary
+
 from .checkpoint import (
-    checkpoint_vocabulary, check_vocabulary, load_checkpoint, resolve_device, save_checkpoint, vocabulary_dict,
+    FORMAT, checkpoint_vocabulary, check_vocabulary, load_checkpoint, resolve_device, save_checkpoint,
+    vocabulary_dict,
 )
-from .data import AugmentConfig, DetectionDataset, LabelMap, collate, collect_targets
-from .models import ARCHS, AnchorConfig, ModelSpec, build_model
+from .data import AugmentConfig, DetectionDataset, EpochBatches, LabelMap, collate, collect_targets, worker_init
+from .models import ARCHS, NORMS, AnchorConfig, ModelSpec, backbone_layer_count, build_model
+from .pretrained import (
+    SOURCES, WeightsReport, frozen_bn_eps, load_pretrained, read_weights_file, resolve_auto,
+)
 from .surveyview import SurveyLike, split_image_ids
 
 ProgressFn = Callable[[float, str], None]
 CancelFn = Callable[[], bool]
+LogFn = Callable[[str], None]
+
+# torchvision trains its pretrained detectors with the last three trunk stages trainable.
+PRETRAINED_TRAINABLE_LAYERS = 3
+MAX_AUTO_BATCH = 16
 
 
 class Cancelled(RuntimeError):
@@ -38,11 +59,19 @@ class Cancelled(RuntimeError):
 
 @dataclass
 class TrainConfig:
-    """How to train. `lr=None` picks 0.01 x batch/16 for SGD (the linear scaling rule) and 1e-4 for AdamW."""
+    """How to train. `lr=None` picks 0.01 x batch/16 for SGD (the linear scaling rule) and 1e-4 for AdamW
+    from scratch, half that when fine-tuning pretrained weights.
+
+    weights: "coco" | "imagenet" | "none" | a file path | "auto" (resolved by train_detector; the
+    checkpoint stores the resolved value). norm None: "frozen" (torchvision's layout) for pretrained
+    weights, "group" from scratch. batch_size None: the largest that fits on CUDA (4 on the CPU).
+    num_workers None: DataLoader worker processes, 0 on the CPU (they would compete with the training
+    threads), min(4, CPUs - 1) on CUDA. amp None: on for CUDA.
+    """
 
     arch: str = "retinanet_r50"
     epochs: int = 12
-    batch_size: int = 4
+    batch_size: int | None = 4
     lr: float | None = None
     optimizer: str = "sgd"  # "sgd" | "adamw"
     momentum: float = 0.9
@@ -56,7 +85,13 @@ class TrainConfig:
     grad_clip: float = 10.0
     min_size: int = 800
     max_size: int = 1333
-    norm: str = "group"
+    norm: str | None = None
+    weights: str = "auto"
+    trainable_backbone_layers: int | None = None  # torchvision's meaning; None: 3 pretrained, all from scratch
+    freeze_backbone: bool = False  # the whole trunk frozen for the entire run (FPN and heads train)
+    freeze_backbone_epochs: int = 0  # the whole trunk frozen for the first N epochs, then as above
+    amp: bool | None = None
+    num_workers: int | None = None
     anchors: AnchorConfig | None = None
     model_extra: dict = field(default_factory=dict)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -66,10 +101,22 @@ class TrainConfig:
     checkpoint_every: int = 1  # epochs between checkpoints (the last one is always written): > 1 for runs of
     # one-batch epochs, where writing ~340 MB (fasterrcnn_r18 with AdamW state) each batch would dominate
 
+    @property
+    def pretrained(self) -> bool:
+        return self.weights not in ("none", "auto")
+
     def resolved_lr(self) -> float:
         if self.lr is not None:
             return float(self.lr)
-        return 0.01 * self.batch_size / 16 if self.optimizer == "sgd" else 1e-4
+        scale = 0.5 if self.pretrained else 1.0  # fine-tuning: do not wash out the pretrained features
+        return scale * (0.01 * (self.batch_size or 4) / 16 if self.optimizer == "sgd" else 1e-4)
+
+    def resolved_trainable_layers(self) -> int | None:
+        if self.freeze_backbone:
+            return 0
+        if self.trainable_backbone_layers is not None:
+            return int(self.trainable_backbone_layers)
+        return PRETRAINED_TRAINABLE_LAYERS if self.norm == "frozen" else None
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -90,8 +137,25 @@ class TrainConfig:
         if self.arch not in ARCHS:
             raise InputError("arguments", "arch", f"unknown architecture {self.arch!r}; choose one of {', '.join(ARCHS)}")
         for name in ("epochs", "batch_size", "min_size", "max_size", "checkpoint_every"):
-            if int(getattr(self, name)) < 1:
-                raise InputError("arguments", name, f"must be at least 1, not {getattr(self, name)}")
+            v = getattr(self, name)
+            if v is not None and int(v) < 1:
+                raise InputError("arguments", name, f"must be at least 1, not {v}")
+        if self.norm is not None and self.norm not in NORMS:
+            raise InputError("arguments", "norm", f"one of {', '.join(NORMS)}, not {self.norm!r}")
+        if self.weights in ("coco", "imagenet") and self.norm not in (None, "frozen"):
+            raise InputError("arguments", "norm", f"{self.weights} weights need torchvision's 'frozen' layout, "
+                             f"not {self.norm!r}")
+        if self.weights == "none" and self.norm == "frozen":
+            raise InputError("arguments", "norm", "'frozen' normalisation cannot train from scratch: use "
+                             "'group' or 'batch', or pretrained weights")
+        n_layers = backbone_layer_count(self.arch)
+        if self.trainable_backbone_layers is not None and not 0 <= int(self.trainable_backbone_layers) <= n_layers:
+            raise InputError("arguments", "trainable_backbone_layers", f"0..{n_layers} for {self.arch}, not "
+                             f"{self.trainable_backbone_layers}")
+        for name in ("freeze_backbone_epochs", "num_workers"):
+            v = getattr(self, name)
+            if v is not None and int(v) < 0:
+                raise InputError("arguments", name, f"must be at least 0, not {v}")
         if self.optimizer not in ("sgd", "adamw"):
             raise InputError("arguments", "optimizer", f"'sgd' or 'adamw', not {self.optimizer!r}")
         if self.schedule not in ("cosine", "step"):
@@ -108,6 +172,10 @@ class TrainResult:
     history: list[dict]
     seconds: float
     model: torch.nn.Module | None = None  # the trained module (train mode), same weights as the checkpoint
+    weights: WeightsReport | None = None
+    batch_size: int = 0
+    device: str = "cpu"
+    amp: bool = False
 
 
 def lr_factor(it: int, total: int, cfg: TrainConfig) -> float:
@@ -143,6 +211,112 @@ def _epoch_seed(seed: int, epoch: int) -> int:
     return int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0])
 
 
+def resolve_weights(config: TrainConfig, vocabulary: Vocabulary, log: LogFn | None = None) -> tuple[TrainConfig, dict]:
+    """`config` with weights, arch, norm and model knobs made concrete for its weights source, and how to
+    load them: {"source": coco|imagenet|none|path, "path": Path | None, "reset_class_head": bool}.
+
+    auto -> coco when torchvision's file is in the hub cache, else none (one line to `log` either way).
+    A reeflift checkpoint as the source brings its own arch (must equal config.arch), layout and anchors;
+    its class head is kept only when its vocabulary is the survey's.
+    """
+    cfg = TrainConfig.from_dict(config.to_dict())
+    if cfg.arch not in ARCHS:
+        cfg.validate()
+    if cfg.weights == "auto":
+        cfg.weights, line = resolve_auto(cfg.arch)
+        if log is not None:
+            log(line)
+    plan: dict = {"source": cfg.weights, "path": None, "reset_class_head": True}
+    if cfg.weights in SOURCES:
+        if cfg.pretrained:
+            cfg.norm = cfg.norm or "frozen"
+            eps = frozen_bn_eps(cfg.weights, cfg.arch)
+            if eps is not None:
+                cfg.model_extra = {**cfg.model_extra, "frozen_bn_eps": eps}
+        else:
+            cfg.norm = cfg.norm or "group"
+        return cfg, plan
+    path = Path(cfg.weights)
+    obj = read_weights_file(path)
+    plan.update(source="path", path=path)
+    if obj.get("format") == FORMAT:  # a reeflift detector checkpoint
+        try:
+            spec = ModelSpec.from_dict(obj["spec"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(path, "spec", f"unreadable model description: {exc}") from exc
+        if spec.arch != cfg.arch:
+            raise InputError(path, "spec.arch", f"the checkpoint is a {spec.arch}, not the {cfg.arch} asked for: "
+                             f"pass --arch {spec.arch}")
+        cfg.norm = spec.norm
+        cfg.anchors = cfg.anchors or spec.anchors
+        cfg.model_extra = {**spec.extra, **cfg.model_extra}
+        theirs = checkpoint_vocabulary(obj, path)
+        same = list(zip(theirs.ids, theirs.names)) == list(zip(vocabulary.ids, vocabulary.names))
+        plan["reset_class_head"] = not same
+    else:  # a torchvision state dict: torchvision's layout
+        cfg.norm = cfg.norm or "frozen"
+        eps = frozen_bn_eps("path", cfg.arch, path)
+        if eps is not None:
+            cfg.model_extra = {**cfg.model_extra, "frozen_bn_eps": eps}
+    cfg.weights = str(path.resolve())
+    return cfg, plan
+
+
+def fit_batch_size(peak_one: int, peak_two: int, budget: int, cap: int) -> int:
+    """The largest batch whose memory fits `budget` bytes, from the peak memory (bytes above the model's
+    own) of one training step at batch 1 and at batch 2: linear in the batch, clamped to 1..cap."""
+    per_image = max(int(peak_two) - int(peak_one), 1)
+    fixed = max(int(peak_one) - per_image, 0)
+    return int(min(max((int(budget) - fixed) // per_image, 1), max(int(cap), 1)))
+
+
+def probe_batch_size(model: torch.nn.Module, dataset: DetectionDataset, optimizer_name: str,
+                     device: torch.device, amp: bool, cap: int = MAX_AUTO_BATCH) -> int:
+    """CUDA only: time two training steps' memory (batch 1 and 2, on the largest images) and pick the
+    batch that fills 85 % of the free GPU memory, less the optimizer's state; one step at that size
+    confirms it (x 3/4 on out-of-memory). The model's weights and statistics are restored afterwards."""
+    saved = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    largest = sorted(range(len(dataset)), key=lambda i: -dataset._size_bytes(dataset.image_ids[i]))
+
+    def peak(b: int) -> int:
+        model.zero_grad(set_to_none=True)
+        torch.cuda.synchronize(device)
+        torch.cuda.empty_cache()
+        base = torch.cuda.memory_allocated(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        images, tgts, _ = collate([dataset[(0, largest[i % len(largest)])] for i in range(b)])
+        images = [im.to(device) for im in images]
+        tgts = [{k: v.to(device) for k, v in t.items()} for t in tgts]
+        with torch.autocast(device_type="cuda", dtype=torch.float16, enabled=amp):
+            loss = sum(model(images, tgts).values())
+        loss.backward()
+        del loss, images, tgts
+        model.zero_grad(set_to_none=True)
+        return torch.cuda.max_memory_allocated(device) - base
+
+    try:
+        p1, p2 = peak(1), peak(2)
+        free, _ = torch.cuda.mem_get_info(device)
+        n_params = sum(p.numel() * p.element_size() for p in model.parameters() if p.requires_grad)
+        state = n_params * (2 if optimizer_name == "adamw" else 1)
+        b = fit_batch_size(p1, p2, int(0.85 * free) - state, min(cap, len(dataset)))
+        while b > 2:
+            try:
+                peak(b)
+                break
+            except torch.cuda.OutOfMemoryError:
+                b = max(2, b * 3 // 4)
+        return b
+    finally:
+        model.zero_grad(set_to_none=True)
+        model.load_state_dict(saved)
+        torch.cuda.empty_cache()
+
+
+def _auto_workers(device: torch.device) -> int:
+    return 0 if device.type != "cuda" else max(0, min(4, (os.cpu_count() or 1) - 1))
+
+
 def train_detector(
     survey: SurveyLike,
     config: TrainConfig,
@@ -153,19 +327,22 @@ def train_detector(
     should_cancel: CancelFn | None = None,
     show_progress_bar: bool = True,
     time_budget_s: float | None = None,
+    log: LogFn | None = None,
 ) -> TrainResult:
     """Train on the survey's `config.split` images; write `out` after every `config.checkpoint_every`-th epoch
     (default: every epoch) and the last.
 
     resume: a checkpoint from an earlier run: its stored config replaces `config` entirely (so the
     schedule is the one that was planned), and training continues after its last completed epoch.
+    device: None / "auto" (CUDA when present), "cpu", "cuda".
     time_budget_s: stop after the first epoch that ends past this many seconds (for benches).
     progress(fraction, message) is called after every batch; should_cancel() is checked before every
-    batch and raises `Cancelled`.
+    batch and raises `Cancelled`; log(line) gets the decisions made (weights, batch size, device).
     """
     t_start = time.perf_counter()
     out = Path(out)
     state = None
+    plan: dict | None = None
     if resume is not None:
         state = load_checkpoint(resume)
         check_vocabulary(checkpoint_vocabulary(state, resume), survey.vocabulary, resume)
@@ -173,15 +350,43 @@ def train_detector(
             config = TrainConfig.from_dict(state["train"]["config"])
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(resume, "train.config", f"checkpoint has no resumable training state: {exc}") from exc
+        if config.norm is None:  # checkpoints from before the layouts were named
+            config.norm = str(state["spec"].get("norm", "group"))
+        if config.weights == "auto":
+            config.weights = str((state["train"].get("weights") or {}).get("source", "none"))
+    else:
+        config, plan = resolve_weights(config, survey.vocabulary, log)
     config.validate()
     dev = resolve_device(device)
+    use_amp = dev.type == "cuda" and config.amp is not False
+    if config.amp and dev.type != "cuda" and log is not None:
+        log("amp: off (mixed precision needs CUDA)")
+    workers = _auto_workers(dev) if config.num_workers is None else int(config.num_workers)
 
     targets = collect_targets(survey)
     image_ids = split_image_ids(survey, config.split)
     label_map = LabelMap(survey.vocabulary)
     dataset = DetectionDataset(survey, image_ids, targets, label_map, config.min_size, config.max_size,
-                               augment=config.augment, seed=config.seed)
+                               augment=config.augment, seed=config.seed, cache_bytes=(2 << 30) // max(workers, 1))
     n = len(dataset)
+
+    spec = ModelSpec(arch=config.arch, num_classes=len(survey.vocabulary), min_size=config.min_size,
+                     max_size=config.max_size, anchors=config.anchors, norm=config.norm, extra=dict(config.model_extra))
+    torch.manual_seed(config.seed)
+    model = build_model(spec, trainable_backbone_layers=config.resolved_trainable_layers())
+    if state is not None:
+        weights = WeightsReport.from_dict(state["train"].get("weights"))
+    elif plan["source"] == "none":
+        weights = WeightsReport(source="none")
+    else:
+        weights = load_pretrained(model, config.arch, plan["source"], plan["path"], plan["reset_class_head"])
+        if log is not None:
+            log(weights.summary())
+    model.to(dev)
+    if config.batch_size is None:
+        config.batch_size = probe_batch_size(model, dataset, config.optimizer, dev, use_amp) if dev.type == "cuda" else 4
+        if log is not None:
+            log(f"batch size: {config.batch_size} images" + (" (fits the GPU's free memory)" if dev.type == "cuda" else ""))
     iters_per_epoch = math.ceil(n / config.batch_size)
     total = iters_per_epoch * config.epochs
     if config.max_iterations is not None:
@@ -189,12 +394,12 @@ def train_detector(
         total = max(1, min(total, int(config.max_iterations)))
     epochs = math.ceil(total / iters_per_epoch)
 
-    spec = ModelSpec(arch=config.arch, num_classes=len(survey.vocabulary), min_size=config.min_size,
-                     max_size=config.max_size, anchors=config.anchors, norm=config.norm, extra=dict(config.model_extra))
-    torch.manual_seed(config.seed)
-    model = build_model(spec).to(dev)
     optimizer = make_optimizer(model, config)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda it: lr_factor(it, total, config))
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    # Trunk parameters that train (after torchvision's trainable-layer freeze): frozen entirely for the
+    # first freeze_backbone_epochs epochs. They stay in the optimizer, so resume restores their state.
+    trunk_trainable = [p for p in model.backbone.body.parameters() if p.requires_grad]
     history: list[dict] = []
     start_epoch = 0
     if state is not None:
@@ -203,6 +408,8 @@ def train_detector(
             model.load_state_dict(state["model"])
             optimizer.load_state_dict(tr["optimizer"])
             scheduler.load_state_dict(tr["scheduler"])
+            if tr.get("scaler"):
+                scaler.load_state_dict(tr["scaler"])
         except (KeyError, RuntimeError, ValueError) as exc:
             raise InputError(resume, "train", f"cannot restore the training state: {exc}") from exc
         if int(tr.get("total_iterations", total)) != total:
@@ -210,6 +417,7 @@ def train_detector(
                              f"survey's split gives {total}: resume on the survey it was trained on")
         start_epoch = int(tr["epochs_done"])
         history = list(tr.get("history", []))
+    image_names = [str(survey.images[i].file_name) for i in image_ids]
 
     def checkpoint_state(epochs_done: int, finished: bool) -> dict:
         return {
@@ -225,12 +433,21 @@ def train_detector(
                 "history": history,
                 "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(),
+                "scaler": scaler.state_dict() if use_amp else {},
                 "survey": str(survey.root),
                 "n_train_images": n,
+                "images": image_names,
+                "weights": weights.to_dict(),
                 "finished": finished,
             },
         }
 
+    sampler = EpochBatches(n, config.batch_size, config.seed)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_sampler=sampler, collate_fn=collate, num_workers=workers, persistent_workers=workers > 0,
+        pin_memory=dev.type == "cuda", worker_init_fn=worker_init if workers > 0 else None)
+    if log is not None and state is None:
+        log(f"device: {dev}{' with mixed precision' if use_amp else ''}; {workers} data-loading worker processes")
     model.train()
     done_iters = start_epoch * iters_per_epoch
     saved_epoch = start_epoch
@@ -241,26 +458,32 @@ def train_detector(
             t_epoch = time.perf_counter()
             torch.manual_seed(_epoch_seed(config.seed, epoch))
             dataset.set_epoch(epoch)
-            order = np.random.default_rng([config.seed, epoch]).permutation(n)
+            for p in trunk_trainable:
+                p.requires_grad_(epoch >= config.freeze_backbone_epochs)
             sums: dict[str, float] = {}
             n_batches = min(iters_per_epoch, total - epoch * iters_per_epoch)
+            sampler.set_epoch(epoch, n_batches)
+            batches = iter(loader)
             for b in range(n_batches):
                 if should_cancel is not None and should_cancel():
                     raise Cancelled(f"training cancelled in epoch {epoch + 1}; {out} holds epoch {saved_epoch}")
-                images, tgts, _ = collate([dataset[int(i)] for i in order[b * config.batch_size:(b + 1) * config.batch_size]])
-                images = [im.to(dev) for im in images]
+                images, tgts, _ = next(batches)
+                images = [im.to(dev, non_blocking=True) for im in images]
                 tgts = [{k: v.to(dev) for k, v in t.items()} for t in tgts]
-                losses = model(images, tgts)
+                with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp):
+                    losses = model(images, tgts)
                 loss = sum(losses.values())
                 if not torch.isfinite(loss):
                     raise FloatingPointError(
                         f"loss became {loss.item()} at epoch {epoch + 1}, batch {b + 1}: lower the learning rate "
                         f"(now {scheduler.get_last_lr()[0]:.3g})")
                 optimizer.zero_grad(set_to_none=True)
-                loss.backward()
+                scaler.scale(loss).backward()
                 if config.grad_clip > 0:
+                    scaler.unscale_(optimizer)
                     torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-                optimizer.step()
+                scaler.step(optimizer)
+                scaler.update()
                 lr_now = scheduler.get_last_lr()[0]
                 scheduler.step()
                 for k, v in losses.items():
@@ -272,6 +495,7 @@ def train_detector(
                 if progress is not None:
                     progress(done_iters / total, f"epoch {epoch + 1}/{epochs} batch {b + 1}/{n_batches} "
                              f"loss {float(loss.detach()):.3f}")
+            del batches
             means = {k: v / n_batches for k, v in sums.items()}
             history.append({"epoch": epoch + 1, "loss": means.pop("loss"), "components": means,
                             "lr": scheduler.get_last_lr()[0], "seconds": time.perf_counter() - t_epoch})
@@ -285,6 +509,9 @@ def train_detector(
                 break
     finally:
         bar.close()
+        del loader  # persistent workers end here, not at interpreter exit
+    for p in trunk_trainable:
+        p.requires_grad_(True)
     return TrainResult(checkpoint=out, epochs_done=len(history) and history[-1]["epoch"],
                        iterations_done=done_iters, history=history, seconds=time.perf_counter() - t_start,
-                       model=model)
+                       model=model, weights=weights, batch_size=int(config.batch_size), device=str(dev), amp=use_amp)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 
@@ -12,12 +13,18 @@ def register(subparsers) -> None:
 
     t = sub.add_parser("train", help="train a detector on a survey's train split (checkpoint every epoch)")
     t.add_argument("survey", type=Path, help="survey folder (images/, annotations.json, split.json)")
-    t.add_argument("--arch", default="retinanet_r50", help="retinanet_r50 | fasterrcnn_r50 | "
-                   "fasterrcnn_mobilenet_v3 | retinanet_r18 | fasterrcnn_r18 (default retinanet_r50)")
+    t.add_argument("--arch", default=None, help="retinanet_r50 | fasterrcnn_r50 | fasterrcnn_mobilenet_v3 | "
+                   "retinanet_r18 | fasterrcnn_r18 (default: the --weights checkpoint's, else retinanet_r50)")
+    t.add_argument("--weights", default="auto", metavar="coco|imagenet|none|PATH",
+                   help="starting weights: torchvision's COCO detector or ImageNet trunk from the torch hub cache "
+                   "(never downloaded), none (from scratch), or a state dict / reeflift checkpoint file. "
+                   "Default: coco when its file is in the cache, else none")
     t.add_argument("--epochs", type=int, default=12)
     t.add_argument("--out", type=Path, required=True, help="checkpoint file (.pt), rewritten after every epoch")
-    t.add_argument("--batch-size", type=int, default=4)
-    t.add_argument("--lr", type=float, default=None, help="base learning rate (default: 0.01*batch/16 SGD, 1e-4 AdamW)")
+    t.add_argument("--batch-size", default="auto", help="images per step, or auto: what fits the GPU's memory "
+                   "(4 on the CPU)")
+    t.add_argument("--lr", type=float, default=None, help="base learning rate (default: 0.01*batch/16 SGD, 1e-4 "
+                   "AdamW; half that for pretrained weights)")
     t.add_argument("--optimizer", choices=("sgd", "adamw"), default="sgd")
     t.add_argument("--schedule", choices=("cosine", "step"), default="cosine")
     t.add_argument("--warmup-iters", type=int, default=200)
@@ -27,7 +34,16 @@ def register(subparsers) -> None:
     t.add_argument("--min-size", type=int, default=None, help="shorter side (default: max-size * 0.6)")
     t.add_argument("--split", default="train")
     t.add_argument("--no-augment", action="store_true")
-    t.add_argument("--device", default=None, help="cpu | cuda (default: cuda when present)")
+    t.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: cuda when present")
+    t.add_argument("--workers", type=int, default=None,
+                   help="data-loading worker processes (default: 0 on the CPU, up to 4 with CUDA)")
+    t.add_argument("--no-amp", action="store_true", help="full float32 on CUDA (default: mixed precision)")
+    t.add_argument("--freeze-backbone", action="store_true", help="keep the whole trunk frozen (FPN and heads train)")
+    t.add_argument("--freeze-backbone-epochs", type=int, default=0,
+                   help="keep the whole trunk frozen for the first N epochs (pretrained weights)")
+    t.add_argument("--trainable-backbone-layers", type=int, default=None,
+                   help="trunk stages that train, counted from the top (torchvision's meaning; default 3 for "
+                   "pretrained weights, all from scratch)")
     t.set_defaults(func=_train)
 
     pr = sub.add_parser("predict", help="detect on a survey's images; writes COCO results JSON")
@@ -40,7 +56,7 @@ def register(subparsers) -> None:
     pr.add_argument("--nms-iou", type=float, default=0.5)
     pr.add_argument("--max-detections", type=int, default=100, help="per image")
     pr.add_argument("--batch-size", type=int, default=2)
-    pr.add_argument("--device", default=None)
+    pr.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     pr.set_defaults(func=_predict)
 
     e = sub.add_parser("evaluate", help="score detections: mAP over IoU 0.2..0.8 and per-class AP50, thesis beside")
@@ -57,8 +73,9 @@ def register(subparsers) -> None:
     c.add_argument("--detections", type=Path, required=True)
     c.set_defaults(func=_check)
 
-    i = sub.add_parser("info", help="describe a checkpoint")
+    i = sub.add_parser("info", help="describe a checkpoint: architecture, weights origin, vocabulary, training images")
     i.add_argument("checkpoint", type=Path)
+    i.add_argument("--json", action="store_true", help="the description as JSON")
     i.set_defaults(func=_info)
 
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -71,15 +88,42 @@ def _train(args: argparse.Namespace) -> int:
 
     survey = open_survey(args.survey)
     min_size = args.min_size or max(1, round(args.max_size * 0.6))
-    cfg = TrainConfig(arch=args.arch, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+    cfg = TrainConfig(arch=args.arch or _weights_arch(args.weights) or "retinanet_r50", epochs=args.epochs,
+                      batch_size=_batch_size(args.batch_size), lr=args.lr, weights=args.weights,
                       optimizer=args.optimizer, schedule=args.schedule, warmup_iters=args.warmup_iters,
                       min_size=min_size, max_size=args.max_size, seed=args.seed, split=args.split,
-                      augment=AugmentConfig.none() if args.no_augment else AugmentConfig())
-    res = train_detector(survey, cfg, args.out, resume=args.resume, device=args.device)
+                      augment=AugmentConfig.none() if args.no_augment else AugmentConfig(),
+                      freeze_backbone=args.freeze_backbone, freeze_backbone_epochs=args.freeze_backbone_epochs,
+                      trainable_backbone_layers=args.trainable_backbone_layers, num_workers=args.workers,
+                      amp=False if args.no_amp else None)
+    res = train_detector(survey, cfg, args.out, resume=args.resume, device=args.device,
+                         log=lambda line: print(line, file=sys.stderr, flush=True))
     last = res.history[-1] if res.history else {}
     print(f"{args.out}: {res.epochs_done} epochs, last loss {last.get('loss', float('nan')):.4f}, "
-          f"{res.seconds:.0f} s")
+          f"{res.seconds:.0f} s, batch {res.batch_size} on {res.device}{' (amp)' if res.amp else ''}")
     return 0
+
+
+def _batch_size(text: str) -> int | None:
+    if str(text) == "auto":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        from core.errors import InputError
+
+        raise InputError("arguments", "--batch-size", f"a whole number or auto, not {text!r}") from None
+
+
+def _weights_arch(weights: str) -> str | None:
+    """The arch of a reeflift checkpoint given as --weights, so --arch need not repeat it."""
+    if weights in ("auto", "coco", "imagenet", "none") or not Path(weights).is_file():
+        return None
+    from core.detection.checkpoint import FORMAT
+    from core.detection.pretrained import read_weights_file
+
+    obj = read_weights_file(weights)
+    return str(obj["spec"]["arch"]) if obj.get("format") == FORMAT and isinstance(obj.get("spec"), dict) else None
 
 
 def _parse_thresholds(text: str):
@@ -137,6 +181,25 @@ def _check(args: argparse.Namespace) -> int:
 
 def _info(args: argparse.Namespace) -> int:
     from core.detection.checkpoint import describe, load_checkpoint
+    from core.detection.pretrained import WeightsReport
 
-    print(json.dumps(describe(load_checkpoint(args.checkpoint)), indent=1))
+    d = describe(load_checkpoint(args.checkpoint))
+    if args.json:
+        print(json.dumps(d, indent=1))
+        return 0
+    w = d["weights"]
+    lines = [f"{args.checkpoint}: {d['arch']} ({d['norm']} normalisation), images resized to a shorter side of "
+             f"{d['min_size']} px, longer side at most {d['max_size']} px",
+             WeightsReport.from_dict(w).summary() if w else "weights: not recorded (checkpoint older than the record)",
+             "vocabulary: " + ", ".join(f"{c['id']}={c['name']}" for c in d["vocabulary"]),
+             f"trained: {d['epochs_done']} of {d['epochs']} epochs"
+             + (f", last loss {d['last_loss']:.4f}" if d["last_loss"] is not None else "")
+             + (", finished" if d["finished"] else ", not finished")]
+    images = d["training_images"]
+    if images is None:
+        lines.append(f"training images: not recorded ({d['n_train_images']} images of {d['survey']})")
+    else:
+        lines.append(f"training images ({len(images)}, survey {d['survey']}):")
+        lines += [f"  {name}" for name in images]
+    print("\n".join(lines))
     return 0
