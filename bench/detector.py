@@ -1,11 +1,15 @@
 """2D detectors on a survey: mAP table after a fixed CPU training budget, and inference speed vs raw torchvision.
 
     .venv/bin/python bench/detector.py [--survey DIR] [--budget-min 30] [--archs a,b,...] [--max-size 640]
+        [--weights auto|coco|imagenet|none|PATH] [--device auto|cpu|cuda] [--workers N] [--batch-size N|auto]
 
 --survey defaults to the `small` synthetic survey (generated once into bench/out/synth-small-0).
 --budget-min is the total training time, split evenly between the architectures. Each is trained on
 the survey's train split (the schedule is planned to fit its share, from a timed calibration step), then
 scored on the test split (thesis protocol: 11-point AP, IoU 0.2..0.8, AP50 per class).
+--weights picks the starting weights as `reeflift detector train --weights` does (torchvision's files
+from the torch hub cache, never downloaded; default auto: coco when cached, else none); pretrained
+models get the fine-tuning schedule (half the learning rate, torchvision's trainable stages).
 
 Inference: reeflift's `predict_images` (JPEG decode, resize, batched forward, thresholds, box mapping) in
 images/s, next to the same model in eval mode called on batches of the same images already in memory as
@@ -35,7 +39,7 @@ from core.detection.evaluate import THESIS_2D, THESIS_IOUS, evaluate_survey, wri
 from core.detection.models import ModelSpec, build_model  # noqa: E402
 from core.detection.predict import predict_images  # noqa: E402
 from core.detection.surveyview import load_image_survey, split_image_ids  # noqa: E402
-from core.detection.train import TrainConfig, make_optimizer, train_detector  # noqa: E402
+from core.detection.train import TrainConfig, make_optimizer, probe_batch_size, resolve_weights, train_detector  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_ARCHS = "retinanet_r50,fasterrcnn_r50,fasterrcnn_mobilenet_v3,retinanet_r18"
@@ -51,26 +55,44 @@ def default_survey() -> Path:
     return out
 
 
-def calibrate(survey, cfg: TrainConfig, steps: int = 2) -> float:
-    """Seconds per training iteration of this config on this machine (after one warm-up step)."""
+def calibrate(survey, cfg: TrainConfig, device: torch.device, steps: int = 2) -> tuple[float, int]:
+    """Seconds per training iteration of this config on this machine (after one warm-up step). The layout
+    and frozen stages are those of cfg's weights (a pretrained model trains fewer parameters); the weights
+    themselves are random: speed does not depend on them. AMP on CUDA as train_detector.
+    Returns (seconds per iteration, batch size): batch None is probed on CUDA as train_detector does."""
+    cfg, _ = resolve_weights(cfg, survey.vocabulary)
     targets = collect_targets(survey)
     ids = split_image_ids(survey, cfg.split)
     ds = DetectionDataset(survey, ids, targets, LabelMap(survey.vocabulary), cfg.min_size, cfg.max_size,
                           augment=cfg.augment, seed=cfg.seed)
-    spec = ModelSpec(cfg.arch, len(survey.vocabulary), cfg.min_size, cfg.max_size, norm=cfg.norm)
-    model = build_model(spec).train()
+    spec = ModelSpec(cfg.arch, len(survey.vocabulary), cfg.min_size, cfg.max_size, norm=cfg.norm,
+                     extra=dict(cfg.model_extra))
+    model = build_model(spec, trainable_backbone_layers=cfg.resolved_trainable_layers()).to(device).train()
     opt = make_optimizer(model, cfg)
+    amp = device.type == "cuda" and cfg.amp is not False
+    scaler = torch.amp.GradScaler("cuda", enabled=amp)
+    batch_size = cfg.batch_size
+    if batch_size is None:
+        batch_size = probe_batch_size(model, ds, cfg.optimizer, device, amp) if device.type == "cuda" else 4
     times = []
     for k in range(steps + 1):
-        batch = [ds[(k * cfg.batch_size + j) % len(ds)] for j in range(cfg.batch_size)]
+        batch = [ds[(k * batch_size + j) % len(ds)] for j in range(batch_size)]
         images, tgts, _ = collate(batch)
+        images = [im.to(device) for im in images]
+        tgts = [{kk: v.to(device) for kk, v in t.items()} for t in tgts]
+        if device.type == "cuda":
+            torch.cuda.synchronize()
         t = time.perf_counter()
-        loss = sum(model(images, tgts).values())
+        with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=amp):
+            loss = sum(model(images, tgts).values())
         opt.zero_grad()
-        loss.backward()
-        opt.step()
+        scaler.scale(loss).backward()
+        scaler.step(opt)
+        scaler.update()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
         times.append(time.perf_counter() - t)
-    return min(times[1:])
+    return min(times[1:]), batch_size
 
 
 def speed(detector, survey, ids: list[int], batch_size: int, repeat: int) -> dict:
@@ -107,15 +129,21 @@ def main() -> int:
     ap.add_argument("--archs", default=DEFAULT_ARCHS)
     ap.add_argument("--max-size", type=int, default=640)
     ap.add_argument("--min-size", type=int, default=None, help="default: max-size * 0.5625 (16:9)")
-    ap.add_argument("--batch-size", type=int, default=4)
-    ap.add_argument("--lr", type=float, default=1e-3, help="AdamW")
+    ap.add_argument("--batch-size", default="4", help="N, or auto (what fits the GPU; 4 on the CPU)")
+    ap.add_argument("--lr", type=float, default=None,
+                    help="AdamW (default 1e-3 from scratch, 1e-4 for pretrained weights)")
+    ap.add_argument("--weights", default="auto", help="auto | coco | imagenet | none | PATH (as detector train)")
+    ap.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    ap.add_argument("--workers", type=int, default=None, help="DataLoader worker processes (default: 0 CPU, 4 CUDA)")
+    ap.add_argument("--freeze-backbone-epochs", type=int, default=0)
     ap.add_argument("--speed-images", type=int, default=8, help="test images timed for inference")
     ap.add_argument("--speed-batch", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "detector")
     args = ap.parse_args()
 
-    resolve_device(None)
+    device = resolve_device(args.device)
+    batch_size = None if args.batch_size == "auto" else int(args.batch_size)
     survey_dir = args.survey or default_survey()
     survey = load_image_survey(survey_dir)
     archs = [a.strip() for a in args.archs.split(",") if a.strip()]
@@ -124,27 +152,34 @@ def main() -> int:
     n_train = len(split_image_ids(survey, "train"))
     test_ids = split_image_ids(survey, "test")
     args.out.mkdir(parents=True, exist_ok=True)
-    print(f"survey {survey_dir}: {n_train} train / {len(test_ids)} test images; {torch.get_num_threads()} threads; "
+    where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
+    print(f"survey {survey_dir}: {n_train} train / {len(test_ids)} test images; {where}; "
           f"{share_s / 60:.1f} min training per architecture at {args.max_size}x{min_size}", flush=True)
 
     rows = []
     for arch in archs:
-        cfg = TrainConfig(arch=arch, epochs=1000, batch_size=args.batch_size, lr=args.lr, optimizer="adamw",
+        cfg = TrainConfig(arch=arch, epochs=1000, batch_size=batch_size, lr=args.lr, optimizer="adamw",
                           weight_decay=1e-4, warmup_iters=50, min_size=min_size, max_size=args.max_size,
-                          augment=AugmentConfig(), seed=0)
-        t_it = calibrate(survey, cfg)
+                          augment=AugmentConfig(), seed=0, weights=args.weights, num_workers=args.workers,
+                          freeze_backbone_epochs=args.freeze_backbone_epochs)
+        resolved, _ = resolve_weights(cfg, survey.vocabulary, log=print)
+        if args.lr is None:
+            cfg.lr = 1e-4 if resolved.pretrained else 1e-3
+        t_it, cfg.batch_size = calibrate(survey, cfg, device)
         t0 = time.perf_counter()
         iters = max(1, int(share_s * 0.95 / t_it) - 3)
         cfg.max_iterations = iters
         ckpt = args.out / f"{arch}.pt"
-        res = train_detector(survey, cfg, ckpt, show_progress_bar=True, time_budget_s=share_s)
+        res = train_detector(survey, cfg, ckpt, show_progress_bar=True, time_budget_s=share_s, device=device,
+                             log=print)
         train_s = time.perf_counter() - t0
         detector = load_detector(ckpt, vocabulary=survey.vocabulary)
         dets = predict_images(detector, [(i, survey.images[i]) for i in test_ids], batch_size=args.speed_batch)
         report = evaluate_survey(survey, dets, split="test", arch=arch)
         write_report(report, args.out / arch)
         sp = speed(detector, survey, test_ids[: args.speed_images], args.speed_batch, args.repeat)
-        rows.append({"arch": arch, "iterations": res.iterations_done, "epochs": round(res.iterations_done * args.batch_size / n_train, 2),
+        rows.append({"arch": arch, "weights": res.weights.source if res.weights else None, "batch_size": res.batch_size,
+                     "iterations": res.iterations_done, "epochs": round(res.iterations_done * res.batch_size / n_train, 2),
                      "s_per_iter": t_it, "train_s": train_s, "last_loss": res.history[-1]["loss"] if res.history else None,
                      "map": {f"{t:.1f}": report.map[t] for t in THESIS_IOUS}, "ap50": {c: report.ap[c][0.5] for c in report.class_names},
                      "speed": sp})
@@ -155,14 +190,15 @@ def main() -> int:
     def f(v):
         return "-" if v is None else f"{v:.2f}"
 
-    lines = [f"# Detector bench: {survey_dir.name}, {args.budget_min:g} min CPU training budget, "
-             f"input {args.max_size}x{min_size}, {torch.get_num_threads()} threads", "",
-             "| model | iterations (epochs) | " + " | ".join(f"mAP{round(t * 100)}" for t in THESIS_IOUS) + " |",
-             "|---|---|" + "---|" * len(THESIS_IOUS)]
+    lines = [f"# Detector bench: {survey_dir.name}, {args.budget_min:g} min training budget on {where}, "
+             f"input {args.max_size}x{min_size}", "",
+             "| model | weights | batch | iterations (epochs) | " + " | ".join(f"mAP{round(t * 100)}" for t in THESIS_IOUS) + " |",
+             "|---|---|---|---|" + "---|" * len(THESIS_IOUS)]
     for r in rows:
-        lines.append(f"| {r['arch']} | {r['iterations']} ({r['epochs']}) | " + " | ".join(f(r["map"][f"{t:.1f}"]) for t in THESIS_IOUS) + " |")
+        lines.append(f"| {r['arch']} | {r['weights']} | {r['batch_size']} | {r['iterations']} ({r['epochs']}) | "
+                     + " | ".join(f(r["map"][f"{t:.1f}"]) for t in THESIS_IOUS) + " |")
     for name, ref in THESIS_2D.items():
-        lines.append(f"| thesis {name} (real data, full training) | - | " + " | ".join(f(v) for v in ref["map"]) + " |")
+        lines.append(f"| thesis {name} (real data, full training) | COCO | - | - | " + " | ".join(f(v) for v in ref["map"]) + " |")
     lines += ["", "| model | reeflift img/s | raw torchvision img/s | overhead |", "|---|---|---|---|"]
     for r in rows:
         s = r["speed"]
@@ -171,6 +207,7 @@ def main() -> int:
     print(text)
     (args.out / "bench.md").write_text(text)
     (args.out / "bench.json").write_text(json.dumps({"survey": str(survey_dir), "budget_min": args.budget_min,
+                                                     "device": where, "weights": args.weights,
                                                      "max_size": args.max_size, "min_size": min_size, "rows": rows},
                                                     indent=1, default=float))
     return 0
