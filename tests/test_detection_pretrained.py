@@ -291,6 +291,13 @@ def test_legacy_key_names_are_upgraded():
 
 
 def test_resnet50_coco_uses_torchvisions_eps(blobs):
+    """Resolution reads no weights (only that the file is there): placeholders stand in for them."""
+    for source, arch in (("coco", "fasterrcnn_r50"), ("imagenet", ARCH)):
+        path = torchvision_file(source, arch)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"")
+    with pytest.raises(InputError, match="publishes no coco weights for retinanet_r18"):
+        resolve_weights(TrainConfig(arch="retinanet_r18", weights="coco"), blobs.vocabulary)
     cfg, _ = resolve_weights(TrainConfig(arch="fasterrcnn_r50", weights="coco"), blobs.vocabulary)
     assert cfg.norm == "frozen" and cfg.model_extra["frozen_bn_eps"] == 0.0 and cfg.pretrained
     assert cfg.resolved_lr() == pytest.approx(0.5 * TrainConfig(arch="fasterrcnn_r50", weights="none").resolved_lr())

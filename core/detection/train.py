@@ -40,7 +40,8 @@ from .checkpoint import (
 from .data import AugmentConfig, DetectionDataset, EpochBatches, LabelMap, collate, collect_targets, worker_init
 from .models import ARCHS, NORMS, AnchorConfig, ModelSpec, backbone_layer_count, build_model
 from .pretrained import (
-    SOURCES, WeightsReport, frozen_bn_eps, load_pretrained, read_weights_file, resolve_auto,
+    SOURCES, WeightsReport, frozen_bn_eps, load_pretrained, missing_file_error, read_weights_file, resolve_auto,
+    torchvision_file,
 )
 from .surveyview import SurveyLike, split_image_ids
 
@@ -229,6 +230,12 @@ def resolve_weights(config: TrainConfig, vocabulary: Vocabulary, log: LogFn | No
     plan: dict = {"source": cfg.weights, "path": None, "reset_class_head": True}
     if cfg.weights in SOURCES:
         if cfg.pretrained:
+            cached = torchvision_file(cfg.weights, cfg.arch)
+            if cached is None:
+                raise InputError("arguments", "weights", f"torchvision publishes no {cfg.weights} weights for "
+                                 f"{cfg.arch}; use imagenet, none or a file")
+            if not cached.is_file():  # said now, before any image is read
+                raise missing_file_error(cached, cfg.weights, cfg.arch)
             cfg.norm = cfg.norm or "frozen"
             eps = frozen_bn_eps(cfg.weights, cfg.arch)
             if eps is not None:
@@ -295,7 +302,11 @@ def probe_batch_size(model: torch.nn.Module, dataset: DetectionDataset, optimize
         return torch.cuda.max_memory_allocated(device) - base
 
     try:
-        p1, p2 = peak(1), peak(2)
+        p1 = peak(1)
+        try:
+            p2 = peak(2)
+        except torch.cuda.OutOfMemoryError:
+            return 1
         free, _ = torch.cuda.mem_get_info(device)
         n_params = sum(p.numel() * p.element_size() for p in model.parameters() if p.requires_grad)
         state = n_params * (2 if optimizer_name == "adamw" else 1)
