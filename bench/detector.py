@@ -11,6 +11,10 @@ scored on the test split (thesis protocol: 11-point AP, IoU 0.2..0.8, AP50 per c
 from the torch hub cache, never downloaded; default auto: coco when cached, else none); pretrained
 models get the fine-tuning schedule (half the learning rate, torchvision's trainable stages).
 
+--layout-speed: only seconds per training iteration, from-scratch layout (GroupNorm, all stages train) vs
+the fine-tuning layout (FrozenBatchNorm, torchvision's 3 trainable stages), alternately, with random
+weights written into a temporary hub cache (speed does not depend on the weights' values).
+
 Inference: reeflift's `predict_images` (JPEG decode, resize, batched forward, thresholds, box mapping) in
 images/s, next to the same model in eval mode called on batches of the same images already in memory as
 full-resolution tensors (torchvision resizes them itself): overhead = reeflift time / raw time - 1.
@@ -122,6 +126,29 @@ def speed(detector, survey, ids: list[int], batch_size: int, repeat: int) -> dic
             "raw_img_per_s": n / t_raw, "reeflift_img_per_s": n / t_ours, "overhead": t_ours / t_raw - 1}
 
 
+def layout_speed(survey, archs: list[str], args, device: torch.device, batch_size: int | None) -> int:
+    import tempfile
+
+    from core.detection.models import ModelSpec as Spec
+    from core.detection.pretrained import torchvision_file
+
+    min_size = args.min_size or round(args.max_size * 0.5625)
+    torch.hub.set_dir(tempfile.mkdtemp(prefix="reeflift-bench-hub-"))
+    for arch in archs:
+        source = "coco" if torchvision_file("coco", arch) is not None else "imagenet"
+        path = torchvision_file(source, arch)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(build_model(Spec(arch, 90, norm="frozen")).state_dict(), path)  # random: only its layout matters
+        for rep in range(args.repeat):
+            for w in ("none", source):
+                cfg = TrainConfig(arch=arch, batch_size=batch_size, min_size=min_size, max_size=args.max_size,
+                                  optimizer="adamw", lr=1e-3, augment=AugmentConfig(), weights=w)
+                t, b = calibrate(survey, cfg, device, steps=3)
+                print(f"{arch} weights={w}: {t:.2f} s/iteration at batch {b}, {args.max_size}x{min_size} "
+                      f"(run {rep + 1}, load average {os.getloadavg()[0]:.1f})", flush=True)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--survey", type=Path, default=None)
@@ -136,6 +163,7 @@ def main() -> int:
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda")
     ap.add_argument("--workers", type=int, default=None, help="DataLoader worker processes (default: 0 CPU, 4 CUDA)")
     ap.add_argument("--freeze-backbone-epochs", type=int, default=0)
+    ap.add_argument("--layout-speed", action="store_true", help="only s/iteration: scratch vs fine-tuning layout")
     ap.add_argument("--speed-images", type=int, default=8, help="test images timed for inference")
     ap.add_argument("--speed-batch", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=2)
@@ -147,6 +175,8 @@ def main() -> int:
     survey_dir = args.survey or default_survey()
     survey = load_image_survey(survey_dir)
     archs = [a.strip() for a in args.archs.split(",") if a.strip()]
+    if args.layout_speed:
+        return layout_speed(survey, archs, args, device, batch_size)
     share_s = args.budget_min * 60.0 / len(archs)
     min_size = args.min_size or round(args.max_size * 0.5625)
     n_train = len(split_image_ids(survey, "train"))
