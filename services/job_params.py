@@ -18,6 +18,7 @@ Split = Literal["all", "test", "train"]
 DEFAULT_METHOD = "consensus"
 DEFAULT_TAU = 0.6
 DEFAULT_SCORE_THRESHOLD = 0.05
+PUBLISHED_WEIGHTS = ("auto", "coco", "imagenet", "none")
 
 
 def _no_nul(v: str) -> str:
@@ -101,6 +102,10 @@ def _detector_config(v: dict[str, Any]) -> dict[str, Any]:
     unknown = sorted(set(v) - known)
     if unknown:
         raise ValueError(f"unknown training option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    if "weights" in v and v["weights"] not in PUBLISHED_WEIGHTS:
+        # a path would name a file on the worker's disk: not something a lab member may point a job at
+        raise ValueError(f"config.weights must be one of {', '.join(PUBLISHED_WEIGHTS)} (a path on the server is "
+                         "not accepted)")
     try:
         TrainConfig.from_dict(v).validate()
     except InputError as exc:

@@ -21,5 +21,7 @@ def run_train_detector(ctx: JobContext, job: Job, params: TrainDetectorParams, s
     cfg = TrainConfig.from_dict(params.config)
     out = scratch / "detector.pt"
     p = ctx.stage("train_detector", 0.05, 0.95)
-    train_detector(survey, cfg, out, progress=p, should_cancel=ctx.should_cancel, show_progress_bar=False)
+    # device None: CUDA when the worker has it (the `gpu` queue's workers), else the CPU
+    train_detector(survey, cfg, out, progress=p, should_cancel=ctx.should_cancel, show_progress_bar=False,
+                   log=ctx.log)
     store_checkpoint(ctx, job, out, "detector_checkpoint")
