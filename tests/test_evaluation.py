@@ -162,3 +162,86 @@ def test_truth_colonies_are_the_truth():
     assert [c.id for c in truth_colonies(survey.truth, [1, 3])] == [0, 1]
     t = evaluate_truth3d(cols, survey.truth, [1, 2, 3])
     assert t["ap3d"][0.5]["map"] == pytest.approx(100.0)
+
+
+def _shifted(col, frac, score, cid=None):
+    """`col`'s aabb moved along x by `frac` of its width (1D overlap: IoU = (1 - frac) / (1 + frac))."""
+    w = col.box[3] - col.box[0]
+    return Colony(99, col.class_id if cid is None else cid, col.class_name, score, col.box + np.r_[frac * w, 0, 0, frac * w, 0, 0],
+                  None, [], [])
+
+
+def test_dont_care_only_at_the_ap_threshold():
+    from core.boxes import iou_3d
+
+    survey, _ = make_survey(TWO_BLOBS, POSITIONS)
+    cols = _perfect_colonies(survey)
+    ids = [int(c["id"]) for c in survey.truth.colonies]
+    # colony 1 (class 1) is out of scope; a box overlapping it at IoU ~0.35 ranks above the perfect colony 0
+    partial = _shifted(cols[1], 0.48, 0.95)
+    iou = float(iou_3d(partial.box[None], cols[1].box[None])[0, 0])
+    assert 0.25 < iou < 0.5
+    t = evaluate_truth3d([cols[0], partial], survey.truth, [1, 2, 3], true_ids=ids[:1])
+    # at 0.25 it matches the out-of-scope colony: don't care; at 0.5 it is a false positive ranked first
+    assert t["ap3d"][0.25]["n_dont_care"] == 1 and t["ap3d"][0.25]["map"] == pytest.approx(100)
+    assert t["ap3d"][0.5]["n_dont_care"] == 0 and t["ap3d"][0.5]["ap"][1] == pytest.approx(100 * (11 - 0) / 11 * 0.5)
+    assert t["n_pred"] == 1 and t["count_error"] == 0
+    # merely touching an out-of-scope colony (IoU ~0.1) is a false positive at every threshold
+    touching = _shifted(cols[1], 0.8, 0.95)
+    t = evaluate_truth3d([cols[0], touching], survey.truth, [1, 2, 3], true_ids=ids[:1])
+    assert t["n_pred"] == 2 and t["ap3d"][0.25]["ap"][1] == pytest.approx(50)
+    # a matching box of another class is no excuse either
+    other = _shifted(cols[1], 0.0, 0.95, cid=2)
+    t = evaluate_truth3d([cols[0], other], survey.truth, [1, 2, 3], true_ids=ids[:1])
+    assert t["n_pred"] == 2 and t["ap3d"][0.25]["ap"][1] == pytest.approx(100)
+
+
+def test_truth_reference_is_the_mean_of_random_distinct_rankings():
+    from core.evaluation.truth3d import truth_colonies, truth_reference
+
+    survey, _ = make_survey(TWO_BLOBS, POSITIONS)
+    image_ids = survey.image_ids("test")
+    ref = truth_reference(survey, image_ids)
+    assert ref["n_draws"] == 20 and ref["method"] == "truth (reference)"
+    assert ref["ap3d_iou25"] == pytest.approx(100) and ref["ap3d_iou25_sd"] == pytest.approx(0)
+    for k in ("map_3d", "map_3d_occl", "map_3d_allpoint"):
+        assert 0 <= ref[k] <= 100 and ref[f"{k}_sd"] >= 0
+    assert truth_reference(survey, image_ids) == ref  # seeded
+    # one draw equals the protocol on the true colonies with that draw's scores (projected afresh)
+    one = truth_reference(survey, image_ids, n_draws=1, seed=3)
+    rng = np.random.default_rng(np.random.SeedSequence([3, 4711]))
+    ids = survey.annotations.colony_ids(image_ids)
+    scope = np.unique(ids[ids >= 0])
+    scores = (rng.permutation(len(scope)) + 1.0) / len(scope)
+    cols = truth_colonies(survey.truth, scope, scores=scores)
+    assert len(set(c.score for c in cols)) == len(cols)
+    p = evaluate_protocol(survey, cols, image_ids, list(survey.vocabulary.ids), 0.25)
+    o = evaluate_protocol(survey, cols, image_ids, list(survey.vocabulary.ids), 0.25, occlusion_aware=True)
+    assert one["map_3d"] == pytest.approx(p.map, abs=1e-3) and one["map_3d_occl"] == pytest.approx(o.map, abs=1e-3)
+
+
+def test_evaluation_without_a_split_refuses_unless_in_sample():
+    from dataclasses import replace
+
+    from core.errors import InputError
+    from core.evaluation.protocol import evaluation_images
+
+    survey, _ = make_survey(TWO_BLOBS, POSITIONS)
+    ids, in_sample = evaluation_images(survey)
+    assert ids == survey.image_ids("test") and in_sample is False
+    bare = replace(survey, split={})
+    with pytest.raises(InputError, match="split.json: test: no test split"):
+        evaluation_images(bare)
+    ids, in_sample = evaluation_images(bare, in_sample=True)
+    assert ids == survey.image_ids() and in_sample is True
+
+
+def test_training_overlap_is_refused_unless_allowed():
+    from core.errors import InputError
+    from core.evaluation.protocol import refuse_training_overlap
+
+    assert refuse_training_overlap(None, ["a.jpg"], "ck") == []
+    assert refuse_training_overlap(["images/b.JPG".lower()], ["a.jpg"], "ck") == []
+    with pytest.raises(InputError, match="1 evaluation image"):
+        refuse_training_overlap(["x/a.png"], ["a.jpg", "c.jpg"], "ck")
+    assert refuse_training_overlap(["a.jpg"], ["a.jpg"], "ck", allow=True) == ["a.jpg"]

@@ -69,7 +69,7 @@ def build_survey(root) -> Survey:
     vocab = Vocabulary.default()
     coco = CocoDataset(images=[{"id": i, "file_name": im.file_name, "width": 160, "height": 120} for i, im in images.items()],
                        categories=[{"id": c, "name": vocab.name(c)} for c in vocab.ids], annotations=anns)
-    split = {"train": [f"img{k}.jpg" for k in range(4)], "test": ["img4.jpg", "img1.jpg"]}
+    split = {"train": [f"img{k}.jpg" for k in range(4)], "test": ["img4.jpg"]}
     return Survey(root=root, mesh=mesh, cameras=CameraSet(cams), vocabulary=vocab, images=images, annotations=coco,
                   split=split, truth=Truth(labels, face_colony, records))
 
@@ -212,3 +212,43 @@ def test_predict_rows_and_cli(survey, tmp_path, monkeypatch):
     fp = next(r for r in report["rows"] if r["method"] == "fpointnet")
     assert fp["tau_merge"] == 0.5 and fp["checkpoint_epoch"] == 2 and "ap3d_iou25" in fp
     assert "AP_fpointnet" in (rep / "report.md").read_text()
+    assert report["in_sample"] is False and all(r["in_sample"] is False for r in report["rows"])
+    truth = next(r for r in report["rows"] if r["detections"] == "truth")
+    assert truth["method"] == "truth (reference)" and truth["n_draws"] == 20 and "map_3d_sd" in truth
+    # without a split, evaluation refuses (exit 2) unless --in-sample; then the report says so
+    (root / "split.json").unlink()
+    args = ["evaluate", str(root), "--detections", str(root / "dets.json"), "--methods", "base", "--tau-merge", "0.6",
+            "--no-plots"]
+    assert main(args + ["--out", str(tmp_path / "refused")]) == 2
+    assert not (tmp_path / "refused" / "report.json").exists()
+    assert main(args + ["--out", str(tmp_path / "ins"), "--in-sample"]) == 0
+    report = json.loads((tmp_path / "ins" / "report.json").read_text())
+    assert report["in_sample"] is True and all(r["in_sample"] is True for r in report["rows"])
+    assert (tmp_path / "ins" / "report.md").read_text().startswith("> **In-sample scores.**")
+
+
+def test_checkpoint_records_training_images_and_evaluation_refuses_overlap(survey, tmp_path):
+    from dataclasses import replace
+
+    from core.errors import InputError
+    from core.fpointnet.checkpoint import load_checkpoint
+    from core.fpointnet.evaluate import fpointnet_rows
+
+    held = tmp_path / "held.pt"
+    train(survey, held, TrainConfig(epochs=1, **FAST), show_bar=False)
+    assert load_checkpoint(held)[1].train_images == [f"img{k}.jpg" for k in range(4)]
+    dets = survey.annotations.boxes_for()
+    rows = fpointnet_rows(survey, dets, "oracle", held, taus=(0.5,))
+    assert rows[0]["in_sample"] is False and rows[0]["n_train_overlap"] == 0
+
+    everything = tmp_path / "all.pt"
+    train(survey, everything, TrainConfig(epochs=1, split="all", **FAST), show_bar=False)
+    assert len(load_checkpoint(everything)[1].train_images) == 5
+    with pytest.raises(InputError, match="used in training"):
+        fpointnet_rows(survey, dets, "oracle", everything, taus=(0.5,))
+    rows = fpointnet_rows(survey, dets, "oracle", everything, taus=(0.5,), allow_in_sample=True)
+    assert rows[0]["in_sample"] is True and rows[0]["n_train_overlap"] == 1
+
+    no_split = replace(survey, split={})
+    with pytest.raises(InputError, match="no 'train' split"):
+        prepare_training_set(no_split, TrainConfig(**FAST))

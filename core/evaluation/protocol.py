@@ -184,3 +184,42 @@ def evaluate_protocol(survey, colonies, image_ids, class_ids, iou_threshold: flo
     mall, apall = mean_ap(curves, "all")
     pct = lambda d: {c: 100 * v for c, v in d.items()}
     return ProtocolResult(100 * m11, pct(ap11), 100 * mall, pct(apall), curves, len(pred))
+
+
+IN_SAMPLE_WARNING = ("**In-sample scores.** This survey has no test split: every image was scored, including "
+                     "any a detector or Frustum PointNet was trained on. These figures are not held-out "
+                     "accuracy.")
+
+
+def evaluation_images(survey, in_sample: bool = False) -> tuple[list[int], bool]:
+    """The images an evaluation scores and whether that is in-sample: (image ids, in_sample).
+
+    The survey's test split when it has one (in_sample False). Without one, scoring all images would
+    score what a detector trained on: that raises InputError naming split.json unless `in_sample` is
+    True, in which case every image is scored and the result is flagged in-sample."""
+    from core.errors import InputError
+
+    if survey.split.get("test"):
+        return survey.image_ids("test"), False
+    if not in_sample:
+        raise InputError(survey.root / "split.json", "test",
+                         "no test split: scoring all images would score training images; upload a split "
+                         "or pass --in-sample to score them anyway (the report is then marked in-sample)")
+    return survey.image_ids(), True
+
+
+def refuse_training_overlap(train_images, eval_image_names, source: str, allow: bool = False) -> list[str]:
+    """Names of evaluation images a model was trained on; raises InputError when there are some and
+    `allow` is False. train_images: the image file names a checkpoint records (None: unknown, no check)."""
+    from core.errors import InputError
+
+    if train_images is None:
+        return []
+    stem = lambda n: str(n).rsplit("/", 1)[-1].rsplit(".", 1)[0]
+    trained = {stem(n) for n in train_images}
+    overlap = sorted(n for n in eval_image_names if stem(n) in trained)
+    if overlap and not allow:
+        raise InputError(source, "train_images",
+                         f"{len(overlap)} evaluation image(s) were used in training (e.g. {overlap[0]}); "
+                         "pass --in-sample to score them anyway")
+    return overlap

@@ -2,7 +2,7 @@
 
 A checkpoint is a plain dict saved with torch.save and loadable with weights_only=True (tensors, lists,
 numbers and strings only): format, model config, state dict, class vocabulary (ids, names), mean sizes,
-frame definition, feature options, epoch, optimizer and scheduler state, RNG states, train config,
+frame definition, feature options, the training images' file names, epoch, optimizer and scheduler state, RNG states, train config,
 loss history.
 """
 from __future__ import annotations
@@ -34,6 +34,8 @@ class CheckpointMeta:
     samples_seen: int = 0
     train_config: dict = field(default_factory=dict)
     history: list[dict] = field(default_factory=list)
+    # file names of the images the network was trained on (None: a checkpoint from before they were recorded)
+    train_images: list[str] | None = None
 
 
 def save_checkpoint(path: str | Path, model: FrustumPointNetV1, meta: CheckpointMeta,
@@ -55,6 +57,7 @@ def save_checkpoint(path: str | Path, model: FrustumPointNetV1, meta: Checkpoint
         "samples_seen": int(meta.samples_seen),
         "train_config": dict(meta.train_config),
         "history": list(meta.history),
+        "train_images": None if meta.train_images is None else sorted(str(n) for n in meta.train_images),
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "scheduler": scheduler.state_dict() if scheduler is not None else None,
         "rng": rng_state or {},
@@ -84,7 +87,8 @@ def meta_from_state(state: dict) -> CheckpointMeta:
         class_names=list(state["class_names"]), mean_sizes=np.asarray(state["mean_sizes"], dtype=np.float64),
         frame=dict(state["frame"]), label_channel=bool(state["label_channel"]), epoch=int(state["epoch"]),
         samples_seen=int(state.get("samples_seen", 0)), train_config=dict(state.get("train_config", {})),
-        history=list(state.get("history", [])))
+        history=list(state.get("history", [])),
+        train_images=None if state.get("train_images") is None else list(state["train_images"]))
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"

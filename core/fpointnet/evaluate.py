@@ -20,18 +20,23 @@ from core.fpointnet.train import pick_device
 
 def fpointnet_rows(survey, detections: Detections2D, detections_name: str, checkpoint_path: str | Path,
                    taus=(0.5,), lift_scope: str = "test", overlap: str | None = None, device: str | None = None,
-                   seed: int = 0, return_colonies: bool = False):
+                   seed: int = 0, return_colonies: bool = False, allow_in_sample: bool = False):
     """Report rows (one per tau_merge) for Frustum PointNet on `detections`.
 
     lift_scope "test": only the evaluation (test) images' detections are lifted, as the thesis and
     run_evaluation do; "all": every detection. With return_colonies, returns (rows, {tau: colonies}).
+    An evaluation image the checkpoint was trained on raises InputError unless allow_in_sample; the
+    rows then carry in_sample True and n_train_overlap.
     """
+    from core.evaluation.protocol import refuse_training_overlap
     from core.evaluation.report import eval_image_ids, evaluate_colonies
 
     image_ids = eval_image_ids(survey)
     lift = detections.for_images(image_ids) if lift_scope == "test" else detections
     dev = pick_device(device)
     model, meta, _ = load_checkpoint(checkpoint_path, dev)
+    overlap_names = refuse_training_overlap(meta.train_images, [survey.images[i].file_name for i in image_ids],
+                                            str(checkpoint_path), allow_in_sample)
     fb = predict_boxes(survey, lift, model, meta, seed=seed, device=dev)
     rows, cols_by_tau = [], {}
     for tau in taus:
@@ -40,5 +45,7 @@ def fpointnet_rows(survey, detections: Detections2D, detections_name: str, check
         rows.append(evaluate_colonies(survey, cols, detections_name, METHOD_NAME, float(tau), detections=detections,
                                       image_ids=image_ids,
                                       extra={"n_frustums": int(len(fb)), "checkpoint": str(checkpoint_path),
-                                             "checkpoint_epoch": int(meta.epoch)}))
+                                             "checkpoint_epoch": int(meta.epoch),
+                                             "n_train_overlap": len(overlap_names),
+                                             "in_sample": bool(overlap_names)}))
     return (rows, cols_by_tau) if return_colonies else rows

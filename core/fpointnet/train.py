@@ -54,7 +54,7 @@ class TrainConfig:
     random_flip: bool = True  # mirror y -> -y in the frustum frame (the original's flip), heading -> -heading
     depth_shift: float = 0.05  # std of a vertical shift as a fraction of the centre distance, clipped at +-4 std
     min_points: int = 16  # frustums with fewer points in the box are skipped
-    split: str = "train"  # images to train on ("all" when the survey has no split)
+    split: str = "train"  # images to train on ("all": every image; a missing split is an error)
     max_seconds: float | None = None  # wall-clock budget; training stops after the batch that passes it
     threads: int = 2
     device: str | None = None  # None: CUDA when available
@@ -99,6 +99,7 @@ class TrainingSet:
     class_names: list[str]
     mean_sizes: np.ndarray  # (K, 3)
     skipped: dict = field(default_factory=dict)
+    image_names: list[str] = field(default_factory=list)  # file names of the images the sources come from
 
 
 @dataclass
@@ -162,8 +163,11 @@ def prepare_training_set(survey, cfg: TrainConfig, class_ids: list[int] | None =
     cloud = mesh_point_cloud(survey.mesh, cfg.points_per_face, seed=cfg.seed)
     point_colony = cloud.face_values(truth.face_colony, fill=-1)
     label_index = point_label_index(cloud, survey.mesh.face_labels, class_ids) if cfg.label_channel else None
-    split = cfg.split if (cfg.split == "all" or survey.split.get(cfg.split)) else "all"
-    image_ids = set(survey.image_ids(split))
+    if cfg.split != "all" and not survey.split.get(cfg.split):
+        raise InputError(survey.root / "split.json", cfg.split,
+                         f"no '{cfg.split}' split: upload a split, or train on every image with split 'all' "
+                         "(evaluation on this survey is then in-sample)")
+    image_ids = set(survey.image_ids(cfg.split))
     by_image: dict[int, list[dict]] = {}
     skipped = {"no_colony": 0, "unknown_class": 0, "no_camera": 0}
     for a in survey.annotations.annotations:
@@ -204,8 +208,9 @@ def prepare_training_set(survey, cfg: TrainConfig, class_ids: list[int] | None =
             progress((n + 1) / max(len(items), 1), f"projecting the cloud into training image {n + 1}/{len(items)}")
     if mean_sizes is None:
         mean_sizes = class_mean_sizes(truth, class_ids, {s.colony_id for s in sources})
+    names = sorted({survey.images[s.image_id].file_name for s in sources})
     return TrainingSet(cloud, point_colony, label_index, sources, class_ids, class_names,
-                       np.asarray(mean_sizes, dtype=np.float64), skipped)
+                       np.asarray(mean_sizes, dtype=np.float64), skipped, names)
 
 
 def canonical_heading(h: np.ndarray) -> np.ndarray:
@@ -300,6 +305,7 @@ def train(survey, out: str | Path, cfg: TrainConfig = TrainConfig(), resume: boo
     start_epoch, samples_seen, history = 0, 0, []
     mean_sizes = None
     class_ids = None
+    prior_images: set[str] = set()
     if resume and out.exists():
         _, meta0, state = load_checkpoint(out)
         saved = TrainConfig.from_dict(meta0.train_config)
@@ -308,6 +314,7 @@ def train(survey, out: str | Path, cfg: TrainConfig = TrainConfig(), resume: boo
             setattr(cfg, k, getattr(saved, k))
         start_epoch, samples_seen, history = meta0.epoch, meta0.samples_seen, meta0.history
         mean_sizes, class_ids = meta0.mean_sizes, meta0.class_ids
+        prior_images = set(meta0.train_images or [])
     t_prep = time.perf_counter()
     ts = prepare_training_set(survey, cfg, class_ids, mean_sizes, lambda f, m: prog(0.05 * f, m), cancel)
     if cancel():  # cancelled while projecting: nothing new to save
@@ -337,7 +344,8 @@ def train(survey, out: str | Path, cfg: TrainConfig = TrainConfig(), resume: boo
     def meta(epoch: int) -> CheckpointMeta:
         return CheckpointMeta(config=mcfg, class_ids=ts.class_ids, class_names=ts.class_names,
                               mean_sizes=ts.mean_sizes, frame=dict(FRAME_DEFINITION), label_channel=cfg.label_channel,
-                              epoch=epoch, samples_seen=samples_seen, train_config=cfg.to_dict(), history=history)
+                              epoch=epoch, samples_seen=samples_seen, train_config=cfg.to_dict(), history=history,
+                              train_images=sorted(prior_images | set(ts.image_names)))
 
     t0 = time.perf_counter()
     train_s, loop_s, trained = 0.0, 0.0, 0

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -92,7 +93,15 @@ def cmd_evaluate(args) -> int:
     from core.io.coco import read_coco_results
     from core.survey import load_survey
 
+    from core.errors import InputError
+    from core.evaluation.protocol import evaluation_images
+
     survey = load_survey(args.survey)
+    try:
+        image_ids, in_sample = evaluation_images(survey, args.in_sample)
+    except InputError as exc:
+        print(f"reeflift evaluate: {exc}", file=sys.stderr)
+        return 2
     sets = {}
     for path in args.detections:
         name = Path(path).stem
@@ -104,9 +113,38 @@ def cmd_evaluate(args) -> int:
     report = run_evaluation(survey, sets, args.out, methods=methods, taus=taus, overlap=args.overlap,
                             lift_scope=args.lift_scope, plots=not args.no_plots, progress=print,
                             fpointnet_checkpoint=args.fpointnet,
-                            fpointnet_taus=tuple(float(t) for t in args.fpointnet_tau_merge.split(",")))
+                            fpointnet_taus=tuple(float(t) for t in args.fpointnet_tau_merge.split(",")),
+                            ceiling=False)
+    finish_report(Path(args.out), report, survey, image_ids, in_sample)
     print(f"{len(report['rows'])} rows -> {args.out}/report.json, report.md")
     return 0
+
+
+def finish_report(out: Path, report: dict, survey, image_ids, in_sample: bool) -> dict:
+    """Add what run_evaluation does not write yet: `in_sample` on the report and every row, the truth
+    reference row (random distinct scores, mean and sd over draws) and, when in-sample, a warning at the
+    top of report.md. (To move into the evaluation entry function.)"""
+    from core.evaluation.protocol import IN_SAMPLE_WARNING
+    from core.evaluation.truth3d import truth_reference
+
+    if survey.truth is not None and survey.annotations is not None:
+        ref = truth_reference(survey, image_ids)
+        report["rows"].append(ref)
+        keys = ("map_3d", "map_3d_allpoint", "map_3d_occl", "ap3d_iou25", "ap3d_iou50")
+        lines = ["", f"## Truth reference (true colonies, random distinct scores, {ref['n_draws']} draws)", "",
+                 "Not a ceiling: a method that ranks better than a random order can score above it.", "",
+                 "| " + " | ".join(keys) + " |", "|" + "---|" * len(keys),
+                 "| " + " | ".join(f"{ref[k]:.2f} +- {ref[k + '_sd']:.2f}" if ref[k] is not None else "-" for k in keys) + " |"]
+        with open(out / "report.md", "a") as fh:
+            fh.write("\n".join(lines) + "\n")
+    report["in_sample"] = bool(in_sample)
+    for row in report["rows"]:
+        row["in_sample"] = bool(in_sample)
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    if in_sample:
+        md = (out / "report.md").read_text()
+        (out / "report.md").write_text(f"> {IN_SAMPLE_WARNING}\n\n" + md)
+    return report
 
 
 def register(subparsers) -> None:
@@ -128,6 +166,8 @@ def register(subparsers) -> None:
     e.add_argument("--lift-scope", choices=["test", "all"], default="test",
                    help="lift only the test images' detections (thesis) or all")
     e.add_argument("--no-plots", action="store_true")
+    e.add_argument("--in-sample", action="store_true",
+                   help="score all images when the survey has no test split (the report is marked in-sample)")
     e.add_argument("--fpointnet", metavar="CKPT", default=None,
                    help="a Frustum PointNet checkpoint: add its rows (Table 4.2) beside the mesh-based methods")
     e.add_argument("--fpointnet-tau-merge", default="0.5", help="tau_merge for Frustum PointNet (thesis: 0.5)")
