@@ -213,3 +213,32 @@ def test_cli(tmp_path, tiny):
     assert main(["synth", "--preset", "tiny", "--seed", "2", "--out", str(cfgdir), "--image-size", "160", "90",
                  "--quiet", "--colony-scale", "0.5"]) == 0
     assert (cfgdir / "annotations.json").exists()
+
+
+def test_area_split_keeps_test_colonies_out_of_training_images():
+    from core.cameras import Camera, Intrinsics, look_at
+    from core.synth.writer import area_split
+
+    intr = Intrinsics(100, 80, 50.0, 50.0, 50.0, 40.0)
+    cams = [Camera(f"c{k}", intr, look_at(np.array([x, 0.0, 1.5]), np.array([x, 0.0, 0.0]), up=(1.0, 0.0, 0.0)))
+            for k, x in enumerate([0.5, 1.5, 2.5, 3.5])]
+    seen = [np.array([1]), np.array([1, 2]), np.array([2, 3]), np.array([3])]
+    split, buffer = area_split(cams, seen, (3.0, -1.0, 4.0, 1.0))
+    # c3 is over the area; it sees colony 3, which c2 also sees: c2 is in neither portion
+    assert split == {"train": ["c0.jpg", "c1.jpg"], "test": ["c3.jpg"]} and buffer == ["c2.jpg"]
+
+
+def test_area_split_survey(tmp_path):
+    from dataclasses import replace
+
+    cfg = replace(preset("tiny"), n_plots=2, split="area", test_area="plot")
+    stats = generate_survey(cfg, 3, tmp_path, progress=False)
+    split = json.loads((tmp_path / "split.json").read_text())
+    assert split["test"] and all(n.startswith("P2_") for n in split["test"])
+    assert split["train"] and all(n.startswith("P1_") for n in split["train"])
+    assert stats["split"] == "area" and stats["n_train"] + stats["n_test"] + stats["n_buffer"] == stats["n_images"]
+    ann = read_coco(tmp_path / "annotations.json")
+    name = {im["id"]: im["file_name"] for im in ann.images}
+    test_cols = {a["colony_id"] for a in ann.annotations if name[a["image_id"]] in set(split["test"])}
+    train_cols = {a["colony_id"] for a in ann.annotations if name[a["image_id"]] in set(split["train"])}
+    assert test_cols and train_cols and test_cols.isdisjoint(train_cols)

@@ -39,7 +39,9 @@ class SynthConfig:
     pitch_bias_deg: float = 4.0                       # mean forward tilt
     pose_noise_deg: float = 0.0                       # SfM error written to cameras.xml (images use true poses)
     pose_noise_m: float = 0.0
-    train_fraction: float = 0.82
+    train_fraction: float = 0.82                      # "portions" split: first share of each plot (by x) trains
+    split: str = "area"                               # "area": held out by area; "portions": the thesis's split
+    test_area: str = "half"                           # "area" split: the last plot's far "half", or the whole "plot"
     # -- images ----------------------------------------------------------------------------------------
     jpeg_quality: int = 90
     sensor_noise: float = 0.012                       # std of additive sensor noise (0..1 scale)
@@ -58,6 +60,7 @@ PRESETS: dict[str, SynthConfig] = {
         name="tiny", n_plots=1, plot_size=(3.6, 2.4), spacing=0.05,
         colonies_per_class=(2, 2, 3, 3, 2, 2, 3), size_scale=0.6, image_size=(640, 360),
         altitude=(1.1, 1.3), forward_overlap=0.6, side_overlap=0.5,
+        split="portions",  # every tiny image sees most of the plot: no area is held out from all of them
     ),
     # ~100 images 1352x762, ~100K facets.
     "small": SynthConfig(

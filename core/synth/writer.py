@@ -139,6 +139,43 @@ def plan_survey(cfg: SynthConfig, seed: int, reef: Reef) -> tuple[list[Camera], 
     return cams, split, plot_of
 
 
+def test_area(cfg: SynthConfig, plot_bounds: list) -> tuple[float, float, float, float]:
+    """The held-out area (xmin, ymin, xmax, ymax) of an "area" split: the last plot, or its far half along x."""
+    if cfg.test_area not in ("half", "plot"):
+        raise ValueError(f"test_area must be 'half' or 'plot', not {cfg.test_area!r}")
+    x0, y0, x1, y1 = plot_bounds[-1]
+    if cfg.test_area == "half":
+        x0 = 0.5 * (x0 + x1)
+    return x0, y0, x1, y1
+
+
+def area_split(cams: list[Camera], seen: list[np.ndarray], area: tuple[float, float, float, float]
+               ) -> tuple[dict[str, list[str]], list[str]]:
+    """A split held out by area: test = the images whose camera centre lies over `area`; their colonies
+    (every colony with a pixel in a test image) are the test colonies; train = the images that show none
+    of them. The rest (images outside the area that see a test colony) are left out of both.
+
+    seen : per camera, (K,) int64 ids of the colonies with at least one pixel in its image.
+    Returns ({"train": names, "test": names}, buffer names)."""
+    x0, y0, x1, y1 = area
+    is_test = [bool(x0 <= c.center[0] <= x1 and y0 <= c.center[1] <= y1) for c in cams]
+    test_colonies = set()
+    for t, s in zip(is_test, seen):
+        if t:
+            test_colonies.update(int(v) for v in s)
+    split = {"train": [], "test": []}
+    buffer = []
+    for cam, t, s in zip(cams, is_test, seen):
+        name = cam.label + ".jpg"
+        if t:
+            split["test"].append(name)
+        elif test_colonies.isdisjoint(int(v) for v in s):
+            split["train"].append(name)
+        else:
+            buffer.append(name)
+    return {k: sorted(v) for k, v in split.items()}, sorted(buffer)
+
+
 def _dump(path: Path, obj, indent: int | None = None, exact: bool = False) -> None:
     """Sorted-key JSON; floats rounded to 7 decimals unless `exact` (shortest round-trip repr)."""
     path.write_text(json.dumps(obj if exact else _rounded(obj), sort_keys=True, indent=indent) + "\n")
@@ -207,7 +244,6 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     xml_cams = perturb_poses(component_rng(seed, _POSE), cams, cfg.pose_noise_deg, cfg.pose_noise_m)
     T = chunk_transform(component_rng(seed, _CHUNK))
     write_metashape_xml(out / "cameras.xml", xml_cams, chunk_transform=T, version="1.4.0")
-    _dump(out / "split.json", split, indent=1)
     _dump(out / "truth" / "true_poses.json", {c.label: [float(v) for v in c.pose.ravel()] for c in cams}, exact=True)
 
     # images and annotations
@@ -216,7 +252,7 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
                           reef.render_material)
     renderer = Renderer(reef.render_mesh, app, component_rng(seed, _TEXTURE), cfg.sensor_noise)
     colony_lut = np.append(reef.render_colony, -1)
-    images, annotations = [], []
+    images, annotations, seen = [], [], []
     render_s = 0.0
     pixels = 0
     with ThreadPoolExecutor(max_workers=1) as pool:
@@ -230,6 +266,8 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
             name = cam.label + ".jpg"
             pending.append(pool.submit(lambda a, p: p.write_bytes(encode_jpeg(a, cfg.jpeg_quality)), rgb, out / "images" / name))
             images.append({"id": image_id, "file_name": name, "width": cam.width, "height": cam.height})
+            inst = colony_lut[fids].ravel()
+            seen.append(np.flatnonzero(np.bincount(inst[inst >= 0], minlength=1)))
             for cid, (x0, y0, x1, y1), npx in instance_boxes(colony_lut[fids], cfg.min_box_pixels, cfg.min_box_side):
                 annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": int(class_of[cid]),
                                     "bbox": [x0, y0, x1 - x0, y1 - y0], "area": npx, "iscrowd": 0,
@@ -237,6 +275,15 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
         for f in pending:
             f.result()
     timings["render_s"] = render_s
+    buffer: list[str] = []
+    if cfg.split == "area":
+        split, buffer = area_split(cams, seen, test_area(cfg, reef.plot_bounds))
+        if not split["train"] or not split["test"]:
+            raise ValueError(f"the area split of preset {cfg.name!r} leaves {len(split['train'])} train and "
+                             f"{len(split['test'])} test images: use split='portions' for so small a survey")
+    elif cfg.split != "portions":
+        raise ValueError(f"split must be 'area' or 'portions', not {cfg.split!r}")
+    _dump(out / "split.json", split, indent=1)
     timings["images_s"] = time.perf_counter() - t
     coco = {"info": {"description": f"reeflift synthetic survey, preset {cfg.name}, seed {seed}"},
             "images": images, "categories": vocab.coco_categories(), "annotations": annotations}
@@ -250,6 +297,7 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
         "colonies_per_class": {vocab.name(c): sum(1 for q in reef.colonies if q.class_id == c) for c in vocab.ids},
         "n_touching": sum(1 for c in reef.colonies if c.touching >= 0),
         "n_images": len(cams), "n_train": len(split["train"]), "n_test": len(split["test"]),
+        "split": cfg.split, "n_buffer": len(buffer), "buffer_images": buffer,
         "n_annotations": len(annotations), "classes_present": n_classes_present,
         "labels": lstats,
     }

@@ -27,6 +27,11 @@ def _add_generate_args(p: argparse.ArgumentParser, required: bool) -> None:
                    help="blobby rods/fans/plumes in mesh.ply (images keep them thin)")
     k.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"))
     k.add_argument("--sensor-noise", type=float)
+    k.add_argument("--split", choices=("area", "portions"), default=None,
+                   help="area: test images over a held-out area whose colonies no training image shows "
+                        "(default except tiny); portions: the thesis's first 82%% of each plot for training")
+    k.add_argument("--test-area", choices=("half", "plot"), default=None,
+                   help="held-out area of --split area: the last plot's far half (default) or the whole plot")
     k.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -58,6 +63,7 @@ def _generate(args) -> int:
         "n_plots": args.n_plots, "label_accuracy": args.label_accuracy, "bleed": args.bleed,
         "pose_noise_deg": args.pose_noise_deg, "pose_noise_m": args.pose_noise_m, "coarse": args.coarse,
         "image_size": tuple(args.image_size) if args.image_size else None, "sensor_noise": args.sensor_noise,
+        "split": args.split, "test_area": args.test_area,
     }
     cfg = preset(args.preset, **over)
     if args.colony_scale is not None:
@@ -69,7 +75,8 @@ def _generate(args) -> int:
     t = stats.pop("timings")
     lab = stats["labels"]
     print(f"wrote {args.out}: {stats['n_faces']} facets, {stats['n_colonies']} colonies, {stats['n_images']} images "
-          f"({stats['n_train']} train / {stats['n_test']} test), {stats['n_annotations']} boxes; "
+          f"({stats['n_train']} train / {stats['n_test']} test / {stats['n_buffer']} in neither, {stats['split']} split), "
+          f"{stats['n_annotations']} boxes; "
           f"colony-facet label accuracy {100 * lab['colony_accuracy']:.1f}%; "
           f"{t['total_s']:.1f} s (rendering {t['render_mpx_per_s']:.1f} Mpx/s)")
     return 0
