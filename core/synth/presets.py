@@ -37,8 +37,19 @@ class SynthConfig:
     side_overlap: float = 0.6
     tilt_deg: float = 6.0                             # std of pitch / roll
     pitch_bias_deg: float = 4.0                       # mean forward tilt
-    pose_noise_deg: float = 0.0                       # SfM error written to cameras.xml (images use true poses)
-    pose_noise_m: float = 0.0
+    # -- SfM realism (docs/synth.md for the magnitudes); sfm="ideal" turns all of it off ------------------
+    # Published SfM accuracy for reef plots: positions 1-1.5 cm RMSE (Young 2017), scale 0.08-3 % (Marre 2019,
+    # Young 2017); orientation error and hole rates are not published: model choices.
+    sfm: str = "realistic"                            # "realistic": the errors below; "ideal": exact reconstruction
+    pose_noise_deg: float = 0.2                       # SfM error written to cameras.xml (images use true poses)
+    pose_noise_m: float = 0.015
+    scale_error: float = 0.01                         # std of each plot's scale error (relative), clipped at 2 std
+    hole_min_views: int = 2                           # facets seen by fewer cameras become holes (0: none)
+    overhang_fill: float = 0.6                        # hidden substrate under a colony raised by this share of the gap
+    oblique_deg: float = 35.0                         # one strip per plot looking this far sideways (0: none)
+    view_step: int = 1                                # pixel step of the visibility renders (2 misses thin rods)
+    # -- detector look-alikes --------------------------------------------------------------------------
+    distractor_density: float = 0.2                   # non-colony patches per m^2 a detector may mistake for coral
     train_fraction: float = 0.82                      # "portions" split: first share of each plot (by x) trains
     split: str = "area"                               # "area": held out by area; "portions": the thesis's split
     test_area: str = "half"                           # "area" split: the last plot's far "half", or the whole "plot"
@@ -54,6 +65,17 @@ class SynthConfig:
         return asdict(self)
 
 
+
+def sfm_settings(cfg: SynthConfig) -> dict:
+    """The SfM errors a config applies: all zero when cfg.sfm is "ideal"."""
+    if cfg.sfm not in ("ideal", "realistic"):
+        raise ValueError(f"sfm must be 'ideal' or 'realistic', not {cfg.sfm!r}")
+    on = cfg.sfm == "realistic"
+    return {"pose_noise_deg": cfg.pose_noise_deg if on else 0.0, "pose_noise_m": cfg.pose_noise_m if on else 0.0,
+            "scale_error": cfg.scale_error if on else 0.0, "hole_min_views": cfg.hole_min_views if on else 0,
+            "oblique_deg": cfg.oblique_deg if on else 0.0}
+
+
 PRESETS: dict[str, SynthConfig] = {
     # ~12 images 640x360, ~20K facets, every class at least twice: for tests (a few seconds).
     "tiny": SynthConfig(
@@ -61,18 +83,19 @@ PRESETS: dict[str, SynthConfig] = {
         colonies_per_class=(2, 2, 3, 3, 2, 2, 3), size_scale=0.6, image_size=(640, 360),
         altitude=(1.1, 1.3), forward_overlap=0.6, side_overlap=0.5,
         split="portions",  # every tiny image sees most of the plot: no area is held out from all of them
+        sfm="ideal",       # tests compare the renders with what the pipeline re-renders from mesh.ply + cameras.xml
     ),
     # ~100 images 1352x762, ~100K facets.
     "small": SynthConfig(
         name="small", n_plots=1, plot_size=(10.0, 6.0), spacing=0.05, relief=0.15,
         colonies_per_class=(3, 4, 8, 8, 6, 6, 9), image_size=(1352, 762),
-        forward_overlap=0.75, side_overlap=0.65, pose_noise_deg=0.05, pose_noise_m=0.005,
+        forward_overlap=0.75, side_overlap=0.65,
     ),
     # Shaped like the thesis's data set: three plots of ~300K facets, ~650 images (~532 train / 113 test).
     "standard": SynthConfig(
         name="standard", n_plots=3, plot_size=(14.0, 8.0), plot_gap=5.0, spacing=0.042, relief=0.18,
         colonies_per_class=(5, 7, 16, 16, 12, 11, 16), image_size=(1352, 762),
-        forward_overlap=0.75, side_overlap=0.68, pose_noise_deg=0.05, pose_noise_m=0.005, coarse=True, outer_stride=2,
+        forward_overlap=0.75, side_overlap=0.68, coarse=True, outer_stride=2,
     ),
 }
 

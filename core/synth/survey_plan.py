@@ -72,6 +72,32 @@ def lawnmower(rng: np.random.Generator, bounds: tuple[float, float, float, float
     return cams
 
 
+def oblique_strip(rng: np.random.Generator, bounds: tuple[float, float, float, float], height_fn, intr: Intrinsics,
+                  altitude: tuple[float, float], forward_overlap: float, angle_deg: float, label_prefix: str,
+                  first_index: int) -> list[Camera]:
+    """One strip along x across the plot's middle, every camera looking `angle_deg` sideways (towards -y
+    and +y on alternate shots), as divers add to see under ledges. Labels continue the plot's numbering."""
+    xmin, ymin, xmax, ymax = bounds
+    alt0 = float(np.mean(altitude))
+    _, along = footprint(intr, alt0)
+    d_shot = along * (1 - forward_overlap)
+    n_shots = max(2, int(np.ceil((xmax - xmin - 0.3 * along) / d_shot)) + 1)
+    y = 0.5 * (ymin + ymax)
+    cams = []
+    for si, x in enumerate(np.linspace(xmin + 0.15 * along, xmax - 0.15 * along, n_shots)):
+        px, py = x + rng.normal(0, 0.04), y + rng.normal(0, 0.06)
+        gx, gy = np.meshgrid(np.linspace(-0.5, 0.5, 5), np.linspace(-0.5, 0.5, 5))
+        ground = float(np.max(height_fn(px + gx.ravel(), py + gy.ravel())))
+        eye = np.array([px, py, ground + alt0])
+        pose = look_at(eye, eye - np.array([0, 0, 1.0]), up=np.array([1.0, 0.0, 0.0]))
+        side = 1.0 if si % 2 == 0 else -1.0
+        tilt = Rotation.from_euler("xyz", [rng.normal(0, np.radians(3)),
+                                           side * np.radians(angle_deg) + rng.normal(0, np.radians(3)), 0.0])
+        pose[:3, :3] = pose[:3, :3] @ tilt.as_matrix().T
+        cams.append(Camera(f"{label_prefix}{first_index + si:04d}", intr, pose, sensor="gopro"))
+    return cams
+
+
 def chunk_transform(rng: np.random.Generator) -> np.ndarray:
     """A non-trivial similarity [s R | t] (4, 4): world = T @ chunk, as Metashape stores it."""
     axis = rng.standard_normal(3)

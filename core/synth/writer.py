@@ -22,15 +22,17 @@ from core.cameras import Camera
 from core.mesh import Mesh
 from core.synth import colonies as colmod
 from core.synth.labels import noisy_labels
-from core.synth.presets import SynthConfig, preset
+from core.synth import sfm as sfmmod
+from core.synth.distractors import patch_lut, place_distractors
+from core.synth.presets import SynthConfig, preset, sfm_settings
 from core.synth.render import Renderer, encode_jpeg, face_appearance, instance_boxes
-from core.synth.survey_plan import chunk_transform, footprint, gopro_intrinsics, lawnmower, perturb_poses
+from core.synth.survey_plan import chunk_transform, footprint, gopro_intrinsics, lawnmower, oblique_strip, perturb_poses
 from core.synth.terrain import make_terrain
 from core.synth.truth import colony_records
 from core.vocabulary import Vocabulary
 
 # component keys of the per-component random generators
-_TERRAIN, _COLONIES, _CAMERAS, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE = range(1, 10)
+_TERRAIN, _COLONIES, _CAMERAS, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE, _SCALE, _DISTRACT, _OBLIQUE = range(1, 13)
 
 
 def component_rng(seed: int, *keys: int) -> np.random.Generator:
@@ -129,6 +131,10 @@ def plan_survey(cfg: SynthConfig, seed: int, reef: Reef) -> tuple[list[Camera], 
     for p, (terrain, b) in enumerate(zip(reef.terrains, reef.plot_bounds)):
         cs = lawnmower(component_rng(seed, _CAMERAS, p), b, terrain.height, intr, cfg.altitude, cfg.forward_overlap,
                        cfg.side_overlap, cfg.tilt_deg, cfg.pitch_bias_deg, label_prefix=f"P{p + 1}_")
+        oblique = sfm_settings(cfg)["oblique_deg"]
+        if oblique > 0:
+            cs += oblique_strip(component_rng(seed, _OBLIQUE, p), b, terrain.height, intr, cfg.altitude,
+                                cfg.forward_overlap, oblique, f"P{p + 1}_", len(cs) + 1)
         order = sorted(range(len(cs)), key=lambda i: (cs[i].center[0], cs[i].label))
         n_train = int(round(cfg.train_fraction * len(cs)))
         for rank, i in enumerate(order):
@@ -176,6 +182,18 @@ def area_split(cams: list[Camera], seen: list[np.ndarray], area: tuple[float, fl
     return {k: sorted(v) for k, v in split.items()}, sorted(buffer)
 
 
+def distractors_record(patches: list[dict], boxes: list[dict], annotations: list[dict]) -> dict:
+    """truth/distractors.json: the look-alike patches, their boxes per image, and each class's median
+    annotation box (w, h) in px (the false positives' typical size)."""
+    by_class: dict[int, list] = {}
+    for a in annotations:
+        by_class.setdefault(int(a["category_id"]), []).append(a["bbox"][2:])
+    med = {str(c): [float(v) for v in np.median(np.array(wh, float), axis=0)] for c, wh in sorted(by_class.items())}
+    return {"patches": [{"id": p["id"], "center": p["center"], "radius": p["radius"], "n_faces": int(len(p["faces"]))}
+                        for p in patches],
+            "boxes": boxes, "class_box_median": med}
+
+
 def _dump(path: Path, obj, indent: int | None = None, exact: bool = False) -> None:
     """Sorted-key JSON; floats rounded to 7 decimals unless `exact` (shortest round-trip repr)."""
     path.write_text(json.dumps(obj if exact else _rounded(obj), sort_keys=True, indent=indent) + "\n")
@@ -220,14 +238,33 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     reef = build_reef(cfg, seed)
     timings["reef_s"] = time.perf_counter() - t0
 
+    cams, split, plot_of = plan_survey(cfg, seed, reef)
+    sfm = sfm_settings(cfg)
+
+    # the reconstruction: holes and overhangs where the cameras saw little, a scale error per plot
+    t = time.perf_counter()
+    rec_mesh, kept, sfm_stats = reef.mesh, np.arange(reef.mesh.n_faces), {}
+    if sfm["hole_min_views"] > 0:
+        counts = sfmmod.view_counts(reef.mesh, cams, cfg.view_step)
+        rec_mesh, kept, sfm_stats = sfmmod.holes_and_overhangs(reef.mesh, reef.colony, counts, sfm["hole_min_views"],
+                                                               cfg.overhang_fill)
+    scales = np.ones(cfg.n_plots)
+    if sfm["scale_error"] > 0:
+        e = component_rng(seed, _SCALE).normal(0.0, sfm["scale_error"], cfg.n_plots)
+        scales = 1.0 + np.clip(e, -2 * sfm["scale_error"], 2 * sfm["scale_error"])
+        rec_mesh = Mesh(sfmmod.plot_scale(rec_mesh.vertices, reef.plot_bounds, scales), rec_mesh.faces)
+    sfm_stats["plot_scales"] = [float(v) for v in scales]
+    timings["sfm_s"] = time.perf_counter() - t
+
     # facet labels the pipeline gets
     t = time.perf_counter()
     plot_area = cfg.plot_size[0] * cfg.plot_size[1] * cfg.n_plots
-    pred, lstats = noisy_labels(component_rng(seed, _LABELS), reef.mesh.face_centroids, reef.labels, reef.colony,
+    rec_labels, rec_colony = reef.labels[kept], reef.colony[kept]
+    pred, lstats = noisy_labels(component_rng(seed, _LABELS), rec_mesh.face_centroids, rec_labels, rec_colony,
                                 cfg.label_accuracy, cfg.bleed, cfg.substrate_fp_patches, plot_area)
-    save_mesh(out / "mesh.ply", Mesh(reef.mesh.vertices, reef.mesh.faces, face_labels=pred))
-    np.save(out / "truth" / "face_labels.npy", reef.labels.astype(np.int64))
-    np.save(out / "truth" / "face_colony.npy", reef.colony.astype(np.int64))
+    save_mesh(out / "mesh.ply", Mesh(rec_mesh.vertices, rec_mesh.faces, face_labels=pred))
+    np.save(out / "truth" / "face_labels.npy", rec_labels.astype(np.int64))
+    np.save(out / "truth" / "face_colony.npy", rec_colony.astype(np.int64))
     class_of = {c.id: c.class_id for c in reef.colonies}
     names = {i: vocab.name(i) for i in vocab.ids}
     records = colony_records(reef.mesh, reef.colony, class_of, names)
@@ -239,9 +276,15 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     _dump(out / "truth" / "colonies.json", records, indent=1)
     timings["labels_truth_s"] = time.perf_counter() - t
 
-    # cameras
-    cams, split, plot_of = plan_survey(cfg, seed, reef)
-    xml_cams = perturb_poses(component_rng(seed, _POSE), cams, cfg.pose_noise_deg, cfg.pose_noise_m)
+    # cameras: SfM pose error, and the plot's scale error on the centres
+    xml_cams = perturb_poses(component_rng(seed, _POSE), cams, sfm["pose_noise_deg"], sfm["pose_noise_m"])
+    if sfm["scale_error"] > 0:
+        scaled = []
+        for cam in xml_cams:
+            pose = cam.pose.copy()
+            pose[:3, 3] = sfmmod.plot_scale(pose[:3, 3][None], reef.plot_bounds, scales)[0]
+            scaled.append(cam.with_pose(pose))
+        xml_cams = scaled
     T = chunk_transform(component_rng(seed, _CHUNK))
     write_metashape_xml(out / "cameras.xml", xml_cams, chunk_transform=T, version="1.4.0")
     _dump(out / "truth" / "true_poses.json", {c.label: [float(v) for v in c.pose.ravel()] for c in cams}, exact=True)
@@ -252,6 +295,10 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
                           reef.render_material)
     renderer = Renderer(reef.render_mesh, app, component_rng(seed, _TEXTURE), cfg.sensor_noise)
     colony_lut = np.append(reef.render_colony, -1)
+    patches = place_distractors(component_rng(seed, _DISTRACT), reef.render_mesh.face_centroids, reef.render_colony,
+                                reef.plot_bounds, cfg.distractor_density)
+    dlut = patch_lut(reef.render_mesh.n_faces, patches)
+    distractor_boxes = []
     images, annotations, seen = [], [], []
     render_s = 0.0
     pixels = 0
@@ -268,6 +315,9 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
             images.append({"id": image_id, "file_name": name, "width": cam.width, "height": cam.height})
             inst = colony_lut[fids].ravel()
             seen.append(np.flatnonzero(np.bincount(inst[inst >= 0], minlength=1)))
+            for pid, (x0, y0, x1, y1), npx in instance_boxes(dlut[fids], cfg.min_box_pixels, cfg.min_box_side):
+                distractor_boxes.append({"image_id": image_id, "patch_id": int(pid), "bbox": [x0, y0, x1 - x0, y1 - y0],
+                                         "area": npx})
             for cid, (x0, y0, x1, y1), npx in instance_boxes(colony_lut[fids], cfg.min_box_pixels, cfg.min_box_side):
                 annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": int(class_of[cid]),
                                     "bbox": [x0, y0, x1 - x0, y1 - y0], "area": npx, "iscrowd": 0,
@@ -288,6 +338,7 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     coco = {"info": {"description": f"reeflift synthetic survey, preset {cfg.name}, seed {seed}"},
             "images": images, "categories": vocab.coco_categories(), "annotations": annotations}
     _dump(out / "annotations.json", coco)
+    _dump(out / "truth" / "distractors.json", distractors_record(patches, distractor_boxes, annotations))
     timings["total_s"] = time.perf_counter() - t0
 
     n_classes_present = sorted({c.class_id for c in reef.colonies})
@@ -299,7 +350,8 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
         "n_images": len(cams), "n_train": len(split["train"]), "n_test": len(split["test"]),
         "split": cfg.split, "n_buffer": len(buffer), "buffer_images": buffer,
         "n_annotations": len(annotations), "classes_present": n_classes_present,
-        "labels": lstats,
+        "labels": lstats, "sfm": {"mode": cfg.sfm, **sfm, **sfm_stats}, "n_distractors": len(patches),
+        "n_distractor_boxes": len(distractor_boxes),
     }
     meta = {"seed": int(seed), "config": cfg.to_dict(), "stats": _rounded(stats), "chunk_transform": T.tolist(),
             "plot_bounds": [list(b) for b in reef.plot_bounds]}

@@ -32,6 +32,9 @@ def _add_generate_args(p: argparse.ArgumentParser, required: bool) -> None:
                         "(default except tiny); portions: the thesis's first 82%% of each plot for training")
     k.add_argument("--test-area", choices=("half", "plot"), default=None,
                    help="held-out area of --split area: the last plot's far half (default) or the whole plot")
+    k.add_argument("--sfm", choices=("realistic", "ideal"), default=None,
+                   help="realistic (small, standard): pose and scale error, holes and overhangs, an oblique strip "
+                        "per plot; ideal: mesh.ply and cameras.xml are the exact reef and poses")
     k.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -63,7 +66,7 @@ def _generate(args) -> int:
         "n_plots": args.n_plots, "label_accuracy": args.label_accuracy, "bleed": args.bleed,
         "pose_noise_deg": args.pose_noise_deg, "pose_noise_m": args.pose_noise_m, "coarse": args.coarse,
         "image_size": tuple(args.image_size) if args.image_size else None, "sensor_noise": args.sensor_noise,
-        "split": args.split, "test_area": args.test_area,
+        "split": args.split, "test_area": args.test_area, "sfm": args.sfm,
     }
     cfg = preset(args.preset, **over)
     if args.colony_scale is not None:

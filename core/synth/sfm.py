@@ -1,0 +1,80 @@
+"""What a real SfM reconstruction gets wrong, applied to the mesh and cameras a synthetic survey writes
+(the images are rendered from the true reef and true poses). Magnitudes and sources: docs/synth.md.
+
+- `view_counts`: how many survey images see each facet (a face-id render per camera).
+- `holes_and_overhangs`: facets the cameras saw too little of become holes, except hidden substrate
+  under a colony, which is pulled up towards the colony above it (the surface MVS bridges under an
+  overhang), as dense matching does under plates and ledges.
+- `plot_scale`: a per-plot similarity (scale about the plot centre), the global scale error of a model
+  scaled by its scale bars.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from core.mesh import Mesh
+
+
+def view_counts(mesh: Mesh, cameras, step: int = 2) -> np.ndarray:
+    """(F,) int64 number of cameras whose face-id render (every `step`-th pixel) shows each facet."""
+    from core.raycast import RayCaster
+
+    caster = RayCaster(mesh)
+    counts = np.zeros(mesh.n_faces, dtype=np.int64)
+    for cam in cameras:
+        ids = caster.render_face_ids(cam, step).ravel()
+        counts += np.bincount(ids[ids >= 0], minlength=mesh.n_faces) > 0
+    return counts
+
+
+def holes_and_overhangs(mesh: Mesh, colony: np.ndarray, counts: np.ndarray, min_views: int = 2,
+                        fill: float = 0.6, reach: float = 1.5) -> tuple[Mesh, np.ndarray, dict]:
+    """The reconstruction of a reef seen `counts` (F,) times per facet.
+
+    A vertex is seen when a facet using it is seen by >= min_views cameras. An unseen substrate vertex
+    (colony (F,) < 0 on all its facets) with a colony facet straight above it within `reach` metres is
+    raised by `fill` of that gap (an overhang filled in). Facets with a vertex neither seen nor raised
+    are removed (holes). Returns (mesh with unused vertices dropped, (K,) kept facet indices, stats)."""
+    from core.raycast import RayCaster
+
+    faces = mesh.faces
+    v = mesh.vertices.copy()
+    nv = len(v)
+    seen_face = counts >= min_views
+    v_seen = np.zeros(nv, bool)
+    v_seen[faces[seen_face].ravel()] = True
+    v_col = np.zeros(nv, bool)
+    v_col[faces[colony >= 0].ravel()] = True
+    cand = np.flatnonzero(~v_seen & ~v_col)
+    raised = np.zeros(nv, bool)
+    if len(cand):
+        hits = RayCaster(mesh).cast(v[cand] + np.array([0.0, 0.0, 1e-4]), np.tile([0.0, 0.0, 1.0], (len(cand), 1)))
+        fid = hits.face_ids
+        t = hits.distances
+        ok = (fid >= 0) & np.isfinite(t) & (t < reach)
+        ok[ok] &= colony[fid[ok]] >= 0
+        v[cand[ok], 2] += fill * t[ok]
+        raised[cand[ok]] = True
+    good = v_seen | raised
+    kept = np.flatnonzero(good[faces].all(axis=1))
+    used = np.unique(faces[kept].ravel())
+    remap = np.full(nv, -1, np.int64)
+    remap[used] = np.arange(len(used))
+    out = Mesh(v[used], remap[faces[kept]])
+    stats = {"holes_faces": int(mesh.n_faces - len(kept)), "hole_fraction": float(1 - len(kept) / max(mesh.n_faces, 1)),
+             "raised_vertices": int(raised.sum()), "unseen_faces": int((~seen_face).sum())}
+    return out, kept, stats
+
+
+def plot_of_points(x: np.ndarray, plot_bounds: list) -> np.ndarray:
+    """(N,) index of the plot whose centre is nearest along x (plots lie side by side along x)."""
+    cx = np.array([0.5 * (b[0] + b[2]) for b in plot_bounds])
+    return np.abs(np.asarray(x, float)[:, None] - cx[None, :]).argmin(axis=1)
+
+
+def plot_scale(points: np.ndarray, plot_bounds: list, scales: np.ndarray) -> np.ndarray:
+    """(N, 3) points scaled about their plot's centre (xy centre of the plot, z = 0) by that plot's scale."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    k = plot_of_points(p[:, 0], plot_bounds)
+    c = np.array([[0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]), 0.0] for b in plot_bounds])
+    return c[k] + np.asarray(scales, float)[k, None] * (p - c[k])
