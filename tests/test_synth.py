@@ -242,3 +242,112 @@ def test_area_split_survey(tmp_path):
     test_cols = {a["colony_id"] for a in ann.annotations if name[a["image_id"]] in set(split["test"])}
     train_cols = {a["colony_id"] for a in ann.annotations if name[a["image_id"]] in set(split["train"])}
     assert test_cols and train_cols and test_cols.isdisjoint(train_cols)
+
+
+def _matched(dets, gt, image_id, box):
+    """Detections of one image overlapping `box` (xyxy) at IoU >= 0.5, best first."""
+    from core.boxes import iou_2d
+
+    m = dets.image_ids == image_id
+    if not m.any():
+        return np.zeros(0, int), np.zeros(0)
+    iou = iou_2d(np.asarray(box, float)[None], dets.boxes[m])[0]
+    idx = np.flatnonzero(m)[np.argsort(-iou)]
+    return idx, np.sort(iou)[::-1]
+
+
+CLEAN = dict(difficulty=(0.0,) * 7, merge_prob=0.0, split_prob=0.0, confusion=0.0)
+
+
+def test_lookalike_patches_persist_across_views(survey):
+    from core.synth.detections import Profile, _Holder
+
+    ann = survey.annotations
+    ids = sorted(survey.images)[:4]
+    # a survey of 100 images, 4 of which show the patch: its class's false positives (0.2 an image) are
+    # more than the patch can carry, so it fires in every view
+    dis = {"patches": [{"id": 0, "n_views": 4}], "n_images": 100, "class_box_median": {},
+           "boxes": [{"image_id": i, "patch_id": 0, "bbox": [300, 150, 40, 30]} for i in ids]}
+    holder = _Holder(ann, survey.split, dis)
+    prof = Profile(difficulty=(0.3,) * 7, persistent_share=1.0, patch_fire=1.0)
+    dets = simulate_detections(holder, prof, 2, image_ids=ids)
+    classes = set()
+    for i in ids:
+        idx, iou = _matched(dets, None, i, [300, 150, 340, 180])
+        assert len(iou) and iou[0] > 0.6  # the patch is boxed in every view ...
+        classes.add(int(dets.class_ids[idx[0]]))
+    assert len(classes) == 1  # ... as the same class
+    indep = simulate_detections(holder, Profile(difficulty=(0.3,) * 7), 2, image_ids=ids)
+    assert sum(bool((_matched(indep, None, i, [300, 150, 340, 180])[1] > 0.6).any()) for i in ids) < 2
+    with pytest.raises(Exception, match="distractors"):
+        simulate_detections(_Holder(ann, survey.split, None), prof, 2, image_ids=ids)
+
+
+def test_loose_boxes_take_in_background(survey):
+    from core.synth.detections import Profile
+
+    ids = sorted(survey.images)
+    gt = survey.annotations.boxes_for(ids)
+    area = lambda b: (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    ratios = {}
+    for loose in (0.0, 0.1):
+        d = simulate_detections(survey, Profile(**CLEAN, loose=loose), 4, image_ids=ids)
+        r = []
+        for k in range(len(gt)):
+            idx, iou = _matched(d, gt, gt.image_ids[k], gt.boxes[k])
+            if len(iou) and iou[0] > 0.5 and gt.boxes[k, 0] > 2 and gt.boxes[k, 2] < 638:
+                r.append(area(d.boxes[idx[:1]])[0] / area(gt.boxes[k:k + 1])[0])
+        ratios[loose] = np.median(r)
+    assert ratios[0.0] == pytest.approx(1.0, abs=0.05) and ratios[0.1] > 1.12
+
+
+def test_large_colonies_get_several_boxes_and_border_boxes_stop_short(survey):
+    from core.synth.detections import Profile
+
+    ids = sorted(survey.images)
+    gt = survey.annotations.boxes_for(ids)
+    big = np.flatnonzero((gt.boxes[:, 2] - gt.boxes[:, 0]) / 640 > 0.3)
+    assert len(big)
+    d = simulate_detections(survey, Profile(**{**CLEAN, "split_prob": 1.0}, split_size=0.3), 4, image_ids=ids)
+    for k in big:
+        b = gt.boxes[k]
+        m = d.image_ids == gt.image_ids[k]
+        inside = (d.boxes[m, 0] >= b[0] - 1) & (d.boxes[m, 2] <= b[2] + 1) & (d.class_ids[m] == gt.class_ids[k])
+        assert inside.sum() >= 2
+    left = np.flatnonzero((gt.boxes[:, 0] <= 1) & (gt.boxes[:, 2] - gt.boxes[:, 0] > 20))
+    assert len(left)
+    d = simulate_detections(survey, Profile(**CLEAN, border_cut=1.0, border_miss=1.0), 4, image_ids=ids)
+    short = []
+    for k in left:
+        idx, iou = _matched(d, gt, gt.image_ids[k], gt.boxes[k])
+        if len(iou) and iou[0] > 0.3:
+            short.append(d.boxes[idx[0], 0] > 0.05 * (gt.boxes[k, 2] - gt.boxes[k, 0]))
+    assert short and np.mean(short) > 0.8
+
+
+def test_class_confusion_persists_per_colony(survey):
+    from core.synth.detections import Profile
+
+    ids = sorted(survey.images)
+    ann = survey.annotations
+    gt, col = ann.boxes_for(ids), ann.colony_ids(ids)
+    d = simulate_detections(survey, Profile(**CLEAN, colony_confusion=1.0, colony_confusion_view=1.0), 4, image_ids=ids)
+    by_colony: dict[int, set] = {}
+    for k in range(len(gt)):
+        idx, iou = _matched(d, gt, gt.image_ids[k], gt.boxes[k])
+        if len(iou) and iou[0] > 0.8:
+            by_colony.setdefault(int(col[k]), set()).add(int(d.class_ids[idx[0]]))
+    cls = {int(c): int(k) for c, k in zip(col, gt.class_ids)}
+    seen_twice = [c for c, s in by_colony.items() if s]
+    assert seen_twice
+    for c in seen_twice:
+        assert len(by_colony[c]) == 1 and cls[c] not in by_colony[c]
+
+
+def test_independent_errors_are_the_old_model(survey):
+    from core.synth.detections import INDEPENDENT_PROFILES, PROFILES
+
+    a = simulate_detections(survey, "thesis-retinanet", 3, errors="independent")
+    b = simulate_detections(survey, INDEPENDENT_PROFILES["thesis-retinanet"], 3)
+    np.testing.assert_array_equal(a.boxes, b.boxes)
+    assert PROFILES["thesis-retinanet"].persistent_share > 0 and INDEPENDENT_PROFILES["thesis-retinanet"].loose == 0

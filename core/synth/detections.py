@@ -2,17 +2,27 @@
 
 Profiles:
 - `oracle`: the annotation boxes, score 1 (2D mAP 100).
-- `noisy`: a generic imperfect detector.
+- `noisy`: a generic imperfect detector (independent errors).
 - `thesis-retinanet`, `thesis-faster-rcnn`: per-class difficulty calibrated so that the 2D AP per class
   (IoU 0.5, 11-point, `core.evaluation.ap.evaluate_2d`) on the `standard` preset's test images comes
-  within a few points of the thesis's Table 3.3 AP_2D rows.
+  within a few points of the thesis's Table 3.3 AP_2D rows. `errors="realistic"` (the default) or
+  `"independent"` (the error model before realistic errors, with its own calibration).
 
-Error model, per image: same-class neighbours whose boxes touch are boxed as one (union box); a colony
-whose box spans much of the image is split into 2-3 boxes; each remaining colony is missed with the
-class's miss rate, otherwise boxed with edge jitter and, sometimes, a similar class; false positives on the
-substrate at the class's rate with class-typical box sizes. True positives score higher on average than
-false positives (Beta distributions that overlap). Every draw has a fixed count per image, so with the same
-seed, raising a rate only adds errors (common random numbers make the calibration monotone).
+Independent error model, per image: same-class neighbours whose boxes touch are boxed as one (union box);
+a colony whose box spans much of the image is split into 2-3 boxes; each remaining colony is missed with
+the class's miss rate, otherwise boxed with edge jitter and, sometimes, a similar class; false positives
+on the substrate at the class's rate with class-typical box sizes. True positives score higher on average
+than false positives (Beta distributions that overlap). Every draw has a fixed count per image, so with
+the same seed, raising a rate only adds errors (common random numbers make the calibration monotone).
+
+Realistic errors add what a real detector does across the views of one survey:
+- a share (`persistent_share`) of each class's false positives comes from look-alike patches
+  (`truth/distractors.json`: a sponge, a shadow, a rubble pile), each taken for one class and fired on
+  in many of the views that show it, with a confident score of its own;
+- loose boxes: each side pushed out into the background by |N(0, loose)| of the box size;
+- large colonies fragmented more often (2-3 boxes over `split_size` of the image);
+- colonies cut by the image border are missed more often and boxed short of the border;
+- a share of colonies (`colony_confusion`) is taken for one similar class in most of their views.
 """
 from __future__ import annotations
 
@@ -41,6 +51,16 @@ class Profile:
     split_size: float = 0.55
     tp_beta: tuple[float, float] = (5.0, 2.0)
     fp_beta: tuple[float, float] = (2.0, 3.5)
+    # -- realistic errors (all off: the independent model) ---------------------------------------------
+    persistent_share: float = 0.0  # share of false positives on look-alike patches, persistent across views
+    patch_fire: float = 0.9        # most views of a patch in which its false positive fires
+    patch_beta: tuple[float, float] = (4.0, 3.0)  # a patch's score (confident), times U(0.85, 1) per view
+    loose: float = 0.0             # std of each side's outward push, relative to the box size
+    border_miss: float = 1.0       # miss-rate factor of colonies cut by the image border
+    border_cut: float = 0.0        # probability a border-cut colony's box stops short of the border
+    border_cut_frac: tuple[float, float] = (0.1, 0.35)  # by this share of its size
+    colony_confusion: float = 0.0  # share of colonies taken for one similar class ...
+    colony_confusion_view: float = 0.75  # ... in this share of their views
 
     def rates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(miss (7,), false positives per image (7,), relative edge jitter (7,))."""
@@ -59,32 +79,67 @@ THESIS_AP2D = {
     "thesis-faster-rcnn": (79.24, 23.70, 72.81, 53.50, 55.27, 27.20, 67.87),
 }
 
+# What a real detector does beyond independent errors; magnitudes are model choices (no published rates
+# of box fragmentation, look-alike or per-colony confusion were found: docs/synth.md).
+REALISTIC = dict(persistent_share=0.5, loose=0.08, split_prob=0.45, split_size=0.4, border_miss=1.5, border_cut=0.5,
+                 colony_confusion=0.12)
+# Calibrated per-class difficulty of the realistic thesis profiles (see calibrate()).
+THESIS_RETINANET_REALISTIC = THESIS_RETINANET
+THESIS_FASTER_RCNN_REALISTIC = THESIS_FASTER_RCNN
+
+ERRORS = ("realistic", "independent")
 PROFILES: dict[str, Profile | None] = {
     "oracle": None,
     "noisy": Profile(),
+    "thesis-retinanet": Profile(difficulty=THESIS_RETINANET_REALISTIC, **REALISTIC),
+    "thesis-faster-rcnn": Profile(difficulty=THESIS_FASTER_RCNN_REALISTIC, **REALISTIC),
+}
+INDEPENDENT_PROFILES: dict[str, Profile | None] = {
     "thesis-retinanet": Profile(difficulty=THESIS_RETINANET),
     "thesis-faster-rcnn": Profile(difficulty=THESIS_FASTER_RCNN),
 }
 
 
-def _profile(profile: str | Profile | None) -> Profile | None:
+def _profile(profile: str | Profile | None, errors: str = "realistic") -> Profile | None:
+    """A profile by name; errors "independent" picks the thesis profiles' independent-error variants."""
+    if errors not in ERRORS:
+        raise ValueError(f"errors must be one of {', '.join(ERRORS)}, not {errors!r}")
     if isinstance(profile, Profile) or profile is None:
         return profile
     if profile not in PROFILES:
         raise KeyError(f"unknown detector profile {profile!r} (choose from {', '.join(PROFILES)})")
+    if errors == "independent":
+        return INDEPENDENT_PROFILES.get(profile, PROFILES[profile])
     return PROFILES[profile]
 
 
 def _load(survey_or_dir):
-    """(annotations CocoDataset, split dict) of a survey object or folder (the mesh is not needed)."""
+    """(annotations CocoDataset, split dict, distractors dict or None) of a survey object or folder (the
+    mesh is not needed)."""
+    if isinstance(survey_or_dir, _Holder):
+        return survey_or_dir.annotations, survey_or_dir.split, survey_or_dir.distractors
     if isinstance(survey_or_dir, (str, Path)):
         from core.io.coco import read_coco
 
         root = Path(survey_or_dir)
         ann = read_coco(root / "annotations.json")
         split = json.loads((root / "split.json").read_text()) if (root / "split.json").exists() else {}
-        return ann, split
-    return survey_or_dir.annotations, getattr(survey_or_dir, "split", {})
+        return ann, split, load_distractors(root)
+    root = getattr(survey_or_dir, "root", None)
+    return survey_or_dir.annotations, getattr(survey_or_dir, "split", {}), load_distractors(root) if root else None
+
+
+def load_distractors(root) -> dict | None:
+    """truth/distractors.json of a synthetic survey, or None when it has none."""
+    path = Path(root) / "truth" / "distractors.json"
+    if not path.exists():
+        return None
+    from core.errors import InputError
+
+    try:
+        return json.loads(path.read_text())
+    except ValueError as exc:
+        raise InputError(path, "distractors", f"not JSON: {exc}") from exc
 
 
 def image_ids_of(ann, split: dict, which: str | None) -> list[int]:
@@ -101,26 +156,72 @@ def _clip(b: np.ndarray, w: float, h: float) -> np.ndarray:
     return b
 
 
+def _patch_plan(prof: Profile, distractors: dict, fp_rate: np.ndarray, n_images: int, seed: int
+                ) -> tuple[dict[int, tuple[int, float, float]], np.ndarray]:
+    """Per look-alike patch (class it is taken for, per-view firing probability, score), and the (7,)
+    false-positive rate per image left to independent draws (the share the patches cannot carry)."""
+    patches = distractors.get("patches", [])
+    if all("n_views" in p for p in patches):
+        views = {int(p["id"]): int(p["n_views"]) for p in patches}
+    else:  # files without the count: the boxes of every image are there
+        counts = np.bincount([int(b["patch_id"]) for b in distractors.get("boxes", [])], minlength=len(patches))
+        views = {int(p["id"]): int(counts[int(p["id"])]) for p in patches}
+    p_cls = fp_rate / max(fp_rate.sum(), 1e-12)
+    cls, score = {}, {}
+    for p in patches:
+        pid = int(p["id"])
+        r = np.random.default_rng(np.random.SeedSequence([int(seed), 7003, pid]))
+        u, b = r.uniform(), r.beta(*prof.patch_beta)
+        cls[pid] = int(min(np.searchsorted(np.cumsum(p_cls), u, side="right"), N_CLASSES - 1)) + 1
+        score[pid] = float(b)
+    views_c = np.zeros(N_CLASSES)
+    for pid, c in cls.items():
+        views_c[c - 1] += views.get(pid, 0)
+    want = prof.persistent_share * fp_rate * n_images  # persistent false positives per class, whole survey
+    q = np.where(views_c > 0, np.minimum(prof.patch_fire, want / np.maximum(views_c, 1)), 0.0)
+    independent = fp_rate - q * views_c / max(n_images, 1)
+    return {pid: (cls[pid], float(q[cls[pid] - 1]), score[pid]) for pid in cls}, np.maximum(independent, 0.0)
+
+
 def simulate_detections(survey_or_dir, profile: str | Profile | None, seed: int = 0, split: str | None = None,
-                        image_ids=None) -> Detections2D:
+                        image_ids=None, errors: str = "realistic") -> Detections2D:
     """COCO-style detections for the survey's images (all, a split's, or `image_ids`).
 
-    survey_or_dir: a survey folder or an object with `.annotations` (CocoDataset with colony_id) and `.split`.
+    survey_or_dir: a survey folder or an object with `.annotations` (CocoDataset with colony_id), `.split`
+    and `.root` (for truth/distractors.json). errors: "realistic" or "independent" (thesis profiles).
     Returns Detections2D (image_ids (N,), class_ids (N,), boxes (N, 4) xyxy px, scores (N,)).
     """
-    ann, sp = _load(survey_or_dir)
-    prof = _profile(profile)
+    from core.errors import InputError
+
+    ann, sp, distractors = _load(survey_or_dir)
+    prof = _profile(profile, errors)
     ids = image_ids_of(ann, sp, split) if image_ids is None else sorted(int(i) for i in image_ids)
     gt = ann.boxes_for(ids)
     if prof is None:
         return gt
+    gt_colony = ann.colony_ids(ids)
     images = ann.image_by_id()
     # class-typical box sizes for false positives: log-normal around each class's median (all images)
-    allb = ann.boxes_for()
-    wh = allb.boxes[:, 2:] - allb.boxes[:, :2]
-    med = np.array([np.median(wh[allb.class_ids == c], axis=0) if np.any(allb.class_ids == c) else (60.0, 60.0)
-                    for c in range(1, N_CLASSES + 1)])
+    if distractors is not None and distractors.get("class_box_median"):
+        cm = distractors["class_box_median"]
+        med = np.array([cm.get(str(c), (60.0, 60.0)) for c in range(1, N_CLASSES + 1)], dtype=np.float64)
+    else:
+        allb = ann.boxes_for()
+        wh = allb.boxes[:, 2:] - allb.boxes[:, :2]
+        med = np.array([np.median(wh[allb.class_ids == c], axis=0) if np.any(allb.class_ids == c) else (60.0, 60.0)
+                        for c in range(1, N_CLASSES + 1)])
     miss, fp_rate, jitter = prof.rates()
+    patch_boxes: dict[int, list] = {}
+    plan: dict = {}
+    if prof.persistent_share > 0:
+        if distractors is None:
+            root = getattr(survey_or_dir, "root", survey_or_dir)
+            raise InputError(Path(str(root)) / "truth" / "distractors.json", "distractors",
+                             "realistic detector errors need the look-alike patches of a synthetic survey "
+                             "(regenerate it with `reeflift synth`, or use errors 'independent')")
+        plan, fp_rate = _patch_plan(prof, distractors, fp_rate, int(distractors.get("n_images", len(images))), seed)
+        for b in distractors.get("boxes", []):
+            patch_boxes.setdefault(int(b["image_id"]), []).append(b)
     out = []
     for image_id in ids:
         im = images[image_id]
@@ -134,6 +235,13 @@ def simulate_detections(survey_or_dir, profile: str | Profile | None, seed: int 
         s_tp = rng.beta(*prof.tp_beta, (n, 3))
         u_fp = rng.uniform(0, 1, (N_CLASSES, _FP_POOL, 6))
         s_fp = rng.beta(*prof.fp_beta, (N_CLASSES, _FP_POOL))
+        # realistic errors draw after the independent model's draws, which stay as they were
+        u2 = rng.uniform(0, 1, (n, 4))
+        z2 = np.abs(rng.standard_normal((n, 4)))
+        pboxes = patch_boxes.get(int(image_id), [])
+        u_p = rng.uniform(0, 1, (len(pboxes), 2))
+        z_p = rng.standard_normal((len(pboxes), 4))
+        col_ids = gt_colony[sel]
         used = np.zeros(n, bool)
         det_b, det_c, det_s = [], [], []
 
@@ -177,12 +285,24 @@ def simulate_detections(survey_or_dir, profile: str | Profile | None, seed: int 
             if used[i]:
                 continue
             c = int(cls[i])
-            if u[i, 3] < miss[c - 1]:
+            at_border = np.array([boxes[i, 0] <= 1, boxes[i, 1] <= 1, boxes[i, 2] >= W - 1, boxes[i, 3] >= H - 1])
+            m = miss[c - 1] * (prof.border_miss if at_border.any() else 1.0)
+            if u[i, 3] < min(m, 0.95):
                 continue
             bw, bh = boxes[i, 2] - boxes[i, 0], boxes[i, 3] - boxes[i, 1]
+            size = np.array([bw, bh, bw, bh])
             j = jitter[c - 1]
-            b = boxes[i] + z[i, 0] * j * np.array([bw, bh, bw, bh])
-            if u[i, 4] < prof.confusion and SIMILAR.get(c):
+            b = boxes[i] + z[i, 0] * j * size
+            if prof.loose > 0:  # sides pushed out into the background
+                b = b + np.array([-1, -1, 1, 1]) * z2[i] * prof.loose * size
+            if at_border.any() and u2[i, 0] < prof.border_cut:  # stops short of the border
+                frac = prof.border_cut_frac[0] + (prof.border_cut_frac[1] - prof.border_cut_frac[0]) * u2[i, 1]
+                for side in np.flatnonzero(at_border):
+                    b[side] += (1 if side < 2 else -1) * frac * size[side]
+            confused = _colony_confusion(prof, seed, int(col_ids[i]), c)
+            if confused and u2[i, 2] < prof.colony_confusion_view:
+                c = confused
+            elif u[i, 4] < prof.confusion and SIMILAR.get(c):
                 sim = SIMILAR[c]
                 c = sim[int(u[i, 5] * len(sim)) % len(sim)]
             # worse boxes score lower: a realistic (noisy) link between localisation and confidence
@@ -194,6 +314,15 @@ def simulate_detections(survey_or_dir, profile: str | Profile | None, seed: int 
                 sz = med[ci] * np.exp(0.5 * (u_fp[ci, q, 1:3] - 0.5) * 2)
                 cx, cy = u_fp[ci, q, 3] * W, u_fp[ci, q, 4] * H
                 emit(np.array([cx - sz[0] / 2, cy - sz[1] / 2, cx + sz[0] / 2, cy + sz[1] / 2]), ci + 1, s_fp[ci, q])
+        # 5. look-alike patches: the class each is taken for, in most of the views that show it
+        for k, pb in enumerate(pboxes):
+            c, q, score = plan.get(int(pb["patch_id"]), (0, 0.0, 0.0))
+            if c == 0 or u_p[k, 0] >= q:
+                continue
+            x, y, w, h = pb["bbox"]
+            j = jitter[c - 1]
+            b = np.array([x, y, x + w, y + h], float) + z_p[k] * j * np.array([w, h, w, h])
+            emit(b, c, score * (0.85 + 0.15 * u_p[k, 1]))
         if det_b:
             bb = _clip(np.array(det_b, float), W, H)
             ok = ((bb[:, 2] - bb[:, 0]) >= 1) & ((bb[:, 3] - bb[:, 1]) >= 1)
@@ -201,13 +330,26 @@ def simulate_detections(survey_or_dir, profile: str | Profile | None, seed: int 
     return Detections2D.concatenate(out) if out else Detections2D.empty()
 
 
-def ap_table(survey_or_dir, profile: str | Profile | None, seed: int = 0, split: str | None = "test") -> dict:
+def _colony_confusion(prof: Profile, seed: int, colony_id: int, class_id: int) -> int:
+    """The similar class a colony is persistently taken for (0: none), the same in every view."""
+    if prof.colony_confusion <= 0 or colony_id < 0 or not SIMILAR.get(class_id):
+        return 0
+    r = np.random.default_rng(np.random.SeedSequence([int(seed), 7004, int(colony_id)]))
+    u = r.uniform(0, 1, 2)
+    if u[0] >= prof.colony_confusion:
+        return 0
+    sim = SIMILAR[class_id]
+    return int(sim[int(u[1] * len(sim)) % len(sim)])
+
+
+def ap_table(survey_or_dir, profile: str | Profile | None, seed: int = 0, split: str | None = "test",
+             errors: str = "realistic") -> dict:
     """2D AP per class (IoU 0.5, 11-point) of a simulated profile on a split: {'map', 'ap': {class: AP}}."""
     from core.evaluation.ap import evaluate_2d
 
-    ann, sp = _load(survey_or_dir)
+    ann, sp, dis = _load(survey_or_dir)
     ids = image_ids_of(ann, sp, split)
-    dets = simulate_detections(_Holder(ann, sp), profile, seed, image_ids=ids)
+    dets = simulate_detections(_Holder(ann, sp, dis), profile, seed, image_ids=ids, errors=errors)
     res = evaluate_2d(dets, ann.boxes_for(ids), range(1, N_CLASSES + 1), 0.5, "11point")
     return {"map": res["map"], "ap": res["ap"]}
 
@@ -216,6 +358,7 @@ def ap_table(survey_or_dir, profile: str | Profile | None, seed: int = 0, split:
 class _Holder:
     annotations: object
     split: dict
+    distractors: dict | None = None
 
 
 def calibrate(survey_or_dir, target_ap, seed: int = 0, split: str = "test", rounds: int = 3, steps: int = 14,
@@ -224,8 +367,8 @@ def calibrate(survey_or_dir, target_ap, seed: int = 0, split: str = "test", roun
 
     Bisection per class on [0, 2] with the other classes held, repeated `rounds` times (class confusion
     couples the classes weakly)."""
-    ann, sp = _load(survey_or_dir)
-    holder = _Holder(ann, sp)
+    ann, sp, dis = _load(survey_or_dir)
+    holder = _Holder(ann, sp, dis)
     base = base or Profile()
     d = np.full(N_CLASSES, 0.4)
     for _ in range(rounds):
@@ -245,11 +388,13 @@ def calibrate(survey_or_dir, target_ap, seed: int = 0, split: str = "test", roun
     return tuple(float(v) for v in d)
 
 
-if __name__ == "__main__":  # python -m core.synth.detections DIR: calibrate the thesis profiles
+if __name__ == "__main__":  # python -m core.synth.detections DIR [independent]: calibrate the thesis profiles
     import sys
 
     root = sys.argv[1]
+    mode = sys.argv[2] if len(sys.argv) > 2 else "realistic"
+    base = Profile(**REALISTIC) if mode == "realistic" else Profile()
     for name, target in THESIS_AP2D.items():
-        d = calibrate(root, target)
-        tab = ap_table(root, Profile(difficulty=d))
-        print(name, d, {k: round(v, 2) for k, v in tab["ap"].items()}, round(tab["map"], 2))
+        d = calibrate(root, target, base=base)
+        tab = ap_table(root, replace(base, difficulty=d))
+        print(name, d, {k: round(v, 2) for k, v in tab["ap"].items()}, round(tab["map"], 2), flush=True)

@@ -182,16 +182,18 @@ def area_split(cams: list[Camera], seen: list[np.ndarray], area: tuple[float, fl
     return {k: sorted(v) for k, v in split.items()}, sorted(buffer)
 
 
-def distractors_record(patches: list[dict], boxes: list[dict], annotations: list[dict]) -> dict:
-    """truth/distractors.json: the look-alike patches, their boxes per image, and each class's median
-    annotation box (w, h) in px (the false positives' typical size)."""
+def distractors_record(patches: list[dict], boxes: list[dict], annotations: list[dict], n_images: int) -> dict:
+    """truth/distractors.json: the look-alike patches (with the number of images showing each), their boxes
+    per image, each class's median annotation box (w, h) in px (the false positives' typical size) and the
+    number of images: what a simulated detector needs besides the annotations."""
     by_class: dict[int, list] = {}
     for a in annotations:
         by_class.setdefault(int(a["category_id"]), []).append(a["bbox"][2:])
     med = {str(c): [float(v) for v in np.median(np.array(wh, float), axis=0)] for c, wh in sorted(by_class.items())}
-    return {"patches": [{"id": p["id"], "center": p["center"], "radius": p["radius"], "n_faces": int(len(p["faces"]))}
-                        for p in patches],
-            "boxes": boxes, "class_box_median": med}
+    views = np.bincount([b["patch_id"] for b in boxes], minlength=len(patches)) if boxes else np.zeros(len(patches), int)
+    return {"patches": [{"id": p["id"], "center": p["center"], "radius": p["radius"], "n_faces": int(len(p["faces"])),
+                         "n_views": int(views[p["id"]])} for p in patches],
+            "boxes": boxes, "class_box_median": med, "n_images": n_images}
 
 
 def _dump(path: Path, obj, indent: int | None = None, exact: bool = False) -> None:
@@ -338,7 +340,7 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     coco = {"info": {"description": f"reeflift synthetic survey, preset {cfg.name}, seed {seed}"},
             "images": images, "categories": vocab.coco_categories(), "annotations": annotations}
     _dump(out / "annotations.json", coco)
-    _dump(out / "truth" / "distractors.json", distractors_record(patches, distractor_boxes, annotations))
+    _dump(out / "truth" / "distractors.json", distractors_record(patches, distractor_boxes, annotations, len(images)))
     timings["total_s"] = time.perf_counter() - t0
 
     n_classes_present = sorted({c.class_id for c in reef.colonies})
