@@ -1,52 +1,148 @@
-"""Full evaluation report on a synthetic survey for the oracle and the simulated thesis detectors.
+"""Evaluation reports on synthetic surveys for the oracle and the simulated thesis detectors.
 
-usage: .venv/bin/python bench/accuracy.py [--survey /tmp/syn_standard] [--out /tmp/syn_standard-report]
-Detections are generated with `reeflift synth detections` when the files are missing; without that command
-the survey's annotations serve as the oracle set only.
+One survey (as before):
+    .venv/bin/python bench/accuracy.py --survey DIR [--out OUT]
+Held-out seeds (mean +- sd over surveys never used for tuning):
+    .venv/bin/python bench/accuracy.py --preset standard --seeds 3 [--root var] [--out OUT]
+
+Method parameters are frozen in code (core.lifting defaults; nothing here overrides them). The tuning
+seed is TUNING_SEED (consensus parameters were chosen on `standard` seed 0, the detector profiles
+calibrated on `small` seed 0): --seeds N uses seeds 1..N, and refuses the tuning seed. Surveys missing
+under --root are generated with `reeflift synth`, detections with `reeflift synth detections` (seed =
+the survey's seed). A survey without a test split is refused (reeflift evaluate's rule).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 PROFILES = ("oracle", "thesis-retinanet", "thesis-faster-rcnn")
+TUNING_SEED = 0
+# the figures the held-out table reports per row (percent, except counts)
+KEYS = ("map_2d", "map_3d", "map_3d_occl", "ap3d_iou25", "ap3d_iou50", "count_error", "n_pred", "n_true")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--survey", default="/tmp/syn_standard")
-    ap.add_argument("--out", default=None)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-plots", action="store_true")
-    args = ap.parse_args(argv)
-    from core.boxes import Detections2D
-    from core.evaluation.report import run_evaluation
+def _run(cmd: list[str]) -> None:
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed: {r.stderr.strip()[-400:]}")
+
+
+def detection_sets(survey, survey_dir: Path, out: Path, seed: int, errors: str) -> dict:
     from core.io.coco import read_coco_results
-    from core.survey import load_survey
 
-    survey_dir = Path(args.survey)
-    out = Path(args.out or f"{survey_dir}-report")
-    out.mkdir(parents=True, exist_ok=True)
-    survey = load_survey(survey_dir)
-    sets: dict[str, Detections2D] = {}
+    sets = {}
     for prof in PROFILES:
         f = out / f"{prof}.json"
         if not f.exists():
-            cmd = [sys.executable, "-m", "reeflift", "synth", "detections", str(survey_dir), "--profile", prof,
-                   "--seed", str(args.seed), "--out", str(f)]
-            r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-            if r.returncode != 0:
-                print(f"[{prof}] could not generate detections: {r.stderr.strip()[-300:]}")
-                continue
+            _run([sys.executable, "-m", "reeflift", "synth", "detections", str(survey_dir), "--profile", prof,
+                  "--seed", str(seed), "--errors", errors, "--out", str(f)])
         sets[prof] = read_coco_results(f, survey.annotations)
-    if "oracle" not in sets and survey.annotations is not None:
-        sets["oracle"] = survey.annotations.boxes_for()
-    run_evaluation(survey, sets, out, plots=not args.no_plots, progress=print)
-    print((out / "report.md").read_text())
+    return sets
+
+
+def evaluate_one(survey_dir: Path, out: Path, seed: int, errors: str, taus, methods, plots: bool) -> dict:
+    from core.evaluation.protocol import evaluation_images
+    from core.evaluation.report import run_evaluation
+    from core.survey import load_survey
+    from reeflift.commands.lifting import finish_report
+
+    out.mkdir(parents=True, exist_ok=True)
+    survey = load_survey(survey_dir)
+    image_ids, in_sample = evaluation_images(survey)
+    sets = detection_sets(survey, survey_dir, out, seed, errors)
+    report = run_evaluation(survey, sets, out, methods=methods, taus=taus, plots=plots, progress=print, ceiling=False)
+    return finish_report(out, report, survey, image_ids, in_sample)
+
+
+def _key(row: dict) -> tuple:
+    return row["detections"], row["method"], row["tau_merge"]
+
+
+def summarize(reports: dict[int, dict]) -> list[dict]:
+    """Rows (detections, method, tau) with mean and sd over seeds of every KEYS figure."""
+    by: dict[tuple, list[dict]] = {}
+    for rep in reports.values():
+        for r in rep["rows"]:
+            by.setdefault(_key(r), []).append(r)
+    out = []
+    for k, rows in by.items():
+        s = {"detections": k[0], "method": k[1], "tau_merge": k[2], "n_seeds": len(rows)}
+        for key in KEYS:
+            v = np.array([r[key] for r in rows if r.get(key) is not None], dtype=np.float64)
+            s[key] = float(v.mean()) if len(v) else None
+            s[f"{key}_sd"] = float(v.std(ddof=1)) if len(v) > 1 else (0.0 if len(v) else None)
+        out.append(s)
+    return out
+
+
+def _pm(r: dict, key: str, nd: int = 1) -> str:
+    if r.get(key) is None:
+        return "-"
+    return f"{r[key]:.{nd}f} +- {r[key + '_sd']:.{nd}f}"
+
+
+def summary_markdown(summary: list[dict], seeds: list[int], preset: str, errors: str) -> str:
+    lines = [f"Held-out seeds {', '.join(map(str, seeds))} of `{preset}` (tuning seed {TUNING_SEED} not among them), "
+             f"detector errors `{errors}`; mean +- sd over seeds.", "",
+             "| detections | method | tau | mAP_2D | mAP_3D | mAP_3D occl | AP3D@0.25 | AP3D@0.5 | count err % | n_pred / n_true |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in summary:
+        tau = "-" if r["tau_merge"] is None else r["tau_merge"]
+        lines.append(f"| {r['detections']} | {r['method']} | {tau} | {_pm(r, 'map_2d')} | {_pm(r, 'map_3d')} | "
+                     f"{_pm(r, 'map_3d_occl')} | {_pm(r, 'ap3d_iou25')} | {_pm(r, 'ap3d_iou50')} | {_pm(r, 'count_error')} | "
+                     f"{r['n_pred']:.0f} / {r['n_true']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--survey", default=None, help="one survey folder (the single-survey report)")
+    ap.add_argument("--preset", default="standard", choices=("tiny", "small", "standard"))
+    ap.add_argument("--seeds", type=int, default=None, help="held-out seeds 1..N (never the tuning seed)")
+    ap.add_argument("--seed-list", default=None, help="explicit held-out seeds, comma-separated")
+    ap.add_argument("--root", default=str(ROOT / "var"), help="where surveys PRESET{seed} live or are generated")
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--seed", type=int, default=0, help="detection seed of --survey")
+    ap.add_argument("--errors", default="realistic", choices=("realistic", "independent"))
+    ap.add_argument("--taus", default="0.4,0.6,0.8")
+    ap.add_argument("--methods", default="base,refine1,refine2,consensus")
+    ap.add_argument("--no-plots", action="store_true")
+    args = ap.parse_args(argv)
+    taus = tuple(float(t) for t in args.taus.split(","))
+    methods = tuple(args.methods.split(","))
+    if args.survey:
+        survey_dir = Path(args.survey)
+        out = Path(args.out or f"{survey_dir}-report")
+        evaluate_one(survey_dir, out, args.seed, args.errors, taus, methods, not args.no_plots)
+        print((out / "report.md").read_text())
+        return 0
+    seeds = [int(s) for s in args.seed_list.split(",")] if args.seed_list else list(range(1, (args.seeds or 3) + 1))
+    if TUNING_SEED in seeds:
+        print(f"seed {TUNING_SEED} is the tuning seed: held-out figures must not use it", file=sys.stderr)
+        return 2
+    root = Path(args.root)
+    out = Path(args.out or root / f"heldout-{args.preset}")
+    reports = {}
+    for s in seeds:
+        survey_dir = root / f"{args.preset}{s}"
+        if not (survey_dir / "annotations.json").exists():
+            _run([sys.executable, "-m", "reeflift", "synth", "--preset", args.preset, "--seed", str(s), "--out",
+                  str(survey_dir), "--quiet"])
+        reports[s] = evaluate_one(survey_dir, out / f"seed{s}", s, args.errors, taus, methods, not args.no_plots)
+    summary = summarize(reports)
+    md = summary_markdown(summary, seeds, args.preset, args.errors)
+    (out / "summary.json").write_text(json.dumps({"preset": args.preset, "seeds": seeds, "tuning_seed": TUNING_SEED,
+                                                  "errors": args.errors, "rows": summary}, indent=1))
+    (out / "summary.md").write_text(md)
+    print(md)
     return 0
 
 

@@ -351,3 +351,13 @@ def test_independent_errors_are_the_old_model(survey):
     b = simulate_detections(survey, INDEPENDENT_PROFILES["thesis-retinanet"], 3)
     np.testing.assert_array_equal(a.boxes, b.boxes)
     assert PROFILES["thesis-retinanet"].persistent_share > 0 and INDEPENDENT_PROFILES["thesis-retinanet"].loose == 0
+
+
+def test_no_images_writes_the_same_annotations(tiny, tmp_path):
+    from dataclasses import replace
+
+    out, _ = tiny
+    generate_survey(replace(preset("tiny"), images=False), 0, tmp_path, progress=False)
+    assert not list((tmp_path / "images").glob("*.jpg"))
+    for f in ("annotations.json", "split.json", "truth/distractors.json", "truth/colonies.json"):
+        assert (tmp_path / f).read_bytes() == (out / f).read_bytes(), f

@@ -54,6 +54,7 @@ class SynthConfig:
     split: str = "area"                               # "area": held out by area; "portions": the thesis's split
     test_area: str = "half"                           # "area" split: the last plot's far "half", or the whole "plot"
     # -- images ----------------------------------------------------------------------------------------
+    images: bool = True                               # False: annotations only, no JPEGs (lifting benchmarks)
     jpeg_quality: int = 90
     sensor_noise: float = 0.012                       # std of additive sensor noise (0..1 scale)
     min_box_pixels: int = 30

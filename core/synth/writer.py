@@ -309,11 +309,15 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
         for i, cam in enumerate(_progress(cams, len(cams), progress, f"synth {cfg.name}: rendering")):
             image_id = i + 1
             tr = time.perf_counter()
-            rgb, fids = renderer.render(cam, component_rng(seed, _RENDER, i))
-            render_s += time.perf_counter() - tr
-            pixels += rgb.shape[0] * rgb.shape[1]
             name = cam.label + ".jpg"
-            pending.append(pool.submit(lambda a, p: p.write_bytes(encode_jpeg(a, cfg.jpeg_quality)), rgb, out / "images" / name))
+            if cfg.images:
+                rgb, fids = renderer.render(cam, component_rng(seed, _RENDER, i))
+                pending.append(pool.submit(lambda a, p: p.write_bytes(encode_jpeg(a, cfg.jpeg_quality)), rgb,
+                                           out / "images" / name))
+            else:  # the instance map only: the same rays as the renderer's
+                fids = renderer.caster.render_face_ids(cam)
+            render_s += time.perf_counter() - tr
+            pixels += cam.width * cam.height
             images.append({"id": image_id, "file_name": name, "width": cam.width, "height": cam.height})
             inst = colony_lut[fids].ravel()
             seen.append(np.flatnonzero(np.bincount(inst[inst >= 0], minlength=1)))

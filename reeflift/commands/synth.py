@@ -35,6 +35,8 @@ def _add_generate_args(p: argparse.ArgumentParser, required: bool) -> None:
     k.add_argument("--sfm", choices=("realistic", "ideal"), default=None,
                    help="realistic (small, standard): pose and scale error, holes and overhangs, an oblique strip "
                         "per plot; ideal: mesh.ply and cameras.xml are the exact reef and poses")
+    k.add_argument("--no-images", dest="images", action="store_false", default=None,
+                   help="write no JPEGs (annotations from the instance maps only; enough to lift and evaluate)")
     k.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -70,6 +72,7 @@ def _generate(args) -> int:
         "pose_noise_deg": args.pose_noise_deg, "pose_noise_m": args.pose_noise_m, "coarse": args.coarse,
         "image_size": tuple(args.image_size) if args.image_size else None, "sensor_noise": args.sensor_noise,
         "split": args.split, "test_area": args.test_area, "sfm": args.sfm,
+        "images": args.images,
     }
     cfg = preset(args.preset, **over)
     if args.colony_scale is not None:
