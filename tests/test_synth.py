@@ -361,3 +361,14 @@ def test_no_images_writes_the_same_annotations(tiny, tmp_path):
     assert not list((tmp_path / "images").glob("*.jpg"))
     for f in ("annotations.json", "split.json", "truth/distractors.json", "truth/colonies.json"):
         assert (tmp_path / f).read_bytes() == (out / f).read_bytes(), f
+
+
+def test_calibration_fixture_simulates_like_the_survey(tiny):
+    from core.synth.detections import calibration_fixture, fixture_holder
+
+    out, _ = tiny
+    fx = json.loads(json.dumps(calibration_fixture(out)))  # survives JSON
+    for prof in ("thesis-retinanet", "thesis-faster-rcnn"):
+        a, b = ap_table(fixture_holder(fx), prof, 3), ap_table(out, prof, 3)
+        assert a["map"] == b["map"] and a["ap"].keys() == b["ap"].keys()
+        np.testing.assert_array_equal(list(a["ap"].values()), list(b["ap"].values()))  # NaN: no test truth

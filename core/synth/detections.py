@@ -361,6 +361,39 @@ class _Holder:
     distractors: dict | None = None
 
 
+def calibration_fixture(survey_dir, split: str = "test") -> dict:
+    """What simulating detections on one split needs, without the rest of the survey: the split's images
+    and annotations, the split, and the distractors (their boxes in those images; per-patch view counts,
+    image count and class box medians of the whole survey). Plain JSON; `fixture_holder` reads it back."""
+    ann, sp, dis = _load(survey_dir)
+    ids = set(image_ids_of(ann, sp, split))
+    if dis is None:
+        dis = {"patches": [], "boxes": [], "class_box_median": {}}
+    counts = np.bincount([int(b["patch_id"]) for b in dis["boxes"]], minlength=len(dis["patches"]))
+    med = dis.get("class_box_median") or {}
+    if not med:
+        allb = ann.boxes_for()
+        wh = allb.boxes[:, 2:] - allb.boxes[:, :2]
+        med = {str(c): np.median(wh[allb.class_ids == c], axis=0).tolist() for c in np.unique(allb.class_ids)}
+    return {
+        "images": [im for im in ann.images if int(im["id"]) in ids],
+        "categories": ann.categories,
+        "annotations": [a for a in ann.annotations if int(a["image_id"]) in ids],
+        "split": {split: list(sp[split])},
+        "distractors": {"patches": [{**p, "n_views": int(p.get("n_views", counts[int(p["id"])]))} for p in dis["patches"]],
+                        "boxes": [b for b in dis["boxes"] if int(b["image_id"]) in ids],
+                        "class_box_median": med, "n_images": int(dis.get("n_images", len(ann.images)))},
+    }
+
+
+def fixture_holder(fixture: dict) -> "_Holder":
+    """A survey stand-in for simulate_detections / ap_table from a `calibration_fixture` dict."""
+    from core.io.coco import CocoDataset
+
+    ann = CocoDataset(images=fixture["images"], categories=fixture["categories"], annotations=fixture["annotations"])
+    return _Holder(ann, fixture["split"], fixture["distractors"])
+
+
 def calibrate(survey_or_dir, target_ap, seed: int = 0, split: str = "test", rounds: int = 3, steps: int = 14,
               base: Profile | None = None) -> tuple[float, ...]:
     """Per-class difficulty (7,) such that each class's AP_2D on `split` matches target_ap (7,) (0-100).
