@@ -115,6 +115,7 @@ def main(argv=None) -> int:
     ap.add_argument("--taus", default="0.4,0.6,0.8")
     ap.add_argument("--methods", default="base,refine1,refine2,consensus")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--reuse", action="store_true", help="use a seed's existing report.json (seeds run in parallel)")
     args = ap.parse_args(argv)
     taus = tuple(float(t) for t in args.taus.split(","))
     methods = tuple(args.methods.split(","))
@@ -136,6 +137,10 @@ def main(argv=None) -> int:
         if not (survey_dir / "annotations.json").exists():
             _run([sys.executable, "-m", "reeflift", "synth", "--preset", args.preset, "--seed", str(s), "--out",
                   str(survey_dir), "--quiet"])
+        done = out / f"seed{s}" / "report.json"
+        if args.reuse and done.exists():
+            reports[s] = json.loads(done.read_text())
+            continue
         reports[s] = evaluate_one(survey_dir, out / f"seed{s}", s, args.errors, taus, methods, not args.no_plots)
     summary = summarize(reports)
     md = summary_markdown(summary, seeds, args.preset, args.errors)

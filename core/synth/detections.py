@@ -20,7 +20,7 @@ Realistic errors add what a real detector does across the views of one survey:
   (`truth/distractors.json`: a sponge, a shadow, a rubble pile), each taken for one class and fired on
   in many of the views that show it, with a confident score of its own;
 - loose boxes: each side pushed out into the background by |N(0, loose)| of the box size;
-- large colonies fragmented more often (2-3 boxes over `split_size` of the image);
+- large colonies fragmented into 2-3 boxes (as in the independent model);
 - colonies cut by the image border are missed more often and boxed short of the border;
 - a share of colonies (`colony_confusion`) is taken for one similar class in most of their views.
 """
@@ -81,11 +81,14 @@ THESIS_AP2D = {
 
 # What a real detector does beyond independent errors; magnitudes are model choices (no published rates
 # of box fragmentation, look-alike or per-colony confusion were found: docs/synth.md).
-REALISTIC = dict(persistent_share=0.5, loose=0.08, split_prob=0.45, split_size=0.4, border_miss=1.5, border_cut=0.5,
-                 colony_confusion=0.12)
-# Calibrated per-class difficulty of the realistic thesis profiles (see calibrate()).
-THESIS_RETINANET_REALISTIC = THESIS_RETINANET
-THESIS_FASTER_RCNN_REALISTIC = THESIS_FASTER_RCNN
+# Fragmenting large colonies (split_prob, split_size) is shared with the independent model: more of it caps
+# A. palmata's AP below the thesis's 87 at any difficulty.
+REALISTIC = dict(persistent_share=0.5, loose=0.08, border_miss=1.5, border_cut=0.5, colony_confusion=0.08)
+# Calibrated per-class difficulty of the realistic thesis profiles: `bench/calibrate_detectors.py` on the
+# test split of `reeflift synth --preset small --seed 0` (the tuning seed; detections seed 0), then a
+# search of single classes for the smallest largest miss (tests/test_detector_calibration.py).
+THESIS_RETINANET_REALISTIC = (0.0, 0.23, 0.38, 0.2, 0.21, 0.3, 0.02)
+THESIS_FASTER_RCNN_REALISTIC = (0.09, 0.76, 0.2, 0.44, 0.34, 0.46, 0.06)
 
 ERRORS = ("realistic", "independent")
 PROFILES: dict[str, Profile | None] = {
@@ -394,30 +397,29 @@ def fixture_holder(fixture: dict) -> "_Holder":
     return _Holder(ann, fixture["split"], fixture["distractors"])
 
 
-def calibrate(survey_or_dir, target_ap, seed: int = 0, split: str = "test", rounds: int = 3, steps: int = 14,
+def calibrate(survey_or_dir, target_ap, seed: int = 0, split: str = "test", rounds: int = 2, grid: int = 41,
               base: Profile | None = None) -> tuple[float, ...]:
-    """Per-class difficulty (7,) such that each class's AP_2D on `split` matches target_ap (7,) (0-100).
+    """Per-class difficulty (7,) such that each class's AP_2D on `split` comes closest to target_ap (7,) (0-100).
 
-    Bisection per class on [0, 2] with the other classes held, repeated `rounds` times (class confusion
-    couples the classes weakly)."""
+    Per class, with the other classes held: the best of `grid` difficulties on [0, 2], then the best of 11
+    within +-0.05 of it; repeated `rounds` times (class confusion couples the classes weakly). A search,
+    not a bisection: with few colonies per class the AP is not monotone in the difficulty."""
     ann, sp, dis = _load(survey_or_dir)
     holder = _Holder(ann, sp, dis)
     base = base or Profile()
     d = np.full(N_CLASSES, 0.4)
+
+    def err(c: int, v: float) -> float:
+        d[c] = v
+        ap = ap_table(holder, replace(base, difficulty=tuple(d)), seed, split)["ap"][c + 1]
+        return abs(ap - target_ap[c]) if np.isfinite(ap) else np.inf
+
     for _ in range(rounds):
         for c in range(N_CLASSES):
-            lo, hi = 0.0, 2.0
-            for _ in range(steps):
-                mid = 0.5 * (lo + hi)
-                d[c] = mid
-                ap = ap_table(holder, replace(base, difficulty=tuple(d)), seed, split)["ap"][c + 1]
-                if not np.isfinite(ap):
-                    break
-                if ap > target_ap[c]:
-                    lo = mid
-                else:
-                    hi = mid
-            d[c] = round(0.5 * (lo + hi), 3)
+            coarse = np.linspace(0.0, 2.0, grid)
+            best = coarse[int(np.argmin([err(c, v) for v in coarse]))]
+            fine = np.clip(best + np.linspace(-0.05, 0.05, 11), 0.0, 2.0)
+            d[c] = round(float(fine[int(np.argmin([err(c, v) for v in fine]))]), 4)
     return tuple(float(v) for v in d)
 
 

@@ -349,7 +349,7 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
 
     n_classes_present = sorted({c.class_id for c in reef.colonies})
     stats = {
-        "n_faces": int(reef.mesh.n_faces), "n_vertices": int(reef.mesh.n_vertices),
+        "n_faces": int(rec_mesh.n_faces), "n_vertices": int(rec_mesh.n_vertices), "n_true_faces": int(reef.mesh.n_faces),
         "n_render_faces": int(reef.render_mesh.n_faces), "n_colonies": len(reef.colonies),
         "colonies_per_class": {vocab.name(c): sum(1 for q in reef.colonies if q.class_id == c) for c in vocab.ids},
         "n_touching": sum(1 for c in reef.colonies if c.touching >= 0),
