@@ -64,6 +64,8 @@ class LiftParams(_Params):
     method: LiftMethod = DEFAULT_METHOD
     tau_merge: float = Field(DEFAULT_TAU, gt=0, le=1, description="merge threshold of the thesis methods")
     overlap: Literal["iou", "ios"] | None = Field(None, description="merge overlap measure (default iou)")
+    in_sample: bool = Field(False, description="score every image when the survey has no test split (the report "
+                                                "says in_sample: true); without it such a survey is not scored")
     consensus: Annotated[dict[str, Any], AfterValidator(_consensus_options)] | None = Field(
         None, description="core.lifting.consensus.ConsensusParams fields, e.g. {\"grid\": 16}")
 

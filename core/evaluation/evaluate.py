@@ -45,26 +45,39 @@ def scope_line(scope: dict) -> str:
             f"{scope['n_eval_images']} images scored (split: {scope['split']}).")
 
 
+def _reference_markdown(ref: dict) -> str:
+    keys = ("map_3d", "map_3d_allpoint", "map_3d_occl", "ap3d_iou25", "ap3d_iou50")
+    cell = lambda k: f"{ref[k]:.2f} +- {ref[k + '_sd']:.2f}" if ref.get(k) is not None else "-"  # noqa: E731
+    return "\n".join(["", f"## Truth reference (true colonies, random distinct scores, {ref['n_draws']} draws)", "",
+                      "Not a ceiling: a method that ranks better than a random order can score above it.", "",
+                      "| " + " | ".join(keys) + " |", "|" + "---|" * len(keys),
+                      "| " + " | ".join(cell(k) for k in keys) + " |", ""])
+
+
 def evaluate_survey(survey, detection_sets: dict[str, Detections2D], out_dir, methods: Sequence[str] = METHODS,
                     taus: Sequence[float] = THESIS_TAUS, overlap: str | None = None, lift_scope: str = "test",
                     plots: bool = True, n_overlays: int = 3, progress: Callable[[str], None] | None = None,
-                    ceiling: bool = True, consensus_params=None,
+                    reference: bool = True, in_sample: bool = False, consensus_params=None,
                     fpointnet_checkpoint: str | Path | None = None, fpointnet_taus: Sequence[float] = (0.5,),
                     extra_rows: Sequence[dict] = (), should_cancel: Callable[[], bool] | None = None) -> dict:
     """Run every method x tau on every detection set; write report.json, report.md and PNGs to out_dir.
 
     lift_scope "test": lift only the detections of the evaluation (test) images, as the thesis did;
-    "all": lift every detection. ceiling: add a row scoring the true colonies themselves (synthetic
-    surveys), the best any method can get under each protocol. fpointnet_checkpoint: add Frustum
+    "all": lift every detection. Images scored: the survey's test split; without one the evaluation refuses
+    (InputError naming split.json) unless `in_sample`, when every image is scored and the report and each row
+    say `in_sample: true` (and report.md warns at its top). reference: add the truth reference row (the true
+    colonies with random distinct scores, mean and sd over draws; synthetic surveys). fpointnet_checkpoint: add Frustum
     PointNet rows (method "fpointnet", one per tau in fpointnet_taus; the thesis merged at 0.5).
     consensus_params: core.lifting.consensus.ConsensusParams (None: defaults). extra_rows: rows scored
     elsewhere (e.g. the worker's whole-survey row), each naming its own scope, appended as they are.
     Returns the report dict (as written to report.json)."""
     from core.pipeline import run_pipeline
 
+    from core.evaluation.protocol import IN_SAMPLE_WARNING, evaluation_images
+
+    image_ids, in_sample = evaluation_images(survey, in_sample)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    image_ids = eval_image_ids(survey)
     rows, timings, curves, overlay_sets = [], {}, {}, {}
     scopes = {}
     for name, dets in detection_sets.items():
@@ -98,24 +111,28 @@ def evaluate_survey(survey, detection_sets: dict[str, Detections2D], out_dir, me
             rows += fp_rows
             if progress:
                 progress(f"{name} fpointnet: mAP_3D {[r.get('map_3d') for r in fp_rows]}")
-    if ceiling and survey.truth is not None and survey.annotations is not None:
-        from core.evaluation.truth3d import truth_colonies
+    reference_md = ""
+    if reference and survey.truth is not None and survey.annotations is not None:
+        from core.evaluation.truth3d import truth_reference
 
-        ids = survey.annotations.colony_ids(image_ids)
-        cols = truth_colonies(survey.truth, np.unique(ids[ids >= 0]))
-        rows.append(evaluate_colonies(survey, cols, "truth", "truth (ceiling)", None, image_ids=image_ids,
-                                      extra={"lift_scope": "none (true colonies)", "n_lifted_images": 0,
-                                             "n_eval_images": len(image_ids), "split": evaluation_split(survey)}))
+        ref = truth_reference(survey, image_ids)
+        ref.update({"lift_scope": "none (true colonies)", "n_lifted_images": 0, "n_eval_images": len(image_ids),
+                    "split": evaluation_split(survey)})
+        rows.append(ref)
+        reference_md = _reference_markdown(ref)
     rows += [dict(r) for r in extra_rows]
+    for row in rows:
+        row["in_sample"] = bool(in_sample)
     thesis = thesis_tables()
     class_names = list(survey.vocabulary.names)
     first = next(iter(scopes.values()), {"lift_scope": lift_scope, "n_lifted_images": 0,
                                          "n_eval_images": len(image_ids), "split": evaluation_split(survey)})
     scope = dict(first, line=scope_line(first))
     report = {"scope": scope, "survey": str(survey.root), "n_eval_images": len(image_ids), "lift_scope": lift_scope,
-              "rows": rows, "thesis_tables": "core/evaluation/thesis_tables.json"}
+              "in_sample": bool(in_sample), "rows": rows, "thesis_tables": "core/evaluation/thesis_tables.json"}
     (out_dir / "report.json").write_text(json.dumps(report, indent=1))
-    (out_dir / "report.md").write_text(markdown_report(rows, thesis, class_names, timings, scope=scope))
+    md = markdown_report(rows, thesis, class_names, timings, scope=scope) + reference_md
+    (out_dir / "report.md").write_text((f"> {IN_SAMPLE_WARNING}\n\n" if in_sample else "") + md)
     if plots:
         from core.evaluation.plots import overlay_figures, pr_curve_figures
 

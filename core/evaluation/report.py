@@ -155,21 +155,24 @@ def markdown_report(rows: list[dict], thesis: dict | None, class_names: list[str
             if thesis and tkey and r["method"] in THESIS_METHOD and str(r["tau_merge"]) in thesis["table_3_3_ap_per_class"][tkey]:
                 vals = thesis["table_3_3_ap_per_class"][tkey][str(r["tau_merge"])][THESIS_METHOD[r["method"]]]
                 out.append(f"| thesis {tkey} | {r['tau_merge']} | {metric} | " + " | ".join(_f(v) for v in vals) + " |")
-    ceil = next((r for r in rows if r["detections"] == "truth"), None)
+    ref = next((r for r in rows if r["detections"] == "truth"), None)
     cons_rows = [r for r in rows if r["method"] == "consensus"]
     if cons_rows:
         out += ["", "## Consensus against its goals", "",
-                "Goals: mAP_3D >= 90 (oracle) and >= 0.9 x mAP_2D; AP3D@0.25 >= 80 (oracle); count within 10%."
-                + (f" Ceiling (the true colonies scored as predictions): mAP_3D {_f(ceil.get('map_3d'))}, "
-                   f"occl {_f(ceil.get('map_3d_occl'))}, AP3D@0.25 {_f(ceil.get('ap3d_iou25'))}." if ceil else ""), "",
-                "| detections | mAP_2D | mAP_3D | mAP_3D / mAP_2D | mAP_3D / ceiling | mAP_3D occl | AP3D@0.25 | count err % |",
-                "|---|---|---|---|---|---|---|---|"]
+                "Goals (held-out seeds): with thesis-retinanet boxes mAP_3D >= 0.9 x mAP_2D, count within 10 %, "
+                "AP3D@0.5 >= 55; with oracle boxes AP3D@0.5 >= 70 and occlusion-aware mAP_3D >= 0.9 x the truth "
+                "reference."
+                + (f" Truth reference (the true colonies with random distinct scores; not a ceiling): occl "
+                   f"{_f(ref.get('map_3d_occl'))}, AP3D@0.5 {_f(ref.get('ap3d_iou50'))}." if ref else ""), "",
+                "| detections | mAP_2D | mAP_3D | mAP_3D / mAP_2D | mAP_3D occl | occl / reference | AP3D@0.25 | "
+                "AP3D@0.5 | count err % |",
+                "|---|---|---|---|---|---|---|---|---|"]
         for r in cons_rows:
-            m2, m3 = r.get("map_2d"), r.get("map_3d")
+            m2, m3, occl = r.get("map_2d"), r.get("map_3d"), r.get("map_3d_occl")
             rat = f"{m3 / m2:.2f}" if m2 and m3 is not None else "-"
-            rc = f"{m3 / ceil['map_3d']:.2f}" if ceil and ceil.get("map_3d") and m3 is not None else "-"
-            out.append(f"| {r['detections']} | {_f(m2)} | {_f(m3)} | {rat} | {rc} | {_f(r.get('map_3d_occl'))} | "
-                       f"{_f(r.get('ap3d_iou25'))} | {_f(r.get('count_error'))} |")
+            rr = f"{occl / ref['map_3d_occl']:.2f}" if ref and ref.get("map_3d_occl") and occl is not None else "-"
+            out.append(f"| {r['detections']} | {_f(m2)} | {_f(m3)} | {rat} | {_f(occl)} | {rr} | "
+                       f"{_f(r.get('ap3d_iou25'))} | {_f(r.get('ap3d_iou50'))} | {_f(r.get('count_error'))} |")
     if timings:
         out += ["", "## Timings (s)", ""] + [f"- {k}: {v:.2f}" for k, v in timings.items()]
     if thesis is None:

@@ -22,15 +22,17 @@ from core.cameras import Camera
 from core.mesh import Mesh
 from core.synth import colonies as colmod
 from core.synth.labels import noisy_labels
-from core.synth.presets import SynthConfig, preset
+from core.synth import sfm as sfmmod
+from core.synth.distractors import patch_lut, place_distractors
+from core.synth.presets import SynthConfig, preset, sfm_settings
 from core.synth.render import Renderer, encode_jpeg, face_appearance, instance_boxes
-from core.synth.survey_plan import chunk_transform, footprint, gopro_intrinsics, lawnmower, perturb_poses
+from core.synth.survey_plan import chunk_transform, footprint, gopro_intrinsics, lawnmower, oblique_strip, perturb_poses
 from core.synth.terrain import make_terrain
 from core.synth.truth import colony_records
 from core.vocabulary import Vocabulary
 
 # component keys of the per-component random generators
-_TERRAIN, _COLONIES, _CAMERAS, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE = range(1, 10)
+_TERRAIN, _COLONIES, _CAMERAS, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE, _SCALE, _DISTRACT, _OBLIQUE = range(1, 13)
 
 
 def component_rng(seed: int, *keys: int) -> np.random.Generator:
@@ -129,6 +131,10 @@ def plan_survey(cfg: SynthConfig, seed: int, reef: Reef) -> tuple[list[Camera], 
     for p, (terrain, b) in enumerate(zip(reef.terrains, reef.plot_bounds)):
         cs = lawnmower(component_rng(seed, _CAMERAS, p), b, terrain.height, intr, cfg.altitude, cfg.forward_overlap,
                        cfg.side_overlap, cfg.tilt_deg, cfg.pitch_bias_deg, label_prefix=f"P{p + 1}_")
+        oblique = sfm_settings(cfg)["oblique_deg"]
+        if oblique > 0:
+            cs += oblique_strip(component_rng(seed, _OBLIQUE, p), b, terrain.height, intr, cfg.altitude,
+                                cfg.forward_overlap, oblique, f"P{p + 1}_", len(cs) + 1)
         order = sorted(range(len(cs)), key=lambda i: (cs[i].center[0], cs[i].label))
         n_train = int(round(cfg.train_fraction * len(cs)))
         for rank, i in enumerate(order):
@@ -137,6 +143,57 @@ def plan_survey(cfg: SynthConfig, seed: int, reef: Reef) -> tuple[list[Camera], 
         plot_of.extend([p] * len(cs))
     split = {k: sorted(v) for k, v in split.items()}
     return cams, split, plot_of
+
+
+def test_area(cfg: SynthConfig, plot_bounds: list) -> tuple[float, float, float, float]:
+    """The held-out area (xmin, ymin, xmax, ymax) of an "area" split: the last plot, or its far half along x."""
+    if cfg.test_area not in ("half", "plot"):
+        raise ValueError(f"test_area must be 'half' or 'plot', not {cfg.test_area!r}")
+    x0, y0, x1, y1 = plot_bounds[-1]
+    if cfg.test_area == "half":
+        x0 = 0.5 * (x0 + x1)
+    return x0, y0, x1, y1
+
+
+def area_split(cams: list[Camera], seen: list[np.ndarray], area: tuple[float, float, float, float]
+               ) -> tuple[dict[str, list[str]], list[str]]:
+    """A split held out by area: test = the images whose camera centre lies over `area`; their colonies
+    (every colony with a pixel in a test image) are the test colonies; train = the images that show none
+    of them. The rest (images outside the area that see a test colony) are left out of both.
+
+    seen : per camera, (K,) int64 ids of the colonies with at least one pixel in its image.
+    Returns ({"train": names, "test": names}, buffer names)."""
+    x0, y0, x1, y1 = area
+    is_test = [bool(x0 <= c.center[0] <= x1 and y0 <= c.center[1] <= y1) for c in cams]
+    test_colonies = set()
+    for t, s in zip(is_test, seen):
+        if t:
+            test_colonies.update(int(v) for v in s)
+    split = {"train": [], "test": []}
+    buffer = []
+    for cam, t, s in zip(cams, is_test, seen):
+        name = cam.label + ".jpg"
+        if t:
+            split["test"].append(name)
+        elif test_colonies.isdisjoint(int(v) for v in s):
+            split["train"].append(name)
+        else:
+            buffer.append(name)
+    return {k: sorted(v) for k, v in split.items()}, sorted(buffer)
+
+
+def distractors_record(patches: list[dict], boxes: list[dict], annotations: list[dict], n_images: int) -> dict:
+    """truth/distractors.json: the look-alike patches (with the number of images showing each), their boxes
+    per image, each class's median annotation box (w, h) in px (the false positives' typical size) and the
+    number of images: what a simulated detector needs besides the annotations."""
+    by_class: dict[int, list] = {}
+    for a in annotations:
+        by_class.setdefault(int(a["category_id"]), []).append(a["bbox"][2:])
+    med = {str(c): [float(v) for v in np.median(np.array(wh, float), axis=0)] for c, wh in sorted(by_class.items())}
+    views = np.bincount([b["patch_id"] for b in boxes], minlength=len(patches)) if boxes else np.zeros(len(patches), int)
+    return {"patches": [{"id": p["id"], "center": p["center"], "radius": p["radius"], "n_faces": int(len(p["faces"])),
+                         "n_views": int(views[p["id"]])} for p in patches],
+            "boxes": boxes, "class_box_median": med, "n_images": n_images}
 
 
 def _dump(path: Path, obj, indent: int | None = None, exact: bool = False) -> None:
@@ -183,14 +240,33 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     reef = build_reef(cfg, seed)
     timings["reef_s"] = time.perf_counter() - t0
 
+    cams, split, plot_of = plan_survey(cfg, seed, reef)
+    sfm = sfm_settings(cfg)
+
+    # the reconstruction: holes and overhangs where the cameras saw little, a scale error per plot
+    t = time.perf_counter()
+    rec_mesh, kept, sfm_stats = reef.mesh, np.arange(reef.mesh.n_faces), {}
+    if sfm["hole_min_views"] > 0:
+        counts = sfmmod.view_counts(reef.mesh, cams, cfg.view_step)
+        rec_mesh, kept, sfm_stats = sfmmod.holes_and_overhangs(reef.mesh, reef.colony, counts, sfm["hole_min_views"],
+                                                               cfg.overhang_fill)
+    scales = np.ones(cfg.n_plots)
+    if sfm["scale_error"] > 0:
+        e = component_rng(seed, _SCALE).normal(0.0, sfm["scale_error"], cfg.n_plots)
+        scales = 1.0 + np.clip(e, -2 * sfm["scale_error"], 2 * sfm["scale_error"])
+        rec_mesh = Mesh(sfmmod.plot_scale(rec_mesh.vertices, reef.plot_bounds, scales), rec_mesh.faces)
+    sfm_stats["plot_scales"] = [float(v) for v in scales]
+    timings["sfm_s"] = time.perf_counter() - t
+
     # facet labels the pipeline gets
     t = time.perf_counter()
     plot_area = cfg.plot_size[0] * cfg.plot_size[1] * cfg.n_plots
-    pred, lstats = noisy_labels(component_rng(seed, _LABELS), reef.mesh.face_centroids, reef.labels, reef.colony,
+    rec_labels, rec_colony = reef.labels[kept], reef.colony[kept]
+    pred, lstats = noisy_labels(component_rng(seed, _LABELS), rec_mesh.face_centroids, rec_labels, rec_colony,
                                 cfg.label_accuracy, cfg.bleed, cfg.substrate_fp_patches, plot_area)
-    save_mesh(out / "mesh.ply", Mesh(reef.mesh.vertices, reef.mesh.faces, face_labels=pred))
-    np.save(out / "truth" / "face_labels.npy", reef.labels.astype(np.int64))
-    np.save(out / "truth" / "face_colony.npy", reef.colony.astype(np.int64))
+    save_mesh(out / "mesh.ply", Mesh(rec_mesh.vertices, rec_mesh.faces, face_labels=pred))
+    np.save(out / "truth" / "face_labels.npy", rec_labels.astype(np.int64))
+    np.save(out / "truth" / "face_colony.npy", rec_colony.astype(np.int64))
     class_of = {c.id: c.class_id for c in reef.colonies}
     names = {i: vocab.name(i) for i in vocab.ids}
     records = colony_records(reef.mesh, reef.colony, class_of, names)
@@ -202,12 +278,17 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     _dump(out / "truth" / "colonies.json", records, indent=1)
     timings["labels_truth_s"] = time.perf_counter() - t
 
-    # cameras
-    cams, split, plot_of = plan_survey(cfg, seed, reef)
-    xml_cams = perturb_poses(component_rng(seed, _POSE), cams, cfg.pose_noise_deg, cfg.pose_noise_m)
+    # cameras: SfM pose error, and the plot's scale error on the centres
+    xml_cams = perturb_poses(component_rng(seed, _POSE), cams, sfm["pose_noise_deg"], sfm["pose_noise_m"])
+    if sfm["scale_error"] > 0:
+        scaled = []
+        for cam in xml_cams:
+            pose = cam.pose.copy()
+            pose[:3, 3] = sfmmod.plot_scale(pose[:3, 3][None], reef.plot_bounds, scales)[0]
+            scaled.append(cam.with_pose(pose))
+        xml_cams = scaled
     T = chunk_transform(component_rng(seed, _CHUNK))
     write_metashape_xml(out / "cameras.xml", xml_cams, chunk_transform=T, version="1.4.0")
-    _dump(out / "split.json", split, indent=1)
     _dump(out / "truth" / "true_poses.json", {c.label: [float(v) for v in c.pose.ravel()] for c in cams}, exact=True)
 
     # images and annotations
@@ -216,7 +297,11 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
                           reef.render_material)
     renderer = Renderer(reef.render_mesh, app, component_rng(seed, _TEXTURE), cfg.sensor_noise)
     colony_lut = np.append(reef.render_colony, -1)
-    images, annotations = [], []
+    patches = place_distractors(component_rng(seed, _DISTRACT), reef.render_mesh.face_centroids, reef.render_colony,
+                                reef.plot_bounds, cfg.distractor_density)
+    dlut = patch_lut(reef.render_mesh.n_faces, patches)
+    distractor_boxes = []
+    images, annotations, seen = [], [], []
     render_s = 0.0
     pixels = 0
     with ThreadPoolExecutor(max_workers=1) as pool:
@@ -224,12 +309,21 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
         for i, cam in enumerate(_progress(cams, len(cams), progress, f"synth {cfg.name}: rendering")):
             image_id = i + 1
             tr = time.perf_counter()
-            rgb, fids = renderer.render(cam, component_rng(seed, _RENDER, i))
-            render_s += time.perf_counter() - tr
-            pixels += rgb.shape[0] * rgb.shape[1]
             name = cam.label + ".jpg"
-            pending.append(pool.submit(lambda a, p: p.write_bytes(encode_jpeg(a, cfg.jpeg_quality)), rgb, out / "images" / name))
+            if cfg.images:
+                rgb, fids = renderer.render(cam, component_rng(seed, _RENDER, i))
+                pending.append(pool.submit(lambda a, p: p.write_bytes(encode_jpeg(a, cfg.jpeg_quality)), rgb,
+                                           out / "images" / name))
+            else:  # the instance map only: the same rays as the renderer's
+                fids = renderer.caster.render_face_ids(cam)
+            render_s += time.perf_counter() - tr
+            pixels += cam.width * cam.height
             images.append({"id": image_id, "file_name": name, "width": cam.width, "height": cam.height})
+            inst = colony_lut[fids].ravel()
+            seen.append(np.flatnonzero(np.bincount(inst[inst >= 0], minlength=1)))
+            for pid, (x0, y0, x1, y1), npx in instance_boxes(dlut[fids], cfg.min_box_pixels, cfg.min_box_side):
+                distractor_boxes.append({"image_id": image_id, "patch_id": int(pid), "bbox": [x0, y0, x1 - x0, y1 - y0],
+                                         "area": npx})
             for cid, (x0, y0, x1, y1), npx in instance_boxes(colony_lut[fids], cfg.min_box_pixels, cfg.min_box_side):
                 annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": int(class_of[cid]),
                                     "bbox": [x0, y0, x1 - x0, y1 - y0], "area": npx, "iscrowd": 0,
@@ -237,21 +331,33 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
         for f in pending:
             f.result()
     timings["render_s"] = render_s
+    buffer: list[str] = []
+    if cfg.split == "area":
+        split, buffer = area_split(cams, seen, test_area(cfg, reef.plot_bounds))
+        if not split["train"] or not split["test"]:
+            raise ValueError(f"the area split of preset {cfg.name!r} leaves {len(split['train'])} train and "
+                             f"{len(split['test'])} test images: use split='portions' for so small a survey")
+    elif cfg.split != "portions":
+        raise ValueError(f"split must be 'area' or 'portions', not {cfg.split!r}")
+    _dump(out / "split.json", split, indent=1)
     timings["images_s"] = time.perf_counter() - t
     coco = {"info": {"description": f"reeflift synthetic survey, preset {cfg.name}, seed {seed}"},
             "images": images, "categories": vocab.coco_categories(), "annotations": annotations}
     _dump(out / "annotations.json", coco)
+    _dump(out / "truth" / "distractors.json", distractors_record(patches, distractor_boxes, annotations, len(images)))
     timings["total_s"] = time.perf_counter() - t0
 
     n_classes_present = sorted({c.class_id for c in reef.colonies})
     stats = {
-        "n_faces": int(reef.mesh.n_faces), "n_vertices": int(reef.mesh.n_vertices),
+        "n_faces": int(rec_mesh.n_faces), "n_vertices": int(rec_mesh.n_vertices), "n_true_faces": int(reef.mesh.n_faces),
         "n_render_faces": int(reef.render_mesh.n_faces), "n_colonies": len(reef.colonies),
         "colonies_per_class": {vocab.name(c): sum(1 for q in reef.colonies if q.class_id == c) for c in vocab.ids},
         "n_touching": sum(1 for c in reef.colonies if c.touching >= 0),
         "n_images": len(cams), "n_train": len(split["train"]), "n_test": len(split["test"]),
+        "split": cfg.split, "n_buffer": len(buffer), "buffer_images": buffer,
         "n_annotations": len(annotations), "classes_present": n_classes_present,
-        "labels": lstats,
+        "labels": lstats, "sfm": {"mode": cfg.sfm, **sfm, **sfm_stats}, "n_distractors": len(patches),
+        "n_distractor_boxes": len(distractor_boxes),
     }
     meta = {"seed": int(seed), "config": cfg.to_dict(), "stats": _rounded(stats), "chunk_transform": T.tolist(),
             "plot_bounds": [list(b) for b in reef.plot_bounds]}

@@ -206,8 +206,11 @@ def cmd_evaluate(args) -> int:
                             lift_scope=args.lift_scope, plots=not args.no_plots, progress=print,
                             consensus_params=consensus,
                             fpointnet_checkpoint=args.fpointnet,
-                            fpointnet_taus=tuple(float(t) for t in args.fpointnet_tau_merge.split(",")))
+                            fpointnet_taus=tuple(float(t) for t in args.fpointnet_tau_merge.split(",")),
+                            in_sample=args.in_sample)
     print(report["scope"]["line"])
+    if report["in_sample"]:
+        print("warning: in-sample: no test split, every image was scored (the report says in_sample: true)")
     print(f"{len(report['rows'])} rows -> {args.out}/report.json, report.md")
     return 0
 
@@ -238,6 +241,8 @@ def register(subparsers) -> None:
     e.add_argument("--lift-scope", choices=["test", "all"], default="test",
                    help="lift only the test images' detections (thesis) or all")
     e.add_argument("--no-plots", action="store_true")
+    e.add_argument("--in-sample", action="store_true",
+                   help="score all images when the survey has no test split (the report is marked in-sample)")
     e.add_argument("--fpointnet", metavar="CKPT", default=None,
                    help="a Frustum PointNet checkpoint: add its rows (Table 4.2) beside the mesh-based methods")
     e.add_argument("--fpointnet-tau-merge", default="0.5", help="tau_merge for Frustum PointNet (thesis: 0.5)")

@@ -27,6 +27,16 @@ def _add_generate_args(p: argparse.ArgumentParser, required: bool) -> None:
                    help="blobby rods/fans/plumes in mesh.ply (images keep them thin)")
     k.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"))
     k.add_argument("--sensor-noise", type=float)
+    k.add_argument("--split", choices=("area", "portions"), default=None,
+                   help="area: test images over a held-out area whose colonies no training image shows "
+                        "(default except tiny); portions: the thesis's first 82%% of each plot for training")
+    k.add_argument("--test-area", choices=("half", "plot"), default=None,
+                   help="held-out area of --split area: the last plot's far half (default) or the whole plot")
+    k.add_argument("--sfm", choices=("realistic", "ideal"), default=None,
+                   help="realistic (small, standard): pose and scale error, holes and overhangs, an oblique strip "
+                        "per plot; ideal: mesh.ply and cameras.xml are the exact reef and poses")
+    k.add_argument("--no-images", dest="images", action="store_false", default=None,
+                   help="write no JPEGs (annotations from the instance maps only; enough to lift and evaluate)")
     k.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -44,6 +54,9 @@ def register(subparsers) -> None:
     det.add_argument("--seed", type=int, default=0)
     det.add_argument("--out", required=True, help="COCO results file to write")
     det.add_argument("--split", default="all", choices=("all", "train", "test"), help="images to detect on")
+    det.add_argument("--errors", default="realistic", choices=("realistic", "independent"),
+                     help="thesis profiles: realistic errors (persistent look-alike false positives, loose, split "
+                          "and border-cut boxes, per-colony confusion; default) or independent per-image errors")
     det.set_defaults(func=_detections)
     evo = sub.add_parser("evolve", help="a later survey of the same plots: growth, mortality, fission, fusion, "
                                         "recruits, misregistered (truth/transitions.json)")
@@ -86,6 +99,8 @@ def _generate(args) -> int:
         "n_plots": args.n_plots, "label_accuracy": args.label_accuracy, "bleed": args.bleed,
         "pose_noise_deg": args.pose_noise_deg, "pose_noise_m": args.pose_noise_m, "coarse": args.coarse,
         "image_size": tuple(args.image_size) if args.image_size else None, "sensor_noise": args.sensor_noise,
+        "split": args.split, "test_area": args.test_area, "sfm": args.sfm,
+        "images": args.images,
     }
     cfg = preset(args.preset, **over)
     if args.colony_scale is not None:
@@ -97,7 +112,8 @@ def _generate(args) -> int:
     t = stats.pop("timings")
     lab = stats["labels"]
     print(f"wrote {args.out}: {stats['n_faces']} facets, {stats['n_colonies']} colonies, {stats['n_images']} images "
-          f"({stats['n_train']} train / {stats['n_test']} test), {stats['n_annotations']} boxes; "
+          f"({stats['n_train']} train / {stats['n_test']} test / {stats['n_buffer']} in neither, {stats['split']} split), "
+          f"{stats['n_annotations']} boxes; "
           f"colony-facet label accuracy {100 * lab['colony_accuracy']:.1f}%; "
           f"{t['total_s']:.1f} s (rendering {t['render_mpx_per_s']:.1f} Mpx/s)")
     return 0
@@ -107,7 +123,8 @@ def _detections(args) -> int:
     from core.io.coco import write_coco_results
     from core.synth.detections import simulate_detections
 
-    dets = simulate_detections(args.survey, args.profile, args.seed, split=None if args.split == "all" else args.split)
+    dets = simulate_detections(args.survey, args.profile, args.seed, split=None if args.split == "all" else args.split,
+                               errors=args.errors)
     write_coco_results(args.out, dets)
-    print(json.dumps({"profile": args.profile, "detections": len(dets), "out": args.out}))
+    print(json.dumps({"profile": args.profile, "errors": args.errors, "detections": len(dets), "out": args.out}))
     return 0

@@ -83,6 +83,10 @@ def submit_job(survey_id: SurveyId, body: JobCreate, session: SessionDep, key: W
     gaps = missing_for(kind, contents, name, method=getattr(params, "method", None))
     if gaps:
         raise _gap("kind", f"survey {survey.id} lacks what a {kind} job needs: {', '.join(gaps)}", missing=gaps)
+    if kind == "evaluate" and not contents.has("split") and not params.in_sample:
+        raise _gap("params.in_sample", f"survey {survey.id} has no split: an evaluation would score the images "
+                   "detectors trained on; upload split.json, or pass in_sample: true to score every image "
+                   "(the report is then marked in-sample)")
     _check_file_ids(session, survey.id, params)
     params, detects = _resolve_inputs(kind, params, contents, survey.id)
     job = Job(survey_id=survey.id, kind=kind, params=stored(params), state="queued", progress=0.0, log="", attempts=1)

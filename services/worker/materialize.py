@@ -7,12 +7,11 @@ The folder is the layout `core.survey.load_survey` reads (docs/interfaces.md): h
     cameras<suffix>                   the cameras file with its original suffix (.xml, .json, .txt)
     images/NAME                       every uploaded image under its image name
     annotations.json                  COCO instances, when uploaded
-    split.json                        uploaded (kind `split`), else derived: all images in `test`
+    split.json                        when uploaded (without one nothing is scored unless a job asks in_sample)
     truth/face_labels.npy, truth/face_colony.npy, truth/colonies.json   when uploaded
 """
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -115,8 +114,6 @@ def materialize_survey(session: Session, store: LocalFileStore, survey_id: int, 
         link_blob(store, m.files["annotations"].sha256, root / "annotations.json")
     if "split" in m.files:
         link_blob(store, m.files["split"].sha256, root / "split.json")
-    else:
-        (root / "split.json").write_text(json.dumps({"train": [], "test": sorted(m.images)}))
     for kind, fname in _TRUTH.items():
         if kind in m.files:
             link_blob(store, m.files[kind].sha256, root / "truth" / fname)

@@ -232,7 +232,7 @@ def test_pipeline_report_equals_reeflift_evaluate(stack, survey, tiny_survey, tm
     for k in ("map_2d", "map_3d", "map_3d_occl", "ap3d_iou25", "ap3d_iou50"):
         assert cli_row[k] is not None and abs(row[k] - cli_row[k]) <= 0.01, (k, row[k], cli_row[k])
     assert row["n_pred"] == cli_row["n_pred"] and row["n_true"] == cli_row["n_true"]
-    assert any(r["method"] == "truth (ceiling)" for r in rows)
+    assert any(r["method"] == "truth (reference)" for r in rows)
     for r in rows:
         assert {"lift_scope", "n_lifted_images", "n_eval_images", "split"} <= set(r), r
     assert row["lift_scope"] == "test" and rep["report"]["scope"]["lift_scope"] == "test"

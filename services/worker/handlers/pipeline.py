@@ -84,14 +84,18 @@ def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_na
                                       extra=dict(scope_of(survey, dets, "all"), protocol=WHOLE_SURVEY))
             extra_rows.append(whole)
     report = None
-    if survey.annotations is not None:
+    if survey.annotations is not None and not survey.split.get("test") and not params.in_sample:
+        # scoring every image would score what detectors trained on: only on request (params.in_sample)
+        ctx.log("not scored: the survey has no test split (upload split.json, or submit with in_sample: true "
+                "to score every image, marked in-sample)")
+    elif survey.annotations is not None:
         lift_scope = params.lift_scope if isinstance(params, EvaluateParams) else "test"
         plots = params.plots if isinstance(params, EvaluateParams) else True
         ctx.stage("evaluate", 0.7 if is_pipeline else 0.15, 0.97)
         out = job_scratch(db.store().root, job.id) / "report"
         rep = evaluate_survey(survey, {set_name: dets}, out, methods=(method,), taus=(tau,), overlap=params.overlap,
                               lift_scope=lift_scope, plots=plots, consensus_params=cparams, extra_rows=extra_rows,
-                              should_cancel=ctx.should_cancel)
+                              in_sample=params.in_sample, should_cancel=ctx.should_cancel)
         report = _stored_report(job, out, rep, method, row_tau)
     elif extra_rows:  # truth without annotations: the whole-survey true-3D row only
         report = Report(method=method, tau_values=[row_tau] if row_tau is not None else [],
