@@ -221,7 +221,6 @@ def read_taglab_project(path: str | Path) -> dict:
             _bad(src, f"{where}.map_px_to_mm_factor", "not a number")
         if img.get("georef_filename", "") not in ("", None) and img["georef_filename"] not in files:
             _bad(src, f"{where}.georef_filename", "names a file that is not there (TagLab opens it on load)")
-        rgb = [c for c in img["channels"] if c.get("type") == "RGB"]
         if not img["channels"]:
             _bad(src, f"{where}.channels", "empty: TagLab displays channel 0")
         picture = None
