@@ -225,9 +225,9 @@ class EpochBatches(torch.utils.data.Sampler):
 
 
 def worker_init(_: int) -> None:
-    """DataLoader workers decode and augment one image at a time: one thread each, or they fight the trainer."""
+    """DataLoader workers decode and augment one image at a time: one thread each, or they fight the trainer.
+    (OpenCV's threads are off before the workers fork: train_detector.)"""
     torch.set_num_threads(1)
-    cv2.setNumThreads(1)
 
 
 # ---------------------------------------------------------------------------------------------- augmentation

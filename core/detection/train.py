@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import cv2
 import torch
 from tqdm import tqdm
 
@@ -450,6 +451,10 @@ def train_detector(
         }
 
     sampler = EpochBatches(n, config.batch_size, config.seed)
+    if workers > 0:
+        # OpenCV's thread pool does not survive fork: a worker touching it waits forever on a lock a parent
+        # thread held (seen in the full test suite). With 0 threads OpenCV runs inline, in parent and workers.
+        cv2.setNumThreads(0)
     loader = torch.utils.data.DataLoader(
         dataset, batch_sampler=sampler, collate_fn=collate, num_workers=workers, persistent_workers=workers > 0,
         pin_memory=dev.type == "cuda", worker_init_fn=worker_init if workers > 0 else None)
