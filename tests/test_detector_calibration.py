@@ -11,7 +11,6 @@ import gzip
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from core.synth.detections import THESIS_AP2D, ap_table, fixture_holder
