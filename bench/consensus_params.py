@@ -67,7 +67,7 @@ def _evaluate(run_evaluation, run_pipeline, survey, prof, dets, params, tmp):
     pipeline.run_pipeline = with_params
     try:
         return run_evaluation(survey, {prof: dets}, tmp, methods=("consensus",), taus=(0.6,), plots=False,
-                              ceiling=False)
+                              reference=False)
     finally:
         pipeline.run_pipeline = run_pipeline
 

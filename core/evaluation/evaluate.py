@@ -104,7 +104,7 @@ def evaluate_survey(survey, detection_sets: dict[str, Detections2D], out_dir, me
 
             t0 = time.perf_counter()
             fp_rows = fpointnet_rows(survey, dets, name, fpointnet_checkpoint, taus=fpointnet_taus,
-                                     lift_scope=lift_scope, overlap=overlap)
+                                     lift_scope=lift_scope, overlap=overlap, allow_in_sample=in_sample)
             for r in fp_rows:
                 r.update(scope)
             timings[f"{name} fpointnet"] = time.perf_counter() - t0
