@@ -25,11 +25,10 @@ def main(argv=None) -> int:
     ap.add_argument("--variant", action="append", default=[])
     ap.add_argument("--unlabelled", action="store_true")
     args = ap.parse_args(argv)
-    from core.evaluation.report import run_evaluation
+    from core.evaluation.evaluate import evaluate_survey
     from core.io.coco import read_coco_results
     from core.lifting.consensus import consensus_params_from_dict
     from core.mesh import Mesh
-    from core.pipeline import run_pipeline
     from core.survey import load_survey
 
     variants = {"default": {}}
@@ -48,28 +47,12 @@ def main(argv=None) -> int:
             for name, values in variants.items():
                 params = consensus_params_from_dict(values, source=f"--variant {name}")
                 with tempfile.TemporaryDirectory() as tmp:
-                    r = _evaluate(run_evaluation, run_pipeline, survey, prof, dets, params, tmp)
+                    r = evaluate_survey(survey, {prof: dets}, tmp, methods=("consensus",), taus=(0.6,), plots=False,
+                                        reference=False, consensus_params=params)
                 row = [x for x in r["rows"] if x["method"] == "consensus"][0]
                 print(f"| {Path(sdir).name} | {prof} | {name} | {row['map_3d']:.2f} | {row['ap3d_iou25']:.2f} | "
                       f"{row['ap3d_iou50']:.2f} | {row['n_pred']} / {row['n_true']} |", flush=True)
     return 0
-
-
-def _evaluate(run_evaluation, run_pipeline, survey, prof, dets, params, tmp):
-    """run_evaluation's consensus row with `params`: run_evaluation takes no consensus parameters, so the
-    pipeline it imports at call time is wrapped for the duration (a benchmark's shortcut, not an API)."""
-    import core.pipeline as pipeline
-
-    def with_params(*a, **k):
-        k.setdefault("consensus_params", params)
-        return run_pipeline(*a, **k)
-
-    pipeline.run_pipeline = with_params
-    try:
-        return run_evaluation(survey, {prof: dets}, tmp, methods=("consensus",), taus=(0.6,), plots=False,
-                              reference=False)
-    finally:
-        pipeline.run_pipeline = run_pipeline
 
 
 if __name__ == "__main__":
