@@ -224,12 +224,6 @@ class EpochBatches(torch.utils.data.Sampler):
             yield [(self.epoch, int(i)) for i in order[b * self.batch_size:(b + 1) * self.batch_size]]
 
 
-def worker_init(_: int) -> None:
-    """DataLoader workers decode and augment one image at a time: one thread each, or they fight the trainer.
-    (OpenCV's threads are off before the workers fork: train_detector.)"""
-    torch.set_num_threads(1)
-
-
 # ---------------------------------------------------------------------------------------------- augmentation
 
 

@@ -38,7 +38,7 @@ from .checkpoint import (
     FORMAT, checkpoint_vocabulary, check_vocabulary, load_checkpoint, resolve_device, save_checkpoint,
     vocabulary_dict,
 )
-from .data import AugmentConfig, DetectionDataset, EpochBatches, LabelMap, collate, collect_targets, worker_init
+from .data import AugmentConfig, DetectionDataset, EpochBatches, LabelMap, collate, collect_targets
 from .models import ARCHS, NORMS, AnchorConfig, ModelSpec, backbone_layer_count, build_model
 from .pretrained import (
     SOURCES, WeightsReport, frozen_bn_eps, load_pretrained, missing_file_error, read_weights_file, resolve_auto,
@@ -452,12 +452,13 @@ def train_detector(
 
     sampler = EpochBatches(n, config.batch_size, config.seed)
     if workers > 0:
-        # OpenCV's thread pool does not survive fork: a worker touching it waits forever on a lock a parent
-        # thread held (seen in the full test suite). With 0 threads OpenCV runs inline, in parent and workers.
+        # Thread pools do not survive fork: a worker that reconfigures one waits forever on a lock a parent
+        # thread held (seen in the full test suite). torch's worker loop already runs each worker on one
+        # thread; OpenCV gets 0 threads (inline) before the workers fork, in parent and workers alike.
         cv2.setNumThreads(0)
     loader = torch.utils.data.DataLoader(
         dataset, batch_sampler=sampler, collate_fn=collate, num_workers=workers, persistent_workers=workers > 0,
-        pin_memory=dev.type == "cuda", worker_init_fn=worker_init if workers > 0 else None)
+        pin_memory=dev.type == "cuda")
     if log is not None and state is None:
         log(f"device: {dev}{' with mixed precision' if use_amp else ''}; {workers} data-loading worker processes")
     model.train()
