@@ -56,7 +56,11 @@ def tiny_survey(tmp_path_factory) -> dict:
     """A `tiny` synthetic survey, oracle detections (the annotations, score 1) and the expected colonies."""
     from core.synth.writer import generate_survey
 
-    cache = Path(os.environ.get("REEFLIFT_TEST_TINY", "/tmp/reeflift-worker-tests/tiny-seed0"))
+    import hashlib
+
+    # keyed on the generator's source, so a cache made by other code is never reused
+    src = hashlib.sha256(b"".join(p.read_bytes() for p in sorted((ROOT / "core" / "synth").glob("*.py")))).hexdigest()
+    cache = Path(os.environ.get("REEFLIFT_TEST_TINY", f"/tmp/reeflift-worker-tests/tiny-seed0-{src[:12]}"))
     if not (cache / "annotations.json").exists():
         tmp = cache.with_name(cache.name + f".tmp{os.getpid()}")
         generate_survey("tiny", 0, tmp, progress=False)
