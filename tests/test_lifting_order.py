@@ -36,6 +36,13 @@ def _renamed(survey: Survey, dets: Detections2D) -> tuple[Survey, Detections2D]:
     return renamed, d
 
 
+def _flat(coords) -> list[float]:
+    """The numbers of nested GeoJSON coordinates, in order."""
+    if isinstance(coords, (int, float)):
+        return [float(coords)]
+    return [x for c in coords for x in _flat(c)]
+
+
 def _assert_same(a, b, rows_b: np.ndarray, names_a: dict, names_b: dict, dets: Detections2D) -> None:
     """Colonies `b` (from detections row-permuted by rows_b: row k of b's input is row rows_b[k] of a's)
     equal colonies `a`: same order, classes, scores, boxes to 1e-9, facet sets, measurements, support."""
@@ -56,6 +63,9 @@ def _assert_same(a, b, rows_b: np.ndarray, names_a: dict, names_b: dict, dets: D
         assert sorted(names_a[int(i)] for i in ca.image_ids) == sorted(names_b[int(i)] for i in cb.image_ids)
         assert ca.measurements.keys() == cb.measurements.keys()
         for k, v in ca.measurements.items():
+            if isinstance(v, dict):  # a GeoJSON outline: its rings, to the same tolerance
+                assert v["type"] == cb.measurements[k]["type"], k
+                v, cb.measurements[k] = _flat(v["coordinates"]), _flat(cb.measurements[k]["coordinates"])
             np.testing.assert_allclose(np.asarray(v, dtype=np.float64),
                                        np.asarray(cb.measurements[k], dtype=np.float64), rtol=1e-9, atol=1e-12,
                                        err_msg=k)

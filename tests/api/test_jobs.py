@@ -36,8 +36,12 @@ def test_submit_and_get(client, aw, ar, ready_survey, dispatched):
                                                                           "stage": None, "error": None}
     lst = client.get(f"{API}/jobs", params={"survey_id": ready_survey}, headers=ar).json()
     assert [j["id"] for j in lst["items"]] == [job["id"]]
-    # evaluate has annotations too; without a set name the latest set is used
+    # evaluate has annotations too but no split: scoring every image would score training images, so it is
+    # refused unless asked in-sample; without a set name the latest set is used
     r = client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": "evaluate"}, headers=aw)
+    assert r.status_code == 422 and "in_sample" in r.text, r.text
+    r = client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": "evaluate", "params": {"in_sample": True}},
+                    headers=aw)
     assert r.status_code == 202 and r.json()["params"]["detections"] == "yolo"
     assert client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": "train_detector"}, headers=aw).status_code == 202
 
