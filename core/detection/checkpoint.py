@@ -14,8 +14,6 @@ Layout (all plain Python / tensors, so `torch.load(weights_only=True)` reads it)
 from __future__ import annotations
 
 import os
-import pickle
-import zipfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -71,14 +69,9 @@ def save_checkpoint(path: str | Path, state: dict) -> None:
 def load_checkpoint(path: str | Path) -> dict:
     """The checkpoint dict (tensors on the CPU). InputError naming the file when it is missing, truncated,
     corrupt, or not a reeflift detector checkpoint."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "file", "checkpoint not found")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile, KeyError,
-            AttributeError, IndexError) as exc:
-        raise InputError(path, "file", f"not a readable checkpoint (truncated or corrupt?): {exc}") from exc
+    from core.io.torchfile import read_torch_file
+
+    state = read_torch_file(path, "checkpoint")
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise InputError(path, "format", f"not a reeflift detector checkpoint (expected format {FORMAT!r})")
     if int(state.get("version", 0)) > VERSION:

@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-import pickle
 import re
-import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from urllib.parse import urlparse
@@ -134,14 +132,9 @@ def missing_file_error(path: Path, source: str, arch: str) -> InputError:
 
 def read_weights_file(path: str | Path) -> dict:
     """The file's top-level object (tensors on the CPU), read with weights_only; InputError when unreadable."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "file", "weights file not found")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile, KeyError,
-            AttributeError, IndexError) as exc:
-        raise InputError(path, "file", f"not a readable weights file (truncated or corrupt?): {exc}") from exc
+    from core.io.torchfile import read_torch_file
+
+    obj = read_torch_file(path, "weights file")
     if not isinstance(obj, dict):
         raise InputError(path, "file", f"holds a {type(obj).__name__}, not a state dict")
     return obj

@@ -69,13 +69,9 @@ def save_checkpoint(path: str | Path, model: FrustumPointNetV1, meta: Checkpoint
 
 def read_checkpoint(path: str | Path) -> dict:
     """The raw checkpoint dict (on CPU)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "checkpoint", "file not found")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for a corrupt or foreign file
-        raise InputError(path, "checkpoint", f"not a readable torch checkpoint: {exc}") from exc
+    from core.io.torchfile import read_torch_file
+
+    state = read_torch_file(path, "Frustum PointNet checkpoint")
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise InputError(path, "format", f"not a Frustum PointNet checkpoint (expected format {FORMAT!r})")
     return state
