@@ -16,14 +16,14 @@ from sqlalchemy import func, select
 
 from services.api.colonies import ColonyFilters, Filters, colony_conditions, colony_fields, survey_scales
 from services.api.deps import ReadKey
-from services.store.models import Colony
+from services.store.models import Colony, Site, Survey
 
 router = APIRouter(tags=["exports"])
 
-CSV_FIELDS = ["id", "survey_id", "site_id", "job_id", "method", "class_id", "class_name", "score",
+CSV_FIELDS = ["site", "survey", "survey_date", "id", "survey_id", "site_id", "job_id", "method", "class_id", "class_name", "score",
               "xmin", "ymin", "zmin", "xmax", "ymax", "zmax", "cx", "cy", "cz", "surface_area", "planar_area",
               "height", "max_diameter", "perpendicular_width", "hemi_ellipsoid_volume", "convex_hull_volume",
-              "rugosity", "n_views", "n_faces", "units", "metres_per_unit"]
+              "outline_area", "perimeter", "rugosity", "n_views", "n_faces", "units", "metres_per_unit"]
 
 
 def _rows(request: Request, f: ColonyFilters, lab_id: int) -> Iterator[dict]:
@@ -37,9 +37,16 @@ def _rows(request: Request, f: ColonyFilters, lab_id: int) -> Iterator[dict]:
             batch = list(session.scalars(q.where(Colony.id > last).limit(2000)))
             if not batch:
                 break
-            scales = survey_scales(session, {c.survey_id for c in batch})
+            ids = {c.survey_id for c in batch}
+            scales = survey_scales(session, ids)
+            # site and survey on every row, so that a table of several surveys can be told apart
+            names = {r.id: r for r in session.execute(
+                select(Survey.id, Survey.name, Survey.date, Site.name.label("site"))
+                .join(Site, Site.id == Survey.site_id).where(Survey.id.in_(ids)))}
             for c in batch:
-                yield colony_fields(c, scales.get(c.survey_id))
+                n = names[c.survey_id]
+                yield {"site": n.site, "survey": n.name, "survey_date": n.date.isoformat(),
+                       **colony_fields(c, scales.get(c.survey_id))}
             last = batch[-1].id
             session.expunge_all()
     finally:
@@ -79,9 +86,10 @@ def _ring(c: dict) -> list[list[float]]:
     return ring
 
 
-@router.get("/exports/colonies.geojson", summary="Colony footprints as GeoJSON polygons (site coordinates)",
-            description="A FeatureCollection; each colony's footprint polygon (its world box's top-down rectangle "
-                        "when it has no footprint). Coordinates are site-local, not WGS84: metres when the colony's "
+@router.get("/exports/colonies.geojson", summary="Colony outlines as GeoJSON polygons (site coordinates)",
+            description="A FeatureCollection; each colony's planar outline (union of its facets on the ground "
+                        "plane, holes kept; its footprint, or its world box's top-down rectangle, for colonies "
+                        "stored without one). Coordinates are site-local, not WGS84: metres when the colony's "
                         "`units` property is \"m\", mesh units when it is \"model\".",
             response_class=StreamingResponse, responses={200: {"content": {"application/geo+json": {}}}})
 def export_geojson(request: Request, key: ReadKey, f: ColonyFilters = Filters):
@@ -89,8 +97,8 @@ def export_geojson(request: Request, key: ReadKey, f: ColonyFilters = Filters):
         yield '{"type":"FeatureCollection","crs":{"type":"name","properties":{"name":"reeflift:site-local"}},"features":['
         for i, c in enumerate(_rows(request, f, key.lab_id)):
             props = {k: c[k] for k in CSV_FIELDS}
-            feat = {"type": "Feature", "id": c["id"], "geometry": {"type": "Polygon", "coordinates": [_ring(c)]},
-                    "properties": props}
+            geometry = c["outline"] or {"type": "Polygon", "coordinates": [_ring(c)]}
+            feat = {"type": "Feature", "id": c["id"], "geometry": geometry, "properties": props}
             yield ("," if i else "") + json.dumps(feat, separators=(",", ":"))
         yield "]}"
 

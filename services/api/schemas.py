@@ -259,6 +259,10 @@ class ColonyOut(_Out):
     n_views: int | None
     n_faces: int | None
     footprint: list[list[float]] | None = None
+    outline: dict[str, Any] | None = Field(None, description="planar outline: a GeoJSON Polygon or MultiPolygon on "
+                                                              "the survey's ground plane, holes kept (`units`)")
+    outline_area: float | None = Field(None, description="area of the outline (`units` squared)")
+    perimeter: float | None = Field(None, description="length of the outline's boundary, holes included (`units`)")
     units: Literal["m", "model"] = Field(
         "model", description='unit of the coordinates and lengths (areas: its square, volumes: its cube): "m" '
                              'when the survey\'s scale is known, "model" (mesh units) when not')

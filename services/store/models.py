@@ -218,6 +218,10 @@ class Colony(Base):
     n_views: Mapped[int | None] = mapped_column(Integer)
     n_faces: Mapped[int | None] = mapped_column(Integer)
     footprint: Mapped[list | None] = mapped_column(JSON)  # [[x, y], ...] ring in site coordinates
+    # planar outline (core/lifting/outline.py): GeoJSON Polygon/MultiPolygon on the ground plane, holes kept
+    outline: Mapped[dict | None] = mapped_column(JSON)
+    outline_area: Mapped[float | None] = mapped_column(Float)
+    perimeter: Mapped[float | None] = mapped_column(Float)
     created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
 
 

@@ -31,6 +31,9 @@ _MEASURES = {
     "rugosity": ("rugosity",),
     "n_faces": ("n_faces",),
     "footprint": ("footprint", "footprint_ring"),
+    "outline": ("outline",),
+    "outline_area": ("outline_area",),
+    "perimeter": ("perimeter",),
 }
 _NOT_NULL = {"surface_area", "planar_area", "height"}
 
@@ -84,7 +87,7 @@ def colony_row(c, *, survey_id: int, site_id: int, job_id: int, method: str) -> 
     }
     for col, keys in _MEASURES.items():
         val = next((m[k] for k in keys if k in m), None)
-        if col == "footprint":
+        if col in ("footprint", "outline"):
             row[col] = _plain(val) if val is not None else None
         elif col == "n_faces":
             if val is None and getattr(c, "face_ids", None) is not None:

@@ -76,6 +76,9 @@ def test_pipeline_succeeds_progress_monotonic_api_responsive(stack, survey, expe
     assert report["method"] == "consensus" and report["map"] is not None
     cols = list(stack.client.colonies(survey_id=survey["survey"]["id"], job_id=job["id"]))
     assert len(cols) == expected_colonies["n"]
+    # every colony with facets has its planar outline, area and perimeter
+    assert all(c["outline"]["type"] in ("Polygon", "MultiPolygon") and c["outline_area"] > 0 and c["perimeter"] > 0
+               for c in cols if c["n_faces"])
     # the API answered while the worker was busy
     assert max(latencies) < 2.0, max(latencies)
     stack.done_job = job["id"]
