@@ -1,6 +1,6 @@
 """Agisoft Metashape / PhotoScan camera XML ("Export Cameras"), versions 1.2 to 2.x: reader and writer.
 
-Reading rules (docs: /work/shared/notes/formats-and-conventions.md, "Agisoft Metashape"):
+Reading rules (docs/interfaces.md, "Camera files"):
 - sensor types: `frame`, `fisheye` = `equidistant_fisheye`, `equisolid_fisheye` (the projection before the
   frame distortion, core/cameras.py); others (`spherical`, `cylindrical`, `rpc`) are refused by name.
 - calibration: `class="adjusted"` preferred over `initial`. Before 1.4: fx, fy, absolute cx, cy, skew,
