@@ -322,7 +322,12 @@ def probe_batch_size(model: torch.nn.Module, dataset: DetectionDataset, optimize
 
 
 def _auto_workers(device: torch.device) -> int:
-    return 0 if device.type != "cuda" else max(0, min(4, (os.cpu_count() or 1) - 1))
+    import multiprocessing
+
+    # a daemonic process (a Celery prefork child) may not start processes of its own: load in-process there
+    if device.type != "cuda" or multiprocessing.current_process().daemon:
+        return 0
+    return max(0, min(4, (os.cpu_count() or 1) - 1))
 
 
 def train_detector(
