@@ -68,10 +68,12 @@ class Survey:
             return sorted(self.images)
         if split not in self.split:
             raise InputError(self.root / "split.json", split, f"no '{split}' split in this survey")
+        from core.names import image_name_keys
+
         names = set(self.split[split])
-        stems = {n.rsplit("/", 1)[-1].rsplit(".", 1)[0] for n in names}
+        stems = {image_name_keys(n)[2] for n in names}
         return sorted(i for i, im in self.images.items()
-                      if im.file_name in names or Path(im.file_name).stem in stems)
+                      if im.file_name in names or image_name_keys(im.file_name)[2] in stems)
 
     @cached_property
     def caster(self):

@@ -39,7 +39,12 @@ def split_image_ids(survey: SurveyLike, split: str) -> list[int]:
 
     Raises InputError when the split is missing, empty, or names a file the survey has no image for.
     """
-    by_name = {info.file_name: image_id for image_id, info in survey.images.items()}
+    from core.names import image_name_keys
+
+    by_key: dict[str, set[int]] = {}
+    for image_id, info in survey.images.items():
+        for key in image_name_keys(info.file_name):
+            by_key.setdefault(key, set()).add(image_id)
     source = Path(survey.root) / "split.json"
     if split == "all":
         ids = sorted(survey.images)
@@ -53,12 +58,10 @@ def split_image_ids(survey: SurveyLike, split: str) -> list[int]:
         raise InputError(source, split, f"the {split!r} split is empty")
     ids = []
     for k, name in enumerate(names):
-        if name not in by_name:
-            # Accept a bare stem too: some tools write camera labels instead of file names.
-            stem_hits = [i for n, i in by_name.items() if Path(n).stem == name]
-            if len(stem_hits) != 1:
-                raise InputError(source, f"{split}[{k}]", f"{name!r} is not an image of the survey")
-            ids.append(stem_hits[0])
-        else:
-            ids.append(by_name[name])
+        # the file name, its base name or a bare stem (some tools write camera labels instead of file names)
+        hits = next((by_key[key] for key in image_name_keys(name) if key in by_key), set())
+        if len(hits) != 1:
+            raise InputError(source, f"{split}[{k}]", f"{name!r} is not an image of the survey"
+                             + (" (it names several)" if hits else ""))
+        ids.append(next(iter(hits)))
     return ids

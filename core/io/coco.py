@@ -27,10 +27,10 @@ class CocoDataset:
     def image_id_by_name(self) -> dict[str, int]:
         """file_name -> id, also by base name and by stem, so `IMG_1.jpg`, `images/IMG_1.jpg` and `IMG_1` match."""
         out: dict[str, int] = {}
+        from core.names import image_name_keys
+
         for im in self.images:
-            name = str(im["file_name"])
-            base = name.rsplit("/", 1)[-1]
-            for key in (base.rsplit(".", 1)[0], base, name):
+            for key in reversed(image_name_keys(im["file_name"])):  # a full name wins over a shorter key
                 out[key] = int(im["id"])
         return out
 

@@ -23,6 +23,7 @@ from typing import Collection, Iterable
 
 import numpy as np
 
+from core.names import image_name_keys
 from core.boxes import Detections2D
 from core.errors import InputError
 
@@ -41,11 +42,6 @@ class ImageRef:
     height: float | None = None
 
 
-def _keys(name: str) -> tuple[str, str, str]:
-    base = name.replace("\\", "/").rsplit("/", 1)[-1]
-    return name, base, base.rsplit(".", 1)[0]
-
-
 class ImageTable:
     """The images of a survey, by id and by name (full name, base name, stem); `id_rule` says where the ids
     come from, for error messages."""
@@ -57,16 +53,16 @@ class ImageTable:
         for im in images:
             self.by_id[int(im.id)] = im
         for im in self.by_id.values():  # exact names first, so a base name never shadows a full one
-            self._by_key.setdefault(_keys(im.file_name)[0], im)
+            self._by_key.setdefault(image_name_keys(im.file_name)[0], im)
         for im in self.by_id.values():
-            for key in _keys(im.file_name)[1:]:
+            for key in image_name_keys(im.file_name)[1:]:
                 self._by_key.setdefault(key, im)
 
     def __len__(self) -> int:
         return len(self.by_id)
 
     def find(self, name: str) -> ImageRef | None:
-        for key in _keys(str(name)):
+        for key in image_name_keys(str(name)):
             if key in self._by_key:
                 return self._by_key[key]
         return None
@@ -89,7 +85,7 @@ class ImageTable:
             name = str(im["file_name"])
             w, h = im.get("width"), im.get("height")
             if w is None or h is None:
-                w, h = sizes.get(name, sizes.get(_keys(name)[1], (None, None)))
+                w, h = sizes.get(name, sizes.get(image_name_keys(name)[1], (None, None)))
             refs.append(ImageRef(int(im["id"]), name, w, h))
         return cls(refs, "the ids of annotations.json")
 

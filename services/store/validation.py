@@ -88,13 +88,9 @@ def validate_mesh(path: Path, name: str, labels_path: Path | None = None, labels
 # ------------------------------------------------------------------------------------------ cameras
 def camera_for(image_name: str, labels: set[str]) -> str | None:
     """The camera label naming an image: exact, basename, or basename without its extension."""
-    if image_name in labels:
-        return image_name
-    base = image_name.replace("\\", "/").rsplit("/", 1)[-1]
-    if base in labels:
-        return base
-    stem = base.rsplit(".", 1)[0]
-    return stem if stem in labels else None
+    from core.names import image_name_keys
+
+    return next((k for k in image_name_keys(image_name) if k in labels), None)
 
 
 def validate_cameras(path: Path, name: str, image_names: list[str]) -> tuple[dict, list[str]]:

@@ -38,27 +38,6 @@ def materialize(ctx: JobContext, job: Job, scratch: Path, load: bool = True):
     return m, survey
 
 
-def _base(name: str) -> str:
-    return name.replace("\\", "/").rsplit("/", 1)[-1]
-
-
-def image_index(survey) -> dict[str, int]:
-    """image name / base name / stem -> image id of the survey (look names up with `find_image`)."""
-    out: dict[str, int] = {}
-    for iid, info in survey.images.items():
-        name = str(info.file_name)
-        base = _base(name)
-        for key in (Path(base).stem, base, name):
-            out[key] = int(iid)
-    return out
-
-
-def find_image(index: dict[str, int], name: str) -> int | None:
-    """The image id an image name (or its base name, or its stem) refers to, else None."""
-    base = _base(str(name))
-    return index.get(name, index.get(base, index.get(Path(base).stem)))
-
-
 def load_detection_set(survey_id: int, set_name: str, survey):
     """(Detections2D, detection row ids (N,), 0) of a stored detection set, checked against the loaded survey
     like a file (core.io.detections.check_stored_detections): an image or class the survey lacks, a box outside

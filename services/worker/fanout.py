@@ -19,7 +19,7 @@ from services.store.models import Detection, Job, SurveyFile, utcnow
 from services.worker import db
 from services.worker.app import app
 from services.worker.claim import error_text, is_cancel, mark_end, new_context, run_guarded
-from services.worker.common import checkpoint_file, find_image, image_index, materialize, survey_site
+from services.worker.common import checkpoint_file, materialize, survey_site
 from services.worker.materialize import job_scratch, link_blob, load_materialized, materialize_survey, remove_scratch
 from services.worker.progress import JobContext, OwnershipLost, stamp
 from services.worker.results import finish_job
@@ -88,8 +88,11 @@ def detect_images(job: Job, ckpt: SurveyFile, survey, names: list[str], set_name
     from core.detection.checkpoint import load_detector
     from core.detection.predict import predict_images
 
-    idx = image_index(survey)
-    ids = [i for i in (find_image(idx, n) for n in names) if i is not None]
+    from core.io.detections import ImageTable
+
+    table = ImageTable.from_survey(survey)
+    found = (table.find(n) for n in names)
+    ids = [r.id for r in found if r is not None and r.id in survey.images]
     # the checkpoint is linked under the job's scratch folder, so a killed job's copy is cleaned with it
     path = scratch / f"detector-{ckpt.id}{Path(ckpt.original_name).suffix or '.pt'}"
     link_blob(db.store(), ckpt.sha256, path)
