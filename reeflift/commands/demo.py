@@ -135,13 +135,15 @@ def _demo(args: argparse.Namespace) -> int:
 def _print_inventory(inv: dict) -> None:
     print("\nColony inventory")
     for sv in inv.get("surveys", []):
+        # areas in m2 only when the survey's scale is known; never call model units metres
+        area = "m2" if sv.get("units", inv.get("units")) == "m" else "model units^2"
         print(f"  survey {sv.get('survey_id')} '{sv.get('name')}' ({sv.get('date')}): {sv.get('count')} colonies, "
-              f"planar {sv.get('planar_area', 0):.3f} m2, surface {sv.get('surface_area', 0):.3f} m2")
+              f"planar {sv.get('planar_area', 0):.3f} {area}, surface {sv.get('surface_area', 0):.3f} {area}")
         rows = sv.get("classes", [])
-        print(f"    {'class':<22} {'count':>6} {'planar m2':>10} {'surface m2':>11}")
+        print(f"    {'class':<22} {'count':>6} {'planar ' + area:>18} {'surface ' + area:>19}")
         for r in rows:
-            print(f"    {r.get('class_name', '?')[:22]:<22} {r.get('count', 0):>6} {r.get('planar_area', 0):>10.3f} "
-                  f"{r.get('surface_area', 0):>11.3f}")
+            print(f"    {r.get('class_name', '?')[:22]:<22} {r.get('count', 0):>6} {r.get('planar_area', 0):>18.3f} "
+                  f"{r.get('surface_area', 0):>19.3f}")
     if not inv.get("surveys"):
         print("  ", inv)
 
