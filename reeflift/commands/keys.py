@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -85,19 +86,27 @@ def _keys(fn):
     return run
 
 
+@contextmanager
+def _session(url: str, migrate: bool):
+    """A session on the keys database; the engine is disposed afterwards (a CLI run opens it once)."""
+    from services.store.db import make_session_factory
+
+    engine = _open(url, migrate=migrate)
+    try:
+        with make_session_factory(engine)() as session:
+            yield session
+    finally:
+        engine.dispose()
+
+
 @_keys
 def _keys_create(args: argparse.Namespace) -> int:
-    from services.store.db import make_session_factory
     from services.store.keys import create_key
 
     url, _ = _where(args)
-    engine = _open(url, migrate=True)
-    try:
-        with make_session_factory(engine)() as session:
-            token, row = create_key(session, args.lab, args.role, name=args.name)
-            session.commit()
-    finally:
-        engine.dispose()
+    with _session(url, migrate=True) as session:
+        token, row = create_key(session, args.lab, args.role, name=args.name)
+        session.commit()
     print(token)
     print(f"key {row.id} ({args.role}) for lab {args.lab!r} in {_shown(url)}; shown once, store it now",
           file=sys.stderr)
@@ -107,16 +116,11 @@ def _keys_create(args: argparse.Namespace) -> int:
 @_keys
 def _keys_list(args: argparse.Namespace) -> int:
     from services.api.schemas import utc_iso
-    from services.store.db import make_session_factory
     from services.store.keys import list_keys
 
     url, _ = _where(args)
-    engine = _open(url, migrate=False)
-    try:
-        with make_session_factory(engine)() as session:
-            rows = [(k, lab) for k, lab in list_keys(session) if args.all or not k.revoked]
-    finally:
-        engine.dispose()
+    with _session(url, migrate=False) as session:
+        rows = [(k, lab) for k, lab in list_keys(session) if args.all or not k.revoked]
     print(f"{'id':>5}  {'lab':<20} {'role':<5} {'prefix':<12} {'state':<8} {'created (UTC)':<20} name")
     for k, lab in rows:
         print(f"{k.id:>5}  {lab[:20]:<20} {k.role:<5} {k.prefix:<12} {'revoked' if k.revoked else 'active':<8} "
@@ -126,19 +130,14 @@ def _keys_list(args: argparse.Namespace) -> int:
 
 @_keys
 def _keys_revoke(args: argparse.Namespace) -> int:
-    from services.store.db import make_session_factory
     from services.store.keys import mark_revocation, revoke_key
 
     url, storage = _where(args)
-    engine = _open(url, migrate=False)
-    try:
-        with make_session_factory(engine)() as session:
-            row = revoke_key(session, args.key_id)
-            if row is None:
-                raise KeysError(f"no key {args.key_id} in {_shown(url)} (see `reeflift keys list`)")
-            session.commit()
-    finally:
-        engine.dispose()
+    with _session(url, migrate=False) as session:
+        row = revoke_key(session, args.key_id)
+        if row is None:
+            raise KeysError(f"no key {args.key_id} in {_shown(url)} (see `reeflift keys list`)")
+        session.commit()
     mark_revocation(storage)
     print(f"key {args.key_id} ({row.prefix}...) revoked", file=sys.stderr)
     return 0
