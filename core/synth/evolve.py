@@ -35,6 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from core.mesh import Mesh
 from core.synth import colonies as colmod
+from core.synth.assembly import MeshParts
 from core.synth.labels import noisy_labels
 from core.synth.presets import SynthConfig
 from core.synth.render import Renderer, encode_jpeg, face_appearance, instance_boxes
@@ -177,19 +178,11 @@ def build_state_reef(state: ReefState) -> Reef:
     cfg = state.config
     terrains, bounds = _terrains(cfg, state.base_seed)
     keys = ("render", "mesh")
-    verts = {k: [] for k in keys}
-    faces = {k: [] for k in keys}
-    lab = {k: [] for k in keys}
-    col = {k: [] for k in keys}
-    off = {k: 0 for k in keys}
+    parts = {k: MeshParts() for k in keys}
     material = []
     for p, terrain in enumerate(terrains):
         for k in keys:
-            verts[k].append(terrain.vertices)
-            faces[k].append(terrain.faces + off[k])
-            off[k] += len(terrain.vertices)
-            lab[k].append(np.zeros(len(terrain.faces), np.int64))
-            col[k].append(np.full(len(terrain.faces), -1, np.int64))
+            parts[k].add_substrate(terrain.vertices, terrain.faces)
         material.append(terrain.material)
         for b in (b for b in state.bodies if b.plot == p):
             coarse_mesh = cfg.coarse and b.colony.params["kind"] in ("fan", "rods", "plumes")
@@ -197,17 +190,15 @@ def build_state_reef(state: ReefState) -> Reef:
                 v, f, owner = body_geometry(b, cfg.spacing, coarse_mesh and k == "mesh", terrain)
                 keep = owner != -2
                 used, f_new = np.unique(f[keep], return_inverse=True)
-                verts[k].append(v[used])
-                faces[k].append(f_new.reshape(-1, 3) + off[k])
-                off[k] += len(used)
                 o = owner[keep]
-                lab[k].append(np.where(o >= 0, b.colony.class_id, 0).astype(np.int64))
-                col[k].append(np.where(o >= 0, o, -1).astype(np.int64))
+                parts[k].add(v[used], f_new.reshape(-1, 3), np.where(o >= 0, b.colony.class_id, 0),
+                             np.where(o >= 0, o, -1))
                 if k == "render":
                     material.append(np.where(o >= 0, -1, RUBBLE).astype(np.int64))
-    m = {k: Mesh(np.concatenate(verts[k]), np.concatenate(faces[k])) for k in keys}
-    L = {k: np.concatenate(lab[k]) for k in keys}
-    C = {k: np.concatenate(col[k]) for k in keys}
+    built = {k: parts[k].build() for k in keys}
+    m = {k: b[0] for k, b in built.items()}
+    L = {k: b[1] for k, b in built.items()}
+    C = {k: b[2] for k, b in built.items()}
     return Reef(mesh=m["mesh"], labels=L["mesh"], colony=C["mesh"], render_mesh=m["render"],
                 render_labels=L["render"], render_colony=C["render"], render_material=np.concatenate(material),
                 colonies=[b.colony for b in state.bodies], terrains=terrains, plot_bounds=bounds)

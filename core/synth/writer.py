@@ -21,6 +21,7 @@ import numpy as np
 from core.cameras import Camera
 from core.mesh import Mesh
 from core.synth import colonies as colmod
+from core.synth.assembly import MeshParts
 from core.synth.labels import noisy_labels
 from core.synth import sfm as sfmmod
 from core.synth.distractors import patch_lut, place_distractors
@@ -71,14 +72,10 @@ def terrain_margin(cfg: SynthConfig) -> tuple[float, float]:
 def build_reef(cfg: SynthConfig, seed: int) -> Reef:
     """Substrate and colonies of every plot, concatenated into one mesh (plots side by side along x)."""
     W, H = cfg.plot_size
-    parts = {"render": [], "mesh": []}
-    labels = {"render": [], "mesh": []}
-    colony = {"render": [], "mesh": []}
+    parts = {"render": MeshParts(), "mesh": MeshParts()}
     material = []
     all_colonies, terrains, bounds = [], [], []
     next_id = 0
-    offsets = {"render": 0, "mesh": 0}
-    verts_acc = {"render": [], "mesh": []}
     mx, my = terrain_margin(cfg)
     for p in range(cfg.n_plots):
         ox = p * (W + cfg.plot_gap)
@@ -90,11 +87,7 @@ def build_reef(cfg: SynthConfig, seed: int) -> Reef:
                                      cfg.size_scale, first_id=next_id)
         next_id += len(cols)
         for key in parts:
-            verts_acc[key].append(terrain.vertices)
-            parts[key].append(terrain.faces + offsets[key])
-            offsets[key] += len(terrain.vertices)
-            labels[key].append(np.zeros(len(terrain.faces), np.int64))
-            colony[key].append(np.full(len(terrain.faces), -1, np.int64))
+            parts[key].add_substrate(terrain.vertices, terrain.faces)
         material.append(terrain.material)
         for c in cols:
             thin = colmod.build(c.params, cfg.spacing, coarse=False)
@@ -102,19 +95,16 @@ def build_reef(cfg: SynthConfig, seed: int) -> Reef:
             geoms["mesh"] = colmod.build(c.params, cfg.spacing, coarse=True) \
                 if cfg.coarse and c.params["kind"] in ("fan", "rods", "plumes") else thin
             for key, g in geoms.items():
-                v = colmod.place_geometry(g, c, terrain)
-                verts_acc[key].append(v)
-                parts[key].append(g.faces + offsets[key])
-                offsets[key] += len(v)
-                labels[key].append(np.full(len(g.faces), c.class_id, np.int64))
-                colony[key].append(np.full(len(g.faces), c.id, np.int64))
+                parts[key].add(colmod.place_geometry(g, c, terrain), g.faces,
+                               np.full(len(g.faces), c.class_id, np.int64), np.full(len(g.faces), c.id, np.int64))
             material.append(np.full(len(thin.faces), -1, np.int64))
         all_colonies.extend(cols)
         terrains.append(terrain)
         bounds.append(b)
-    meshes = {k: Mesh(np.concatenate(verts_acc[k]), np.concatenate(parts[k])) for k in parts}
-    lab = {k: np.concatenate(labels[k]) for k in parts}
-    col = {k: np.concatenate(colony[k]) for k in parts}
+    built = {k: p.build() for k, p in parts.items()}
+    meshes = {k: b[0] for k, b in built.items()}
+    lab = {k: b[1] for k, b in built.items()}
+    col = {k: b[2] for k, b in built.items()}
     if not cfg.coarse:
         meshes["render"] = meshes["mesh"]
     return Reef(mesh=meshes["mesh"], labels=lab["mesh"], colony=col["mesh"], render_mesh=meshes["render"],
