@@ -312,9 +312,12 @@ def test_worker_processes_change_nothing(blobs, tmp_path):
     train_detector(blobs, TrainConfig(**cfg, num_workers=0), tmp_path / "w0.pt", show_progress_bar=False)
     train_detector(blobs, TrainConfig(**cfg, num_workers=2), tmp_path / "w2.pt", show_progress_bar=False)
     a, b = load_checkpoint(tmp_path / "w0.pt"), load_checkpoint(tmp_path / "w2.pt")
-    assert a["train"]["history"][0]["loss"] == b["train"]["history"][0]["loss"]
+    # The same batches in the same order: the same loss and weights up to the CPU's multi-threaded reduction order
+    # (it moved one weight in 10^4 by 2e-9 in one full-suite run); another sample order or augmentation moves the
+    # weights of this one-epoch run by about the learning rate, 1e-3.
+    assert a["train"]["history"][0]["loss"] == pytest.approx(b["train"]["history"][0]["loss"], rel=1e-6)
     for k, v in a["model"].items():
-        torch.testing.assert_close(v, b["model"][k], rtol=0, atol=0)
+        torch.testing.assert_close(v, b["model"][k], rtol=1e-5, atol=1e-7)
 
 
 def test_batch_size_fit_and_device_choice():
