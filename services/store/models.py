@@ -6,6 +6,7 @@ import datetime as dt
 from sqlalchemy import (
     JSON,
     BigInteger,
+    LargeBinary,
     Boolean,
     Date,
     DateTime,
@@ -188,6 +189,7 @@ class Colony(Base):
         Index("ix_colonies_height_id", "height", "id"),
         Index("ix_colonies_survey_class", "survey_id", "class_name"),
         Index("ix_colonies_job", "job_id"),
+        Index("ix_colonies_site_track", "site_id", "track_id"),
         NEVER_REUSE_IDS,
     )
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
@@ -222,6 +224,9 @@ class Colony(Base):
     outline: Mapped[dict | None] = mapped_column(JSON)
     outline_area: Mapped[float | None] = mapped_column(Float)
     perimeter: Mapped[float | None] = mapped_column(Float)
+    # services.store.faces encodes them; None for box-only colonies
+    face_ids: Mapped[bytes | None] = mapped_column(LargeBinary, deferred=True)
+    track_id: Mapped[int | None] = mapped_column(Integer)  # set by compare jobs; one id per site
     created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
 
 
@@ -258,6 +263,33 @@ class DetectionLift(Base):
     detection_id: Mapped[int] = mapped_column(ForeignKey("detections.id", ondelete="CASCADE"))
     job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
     colony_id: Mapped[int | None] = mapped_column(ForeignKey("colonies.id", ondelete="SET NULL"))
+
+
+class ColonyTransition(Base):
+    """One transition a compare job found between two surveys of a site (TagLab's correspondences, NOAA's
+    transitions): type same|grow|shrink|born|dead|fission|fusion, the colonies (colonies.id) on each side,
+    and their total 3D surface areas in survey A's mesh units^2 (B's rescaled by the registration's scale).
+    detail: the rest of core.change's transition (fragments, moved fractions, label ratio)."""
+
+    __tablename__ = "colony_transitions"
+    __table_args__ = (
+        Index("ix_colony_transitions_job", "job_id"),
+        Index("ix_colony_transitions_pair", "survey_a_id", "survey_b_id"),
+        NEVER_REUSE_IDS,
+    )
+    id: Mapped[int] = mapped_column(BigId, primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    survey_a_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
+    survey_b_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
+    type: Mapped[str] = mapped_column(String(16))
+    class_name: Mapped[str] = mapped_column(String(200))
+    colonies_a: Mapped[list] = mapped_column(JSON, default=list)
+    colonies_b: Mapped[list] = mapped_column(JSON, default=list)
+    area_a: Mapped[float] = mapped_column(Float, default=0.0)
+    area_b: Mapped[float] = mapped_column(Float, default=0.0)
+    detail: Mapped[dict] = mapped_column(JSON, default=dict)
+    created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
 
 
 class EvaluationReport(Base):

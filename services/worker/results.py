@@ -16,6 +16,7 @@ import numpy as np
 from sqlalchemy import delete, insert, update
 from sqlalchemy.orm import Session
 
+from services.store.faces import encode_face_ids
 from services.store.models import Colony, Detection, DetectionLift, EvaluationReport, Job, utcnow
 from services.worker.progress import OwnershipLost, stamp
 
@@ -84,6 +85,7 @@ def colony_row(c, *, survey_id: int, site_id: int, job_id: int, method: str) -> 
         "xmax": float(box[3]), "ymax": float(box[4]), "zmax": float(box[5]),
         "cx": float((box[0] + box[3]) / 2), "cy": float((box[1] + box[4]) / 2), "cz": float((box[2] + box[5]) / 2),
         "n_views": int(len(np.unique(np.asarray(c.image_ids)))) if getattr(c, "image_ids", None) is not None else None,
+        "face_ids": encode_face_ids(getattr(c, "face_ids", None)),
     }
     for col, keys in _MEASURES.items():
         val = next((m[k] for k in keys if k in m), None)
