@@ -576,6 +576,12 @@ class CameraSet(dict):
         # Metashape projects: camera label -> photo path as the project stores it; the mesh's member path.
         self.photos: dict[str, str] = {}
         self.mesh_member: str | None = None
+        # Markers with references: a core.georef.Georeference (world -> the chunk's CRS), its summary line.
+        self.georeference = None
+        self.georeference_summary: str = ""
+        # Metashape projects: world <- chunk internal frame (4, 4), for the project's own mesh; the chunk label.
+        self.chunk_to_world: np.ndarray | None = None
+        self.chunk_label: str | None = None
         self.format = format
         self.format_version = format_version
         for cam in cameras:

@@ -17,6 +17,11 @@ class InputError(ValueError):
         return {"file": self.source, "element": self.element, "problem": self.problem}
 
 
+class ExpansionLimit(InputError):
+    """An archive (a `.psz`, a zip inside it) would expand past the bytes its reader may write: the API's
+    413, where other bad input is a 422."""
+
+
 class Cancelled(RuntimeError):
     """The caller's `should_cancel()` returned True: work stopped between batches (nothing half-written).
 

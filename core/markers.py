@@ -202,28 +202,3 @@ def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.
     t = mu_d - s * r @ mu_s
     res = dst - (s * src @ r.T + t)
     return s, r, t, float(np.sqrt((res * res).sum(axis=1).mean()))
-
-
-def scale_from_marker_references(markers: dict[int, Marker], crs_kind: str, metres_per_crs_unit: float
-                                 ) -> tuple[float | None, str]:
-    """metres_per_unit from a similarity between triangulated markers and their enabled references.
-
-    References are metres after `metres_per_crs_unit` (local or projected CRS) or WGS84 longitude,
-    latitude, height for a geographic CRS (converted to ECEF). Needs three or more markers, not collinear.
-    -> (None, why) when it cannot be had.
-    """
-    use = [m for m in markers.values() if m.reference_enabled and m.reference is not None and m.position is not None]
-    if len(use) < 3:
-        return None, f"{len(use)} triangulated marker(s) with enabled references (3 needed)"
-    pos = np.array([m.position for m in use])
-    ref = np.array([m.reference for m in use], dtype=np.float64)
-    if crs_kind in ("GEOGCS", "GEOGCRS"):
-        ref = geodetic_to_ecef(ref[:, 0], ref[:, 1], ref[:, 2])
-    else:
-        ref = ref * metres_per_crs_unit
-    centred = pos - pos.mean(axis=0)
-    sv = np.linalg.svd(centred, compute_uv=False)
-    if sv[1] <= 1e-9 * max(sv[0], 1e-300):
-        return None, "marker references are collinear"
-    s, _, _, rms = similarity(pos, ref)
-    return s, f"{len(use)} marker references (similarity, RMS {rms:.3g} m)"

@@ -82,13 +82,6 @@ class Survey:
         return RayCaster(self.mesh)
 
 
-def _find_one(root: Path, names: tuple[str, ...], what: str) -> Path:
-    for n in names:
-        if (root / n).exists():
-            return root / n
-    raise InputError(root, what, f"not found (looked for {', '.join(names)})")
-
-
 def load_truth(root: Path) -> Truth | None:
     tdir = root / "truth"
     if not (tdir / "colonies.json").exists():
@@ -105,12 +98,17 @@ def load_truth(root: Path) -> Truth | None:
 
 def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_path: str | Path | None = None,
                 labels_path: str | Path | None = None, geometry: bool = True,
-                metres_per_unit: float | None = None) -> Survey:
-    """Load a survey folder. Images are matched to cameras by file stem == camera label.
+                metres_per_unit: float | None = None, chunk: str | None = None) -> Survey:
+    """Load a survey folder. Images are matched to cameras by file stem == camera label, or for a
+    Metashape project by the file name of the camera's photo (core/names.py).
 
     Image ids: those of annotations.json, or without it the files of images/ sorted by name, ids 1..N
     (the rule detection files that name images by `image_id` rely on; docs/interfaces.md).
     metres_per_unit: the survey's scale (overrides the camera file's `CameraSet.metres_per_unit`).
+    cameras_path may be a Metashape project (.psx with its .files/ folder, or .psz; without cameras_path
+    the folder's one project is used when it has no other camera file); `chunk` picks its chunk by label
+    (default: the active one). Without a mesh file (mesh_path, or mesh.ply|obj|off in the folder) the
+    project's own mesh is read, in the cameras' world frame.
 
     geometry=False reads only the image half (vocabulary, annotations, split, images/): no mesh, cameras
     or per-facet truth (Survey.mesh and .truth None, .cameras an empty CameraSet), so a 2D detector can
@@ -125,19 +123,18 @@ def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_p
     mesh, cameras = None, CameraSet()
     if geometry:
         from core.io.cameras import load_cameras
-        from core.io.mesh import load_mesh
 
-        mesh_path = Path(mesh_path) if mesh_path else _find_one(root, ("mesh.ply", "mesh.obj", "mesh.off"), "mesh")
+        cameras_path = Path(cameras_path) if cameras_path else _find_cameras(root)
+        if cameras_path.name == "cameras.txt":
+            cameras_path = cameras_path.parent
+        cameras = load_cameras(cameras_path, chunk=chunk)
         if labels_path is None:
             for cand in ("labels.npy", "labels.txt", "labels.csv"):
                 if (root / cand).exists():
                     labels_path = root / cand
-        mesh = load_mesh(mesh_path, labels=labels_path, vocabulary=vocab)
-        cameras_path = Path(cameras_path) if cameras_path else _find_one(
-            root, ("cameras.xml", "cameras.json", "sparse/0", "sparse", "cameras.txt"), "cameras")
-        if cameras_path.name == "cameras.txt":
-            cameras_path = cameras_path.parent
-        cameras = load_cameras(cameras_path)
+        mesh = _load_survey_mesh(root, mesh_path, cameras_path, cameras, labels_path, vocab)
+    elif chunk is not None:
+        raise InputError(root, "chunk", "a chunk is only chosen with the survey's geometry (cameras and mesh)")
     annotations = read_coco(root / "annotations.json") if (root / "annotations.json").exists() else None
     split = {}
     if (root / "split.json").exists():
@@ -149,6 +146,7 @@ def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_p
     files = {p.name: p for p in sorted(image_dir.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES} \
         if image_dir.is_dir() else {}
     warnings: list[str] = []
+    photo_index = _photo_index(cameras)
     images: dict[int, ImageInfo] = {}
     image_names: dict[int, str] = {}
     if annotations is not None:
@@ -162,7 +160,7 @@ def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_p
             w, h = _image_size(root, k, path, w, h, annotations is not None)
             images[image_id] = ImageInfo(image_id, name, path, Path(name).stem, w, h)
             continue
-        cam = cameras.find(name)
+        cam = _camera_of(cameras, name, photo_index)
         if cam is None:
             warnings.append(f"image {name}: no aligned camera")
             continue
@@ -177,6 +175,71 @@ def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_p
     return Survey(root=root, mesh=mesh, cameras=cameras, vocabulary=vocab, images=images, annotations=annotations,
                   split=split, truth=load_truth(root) if geometry else None, warnings=warnings,
                   metres_per_unit=scale, image_names=image_names)
+
+
+_MESH_NAMES = ("mesh.ply", "mesh.obj", "mesh.off")
+_CAMERA_NAMES = ("cameras.xml", "cameras.json", "sparse/0", "sparse", "cameras.txt")
+
+
+def _find_cameras(root: Path) -> Path:
+    """The folder's camera file: a usual name (_CAMERA_NAMES), else its one Metashape project."""
+    for n in _CAMERA_NAMES:
+        if (root / n).exists():
+            return root / n
+    from core.io.metashape_project import PROJECT_SUFFIXES
+
+    projects = sorted(p for p in root.iterdir() if p.suffix.lower() in PROJECT_SUFFIXES and p.is_file())
+    if len(projects) == 1:
+        return projects[0]
+    if projects:
+        raise InputError(root, "cameras", f"{len(projects)} Metashape projects ({', '.join(p.name for p in projects)}): "
+                         "name one as the cameras path")
+    raise InputError(root, "cameras", f"not found (looked for {', '.join(_CAMERA_NAMES)}, *.psx, *.psz)")
+
+
+def _load_survey_mesh(root: Path, mesh_path, cameras_path: Path, cameras: CameraSet, labels_path, vocab) -> Mesh:
+    """The mesh file given or found in the folder, else a Metashape project's own mesh (world frame)."""
+    from core.io.mesh import load_mesh
+
+    if mesh_path is None:
+        found = [root / n for n in _MESH_NAMES if (root / n).exists()]
+        mesh_path = found[0] if found else None
+    if mesh_path is not None:
+        return load_mesh(mesh_path, labels=labels_path, vocabulary=vocab)
+    if getattr(cameras, "format", "") != "metashape-project":
+        raise InputError(root, "mesh", f"not found (looked for {', '.join(_MESH_NAMES)})")
+    import tempfile
+
+    from core.io.metashape_project import extract_project_mesh
+
+    with tempfile.TemporaryDirectory(prefix="reeflift-project-mesh-") as tmp:
+        extracted = Path(tmp) / "mesh.ply"
+        extract_project_mesh(cameras_path, extracted, cameras.chunk_label)
+        return load_mesh(extracted, labels=labels_path, vocabulary=vocab)
+
+
+def _photo_index(cameras: CameraSet) -> dict[str, str]:
+    """A project's photo base names and stems -> camera label (base names win over stems)."""
+    from core.names import image_name_keys
+
+    index: dict[str, str] = {}
+    for label, photo in getattr(cameras, "photos", {}).items():
+        _, base, stem = image_name_keys(photo)
+        index.setdefault(stem, label)
+    for label, photo in getattr(cameras, "photos", {}).items():
+        index[image_name_keys(photo)[1]] = label
+    return index
+
+
+def _camera_of(cameras: CameraSet, image_name: str, photo_index: dict[str, str]) -> Camera | None:
+    """The camera of an image: by its project photo's file name first, else by label (CameraSet.find)."""
+    from core.names import image_name_keys
+
+    for key in image_name_keys(image_name)[1:]:
+        label = photo_index.get(key)
+        if label is not None and label in cameras:
+            return cameras[label]
+    return cameras.find(image_name)
 
 
 def _image_size(root: Path, k: int, path: Path | None, w, h, annotated: bool) -> tuple[int, int]:

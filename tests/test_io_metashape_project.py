@@ -106,7 +106,7 @@ def test_project_reads_like_its_export(tmp_path, export, kind):
         np.testing.assert_allclose(got.markers[mid].position, m.position, atol=1e-12)
     assert got.photos["IMG_0"] == "../../../../photos/IMG_0.JPG"
     assert got.mesh_member == "0/0/model/model.zip"
-    mesh = read_project_mesh(path, chunk_label="Chunk 1")
+    mesh, _ = read_project_mesh(path, chunk_label="Chunk 1")
     assert mesh.startswith(b"ply")
 
 

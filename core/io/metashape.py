@@ -46,8 +46,8 @@ import numpy as np
 
 from core.cameras import Camera, CameraSet, Distortion, Intrinsics, RollingShutter
 from core.errors import InputError
-from core.markers import (Marker, MarkerProjection, ScaleBar, scale_from_bars, scale_from_marker_references,
-                          triangulate_markers)
+from core.georef import georeference
+from core.markers import Marker, MarkerProjection, ScaleBar, scale_from_bars, triangulate_markers
 from core.io.camjson import assign_sensors, sensor_description
 
 # Sensor / calibration type -> Intrinsics.projection (core/cameras.py). `fisheye` is the name before 2.3
@@ -615,16 +615,11 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
             bar.endpoints = tuple(("camera", id_to_label[i]) for _, i in bar.endpoints)
     centres = {c.label: c.center for c in cameras}
     bar_mpu, bar_source, warnings = scale_from_bars(bars, markers, centres)
+    geo, geo_summary = georeference(markers, _crs_kind(chunk.find("reference"))[0])
     if mpu is None and bar_mpu is not None:
         mpu, mpu_source = bar_mpu, bar_source
-    elif mpu is None:
-        crs, kind = _crs_kind(chunk.find("reference"))
-        unit = _crs_unit(crs, source) if crs and kind not in ("GEOGCS", "GEOGCRS") else None
-        # Geocentric and compound CRSs are not read as marker references (their axes are not parsed).
-        if crs and kind not in ("GEOCCS", "GEODCRS", "COMPD_CS", "COMPOUNDCRS"):
-            ref_mpu, ref_source = scale_from_marker_references(markers, kind, unit[1] if unit else 1.0)
-            if ref_mpu is not None:
-                mpu, mpu_source = ref_mpu, ref_source
+    elif mpu is None and geo is not None:
+        mpu, mpu_source = geo.scale * geo.metres_per_target_unit, geo_summary
     elif mpu is not None:
         warnings = []  # the chunk's scale rules; bars are checked against it instead
         for bar in bars:
@@ -637,8 +632,27 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
                    metres_per_unit=mpu, metres_per_unit_source=mpu_source)
     cs.markers, cs.scale_bars, cs.warnings = markers, bars, warnings
     cs.crs = _crs_kind(chunk.find("reference"))[0]
+    if geo is not None:
+        # The references' vertical is the survey's up: outlines then lie in the CRS's horizontal plane.
+        cs.georeference, cs.up = geo, geo.up
+        cs.georeference_summary = geo_summary
+    cs.chunk_to_world = _chunk_to_world(used_sims)
     cs.format, cs.format_version = "metashape", version_text
     return cs
+
+
+def _chunk_to_world(sims: list) -> np.ndarray | None:
+    """(4, 4) [s R | t] that every aligned camera's chunk coordinates went through (identity without a
+    transform); None when cameras used different transforms (components) or none is aligned."""
+    mats = []
+    for sim in sims:
+        m = np.eye(4)
+        if sim is not None:
+            m[:3, :3], m[:3, 3] = sim[1] * sim[0], sim[2]
+        mats.append(m)
+    if not mats or any(not np.allclose(m, mats[0], rtol=1e-12, atol=0.0) for m in mats[1:]):
+        return None
+    return mats[0]
 
 
 def read_metashape_xml(path: str | Path) -> CameraSet:

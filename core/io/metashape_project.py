@@ -11,7 +11,9 @@ so every missing piece is refused by name]:
                              [marker_id]/location, model[path] (model.zip with the mesh as PLY)
 
 A `.psz` holds the same tree in one zip (doc.xml at its root). Paths inside are relative to the file
-that names them. The chunk document is read by the camera-XML reader (core/io/metashape.py) with the
+that names them. The mesh in model.zip is in the chunk's internal frame (as Metashape stores models;
+[unconfirmed on a real project]): `extract_project_mesh` maps it through the chunk transform the cameras
+went through, so mesh and cameras share the world frame. The chunk document is read by the camera-XML reader (core/io/metashape.py) with the
 frame's marker projections put where an exported file has them.
 """
 from __future__ import annotations
@@ -23,7 +25,7 @@ import zipfile
 from pathlib import Path
 
 from core.cameras import CameraSet
-from core.errors import InputError
+from core.errors import ExpansionLimit, InputError
 from core.io.metashape import parse_metashape_xml
 
 PROJECT_SUFFIXES = (".psx", ".psz")
@@ -34,14 +36,17 @@ _MAX_MAJOR = 2
 class _Tree:
     """Files of a project by posix path: a folder (`.psx`'s `.files`) or a zip (`.psz`)."""
 
-    def __init__(self, source: Path, folder: Path | None = None, archive: zipfile.ZipFile | None = None):
+    def __init__(self, source: Path, folder: Path | None = None, archive: zipfile.ZipFile | None = None,
+                 max_bytes: int | None = None):
         self.source, self.folder, self.archive = source, folder, archive
+        self.max_bytes = max_bytes  # what any one member of a .psz may expand to (None: no limit)
 
-    def read(self, name: str, what: str) -> bytes:
+    def read(self, name: str, what: str, max_bytes: int | None = None) -> bytes:
         name = posixpath.normpath(name)
         try:
             if self.archive is not None:
-                return self.archive.read(name)
+                return _bounded(self.archive, self.archive.getinfo(name), self.source,
+                                max_bytes if max_bytes is not None else self.max_bytes, what)
             return (self.folder / name).read_bytes()
         except (KeyError, FileNotFoundError, IsADirectoryError):
             raise InputError(self.source, name, f"missing ({what})") from None
@@ -49,12 +54,28 @@ class _Tree:
             raise InputError(self.source, name, f"cannot read ({what}): {exc}") from None
 
 
+def _bounded(z: zipfile.ZipFile, info: zipfile.ZipInfo, source, max_bytes: int | None, what: str) -> bytes:
+    """A zip member's bytes, refused (ExpansionLimit) when declared or found larger than `max_bytes`."""
+    if max_bytes is None:
+        return z.read(info)
+    if info.file_size > max_bytes:
+        raise ExpansionLimit(source, info.filename, f"{what} declares {info.file_size} bytes, over the "
+                             f"{max_bytes} bytes it may expand to")
+    out = bytearray()
+    with z.open(info) as fh:
+        while block := fh.read(1 << 20):
+            out += block
+            if len(out) > max_bytes:  # a member may hold more than it declares
+                raise ExpansionLimit(source, info.filename, f"{what} expands past {max_bytes} bytes")
+    return bytes(out)
+
+
 def _doc_in_zip(tree: _Tree, name: str, what: str) -> ET.Element:
     """The doc.xml inside the zip `name` of the tree."""
     data = tree.read(name, what)
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
-            text = z.read("doc.xml")
+            text = _bounded(z, z.getinfo("doc.xml"), tree.source, tree.max_bytes, what)
     except KeyError:
         raise InputError(tree.source, f"{name}/doc.xml", f"missing ({what})") from None
     except zipfile.BadZipFile:
@@ -81,7 +102,7 @@ def _check_version(el: ET.Element, source, element: str) -> str:
     return version
 
 
-def _open(path: Path) -> tuple[_Tree, ET.Element]:
+def _open(path: Path, max_bytes: int | None = None) -> tuple[_Tree, ET.Element]:
     """-> (the project's file tree, its project doc.xml)."""
     if not path.exists():
         raise InputError(path, "file", "file not found")
@@ -91,7 +112,7 @@ def _open(path: Path) -> tuple[_Tree, ET.Element]:
             archive = zipfile.ZipFile(path)
         except zipfile.BadZipFile:
             raise InputError(path, "file", "not a zip archive (a .psz is one)") from None
-        tree = _Tree(path, archive=archive)
+        tree = _Tree(path, archive=archive, max_bytes=max_bytes)
         return tree, _parse(tree.read("doc.xml", "the project document"), path, "doc.xml")
     if suffix != ".psx":
         raise InputError(path, "file", "not a Metashape project (.psx or .psz)")
@@ -132,14 +153,16 @@ def _chunk(tree: _Tree, project: ET.Element, chunk_label: str | None) -> tuple[s
     return posixpath.dirname(entry.get("path")), doc
 
 
-def read_metashape_project(path: str | Path, chunk_label: str | None = None) -> CameraSet:
+def read_metashape_project(path: str | Path, chunk_label: str | None = None, max_bytes: int | None = None
+                           ) -> CameraSet:
     """A `.psx` or `.psz` -> CameraSet of one chunk (`chunk_label`, default the active chunk).
 
     Adds `photos` (camera label -> photo path as the project stores it) and `mesh_member` (the path of
-    the frame's model.zip inside the project tree, or None) to the returned set.
+    the frame's model.zip inside the project tree, or None) to the returned set. `max_bytes`: what any one
+    member of a .psz may expand to (ExpansionLimit past it; None: no limit).
     """
     path = Path(path)
-    tree, project = _open(path)
+    tree, project = _open(path, max_bytes)
     try:
         folder, chunk = _chunk(tree, project, chunk_label)
         version = _check_version(chunk, path, "chunk")
@@ -174,27 +197,52 @@ def read_metashape_project(path: str | Path, chunk_label: str | None = None) -> 
     labels = {int(c.get("id")): c.get("label") for c in chunk.iter("camera") if c.get("id") and c.get("label")}
     cs.photos = {labels[i]: p for i, p in photos.items() if i in labels}
     cs.mesh_member = mesh_member
+    cs.chunk_label = chunk.get("label")
     cs.format = "metashape-project"
     return cs
 
 
-def read_project_mesh(path: str | Path, chunk_label: str | None = None) -> bytes:
-    """The chunk's mesh as PLY bytes (the .ply inside the frame's model.zip); InputError when absent."""
-    cs = read_metashape_project(path, chunk_label)
+def read_project_mesh(path: str | Path, chunk_label: str | None = None, max_bytes: int | None = None
+                      ) -> tuple[bytes, CameraSet]:
+    """(the chunk's mesh as PLY bytes, as stored: the .ply inside the frame's model.zip, in the chunk's
+    internal frame; the chunk's CameraSet). InputError when the chunk has none; ExpansionLimit when
+    model.zip or its PLY would expand past `max_bytes` (None: no limit)."""
+    cs = read_metashape_project(path, chunk_label, max_bytes)
     path = Path(path)
     if cs.mesh_member is None:
         raise InputError(path, "model", "the chunk has no mesh (build or import one, or upload a mesh file)")
-    tree, _ = _open(path)
+    tree, _ = _open(path, max_bytes)
     try:
-        data = tree.read(cs.mesh_member, "the chunk's model")
+        data = tree.read(cs.mesh_member, "the chunk's model", max_bytes)
     finally:
         if tree.archive is not None:
             tree.archive.close()
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
-            plys = [n for n in z.namelist() if n.lower().endswith(".ply")]
+            plys = [i for i in z.infolist() if i.filename.lower().endswith(".ply")]
             if not plys:
                 raise InputError(path, cs.mesh_member, f"no .ply inside (found {z.namelist()})")
-            return z.read(plys[0])
+            return _bounded(z, plys[0], path, max_bytes, "the model's PLY"), cs
     except zipfile.BadZipFile:
         raise InputError(path, cs.mesh_member, "not a zip archive") from None
+
+
+def extract_project_mesh(path: str | Path, dest: str | Path, chunk_label: str | None = None,
+                         max_bytes: int | None = None) -> CameraSet:
+    """Write the chunk's mesh to `dest` (.ply) in the cameras' world frame (chunk transform applied;
+    integer face properties such as `label` kept) and return the chunk's CameraSet."""
+    from core.io.mesh import load_mesh, save_mesh
+
+    data, cs = read_project_mesh(path, chunk_label, max_bytes)
+    if cs.chunk_to_world is None:
+        raise InputError(path, "components", "the chunk's cameras use different component transforms: the "
+                         "project's mesh cannot be placed; export the mesh from Metashape instead")
+    dest = Path(dest)
+    dest.write_bytes(data)
+    try:
+        mesh = load_mesh(dest)
+    except InputError as exc:  # the member, not the scratch file, is what the user can look at
+        raise InputError(path, f"{cs.mesh_member}: {exc.element}", exc.problem) from None
+    mesh.vertices = mesh.vertices @ cs.chunk_to_world[:3, :3].T + cs.chunk_to_world[:3, 3]
+    save_mesh(dest, mesh)
+    return cs

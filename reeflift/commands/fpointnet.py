@@ -5,6 +5,8 @@ import argparse
 import json
 from pathlib import Path
 
+from reeflift.survey_args import add_survey_options, survey_inputs
+
 
 def _write_colonies(out: Path, survey, colonies) -> None:
     """colonies.json/.csv (and .ply) in `reeflift run`'s layout; a JSON+CSV fallback of our own when the
@@ -33,7 +35,7 @@ def cmd_train(args) -> int:
     from core.fpointnet.train import TrainConfig, train
     from core.survey import load_survey
 
-    survey = load_survey(args.survey)
+    survey = load_survey(args.survey, **survey_inputs(args))
     cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_step_epochs=args.lr_step,
                       seed=args.seed, n_points=args.n_points, n_object_points=args.n_object_points, width=args.width,
                       label_channel=args.label_channel, max_seconds=None if args.budget_min is None else 60 * args.budget_min,
@@ -54,7 +56,7 @@ def cmd_predict(args) -> int:
     from core.io.coco import read_coco_results
     from core.survey import load_survey
 
-    survey = load_survey(args.survey)
+    survey = load_survey(args.survey, **survey_inputs(args))
     dets = read_coco_results(args.detections, survey.annotations)
     if args.images != "all":
         dets = dets.for_images(survey.image_ids(args.images))
@@ -77,6 +79,7 @@ def register(subparsers) -> None:
     t = sub.add_parser("train", help="train on a survey with truth (annotations with colony_id, truth/)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     t.add_argument("survey")
+    add_survey_options(t)
     t.add_argument("--epochs", type=int, default=50)
     t.add_argument("--out", required=True, help="checkpoint file (.pt), written after every epoch")
     t.add_argument("--resume", action="store_true", help="continue from --out if it exists")
@@ -96,6 +99,7 @@ def register(subparsers) -> None:
     r = sub.add_parser("predict", help="3D colonies from COCO detections with a trained checkpoint",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     r.add_argument("survey")
+    add_survey_options(r)
     r.add_argument("--detections", required=True, help="COCO results file")
     r.add_argument("--checkpoint", required=True)
     r.add_argument("--out", required=True, help="folder for colonies.json / colonies.csv")

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from reeflift.survey_args import add_survey_options, survey_inputs
+
 
 def _progress_bar(desc: str):
     from tqdm import tqdm
@@ -135,7 +137,7 @@ def cmd_run(args) -> int:
     from core.survey import load_survey
 
     params = _param_options(args.param or [], args.method)
-    survey = load_survey(args.survey, metres_per_unit=args.metres_per_unit)
+    survey = load_survey(args.survey, metres_per_unit=args.metres_per_unit, **survey_inputs(args))
     dets = read_survey_detections(args.detections, survey)
     n = require_liftable(dets, survey, args.detections)
     if n < len(dets):
@@ -192,7 +194,7 @@ def cmd_evaluate(args) -> int:
     from core.evaluation.evaluate import evaluate_survey
     from core.survey import load_survey
 
-    survey = load_survey(args.survey)
+    survey = load_survey(args.survey, **survey_inputs(args))
     sets = {}
     for path in args.detections:
         name = Path(path).stem
@@ -218,6 +220,7 @@ def cmd_evaluate(args) -> int:
 def register(subparsers) -> None:
     p = subparsers.add_parser("run", help="lift 2D detections to 3D colonies")
     p.add_argument("survey")
+    add_survey_options(p)
     p.add_argument("--detections", required=True,
                    help="COCO results file; entries name images by file_name/image_name or image_id "
                         "(docs/interfaces.md)")
@@ -233,6 +236,7 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_run)
     e = subparsers.add_parser("evaluate", help="score every method like the thesis (Tables 3.2/3.3) and in true 3D")
     e.add_argument("survey")
+    add_survey_options(e)
     e.add_argument("--detections", action="append", required=True, help="COCO results file (repeatable)")
     e.add_argument("--out", required=True)
     e.add_argument("--methods", default="base,refine1,refine2,consensus")
