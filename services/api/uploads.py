@@ -7,6 +7,7 @@ deleted (no history); their blobs are removed unless another survey file has the
 """
 from __future__ import annotations
 
+import shutil
 from typing import Literal
 
 from fastapi import APIRouter, HTTPException, Query
@@ -19,6 +20,7 @@ from services.api.surveys import gc_blobs
 from services.api.uploading import UploadedPart
 from services.store import validation as v
 from services.store.files import LocalFileStore, TempBlob
+from services.store.projects import extract_project_mesh, project_kind, refuse_psx, validate_project_cameras
 from services.store.models import Detection, DetectionLift, Survey, SurveyFile
 
 router = APIRouter(tags=["uploads"])
@@ -89,13 +91,21 @@ def _image_names(session: Session, survey_id: int) -> list[str]:
 # ------------------------------------------------------------------------------------------- mesh
 @router.put("/surveys/{survey_id}/mesh", response_model=UploadOut, summary="Upload the mesh (+ per-face labels)",
             responses=_ERRORS, openapi_extra=multipart_body(
-                {"file": "mesh: PLY (face property `label`), OBJ or OFF",
+                {"file": "mesh: PLY (face property `label`), OBJ, OFF, or a Metashape project archive (.psz: "
+                         "its chunk's mesh, optional text field `chunk`)",
                  "labels": "optional per-face labels sidecar (.txt, .csv or .npy), one per face"}, ["file"]))
-def put_mesh(survey: WritableSurvey, form: UploadForm, session: SessionDep, store: StoreDep) -> UploadOut:
+def put_mesh(survey: WritableSurvey, form: UploadForm, session: SessionDep, store: StoreDep,
+             settings: SettingsDep) -> UploadOut:
     mesh = form.one("file")
     labels = form.one("labels", required=False)
+    chunk = None
+    if project_kind(mesh.filename):  # a Metashape archive: its chunk's mesh is what is stored
+        mesh, chunk = _project_mesh(mesh, form.fields.get("chunk") or None, store, settings)
+        form.files["file"] = [mesh]  # removed with the form's other temporary files unless it is stored
     meta, warnings = v.validate_mesh(mesh.temp.path, mesh.filename, labels.temp.path if labels else None,
                                      labels.filename if labels else None)
+    if chunk is not None:
+        meta["chunk"] = chunk
     for kind in ("truth_face_colony", "truth_face_labels"):
         t = _latest(session, survey.id, kind)
         if t is not None and t.meta.get("length") != meta["n_faces"]:
@@ -108,13 +118,42 @@ def put_mesh(survey: WritableSurvey, form: UploadForm, session: SessionDep, stor
     return _out(survey, objs, replaced, warnings)
 
 
+def _project_mesh(part: UploadedPart, chunk: str | None, store: LocalFileStore, settings) -> tuple[UploadedPart, str]:
+    """(the mesh of a .psz's chunk, extracted in the world frame into a new temporary file that replaces the
+    upload; the chunk's label)."""
+    refuse_psx(part.filename)
+    scratch = store.new_temp_dir()
+    try:
+        label = extract_project_mesh(part.temp.path, part.filename, chunk, scratch / "mesh.ply",
+                                     settings.max_upload_bytes)
+        temp = store.new_temp("mesh.ply")
+        with open(scratch / "mesh.ply", "rb") as fh:
+            for block in v.iter_chunks(fh):
+                temp.write(block)
+        temp.close()
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    part.temp.discard()
+    return UploadedPart("file", f"{part.filename}:mesh.ply", "application/octet-stream", temp), label
+
+
 # ---------------------------------------------------------------------------------------- cameras
 @router.put("/surveys/{survey_id}/cameras", response_model=UploadOut, summary="Upload the cameras",
             responses=_ERRORS, openapi_extra=multipart_body(
-                {"file": "Metashape XML, COLMAP images/cameras text or reeflift camera JSON"}, ["file"]))
-def put_cameras(survey: WritableSurvey, form: UploadForm, session: SessionDep, store: StoreDep) -> UploadOut:
+                {"file": "Metashape XML or project archive (.psz; optional text field `chunk`: a chunk label, "
+                         "default the active chunk), a zip/tar of a COLMAP model, or reeflift camera JSON"}, ["file"]))
+def put_cameras(survey: WritableSurvey, form: UploadForm, session: SessionDep, store: StoreDep,
+                settings: SettingsDep) -> UploadOut:
     part = form.one("file")
-    meta, warnings = v.validate_cameras(part.temp.path, part.filename, _image_names(session, survey.id))
+    chunk = form.fields.get("chunk") or None
+    if project_kind(part.filename):
+        refuse_psx(part.filename)
+        meta, warnings = validate_project_cameras(part.temp.path, part.filename, _image_names(session, survey.id),
+                                                  chunk, settings.max_upload_bytes)
+    elif chunk is not None:
+        raise v.UploadError(part.filename, "chunk", "a chunk can only be chosen in a Metashape project (.psz)")
+    else:
+        meta, warnings = v.validate_cameras(part.temp.path, part.filename, _image_names(session, survey.id))
     scale_note = _take_camera_scale(survey, meta, part.filename)  # not stored: the scale may change later
     rows = [(_row(survey, "cameras", "cameras", part.temp, part.filename, meta, warnings), part.temp)]
     objs, replaced = _save(session, store, survey, rows, [SurveyFile.kind == "cameras"])
@@ -145,7 +184,9 @@ def _camera_labels(session: Session, survey_id: int) -> set[str] | None:
     if cams is None:
         return None
     m = cams.meta or {}
-    return set(m.get("labels", [])) | set(m.get("unaligned", [])) | set(m.get("disabled", []))
+    # a project's photo file names name images too (its cameras may be labelled otherwise)
+    return set(m.get("labels", [])) | set(m.get("unaligned", [])) | set(m.get("disabled", [])) | \
+        set((m.get("photos") or {}).values())
 
 
 @router.post("/surveys/{survey_id}/images", response_model=UploadOut, status_code=201,

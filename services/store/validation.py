@@ -134,7 +134,10 @@ def _load_extracted(load_cameras, model: Path, members: dict[str, str], name: st
         raise _as_upload_error(exc, name, "cameras") from exc
 
 
-def _camera_meta(cams, name: str, image_names: list[str]) -> tuple[dict, list[str]]:
+def _camera_meta(cams, name: str, image_names: list[str], photos: dict[str, str] | None = None
+                 ) -> tuple[dict, list[str]]:
+    """meta and warnings of a loaded CameraSet; `photos` (label -> photo file name, Metashape projects)
+    name images too."""
     labels = sorted(str(k) for k in cams.keys())
     unaligned = [str(x) for x in getattr(cams, "unaligned", [])]
     disabled = [str(x) for x in getattr(cams, "disabled", [])]
@@ -146,13 +149,16 @@ def _camera_meta(cams, name: str, image_names: list[str]) -> tuple[dict, list[st
         warnings.append(f"{name}: {len(unaligned)} camera(s) not aligned: {_limited(unaligned)}")
     if disabled:
         warnings.append(f"{name}: {len(disabled)} camera(s) disabled: {_limited(disabled)}")
-    known = set(labels) | set(unaligned) | set(disabled)
+    known = set(labels) | set(unaligned) | set(disabled) | set((photos or {}).values())
     orphans = [n for n in image_names if camera_for(n, known) is None]
     if orphans:
         warnings.append(f"{name}: {len(orphans)} uploaded image(s) that no camera names: {_limited(orphans)}")
     meta = {"labels": labels, "unaligned": unaligned, "disabled": disabled, "n_aligned": len(labels),
             "sizes": {lab: [int(cams[lab].width), int(cams[lab].height)] for lab in labels},
             "format": str(getattr(cams, "format", "")), **camera_scale(cams, name)}
+    geo = getattr(cams, "georeference", None)
+    if geo is not None:  # world -> the chunk's CRS from the markers (core/georef.py): the GeoJSON export's
+        meta["georeference"] = geo.to_dict()
     return meta, warnings
 
 

@@ -4,7 +4,8 @@ The folder is the layout `core.survey.load_survey` reads (docs/interfaces.md): h
 (symlinks, then copies, where hard links are impossible), so nothing is copied on one disk:
 
     mesh<suffix> (+ labels<suffix>)   latest mesh and its per-face labels sidecar
-    cameras<suffix>                   the cameras file with its original suffix (.xml, .json, .txt)
+    cameras<suffix>                   the cameras file with its original suffix (.xml, .json, .txt, .psz: a
+                                      Metashape archive, read at the chunk its upload chose, meta `chunk`)
     images/NAME                       every uploaded image under its image name
     annotations.json                  COCO instances, when uploaded
     split.json                        when uploaded (without one nothing is scored unless a job asks in_sample)
@@ -130,7 +131,8 @@ def load_materialized(m: Materialized):
         raise InputError("survey", "mesh", "the survey has no mesh")
     if m.cameras is None:
         raise InputError("survey", "cameras", "the survey has no cameras")
-    return load_survey(m.root, mesh_path=m.mesh, cameras_path=m.cameras, labels_path=m.labels)
+    chunk = (m.files["cameras"].meta or {}).get("chunk") if m.cameras.suffix.lower() == ".psz" else None
+    return load_survey(m.root, mesh_path=m.mesh, cameras_path=m.cameras, labels_path=m.labels, chunk=chunk)
 
 
 def remove_scratch(root: Path) -> None:

@@ -1,0 +1,66 @@
+"""Metashape projects uploaded as one `.psz`: the cameras of a chunk, or its mesh, checked as they land.
+
+Reading goes through core/io/metashape_project.py with the expansion limits image archives get
+(validation.MAX_EXPANSION_RATIO times the upload, and the upload limit): a member that would expand past
+them is refused with 413 before it is read whole. A `.psx` alone is refused: its data lie in the
+`.files/` folder beside it, which an upload does not carry.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from services.store.validation import MAX_EXPANSION_RATIO, UploadError, _as_upload_error, _camera_meta
+
+
+def project_kind(name: str) -> str | None:
+    """"psz" for a Metashape archive, "psx" for a bare project file, None for anything else (by suffix)."""
+    suffix = Path(name.replace("\\", "/")).suffix.lower()
+    return suffix[1:] if suffix in (".psz", ".psx") else None
+
+
+def refuse_psx(name: str) -> None:
+    if project_kind(name) == "psx":
+        raise UploadError(name, "file", "a .psx keeps its data in the NAME.files/ folder beside it, which an "
+                          "upload does not carry: upload the project as one .psz (File > Save As, Metashape "
+                          "archive)")
+
+
+def expansion_cap(path: Path, max_upload_bytes: int) -> int:
+    """What one member of the archive at `path` may expand to."""
+    return min(max_upload_bytes, MAX_EXPANSION_RATIO * max(path.stat().st_size, 1))
+
+
+def _upload_error(exc: Exception, name: str, element: str) -> UploadError:
+    from core.errors import ExpansionLimit
+
+    err = _as_upload_error(exc, name, element)
+    if isinstance(exc, ExpansionLimit):
+        err.status = 413
+    return err
+
+
+def validate_project_cameras(path: Path, name: str, image_names: list[str], chunk: str | None,
+                             max_upload_bytes: int) -> tuple[dict, list[str]]:
+    """The chunk's cameras (`chunk` label, default the active one) -> (meta, warnings) as for a camera file,
+    plus `chunk` (its label) and `photos` (camera label -> photo base name, for matching images)."""
+    from core.io.metashape_project import read_metashape_project
+    from core.names import image_name_keys
+
+    try:
+        cams = read_metashape_project(path, chunk, expansion_cap(path, max_upload_bytes))
+    except Exception as exc:
+        raise _upload_error(exc, name, "cameras") from exc
+    photos = {label: image_name_keys(p)[1] for label, p in cams.photos.items()}
+    meta, warnings = _camera_meta(cams, name, image_names, photos)
+    meta["chunk"], meta["photos"] = cams.chunk_label, photos
+    return meta, warnings
+
+
+def extract_project_mesh(path: Path, name: str, chunk: str | None, dest: Path, max_upload_bytes: int) -> str:
+    """Write the chunk's mesh (world frame, core/io/metashape_project.py) to `dest` (.ply); -> the chunk label."""
+    from core.io.metashape_project import extract_project_mesh as extract
+
+    try:
+        return extract(path, dest, chunk, expansion_cap(path, max_upload_bytes)).chunk_label
+    except Exception as exc:
+        raise _upload_error(exc, name, "mesh") from exc

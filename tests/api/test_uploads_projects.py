@@ -1,0 +1,95 @@
+"""Metashape project archives (.psz) through HTTP: cameras of a chosen chunk, its mesh extracted into the
+cameras' frame, images named after the project's photos, the worker's materialized folder loading them,
+and every refusal naming the file, the element and the problem (413 past the archive expansion limits)."""
+from __future__ import annotations
+
+import io
+import zipfile
+
+import numpy as np
+import pytest
+from data import TEST_MAX_UPLOAD
+
+from core.io.ply import read_ply
+from services.worker.materialize import load_materialized, materialize_survey
+from tests.test_io_metashape_project import _zip
+from tests.test_markers import TARGETS
+from tests.test_survey_project import _photo_name, _survey
+
+API = "/api/v1"
+
+
+def _put(client, h, sid, what, name, blob, chunk=None, method="put"):
+    return getattr(client, method)(f"{API}/surveys/{sid}/{what}", files={"file": (name, blob)}, headers=h,
+                                   data={"chunk": chunk} if chunk is not None else None)
+
+
+@pytest.fixture
+def psz(tmp_path):
+    root, path = _survey(tmp_path)
+    return root, path.read_bytes()
+
+
+def test_psz_cameras_mesh_and_photo_named_images_load_in_the_worker(client, aw, ar, new_survey, app, psz,
+                                                                     session_factory, tmp_path):
+    root, blob = psz
+    _, sid = new_survey()
+    r = _put(client, aw, sid, "cameras", "reef.psz", blob, chunk="Chunk 1")
+    assert r.status_code == 200, r.text
+    meta = r.json()["files"][0]["meta"]
+    assert meta["chunk"] == "Chunk 1" and meta["n_aligned"] == 6 and meta["format"] == "metashape-project"
+    assert meta["metres_per_unit"] == 1.0 and meta["photos"]["IMG_0"] == _photo_name(0)
+    # images are named after the photos, not after the camera labels
+    files = [("files", (_photo_name(i), (root / "images" / _photo_name(i)).read_bytes())) for i in range(6)]
+    r = client.post(f"{API}/surveys/{sid}/images", files=files, headers=aw)
+    assert r.status_code == 201, r.text
+    r = _put(client, aw, sid, "mesh", "reef.psz", blob, chunk="Chunk 1")
+    assert r.status_code == 200, r.text
+    f = r.json()["files"][0]
+    assert f["meta"]["n_faces"] == 3 and f["meta"]["chunk"] == "Chunk 1" and f["original_name"] == "reef.psz:mesh.ply"
+    ply = read_ply(app.state.store.local_path(f["sha256"]))
+    np.testing.assert_allclose(np.stack([ply.vertex[c] for c in "xyz"], axis=1), TARGETS, atol=1e-9)
+    # what a job's worker does: the survey's folder from the store, then load_survey on it
+    with session_factory() as session:
+        m = materialize_survey(session, app.state.store, sid, tmp_path / "job")
+    survey = load_materialized(m)
+    assert survey.cameras.chunk_label == "Chunk 1" and survey.metres_per_unit == 1.0
+    np.testing.assert_allclose(survey.mesh.vertices, TARGETS, atol=1e-9)
+    assert sorted(im.camera_label for im in survey.images.values()) == [f"IMG_{i}" for i in range(6)]
+
+
+@pytest.mark.parametrize("what,name,chunk,element,problem", [
+    ("cameras", "reef.psz", "Nope", "chunk", "no chunk labelled 'Nope'"),
+    ("mesh", "reef.psz", None, "model", "no mesh"),  # the active chunk 'Other' has none
+    ("mesh", "reef.psz", "Nope", "chunk", "no chunk labelled 'Nope'"),
+    ("cameras", "reef.psx", None, "file", "upload the project as one .psz"),
+    ("mesh", "reef.psx", None, "file", "upload the project as one .psz"),
+    ("cameras", "cameras.xml", "Chunk 1", "chunk", "only be chosen in a Metashape project"),
+])
+def test_refusals_name_file_element_and_problem(client, aw, ar, new_survey, app, psz, what, name, chunk, element,
+                                                problem):
+    _, sid = new_survey()
+    r = _put(client, aw, sid, what, name, psz[1], chunk=chunk)
+    assert r.status_code == 422, r.text
+    d = r.json()["detail"]
+    assert d["file"] == name and d["element"] == element and problem in d["problem"], d
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert summ["present"].get("mesh", 0) == 0 and summ["present"].get("cameras", 0) == 0
+    assert not [p for p in app.state.store.tmp.rglob("*") if p.is_file()]
+
+
+def test_a_psz_whose_mesh_expands_past_the_limits_is_413(client, aw, new_survey, app, psz):
+    _, sid = new_survey()
+    archive = zipfile.ZipFile(io.BytesIO(psz[1]))
+    files = {n: archive.read(n) for n in archive.namelist()}
+    bomb = io.BytesIO()
+    with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("mesh.ply", b"ply\n" + b"0" * (4 * TEST_MAX_UPLOAD))
+    files["0/0/model/model.zip"] = bomb.getvalue()
+    blob = _zip(files)
+    assert 50 * len(blob) > TEST_MAX_UPLOAD  # the upload limit, not the ratio, is what it passes
+    r = _put(client, aw, sid, "mesh", "bomb.psz", blob, chunk="Chunk 1")
+    assert r.status_code == 413, r.text
+    d = r.json()["detail"]
+    assert d["file"] == "bomb.psz" and d["element"] == "mesh.ply" and f"{TEST_MAX_UPLOAD} bytes" in d["problem"]
+    assert not [p for p in app.state.store.tmp.rglob("*") if p.is_file()]
