@@ -1,9 +1,10 @@
 """Georeferencing a survey from its markers: a similarity from the survey's world frame to the chunk's CRS.
 
 Markers with enabled references (in the chunk's `<reference>` CRS) and a triangulated position give
-target ~ s R world + t (Umeyama, core/markers.py `similarity`), fitted robustly: with four or more markers
-the worst one is dropped while its residual is over 3x the others' robust spread (and over a floor of
-`RESIDUAL_FLOOR_M`), as long as three remain. The target frame by CRS kind:
+target ~ s R world + t (Umeyama, core/markers.py `similarity`), fitted robustly: while four or more are
+kept, the marker worst predicted by the fit of the others is dropped when that error is over 3x the
+others' robust spread (1.4826 x median residual) and over `RESIDUAL_FLOOR_M`. Every referenced marker's
+residual is reported, dropped ones marked. The target frame by CRS kind:
 
 - projected (PROJCS / PROJCRS) and local (LOCAL_CS / ENGCRS): the CRS's own coordinates (easting,
   northing, height in the CRS unit). A map projection is a similarity only locally; over a reef plot the
@@ -174,17 +175,22 @@ def georeference(markers: dict[int, Marker], crs: str) -> tuple[Georeference | N
             return None, "marker references are collinear"
     floor = RESIDUAL_FLOOR_M / (1.0 if origin is not None else crs_unit_factor(crs))
     keep = np.ones(len(use), dtype=bool)
-    while True:
-        s, r, t, _ = similarity(pos[keep], ref[keep])
-        res = np.linalg.norm(ref - (s * pos @ r.T + t), axis=1)
-        if keep.sum() <= 3:
-            break
-        worst = int(np.argmax(np.where(keep, res, -1.0)))
-        others = res[keep & (np.arange(len(use)) != worst)]
-        spread = 1.4826 * float(np.median(others)) + 1e-12
-        if res[worst] <= max(_OUTLIER_FACTOR * spread, floor):
+    while keep.sum() > 3:
+        # Leave-one-out: each kept marker predicted by the fit of the others; a least-squares fit of all
+        # would spread one bad reference over every residual.
+        worst, worst_err, spread = -1, 0.0, 0.0
+        for i in np.flatnonzero(keep):
+            others = keep.copy()
+            others[i] = False
+            s, r, t, _ = similarity(pos[others], ref[others])
+            err = np.linalg.norm(ref - (s * pos @ r.T + t), axis=1)
+            if err[i] > worst_err:
+                worst, worst_err, spread = i, float(err[i]), 1.4826 * float(np.median(err[others]))
+        if worst_err <= max(_OUTLIER_FACTOR * spread, floor):
             break
         keep[worst] = False
+    s, r, t, _ = similarity(pos[keep], ref[keep])
+    res = np.linalg.norm(ref - (s * pos @ r.T + t), axis=1)
     matrix = np.eye(4)
     matrix[:3, :3], matrix[:3, 3] = s * r, t
     geo = Georeference(matrix, crs, kind, origin,

@@ -16,6 +16,7 @@ from sqlalchemy import func, select
 
 from services.api.colonies import ColonyFilters, Filters, colony_conditions, colony_fields, survey_scales
 from services.api.deps import ReadKey
+from services.api.georef_export import common_crs, crs_member, survey_georeferences, to_crs_geometry
 from services.store.models import Colony, Site, Survey
 
 router = APIRouter(tags=["exports"])
@@ -89,15 +90,26 @@ def _ring(c: dict) -> list[list[float]]:
 @router.get("/exports/colonies.geojson", summary="Colony outlines as GeoJSON polygons (site coordinates)",
             description="A FeatureCollection; each colony's planar outline (union of its facets on the ground "
                         "plane, holes kept; its footprint, or its world box's top-down rectangle, for colonies "
-                        "stored without one). Coordinates are site-local, not WGS84: metres when the colony's "
-                        "`units` property is \"m\", mesh units when it is \"model\".",
+                        "stored without one). When every survey exported is georeferenced by its markers into "
+                        "one CRS, coordinates are in it (the collection's `crs` member and each feature's `crs` "
+                        "property name it: CRS84 longitude/latitude for geographic chunks, the CRS's easting/"
+                        "northing for projected and local ones); otherwise they are site-local, not WGS84 "
+                        "(`crs` \"reeflift:site-local\"): metres when the colony's `units` property is \"m\", "
+                        "mesh units when it is \"model\".",
             response_class=StreamingResponse, responses={200: {"content": {"application/geo+json": {}}}})
 def export_geojson(request: Request, key: ReadKey, f: ColonyFilters = Filters):
     def gen():
-        yield '{"type":"FeatureCollection","crs":{"type":"name","properties":{"name":"reeflift:site-local"}},"features":['
+        with request.app.state.session_factory() as session:
+            geos, ids = survey_georeferences(session, colony_conditions(f, key.lab_id, session))
+        crs = common_crs(geos, ids)  # georeferenced only when every survey shares one CRS
+        member = crs_member(crs) if crs else {"type": "name", "properties": {"name": "reeflift:site-local"}}
+        yield '{"type":"FeatureCollection","crs":' + json.dumps(member, separators=(",", ":")) + ',"features":['
         for i, c in enumerate(_rows(request, f, key.lab_id)):
             props = {k: c[k] for k in CSV_FIELDS}
+            props["crs"] = crs or "reeflift:site-local"
             geometry = c["outline"] or {"type": "Polygon", "coordinates": [_ring(c)]}
+            if crs:
+                geometry = to_crs_geometry(geometry, c, geos[c["survey_id"]])
             feat = {"type": "Feature", "id": c["id"], "geometry": geometry, "properties": props}
             yield ("," if i else "") + json.dumps(feat, separators=(",", ":"))
         yield "]}"
