@@ -103,3 +103,16 @@ def test_refusals_say_why(tmp_path):
     line = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]])
     cs = read_metashape_xml(_document(tmp_path, _cameras(), targets=line, extra=_with_references(line, UTM)))
     assert cs.georeference is None and georeference(cs.markers, UTM)[1] == "marker references are collinear"
+
+
+def test_cameras_info_reports_the_georeference_and_each_residual(tmp_path, capsys):
+    from reeflift.cli import main
+
+    refs = 0.25 * TARGETS @ ROT.T + [368200.0, 8131500.0, -4.0]
+    refs[2] += [1.5, -0.5, 0.0]
+    path = _document(tmp_path, _cameras(), extra=_with_references(refs, UTM))
+    assert main(["cameras", "info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "georeference: to EPSG:32755, scale 0.25" in out and "outliers dropped: target 3" in out
+    assert "  target 3: residual 1.58 m (outlier, not used)" in out
+    assert "  target 1: residual" in out

@@ -49,6 +49,8 @@ def summary(cs: CameraSet) -> dict:
                                      else b.length * cs.metres_per_unit), "problem": b.problem}
                        for b in cs.scale_bars],
         "warnings": list(cs.warnings),
+        "georeference": cs.georeference.to_dict() if getattr(cs, "georeference", None) is not None else None,
+        "georeference_summary": getattr(cs, "georeference_summary", ""),
     }
 
 
@@ -106,6 +108,15 @@ def format_summary(s: dict) -> str:
         else:
             got = ""
         lines.append(f"scale bar {b['label']}: {ref}{got}" + (f" ({b['problem']})" if b["problem"] else ""))
+    geo = s["georeference"]
+    if geo is not None:
+        from core.georef import crs_unit_factor
+
+        unit = "m" if geo["origin"] is not None or crs_unit_factor(geo["crs"]) == 1.0 else "CRS units"
+        lines.append(f"georeference: to {geo['output_crs'] or geo['kind'] + ' CRS'}, scale {geo['scale']:.9g}, "
+                     f"{s['georeference_summary']}")
+        for label, r in geo["residuals"].items():
+            lines.append(f"  {label}: residual {r['residual']:.3g} {unit}" + ("" if r["used"] else " (outlier, not used)"))
     for w in s["warnings"]:
         lines.append(f"warning:  {w}")
     if s["up"] is not None:
