@@ -71,7 +71,8 @@ class Client:
     def post(self, path: str, json: Any = None, **kw) -> Any:
         return self.request("POST", path, json=json, **kw)
 
-    def _files(self, method: str, path: str, fields: dict[str, Path | None | list[Path]], params=None) -> Any:
+    def _files(self, method: str, path: str, fields: dict[str, Path | None | list[Path]], params=None,
+               data: dict[str, str] | None = None) -> Any:
         with contextlib.ExitStack() as stack:
             files = []
             for name, value in fields.items():
@@ -80,7 +81,7 @@ class Client:
                 for p in (value if isinstance(value, list) else [value]):
                     p = Path(p)
                     files.append((name, (p.name, stack.enter_context(open(p, "rb")), "application/octet-stream")))
-            return self.request(method, path, files=files, params=params)
+            return self.request(method, path, files=files, params=params, data=data or None)
 
     # -- resources ----------------------------------------------------------------------------------
     def health(self) -> dict:
@@ -112,16 +113,21 @@ class Client:
         return self.get(f"/surveys/{survey_id}/summary")
 
     # -- uploads ------------------------------------------------------------------------------------
-    def upload_mesh(self, survey_id: int, mesh: str | Path, labels: str | Path | None = None) -> dict:
+    def upload_mesh(self, survey_id: int, mesh: str | Path, labels: str | Path | None = None,
+                    chunk: str | None = None) -> dict:
+        """A mesh file, or a Metashape .psz whose chunk (`chunk`, default the active one) has a mesh."""
         return self._files("PUT", f"/surveys/{survey_id}/mesh", {"file": Path(mesh),
-                                                                  "labels": Path(labels) if labels else None})
+                                                                  "labels": Path(labels) if labels else None},
+                           data={"chunk": chunk} if chunk else None)
 
-    def upload_cameras(self, survey_id: int, path: str | Path) -> dict:
-        """A camera file (Metashape XML, camera JSON, or a zip/tar of a COLMAP model), or a COLMAP model
-        folder (cameras + images, .txt or .bin, in it or in sparse/0), sent as a tar archive."""
+    def upload_cameras(self, survey_id: int, path: str | Path, chunk: str | None = None) -> dict:
+        """A camera file (Metashape XML or .psz, camera JSON, or a zip/tar of a COLMAP model), or a COLMAP
+        model folder (cameras + images, .txt or .bin, in it or in sparse/0), sent as a tar archive.
+        `chunk`: the chunk label of a .psz (default: its active chunk)."""
         path = Path(path)
         if not path.is_dir():
-            return self._files("PUT", f"/surveys/{survey_id}/cameras", {"file": path})
+            return self._files("PUT", f"/surveys/{survey_id}/cameras", {"file": path},
+                               data={"chunk": chunk} if chunk else None)
         files = colmap_model_files(path)
         with tempfile.TemporaryDirectory() as tmp:
             arc = Path(tmp) / f"{path.resolve().name or 'colmap'}.tar"

@@ -125,10 +125,10 @@ def _upload(c, a):
     sid = a.survey_id
     done = []
     if a.mesh:
-        done.append(("mesh", c.upload_mesh(sid, a.mesh, a.labels)))
+        done.append(("mesh", c.upload_mesh(sid, a.mesh, a.labels, chunk=a.chunk)))
     if a.cameras:
         try:
-            done.append(("cameras", c.upload_cameras(sid, a.cameras)))
+            done.append(("cameras", c.upload_cameras(sid, a.cameras, chunk=a.chunk)))
         except FileNotFoundError as exc:
             print(f"reeflift client: {exc}", file=sys.stderr)
             return 2
@@ -285,8 +285,10 @@ def register(subparsers) -> None:
     q.add_argument("survey_id", type=int)
     q.add_argument("--mesh")
     q.add_argument("--labels")
-    q.add_argument("--cameras", help="Metashape XML, camera JSON, a zip/tar of a COLMAP model, or a COLMAP model "
-                                     "folder (sent as an archive)")
+    q.add_argument("--cameras", help="Metashape XML or project archive (.psz), camera JSON, a zip/tar of a COLMAP "
+                                     "model, or a COLMAP model folder (sent as an archive)")
+    q.add_argument("--chunk", metavar="LABEL", help="chunk of a .psz given as --cameras or --mesh (default: its "
+                                                    "active chunk)")
     q.add_argument("--images", help="a folder of images or one zip/tar archive")
     q.add_argument("--annotations")
     q.add_argument("--detections", action="append", metavar="NAME=FILE", help="a COCO results file (repeatable)")

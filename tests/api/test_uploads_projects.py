@@ -93,3 +93,18 @@ def test_a_psz_whose_mesh_expands_past_the_limits_is_413(client, aw, new_survey,
     d = r.json()["detail"]
     assert d["file"] == "bomb.psz" and d["element"] == "mesh.ply" and f"{TEST_MAX_UPLOAD} bytes" in d["problem"]
     assert not [p for p in app.state.store.tmp.rglob("*") if p.is_file()]
+
+
+def test_the_python_client_sends_the_chunk(client, keys, new_survey, psz):
+    from services.client import ApiError, Client
+
+    root, _ = psz
+    _, sid = new_survey()
+    with Client(str(client.base_url), keys["a_write"], transport=client._transport) as c:
+        r = c.upload_cameras(sid, root / "survey.psz", chunk="Chunk 1")
+        assert r["files"][0]["meta"]["chunk"] == "Chunk 1" and r["files"][0]["meta"]["n_aligned"] == 6
+        r = c.upload_mesh(sid, root / "survey.psz", chunk="Chunk 1")
+        assert r["files"][0]["meta"]["n_faces"] == 3
+        with pytest.raises(ApiError) as exc:
+            c.upload_mesh(sid, root / "survey.psz")  # the active chunk has no mesh
+        assert exc.value.status == 422
