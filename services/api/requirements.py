@@ -42,15 +42,16 @@ def survey_contents(session: Session, survey_id: int) -> SurveyContents:
         elif f.kind == "detections":
             c.detection_sets.append(f.name)
     cams = next((f for f in non_image if f.kind == "cameras"), None)
-    from services.store.validation import camera_for
+    from services.store.validation import camera_for, camera_for_meta
 
     names = session.scalars(
         select(SurveyFile.name).where(SurveyFile.survey_id == survey_id, SurveyFile.kind == "images")
     ).all() if c.has("images") else []
     if cams is not None and names:
         labels = set((cams.meta or {}).get("labels", []))
-        covered = {camera_for(n, labels) for n in names}
-        c.aligned_images = {n for n in names if camera_for(n, labels) is not None}
+        by_image = {n: camera_for_meta(n, cams.meta) for n in names}  # project photos name images too
+        covered = set(by_image.values())
+        c.aligned_images = {n for n, cam in by_image.items() if cam is not None}
         lonely = sorted(labels - covered)
         if lonely:
             shown = ", ".join(lonely[:10]) + (f" (+{len(lonely) - 10} more)" if len(lonely) > 10 else "")

@@ -93,6 +93,26 @@ def camera_for(image_name: str, labels: set[str]) -> str | None:
     return next((k for k in image_name_keys(image_name) if k in labels), None)
 
 
+def camera_for_meta(image_name: str, meta: dict | None, labels: set[str] | None = None) -> str | None:
+    """The aligned camera (label) of an image per a cameras upload's meta: by the project photo's file name
+    (meta `photos`, Metashape projects), else by label (camera_for). `labels`: the labels to accept
+    (default: meta `labels`)."""
+    from core.names import image_name_keys
+
+    meta = meta or {}
+    labels = set(meta.get("labels", [])) if labels is None else labels
+    photos = meta.get("photos") or {}
+    if photos:
+        by_photo: dict[str, str] = {}
+        for label, photo in photos.items():
+            by_photo.setdefault(image_name_keys(photo)[2], label)
+        by_photo.update({photo: label for label, photo in photos.items()})
+        for key in image_name_keys(image_name)[1:]:
+            if by_photo.get(key) in labels:
+                return by_photo[key]
+    return camera_for(image_name, labels)
+
+
 def validate_cameras(path: Path, name: str, image_names: list[str]) -> tuple[dict, list[str]]:
     """Load with `load_cameras`: a Metashape XML, reeflift camera JSON, or a zip/tar of a COLMAP model
     (extract_colmap_archive). Meta {labels, unaligned, disabled, n_aligned, sizes, format, metres_per_unit,
@@ -550,7 +570,7 @@ def detection_image_table(annotations_path: Path | None, image_names: list[str],
     cam_sizes = (camera_meta or {}).get("sizes") or {}
     sizes = {}
     for n in image_names:
-        cam = camera_for(n, set(cam_sizes))
+        cam = camera_for_meta(n, camera_meta, set(cam_sizes))
         if cam is not None:
             sizes[n] = tuple(cam_sizes[cam])
     if annotations_path is not None:

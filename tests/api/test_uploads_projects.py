@@ -43,6 +43,17 @@ def test_psz_cameras_mesh_and_photo_named_images_load_in_the_worker(client, aw, 
     files = [("files", (_photo_name(i), (root / "images" / _photo_name(i)).read_bytes())) for i in range(6)]
     r = client.post(f"{API}/surveys/{sid}/images", files=files, headers=aw)
     assert r.status_code == 201, r.text
+    summ = client.get(f"{API}/surveys/{sid}/summary", headers=ar).json()
+    assert not [w for w in summ["warnings"] if "no uploaded image" in w], summ["warnings"]
+    # a detection set naming the photos resolves their sizes from the cameras (4000 x 3000 px)
+    dets = b'[{"file_name": "DJI_0101.JPG", "category_id": 1, "bbox": [3000, 2000, 500, 400], "score": 0.9}]'
+    r = client.post(f"{API}/surveys/{sid}/detections", params={"name": "d"}, files={"file": ("d.json", dets)},
+                    headers=aw)
+    assert r.status_code == 201, r.text
+    outside = dets.replace(b"[3000, 2000,", b"[4700, 2000,")  # past the 4000 px width: known only by the photo
+    r = client.post(f"{API}/surveys/{sid}/detections", params={"name": "e"}, files={"file": ("e.json", outside)},
+                    headers=aw)
+    assert r.status_code == 422 and r.json()["detail"]["element"].startswith("detections[0].bbox"), r.text
     r = _put(client, aw, sid, "mesh", "reef.psz", blob, chunk="Chunk 1")
     assert r.status_code == 200, r.text
     f = r.json()["files"][0]
