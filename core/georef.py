@@ -199,3 +199,15 @@ def georeference(markers: dict[int, Marker], crs: str) -> tuple[Georeference | N
     unit = "m" if origin is not None or crs_unit_factor(crs) == 1.0 else "CRS units"
     note = f"; outliers dropped: {', '.join(dropped)}" if dropped else ""
     return geo, f"{int(keep.sum())} marker references (similarity, RMS {geo.rms:.3g} {unit}{note})"
+
+
+def geocentric_frame_georeference(crs: str, centroid: np.ndarray) -> tuple[Georeference, str]:
+    """For a chunk whose transform already maps to geocentric (ECEF) metres (a geographic, projected or
+    geocentric CRS: Metashape's internal convention): the exact rotation into east-north-up at the
+    cameras' `centroid` (3,), no markers needed. -> (georeference, summary)."""
+    lon, lat, h = ecef_to_geodetic(np.asarray(centroid, dtype=np.float64)[None])[0]
+    enu = enu_frame(lon, lat)
+    matrix = np.eye(4)
+    matrix[:3, :3], matrix[:3, 3] = enu, -enu @ geodetic_to_ecef(np.array([lon]), np.array([lat]), np.array([h]))[0]
+    return (Georeference(matrix, crs, crs_kind(crs), (float(lon), float(lat), float(h))),
+            "chunk transform to geocentric coordinates (no markers needed)")

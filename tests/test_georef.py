@@ -2,6 +2,8 @@
 CRSs, residuals per marker, a wrongly entered reference dropped, the refusals."""
 from __future__ import annotations
 
+import xml.etree.ElementTree as ET
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -116,3 +118,30 @@ def test_cameras_info_reports_the_georeference_and_each_residual(tmp_path, capsy
     assert "georeference: to EPSG:32755, scale 0.25" in out and "outliers dropped: target 3" in out
     assert "  target 3: residual 1.58 m (outlier, not used)" in out
     assert "  target 1: residual" in out
+
+
+def test_a_chunk_transformed_to_geocentric_coordinates_is_georeferenced_without_markers(tmp_path):
+    from core.cameras import Camera
+    from core.georef import enu_frame
+    from core.markers import geodetic_to_ecef
+
+    lon, lat, h = 145.8, -16.9, -5.0
+    centre = geodetic_to_ecef(np.array([lon]), np.array([lat]), np.array([h]))[0]
+    rot = enu_frame(lon, lat).T  # chunk x, y, z = east, north, up
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = 0.5 * rot, centre
+    cams = []
+    for c in _cameras():
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = rot @ c.pose[:3, :3], 0.5 * rot @ c.pose[:3, 3] + centre
+        cams.append(Camera(c.label, c.intrinsics, pose, c.sensor))
+    path = _document(tmp_path, cams, targets=0.5 * TARGETS @ rot.T + centre, chunk_transform=T,
+                     extra=lambda chunk: ET.SubElement(chunk, "reference").__setattr__("text", WGS84))
+    cs = read_metashape_xml(path)
+    geo = cs.georeference
+    assert geo is not None and geo.output_crs == "EPSG:4326" and geo.residuals == {}
+    assert "no markers needed" in cs.georeference_summary and cs.metres_per_unit == 1.0
+    got = geo.to_crs(0.5 * TARGETS @ rot.T + centre)
+    want = _ecef_to_geodetic(0.5 * TARGETS @ rot.T + centre)
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    np.testing.assert_allclose(got[0], [lon, lat, h], atol=1e-9)

@@ -46,7 +46,7 @@ import numpy as np
 
 from core.cameras import Camera, CameraSet, Distortion, Intrinsics, RollingShutter
 from core.errors import InputError
-from core.georef import georeference
+from core.georef import geocentric_frame_georeference, georeference
 from core.markers import Marker, MarkerProjection, ScaleBar, scale_from_bars, triangulate_markers
 from core.io.camjson import assign_sensors, sensor_description
 
@@ -616,6 +616,10 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
     centres = {c.label: c.center for c in cameras}
     bar_mpu, bar_source, warnings = scale_from_bars(bars, markers, centres)
     geo, geo_summary = georeference(markers, _crs_kind(chunk.find("reference"))[0])
+    crs_text, crs_word = _crs_kind(chunk.find("reference"))
+    if geo is None and crs_word in _GEO_CRS_KINDS and scaled and centroid is not None \
+            and np.linalg.norm(centroid) > 1e6:
+        geo, geo_summary = geocentric_frame_georeference(crs_text, centroid)
     if mpu is None and bar_mpu is not None:
         mpu, mpu_source = bar_mpu, bar_source
     elif mpu is None and geo is not None:
