@@ -34,13 +34,16 @@ _ERRORS = {
 }
 
 
-def multipart_body(fields: dict[str, str], required: list[str], arrays: tuple[str, ...] = ()) -> dict:
+def multipart_body(fields: dict[str, str], required: list[str], arrays: tuple[str, ...] = (),
+                   texts: dict[str, str] | None = None) -> dict:
     props = {}
     for name, desc in fields.items():
         if name in arrays:
             props[name] = {"type": "array", "items": {"type": "string", "format": "binary"}, "description": desc}
         else:
             props[name] = {"type": "string", "format": "binary", "description": desc}
+    for name, desc in (texts or {}).items():
+        props[name] = {"type": "string", "maxLength": 200, "description": desc}
     schema = {"type": "object", "properties": props}
     if required:
         schema["required"] = required
@@ -92,8 +95,9 @@ def _image_names(session: Session, survey_id: int) -> list[str]:
 @router.put("/surveys/{survey_id}/mesh", response_model=UploadOut, summary="Upload the mesh (+ per-face labels)",
             responses=_ERRORS, openapi_extra=multipart_body(
                 {"file": "mesh: PLY (face property `label`), OBJ, OFF, or a Metashape project archive (.psz: "
-                         "its chunk's mesh, optional text field `chunk`)",
-                 "labels": "optional per-face labels sidecar (.txt, .csv or .npy), one per face"}, ["file"]))
+                         "its chunk's mesh, extracted in the cameras' frame)",
+                 "labels": "optional per-face labels sidecar (.txt, .csv or .npy), one per face"}, ["file"],
+                texts={"chunk": "a .psz's chunk label (default: its active chunk)"}))
 def put_mesh(survey: WritableSurvey, form: UploadForm, session: SessionDep, store: StoreDep,
              settings: SettingsDep) -> UploadOut:
     mesh = form.one("file")
@@ -140,8 +144,8 @@ def _project_mesh(part: UploadedPart, chunk: str | None, store: LocalFileStore, 
 # ---------------------------------------------------------------------------------------- cameras
 @router.put("/surveys/{survey_id}/cameras", response_model=UploadOut, summary="Upload the cameras",
             responses=_ERRORS, openapi_extra=multipart_body(
-                {"file": "Metashape XML or project archive (.psz; optional text field `chunk`: a chunk label, "
-                         "default the active chunk), a zip/tar of a COLMAP model, or reeflift camera JSON"}, ["file"]))
+                {"file": "Metashape XML or project archive (.psz), a zip/tar of a COLMAP model, or reeflift "
+                         "camera JSON"}, ["file"], texts={"chunk": "a .psz's chunk label (default: its active chunk)"}))
 def put_cameras(survey: WritableSurvey, form: UploadForm, session: SessionDep, store: StoreDep,
                 settings: SettingsDep) -> UploadOut:
     part = form.one("file")
