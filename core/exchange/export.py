@@ -26,6 +26,34 @@ def chain_transforms(pair_transforms: list[np.ndarray]) -> list[np.ndarray]:
     return out
 
 
+def align_by_links(mesh_a: Mesh, faces_a: dict[int, np.ndarray], mesh_b: Mesh, faces_b: dict[int, np.ndarray],
+                   links: list[tuple[int, int]]) -> tuple[np.ndarray | None, float, int]:
+    """A similarity (4, 4) mapping survey b's frame onto a's, fitted (Umeyama) to the area-weighted facet
+    centroids of colonies linked one to one (id in a, id in b); faces_x: colony id -> facet ids.
+    -> (transform or None when fewer than 3 links or they are collinear, RMS centroid residual in a's
+    units, links used). Colonies that grew move their centroids, so this is coarser than the ICP of
+    `reeflift compare`; the residual says by how much."""
+    from core.markers import similarity
+
+    def centroid(mesh, ids):
+        w = mesh.face_areas[ids]
+        return (mesh.triangles[ids].mean(axis=1) * w[:, None]).sum(axis=0) / max(float(w.sum()), 1e-300)
+
+    use = [(i, j) for i, j in links if i in faces_a and j in faces_b and len(faces_a[i]) and len(faces_b[j])]
+    if len(use) < 3:
+        return None, float("nan"), len(use)
+    src = np.array([centroid(mesh_b, faces_b[j]) for _, j in use])
+    dst = np.array([centroid(mesh_a, faces_a[i]) for i, _ in use])
+    sv = np.linalg.svd(src - src.mean(axis=0), compute_uv=False)
+    if sv[1] <= 1e-9 * max(sv[0], 1e-300):
+        return None, float("nan"), len(use)
+    s, r, t, rms = similarity(src, dst)
+    out = np.eye(4)
+    out[:3, :3] = s * r
+    out[:3, 3] = t
+    return out, rms, len(use)
+
+
 def _camera_in(cam, transform: np.ndarray):
     s = float(np.cbrt(np.linalg.det(transform[:3, :3])))
     pose = cam.pose.copy()
@@ -65,8 +93,10 @@ def face_ids_of(n_faces: int, colonies, track_of: dict[int, int] | None = None) 
     return colony, track
 
 
-def write_mesh_ply(path: str | Path, mesh: Mesh, colonies, track_of: dict[int, int] | None = None) -> None:
-    """The survey's mesh with per-face properties label, colony_id and track_id (-1 none)."""
+def write_mesh_ply(path: str | Path, mesh: Mesh, colonies, track_of: dict[int, int] | None = None,
+                   comments: list[str] | None = None) -> None:
+    """The survey's mesh with per-face properties label, colony_id and track_id (-1 none); `comments`: more
+    header comments (the unit, say)."""
     from core.io.ply import write_ply
 
     colony, track = face_ids_of(mesh.n_faces, colonies, track_of)
@@ -74,7 +104,20 @@ def write_mesh_ply(path: str | Path, mesh: Mesh, colonies, track_of: dict[int, i
     if mesh.face_labels is not None:
         props = {"label": mesh.face_labels, **props}
     write_ply(path, mesh.vertices, mesh.faces, face_properties=props,
-              comments=["reeflift: colony_id / track_id per face, -1 = none"])
+              comments=["reeflift: colony_id / track_id per face, -1 = none", *(comments or [])])
+
+
+def taglab_frame(surveys: list, pair_transforms: list[np.ndarray] | None, res: float):
+    """(transforms onto survey 0's frame, up (3,), the meshes in that frame, the OrthoGrid covering them) of
+    a TagLab export; cheap next to the rendering, so callers can check the image size first."""
+    n = len(surveys)
+    transforms = chain_transforms(pair_transforms or [])
+    if len(transforms) != n:
+        raise ValueError(f"{n} surveys need {n - 1} registrations, got {len(transforms) - 1}")
+    s0 = surveys[0]
+    up = estimate_up(s0.cameras.values(), camera_set_up=getattr(s0.cameras, "up", None))
+    meshes = [transform_mesh(s.mesh, t) for s, t in zip(surveys, transforms)]
+    return transforms, up, meshes, grid_for(meshes, up, res)
 
 
 def taglab_export(path: str | Path, surveys: list, colonies: list[list], dates: list[str], names: list[str],
@@ -83,13 +126,8 @@ def taglab_export(path: str | Path, surveys: list, colonies: list[list], dates: 
     """Write a TagLab project zip. res: ground size of an ortho pixel in mesh units. Returns a summary
     {"maps", "regions", "rows", "notes"}."""
     n = len(surveys)
-    transforms = chain_transforms(pair_transforms or [])
-    if len(transforms) != n:
-        raise ValueError(f"{n} surveys need {n - 1} registrations, got {len(transforms) - 1}")
+    transforms, up, meshes, grid = taglab_frame(surveys, pair_transforms, res)
     s0 = surveys[0]
-    up = estimate_up(s0.cameras.values(), camera_set_up=getattr(s0.cameras, "up", None))
-    meshes = [transform_mesh(s.mesh, t) for s, t in zip(surveys, transforms)]
-    grid = grid_for(meshes, up, res)
     mm_per_px = res * metres_per_unit * 1000.0
     vocab = s0.vocabulary
     image_blocks, pngs, notes = [], {}, []

@@ -21,7 +21,7 @@ _build_lock = threading.Lock()
 VIEW_FACES = 200_000
 
 
-def _latest(session: Session, survey_id: int, kind: str, name: str | None = None) -> SurveyFile | None:
+def latest_file(session: Session, survey_id: int, kind: str, name: str | None = None) -> SurveyFile | None:
     q = select(SurveyFile).where(SurveyFile.survey_id == survey_id, SurveyFile.kind == kind)
     if name is not None:
         q = q.where(SurveyFile.name == name)
@@ -34,12 +34,27 @@ def whoami(session: SessionDep, key: ReadKey) -> dict:
     return {"lab_id": key.lab_id, "lab": lab.name if lab else None, "role": key.role, "can_write": key.can_write}
 
 
+def load_stored_mesh(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile | None,
+                     vocabulary: SurveyFile | None):
+    """The stored mesh as a core Mesh, with its labels sidecar (read with the survey's vocabulary) when given."""
+    from core.io.mesh import load_mesh
+    from core.vocabulary import load_vocabulary
+
+    with store.materialize(mesh.sha256, _suffix(mesh.original_name) or ".ply") as mesh_path:
+        if labels is None:
+            return load_mesh(mesh_path)
+        with store.materialize(labels.sha256, _suffix(labels.original_name) or ".txt") as labels_path:
+            vocab = None
+            if vocabulary is not None:
+                with store.materialize(vocabulary.sha256, ".json") as vocab_path:
+                    vocab = load_vocabulary(vocab_path)
+            return load_mesh(mesh_path, labels=labels_path, vocabulary=vocab)
+
+
 def _view_mesh_bytes(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile | None,
                      vocabulary: SurveyFile | None, target: int) -> bytes:
-    from core.io.mesh import load_mesh
     from core.io.viewmesh import pack_view_mesh
     from core.meshview import decimate_for_view
-    from core.vocabulary import load_vocabulary
 
     tag = f"{mesh.sha256}-{labels.sha256 if labels else 'none'}-{target}"
     cache = store.root / "cache" / f"view-{tag}.bin"
@@ -48,17 +63,7 @@ def _view_mesh_bytes(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile
     with _build_lock:  # one build at a time: a second request for the same survey waits for the first's file
         if cache.is_file():
             return cache.read_bytes()
-        with store.materialize(mesh.sha256, _suffix(mesh.original_name) or ".ply") as mesh_path:
-            if labels is not None:
-                with store.materialize(labels.sha256, _suffix(labels.original_name) or ".txt") as labels_path:
-                    vocab = None
-                    if vocabulary is not None:
-                        with store.materialize(vocabulary.sha256, ".json") as vocab_path:
-                            vocab = load_vocabulary(vocab_path)
-                    m = load_mesh(mesh_path, labels=labels_path, vocabulary=vocab)
-            else:
-                m = load_mesh(mesh_path)
-        data = pack_view_mesh(decimate_for_view(m, target))
+        data = pack_view_mesh(decimate_for_view(load_stored_mesh(store, mesh, labels, vocabulary), target))
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_bytes(data)
@@ -74,11 +79,11 @@ def _view_mesh_bytes(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile
 def view_mesh(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: ReadKey,
               faces: int = Query(VIEW_FACES, ge=1000, le=2_000_000, description="facet budget")) -> Response:
     survey = load_survey(session, key, survey_id)
-    mesh = _latest(session, survey.id, "mesh")
+    mesh = latest_file(session, survey.id, "mesh")
     if mesh is None:
         raise HTTPException(404, detail=f"survey {survey.id} has no mesh uploaded")
-    data = _view_mesh_bytes(store, mesh, _latest(session, survey.id, "labels"),
-                            _latest(session, survey.id, "vocabulary"), faces)
+    data = _view_mesh_bytes(store, mesh, latest_file(session, survey.id, "labels"),
+                            latest_file(session, survey.id, "vocabulary"), faces)
     return Response(data, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
 
 
@@ -87,7 +92,7 @@ def view_cameras(survey_id: SurveyId, session: SessionDep, store: StoreDep, key:
     from core.io.cameras import load_cameras
 
     survey = load_survey(session, key, survey_id)
-    f = _latest(session, survey.id, "cameras")
+    f = latest_file(session, survey.id, "cameras")
     if f is None:
         return {"cameras": []}
     with store.materialize(f.sha256, _suffix(f.original_name) or ".xml") as path:
@@ -113,7 +118,7 @@ def colony_crop(colony_id: ColonyId, detection_id: ColonyId, session: SessionDep
         .where(DetectionLift.colony_id == colony.id, Detection.id == detection_id)).scalars().first()
     if det is None:
         raise HTTPException(404, detail=f"detection {detection_id} does not support colony {colony_id}")
-    img = _latest(session, colony.survey_id, "images", det.image_name)
+    img = latest_file(session, colony.survey_id, "images", det.image_name)
     if img is None or not store.exists(img.sha256):
         raise HTTPException(404, detail=f"image {det.image_name!r} is not uploaded")
     with Image.open(store.local_path(img.sha256)) as im:
@@ -135,13 +140,13 @@ def view_legend(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: 
     from core.vocabulary import Vocabulary, load_vocabulary
 
     survey = load_survey(session, key, survey_id)
-    f = _latest(session, survey.id, "vocabulary")
+    f = latest_file(session, survey.id, "vocabulary")
     if f is not None:
         with store.materialize(f.sha256, ".json") as path:
             vocab = load_vocabulary(path)
     else:
         vocab = Vocabulary.default()
-    mesh = _latest(session, survey.id, "mesh")
+    mesh = latest_file(session, survey.id, "mesh")
     return {"classes": [{"id": 0, "name": "substrate", "colour": [140, 128, 107]}]
             + [{"id": i, "name": vocab.name(i), "colour": list(vocab.colour(i))} for i in vocab.ids if i != 0],
             "source_faces": (mesh.meta or {}).get("n_faces") if mesh is not None else None}
