@@ -34,7 +34,8 @@ router = APIRouter(tags=["exports"])
 RENDERS_AT_ONCE = 2
 MAX_PIXELS = 60_000_000  # per orthographic map: 60 Mpx of RGB is ~180 MB in memory while it is drawn
 _renders = threading.BoundedSemaphore(RENDERS_AT_ONCE)
-LINKED = ("same", "grow", "shrink")  # one-to-one transitions: their colonies anchor the maps' alignment
+LINKED = ("same", "grow", "shrink")  # one-to-one transitions: their colonies start the maps' registration
+ALIGN_SAMPLES = 15_000  # ICP samples per registration: ~3 mm RMS on `tiny` in ~3 s (compare's 60000: ~1 mm, 12 s)
 ZIP = {200: {"content": {"application/zip": {}}}}
 BINARY = {200: {"content": {"application/octet-stream": {}}}}
 
@@ -212,6 +213,29 @@ def _latest_transitions(session: Session, a: _Map, b: _Map) -> tuple[int | None,
     return job_id, [{"type": t.type, "a": list(t.colonies_a), "b": list(t.colonies_b)} for t in rows], None
 
 
+def _register(survey_a, survey_b, cols_a, cols_b, transitions: list[dict], scale_a: float, scale_b: float, k: int,
+              notes: list[str]) -> np.ndarray:
+    """(4, 4) mapping survey b's frame onto a's, so that map k+2 is drawn on map k+1's pixels: ICP on the meshes
+    (core.change.registration, as `reeflift compare` registers, with fewer samples), started from a similarity
+    fitted to the colonies the compare linked one to one, else from the two surveys' scale ratio."""
+    from core.change.registration import register_meshes
+    from core.exchange.export import align_by_links
+
+    faces = [{c.id: c.face_ids for c in cols if c.face_ids is not None} for cols in (cols_a, cols_b)]
+    links = [(t["a"][0], t["b"][0]) for t in transitions if t["type"] in LINKED]
+    init, _, n = align_by_links(survey_a.mesh, faces[0], survey_b.mesh, faces[1], links)
+    start = f"from {n} linked colonies' centroids" if init is not None else "from the surveys' scale ratio"
+    if init is None:
+        init = np.diag([scale_b / scale_a] * 3 + [1.0])
+    reg = register_meshes(survey_b.mesh, survey_a.mesh, n_samples=ALIGN_SAMPLES, init=init)
+    if not np.isfinite(reg.residual_rms):
+        notes.append(f"map{k + 2}: ICP found no common substrate with map{k + 1}; drawn with the start ({start})")
+        return init
+    notes.append(f"map{k + 2} registered onto map{k + 1} by ICP on the meshes ({start}), substrate residual "
+                 f"RMS {reg.residual_rms * scale_a * 1000:.1f} mm")
+    return reg.transform
+
+
 def _readme(maps: list[_Map], mm_per_px: float, summary: dict, notes: list[str]) -> bytes:
     lines = ["reeflift TagLab export", "", "Open project.json in TagLab (File > Open Project); the PNGs are its maps.",
              f"Pixel size: {mm_per_px:.6g} mm (map_px_to_mm_factor), from each survey's metres_per_unit.",
@@ -229,7 +253,7 @@ def _taglab(session: Session, store: LocalFileStore, maps: list[_Map], mm_per_px
             notes: list[str] | None = None):
     import zipfile
 
-    from core.exchange.export import align_by_links, taglab_export, taglab_frame
+    from core.exchange.export import taglab_export, taglab_frame
 
     notes = list(notes or [])
     no_scale = [m.survey.id for m in maps if m.survey.metres_per_unit is None]
@@ -256,19 +280,8 @@ def _taglab(session: Session, store: LocalFileStore, maps: list[_Map], mm_per_px
                 _check_mesh_fits(session, m.survey, m.job_id, mf, s.mesh.n_faces, cols)
             scales = [float(m.survey.metres_per_unit) for m in maps]
             session.commit()  # everything is read: no connection held while the maps are drawn
-            transforms = []
-            for k in range(len(maps) - 1):
-                faces = [{c.id: c.face_ids for c in cols if c.face_ids is not None} for cols in colonies[k:k + 2]]
-                links = [(t["a"][0], t["b"][0]) for t in pairs[k][1] if t["type"] in LINKED]
-                t, rms, n = align_by_links(loaded[k].mesh, faces[0], loaded[k + 1].mesh, faces[1], links)
-                if t is None:  # no alignment: the later survey in its own frame, rescaled to the earlier's units
-                    t = np.diag([scales[k + 1] / scales[k]] * 3 + [1.0])
-                    notes.append(f"map{k + 2} is drawn in its own survey frame ({n} linked colonies, 3 needed to "
-                                 "align it): TagLab's Align tool may be needed")
-                else:
-                    notes.append(f"map{k + 2} aligned to map{k + 1} on {n} linked colonies' centroids, RMS "
-                                 f"{rms * scales[k] * 1000:.1f} mm")
-                transforms.append(t)
+            transforms = [_register(loaded[k], loaded[k + 1], colonies[k], colonies[k + 1], pairs[k][1],
+                                    scales[k], scales[k + 1], k, notes) for k in range(len(maps) - 1)]
             res = mm_per_px / 1000.0 / scales[0]
             grid = taglab_frame(loaded, transforms, res)[3]
             if grid.width * grid.height > MAX_PIXELS:
@@ -314,8 +327,9 @@ def survey_taglab(survey_id: SurveyId, session: SessionDep, store: StoreDep, key
 @router.get("/sites/{site_id}/exports/taglab", summary="Every surveyed time point of a site as one TagLab project",
             description=TAGLAB_DOC + " One map per survey with a current result, oldest first; between consecutive "
             "maps, TagLab's correspondences from the latest compare job of that pair (none, and README.txt and "
-            "`X-Reeflift-Uncompared-Pairs` say so, when the pair was not compared). Later maps are aligned to the "
-            "earlier on the colonies the compare linked one to one. 404 when no survey of the site has a result.",
+            "`X-Reeflift-Uncompared-Pairs` say so, when the pair was not compared). Each later map is registered "
+            "onto the earlier (ICP on the meshes, started from the colonies the compare linked one to one) so that "
+            "all maps share one pixel grid; README.txt gives each residual. 404 when no survey of the site has a result.",
             response_class=FileResponse, responses={**ZIP, 404: {"description": "no survey with a result"},
                                                     409: {"description": "a survey's scale is unknown"}})
 def site_taglab(site_id: SiteId, session: SessionDep, store: StoreDep, key: ReadKey,

@@ -1,0 +1,298 @@
+"""Exports through real HTTP (SQLite and PostgreSQL): the TagLab project of a survey and of a site's two surveys
+(read back by core/exchange/taglab.py's reader, written from TagLab's loader), the survey mesh as PLY with per-face
+colony and track ids, one colony's facets as PLY and OBJ.
+
+Data: the `tiny` synthetic survey and its `synth evolve` descendant, uploaded (mesh + cameras) through the API;
+their true colonies inserted as a pipeline job's colonies (facet ids from the truth), and the true transitions as a
+compare job's colony_transitions rows."""
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+
+import numpy as np
+import pytest
+from data import H
+
+from test_colonies import result_job
+
+API = "/api/v1"
+LINKED_TYPES = {"same", "grow", "shrink", "fission", "fusion"}
+
+
+@pytest.fixture(scope="module")
+def settings(db_url, tmp_path_factory):
+    """conftest's settings with an upload limit that takes the tiny survey's 0.8 MB mesh."""
+    from services.settings import Settings
+
+    return Settings(database_url=db_url, storage_dir=tmp_path_factory.mktemp("store"),
+                    broker_url="redis://127.0.0.1:6379/15", max_upload_bytes=8 * 1024 * 1024,
+                    auth_cache_seconds=0, db_pool_size=4)
+
+
+@pytest.fixture(scope="module")
+def reef(tmp_path_factory):
+    from core.synth import generate_survey
+    from core.synth.evolve import evolve_survey
+
+    root = tmp_path_factory.mktemp("reef")
+    generate_survey("tiny", 0, root / "a", progress=False)
+    evolve_survey(root / "a", 1.0, 3, root / "b")
+    return root
+
+
+def _truth(folder):
+    return (np.load(folder / "truth" / "face_colony.npy"), json.loads((folder / "truth" / "colonies.json").read_text()))
+
+
+def _upload(client, h, sid, folder):
+    for what, name in (("mesh", "mesh.ply"), ("cameras", "cameras.xml")):
+        r = client.put(f"{API}/surveys/{sid}/{what}", files={"file": (name, (folder / name).read_bytes())}, headers=h)
+        assert r.status_code == 200, r.text
+
+
+def _store_colonies(session, survey_id, site_id, folder) -> dict[int, int]:
+    """The survey's true colonies as its current result's colonies -> {true id: colonies.id}."""
+    from services.store.faces import encode_face_ids
+    from services.store.models import Colony
+
+    face_colony, truth = _truth(folder)
+    job = result_job(session, survey_id)
+    out = {}
+    for t in truth:
+        b = t["aabb"]
+        row = Colony(survey_id=survey_id, site_id=site_id, job_id=job, method="consensus", class_id=t["class_id"],
+                     class_name=t["class_name"], score=1.0, xmin=b[0], ymin=b[1], zmin=b[2], xmax=b[3], ymax=b[4],
+                     zmax=b[5], cx=(b[0] + b[3]) / 2, cy=(b[1] + b[4]) / 2, cz=(b[2] + b[5]) / 2,
+                     surface_area=t["surface_area"], planar_area=t["planar_area"], height=b[5] - b[2],
+                     n_faces=t["n_faces"], face_ids=encode_face_ids(np.flatnonzero(face_colony == t["id"])))
+        session.add(row)
+        session.flush()
+        out[int(t["id"])] = row.id
+    return out
+
+
+def metres_per_unit(folder) -> float:
+    """The survey's true scale: `synth evolve` misregisters the later survey by a similarity of scale ~1.01."""
+    mis = folder / "truth" / "misregistration.json"
+    if not mis.exists():
+        return 1.0
+    return 1.0 / float(np.cbrt(np.linalg.det(np.array(json.loads(mis.read_text())["world_to_survey"])[:3, :3])))
+
+
+def _new_site(client, h, name, reef, dates=("2025-01-01", "2026-01-01")):
+    site = client.post(f"{API}/sites", json={"name": name}, headers=h).json()["id"]
+    sids = []
+    for label, date in zip("ab", dates):
+        r = client.post(f"{API}/sites/{site}/surveys", json={"name": f"plot {label}", "date": date}, headers=h)
+        assert r.status_code == 201, r.text
+        sids.append(r.json()["id"])
+        _upload(client, h, sids[-1], reef / label)
+        r = client.patch(f"{API}/surveys/{sids[-1]}", json={"metres_per_unit": metres_per_unit(reef / label)},
+                         headers=h)
+        assert r.status_code == 200, r.text
+    return site, sids
+
+
+@pytest.fixture(scope="module")
+def stored(client, keys, session_factory, reef):
+    """Site 1: surveys a (2025) and b (2026) with results and a compare job's transitions; site 2: the same two
+    surveys' files and results, never compared. Survey a also has one box-only colony."""
+    from services.store.models import Colony, ColonyTransition, Job
+
+    aw = H(keys["a_write"])
+    site, (sa, sb) = _new_site(client, aw, "exports-compared", reef)
+    site2, (sa2, sb2) = _new_site(client, aw, "exports-uncompared", reef)
+    trans = json.loads((reef / "b" / "truth" / "transitions.json").read_text())["transitions"]
+    with session_factory() as s:
+        ids_a, ids_b = _store_colonies(s, sa, site, reef / "a"), _store_colonies(s, sb, site, reef / "b")
+        _store_colonies(s, sa2, site2, reef / "a"), _store_colonies(s, sb2, site2, reef / "b")
+        box = Colony(survey_id=sa, site_id=site, job_id=s.get(Colony, ids_a[0]).job_id, method="base", class_id=2,
+                     class_name="Orbicella", score=0.1, xmin=0, ymin=0, zmin=0, xmax=0.1, ymax=0.1, zmax=0.1, cx=0.05,
+                     cy=0.05, cz=0.05, surface_area=0.0, planar_area=0.0, height=0.1)
+        s.add(box)
+        tracked = sorted(ids_a.values())[:3]
+        for k, cid in enumerate(tracked):
+            s.get(Colony, cid).track_id = 500 + k
+        # "compare" (the job kind that writes transitions; not a colony-producing kind, so b's result stays put)
+        compare = Job(survey_id=sb, kind="compare", params={"from_survey": sa}, state="succeeded", progress=1.0, log="")
+        s.add(compare)
+        s.flush()
+        rows = [{"type": t["type"], "a": [ids_a[i] for i in t["a"]], "b": [ids_b[j] for j in t["b"]]} for t in trans]
+        s.add_all([ColonyTransition(job_id=compare.id, site_id=site, survey_a_id=sa, survey_b_id=sb, type=t["type"],
+                                    class_name="any", colonies_a=t["a"], colonies_b=t["b"]) for t in rows])
+        s.commit()
+        box_id = box.id
+    return {"site": site, "sa": sa, "sb": sb, "site2": site2, "ids_a": ids_a, "ids_b": ids_b, "box": box_id,
+            "tracked": tracked, "transitions": rows, "compare_job": compare.id}
+
+
+def _read_zip(content: bytes, tmp_path):
+    from core.exchange.taglab import read_taglab_project
+
+    path = tmp_path / "p.zip"
+    path.write_bytes(content)
+    return read_taglab_project(path), zipfile.ZipFile(io.BytesIO(content)).read("README.txt").decode()
+
+
+def _expected_regions(folder, ids: dict[int, int], mm_per_px: float, world=None):
+    """{colonies.id: (class name, largest outline part's area in map pixels, its perimeter in pixels)} from the
+    survey's mesh and true facets (the outline of core/lifting/outline.py), seen from above in the first survey's
+    frame (`world`: that survey's folder) with its true misregistration undone."""
+    from core.change.registration import transform_mesh
+    from core.lifting.measure import estimate_up
+    from core.lifting.outline import colony_outline
+    from core.survey import load_survey
+
+    s, ref = load_survey(folder), load_survey(world or folder)
+    mesh = s.mesh
+    mis = folder / "truth" / "misregistration.json"
+    if world is not None and mis.exists():
+        mesh = transform_mesh(mesh, np.linalg.inv(np.array(json.loads(mis.read_text())["world_to_survey"])))
+    up = estimate_up(ref.cameras.values(), camera_set_up=getattr(ref.cameras, "up", None))
+    face_colony, truth = _truth(folder)
+    out = {}
+    px = mm_per_px / 1000.0 / (1.0 if world is not None else metres_per_unit(folder))  # mesh units per pixel
+    for t in truth:
+        poly = colony_outline(mesh, np.flatnonzero(face_colony == t["id"]), up)
+        if not poly.is_empty:
+            part = max(poly.geoms, key=lambda p: p.area)
+            out[ids[t["id"]]] = (t["class_name"], part.area / px ** 2, part.length / px)
+    return out
+
+
+def _check_regions(got_map, expected):
+    assert set(got_map["regions"]) == set(expected)
+    for cid, (cls, area_px, perim_px) in expected.items():
+        r = got_map["regions"][cid]
+        assert r["class"] == cls
+        # TagLab's area is its pixel mask of the contour rounded to pixel centres: each boundary pixel is in or
+        # out, so the mask differs from the polygon's area by at most about half a pixel per pixel of boundary
+        # (plus a few pixels at corners); the outline moves by the misregistration in map2, not its area.
+        assert abs(r["area_px"] - area_px) <= 0.6 * perim_px + 4, (cid, r["area_px"], area_px, perim_px)
+
+
+def test_site_taglab_project_round_trips_with_correspondences(client, keys, stored, reef, tmp_path):
+    r = client.get(f"{API}/sites/{stored['site']}/exports/taglab", params={"mm_per_px": 10, "images": False},
+                   headers=H(keys["a_read"]))
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/zip" and r.headers["x-reeflift-uncompared-pairs"] == "0"
+    got, readme = _read_zip(r.content, tmp_path)
+    maps = got["maps"]
+    assert list(maps) == ["map1", "map2"]
+    assert [maps[m]["date"] for m in maps] == ["2025-01-01", "2026-01-01"]
+    assert maps["map1"]["mm_per_px"] == pytest.approx(10.0) and maps["map1"]["name"] == "plot a"
+    _check_regions(maps["map1"], _expected_regions(reef / "a", stored["ids_a"], 10.0))
+    _check_regions(maps["map2"], _expected_regions(reef / "b", stored["ids_b"], 10.0, world=reef / "a"))
+    assert stored["box"] not in maps["map1"]["regions"] and "1 box-only colonies" in readme
+    labels = got["project"]["labels"]
+    assert {r["class"] for m in maps.values() for r in m["regions"].values()} <= set(labels)
+    # every stored transition whose colonies all have regions is in TagLab's table, one row per colony pair
+    rows = got["correspondences"]["map1-map2"]
+    want, have = set(), {(row[1], row[2], row[6], row[7]) for row in rows}
+    in_a, in_b = set(maps["map1"]["regions"]), set(maps["map2"]["regions"])
+    for t in stored["transitions"]:
+        if not (set(t["a"]) <= in_a and set(t["b"]) <= in_b):
+            continue
+        flag = "fuse" if len(t["a"]) > 1 else "split" if len(t["b"]) > 1 else "none"
+        if t["type"] == "born":
+            want |= {(-1, j, "born", "none") for j in t["b"]}
+        elif t["type"] == "dead":
+            want |= {(i, -1, "dead", "none") for i in t["a"]}
+        else:
+            want |= {(i, j, None, flag) for i in t["a"] for j in t["b"]}
+    assert {(a, b, f) for a, b, _, f in have} == {(a, b, f) for a, b, _, f in want}
+    assert {row[6] for row in rows if row[6] not in ("born", "dead")} <= {"grow", "shrink", "same"}
+    assert {"born", "dead"} <= {row[6] for row in rows} and {"split", "fuse"} & {row[7] for row in rows}
+    assert f"correspondences of compare job {stored['compare_job']}" in readme
+    assert "registered onto map1 by ICP on the meshes (from " in readme  # started from the linked colonies
+    # a colony the truth calls "same" lands on the same pixels in both maps after that registration (1 px = 1 cm)
+    same = [t for t in stored["transitions"] if t["type"] == "same" and t["a"][0] in in_a and t["b"][0] in in_b]
+    assert same
+    err = [np.linalg.norm(np.subtract(maps["map1"]["regions"][t["a"][0]]["centroid"],
+                                      maps["map2"]["regions"][t["b"][0]]["centroid"])) for t in same]
+    assert np.median(err) < 2.0, err
+
+
+def test_site_never_compared_has_no_correspondences_and_says_so(client, keys, stored, tmp_path):
+    r = client.get(f"{API}/sites/{stored['site2']}/exports/taglab", params={"mm_per_px": 20, "images": False},
+                   headers=H(keys["a_read"]))
+    assert r.status_code == 200, r.text
+    assert r.headers["x-reeflift-uncompared-pairs"] == "1" and r.headers["x-reeflift-correspondences"] == "0"
+    got, readme = _read_zip(r.content, tmp_path)
+    assert len(got["maps"]) == 2 and all(m["regions"] for m in got["maps"].values())
+    assert not any(got["correspondences"].values())
+    assert "not compared" in readme and "(from the surveys' scale ratio)" in readme
+
+
+def test_survey_taglab_is_one_map_of_its_current_result(client, keys, stored, reef, tmp_path):
+    r = client.get(f"{API}/surveys/{stored['sb']}/exports/taglab", params={"mm_per_px": 10},
+                   headers=H(keys["a_read"]))
+    assert r.status_code == 200, r.text
+    got, _ = _read_zip(r.content, tmp_path)
+    (only,) = got["maps"].values()
+    _check_regions(only, _expected_regions(reef / "b", stored["ids_b"], 10.0))
+    assert only["image"].std() > 5  # label colours shaded (no images uploaded), not blank
+
+
+def test_taglab_refusals(client, keys, stored, new_survey, session_factory):
+    ar = H(keys["a_read"])
+    site, sid = new_survey()
+    r = client.get(f"{API}/surveys/{sid}/exports/taglab", headers=ar)
+    assert r.status_code == 404 and "no result" in r.json()["detail"]
+    assert client.get(f"{API}/sites/{site}/exports/taglab", headers=ar).status_code == 404
+    with session_factory() as s:
+        result_job(s, sid)
+        s.commit()
+    r = client.get(f"{API}/surveys/{sid}/exports/taglab", headers=ar)
+    assert r.status_code == 409 and "metres_per_unit" in r.json()["detail"], r.text
+    r = client.get(f"{API}/surveys/{stored['sa']}/exports/taglab", params={"mm_per_px": 0.01}, headers=ar)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "mm_per_px"], r.text
+    assert client.get(f"{API}/surveys/{stored['sa']}/exports/taglab", headers=H(keys["b_read"])).status_code == 404
+
+
+def test_mesh_ply_has_colony_and_track_ids(client, keys, stored, reef, tmp_path):
+    from core.io.ply import read_ply
+
+    r = client.get(f"{API}/surveys/{stored['sa']}/exports/mesh.ply", headers=H(keys["a_read"]))
+    assert r.status_code == 200, r.text
+    assert r.headers["x-reeflift-box-only"] == "1"
+    (tmp_path / "m.ply").write_bytes(r.content)
+    assert b"format binary_little_endian" in r.content[:100] and b"1 unit = 1 m" in r.content[:1000]
+    ply = read_ply(tmp_path / "m.ply")
+    face_colony, _ = _truth(reef / "a")
+    ids = stored["ids_a"]
+    expect = np.array([ids[int(t)] if t >= 0 else -1 for t in face_colony])
+    assert np.array_equal(ply.face["colony_id"], expect)
+    track_of = {cid: 500 + k for k, cid in enumerate(stored["tracked"])}
+    assert np.array_equal(ply.face["track_id"], np.array([track_of.get(int(c), -1) for c in expect]))
+    assert len(ply.face["label"]) == len(face_colony)
+
+
+@pytest.mark.parametrize("fmt", ["ply", "obj"])
+def test_one_colonys_facets(client, keys, stored, reef, tmp_path, fmt):
+    from core.io.mesh import load_mesh
+
+    face_colony, truth = _truth(reef / "a")
+    t = max(truth, key=lambda c: c["n_faces"])
+    cid = stored["ids_a"][t["id"]]
+    r = client.get(f"{API}/colonies/{cid}/facets.{fmt}", headers=H(keys["a_read"]))
+    assert r.status_code == 200, r.text
+    assert r.headers["x-reeflift-metres-per-unit"] == "1"  # survey a: the world frame, metres
+    assert b"1 unit = 1 m" in r.content[:1000]
+    (tmp_path / f"c.{fmt}").write_bytes(r.content)
+    got = load_mesh(tmp_path / f"c.{fmt}")
+    whole = load_mesh(reef / "a" / "mesh.ply")
+    mine = np.flatnonzero(face_colony == t["id"])
+    assert got.n_faces == len(mine) and got.n_vertices == len(np.unique(whole.faces[mine]))
+    # the same triangles, vertex for vertex, in the survey's frame
+    np.testing.assert_allclose(got.triangles, whole.triangles[mine], rtol=0, atol=1e-12)
+
+
+def test_facets_refusals(client, keys, stored):
+    r = client.get(f"{API}/colonies/{stored['box']}/facets.ply", headers=H(keys["a_read"]))
+    assert r.status_code == 409 and "box-only" in r.json()["detail"], r.text
+    cid = stored["ids_a"][0]
+    assert client.get(f"{API}/colonies/{cid}/facets.obj", headers=H(keys["b_read"])).status_code == 404
+    assert client.get(f"{API}/surveys/{stored['sa']}/exports/mesh.ply", headers=H(keys["b_read"])).status_code == 404
