@@ -263,7 +263,7 @@ def _taglab(session: Session, store: LocalFileStore, maps: list[_Map], mm_per_px
     for m in maps:
         n_box = sum(r.face_ids is None for r in m.rows)
         if n_box:
-            notes.append(f"survey {m.survey.id}: {n_box} box-only colonies (no facets) have no outline: not drawn")
+            notes.append(f"survey {m.survey.id}: box-only colonies (no facets, so no outline) not drawn: {n_box}")
     pairs = [_latest_transitions(session, a, b) for a, b in zip(maps, maps[1:])]
     for (a, b), (job, _, why) in zip(zip(maps, maps[1:]), pairs):
         notes.append(f"survey {a.survey.id} -> {b.survey.id}: " + (why or f"correspondences of compare job {job}"))

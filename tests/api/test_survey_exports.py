@@ -185,7 +185,7 @@ def test_site_taglab_project_round_trips_with_correspondences(client, keys, stor
     assert maps["map1"]["mm_per_px"] == pytest.approx(10.0) and maps["map1"]["name"] == "plot a"
     _check_regions(maps["map1"], _expected_regions(reef / "a", stored["ids_a"], 10.0))
     _check_regions(maps["map2"], _expected_regions(reef / "b", stored["ids_b"], 10.0, world=reef / "a"))
-    assert stored["box"] not in maps["map1"]["regions"] and "1 box-only colonies" in readme
+    assert stored["box"] not in maps["map1"]["regions"] and "box-only colonies (no facets, so no outline) not drawn: 1" in readme
     labels = got["project"]["labels"]
     assert {r["class"] for m in maps.values() for r in m["regions"].values()} <= set(labels)
     # every stored transition whose colonies all have regions is in TagLab's table, one row per colony pair
