@@ -296,3 +296,12 @@ def test_facets_refusals(client, keys, stored):
     cid = stored["ids_a"][0]
     assert client.get(f"{API}/colonies/{cid}/facets.obj", headers=H(keys["b_read"])).status_code == 404
     assert client.get(f"{API}/surveys/{stored['sa']}/exports/mesh.ply", headers=H(keys["b_read"])).status_code == 404
+
+
+def test_view_mesh_reads_the_stored_mesh_as_the_exports_do(client, keys, stored):
+    import struct
+
+    r = client.get(f"{API}/surveys/{stored['sa']}/view/mesh", headers=H(keys["a_read"]))
+    assert r.status_code == 200, r.text
+    magic, n_v, n_f = r.content[:8], *struct.unpack("<II", r.content[8:16])
+    assert magic == b"RLVM0001" and n_v > 0 and 0 < n_f <= 25704
