@@ -75,9 +75,9 @@ def _mesh_file(session: Session, survey: Survey):
     return mesh
 
 
-def _check_mesh_fits(session: Session, survey: Survey, job_id: int, mesh_file, n_faces: int, colonies) -> None:
+def _check_mesh_fits(session: Session, survey: Survey, job_id: int | None, mesh_file, n_faces: int, colonies) -> None:
     """409 when the colonies' facet ids are not facets of the stored mesh (a mesh uploaded after the job)."""
-    job = session.get(Job, job_id)
+    job = session.get(Job, job_id) if job_id is not None else None
     top = max((int(c.face_ids.max()) for c in colonies if c.face_ids is not None and len(c.face_ids)), default=-1)
     newer = job is not None and mesh_file.created_at is not None and job.created_at is not None \
         and _utc(mesh_file.created_at) > _utc(job.created_at)
@@ -154,8 +154,7 @@ def _colony_facets(colony_id: int, session: Session, store: LocalFileStore, key,
                 f"job {row.job_id}: {len(colony.face_ids)} facets of the survey mesh, vertices renumbered"]
     with _renders:
         mesh = load_stored_mesh(store, mesh_file, labels, vocab)
-        if row.job_id is not None:
-            _check_mesh_fits(session, survey, row.job_id, mesh_file, mesh.n_faces, [colony])
+        _check_mesh_fits(session, survey, row.job_id, mesh_file, mesh.n_faces, [colony])
         session.commit()
         folder = _scratch(store)
         out = folder / f"facets.{fmt}"

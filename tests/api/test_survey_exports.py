@@ -305,3 +305,25 @@ def test_view_mesh_reads_the_stored_mesh_as_the_exports_do(client, keys, stored)
     assert r.status_code == 200, r.text
     magic, n_v, n_f = r.content[:8], *struct.unpack("<II", r.content[8:16])
     assert magic == b"RLVM0001" and n_v > 0 and 0 < n_f <= 25704
+
+
+def test_a_mesh_uploaded_after_the_job_is_409_not_wrong_facets(client, keys, new_survey, session_factory):
+    import data
+    from services.store.faces import encode_face_ids
+    from services.store.models import Colony
+
+    aw, ar = H(keys["a_write"]), H(keys["a_read"])
+    site, sid = new_survey()
+    with session_factory() as s:
+        job = result_job(s, sid)
+        row = Colony(survey_id=sid, site_id=site, job_id=job, method="consensus", class_id=1,
+                     class_name="Acropora palmata", score=0.9, xmin=0, ymin=0, zmin=0, xmax=1, ymax=1, zmax=0, cx=0.5,
+                     cy=0.5, cz=0, face_ids=encode_face_ids([5, 6]))
+        s.add(row)
+        s.commit()
+        cid = row.id
+    r = client.put(f"{API}/surveys/{sid}/mesh", files={"file": ("m.ply", data.PLY_LABELLED)}, headers=aw)
+    assert r.status_code == 200, r.text
+    for url in (f"{API}/colonies/{cid}/facets.obj", f"{API}/surveys/{sid}/exports/mesh.ply"):
+        r = client.get(url, headers=ar)
+        assert r.status_code == 409 and "rerun the pipeline job" in r.json()["detail"], (url, r.text)
