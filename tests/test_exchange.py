@@ -6,12 +6,13 @@ import zipfile
 
 import numpy as np
 import pytest
-from shapely.geometry import Polygon
+from shapely.geometry import MultiPolygon, Polygon
 
 from core.change.registration import apply
 from core.evaluation.truth3d import truth_colonies
 from core.exchange.export import face_ids_of, taglab_export, write_mesh_ply
 from core.exchange.ortho import OrthoGrid
+from core.exchange import taglab as tl
 from core.exchange.taglab import area_cm2, read_taglab_project, region_from_polygon
 from core.errors import InputError
 from core.io.ply import read_ply
@@ -62,31 +63,79 @@ def test_project_round_trips_through_the_reader(exported):
     assert maps["map1"]["image"].shape == (maps["map1"]["height"], maps["map1"]["width"], 3)
     assert maps["map1"]["image"].std() > 5  # sampled from the survey images, not blank
     ids_a = {c["id"] for c in a.truth.colonies}
-    assert set(maps["map1"]["regions"]) <= ids_a and len(maps["map1"]["regions"]) >= len(ids_a) - 2
-    # TagLab's area in cm^2 agrees with the colony's planar area (m^2 * 1e4)
+    cols = maps["map1"]["colonies"]
+    assert set(cols) <= ids_a and len(cols) >= len(ids_a) - 2
+    assert any(len(c["regions"]) > 1 for c in cols.values())  # fragmented colonies: one region per part
+    # TagLab's area in cm^2, summed over a colony's parts, agrees with the colony's planar area (m^2 * 1e4)
     true_planar = {c["id"]: c["planar_area"] for c in a.truth.colonies}
-    big = [k for k, r in maps["map1"]["regions"].items() if true_planar[k] > 0.05]
+    big = [k for k in cols if true_planar[k] > 0.05]
     assert big
     for k in big:
-        r = maps["map1"]["regions"][k]
-        cm2 = area_cm2(r["area_px"], maps["map1"]["mm_per_px"])
+        cm2 = area_cm2(cols[k]["area_px"], maps["map1"]["mm_per_px"])
         assert abs(cm2 - 1e4 * true_planar[k]) / (1e4 * true_planar[k]) < 0.15, k
-        assert Polygon(r["contour"]).is_valid
+        assert all(Polygon(maps["map1"]["regions"][r]["contour"]).is_valid for r in cols[k]["regions"])
     rows = got["correspondences"]["map1-map2"]
     actions = {row[6] for row in rows}
     assert {"born", "dead"} <= actions
     assert {"split", "fuse"} <= {row[7] for row in rows}
     fission = next(t for t in trans if t["type"] == "fission")
-    split_rows = [row for row in rows if row[7] == "split"]
-    assert {row[2] for row in split_rows if row[1] == fission["a"][0]} == set(fission["b"])
+    split_rows = [row for row in got["colony_correspondences"]["map1-map2"] if row[6] == "split"]
+    assert {row[1] for row in split_rows if row[0] == fission["a"][0]} == set(fission["b"])
     # survey b's outlines are drawn in survey a's frame: a "same" colony's region lands on the same pixels
-    same = [t["a"][0] for t in trans if t["type"] == "same" and t["a"][0] in maps["map1"]["regions"]
-            and t["a"][0] in maps["map2"]["regions"]]
+    same = [t["a"][0] for t in trans if t["type"] == "same" and t["a"][0] in maps["map1"]["colonies"]
+            and t["a"][0] in maps["map2"]["colonies"]]
     assert same
     for k in same:
         ca, cb = (np.array(maps[m]["regions"][k]["centroid"]) for m in ("map1", "map2"))
         assert np.linalg.norm(ca - cb) < 1.5  # pixels (1 cm each)
     assert summary["regions"] == sum(len(m["regions"]) for m in maps.values())
+    assert summary["colonies"] == sum(len(m["colonies"]) for m in maps.values())
+
+
+def test_a_colony_in_parts_is_a_region_per_part_and_reads_back_as_one(tmp_path):
+    """Two squares and a sub-pixel speck of one colony in map1, matched 1:1 to a one-part colony in map2 and
+    one dead two-part colony: a region per part (speck left out), 2 x 1 rows, regrouped by the reader."""
+    grid = OrthoGrid((0.0, 0.0, 1.0), 0.0, 1.0, 0.01, 100, 100)
+    sq = lambda x, y, w: Polygon([(x, y), (x + w, y), (x + w, y + w), (x, y + w)])  # noqa: E731
+    speck = sq(0.9, 0.9, 0.005)  # a quarter of a pixel
+    map1 = {5: MultiPolygon([sq(0.1, 0.1, 0.2), sq(0.5, 0.1, 0.1), speck]),
+            9: MultiPolygon([sq(0.1, 0.6, 0.1), sq(0.4, 0.6, 0.05)])}
+    map2 = {7: MultiPolygon([sq(0.1, 0.1, 0.25)])}
+    cls = {c: ("Orbicella", (1, 2, 3)) for c in (5, 7, 9)}
+    r1, notes1, small1 = tl.colony_regions(map1, cls, grid)
+    r2, _, small2 = tl.colony_regions(map2, cls, grid)
+    assert (small1, small2) == (1, 0) and "colony 5: 1 outline part(s) under 1 px left out" in notes1[0]
+    assert sorted(r["id"] for r in r1) == [5, 9, 10, 11] and {r["class name"] for r in r1} == {"Orbicella"}
+    assert [tl.region_colony(r) for r in r1] == [5, 5, 9, 9]
+
+    def blobs(regions):
+        out = {}
+        for r in regions:
+            out.setdefault(tl.region_colony(r), []).append((r["id"], area_cm2(r["area"], 10.0)))
+        return out
+
+    rows = tl.correspondence_rows([{"type": "grow", "a": [5], "b": [7]}, {"type": "dead", "a": [9], "b": []}],
+                                  blobs(r1), blobs(r2), {5: "Orbicella", 7: "Orbicella", 9: "Orbicella"})
+    assert [(r[1], r[2], r[6], r[7]) for r in rows] == [(5, 7, "n/s", "none"), (10, 7, "n/s", "none"),
+                                                         (9, -1, "dead", "none"), (11, -1, "dead", "none")]
+    images = [tl.image_block(m, m, d, f"{m}.png", 100, 100, 10.0, r)
+              for m, d, r in (("map1", "2025-01-01", r1), ("map2", "2026-01-01", r2))]
+    labels = {"Orbicella": {"id": "Orbicella", "name": "Orbicella", "fill": [1, 2, 3], "border": [0, 0, 0],
+                            "visible": True, "description": ""}}
+    project = tl.project_dict(images, labels,
+                              {"map1-map2": {"source": "map1", "target": "map2", "correspondences": rows}})
+    blank = tl.png_bytes(np.zeros((100, 100, 3), np.uint8))
+    tl.write_project_zip(tmp_path / "p.zip", project, {"map1.png": blank, "map2.png": blank})
+    got = read_taglab_project(tmp_path / "p.zip")
+    c5 = got["maps"]["map1"]["colonies"][5]
+    assert c5["regions"] == [5, 10] and set(got["maps"]["map1"]["colonies"]) == {5, 9}
+    # the parts' masks sum to the colony's area (400 + 100 px; the speck, a quarter pixel, is not drawn): the
+    # mask takes in the boundary pixels of the rounded contour, about half a pixel per pixel of boundary
+    assert abs(c5["area_px"] - 500) <= 0.6 * c5["perimeter_px"] + 4 * 2  # the tolerance of tests/api
+    assert got["colony_correspondences"]["map1-map2"] == [
+        [5, 7, area_cm2(c5["area_px"], 10.0), area_cm2(got["maps"]["map2"]["colonies"][7]["area_px"], 10.0),
+         "Orbicella", "grow", "none"],
+        [9, -1, area_cm2(got["maps"]["map1"]["colonies"][9]["area_px"], 10.0), 0.0, "Orbicella", "dead", "none"]]
 
 
 def _rewrite(src, dst, change):

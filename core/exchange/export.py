@@ -124,14 +124,14 @@ def taglab_export(path: str | Path, surveys: list, colonies: list[list], dates: 
                   pair_transforms: list[np.ndarray] | None = None, pair_transitions: list[list[dict]] | None = None,
                   res: float = 0.005, metres_per_unit: float = 1.0, images: bool = True) -> dict:
     """Write a TagLab project zip. res: ground size of an ortho pixel in mesh units. Returns a summary
-    {"maps", "regions", "rows", "notes"}."""
+    {"maps", "regions" (one per outline part), "colonies", "parts_left_out" (under a pixel), "rows", "notes"}."""
     n = len(surveys)
     transforms, up, meshes, grid = taglab_frame(surveys, pair_transforms, res)
     s0 = surveys[0]
     mm_per_px = res * metres_per_unit * 1000.0
     vocab = s0.vocabulary
-    image_blocks, pngs, notes = [], {}, []
-    blob_area: list[dict[int, float]] = []
+    image_blocks, pngs, notes, n_small = [], {}, [], 0
+    blobs: list[dict[int, list[tuple[int, float]]]] = []  # per map: colony id -> [(blob id, area cm^2)]
     class_names: list[dict[int, str]] = []
     map_ids = [f"map{k + 1}" for k in range(n)]
     for k, (s, cols, mesh) in enumerate(zip(surveys, colonies, meshes)):
@@ -139,10 +139,14 @@ def taglab_export(path: str | Path, surveys: list, colonies: list[list], dates: 
         class_of = {c.id: (c.class_name, vocab.colour(c.class_id) if c.class_id in vocab.ids else (255, 0, 0))
                     for c in cols}
         extra = {c.id: {"reeflift_colony_id": int(c.id), "score": float(c.score)} for c in cols}
-        regions, nts = tl.colony_regions(outlines, class_of, grid, extra)
+        regions, nts, small = tl.colony_regions(outlines, class_of, grid, extra)
         notes += [f"{names[k]}: {x}" for x in nts]
-        blob_area.append({r["id"]: tl.area_cm2(r["area"], mm_per_px) for r in regions})
-        class_names.append({r["id"]: r["class name"] for r in regions})
+        n_small += small
+        parts: dict[int, list[tuple[int, float]]] = {}
+        for r in regions:  # largest part first, as colony_regions writes them
+            parts.setdefault(tl.region_colony(r), []).append((r["id"], tl.area_cm2(r["area"], mm_per_px)))
+        blobs.append(parts)
+        class_names.append({tl.region_colony(r): r["class name"] for r in regions})
         cams = [_camera_in(c, transforms[k]) for c in s.cameras.values()] if images else None
         rgb = orthomosaic(mesh, grid, cams, _image_loader(s) if images else None, vocab)
         png = f"ortho_{map_ids[k]}.png"
@@ -153,18 +157,21 @@ def taglab_export(path: str | Path, surveys: list, colonies: list[list], dates: 
     for k, trans in enumerate(pair_transitions or []):
         keep = []
         for t in trans:
-            missing = [i for i in t["a"] if i not in blob_area[k]] + [j for j in t["b"] if j not in blob_area[k + 1]]
+            missing = [i for i in t["a"] if i not in blobs[k]] + [j for j in t["b"] if j not in blobs[k + 1]]
             if missing:
                 notes.append(f"{names[k]} -> {names[k + 1]}: {t['type']} {t['a']} -> {t['b']} left out "
                              f"(colonies {missing} have no region)")
                 continue
             keep.append(t)
-        rows = tl.correspondence_rows(keep, blob_area[k], blob_area[k + 1], {**class_names[k + 1], **class_names[k]})
+        rows = tl.correspondence_rows(keep, blobs[k], blobs[k + 1], {**class_names[k + 1], **class_names[k]})
         corr[f"{map_ids[k]}-{map_ids[k + 1]}"] = {"source": map_ids[k], "target": map_ids[k + 1],
                                                    "correspondences": rows}
         n_rows += len(rows)
+    notes.append(f"outline parts under {tl.MIN_PART_PX:g} px (a pixel: {mm_per_px:.3g} x {mm_per_px:.3g} mm) "
+                 f"left out: {n_small}")
     project = tl.project_dict(image_blocks, tl.labels_block(vocab), corr)
-    summary = {"maps": n, "regions": sum(len(b["annotations"]["regions"]) for b in image_blocks), "rows": n_rows,
+    summary = {"maps": n, "regions": sum(len(b["annotations"]["regions"]) for b in image_blocks),
+               "colonies": sum(len(p) for p in blobs), "parts_left_out": n_small, "rows": n_rows,
                "mm_per_px": mm_per_px, "width": grid.width, "height": grid.height, "notes": notes}
     tl.write_project_zip(path, project, pngs, {"reeflift_export.json": json.dumps(summary, indent=1).encode()})
     return summary

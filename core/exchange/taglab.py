@@ -7,12 +7,14 @@ Format (TagLab source/Project.py, Image.py, Blob.py, Label.py, Correspondences.p
 - `images`: one map per survey: id, name, acquisition_date "YYYY-MM-DD", map_px_to_mm_factor (mm per
   pixel, a string), width, height, channels [{filename, type "RGB"}], georef_filename "", annotations
   {"regions": [...], "points": []};
-- region: bbox [top, left, width, height] (contour extent padded 4 px), centroid [x, y], area (pixels of
-  the mask), perimeter (outer + hole polylines, px), contour (N, 2) (x, y) with pixel centres at integers,
-  "inner contours", "class name", "class color", "instance name", "blob name", id, note,
-  deep_extreme_points (older TagLab reads it), data;
+- region (TagLab's Blob: one connected region; a colony whose outline has several parts is several regions
+  tied by data.reeflift_colony_id, "instance name" and note, `region_colony`): bbox [top, left, width, height]
+  (contour extent padded 4 px), centroid [x, y], area (pixels of the mask), perimeter (outer + hole polylines,
+  px), contour (N, 2) (x, y) with pixel centres at integers, "inner contours", "class name", "class color",
+  "instance name", "blob name", id, note, deep_extreme_points (older TagLab reads it), data;
 - `correspondences`: {"<src>-<tgt>": {source, target, correspondences: rows}}, row = [genet, blob1, blob2,
-  area1 cm^2, area2 cm^2, class, action (born|dead|grow|shrink|same), split/fuse (none|split|fuse)].
+  area1 cm^2, area2 cm^2, class, action (born|dead|grow|shrink|same|n/s), split/fuse (none|split|fuse)],
+  blob to blob: a colony of k parts matched to one of m parts is k x m rows (`correspondence_rows`).
 """
 from __future__ import annotations
 
@@ -40,6 +42,7 @@ ACTIONS = {"born", "dead", "grow", "shrink", "same", "n/s"}
 SPLIT_FUSE = {"none", "split", "fuse", "n/s"}
 BBOX_PAD = 4
 GROW_THRESHOLD = 1.05  # TagLab re-derives grow/shrink/same from the areas with it
+MIN_PART_PX = 1.0  # outline parts under a pixel of area are left out (a dot, or nothing, in TagLab's mask)
 
 
 def _ring_length(ring: np.ndarray) -> float:
@@ -76,25 +79,51 @@ def region_from_polygon(polygon: Polygon, grid, region_id: int, class_name: str,
 
 
 def colony_regions(outlines: dict[int, MultiPolygon], class_of: dict[int, tuple[str, tuple]], grid,
-                   extra: dict[int, dict] | None = None) -> tuple[list[dict], list[str]]:
-    """Regions of colonies {id: outline}; one region per colony (TagLab's blob has one outer contour),
-    its largest part. Returns (regions, notes on the parts left out)."""
-    regions, notes = [], []
+                   extra: dict[int, dict] | None = None) -> tuple[list[dict], list[str], int]:
+    """Regions of colonies {id: outline}. TagLab's blob is one connected region (outer contour + holes), so
+    each outline part becomes its own blob of the colony's class: the largest part keeps id = colony id, the
+    others get ids above every colony id of the map; all carry the colony id in `data` (reeflift_colony_id),
+    `instance name` ("colony <id>") and `note` (TagLab keeps all three on load), see `region_colony`. Parts
+    under MIN_PART_PX pixels of area are left out. -> (regions, notes, number of parts left out)."""
+    regions, notes, dropped = [], [], 0
+    next_id = max(outlines, default=0) + 1
+    px2 = grid.res * grid.res  # ground area of a pixel
     for cid in sorted(outlines):
         poly = outlines[cid]
         if poly.is_empty:
             notes.append(f"colony {cid}: no outline (no facet seen from above)")
             continue
         parts = sorted(poly.geoms, key=lambda p: -p.area)
-        note = ""
-        if len(parts) > 1:
-            rest = sum(p.area for p in parts[1:]) / poly.area
-            note = f"{len(parts) - 1} smaller outline parts ({100 * rest:.1f}% of the area) not drawn"
-            notes.append(f"colony {cid}: {note}")
+        kept = [p for p in parts if p.area / px2 >= MIN_PART_PX]
+        small = len(parts) - len(kept)
+        dropped += small
+        if small:
+            notes.append(f"colony {cid}: {small} outline part(s) under {MIN_PART_PX:g} px left out "
+                         f"({sum(p.area for p in parts[len(kept):]) / px2:.2f} pixels of area, "
+                         f"{100 * (1 - sum(p.area for p in kept) / poly.area):.2f}% of its area)"
+                         + ("" if kept else ": no region"))
         name, colour = class_of[cid]
-        regions.append(region_from_polygon(parts[0], grid, cid, name, colour, f"colony {cid}", note,
-                                           (extra or {}).get(cid)))
-    return regions, notes
+        ids = [cid] + list(range(next_id, next_id + len(kept) - 1)) if kept else []
+        next_id += max(len(kept) - 1, 0)
+        for k, (rid, part) in enumerate(zip(ids, kept)):
+            note = f"reeflift colony {cid}" + ("" if len(kept) == 1 else f": part {k + 1} of {len(kept)} "
+                                                f"({100 * part.area / poly.area:.1f}% of its area)")
+            data = {**((extra or {}).get(cid) or {}), "reeflift_colony_id": int(cid), "reeflift_part": k + 1,
+                    "reeflift_parts": len(kept)}
+            regions.append(region_from_polygon(part, grid, rid, name, colour, f"colony {cid}", note, data))
+    return regions, notes, dropped
+
+
+def region_colony(region: dict) -> int:
+    """The reeflift colony a TagLab region is part of: its `data` reeflift_colony_id, else (TagLab versions
+    that drop `data`) its "colony <id>" instance name, else its own id (a region drawn in TagLab)."""
+    cid = (region.get("data") or {}).get("reeflift_colony_id")
+    if cid is not None:
+        return int(cid)
+    name = str(region.get("instance name", ""))
+    if name.startswith("colony ") and name[7:].isdigit():
+        return int(name[7:])
+    return int(region["id"])
 
 
 def labels_block(vocabulary) -> dict:
@@ -115,28 +144,37 @@ def image_block(map_id: str, name: str, date: str, png_name: str, width: int, he
             "acquisition_date": date, "georef_filename": "", "metadata": {}}
 
 
-def correspondence_rows(transitions: list[dict], area_cm2_a: dict[int, float], area_cm2_b: dict[int, float],
-                        class_name: dict[int, str]) -> list[list]:
+def _action(a1: float, a2: float) -> str:
+    return "grow" if a2 > GROW_THRESHOLD * a1 else "shrink" if a2 < a1 / GROW_THRESHOLD else "same"
+
+
+def correspondence_rows(transitions: list[dict], blobs_a: dict[int, list[tuple[int, float]]],
+                        blobs_b: dict[int, list[tuple[int, float]]], class_name: dict[int, str]) -> list[list]:
     """TagLab rows [genet, blob1, blob2, area1, area2, class, action, split/fuse] of reeflift transitions
-    (colony ids = blob ids; a fission gives one row per fragment, a fusion one per parent)."""
+    between colonies; blobs_x: colony id -> [(blob id, area cm^2)] of its parts. TagLab's table is blob to
+    blob, so a transition gives a row per pair of parts of its colonies (k x m for a colony of k parts
+    matched to one of m; born/dead: one row per part), all with the transition's split/fuse (fission: split,
+    fusion: fuse). Action: a 1:1 row of two single-part colonies gets grow/shrink/same (as TagLab derives
+    it); a row between parts gets "n/s", TagLab's own action for a many-blob match, which its loader leaves
+    as is (it would re-derive grow/shrink/same from the part's area, not the colony's); fission and fusion
+    rows of whole colonies keep the transition's action on the summed areas."""
     rows = []
-
-    def action(a1, a2):
-        return "grow" if a2 > GROW_THRESHOLD * a1 else "shrink" if a2 < a1 / GROW_THRESHOLD else "same"
-
     for t in transitions:
         a, b, kind = t["a"], t["b"], t["type"]
         if kind == "born":
-            rows += [[-1, -1, j, 0.0, area_cm2_b[j], class_name[j], "born", "none"] for j in b]
+            rows += [[-1, -1, bid, 0.0, ar, class_name[j], "born", "none"] for j in b for bid, ar in blobs_b[j]]
         elif kind == "dead":
-            rows += [[-1, i, -1, area_cm2_a[i], 0.0, class_name[i], "dead", "none"] for i in a]
+            rows += [[-1, bid, -1, ar, 0.0, class_name[i], "dead", "none"] for i in a for bid, ar in blobs_a[i]]
         else:
             flag = "fuse" if len(a) > 1 else "split" if len(b) > 1 else "none"
-            whole = action(sum(area_cm2_a[i] for i in a), sum(area_cm2_b[j] for j in b))
+            whole = _action(sum(ar for i in a for _, ar in blobs_a[i]), sum(ar for j in b for _, ar in blobs_b[j]))
+            parted = any(len(blobs_a[i]) > 1 for i in a) or any(len(blobs_b[j]) > 1 for j in b)
             for i in a:
                 for j in b:
-                    rows.append([-1, i, j, area_cm2_a[i], area_cm2_b[j], class_name[i],
-                                 action(area_cm2_a[i], area_cm2_b[j]) if flag == "none" else whole, flag])
+                    for b1, a1 in blobs_a[i]:
+                        for b2, a2 in blobs_b[j]:
+                            act = "n/s" if parted else _action(a1, a2) if flag == "none" else whole
+                            rows.append([-1, b1, b2, a1, a2, class_name[i], act, flag])
     return rows
 
 
@@ -176,7 +214,9 @@ def _bad(source, where, problem):
 def read_taglab_project(path: str | Path) -> dict:
     """Read a TagLab project (.json, or a .zip holding one and its images) checking what TagLab's loader
     needs; returns {"project": dict, "maps": {id: {"regions": {id: {"contour" (N, 2), "holes", ...}},
-    "width", "height", "mm_per_px", "date", "image": (H, W, 3) uint8 or None}}, "correspondences": {key: rows}}.
+    "colonies": {colony id: {"regions": [ids, largest first], "class", "area_px", "perimeter_px"}} (the
+    regions regrouped by `region_colony`), "width", "height", "mm_per_px", "date", "image": (H, W, 3) uint8
+    or None}}, "correspondences": {key: rows}, "colony_correspondences": {key: rows of colonies (below)}}.
     Raises InputError naming the field on anything TagLab would reject or mis-read."""
     path = Path(path)
     files: dict[str, bytes] = {}
@@ -252,10 +292,11 @@ def read_taglab_project(path: str | Path) -> dict:
                 "holes": [_contour(h, f"{rw}.inner contours", src) for h in reg["inner contours"]],
                 "class": reg["class name"], "area_px": float(reg["area"]), "perimeter_px": float(reg["perimeter"]),
                 "bbox": [int(v) for v in bbox], "centroid": [float(v) for v in reg["centroid"]],
-                "data": reg.get("data", {}), "note": reg["note"]}
+                "data": reg.get("data", {}), "note": reg["note"], "colony": region_colony(reg)}
         if img["id"] in maps:
             _bad(src, f"{where}.id", f"duplicate map id {img['id']!r}")
-        maps[img["id"]] = {"regions": regions, "width": int(img["width"]), "height": int(img["height"]),
+        maps[img["id"]] = {"regions": regions, "colonies": _colonies(regions, src, where),
+                           "width": int(img["width"]), "height": int(img["height"]),
                            "mm_per_px": mm, "date": img["acquisition_date"], "image": picture, "name": img.get("name")}
     corr = {}
     for key, table in data.get("correspondences", {}).items():
@@ -279,7 +320,40 @@ def read_taglab_project(path: str | Path) -> dict:
                 _bad(src, f"correspondences.{key}[{r_i}]", f"action {row[6]!r} / split-fuse {row[7]!r} unknown")
             rows.append(row)
         corr[key] = rows
-    return {"project": data, "maps": maps, "correspondences": corr}
+    colony_corr = {key: colony_rows(rows, maps[data["correspondences"][key]["source"]],
+                                    maps[data["correspondences"][key]["target"]]) for key, rows in corr.items()}
+    return {"project": data, "maps": maps, "correspondences": corr, "colony_correspondences": colony_corr}
+
+
+def _colonies(regions: dict[int, dict], source: str, where: str) -> dict[int, dict]:
+    out: dict[int, dict] = {}
+    for rid, r in sorted(regions.items(), key=lambda kv: -kv[1]["area_px"]):
+        c = out.setdefault(r["colony"], {"regions": [], "class": r["class"], "area_px": 0.0, "perimeter_px": 0.0})
+        if c["class"] != r["class"]:
+            _bad(source, f"{where}.annotations.regions (id {rid})", f"part of colony {r['colony']} with class "
+                 f"{r['class']!r}, another part has {c['class']!r}")
+        c["regions"].append(rid)
+        c["area_px"] += r["area_px"]
+        c["perimeter_px"] += r["perimeter_px"]
+    return out
+
+
+def colony_rows(rows: list[list], source: dict, target: dict) -> list[list]:
+    """TagLab's blob-to-blob rows regrouped by colony (-1 stays -1): one row [colony1, colony2, area1 cm^2,
+    area2 cm^2, class, action, split/fuse] per colony pair, areas summed over the colonies' parts, a 1:1
+    pair's action re-derived from those sums with TagLab's 1.05 rule (its rule for a whole blob)."""
+    out: dict[tuple[int, int], list] = {}
+    for _, b1, b2, _, _, cls, act, flag in rows:
+        c1 = source["regions"][b1]["colony"] if b1 != -1 else -1
+        c2 = target["regions"][b2]["colony"] if b2 != -1 else -1
+        if (c1, c2) in out:
+            continue
+        a1 = area_cm2(source["colonies"][c1]["area_px"], source["mm_per_px"]) if c1 != -1 else 0.0
+        a2 = area_cm2(target["colonies"][c2]["area_px"], target["mm_per_px"]) if c2 != -1 else 0.0
+        if c1 != -1 and c2 != -1 and flag == "none" and act in ("grow", "shrink", "same", "n/s"):
+            act = _action(a1, a2)
+        out[(c1, c2)] = [c1, c2, a1, a2, cls, act, flag]
+    return list(out.values())
 
 
 def area_cm2(area_px: float, mm_per_px: float) -> float:

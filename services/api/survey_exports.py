@@ -238,12 +238,17 @@ def _register(survey_a, survey_b, cols_a, cols_b, transitions: list[dict], scale
 def _readme(maps: list[_Map], mm_per_px: float, summary: dict, notes: list[str]) -> bytes:
     lines = ["reeflift TagLab export", "", "Open project.json in TagLab (File > Open Project); the PNGs are its maps.",
              f"Pixel size: {mm_per_px:.6g} mm (map_px_to_mm_factor), from each survey's metres_per_unit.",
-             "Regions: the colonies of each survey's current result, one region per colony (its largest outline part);",
-             "region id = reeflift colony id (colonies.id).", "", "Maps:"]
+             "Regions: the colonies of each survey's current result. A TagLab region is one connected outline, so a",
+             "colony seen from above in several parts is one region per part, of its class: the largest part has",
+             "region id = reeflift colony id (colonies.id), the others ids above every colony id of the map; every",
+             "part names its colony in its note, instance name (\"colony <id>\") and data.reeflift_colony_id.",
+             "Correspondences list every part: a colony of k parts matched to one of m parts is k x m rows.", "",
+             "Maps:"]
     for k, m in enumerate(maps):
         lines.append(f"  map{k + 1}: survey {m.survey.id} {m.survey.name!r} {m.survey.date.isoformat()}, "
                      f"job {m.job_id}, {len(m.rows)} colonies")
-    lines += ["", f"{summary['regions']} regions, {summary['rows']} correspondence rows.", "", "Notes:"]
+    lines += ["", f"{summary['colonies']} colonies in {summary['regions']} regions, {summary['rows']} correspondence "
+              "rows.", "", "Notes:"]
     lines += [f"  - {n}" for n in notes + summary["notes"]] or ["  (none)"]
     return ("\n".join(lines) + "\n").encode()
 
@@ -298,6 +303,7 @@ def _taglab(session: Session, store: LocalFileStore, maps: list[_Map], mm_per_px
         shutil.rmtree(folder, ignore_errors=True)
         raise
     headers = {"X-Reeflift-Maps": str(len(maps)), "X-Reeflift-Regions": str(summary["regions"]),
+               "X-Reeflift-Colonies": str(summary["colonies"]),
                "X-Reeflift-Correspondences": str(summary["rows"]),
                "X-Reeflift-Uncompared-Pairs": str(sum(p[2] is not None for p in pairs))}
     return _send(out, folder, "application/zip", name, headers)
@@ -305,7 +311,10 @@ def _taglab(session: Session, store: LocalFileStore, maps: list[_Map], mm_per_px
 
 TAGLAB_DOC = ("A zip: `project.json` (a TagLab project: labels from the survey's vocabulary, one map per survey with "
               "its acquisition date and `map_px_to_mm_factor`, regions = the current result's colony outlines in the "
-              "map's pixels, region id = colonies.id), one top-down orthographic PNG per map, `README.txt` (what was "
+              "map's pixels, one region per connected outline part, the largest with region id = colonies.id, every "
+              "part "
+              "naming its colony in `data.reeflift_colony_id`; parts under a pixel left out and counted), one "
+              "top-down orthographic PNG per map, `README.txt` (what was "
               "drawn, left out, aligned or not compared) and `reeflift_export.json`. 409 when a survey's scale is "
               "unknown (TagLab needs millimetres per pixel).")
 MM_PER_PX = Query(5.0, gt=0, le=1000, description="ground size of an orthographic pixel, millimetres")

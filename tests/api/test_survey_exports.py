@@ -137,9 +137,10 @@ def _read_zip(content: bytes, tmp_path):
 
 
 def _expected_regions(folder, ids: dict[int, int], mm_per_px: float, world=None):
-    """{colonies.id: (class name, largest outline part's area in map pixels, its perimeter in pixels)} from the
-    survey's mesh and true facets (the outline of core/lifting/outline.py), seen from above in the first survey's
-    frame (`world`: that survey's folder) with its true misregistration undone."""
+    """{colonies.id: (class name, area of its outline parts of a pixel or more, in map pixels, their summed
+    perimeter in pixels, their count)} and the number of parts under a pixel, from the survey's mesh and true
+    facets (the outline of core/lifting/outline.py), seen from above in the first survey's frame (`world`: that
+    survey's folder) with its true misregistration undone."""
     from core.change.registration import transform_mesh
     from core.lifting.measure import estimate_up
     from core.lifting.outline import colony_outline
@@ -152,25 +153,32 @@ def _expected_regions(folder, ids: dict[int, int], mm_per_px: float, world=None)
         mesh = transform_mesh(mesh, np.linalg.inv(np.array(json.loads(mis.read_text())["world_to_survey"])))
     up = estimate_up(ref.cameras.values(), camera_set_up=getattr(ref.cameras, "up", None))
     face_colony, truth = _truth(folder)
-    out = {}
+    out, small = {}, 0
     px = mm_per_px / 1000.0 / (1.0 if world is not None else metres_per_unit(folder))  # mesh units per pixel
     for t in truth:
         poly = colony_outline(mesh, np.flatnonzero(face_colony == t["id"]), up)
-        if not poly.is_empty:
-            part = max(poly.geoms, key=lambda p: p.area)
-            out[ids[t["id"]]] = (t["class_name"], part.area / px ** 2, part.length / px)
-    return out
+        parts = [p for p in getattr(poly, "geoms", []) if p.area / px ** 2 >= 1.0]
+        small += len(getattr(poly, "geoms", [])) - len(parts)
+        if parts:
+            out[ids[t["id"]]] = (t["class_name"], sum(p.area for p in parts) / px ** 2,
+                                 sum(p.length for p in parts) / px, len(parts))
+    return out, small
 
 
 def _check_regions(got_map, expected):
-    assert set(got_map["regions"]) == set(expected)
-    for cid, (cls, area_px, perim_px) in expected.items():
-        r = got_map["regions"][cid]
-        assert r["class"] == cls
+    """Each colony's parts are its regions, regrouped by the reader; their summed area is the outline's."""
+    expected = expected[0]
+    assert set(got_map["colonies"]) == set(expected)
+    assert sum(len(c["regions"]) for c in got_map["colonies"].values()) == len(got_map["regions"])
+    assert any(n > 1 for *_, n in expected.values())  # `tiny` has fragmented colonies: they are what is tested
+    for cid, (cls, area_px, perim_px, n_parts) in expected.items():
+        c = got_map["colonies"][cid]
+        assert c["class"] == cls and len(c["regions"]) == n_parts and c["regions"][0] == cid, (cid, c)
+        assert all(got_map["regions"][r]["class"] == cls for r in c["regions"])
         # TagLab's area is its pixel mask of the contour rounded to pixel centres: each boundary pixel is in or
         # out, so the mask differs from the polygon's area by at most about half a pixel per pixel of boundary
-        # (plus a few pixels at corners); the outline moves by the misregistration in map2, not its area.
-        assert abs(r["area_px"] - area_px) <= 0.6 * perim_px + 4, (cid, r["area_px"], area_px, perim_px)
+        # (plus a few pixels at each part's corners); the outline moves by the misregistration in map2, not its area.
+        assert abs(c["area_px"] - area_px) <= 0.6 * perim_px + 4 * n_parts, (cid, c["area_px"], area_px, perim_px)
 
 
 def test_site_taglab_project_round_trips_with_correspondences(client, keys, stored, reef, tmp_path):
@@ -185,37 +193,44 @@ def test_site_taglab_project_round_trips_with_correspondences(client, keys, stor
     assert maps["map1"]["mm_per_px"] == pytest.approx(10.0) and maps["map1"]["name"] == "plot a"
     _check_regions(maps["map1"], _expected_regions(reef / "a", stored["ids_a"], 10.0))
     _check_regions(maps["map2"], _expected_regions(reef / "b", stored["ids_b"], 10.0, world=reef / "a"))
-    assert stored["box"] not in maps["map1"]["regions"] and "box-only colonies (no facets, so no outline) not drawn: 1" in readme
+    assert stored["box"] not in maps["map1"]["colonies"]
+    assert "box-only colonies (no facets, so no outline) not drawn: 1" in readme
     labels = got["project"]["labels"]
     assert {r["class"] for m in maps.values() for r in m["regions"].values()} <= set(labels)
-    # every stored transition whose colonies all have regions is in TagLab's table, one row per colony pair
+    # every stored transition whose colonies all have regions is in TagLab's table: a row per colony pair once
+    # regrouped, and blob to blob a row per pair of their parts (k x m)
     rows = got["correspondences"]["map1-map2"]
-    want, have = set(), {(row[1], row[2], row[6], row[7]) for row in rows}
-    in_a, in_b = set(maps["map1"]["regions"]), set(maps["map2"]["regions"])
+    cols_a, cols_b = maps["map1"]["colonies"], maps["map2"]["colonies"]
+    parts_a, parts_b = ({**{c: v["regions"] for c, v in cols.items()}, -1: [-1]} for cols in (cols_a, cols_b))
+    want_colonies, want_blobs = set(), []
     for t in stored["transitions"]:
-        if not (set(t["a"]) <= in_a and set(t["b"]) <= in_b):
+        if not (set(t["a"]) <= set(cols_a) and set(t["b"]) <= set(cols_b)):
             continue
         flag = "fuse" if len(t["a"]) > 1 else "split" if len(t["b"]) > 1 else "none"
-        if t["type"] == "born":
-            want |= {(-1, j, "born", "none") for j in t["b"]}
-        elif t["type"] == "dead":
-            want |= {(i, -1, "dead", "none") for i in t["a"]}
-        else:
-            want |= {(i, j, None, flag) for i in t["a"] for j in t["b"]}
-    assert {(a, b, f) for a, b, _, f in have} == {(a, b, f) for a, b, _, f in want}
-    assert {row[6] for row in rows if row[6] not in ("born", "dead")} <= {"grow", "shrink", "same"}
+        pairs = [(i, j) for i in (t["a"] or [-1]) for j in (t["b"] or [-1])]
+        want_colonies |= {(i, j, flag) for i, j in pairs}
+        want_blobs += [(p, q, flag) for i, j in pairs for p in parts_a[i] for q in parts_b[j]]
+    assert sorted((row[1], row[2], row[7]) for row in rows) == sorted(want_blobs)
+    colony_rows = got["colony_correspondences"]["map1-map2"]
+    assert {(row[0], row[1], row[6]) for row in colony_rows} == want_colonies
+    fragmented = [row for row in colony_rows if -1 not in row[:2] and row[6] == "none"
+                  and (len(cols_a[row[0]]["regions"]) > 1 or len(cols_b[row[1]]["regions"]) > 1)]
+    assert fragmented  # a fragmented colony matched 1:1: its part rows say "n/s", the colony row grow/shrink/same
+    extra_parts = [r for r in rows if -1 not in r[1:3] and (r[1] not in cols_a or r[2] not in cols_b)]
+    assert extra_parts and all(r[6] == "n/s" for r in extra_parts)  # ids of parts after the largest are no colony's
+    assert {row[5] for row in colony_rows if row[6] == "none" and -1 not in row[:2]} <= {"grow", "shrink", "same"}
     assert {"born", "dead"} <= {row[6] for row in rows} and {"split", "fuse"} & {row[7] for row in rows}
     assert f"correspondences of compare job {stored['compare_job']}" in readme
     assert "registered onto map1 by ICP on the meshes (from " in readme  # started from the linked colonies
     # a colony the truth calls "same" lands on the same pixels in both maps after that registration (1 px = 1 cm)
-    same = [t for t in stored["transitions"] if t["type"] == "same" and t["a"][0] in in_a and t["b"][0] in in_b]
+    same = [t for t in stored["transitions"] if t["type"] == "same" and t["a"][0] in cols_a and t["b"][0] in cols_b]
     assert same
     err = [np.linalg.norm(np.subtract(maps["map1"]["regions"][t["a"][0]]["centroid"],
                                       maps["map2"]["regions"][t["b"][0]]["centroid"])) for t in same]
     assert np.median(err) < 2.0, err
 
 
-def test_site_never_compared_has_no_correspondences_and_says_so(client, keys, stored, tmp_path):
+def test_site_never_compared_has_no_correspondences_and_says_so(client, keys, stored, reef, tmp_path):
     r = client.get(f"{API}/sites/{stored['site2']}/exports/taglab", params={"mm_per_px": 20, "images": False},
                    headers=H(keys["a_read"]))
     assert r.status_code == 200, r.text
@@ -224,6 +239,10 @@ def test_site_never_compared_has_no_correspondences_and_says_so(client, keys, st
     assert len(got["maps"]) == 2 and all(m["regions"] for m in got["maps"].values())
     assert not any(got["correspondences"].values())
     assert "not compared" in readme and "(from the surveys' scale ratio)" in readme
+    # at 20 mm/px some outline parts are under a pixel: left out, and README.txt counts them
+    small = _expected_regions(reef / "a", stored["ids_a"], 20.0)[1] + \
+        _expected_regions(reef / "b", stored["ids_b"], 20.0, world=reef / "a")[1]
+    assert small > 0 and f"outline parts under 1 px (a pixel: 20 x 20 mm) left out: {small}\n" in readme, readme
 
 
 def test_survey_taglab_is_one_map_of_its_current_result(client, keys, stored, reef, tmp_path):
