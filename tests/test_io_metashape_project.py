@@ -34,8 +34,9 @@ def _project_files(tmp_path, export, with_mesh: bool = True) -> dict[str, bytes]
     version = root.get("version")
     chunk = root.find("chunk")
     chunk.set("version", version)
-    frame_markers = chunk.find("frames/frame/markers")
-    chunk.remove(chunk.find("frames"))
+    frame_markers = chunk.find("frames/frame/markers")  # None in an export without markers
+    if chunk.find("frames") is not None:
+        chunk.remove(chunk.find("frames"))
     frames = ET.SubElement(chunk, "frames", next_id="1")
     ET.SubElement(frames, "frame", id="0", path="0/frame.zip")
     frame = ET.Element("frame", version=version)
@@ -43,7 +44,8 @@ def _project_files(tmp_path, export, with_mesh: bool = True) -> dict[str, bytes]
     for c in chunk.iter("camera"):
         cam = ET.SubElement(cams, "camera", camera_id=c.get("id"))
         ET.SubElement(cam, "photo", path=f"../../../../photos/{c.get('label')}.JPG")
-    frame.append(frame_markers)
+    if frame_markers is not None:
+        frame.append(frame_markers)
     files = {}
     if with_mesh:
         ET.SubElement(frame, "model", path="model/model.zip")
