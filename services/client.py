@@ -173,21 +173,25 @@ class Client:
         return self._files("PUT", f"/surveys/{survey_id}/truth", {k: v for k, v in fields.items() if v.exists()})
 
     def upload_survey(self, survey_id: int, folder: str | Path, detections: dict[str, str | Path] | None = None,
-                      truth: bool = True, log: Callable[[str], None] | None = None) -> None:
-        """Upload a survey folder (the layout `reeflift synth` writes) file by file."""
+                      truth: bool = True, log: Callable[[str], None] | None = None, chunk: str | None = None) -> None:
+        """Upload a survey folder (the layout `reeflift synth` writes) file by file. Without a mesh or camera
+        file the folder's one Metashape archive (.psz) gives them; `chunk`: its chunk (default: the active one)."""
         folder = Path(folder)
         say = log or (lambda s: None)
         mesh = next((folder / n for n in ("mesh.ply", "mesh.obj", "mesh.off") if (folder / n).exists()), None)
-        if mesh is None:
-            raise FileNotFoundError(f"no mesh in {folder}")
+        cams = next((folder / n for n in ("cameras.xml", "cameras.json", "cameras.txt") if (folder / n).exists()), None)
+        missing = " or ".join(w for w, f in (("mesh (mesh.ply|obj|off)", mesh),
+                                             ("cameras (cameras.xml|json|txt)", cams)) if f is None)
+        project = folder_project(folder, missing) if missing else None
+        if chunk is not None and project is None:
+            raise ValueError(f"{folder}: a chunk is chosen in a Metashape project (.psz), and the folder's mesh "
+                             "and cameras are other files")
+        mesh, cams = mesh or project, cams or project
         labels = next((folder / n for n in ("labels.npy", "labels.txt", "labels.csv") if (folder / n).exists()), None)
         say(f"mesh {mesh.name}")
-        self.upload_mesh(survey_id, mesh, labels)
-        cams = next((folder / n for n in ("cameras.xml", "cameras.json", "cameras.txt") if (folder / n).exists()), None)
-        if cams is None:
-            raise FileNotFoundError(f"no cameras file in {folder}")
+        self.upload_mesh(survey_id, mesh, labels, chunk=chunk if mesh == project else None)
         say(f"cameras {cams.name}")
-        self.upload_cameras(survey_id, cams)
+        self.upload_cameras(survey_id, cams, chunk=chunk if cams == project else None)
         say("images")
         self.upload_images(survey_id, folder / "images")
         if (folder / "annotations.json").exists():
@@ -272,6 +276,22 @@ def colmap_model_files(folder: Path) -> list[Path]:
                 return pair
     raise FileNotFoundError(f"{folder}: no COLMAP model (cameras.txt + images.txt or cameras.bin + images.bin) "
                             "in it, in sparse/0 or in sparse")
+
+
+def folder_project(folder: Path, missing: str) -> Path:
+    """The folder's one Metashape project archive (.psz), for what it has no file for (`missing`, for the
+    message); FileNotFoundError when it has none or several (a .psx project is a file plus a folder: the API
+    takes it packed as one .psz)."""
+    files = sorted(p for p in folder.iterdir() if p.is_file()) if folder.is_dir() else []
+    archives = [p for p in files if p.suffix.lower() == ".psz"]
+    if len(archives) == 1:
+        return archives[0]
+    if archives:
+        raise FileNotFoundError(f"{folder}: no {missing}, and {len(archives)} Metashape projects "
+                                f"({', '.join(p.name for p in archives)}): upload one with --mesh/--cameras")
+    psx = [p.name for p in files if p.suffix.lower() == ".psx"]
+    hint = f"; {psx[0]} is a .psx project: save it as one .psz archive to upload it" if psx else ""
+    raise FileNotFoundError(f"{folder}: no {missing} and no Metashape project (.psz) to take it from{hint}")
 
 
 def progress_bar(job: dict, width: int = 30) -> str:

@@ -124,6 +124,12 @@ def _surveys_summary(c, a):
 def _upload(c, a):
     sid = a.survey_id
     done = []
+    if a.survey_dir:
+        try:
+            c.upload_survey(sid, a.survey_dir, chunk=a.chunk, log=lambda s: print(f"uploading {s}"))
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"reeflift client: {exc}", file=sys.stderr)
+            return 2
     if a.mesh:
         done.append(("mesh", c.upload_mesh(sid, a.mesh, a.labels, chunk=a.chunk)))
     if a.cameras:
@@ -151,7 +157,7 @@ def _upload(c, a):
         n = len(r.get("files", [])) if isinstance(r, dict) else 0
         warn = r.get("warnings", []) if isinstance(r, dict) else []
         print(f"{what}: {n} file(s)" + (f"; warnings: {'; '.join(warn)}" if warn else ""))
-    if not done:
+    if not done and not a.survey_dir:
         print("nothing to upload (see --help)", file=sys.stderr)
         return 2
 
@@ -283,12 +289,15 @@ def register(subparsers) -> None:
 
     q = cmd(sub, "upload", _upload, "upload survey files")
     q.add_argument("survey_id", type=int)
+    q.add_argument("--survey-dir", metavar="DIR", help="a whole survey folder (mesh, cameras, images/, annotations, "
+                                                     "split, truth/); without a mesh or camera file its one .psz "
+                                                     "gives them (--chunk)")
     q.add_argument("--mesh")
     q.add_argument("--labels")
     q.add_argument("--cameras", help="Metashape XML or project archive (.psz), camera JSON, a zip/tar of a COLMAP "
                                      "model, or a COLMAP model folder (sent as an archive)")
-    q.add_argument("--chunk", metavar="LABEL", help="chunk of a .psz given as --cameras or --mesh (default: its "
-                                                    "active chunk)")
+    q.add_argument("--chunk", metavar="LABEL", help="chunk of a .psz given as --cameras or --mesh or found in "
+                                                    "--survey-dir (default: its active chunk)")
     q.add_argument("--images", help="a folder of images or one zip/tar archive")
     q.add_argument("--annotations")
     q.add_argument("--detections", action="append", metavar="NAME=FILE", help="a COCO results file (repeatable)")

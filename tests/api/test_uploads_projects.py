@@ -12,6 +12,7 @@ from data import TEST_MAX_UPLOAD
 
 from core.io.ply import read_ply
 from services.worker.materialize import load_materialized, materialize_survey
+from tests.api.test_client_cli import _one_backend, _one_line, cli, served  # noqa: F401 - `served` is a fixture
 from tests.test_io_metashape_project import _zip
 from tests.test_markers import TARGETS
 from tests.test_survey_project import _photo_name, _survey
@@ -119,3 +120,53 @@ def test_the_python_client_sends_the_chunk(client, keys, new_survey, psz):
         with pytest.raises(ApiError) as exc:
             c.upload_mesh(sid, root / "survey.psz")  # the active chunk has no mesh
         assert exc.value.status == 422
+
+
+def test_a_survey_folder_s_psz_gives_its_mesh_and_cameras(client, keys, new_survey, tmp_path):
+    """Client.upload_survey: a folder with a .psz and images/ but no mesh or camera file; `chunk` goes with
+    the project only; what cannot be uploaded is named before anything is sent."""
+    from core.io.ply import write_ply
+    from services.client import ApiError, Client
+    from tests.test_survey_project import FACES
+
+    root, _ = _survey(tmp_path)
+    _, sid = new_survey()
+    with Client(str(client.base_url), keys["a_write"], transport=client._transport) as c:
+        said: list[str] = []
+        c.upload_survey(sid, root, chunk="Chunk 1", log=said.append)
+        assert said[:3] == ["mesh survey.psz", "cameras survey.psz", "images"]
+        summ = c.survey_summary(sid)
+        assert summ["present"]["mesh"] == 1 and summ["present"]["cameras"] == 1 and summ["present"]["images"] == 6
+        assert [f["meta"]["chunk"] for f in c.get(f"/surveys/{sid}/files", kind="mesh")] == ["Chunk 1"]
+        assert summ["n_faces"] == 3 and not [w for w in summ["warnings"] if "no uploaded image" in w]
+        with pytest.raises(ApiError) as exc:
+            c.upload_survey(sid, root)  # the active chunk 'Other' has no mesh
+        assert exc.value.status == 422 and exc.value.detail["element"] == "model"
+        # a mesh file of the folder wins; the chunk is then the cameras' alone
+        write_ply(root / "mesh.ply", TARGETS, FACES)
+        said.clear()
+        c.upload_survey(sid, root, chunk="Chunk 1", log=said.append)
+        assert said[:2] == ["mesh mesh.ply", "cameras survey.psz"]
+        assert [f["original_name"] for f in c.get(f"/surveys/{sid}/files", kind="mesh")] == ["mesh.ply"]
+        (root / "survey.psz").rename(root / "survey.psx")
+        with pytest.raises(FileNotFoundError, match=r"no cameras .*survey\.psx is a \.psx project: save it as one "):
+            c.upload_survey(sid, root)
+        for name in ("a.psz", "b.psz"):
+            (root / name).write_bytes((root / "survey.psx").read_bytes())
+        with pytest.raises(FileNotFoundError, match=r"2 Metashape projects \(a\.psz, b\.psz\)"):
+            c.upload_survey(sid, root)
+        (root / "cameras.xml").write_bytes(b"<document/>")
+        with pytest.raises(ValueError, match="a chunk is chosen in a Metashape project"):
+            c.upload_survey(sid, root, chunk="Chunk 1")
+
+
+def test_the_cli_uploads_a_survey_folder_with_its_chunk(served, keys, new_survey, tmp_path, db_url):
+    _one_backend(db_url)
+    root, _ = _survey(tmp_path)
+    _, sid = new_survey()
+    r = cli("upload", str(sid), "--survey-dir", str(root), "--chunk", "Chunk 1", url=served, key=keys["a_write"])
+    assert r.returncode == 0, r.stderr
+    assert "uploading mesh survey.psz" in r.stdout and "uploading cameras survey.psz" in r.stdout
+    (root / "survey.psz").unlink()
+    r = cli("upload", str(sid), "--survey-dir", str(root), url=served, key=keys["a_write"])
+    _one_line(r, "no mesh (mesh.ply|obj|off) or cameras (cameras.xml|json|txt)", ".psz")

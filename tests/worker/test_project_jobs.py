@@ -37,7 +37,8 @@ def tiny_project(survey_dir: Path, out: Path) -> Path:
     ply = read_ply(survey_dir / "mesh.ply")
     world = np.stack([ply.vertex[c] for c in "xyz"], axis=1)
     internal = (world - to_world[:3, 3]) @ np.linalg.inv(to_world[:3, :3]).T
-    write_ply(out / "internal.ply", internal, np.asarray(ply.face_polygons), face_properties={"label": ply.face["label"]})
+    write_ply(out / "internal.ply", internal, np.asarray(ply.face_polygons),
+              face_properties={"label": ply.face["label"]})
     files["0/0/model/model.zip"] = _zip({"mesh.ply": (out / "internal.ply").read_bytes()})
     images = {p.stem: p.name for p in (survey_dir / "images").iterdir()}
     labels = {c.get("id"): c.get("label") for c in ET.parse(export).getroot().iter("camera")}
