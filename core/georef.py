@@ -58,11 +58,29 @@ def crs_name(wkt: str) -> str:
     return m.group(1) if m else ""
 
 
-def crs_unit_factor(wkt: str) -> float:
-    """Metres per CRS unit of a projected or local CRS: the last top-level-looking linear UNIT (1.0 without)."""
+_ANGULAR_UNITS = ("degree", "grad", "radian", "arc-second")
+
+
+def crs_linear_unit(wkt: str) -> tuple[str, float] | None:
+    """(name, metres per unit) of a projected or local WKT CRS's linear unit: its last WKT1 `UNIT` or WKT2
+    `LENGTHUNIT` that is not angular (WKT1 writes the whole CRS's unit last); None without one. The factor
+    is as written (nan where it is no number): readers check it is > 0."""
     units = re.findall(r'(?:UNIT|LENGTHUNIT)\[\s*"([^"]*)"\s*,\s*([-+0-9.eE]+)', wkt or "")
-    linear = [float(f) for n, f in units if n.lower() not in ("degree", "grad", "radian", "arc-second")]
-    return linear[-1] if linear and linear[-1] > 0 else 1.0
+    linear = [(name, _number(factor)) for name, factor in units if name.lower() not in _ANGULAR_UNITS]
+    return linear[-1] if linear else None
+
+
+def crs_unit_factor(wkt: str) -> float:
+    """Metres per CRS unit of a projected or local CRS (crs_linear_unit; 1.0 without a usable one)."""
+    unit = crs_linear_unit(wkt)
+    return unit[1] if unit is not None and np.isfinite(unit[1]) and unit[1] > 0 else 1.0
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return float("nan")
 
 
 def ecef_to_geodetic(p: np.ndarray) -> np.ndarray:

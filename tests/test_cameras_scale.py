@@ -104,6 +104,23 @@ def test_bad_crs_unit_is_refused(tmp_path):
     assert exc.value.element == "chunk/reference"
 
 
+def test_wkt2_length_unit_and_one_parser_for_reader_and_georeference(tmp_path):
+    """The reader's metres per unit and a georeference's CRS unit come from one parser (core.georef):
+    a WKT2 LENGTHUNIT counts, angular units never do, a factor that is no positive number is refused."""
+    from core.georef import crs_linear_unit, crs_unit_factor
+
+    eng_ft = 'ENGCRS["Site grid",EDATUM["Local"],CS[Cartesian,2],LENGTHUNIT["foot",0.3048]]'
+    cs = _read(tmp_path, _document(_transform(3.0), eng_ft))
+    assert cs.metres_per_unit == pytest.approx(0.3048) and "'foot'" in cs.metres_per_unit_source
+    assert crs_unit_factor(eng_ft) == pytest.approx(0.3048) and crs_linear_unit(LOCAL_FT)[0] == "US survey foot"
+    assert crs_linear_unit(WGS84) is None and crs_unit_factor(WGS84) == 1.0  # degrees are not a length
+    bad = LOCAL_M.replace('"metre",1', '"metre",1e')
+    assert crs_unit_factor(bad) == 1.0
+    with pytest.raises(InputError) as exc:
+        _read(tmp_path, _document(_transform(2.0), bad))
+    assert exc.value.element == "chunk/reference" and "expected > 0" in exc.value.problem
+
+
 def _cameras(mpu=None) -> CameraSet:
     intr = Intrinsics(640, 480, 500.0, 500.0, 320.0, 240.0)
     cams = [Camera(n, intr, look_at([i, 0.0, 5.0], [i, 0.0, 0.0], up=[0, 1.0, 0])) for i, n in enumerate("AB")]

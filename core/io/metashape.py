@@ -38,7 +38,6 @@ Reading rules (docs/interfaces.md, "Camera files"):
 """
 from __future__ import annotations
 
-import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -46,7 +45,7 @@ import numpy as np
 
 from core.cameras import Camera, CameraSet, Distortion, Intrinsics, RollingShutter
 from core.errors import InputError
-from core.georef import geocentric_frame_georeference, georeference
+from core.georef import crs_linear_unit, geocentric_frame_georeference, georeference
 from core.markers import Marker, MarkerProjection, ScaleBar, scale_from_bars, triangulate_markers
 from core.io.camjson import assign_sensors, sensor_description
 
@@ -302,23 +301,13 @@ def _metres_per_unit(scaled: bool, chunk_scale: float | None, reference: ET.Elem
         return 1.0, f"{what}; no CRS in the file: metres assumed"
     if kind in _GEO_CRS_KINDS:
         return 1.0, f"{what}, geocentric metres ({kind})"
-    unit = _crs_unit(crs, source)
+    unit = crs_linear_unit(crs)
     if unit is None:
         return 1.0, f"{what}, {kind or 'CRS'} without a UNIT: metres assumed"
     name, value = unit
-    return value, f"{what}, CRS unit {name!r} ({value:.9g} m)"
-
-
-def _crs_unit(crs: str, source) -> tuple[str, float] | None:
-    """The linear unit of a local or projected WKT CRS, its last `UNIT["name", metres]`, or None."""
-    units = re.findall(r'UNIT\[\s*"([^"]*)"\s*,\s*([-+0-9.eE]+)', crs)
-    if not units:
-        return None
-    name, factor = units[-1]
-    value = float(factor)
     if not (np.isfinite(value) and value > 0):
-        raise InputError(source, "chunk/reference", f"CRS unit {name!r} has factor {factor!r}, expected > 0")
-    return name, value
+        raise InputError(source, "chunk/reference", f"CRS unit {name!r} has factor {value!r}, expected > 0")
+    return value, f"{what}, CRS unit {name!r} ({value:.9g} m)"
 
 
 def _up_vector(reference: ET.Element | None, geocentric_centroid: np.ndarray | None) -> np.ndarray | None:
