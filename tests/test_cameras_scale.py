@@ -93,6 +93,17 @@ def test_geographic_crs_is_geocentric_metres(tmp_path):
     assert cs.metres_per_unit == 1.0 and "geocentric" in cs.metres_per_unit_source
 
 
+@pytest.mark.parametrize("wkt", [
+    'GEOGRAPHICCRS["WGS 84",DATUM["World Geodetic System 1984",ELLIPSOID["WGS 84",6378137,298.257223563]],'
+    'CS[ellipsoidal,2],ANGLEUNIT["degree",0.0174532925199433]]',
+    'PROJECTEDCRS["WGS 84 / UTM zone 55S",BASEGEOGCRS["WGS 84",DATUM["World Geodetic System 1984",'
+    'ELLIPSOID["WGS 84",6378137,298.257223563]]],CONVERSION["UTM zone 55S"],LENGTHUNIT["metre",1]]'])
+def test_wkt2_long_keywords_are_earth_frames(tmp_path, wkt):
+    # the reader and the georeference share core.georef.crs_kind: WKT2's long keywords are earth CRSs too
+    cs = _read(tmp_path, _document(_transform(2.5, (4e6, 3e6, 3.5e6)), wkt))
+    assert cs.metres_per_unit == 1.0 and "geocentric" in cs.metres_per_unit_source
+
+
 def test_transform_without_crs_assumes_metres_and_says_so(tmp_path):
     cs = _read(tmp_path, _document(_transform(2.0)))
     assert cs.metres_per_unit == 1.0 and "assumed" in cs.metres_per_unit_source

@@ -45,7 +45,7 @@ import numpy as np
 
 from core.cameras import Camera, CameraSet, Distortion, Intrinsics, RollingShutter
 from core.errors import InputError
-from core.georef import crs_linear_unit, geocentric_frame_georeference, georeference
+from core.georef import crs_kind, crs_linear_unit, geocentric_frame_georeference, georeference
 from core.markers import Marker, MarkerProjection, ScaleBar, scale_from_bars, triangulate_markers
 from core.io.camjson import assign_sensors, sensor_description
 
@@ -56,7 +56,8 @@ SENSOR_PROJECTIONS = {"frame": "perspective", "fisheye": "equidistant", "equidis
 SUPPORTED_SENSOR_TYPES = tuple(SENSOR_PROJECTIONS)
 # What the writer writes for each projection (`fisheye` is read by every version).
 _TYPE_OF_PROJECTION = {"perspective": "frame", "equidistant": "fisheye", "equisolid": "equisolid_fisheye"}
-_GEO_CRS_KINDS = ("GEOGCS", "PROJCS", "GEOCCS", "COMPD_CS", "GEOGCRS", "PROJCRS", "GEODCRS", "COMPOUNDCRS")
+# CRS kinds whose frame is the earth's (core.georef.crs_kind): the chunk transform maps to geocentric metres
+_EARTH_CRS_KINDS = ("projected", "geographic", "geocentric")
 _WGS84_A = 6378137.0
 _WGS84_B = 6356752.314245179
 # Relative spread of singular values tolerated in a rotation / similarity block (text rounding).
@@ -279,9 +280,9 @@ def _to_world(cam_to_chunk: np.ndarray, sim: tuple[np.ndarray, float, np.ndarray
 
 
 def _crs_kind(reference: ET.Element | None) -> tuple[str, str]:
-    """(WKT text, its first keyword upper-cased), both "" without a chunk `<reference>`."""
+    """(WKT text, core.georef.crs_kind of it), both "" without a chunk `<reference>`."""
     crs = (reference.text or "").strip() if reference is not None else ""
-    return crs, crs.split("[", 1)[0].strip().upper()
+    return crs, crs_kind(crs)
 
 
 def _metres_per_unit(scaled: bool, chunk_scale: float | None, reference: ET.Element | None, source
@@ -299,11 +300,11 @@ def _metres_per_unit(scaled: bool, chunk_scale: float | None, reference: ET.Elem
     what = f"chunk transform (scale {chunk_scale:.9g})" if chunk_scale is not None else "chunk transform"
     if not crs:
         return 1.0, f"{what}; no CRS in the file: metres assumed"
-    if kind in _GEO_CRS_KINDS:
-        return 1.0, f"{what}, geocentric metres ({kind})"
+    if kind in _EARTH_CRS_KINDS:
+        return 1.0, f"{what}, geocentric metres ({kind} CRS)"
     unit = crs_linear_unit(crs)
     if unit is None:
-        return 1.0, f"{what}, {kind or 'CRS'} without a UNIT: metres assumed"
+        return 1.0, f"{what}, {kind or 'a'} CRS without a UNIT: metres assumed"
     name, value = unit
     if not (np.isfinite(value) and value > 0):
         raise InputError(source, "chunk/reference", f"CRS unit {name!r} has factor {value!r}, expected > 0")
@@ -314,7 +315,7 @@ def _up_vector(reference: ET.Element | None, geocentric_centroid: np.ndarray | N
     crs, kind = _crs_kind(reference)
     if not crs:
         return None
-    if kind in _GEO_CRS_KINDS and geocentric_centroid is not None and np.linalg.norm(geocentric_centroid) > 1e6:
+    if kind in _EARTH_CRS_KINDS and geocentric_centroid is not None and np.linalg.norm(geocentric_centroid) > 1e6:
         x, y, z = geocentric_centroid
         # Gradient of the ellipsoid equation: its normal for points near the surface (heights << 6000 km).
         n = np.array([x / _WGS84_A**2, y / _WGS84_A**2, z / _WGS84_B**2])
@@ -606,7 +607,7 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
     bar_mpu, bar_source, warnings = scale_from_bars(bars, markers, centres)
     geo, geo_summary = georeference(markers, _crs_kind(chunk.find("reference"))[0])
     crs_text, crs_word = _crs_kind(chunk.find("reference"))
-    if geo is None and crs_word in _GEO_CRS_KINDS and scaled and centroid is not None \
+    if geo is None and crs_word in _EARTH_CRS_KINDS and scaled and centroid is not None \
             and np.linalg.norm(centroid) > 1e6:
         geo, geo_summary = geocentric_frame_georeference(crs_text, centroid)
     if mpu is None and bar_mpu is not None:
