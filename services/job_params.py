@@ -147,6 +147,26 @@ class FpointnetParams(_Params):
     method: Literal["fpointnet"] = "fpointnet"
 
 
+SurveyRef = Annotated[int, Field(ge=1, le=2**31 - 1)]
+JobRef = Annotated[int, Field(ge=1, le=2**31 - 1)]
+
+
+class CompareParams(_Params):
+    """Change between two surveys of a site. The job is submitted on the LATER survey; `from_survey` names
+    the earlier one. Each side's colonies are its current result at submission (`from_job` / `to_job`,
+    filled in by the API when not given)."""
+
+    from_survey: SurveyRef = Field(..., description="id of the earlier survey of the same site")
+    from_job: JobRef | None = Field(None, description="the earlier survey's result job (default: its current result)")
+    to_job: JobRef | None = Field(None, description="this survey's result job (default: its current result)")
+    method: Literal["surface", "area"] = Field(
+        "surface", description="same/grow/shrink from the registered surfaces and labels, or from the facet "
+                               "sets' area ratio against `threshold` (docs/change.md)")
+    threshold: float = Field(1.05, gt=1, le=10, description="with method area: ratio above which a colony grew")
+    tol: float = Field(0.03, gt=0, le=10, description="distance (the earlier survey's mesh units) within which "
+                                                      "two colonies' surfaces overlap")
+
+
 class ProbeParams(_Params):
     """Internal diagnostic kind (tests, bench); the API does not accept it."""
 
@@ -189,19 +209,24 @@ class FpointnetJob(_Job):
     params: FpointnetParams = Field(default_factory=FpointnetParams)
 
 
+class CompareJob(_Job):
+    kind: Literal["compare"]
+    params: CompareParams
+
+
 class ProbeJob(_Job):
     kind: Literal["probe"]
     params: ProbeParams = Field(default_factory=ProbeParams)
 
 
 _KINDS = {"pipeline": PipelineJob, "evaluate": EvaluateJob, "detect": DetectJob, "train_detector": TrainDetectorJob,
-          "train_fpointnet": TrainFpointnetJob, "fpointnet": FpointnetJob}
+          "train_fpointnet": TrainFpointnetJob, "fpointnet": FpointnetJob, "compare": CompareJob}
 
 
 class _UnknownKind(_Job):
     """Matched when `kind` is missing or unknown, so that the error names the `kind` field."""
 
-    kind: Literal["pipeline", "evaluate", "detect", "train_detector", "train_fpointnet", "fpointnet"]
+    kind: Literal["pipeline", "evaluate", "detect", "train_detector", "train_fpointnet", "fpointnet", "compare"]
     params: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -217,9 +242,9 @@ JobCreate = Annotated[Union[_PUBLIC, Annotated[_UnknownKind, Tag("unknown")]], D
 """The body of POST /surveys/{id}/jobs."""
 
 AnyJobParams = Union[PipelineParams, EvaluateParams, DetectParams, TrainDetectorParams, TrainFpointnetParams,
-                     FpointnetParams, ProbeParams]
+                     FpointnetParams, CompareParams, ProbeParams]
 _STORED = TypeAdapter(Annotated[Union[PipelineJob, EvaluateJob, DetectJob, TrainDetectorJob, TrainFpointnetJob,
-                                       FpointnetJob, ProbeJob], Field(discriminator="kind")])
+                                       FpointnetJob, CompareJob, ProbeJob], Field(discriminator="kind")])
 
 
 def parse_params(kind: str, params: dict | None) -> AnyJobParams:

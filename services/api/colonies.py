@@ -13,6 +13,7 @@ from typing import Literal
 from fastapi import APIRouter, Depends, HTTPException, Query
 from sqlalchemy import Select, false, func, select, tuple_
 
+from services.api.changes import inventory_steps
 from services.api.current import current_job_column, current_jobs, result_conditions
 from services.api.deps import INT32_MAX, ColonyId, ReadKey, SessionDep, SiteId, load_colony, load_site, load_survey
 from services.api.schemas import (
@@ -295,7 +296,7 @@ def site_inventory(site_id: SiteId, session: SessionDep, key: ReadKey, method: M
                                      planar_area=sum(c.planar_area for c in classes),
                                      surface_area=sum(c.surface_area for c in classes),
                                      units=units_name(s.metres_per_unit), classes=classes))
-    return SiteInventory(site_id=site.id, surveys=items)
+    return SiteInventory(site_id=site.id, surveys=items, changes=inventory_steps(session, items, jobs, method))
 
 
 def _scaled_totals(cls: dict[str, tuple[int, float, float]], metres_per_unit: float | None):

@@ -10,32 +10,10 @@ from sqlalchemy.orm import Session
 
 from services.api.deps import DbDep, ReadKey, SessionDep, SurveyId, WriteKey, load_survey
 from services.api.schemas import CurrentResult, CurrentResultChoice
+from services.store.current import RESULT_KINDS, current_job_column, current_jobs  # noqa: F401 (re-exported)
 from services.store.models import Colony, Job, Survey
 
 router = APIRouter(tags=["surveys"])
-
-# The job kinds that write colonies (the 2D->3D pipeline, and the Frustum PointNet pipeline).
-RESULT_KINDS = ("pipeline", "fpointnet")
-
-
-def latest_result_job():
-    """A correlated scalar subquery: the id of `Survey`'s latest succeeded colony-producing job (NULL: none)."""
-    return (select(func.max(Job.id))
-            .where(Job.survey_id == Survey.id, Job.kind.in_(RESULT_KINDS), Job.state == "succeeded")
-            .correlate(Survey).scalar_subquery())
-
-
-def current_job_column():
-    """The current result's job id as a column of a query over `Survey`."""
-    return func.coalesce(Survey.current_job_id, latest_result_job())
-
-
-def current_jobs(session: Session, survey_ids: list[int]) -> dict[int, int | None]:
-    """survey id -> the job id of its current result (None: the survey has no result yet)."""
-    if not survey_ids:
-        return {}
-    rows = session.execute(select(Survey.id, current_job_column()).where(Survey.id.in_(survey_ids)))
-    return {sid: jid for sid, jid in rows}
 
 
 def result_conditions(session: Session, scope: list[tuple[int, int | None]], job_id: int | None) -> list:

@@ -20,7 +20,7 @@ from services.store.models import Colony, Site, Survey
 
 router = APIRouter(tags=["exports"])
 
-CSV_FIELDS = ["site", "survey", "survey_date", "id", "survey_id", "site_id", "job_id", "method", "class_id", "class_name", "score",
+CSV_FIELDS = ["site", "survey", "survey_date", "id", "survey_id", "site_id", "job_id", "method", "class_id", "class_name", "track_id", "score",
               "xmin", "ymin", "zmin", "xmax", "ymax", "zmax", "cx", "cy", "cz", "surface_area", "planar_area",
               "height", "max_diameter", "perpendicular_width", "hemi_ellipsoid_volume", "convex_hull_volume",
               "outline_area", "perimeter", "rugosity", "n_views", "n_faces", "units", "metres_per_unit"]

@@ -6,6 +6,7 @@ from fastapi import APIRouter, HTTPException, Query
 from sqlalchemy import select
 
 from services.api import jobs_dispatch
+from services.api.changes import check_compare
 from services.api.deps import INT32_MAX, DbDep, JobId, ReadKey, SessionDep, SurveyId, WriteKey, load_job, load_survey
 from services.api.requirements import missing_for, survey_contents
 from services.api.schemas import JobKind, JobList, JobOut, JobState
@@ -88,6 +89,8 @@ def submit_job(survey_id: SurveyId, body: JobCreate, session: SessionDep, key: W
                    "detectors trained on; upload split.json, or pass in_sample: true to score every image "
                    "(the report is then marked in-sample)")
     _check_file_ids(session, survey.id, params)
+    if kind == "compare":
+        params = check_compare(session, key, survey, params)
     params, detects = _resolve_inputs(kind, params, contents, survey.id)
     job = Job(survey_id=survey.id, kind=kind, params=stored(params), state="queued", progress=0.0, log="", attempts=1)
     session.add(job)

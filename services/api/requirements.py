@@ -127,6 +127,9 @@ def missing_for(kind: str, c: SurveyContents, detections: str | None = None, met
         need("annotations")
         need("truth_face_colony", "truth face_colony")
         need("truth_colonies", "truth colonies")
+    elif kind == "compare":  # this survey's side; the earlier survey and both results: services/api/changes.py
+        need("mesh")
+        need("cameras")
     elif kind == "fpointnet":
         need("fpointnet_checkpoint")
         if not dets_named() and not c.detection_sets:

@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PlainSerializer, computed_field
 
-JobKind = Literal["pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate"]
+JobKind = Literal["pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate", "compare"]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 Method = Literal["base", "refine1", "refine2", "consensus", "fpointnet"]
 
@@ -263,6 +263,8 @@ class ColonyOut(_Out):
                                                               "the survey's ground plane, holes kept (`units`)")
     outline_area: float | None = Field(None, description="area of the outline (`units` squared)")
     perimeter: float | None = Field(None, description="length of the outline's boundary, holes included (`units`)")
+    track_id: int | None = Field(None, description="the colony's track over the site's surveys (compare jobs; "
+                                                    "null: its survey was not compared with a neighbour)")
     units: Literal["m", "model"] = Field(
         "model", description='unit of the coordinates and lengths (areas: its square, volumes: its cube): "m" '
                              'when the survey\'s scale is known, "model" (mesh units) when not')
@@ -311,6 +313,24 @@ class SurveyInventory(BaseModel):
     classes: list[ClassTotals]
 
 
+class InventoryStep(BaseModel):
+    """Between two consecutive surveys of the inventory (oldest first)."""
+
+    from_survey: int
+    to_survey: int
+    compared: bool = Field(description="a succeeded compare job of the pair compared both surveys' current results")
+    compare_job_id: int | None = None
+    births: int | None = Field(None, description="colonies born (recruits); null when the pair was not compared")
+    deaths: int | None = Field(None, description="colonies dead; null when the pair was not compared")
+    transitions: dict[str, int] | None = Field(None, description="transitions by type; null when not compared")
+    count_change: int
+    planar_area_change: float | None = Field(None, description="later minus earlier total planar area (units^2); "
+                                                                "null when the two surveys' units differ")
+    surface_area_change: float | None = Field(None, description="later minus earlier total surface area (units^2)")
+    units: Literal["m", "model"] | None = Field(None, description="unit of the area changes (null when they differ)")
+    notes: list[str] = []
+
+
 class SiteInventory(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{"site_id": 1, "surveys": [{
         "survey_id": 3, "name": "2024 spring", "date": "2024-05-01", "archived": False, "count": 2,
@@ -318,6 +338,8 @@ class SiteInventory(BaseModel):
         "classes": [{"class_name": "Orbicella", "count": 2, "planar_area": 0.5, "surface_area": 0.8}]}]}]})
     site_id: int
     surveys: list[SurveyInventory]
+    changes: list[InventoryStep] = Field([], description="between consecutive surveys: births and deaths from "
+                                                         "the pair's compare job, net change from the totals")
 
 
 class ClassChange(BaseModel):
@@ -347,6 +369,50 @@ class SurveyComparison(BaseModel):
     warnings: list[str] = []
     classes: list[ClassChange]
     total: ClassChange
+
+
+TransitionType = Literal["same", "grow", "shrink", "born", "dead", "fission", "fusion"]
+
+
+class TransitionOut(BaseModel):
+    id: int
+    type: TransitionType
+    class_name: str
+    colonies_a: list[int] = Field(description="ids of the earlier survey's colonies")
+    colonies_b: list[int] = Field(description="ids of the later survey's colonies")
+    area_a: float = Field(description="their total 3D surface area (`units`^2)")
+    area_b: float = Field(description="the later colonies' total 3D surface area, registered onto the earlier "
+                                      "survey (`units`^2)")
+    area_change: float = Field(description="area_b - area_a (`units`^2)")
+    detail: dict[str, Any] = Field(description="areas_a / areas_b per colony (`units`^2), fragments_a / "
+                                               "fragments_b, moved fractions, label ratio")
+
+
+class ChangeRegistration(BaseModel):
+    residual_rms: float | None = Field(description="RMS distance of the later survey's substrate to the earlier's "
+                                                   "surface after registration (`units`)")
+    residual_median: float | None = None
+    residual_p90: float | None = None
+    scale: float | None = Field(None, description="the registration's scale (later -> earlier)")
+    transform: list[list[float]] | None = Field(None, description="4x4 similarity mapping the later survey's mesh "
+                                                                  "coordinates onto the earlier's (mesh units)")
+
+
+class SiteChanges(BaseModel):
+    site_id: int
+    from_survey: int
+    to_survey: int
+    job_id: int = Field(description="the compare job")
+    from_job: int | None = Field(description="the result job whose colonies were the earlier side")
+    to_job: int | None = Field(description="the result job whose colonies were the later side")
+    current: bool = Field(description="both compared results are still the surveys' current results")
+    method: str
+    units: Literal["m", "model"] = Field(description='unit of the areas (its square) and residuals: the earlier '
+                                                     'survey\'s scale ("model": unknown, mesh units)')
+    registration: ChangeRegistration
+    counts: dict[str, int]
+    transitions: list[TransitionOut]
+    warnings: list[str] = []
 
 
 # ---------------------------------------------------------------------------------------- reports

@@ -32,6 +32,7 @@ TIME_LIMITS: dict[str, tuple[int, int]] = {
     "train_fpointnet": (24 * 3600, 24 * 3600 + 600),
     "fpointnet": (4 * 3600, 4 * 3600 + 300),
     "evaluate": (2 * 3600, 2 * 3600 + 300),
+    "compare": (2 * 3600, 2 * 3600 + 300),
     "probe": (600, 660),  # internal diagnostic kind (tests, bench): sleeps, reports progress
 }
 GPU_KINDS = {"detect", "train_detector", "train_fpointnet", "fpointnet"}

@@ -103,6 +103,28 @@ def colony_row(c, *, survey_id: int, site_id: int, job_id: int, method: str) -> 
     return row
 
 
+def mark_succeeded(session: Session, job_id: int, token: str, message: str) -> None:
+    """The fence every result transaction opens with: the job becomes succeeded only while this execution
+    (`token`) still owns it running and uncancelled (on PostgreSQL the row stays locked until commit).
+    Raises OwnershipLost otherwise; the caller rolls back."""
+    res = session.execute(
+        update(Job).where(Job.id == job_id, Job.worker_id == token, Job.state == "running",
+                          Job.cancel_requested.is_(False))
+        .values(state="succeeded", progress=1.0, stage="done", finished_at=utcnow(), updated_at=utcnow(),
+                error=None, traceback=None, log=Job.log + f"{stamp()} {message}\n"))
+    if res.rowcount != 1:
+        raise OwnershipLost(f"job {job_id}: not running under this execution any more")
+
+
+def write_report(session: Session, job_id: int, survey_id: int, report: Report) -> None:
+    """Replace the job's evaluation report row (inside the caller's transaction)."""
+    session.execute(delete(EvaluationReport).where(EvaluationReport.job_id == job_id))
+    session.add(EvaluationReport(job_id=job_id, survey_id=survey_id, method=report.method,
+                                 tau_values=_plain(report.tau_values), report=_plain(report.report),
+                                 map=_num(report.map), counts=_plain(report.counts),
+                                 md_path=report.md_path, png_paths=list(report.png_paths)))
+
+
 def finish_job(session: Session, job_id: int, token: str, *, survey_id: int, site_id: int,
                colonies: Sequence | None = None, method: str | None = None,
                lifts: Sequence[tuple[int, int | None]] | None = None,
@@ -118,13 +140,7 @@ def finish_job(session: Session, job_id: int, token: str, *, survey_id: int, sit
     """
     counts: dict = {}
     try:
-        res = session.execute(
-            update(Job).where(Job.id == job_id, Job.worker_id == token, Job.state == "running",
-                              Job.cancel_requested.is_(False))
-            .values(state="succeeded", progress=1.0, stage="done", finished_at=utcnow(), updated_at=utcnow(),
-                    error=None, traceback=None, log=Job.log + f"{stamp()} {message}\n"))
-        if res.rowcount != 1:
-            raise OwnershipLost(f"job {job_id}: not running under this execution any more")
+        mark_succeeded(session, job_id, token, message)
         if colonies is not None:
             session.execute(delete(DetectionLift).where(DetectionLift.job_id == job_id))
             session.execute(delete(Colony).where(Colony.job_id == job_id))
@@ -142,11 +158,7 @@ def finish_job(session: Session, job_id: int, token: str, *, survey_id: int, sit
                     session.execute(insert(DetectionLift), batch[i:i + 5000])
                 counts["lifts"] = len(batch)
         if report is not None:
-            session.execute(delete(EvaluationReport).where(EvaluationReport.job_id == job_id))
-            session.add(EvaluationReport(job_id=job_id, survey_id=survey_id, method=report.method,
-                                         tau_values=_plain(report.tau_values), report=_plain(report.report),
-                                         map=_num(report.map), counts=_plain(report.counts),
-                                         md_path=report.md_path, png_paths=list(report.png_paths)))
+            write_report(session, job_id, survey_id, report)
             counts["report"] = 1
         if detections is not None:
             set_name, rows = detections

@@ -2,6 +2,7 @@
 services.worker.results.finish_job (or returns "fanout" when chunk tasks will finish it)."""
 from __future__ import annotations
 
+from services.worker.handlers.compare import run_compare
 from services.worker.handlers.detect import run_detect
 from services.worker.handlers.evaluate import run_evaluate
 from services.worker.handlers.fpointnet import run_fpointnet
@@ -18,4 +19,5 @@ HANDLERS = {
     "train_detector": run_train_detector,
     "train_fpointnet": run_train_fpointnet,
     "fpointnet": run_fpointnet,
+    "compare": run_compare,
 }

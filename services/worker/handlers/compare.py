@@ -1,0 +1,110 @@
+"""`compare`: what happened to each colony between two surveys of a site (core.change.compare).
+
+The job runs on the later survey; `from_survey` is the earlier one, `from_job` / `to_job` the result jobs
+whose colonies are compared (the API fills them in with each survey's current result at submission).
+Both surveys are materialized, their stored colonies rebuilt as core Colony objects (id = colonies.id,
+facets decoded), compared, and the transitions, a report (registration, counts) and the site's track
+ids written with the job's success in one transaction (services/worker/compare_results.py).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import undefer
+
+from core.errors import InputError
+from services.job_params import CompareParams
+from services.store.current import current_jobs
+from services.store.faces import decode_face_ids
+from services.store.models import Colony as ColonyRow
+from services.store.models import Job, Survey
+from services.worker import db
+from services.worker.compare_results import finish_compare
+from services.worker.materialize import load_materialized, materialize_survey
+from services.worker.progress import JobContext
+from services.worker.results import Report
+
+
+def _colonies(survey_id: int, job_id: int, n_faces: int) -> list:
+    """The job's stored colonies as core Colony objects (mesh units, facets decoded); InputError naming the
+    survey and job when one has no facets or names facets the survey's mesh does not have."""
+    from core.lifting.colony import Colony
+
+    with db.session() as s:
+        rows = list(s.scalars(select(ColonyRow).options(undefer(ColonyRow.face_ids))
+                              .where(ColonyRow.job_id == job_id).order_by(ColonyRow.id)))
+    out = []
+    for r in rows:
+        faces = decode_face_ids(r.face_ids)
+        if faces is None:
+            raise InputError(f"survey {survey_id}", "colonies", f"colony {r.id} of job {job_id} has no facets "
+                             "(box-only, or stored before facets were kept): rerun its pipeline job")
+        if len(faces) and faces[-1] >= n_faces:
+            raise InputError(f"survey {survey_id}", "mesh", f"colony {r.id} of job {job_id} names facet "
+                             f"{int(faces[-1])} but the mesh has {n_faces}: the mesh changed since; rerun the pipeline")
+        out.append(Colony(id=int(r.id), class_id=int(r.class_id), class_name=r.class_name, score=float(r.score),
+                          box=np.array([r.xmin, r.ymin, r.zmin, r.xmax, r.ymax, r.zmax]), face_ids=faces,
+                          detection_indices=np.zeros(0, np.int64), image_ids=np.zeros(0, np.int64)))
+    return out
+
+
+def _sides(job: Job, params: CompareParams) -> tuple[int, int, int, int, int]:
+    """(site id, survey a, survey b, job a, job b), checked again here: the rows may have changed since
+    submission (a survey deleted, a params row written around the API)."""
+    a, b = params.from_survey, job.survey_id
+    with db.session() as s:
+        sa, sb = s.get(Survey, a), s.get(Survey, b)
+        if sa is None or sb is None:
+            raise InputError("params", "from_survey", f"survey {a if sa is None else b} no longer exists")
+        if sa.site_id != sb.site_id:
+            raise InputError("params", "from_survey", f"survey {a} is not a survey of survey {b}'s site")
+        current = current_jobs(s, [a, b])
+        ja = params.from_job if params.from_job is not None else current[a]
+        jb = params.to_job if params.to_job is not None else current[b]
+        for sid, jid in ((a, ja), (b, jb)):
+            if jid is None or s.scalar(select(Job.id).where(Job.id == jid, Job.survey_id == sid,
+                                                            Job.state == "succeeded")) is None:
+                raise InputError("params", "from_job" if sid == a else "to_job",
+                                 f"survey {sid} has no succeeded result job {jid or ''}".rstrip())
+        return sb.site_id, a, b, ja, jb
+
+
+def run_compare(ctx: JobContext, job: Job, params: CompareParams, scratch: Path) -> dict:
+    from core.change.compare import compare_colonies, truth_report
+
+    site_id, a, b, ja, jb = _sides(job, params)
+    p = ctx.stage("materialize", 0.0, 0.15)
+    loaded = []
+    for k, (sid, jid) in enumerate(((a, ja), (b, jb))):
+        with db.session() as s:
+            m = materialize_survey(s, db.store(), sid, scratch / f"survey-{sid}")
+        survey = load_materialized(m)
+        cols = _colonies(sid, jid, len(survey.mesh.faces))
+        ctx.log(f"survey {sid}: {len(cols)} colonies of job {jid}, {len(survey.mesh.faces)} facets")
+        loaded.append((survey, cols))
+        p((k + 1) / 2)
+    (sa, ca), (sb, cb) = loaded
+    ctx.stage("compare", 0.15, 0.95)  # registration, matching, same/grow/shrink: one core call
+    res = compare_colonies(sa, ca, sb, cb, threshold=params.threshold, tol=params.tol, method=params.method)
+    ctx.check()
+    reg = res["registration"]
+    counts: dict[str, int] = {}
+    for t in res["transitions"]:
+        counts[t["type"]] = counts.get(t["type"], 0) + 1
+    truth = truth_report(sa, ca, sb, cb, res)  # None unless the stored surveys carry a synthetic pair's truth
+    ctx.log(f"registration residual {reg.residual_rms:.6g} (survey {a}'s mesh units) RMS; "
+            + ", ".join(f"{n} {t}" for t, n in sorted(counts.items())))
+    report = Report(method="compare", counts=counts, report={
+        "from_survey": a, "to_survey": b, "from_job": ja, "to_job": jb, "method": params.method,
+        "threshold": params.threshold, "tol": params.tol, "counts": counts,
+        "registration": {**reg.to_json(), "units": f"survey {a}'s mesh units",
+                         "note": "transform maps the later survey's frame onto the earlier's; residuals are "
+                                 "distances of the later survey's substrate to the earlier's surface"},
+        "truth": truth})
+    ctx.stage("store", 0.95, 1.0)
+    with db.session() as s:
+        return finish_compare(s, job.id, ctx.token, site_id=site_id, survey_a=a, survey_b=b,
+                              transitions=res["transitions"], report=report,
+                              message=f"finished: {len(res['transitions'])} transitions")
