@@ -204,6 +204,11 @@ class Client:
     def job(self, job_id: int) -> dict:
         return self.get(f"/jobs/{job_id}")
 
+    def compare(self, from_survey: int, to_survey: int, **params) -> dict:
+        """Submit a compare job: it runs on the later survey (`to_survey`) and names the earlier."""
+        return self.submit_job(to_survey, "compare", {"from_survey": from_survey,
+                                                      **{k: v for k, v in params.items() if v is not None}})
+
     def list_jobs(self, survey_id: int | None = None, state: str | None = None) -> dict:
         return self.get("/jobs", survey_id=survey_id, state=state)
 
@@ -241,6 +246,10 @@ class Client:
 
     def inventory(self, site_id: int, **params) -> dict:
         return self.get(f"/sites/{site_id}/inventory", **params)
+
+    def changes(self, site_id: int, from_survey: int, to_survey: int) -> dict:
+        """The transitions of the latest succeeded compare job of the pair."""
+        return self.get(f"/sites/{site_id}/changes", **{"from": from_survey, "to": to_survey})
 
     def current_result(self, survey_id: int) -> dict:
         return self.get(f"/surveys/{survey_id}/current")

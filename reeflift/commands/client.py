@@ -11,6 +11,8 @@
     reeflift client colonies list --survey-id ID [--class-name N] [--job-id J] [--limit N]
     reeflift client surveys current SURVEY_ID [--job-id J | --latest]   (the job whose colonies count)
     reeflift client inventory SITE_ID [--job-id J]
+    reeflift client compare FROM_SURVEY TO_SURVEY [--method surface|area] [--wait]   (a compare job on TO_SURVEY)
+    reeflift client changes SITE_ID --from FROM_SURVEY --to TO_SURVEY
 
 Exit status: 0 done; 1 the API refused the request (its answer is printed); 2 a problem on this side (the API
 unreachable, bad --params JSON, a missing file, a closed output pipe), in one line.
@@ -220,6 +222,19 @@ def _inventory(c, a):
     _print(c.inventory(a.site_id, job_id=a.job_id))
 
 
+def _compare(c, a):
+    job = c.compare(a.from_survey, a.to_survey, method=a.method, threshold=a.threshold, tol=a.tol)
+    if a.wait:
+        job = wait_with_bar(c, job["id"])
+        _print({k: job[k] for k in ("id", "state", "error", "progress", "stage")})
+        return 0 if job["state"] == "succeeded" else 1
+    _print(job)
+
+
+def _changes(c, a):
+    _print(c.changes(a.site_id, a.from_survey, a.to_survey))
+
+
 def _surveys_current(c, a):
     if a.latest:
         _print(c.set_current_result(a.survey_id, None))
@@ -297,7 +312,8 @@ def register(subparsers) -> None:
     q = cmd(jobs, "submit", _jobs_submit, "submit a job")
     q.add_argument("survey_id", type=int)
     q.add_argument("--kind", required=True,
-                   choices=["pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate"])
+                   choices=["pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate",
+                            "compare"])
     q.add_argument("--params", default=None, help='JSON, e.g. \'{"detections": "yolo", "method": "consensus"}\'')
     q.add_argument("--wait", action="store_true", help="show progress until the job finishes")
     q = cmd(jobs, "wait", _jobs_wait, "progress bar until the job finishes (exit 0 if it succeeded)")
@@ -321,6 +337,17 @@ def register(subparsers) -> None:
     q = cmd(sub, "inventory", _inventory, "per-site inventory (each survey's current result)")
     q.add_argument("site_id", type=int)
     q.add_argument("--job-id", type=int, help="count this job's colonies instead of the current results")
+    q = cmd(sub, "compare", _compare, "submit a compare job: what happened to each colony between two surveys")
+    q.add_argument("from_survey", type=int, help="the earlier survey")
+    q.add_argument("to_survey", type=int, help="the later survey of the same site (the job runs on it)")
+    q.add_argument("--method", choices=("surface", "area"), default=None)
+    q.add_argument("--threshold", type=float, default=None, help="with --method area: TagLab's ratio (1.05)")
+    q.add_argument("--tol", type=float, default=None, help="surface overlap distance (mesh units, 0.03)")
+    q.add_argument("--wait", action="store_true", help="show progress until the job finishes")
+    q = cmd(sub, "changes", _changes, "the transitions of the latest compare job of two surveys")
+    q.add_argument("site_id", type=int)
+    q.add_argument("--from", dest="from_survey", type=int, required=True, help="the earlier survey")
+    q.add_argument("--to", dest="to_survey", type=int, required=True, help="the later survey")
     q = cmd(sub, "report", _report, "a job's evaluation report")
     q.add_argument("job_id", type=int)
     q.add_argument("--markdown", action="store_true")
