@@ -149,12 +149,8 @@ def inventory_steps(session: Session, items: list[SurveyInventory], jobs: dict[i
             notes.append("one survey has a scale and the other not: area changes are null")
         elif a.units == "model":
             notes.append("areas in model units: they compare only if both meshes share one scale")
-        step = InventoryStep(from_survey=a.survey_id, to_survey=b.survey_id, compared=False,
-                             count_change=b.count - a.count,
-                             planar_area_change=(b.planar_area - a.planar_area) if same_units else None,
-                             surface_area_change=(b.surface_area - a.surface_area) if same_units else None,
-                             units=a.units if same_units else None, notes=notes)
         pc = latest_compare(session, a.survey_id, b.survey_id)
+        compared: dict = {"compared": False}
         if pc is None:
             notes.append("not compared: submit a compare job for births and deaths")
         elif not pc.is_current(jobs, a.survey_id, b.survey_id):
@@ -168,7 +164,11 @@ def inventory_steps(session: Session, items: list[SurveyInventory], jobs: dict[i
                 kinds[t.type] = kinds.get(t.type, 0) + 1
                 births += len(t.colonies_b) if t.type == "born" else 0
                 deaths += len(t.colonies_a) if t.type == "dead" else 0
-            step = step.model_copy(update={"compared": True, "compare_job_id": pc.job.id, "births": births,
-                                           "deaths": deaths, "transitions": kinds})
+            compared = {"compared": True, "compare_job_id": pc.job.id, "births": births, "deaths": deaths,
+                        "transitions": kinds}
+        step = InventoryStep(from_survey=a.survey_id, to_survey=b.survey_id, count_change=b.count - a.count,
+                             planar_area_change=(b.planar_area - a.planar_area) if same_units else None,
+                             surface_area_change=(b.surface_area - a.surface_area) if same_units else None,
+                             units=a.units if same_units else None, notes=notes, **compared)
         steps.append(step)
     return steps

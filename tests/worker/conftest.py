@@ -66,13 +66,32 @@ def tiny_survey(tmp_path_factory) -> dict:
         generate_survey("tiny", 0, tmp, progress=False)
         if not cache.exists():
             os.replace(tmp, cache)
-    out = tmp_path_factory.mktemp("dets")
-    ann = json.loads((cache / "annotations.json").read_text())
+    dets_path, n = oracle_detections(cache, tmp_path_factory.mktemp("dets") / "oracle.json")
+    return {"dir": cache, "detections": dets_path, "n_results": n}
+
+
+def oracle_detections(survey_dir: Path, out: Path) -> tuple[Path, int]:
+    """A COCO results file of the survey's annotations, score 1 (an oracle detector); (path, n results)."""
+    ann = json.loads((Path(survey_dir) / "annotations.json").read_text())
     results = [{"image_id": a["image_id"], "category_id": a["category_id"], "bbox": a["bbox"], "score": 1.0}
                for a in ann["annotations"]]
-    dets_path = out / "oracle.json"
-    dets_path.write_text(json.dumps(results))
-    return {"dir": cache, "detections": dets_path, "n_results": len(results)}
+    out.write_text(json.dumps(results))
+    return out, len(results)
+
+
+@pytest.fixture(scope="session")
+def tiny_evolved(tiny_survey, tmp_path_factory) -> list[dict]:
+    """`tiny_survey` and two later surveys of it (`synth evolve`: 2 years seed 3, then 1 year seed 7, as in
+    docs/change.md's three-survey check), each with oracle detections; oldest first."""
+    from core.synth.evolve import evolve_survey
+
+    out, chain = tmp_path_factory.mktemp("evolved"), [tiny_survey]
+    for k, (years, seed) in enumerate(((2.0, 3), (1.0, 7))):
+        d = out / f"t{k + 1}"
+        evolve_survey(chain[-1]["dir"], years, seed, d)
+        dets, n = oracle_detections(d, out / f"oracle{k + 1}.json")
+        chain.append({"dir": d, "detections": dets, "n_results": n})
+    return chain
 
 
 @pytest.fixture(scope="session")
