@@ -72,13 +72,13 @@ def check_compare(session: Session, key, survey: Survey, params: CompareParams) 
     if gaps:
         raise _gap("params.from_survey", f"survey {earlier.id} lacks what a compare job needs: {', '.join(gaps)}")
     current = current_jobs(session, [earlier.id, survey.id])
-    ja = _result_job(session, earlier, params.from_job, "params.from_job", current[earlier.id])
-    jb = _result_job(session, survey, params.to_job, "params.to_job", current[survey.id])
-    for field, sid, jid in (("params.from_job", earlier.id, ja), ("params.to_job", survey.id, jb)):
-        problem = facets_problem(session, sid, jid)
+    jobs = {}
+    for field, s, given in (("from_job", earlier, params.from_job), ("to_job", survey, params.to_job)):
+        jobs[field] = _result_job(session, s, given, f"params.{field}", current[s.id])
+        problem = facets_problem(session, s.id, jobs[field])
         if problem:
-            raise _gap(field, problem)
-    return params.model_copy(update={"from_job": ja, "to_job": jb})
+            raise _gap(f"params.{field}", problem)
+    return params.model_copy(update=jobs)
 
 
 def _area(v, mpu):

@@ -1,0 +1,154 @@
+"""Compare jobs at submission (422 naming the survey and why), GET /sites/{id}/changes (404 until a compare
+job of the pair succeeded, then its transitions in the earlier survey's units) and the inventory's steps.
+Jobs, colonies and transitions are rows inserted through the ORM, as a worker would write them."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import data
+
+API = "/api/v1"
+
+
+def _upload_mesh_cameras(client, aw, sid):
+    for what, files in (("mesh", {"file": ("reef.ply", data.PLY_LABELLED)}),
+                        ("cameras", {"file": ("cameras.xml", data.metashape_xml())})):
+        r = client.put(f"{API}/surveys/{sid}/{what}", files=files, headers=aw)
+        assert r.status_code == 200, r.text
+
+
+def _result(session_factory, site, sid, *, face_ids=(0, 1), n_faces=2, method="consensus", n=2) -> tuple[int, list]:
+    """A succeeded pipeline job of survey `sid` with `n` colonies; face_ids None: box-only. (job id, colony ids)"""
+    from services.store.faces import encode_face_ids
+    from services.store.models import Colony, Job
+
+    with session_factory() as s:
+        job = Job(survey_id=sid, kind="pipeline", params={"method": method}, state="succeeded", progress=1.0, log="")
+        s.add(job)
+        s.flush()
+        cols = [Colony(survey_id=sid, site_id=site, job_id=job.id, method=method, class_id=2, class_name="Orbicella",
+                       score=0.9, xmin=0, ymin=0, zmin=0, xmax=1, ymax=1, zmax=0.1, cx=0.5, cy=0.5, cz=0.05,
+                       surface_area=0.5, planar_area=0.5, height=0.1, n_faces=n_faces,
+                       face_ids=encode_face_ids(np.array(face_ids)) if face_ids is not None else None)
+                for _ in range(n)]
+        s.add_all(cols)
+        s.commit()
+        return job.id, [c.id for c in cols]
+
+
+@pytest.fixture()
+def pair(client, aw, new_survey, session_factory):
+    """A site with two surveys (2024, 2025), mesh and cameras uploaded, no results yet."""
+    site, s0 = new_survey(date="2024-05-01")
+    s1 = client.post(f"{API}/sites/{site}/surveys", json={"name": "later", "date": "2025-05-01"}, headers=aw).json()["id"]
+    for sid in (s0, s1):
+        _upload_mesh_cameras(client, aw, sid)
+    return site, s0, s1
+
+
+def _compare(client, aw, to, **params):
+    return client.post(f"{API}/surveys/{to}/jobs", json={"kind": "compare", "params": params}, headers=aw)
+
+
+def _msg(r) -> str:
+    return " ".join(d["msg"] for d in r.json()["detail"])
+
+
+def test_compare_refused_naming_the_survey_and_why(client, aw, bw, pair, new_survey, session_factory, dispatched):
+    site, s0, s1 = pair
+    r = _compare(client, aw, s1, from_survey=s0)
+    assert r.status_code == 422 and f"survey {s0} has no result yet" in _msg(r), r.text
+    box_job, _ = _result(session_factory, site, s0, face_ids=None, n_faces=None, method="base")
+    r = _compare(client, aw, s1, from_survey=s0)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "from_job"
+    assert f"survey {s0}'s current result (job {box_job}) has box-only colonies (method base)" in _msg(r)
+    old_job, _ = _result(session_factory, site, s0, face_ids=None, n_faces=40)  # facets counted, not kept
+    r = _compare(client, aw, s1, from_survey=s0)
+    assert r.status_code == 422 and f"(job {old_job}) has colonies stored before facets were kept: rerun" in _msg(r)
+    good, _ = _result(session_factory, site, s0)
+    r = _compare(client, aw, s1, from_survey=s0)
+    assert r.status_code == 422 and f"survey {s1} has no result yet" in _msg(r)
+    later, _ = _result(session_factory, site, s1)
+    # the earlier survey must be named from the later one, of the same site and lab
+    r = _compare(client, aw, s0, from_survey=s1)
+    assert r.status_code == 422 and "not earlier" in _msg(r)
+    r = _compare(client, aw, s1, from_survey=s1)
+    assert r.status_code == 422 and "itself" in _msg(r)
+    other_site, other = new_survey(date="2020-01-01")
+    r = _compare(client, aw, s1, from_survey=other)
+    assert r.status_code == 422 and f"site {other_site}" in _msg(r)
+    _, foreign = new_survey(headers=bw, date="2020-01-01")
+    r = _compare(client, aw, s1, from_survey=foreign)
+    assert r.status_code == 422 and f"no survey {foreign}" in _msg(r)
+    r = _compare(client, aw, s1, from_survey=s0, from_job=later)
+    assert r.status_code == 422 and f"job {later} is not a succeeded pipeline" in _msg(r)
+    r = _compare(client, aw, s1, from_survey=s0, threshold=1.0)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "threshold"
+    assert dispatched == []
+    # then it is queued with the results it will compare
+    r = _compare(client, aw, s1, from_survey=s0, method="area")
+    assert r.status_code == 202, r.text
+    assert r.json()["params"] == {"from_survey": s0, "from_job": good, "to_job": later, "method": "area",
+                                  "threshold": 1.05, "tol": 0.03}
+    assert dispatched == [r.json()["id"]]
+
+
+def _succeeded_compare(session_factory, site, s0, s1, ja, jb, transitions, residual=0.002):
+    from services.store.models import ColonyTransition, EvaluationReport, Job
+
+    with session_factory() as s:
+        job = Job(survey_id=s1, kind="compare", state="succeeded", progress=1.0, log="",
+                  params={"from_survey": s0, "from_job": ja, "to_job": jb, "method": "surface"})
+        s.add(job)
+        s.flush()
+        for ty, a, b, area_a, area_b in transitions:
+            s.add(ColonyTransition(job_id=job.id, site_id=site, survey_a_id=s0, survey_b_id=s1, type=ty,
+                                   class_name="Orbicella", colonies_a=a, colonies_b=b, area_a=area_a, area_b=area_b,
+                                   detail={"areas_a": [area_a] if a else [], "areas_b": [area_b] if b else []}))
+        counts = {}
+        for t in transitions:
+            counts[t[0]] = counts.get(t[0], 0) + 1
+        s.add(EvaluationReport(job_id=job.id, survey_id=s1, method="compare", counts=counts,
+                               report={"counts": counts, "registration": {"residual_rms": residual, "scale": 1.0}}))
+        s.commit()
+        return job.id
+
+
+def test_changes_404_until_compared_then_in_the_earlier_surveys_units(client, aw, ar, pair, session_factory):
+    site, s0, s1 = pair
+    r = client.get(f"{API}/sites/{site}/changes", params={"from": s0, "to": s1}, headers=ar)
+    assert r.status_code == 404 and f"POST /surveys/{s1}/jobs" in r.json()["detail"] and "compare" in r.json()["detail"]
+    ja, (a0, a1) = _result(session_factory, site, s0)
+    jb, (b0, b1) = _result(session_factory, site, s1)
+    inv = client.get(f"{API}/sites/{site}/inventory", headers=ar).json()
+    assert inv["changes"][0]["compared"] is False and inv["changes"][0]["births"] is None
+    assert "not compared" in " ".join(inv["changes"][0]["notes"])
+    job = _succeeded_compare(session_factory, site, s0, s1, ja, jb,
+                             [("grow", [a0], [b0], 0.5, 0.6), ("dead", [a1], [], 0.5, 0.0), ("born", [], [b1], 0.0, 0.5)])
+    r = client.get(f"{API}/sites/{site}/changes", params={"from": s0, "to": s1}, headers=ar)
+    assert r.status_code == 200, r.text
+    ch = r.json()
+    assert ch["job_id"] == job and ch["current"] is True and ch["units"] == "model"
+    assert "scale is unknown" in ch["warnings"][0]
+    assert [(t["type"], t["colonies_a"], t["colonies_b"]) for t in ch["transitions"]] == [
+        ("grow", [a0], [b0]), ("dead", [a1], []), ("born", [], [b1])]
+    assert ch["transitions"][0]["area_change"] == pytest.approx(0.1)
+    # the earlier survey's scale converts areas (s^2) and the residual (s)
+    assert client.patch(f"{API}/surveys/{s0}", json={"metres_per_unit": 0.5}, headers=aw).status_code == 200
+    ch = client.get(f"{API}/sites/{site}/changes", params={"from": s0, "to": s1}, headers=ar).json()
+    assert ch["units"] == "m" and ch["warnings"] == []
+    assert ch["transitions"][0]["area_b"] == pytest.approx(0.6 * 0.25)
+    assert ch["transitions"][0]["detail"]["areas_b"] == [pytest.approx(0.15)]
+    assert ch["registration"]["residual_rms"] == pytest.approx(0.001)
+    inv = client.get(f"{API}/sites/{site}/inventory", headers=ar).json()
+    step = inv["changes"][0]
+    assert (step["compared"], step["births"], step["deaths"], step["compare_job_id"]) == (True, 1, 1, job)
+    assert step["transitions"] == {"grow": 1, "dead": 1, "born": 1}
+    assert step["units"] is None and step["surface_area_change"] is None  # one survey in m, the other in model
+    # a survey of another site is 422
+    other_site = client.post(f"{API}/sites", json={"name": f"elsewhere-{site}"}, headers=aw).json()["id"]
+    other = client.post(f"{API}/sites/{other_site}/surveys", json={"name": "x", "date": "2025-01-01"},
+                        headers=aw).json()["id"]
+    r = client.get(f"{API}/sites/{site}/changes", params={"from": s0, "to": other}, headers=ar)
+    assert r.status_code == 422 and f"survey {other} is not a survey of site {site}" in r.text
