@@ -165,8 +165,12 @@ def _jobs_submit(c, a):
         raise UsageError(f"--params is not JSON: {exc}") from None
     if not isinstance(params, dict):
         raise UsageError(f"--params must be a JSON object, not {type(params).__name__}")
-    job = c.submit_job(a.survey_id, a.kind, params)
-    if a.wait:
+    return _submitted(c, c.submit_job(a.survey_id, a.kind, params), a.wait)
+
+
+def _submitted(c, job: dict, wait: bool):
+    """Print the queued job, or with `wait` show its progress and exit 0 when it succeeded."""
+    if wait:
         job = wait_with_bar(c, job["id"])
         _print({k: job[k] for k in ("id", "state", "error", "progress", "stage")})
         return 0 if job["state"] == "succeeded" else 1
@@ -223,12 +227,8 @@ def _inventory(c, a):
 
 
 def _compare(c, a):
-    job = c.compare(a.from_survey, a.to_survey, method=a.method, threshold=a.threshold, tol=a.tol)
-    if a.wait:
-        job = wait_with_bar(c, job["id"])
-        _print({k: job[k] for k in ("id", "state", "error", "progress", "stage")})
-        return 0 if job["state"] == "succeeded" else 1
-    _print(job)
+    return _submitted(c, c.compare(a.from_survey, a.to_survey, method=a.method, threshold=a.threshold, tol=a.tol),
+                      a.wait)
 
 
 def _changes(c, a):

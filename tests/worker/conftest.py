@@ -3,6 +3,7 @@ either the machine's PostgreSQL + Redis (fresh database, unique Redis key prefix
 (SQLite + kombu's SQLAlchemy broker on a file)."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -12,6 +13,7 @@ import sys
 import time
 import uuid
 from pathlib import Path
+from typing import Iterator
 
 import pytest
 
@@ -152,6 +154,16 @@ class Stack:
         self.url = f"http://127.0.0.1:{self.port}"
 
     # -- processes ------------------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def running(self, concurrency: int = 1) -> Iterator["Stack"]:
+        """The API and one worker process of `concurrency` started; everything stopped on exit."""
+        try:
+            self.start_api()
+            self.start_worker(concurrency=concurrency)
+            yield self
+        finally:
+            self.stop()
+
     def start_api(self) -> None:
         log = open(self.root / "api.log", "ab")
         p = subprocess.Popen([PY, "-m", "uvicorn", "--factory", "services.api.app:create_app", "--host", "127.0.0.1",

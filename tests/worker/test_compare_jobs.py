@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import csv
 import io
+import json
+import subprocess
+import sys
 import uuid
 from collections import Counter
 
@@ -21,13 +24,8 @@ DATES = ("2024-05-01", "2026-05-01", "2027-05-01")  # the evolve steps: 2 years,
 
 @pytest.fixture(scope="module")
 def stack(make_stack):
-    st = make_stack("pg")
-    try:
-        st.start_api()
-        st.start_worker(concurrency=1)
+    with make_stack("pg").running(concurrency=1) as st:
         yield st
-    finally:
-        st.stop()
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +140,15 @@ def test_compare_needs_results_then_finds_changes_and_tracks(stack, site):
     inv = c.inventory(site["id"])
     assert [st["compared"] for st in inv["changes"]] == [False, False]
     assert "no longer" in c.changes(site["id"], s0, s1)["warnings"][0]
-    third = _ok(stack, c.compare(s0, s1))
-    assert third["params"]["to_job"] == again["id"]
+    # recompared from the client CLI, as a user would
+    cli = [sys.executable, "-m", "reeflift", "client", "--url", stack.url, "--key", stack.key]
+    r = subprocess.run(cli + ["compare", str(s0), str(s1), "--wait"], capture_output=True, text=True, timeout=300,
+                       env=stack.env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    third = c.job(json.loads(r.stdout)["id"])
+    assert third["state"] == "succeeded" and third["params"]["to_job"] == again["id"]
+    r = subprocess.run(cli + ["changes", str(site["id"]), "--from", str(s0), "--to", str(s1)], capture_output=True,
+                       text=True, timeout=60, env=stack.env)
+    assert r.returncode == 0 and json.loads(r.stdout)["job_id"] == third["id"], r.stderr
     assert [st["compared"] for st in c.inventory(site["id"])["changes"]] == [True, False]
     assert all(col["track_id"] is None for col in _colonies(stack, s2).values())  # s2 compared with no current s1

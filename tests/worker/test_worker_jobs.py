@@ -22,13 +22,8 @@ PIPELINE_STAGES = ("lift", "consensus", "merge", "refine", "measure", "evaluate"
 
 @pytest.fixture(scope="module", params=["pg", "sqlite"])
 def stack(request, make_stack):
-    st = make_stack(request.param)
-    try:
-        st.start_api()
-        st.start_worker(concurrency=2)
+    with make_stack(request.param).running(concurrency=2) as st:
         yield st
-    finally:
-        st.stop()
 
 
 @pytest.fixture(scope="module")
