@@ -50,7 +50,44 @@ def _colonies(stack, survey_id: int) -> dict[int, dict]:
     return {c["id"]: c for c in stack.client.colonies(survey_id=survey_id)}
 
 
-def test_compare_needs_results_then_finds_changes_and_tracks(stack, site):
+def _truth_score(stack, dir_a, dir_b, job_a: int, job_b: int, changes: dict) -> dict:
+    """core.change.compare.truth_report of the service's transitions and registration, with the stored
+    colonies (facets decoded) on the original survey folders, which keep the evolve's truth."""
+    import numpy as np
+    from sqlalchemy import select
+    from sqlalchemy.orm import undefer
+
+    from core.change.compare import compare_colonies, truth_report
+    from core.change.registration import Registration
+    from core.lifting.colony import Colony
+    from core.survey import load_survey
+    from services.store.faces import decode_face_ids
+    from services.store.models import Colony as Row
+
+    def colonies(job):
+        with stack.Session() as s:
+            rows = s.scalars(select(Row).options(undefer(Row.face_ids)).where(Row.job_id == job).order_by(Row.id))
+            return [Colony(id=r.id, class_id=r.class_id, class_name=r.class_name, score=r.score,
+                           box=[r.xmin, r.ymin, r.zmin, r.xmax, r.ymax, r.zmax], face_ids=decode_face_ids(r.face_ids),
+                           detection_indices=[], image_ids=[]) for r in rows]
+
+    ca, cb = colonies(job_a), colonies(job_b)
+    ia, ib = {c.id: k for k, c in enumerate(ca)}, {c.id: k for k, c in enumerate(cb)}
+    reg = changes["registration"]
+    res = {"registration": Registration(np.array(reg["transform"]), reg["residual_rms"], reg["residual_median"],
+                                        reg["residual_p90"], 0, reg["scale"]),
+           "transitions": [{"type": t["type"], "_ia": [ia[x] for x in t["colonies_a"]],
+                            "_ib": [ib[x] for x in t["colonies_b"]]} for t in changes["transitions"]]}
+    sa, sb = load_survey(dir_a), load_survey(dir_b)
+    # the service's path (materialized folders, colonies rebuilt from rows) gives what core gives on the
+    # original folders: the same transitions, colony for colony
+    direct = compare_colonies(sa, ca, sb, cb)
+    assert sorted((t["type"], t["a"], t["b"]) for t in direct["transitions"]) == sorted(
+        (t["type"], t["colonies_a"], t["colonies_b"]) for t in changes["transitions"])
+    return truth_report(sa, ca, sb, cb, res)
+
+
+def test_compare_needs_results_then_finds_changes_and_tracks(stack, site, tiny_evolved):
     c = stack.client
     s0, s1, s2 = site["surveys"]
     # no result yet: refused at submission, naming the survey
@@ -101,6 +138,10 @@ def test_compare_needs_results_then_finds_changes_and_tracks(stack, site):
             assert abs(t["area_change"] - (t["area_b"] - t["area_a"])) < 1e-9
             assert (t["area_a"] > 0) == bool(t["colonies_a"]) and (t["area_b"] > 0) == bool(t["colonies_b"])
     assert {"born", "dead"} <= {t["type"] for t in ch[0]["transitions"]}  # 2 years of tiny: recruits and deaths
+    score = _truth_score(stack, tiny_evolved[0]["dir"], tiny_evolved[1]["dir"], jobs[s0], jobs[s1], ch[0])
+    # scored against the evolve's true transitions like `reeflift compare` (tiny: no benchmark, docs/change.md)
+    assert score["transition_precision"] > 0.5 and score["transition_recall"] > 0.5, score
+    assert score["registration_error_rms_m"] < 0.01 < score["misregistration_before_rms_m"], score
 
     # track ids: one per colony, shared along every link, persistent over the three surveys
     track = [{i: col["track_id"] for i, col in m.items()} for m in cols]
