@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -25,14 +26,16 @@ def _area(mesh, colony) -> float:
 
 def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: float = DEFAULT_THRESHOLD,
                      tol: float = DEFAULT_TOL, seed: int = 0, registration: Registration | None = None,
-                     method: str = "surface") -> dict:
+                     method: str = "surface", progress: Callable[[float, str | None], None] | None = None) -> dict:
     """{"registration": Registration, "mesh_b": survey b's mesh in a's frame, "transitions": [{"type",
     "a": [colony ids], "b": [colony ids], "area_a": [u^2], "area_b": [u^2]}], "links": [(id a, id b)]}.
 
     Areas are 3D surface areas of the colonies' facets (an upright gorgonian's footprint is a thin strip
     that hardly measures its change). method: "surface" (default) decides same/grow/shrink from the
     registered surfaces and labels (core/change/surface_change.py); "area": from the area ratio of the
-    colonies' facets against `threshold` (TagLab's rule, as noisy as the facet sets)."""
+    colonies' facets against `threshold` (TagLab's rule, as noisy as the facet sets). progress(fraction,
+    message): called after registration, matching and the same/grow/shrink step."""
+    say = progress or (lambda f, m=None: None)
     if method not in ("surface", "area"):
         raise ValueError(f"method must be 'surface' or 'area', not {method!r}")
     for name, survey, cols in (("first", survey_a, colonies_a), ("second", survey_b, colonies_b)):
@@ -41,6 +44,7 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
             raise InputError(survey.root, "colonies", f"{len(bad)} colonies of the {name} survey have no facets "
                              "(box-only method): compare needs facets (run with consensus, refine1 or refine2)")
     reg = registration or register_meshes(survey_b.mesh, survey_a.mesh, seed=seed)
+    say(0.5, "registered")
     mesh_b = transform_mesh(survey_b.mesh, reg.transform)
     rng = np.random.default_rng(seed)
     pa = [colony_points(survey_a.mesh, c.face_ids, rng) for c in colonies_a]
@@ -52,6 +56,7 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
     near_ab, near_ba = near_fractions(pa, pb, tol)
     links = link_colonies(near_ab, near_ba, area_a, area_b, ca, cb)
     trans = classify_links(len(colonies_a), len(colonies_b), links, area_a, area_b, threshold)
+    say(0.7, "matched")
     if method == "surface":
         ia, ib = SurfaceIndex(survey_a.mesh), SurfaceIndex(mesh_b)
         for t in trans:
@@ -59,6 +64,7 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
                 i, j = t["a"][0], t["b"][0]
                 t.update(pair_change(ia, ib, colonies_a[i].face_ids, colonies_b[j].face_ids, int(ca[i]), rng,
                                      max(DELTA, 3 * reg.residual_p90)))
+    say(1.0, "classified")
     out = []
     for t in trans:
         out.append({"type": t["type"], "a": [int(colonies_a[i].id) for i in t["a"]],

@@ -86,8 +86,9 @@ def run_compare(ctx: JobContext, job: Job, params: CompareParams, scratch: Path)
         loaded.append((survey, cols))
         p((k + 1) / 2)
     (sa, ca), (sb, cb) = loaded
-    ctx.stage("compare", 0.15, 0.95)  # registration, matching, same/grow/shrink: one core call
-    res = compare_colonies(sa, ca, sb, cb, threshold=params.threshold, tol=params.tol, method=params.method)
+    p = ctx.stage("compare", 0.15, 0.95)  # registration (about half), matching, same/grow/shrink
+    res = compare_colonies(sa, ca, sb, cb, threshold=params.threshold, tol=params.tol, method=params.method,
+                           progress=p)
     ctx.check()
     reg = res["registration"]
     counts: dict[str, int] = {}
