@@ -47,11 +47,44 @@ def test_region_of_a_square_follows_taglab_pixel_conventions():
     sq = Polygon([(0.2, 0.2), (0.6, 0.2), (0.6, 0.6), (0.2, 0.6)], [[(0.3, 0.3), (0.4, 0.3), (0.4, 0.4), (0.3, 0.4)]])
     r = region_from_polygon(sq, grid, 7, "Orbicella", (1, 2, 3), "colony 7")
     c = np.array(r["contour"])
-    # ground x 0.2 is the left edge of pixel 20, whose centre is at 20 in TagLab's frame: 19.5
-    assert c[:, 0].min() == pytest.approx(19.5) and c[:, 1].min() == pytest.approx(39.5)
-    assert r["bbox"] == [int(39.5 - 4), int(19.5 - 4), 48, 48]
-    assert r["perimeter"] == pytest.approx(4 * 40 + 4 * 10)
-    assert abs(r["area"] - (40 * 40 - 10 * 10)) / 1500 < 0.1  # pixel mask with rounded vertices
+    # ground x 0.2 is the left edge of pixel 20, whose centre is at 20 in TagLab's frame: the outline is at
+    # 19.5, the contour half a pixel in
+    assert c[:, 0].min() == pytest.approx(20) and c[:, 1].min() == pytest.approx(40)
+    assert r["bbox"] == [40 - 4, 20 - 4, 39 + 8, 39 + 8]
+    assert r["perimeter"] == pytest.approx(4 * 40 + 4 * 10) and r["area"] == pytest.approx(1500)
+    # the contour is inset half a pixel onto the boundary pixels' centres (20..59), the hole's ring as far out
+    # (30..39): TagLab's fillPoly takes in 40 x 40 pixels and clears 10 x 10, by hand 1500, the outline's area
+    c, h = np.array(r["contour"]), np.array(r["inner contours"][0])
+    assert (c.min(axis=0).tolist(), c.max(axis=0).tolist()) == ([20, 40], [59, 79])
+    assert (h.min(axis=0).tolist(), h.max(axis=0).tolist()) == ([30, 60], [39, 69])
+    assert tl.taglab_mask(c, [h], r["bbox"]).sum() == 1500
+
+
+@pytest.mark.parametrize("mm", [2, 5, 10])
+def test_taglab_mask_area_agrees_with_the_outline_area(exported, mm):
+    """The area TagLab shows (as written) is the outline's; the mask TagLab draws of the written contour (and
+    computes areas from on an edit) agrees with it within 7 % (aim 5 %) for colony parts over 50 px at least about 4 px wide
+    (area / perimeter >= 2 px); thinner parts (gorgonian fans: under a pixel wide at 10 mm/px) within a
+    third of a pixel per pixel of outline, where the uninset contour is off by half a pixel per pixel."""
+    from core.exchange.export import taglab_frame
+    from core.lifting.outline import colony_outline
+
+    _, a, _, _, _ = exported
+    _, up, meshes, grid = taglab_frame([a], None, mm / 1000.0)
+    cols = _true_colonies(a)
+    outlines = {c.id: colony_outline(meshes[0], c.face_ids, up) for c in cols}
+    regions, _, _ = tl.colony_regions(outlines, {c.id: ("x", (1, 2, 3)) for c in cols}, grid)
+    compact = 0
+    for r in regions:
+        part = min(outlines[tl.region_colony(r)].geoms, key=lambda g: abs(g.area / grid.res ** 2 - r["area"]))
+        assert r["area"] == pytest.approx(part.area / grid.res ** 2, abs=0.01)
+        mask = tl.taglab_mask(np.array(r["contour"]), [np.array(h) for h in r["inner contours"]], r["bbox"]).sum()
+        err = abs(mask - r["area"])
+        if r["area"] > 50 and r["area"] / r["perimeter"] >= 2:
+            compact += 1
+            assert err / r["area"] < 0.07, (r["id"], mask, r["area"])  # median 0.1 %; worst 6.0 %: a Sea Rod, 5 mm/px
+        assert err <= r["perimeter"] / 3 + 2, (r["id"], mask, r["area"], r["perimeter"])
+    assert compact >= 10
 
 
 def test_project_round_trips_through_the_reader(exported):
@@ -129,9 +162,10 @@ def test_a_colony_in_parts_is_a_region_per_part_and_reads_back_as_one(tmp_path):
     got = read_taglab_project(tmp_path / "p.zip")
     c5 = got["maps"]["map1"]["colonies"][5]
     assert c5["regions"] == [5, 10] and set(got["maps"]["map1"]["colonies"]) == {5, 9}
-    # the parts' masks sum to the colony's area (400 + 100 px; the speck, a quarter pixel, is not drawn): the
-    # mask takes in the boundary pixels of the rounded contour, about half a pixel per pixel of boundary
-    assert abs(c5["area_px"] - 500) <= 0.6 * c5["perimeter_px"] + 4 * 2  # the tolerance of tests/api
+    # the parts' areas sum to the colony's (400 + 100 px; the speck, a quarter pixel, is left out), as does
+    # TagLab's mask of the inset contours
+    assert c5["area_px"] == pytest.approx(500) and c5["mask_area_px"] == 500
+    assert c5["perimeter_px"] == pytest.approx(80 + 40) and c5["contour_perimeter_px"] == pytest.approx(4 * 19 + 4 * 9)
     assert got["colony_correspondences"]["map1-map2"] == [
         [5, 7, area_cm2(c5["area_px"], 10.0), area_cm2(got["maps"]["map2"]["colonies"][7]["area_px"], 10.0),
          "Orbicella", "grow", "none"],

@@ -9,8 +9,9 @@ Format (TagLab source/Project.py, Image.py, Blob.py, Label.py, Correspondences.p
   {"regions": [...], "points": []};
 - region (TagLab's Blob: one connected region; a colony whose outline has several parts is several regions
   tied by data.reeflift_colony_id, "instance name" and note, `region_colony`): bbox [top, left, width, height]
-  (contour extent padded 4 px), centroid [x, y], area (pixels of the mask), perimeter (outer + hole polylines,
-  px), contour (N, 2) (x, y) with pixel centres at integers, "inner contours", "class name", "class color",
+  (contour extent padded 4 px), centroid [x, y], area and perimeter (px: the outline's, shown by TagLab as
+  written), contour (N, 2) (x, y) with pixel centres at integers, inset so that TagLab's mask of it covers
+  the outline's area (`taglab_rings`), "inner contours", "class name", "class color",
   "instance name", "blob name", id, note, deep_extreme_points (older TagLab reads it), data;
 - `correspondences`: {"<src>-<tgt>": {source, target, correspondences: rows}}, row = [genet, blob1, blob2,
   area1 cm^2, area2 cm^2, class, action (born|dead|grow|shrink|same|n/s), split/fuse (none|split|fuse)],
@@ -25,7 +26,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry import LineString, MultiPolygon, Polygon
+from shapely.ops import nearest_points, unary_union
 
 from core.errors import InputError
 
@@ -42,6 +44,8 @@ ACTIONS = {"born", "dead", "grow", "shrink", "same", "n/s"}
 SPLIT_FUSE = {"none", "split", "fuse", "n/s"}
 BBOX_PAD = 4
 GROW_THRESHOLD = 1.05  # TagLab re-derives grow/shrink/same from the areas with it
+INSET_STEPS = (0.5, 0.6, 0.7, 0.8, 0.4, 0.3, 0.2, 0.1, 0.0)  # pixels, see taglab_rings
+BRIDGE_PX = 0.1  # width of the hairlines joining the pieces an inset cuts a thin outline into
 MIN_PART_PX = 1.0  # outline parts under a pixel of area are left out (a dot, or nothing, in TagLab's mask)
 
 
@@ -49,28 +53,94 @@ def _ring_length(ring: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(np.vstack([ring, ring[:1]]), axis=0), axis=1).sum())
 
 
+def taglab_mask(contour: np.ndarray, holes: list[np.ndarray], bbox) -> np.ndarray:
+    """The (bbox height, bbox width) uint8 mask TagLab's Blob.getMask draws of a region: the contour
+    rounded to pixel centres, filled with cv2.fillPoly (so every pixel the rounded outline touches is in),
+    each hole filled with 0 the same way; bbox [top, left, width, height]. TagLab's area of a region is
+    this mask's sum wherever it recomputes it (Blob.updateUsingMask: any edit of the blob); its mask
+    overlaps match regions between maps (Correspondences). Our writer and reader both use it."""
+    top, left, w, h = (int(v) for v in bbox)
+    mask = np.zeros((h, w), np.uint8)
+    org = np.array([left, top])
+    cv2.fillPoly(mask, [np.round(np.asarray(contour)).astype(np.int32) - org], 1)
+    for hole in holes:
+        cv2.fillPoly(mask, [np.round(np.asarray(hole)).astype(np.int32) - org], 0)
+    return mask
+
+
+def _bbox(outer: np.ndarray) -> list[int]:
+    lo, hi = outer.min(axis=0), outer.max(axis=0)  # TagLab's Mask.pointsBox(contour, 4)
+    return [int(lo[1] - BBOX_PAD), int(lo[0] - BBOX_PAD), int(hi[0] - lo[0] + 2 * BBOX_PAD),
+            int(hi[1] - lo[1] + 2 * BBOX_PAD)]
+
+
+def _shrunk_ring(ring: np.ndarray, d: float) -> np.ndarray | None:
+    """The ring (N, 2) of the polygon it bounds shrunk by d pixels (mitred corners): an outer ring moves
+    into the tissue, a hole's ring out into it (the hole shrinks). Where the polygon falls apart at d (a
+    neck thinner than 2 d: a gorgonian's fan, a branch) its pieces are joined again by hairlines (BRIDGE_PX
+    wide, inside the polygon) along the shortest links between them, as TagLab's mask draws a one-pixel
+    neck: a line of pixels. None where it vanishes or cannot be joined inside the polygon."""
+    if d == 0:
+        return ring
+    whole = Polygon(ring)
+    out = whole.buffer(-d, join_style=2)
+    pieces = sorted(getattr(out, "geoms", [out]), key=lambda g: -g.area)
+    pieces = [g for g in pieces if not g.is_empty]
+    if not pieces or pieces[0].area < 0.25:
+        return None
+    joined = pieces[0]
+    for g in pieces[1:]:
+        link = LineString(nearest_points(joined, g)).buffer(BRIDGE_PX / 2, join_style=2).intersection(whole)
+        joined = unary_union([joined, link, g])
+    if not isinstance(joined, Polygon):
+        return None
+    return np.asarray(joined.exterior.coords)[:-1]
+
+
+def taglab_rings(outer: np.ndarray, holes: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """The contour and holes to write for an outline of pixel rings (pixel centres at integers), so that
+    TagLab's mask (taglab_mask) covers the outline's area: TagLab fills every pixel its rounded contour
+    touches, half a boundary pixel too many per pixel of boundary (+34 % on a 52 px colony at 10 mm/px),
+    so the outer ring goes INSET_STEPS pixels in and each hole's ring as far out (the hole shrinks). Of
+    the insets the one whose mask area is nearest the outline's is kept; an inset at which the outline
+    falls apart (a part thinner than a pixel) is skipped, a hole that vanishes keeps its own ring, and
+    inset 0 (the outline itself) is always a candidate. -> (contour (N, 2), holes, mask of it)."""
+    target = Polygon(outer, holes).area
+    best = None
+    for d in INSET_STEPS:
+        c = _shrunk_ring(outer, d)
+        if c is None:
+            continue
+        hh = [h if (g := _shrunk_ring(h, d)) is None else g for h in holes]
+        c, hh = np.round(c, 2), [np.round(h, 2) for h in hh]  # as written, so the mask is TagLab's
+        mask = taglab_mask(c, hh, _bbox(c))
+        err = abs(float(mask.sum()) - target)
+        if mask.any() and (best is None or err < best[0]):
+            best = (err, c, hh, mask)
+    if best is None:  # not one pixel centre at any inset: the outline as it is
+        c, hh = np.round(outer, 2), [np.round(h, 2) for h in holes]
+        return c, hh, taglab_mask(c, hh, _bbox(c))
+    return best[1], best[2], best[3]
+
+
 def region_from_polygon(polygon: Polygon, grid, region_id: int, class_name: str, class_color, name: str,
                         note: str = "", data: dict | None = None) -> dict:
-    """A TagLab region of one ground-plane polygon (outer ring and holes) on an OrthoGrid's pixels."""
+    """A TagLab region of one ground-plane polygon (outer ring and holes) on an OrthoGrid's pixels. TagLab
+    shows `area` and `perimeter` as written (Blob.fromDict): the outline's area and perimeter in pixels,
+    the numbers reeflift reports; the contour is inset (taglab_rings) so that the mask TagLab draws and
+    recomputes areas from on an edit covers that area too."""
     outer = grid.to_pixels(np.asarray(polygon.exterior.coords)[:-1])
     holes = [grid.to_pixels(np.asarray(r.coords)[:-1]) for r in polygon.interiors]
-    lo, hi = outer.min(axis=0), outer.max(axis=0)
-    bbox = [int(lo[1] - BBOX_PAD), int(lo[0] - BBOX_PAD), int(hi[0] - lo[0] + 2 * BBOX_PAD),
-            int(hi[1] - lo[1] + 2 * BBOX_PAD)]
-    # the mask as TagLab's Blob.getMask draws it: rounded contour points filled, holes cleared
-    top, left, w, h = bbox
-    mask = np.zeros((h + 2, w + 2), np.uint8)
-    org = np.array([left, top])
-    cv2.fillPoly(mask, [np.round(outer).astype(np.int32) - org], 1)
-    for hole in holes:
-        cv2.fillPoly(mask, [np.round(hole).astype(np.int32) - org], 0)
-    area = float(mask.sum())
+    contour, inner, mask = taglab_rings(outer, holes)
+    bbox = _bbox(contour)
+    top, left = bbox[0], bbox[1]
     ys, xs = np.nonzero(mask)
     cx, cy = (xs.mean() + left, ys.mean() + top) if len(xs) else tuple(outer.mean(axis=0))
     return {
-        "bbox": bbox, "centroid": [math.trunc(cx * 10) / 10, math.trunc(cy * 10) / 10], "area": area,
-        "perimeter": _ring_length(outer) + sum(_ring_length(hh) for hh in holes),
-        "contour": np.round(outer, 2).tolist(), "inner contours": [np.round(hh, 2).tolist() for hh in holes],
+        "bbox": bbox, "centroid": [math.trunc(cx * 10) / 10, math.trunc(cy * 10) / 10],
+        "area": round(float(Polygon(outer, holes).area), 2),
+        "perimeter": round(_ring_length(outer) + sum(_ring_length(hh) for hh in holes), 2),
+        "contour": contour.tolist(), "inner contours": [hh.tolist() for hh in inner],
         "deep_extreme_points": np.zeros((4, 2)).tolist(), "class name": class_name,
         "class color": [int(v) for v in class_color], "instance name": name,
         "blob name": f"c-{region_id:d}-{cx:.1f}x-{cy:.1f}y", "id": int(region_id), "note": note,
@@ -214,8 +284,10 @@ def _bad(source, where, problem):
 def read_taglab_project(path: str | Path) -> dict:
     """Read a TagLab project (.json, or a .zip holding one and its images) checking what TagLab's loader
     needs; returns {"project": dict, "maps": {id: {"regions": {id: {"contour" (N, 2), "holes", ...}},
-    "colonies": {colony id: {"regions": [ids, largest first], "class", "area_px", "perimeter_px"}} (the
-    regions regrouped by `region_colony`), "width", "height", "mm_per_px", "date", "image": (H, W, 3) uint8
+    "colonies": {colony id: {"regions": [ids, largest first], "class", "area_px", "perimeter_px",
+    "mask_area_px", "contour_perimeter_px"}} (the regions regrouped by `region_colony`; area_px and
+    perimeter_px: as stored, what TagLab shows; mask_area_px: its taglab_mask's pixels, the area TagLab
+    computes on an edit; contour_perimeter_px: the contours' polyline length, TagLab's calculatePerimeter), "width", "height", "mm_per_px", "date", "image": (H, W, 3) uint8
     or None}}, "correspondences": {key: rows}, "colony_correspondences": {key: rows of colonies (below)}}.
     Raises InputError naming the field on anything TagLab would reject or mis-read."""
     path = Path(path)
@@ -287,10 +359,15 @@ def read_taglab_project(path: str | Path) -> dict:
             bbox = reg["bbox"]
             if len(bbox) != 4 or any(int(v) != v for v in bbox):
                 _bad(src, f"{rw}.bbox", "must be 4 integers [top, left, width, height]")
+            contour = _contour(reg["contour"], f"{rw}.contour", src)
+            holes = [_contour(h, f"{rw}.inner contours", src) for h in reg["inner contours"]]
             regions[int(reg["id"])] = {
-                "contour": _contour(reg["contour"], f"{rw}.contour", src),
-                "holes": [_contour(h, f"{rw}.inner contours", src) for h in reg["inner contours"]],
-                "class": reg["class name"], "area_px": float(reg["area"]), "perimeter_px": float(reg["perimeter"]),
+                "contour": contour, "holes": holes, "class": reg["class name"],
+                # TagLab shows area and perimeter as stored (Blob.fromDict); its mask (getMask), which any
+                # edit recomputes the area from, and its polyline length of the contours (calculatePerimeter)
+                "area_px": float(reg["area"]), "perimeter_px": float(reg["perimeter"]),
+                "mask_area_px": float(taglab_mask(contour, holes, bbox).sum()),
+                "contour_perimeter_px": _ring_length(contour) + sum(_ring_length(h) for h in holes),
                 "bbox": [int(v) for v in bbox], "centroid": [float(v) for v in reg["centroid"]],
                 "data": reg.get("data", {}), "note": reg["note"], "colony": region_colony(reg)}
         if img["id"] in maps:
@@ -328,13 +405,14 @@ def read_taglab_project(path: str | Path) -> dict:
 def _colonies(regions: dict[int, dict], source: str, where: str) -> dict[int, dict]:
     out: dict[int, dict] = {}
     for rid, r in sorted(regions.items(), key=lambda kv: -kv[1]["area_px"]):
-        c = out.setdefault(r["colony"], {"regions": [], "class": r["class"], "area_px": 0.0, "perimeter_px": 0.0})
+        c = out.setdefault(r["colony"], {"regions": [], "class": r["class"], "area_px": 0.0, "perimeter_px": 0.0,
+                                         "mask_area_px": 0.0, "contour_perimeter_px": 0.0})
         if c["class"] != r["class"]:
             _bad(source, f"{where}.annotations.regions (id {rid})", f"part of colony {r['colony']} with class "
                  f"{r['class']!r}, another part has {c['class']!r}")
         c["regions"].append(rid)
-        c["area_px"] += r["area_px"]
-        c["perimeter_px"] += r["perimeter_px"]
+        for k in ("area_px", "perimeter_px", "mask_area_px", "contour_perimeter_px"):
+            c[k] += r[k]
     return out
 
 
