@@ -1,9 +1,14 @@
 """Outline area vs the area of TagLab's mask (core.exchange.taglab.taglab_mask) of the written contours, and the
 contours' polyline length vs the outline perimeter, on `tiny` seed S at 2, 5 and 10 mm/px.
-Usage: PYTHONPATH=$PWD python scripts/taglab_mask_agreement.py SEED"""
-import sys, tempfile, json
+Usage: .venv/bin/python bench/taglab_mask.py SEED"""
+import json
+import sys
+import tempfile
 from pathlib import Path
+
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from core.synth import generate_survey
 from core.survey import load_survey
 from core.exchange import taglab as tl
