@@ -26,7 +26,7 @@ from services.api.deps import (ColonyId, ReadKey, SessionDep, SiteId, StoreDep, 
 from services.api.views import latest_file, load_stored_mesh
 from services.store.faces import decode_face_ids
 from services.store.files import LocalFileStore
-from services.store.models import Colony, ColonyTransition, Job, Survey
+from services.store.models import Colony, ColonyTransition, EvaluationReport, Job, Survey
 from services.worker.materialize import load_materialized, materialize_survey, scratch_root
 
 router = APIRouter(tags=["exports"])
@@ -212,12 +212,31 @@ def _latest_transitions(session: Session, a: _Map, b: _Map) -> tuple[int | None,
     return job_id, [{"type": t.type, "a": list(t.colonies_a), "b": list(t.colonies_b)} for t in rows], None
 
 
+def _compare_registration(session: Session, job_id: int | None) -> dict | None:
+    """The registration a compare job stored with its report ({"transform": (4, 4) b -> a, "residual_rms"...},
+    in survey a's mesh units), or None."""
+    if job_id is None:
+        return None
+    report = session.scalar(select(EvaluationReport.report).where(EvaluationReport.job_id == job_id))
+    reg = (report or {}).get("registration")
+    return reg if reg and reg.get("transform") is not None else None
+
+
 def _register(survey_a, survey_b, cols_a, cols_b, transitions: list[dict], scale_a: float, scale_b: float, k: int,
-              notes: list[str]) -> np.ndarray:
-    """(4, 4) mapping survey b's frame onto a's, so that map k+2 is drawn on map k+1's pixels: ICP on the meshes
+              notes: list[str], known: dict | None = None, job_id: int | None = None) -> np.ndarray:
+    """(4, 4) mapping survey b's frame onto a's, so that map k+2 is drawn on map k+1's pixels: the compare job's
+    own registration (`known`, which its correspondences were found with), else ICP on the meshes
     (core.change.registration, as `reeflift compare` registers, with fewer samples), started from a similarity
     fitted to the colonies the compare linked one to one, else from the two surveys' scale ratio."""
     from core.change.registration import register_meshes
+
+    if known is not None:
+        transform = np.asarray(known["transform"], dtype=np.float64)
+        if transform.shape == (4, 4) and np.isfinite(transform).all():
+            rms = known.get("residual_rms")
+            notes.append(f"map{k + 2} drawn on map{k + 1} with compare job {job_id}'s registration"
+                         + (f" (substrate residual RMS {rms * scale_a * 1000:.1f} mm)" if rms is not None else ""))
+            return transform
     from core.exchange.export import align_by_links
 
     faces = [{c.id: c.face_ids for c in cols if c.face_ids is not None} for cols in (cols_a, cols_b)]
@@ -283,9 +302,11 @@ def _taglab(session: Session, store: LocalFileStore, maps: list[_Map], mm_per_px
             for m, s, mf, cols in zip(maps, loaded, mesh_files, colonies):
                 _check_mesh_fits(session, m.survey, m.job_id, mf, s.mesh.n_faces, cols)
             scales = [float(m.survey.metres_per_unit) for m in maps]
+            known = [_compare_registration(session, job) if why is None else None for job, _, why in pairs]
             session.commit()  # everything is read: no connection held while the maps are drawn
             transforms = [_register(loaded[k], loaded[k + 1], colonies[k], colonies[k + 1], pairs[k][1],
-                                    scales[k], scales[k + 1], k, notes) for k in range(len(maps) - 1)]
+                                    scales[k], scales[k + 1], k, notes, known[k], pairs[k][0])
+                          for k in range(len(maps) - 1)]
             res = mm_per_px / 1000.0 / scales[0]
             grid = taglab_frame(loaded, transforms, res)[3]
             if grid.width * grid.height > MAX_PIXELS:
@@ -335,8 +356,9 @@ def survey_taglab(survey_id: SurveyId, session: SessionDep, store: StoreDep, key
 @router.get("/sites/{site_id}/exports/taglab", summary="Every surveyed time point of a site as one TagLab project",
             description=TAGLAB_DOC + " One map per survey with a current result, oldest first; between consecutive "
             "maps, TagLab's correspondences from the latest compare job of that pair (none, and README.txt and "
-            "`X-Reeflift-Uncompared-Pairs` say so, when the pair was not compared). Each later map is registered "
-            "onto the earlier (ICP on the meshes, started from the colonies the compare linked one to one) so that "
+            "`X-Reeflift-Uncompared-Pairs` say so, when the pair was not compared). Each later map is drawn onto "
+            "the earlier with that compare job's registration (else ICP on the meshes, started from the colonies "
+            "the compare linked one to one) so that "
             "all maps share one pixel grid; README.txt gives each residual. 404 when no survey of the site has a result.",
             response_class=FileResponse, responses={**ZIP, 404: {"description": "no survey with a result"},
                                                     409: {"description": "a survey's scale is unknown"}})

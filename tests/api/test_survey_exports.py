@@ -230,6 +230,36 @@ def test_site_taglab_project_round_trips_with_correspondences(client, keys, stor
     assert np.median(err) < 2.0, err
 
 
+def test_site_taglab_draws_with_the_compare_jobs_own_registration(client, keys, stored, reef, tmp_path,
+                                                                  session_factory):
+    from core.change.compare import _world_to_survey
+    from services.store.models import EvaluationReport
+
+    # the registration the compare job found its correspondences with; here the true one (exact)
+    true_b_to_a = _world_to_survey(reef / "a") @ np.linalg.inv(_world_to_survey(reef / "b"))
+    with session_factory() as s:
+        s.add(EvaluationReport(job_id=stored["compare_job"], survey_id=stored["sb"], method="compare",
+                               report={"registration": {"transform": true_b_to_a.tolist(), "residual_rms": 0.0005}}))
+        s.commit()
+    try:
+        r = client.get(f"{API}/sites/{stored['site']}/exports/taglab", params={"mm_per_px": 10, "images": False},
+                       headers=H(keys["a_read"]))
+    finally:
+        with session_factory() as s:
+            s.query(EvaluationReport).filter_by(job_id=stored["compare_job"]).delete()
+            s.commit()
+    assert r.status_code == 200, r.text
+    got, readme = _read_zip(r.content, tmp_path)
+    assert f"map2 drawn on map1 with compare job {stored['compare_job']}'s registration" in readme
+    assert "by ICP" not in readme
+    maps = got["maps"]
+    cols_a, cols_b = maps["map1"]["colonies"], maps["map2"]["colonies"]
+    same = [t for t in stored["transitions"] if t["type"] == "same" and t["a"][0] in cols_a and t["b"][0] in cols_b]
+    err = [np.linalg.norm(np.subtract(maps["map1"]["regions"][t["a"][0]]["centroid"],
+                                      maps["map2"]["regions"][t["b"][0]]["centroid"])) for t in same]
+    assert same and np.median(err) < 1.0, err
+
+
 def test_site_never_compared_has_no_correspondences_and_says_so(client, keys, stored, reef, tmp_path):
     r = client.get(f"{API}/sites/{stored['site2']}/exports/taglab", params={"mm_per_px": 20, "images": False},
                    headers=H(keys["a_read"]))
