@@ -97,8 +97,8 @@ class Client:
         return self.get("/sites")
 
     def create_survey(self, site_id: int, name: str, date: str, notes: str | None = None,
-                      metres_per_unit: float | None = None) -> dict:
-        body = {"name": name, "date": date, **({"notes": notes} if notes else {}),
+                      metres_per_unit: float | None = None, plot: str | None = None) -> dict:
+        body = {"name": name, "date": date, **({"notes": notes} if notes else {}), **({"plot": plot} if plot else {}),
                 **({"metres_per_unit": metres_per_unit} if metres_per_unit is not None else {})}
         return self.post(f"/sites/{site_id}/surveys", body)
 

@@ -99,7 +99,8 @@ def _sites_list(c, a):
 
 
 def _surveys_create(c, a):
-    _print(c.create_survey(a.site_id, a.name, a.date, notes=a.notes, metres_per_unit=a.metres_per_unit))
+    _print(c.create_survey(a.site_id, a.name, a.date, notes=a.notes, metres_per_unit=a.metres_per_unit,
+                           plot=a.plot))
 
 
 def _surveys_scale(c, a):
@@ -286,6 +287,7 @@ def register(subparsers) -> None:
     q.add_argument("name")
     q.add_argument("date", help="YYYY-MM-DD")
     q.add_argument("--notes")
+    q.add_argument("--plot", help="the plot the survey covers, as the lab names it (on every exported row)")
     q.add_argument("--metres-per-unit", type=float, default=None, metavar="S",
                    help="metres per mesh unit (default: the camera file's scale, else unknown)")
     q = cmd(surveys, "scale", _surveys_scale, "set (or clear) a survey's metres per mesh unit")

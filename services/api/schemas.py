@@ -83,9 +83,12 @@ MetresPerUnit = Annotated[float | None, Field(
 
 class SurveyCreate(_In):
     model_config = ConfigDict(extra="forbid", json_schema_extra={
-        "examples": [{"name": "2024 spring", "date": "2024-05-01", "notes": "plot 3, 12 m", "metres_per_unit": 0.25}]})
+        "examples": [{"name": "2024 spring", "date": "2024-05-01", "plot": "plot 3", "notes": "12 m depth",
+                      "metres_per_unit": 0.25}]})
     name: Name
     date: _date
+    plot: Name | None = Field(None, description="the plot (transect, quadrat) the survey covers, as the lab names "
+                                                "it: on every exported row, so repeat surveys of one plot line up")
     notes: Text(10000) | None = None
     metres_per_unit: MetresPerUnit = None
 
@@ -94,6 +97,7 @@ class SurveyUpdate(_In):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"notes": "re-aligned", "archived": False}]})
     name: Name | None = None
     date: _date | None = None
+    plot: Name | None = None
     notes: Text(10000) | None = None
     archived: bool | None = None
     metres_per_unit: MetresPerUnit = None
@@ -101,13 +105,15 @@ class SurveyUpdate(_In):
 
 class SurveyOut(_Out):
     model_config = ConfigDict(from_attributes=True, json_schema_extra={"examples": [{
-        "id": 3, "site_id": 1, "name": "2024 spring", "date": "2024-05-01", "notes": None, "archived": False,
+        "id": 3, "site_id": 1, "name": "2024 spring", "date": "2024-05-01", "plot": "plot 3", "notes": None,
+        "archived": False,
         "metres_per_unit": 0.25, "metres_per_unit_source": "user", "units": "m",
         "created_at": "2024-05-01T12:00:00Z"}]})
     id: int
     site_id: int
     name: str
     date: dt.date
+    plot: str | None = None
     notes: str | None
     archived: bool
     metres_per_unit: float | None = Field(None, description="metres per mesh unit; null = unknown")

@@ -111,6 +111,7 @@ class Survey(Base):
     name: Mapped[str] = mapped_column(String(200))
     date: Mapped[dt.date] = mapped_column(Date)
     notes: Mapped[str | None] = mapped_column(Text)
+    plot: Mapped[str | None] = mapped_column(String(200))  # the plot the survey covers, as the lab names it
     archived: Mapped[bool] = mapped_column(Boolean, default=False)
     # Metres per mesh unit (core/units.py); None = unknown. Source: "user", or "cameras" (the camera file's).
     metres_per_unit: Mapped[float | None] = mapped_column(Float)

@@ -50,8 +50,11 @@ def test_survey_crud(client, aw, ar):
     assert client.get(f"{API}/surveys/{sv['id']}", headers=ar).json()["name"] == "spring"
     assert [s["id"] for s in client.get(f"{API}/sites/{site['id']}/surveys", headers=ar).json()] == [sv["id"]]
     assert sv["id"] in [s["id"] for s in client.get(f"{API}/surveys", params={"site_id": site["id"]}, headers=ar).json()]
-    r = client.patch(f"{API}/surveys/{sv['id']}", json={"notes": "plot 3"}, headers=aw)
-    assert r.status_code == 200 and r.json()["notes"] == "plot 3"
+    r = client.patch(f"{API}/surveys/{sv['id']}", json={"notes": "12 m", "plot": "plot 3"}, headers=aw)
+    assert r.status_code == 200 and r.json()["notes"] == "12 m" and r.json()["plot"] == "plot 3"
+    assert client.get(f"{API}/surveys/{sv['id']}", headers=ar).json()["plot"] == "plot 3"
+    r = client.patch(f"{API}/surveys/{sv['id']}", json={"plot": ""}, headers=aw)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "plot"
     r = client.delete(f"{API}/surveys/{sv['id']}", headers=aw)
     assert r.status_code == 200 and r.json() == {"id": sv["id"], "deleted": True, "archived": False}
     assert client.get(f"{API}/surveys/{sv['id']}", headers=ar).status_code == 404
