@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from services.api.deps import DbDep, ReadKey, SessionDep, SurveyId, WriteKey, load_survey
 from services.api.schemas import CurrentResult, CurrentResultChoice
+from services.store.changes import recompute_tracks
 from services.store.current import RESULT_KINDS, current_job_column, current_jobs  # noqa: F401 (re-exported)
 from services.store.models import Colony, Job, Survey
 
@@ -63,5 +64,7 @@ def put_current(survey_id: SurveyId, body: CurrentResultChoice, session: Session
         if job.state != "succeeded":
             raise HTTPException(409, detail=f"job {job.id} is {job.state}; only a succeeded job can be the result")
     survey.current_job_id = body.job_id
+    session.flush()
+    recompute_tracks(session, survey.site_id)  # the pairs compared with the old result no longer count
     session.commit()
     return _current(session, survey)

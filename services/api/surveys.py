@@ -12,6 +12,7 @@ from core.units import units_name, unknown_scale_warning
 from services.api.deps import INT32_MAX, DbDep, ReadKey, SessionDep, StoreDep, SurveyId, WriteKey, load_survey
 from services.api.requirements import all_missing, survey_contents
 from services.api.schemas import SurveyDeleted, SurveyFileOut, SurveyOut, SurveySummary, SurveyUpdate
+from services.store.changes import recompute_tracks
 from services.store.files import LocalFileStore
 from services.store.models import FILE_KINDS, Job, Site, Survey, SurveyFile
 
@@ -57,12 +58,16 @@ async def get_survey(survey_id: SurveyId, db: DbDep, key: ReadKey) -> SurveyOut:
 @router.patch("/surveys/{survey_id}", response_model=SurveyOut, summary="Update a survey (also un-archives)")
 def update_survey(survey_id: SurveyId, body: SurveyUpdate, session: SessionDep, key: WriteKey) -> Survey:
     survey = load_survey(session, key, survey_id)
-    for k, v in body.model_dump(exclude_unset=True).items():
+    changes = body.model_dump(exclude_unset=True)
+    for k, v in changes.items():
         if v is None and k in ("name", "date", "archived"):
             continue
         setattr(survey, k, v)
         if k == "metres_per_unit":  # null clears the scale (back to unknown, model units)
             survey.metres_per_unit_source = "user" if v is not None else None
+    if changes.keys() & {"archived", "date"}:  # the survey leaves, rejoins or moves in the site's chain
+        session.flush()
+        recompute_tracks(session, survey.site_id)
     session.commit()
     return survey
 
@@ -78,6 +83,8 @@ def delete_survey(survey_id: SurveyId, session: SessionDep, store: StoreDep, key
         raise HTTPException(409, detail="the survey has queued or running jobs; cancel them first")
     if states & {"succeeded", "failed"}:
         survey.archived = True
+        session.flush()
+        recompute_tracks(session, survey.site_id)
         session.commit()
         return SurveyDeleted(id=survey.id, deleted=False, archived=True)
     shas = collect_blobs(session, [survey.id])

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from sqlalchemy import select
+from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session
 
+from core.change.tracks import assign_tracks
 from services.store.current import current_jobs
-from services.store.models import ColonyTransition, Job, Survey
+from services.store.models import Colony, ColonyTransition, Job, Site, Survey
 
 
 @dataclass
@@ -64,3 +65,46 @@ def links_of(transitions: list[ColonyTransition]) -> list[tuple[int, int]]:
         side_b = list(t.colonies_b) + list((t.detail or {}).get("fragments_b", []))
         out += [(int(a), int(b)) for a in side_a for b in side_b]
     return out
+
+
+def recompute_tracks(session: Session, site_id: int) -> dict:
+    """Set colonies.track_id over the site's current results, chained by each consecutive pair's latest
+    succeeded compare job while both results it compared are still current. Colonies of a survey compared
+    with neither neighbour, and colonies no longer counted, get NULL.
+
+    Called inside EVERY transaction that can change a survey's current result or the site's chain (a result
+    or compare job finishing, PUT /surveys/{id}/current, a survey archived, un-archived or re-dated), after
+    its changes are flushed, so track ids never outlive the pairing they came from.
+    Returns {"surveys": n in the chain, "compared_pairs": n, "tracks": n}."""
+    # One recompute per site at a time: a concurrent writer of the same site waits here, then sees this one's
+    # rows (PostgreSQL; SQLite serialises writers anyway). FOR NO KEY UPDATE, not FOR UPDATE: the colonies and
+    # transitions the caller inserted hold KEY SHARE locks on the site row (their foreign key), and FOR UPDATE
+    # would make two such transactions of one site wait for each other (deadlock).
+    session.execute(select(Site.id).where(Site.id == site_id).with_for_update(key_share=True))
+    chain = site_chain(session, site_id)
+    current = dict(chain)
+    links, compared, n_pairs = [], set(), 0
+    for (a, _), (b, _) in zip(chain, chain[1:]):
+        pc = latest_compare(session, a, b)
+        if pc is not None and pc.is_current(current, a, b):
+            links.append(links_of(transitions_of(session, pc.job.id)))
+            compared |= {a, b}
+            n_pairs += 1
+        else:
+            links.append([])
+    ids = []
+    for sid, job in chain:
+        ids.append(list(session.scalars(select(Colony.id).where(Colony.job_id == job))) if sid in compared else [])
+    tracks = assign_tracks(ids, links)
+    jobs = [job for _, job in chain]
+    stale = [or_(Colony.job_id.is_(None), Colony.job_id.not_in(jobs))] if jobs else []
+    session.execute(update(Colony).where(Colony.site_id == site_id, Colony.track_id.is_not(None), *stale)
+                    .values(track_id=None))
+    values = [{"id": cid, "track_id": tid} for m in tracks for cid, tid in m.items()]
+    for sid, job in chain:
+        if sid not in compared:
+            session.execute(update(Colony).where(Colony.job_id == job, Colony.track_id.is_not(None))
+                            .values(track_id=None))
+    for i in range(0, len(values), 5000):
+        session.execute(update(Colony), values[i:i + 5000])
+    return {"surveys": len(chain), "compared_pairs": n_pairs, "tracks": len({t for m in tracks for t in m.values()})}

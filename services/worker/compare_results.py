@@ -3,12 +3,11 @@ transaction that also marks the job succeeded (fenced by the execution token lik
 redelivered or cancelled execution writes nothing and a job that ran twice keeps one set of rows)."""
 from __future__ import annotations
 
-from sqlalchemy import delete, or_, select, update
+from sqlalchemy import delete, update
 from sqlalchemy.orm import Session
 
-from core.change.tracks import assign_tracks
-from services.store.changes import latest_compare, links_of, site_chain, transitions_of
-from services.store.models import Colony, ColonyTransition, Job, Site
+from services.store.changes import recompute_tracks
+from services.store.models import ColonyTransition, Job
 from services.worker.progress import stamp
 from services.worker.results import Report, _plain, mark_succeeded, write_report
 
@@ -27,42 +26,6 @@ def transition_rows(transitions: list[dict], *, job_id: int, site_id: int, surve
                      "colonies_a": [int(x) for x in t["a"]], "colonies_b": [int(x) for x in t["b"]],
                      "area_a": float(sum(t["area_a"])), "area_b": float(sum(t["area_b"])), "detail": detail})
     return rows
-
-
-def recompute_tracks(session: Session, site_id: int) -> dict:
-    """Set colonies.track_id over the site's current results, chained by each consecutive pair's latest
-    succeeded compare job while both results it compared are still current (services/store/changes.py).
-    Colonies of a survey compared with neither neighbour, and colonies no longer counted, get NULL.
-    Returns {"surveys": n in the chain, "compared_pairs": n, "tracks": n}."""
-    # one recompute per site at a time: a concurrent compare job of the same site waits here, then sees
-    # this one's transitions (PostgreSQL; SQLite serialises writers anyway)
-    session.execute(select(Site.id).where(Site.id == site_id).with_for_update())
-    chain = site_chain(session, site_id)
-    current = dict(chain)
-    links, compared, n_pairs = [], set(), 0
-    for (a, _), (b, _) in zip(chain, chain[1:]):
-        pc = latest_compare(session, a, b)
-        if pc is not None and pc.is_current(current, a, b):
-            links.append(links_of(transitions_of(session, pc.job.id)))
-            compared |= {a, b}
-            n_pairs += 1
-        else:
-            links.append([])
-    ids = []
-    for sid, job in chain:
-        ids.append(list(session.scalars(select(Colony.id).where(Colony.job_id == job))) if sid in compared else [])
-    tracks = assign_tracks(ids, links)
-    jobs = [job for _, job in chain]
-    stale = [or_(Colony.job_id.is_(None), Colony.job_id.not_in(jobs))] if jobs else []
-    session.execute(update(Colony).where(Colony.site_id == site_id, Colony.track_id.is_not(None), *stale)
-                    .values(track_id=None))
-    values = [{"id": cid, "track_id": tid} for m in tracks for cid, tid in m.items()]
-    for sid, job in chain:
-        if sid not in compared:
-            session.execute(update(Colony).where(Colony.job_id == job).values(track_id=None))
-    for i in range(0, len(values), 5000):
-        session.execute(update(Colony), values[i:i + 5000])
-    return {"surveys": len(chain), "compared_pairs": n_pairs, "tracks": len({t for m in tracks for t in m.values()})}
 
 
 def finish_compare(session: Session, job_id: int, token: str, *, site_id: int, survey_a: int, survey_b: int,

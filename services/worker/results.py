@@ -16,6 +16,7 @@ import numpy as np
 from sqlalchemy import delete, insert, update
 from sqlalchemy.orm import Session
 
+from services.store.changes import recompute_tracks
 from services.store.faces import encode_face_ids
 from services.store.models import Colony, Detection, DetectionLift, EvaluationReport, Job, utcnow
 from services.worker.progress import OwnershipLost, stamp
@@ -132,7 +133,8 @@ def finish_job(session: Session, job_id: int, token: str, *, survey_id: int, sit
                message: str = "finished") -> dict:
     """Replace the job's results and mark it succeeded, atomically. Returns counts written.
 
-    colonies: core Colony objects (None: leave the job's colonies alone).
+    colonies: core Colony objects (None: leave the job's colonies alone). Writing colonies also recomputes
+        the site's track ids (services/store/changes.py recompute_tracks) in the same transaction.
     lifts: (detection row id, index into `colonies` or None) per detection supporting a colony.
     detections: (set_name, rows) to replace a detection set's rows (detect jobs); rows carry
         image_name, class_id, class_name, x0, y0, x1, y1, score.
@@ -157,6 +159,8 @@ def finish_job(session: Session, job_id: int, token: str, *, survey_id: int, sit
                 for i in range(0, len(batch), 5000):
                     session.execute(insert(DetectionLift), batch[i:i + 5000])
                 counts["lifts"] = len(batch)
+            session.flush()
+            recompute_tracks(session, site_id)  # a new result may be the survey's current one now
         if report is not None:
             write_report(session, job_id, survey_id, report)
             counts["report"] = 1

@@ -152,3 +152,71 @@ def test_changes_404_until_compared_then_in_the_earlier_surveys_units(client, aw
                         headers=aw).json()["id"]
     r = client.get(f"{API}/sites/{site}/changes", params={"from": s0, "to": other}, headers=ar)
     assert r.status_code == 422 and f"survey {other} is not a survey of site {site}" in r.text
+
+
+def _tracks(client, ar, job) -> dict[int, int | None]:
+    """colony id -> track id of one job's colonies, through the API."""
+    r = client.get(f"{API}/colonies", params={"job_id": job, "include_archived": True, "limit": 1000}, headers=ar)
+    assert r.status_code == 200, r.text
+    return {c["id"]: c["track_id"] for c in r.json()["items"]}
+
+
+def _finish_pipeline(session_factory, site, sid) -> int:
+    """A pipeline job of survey `sid` finished by the worker's own result transaction (finish_job): a new result,
+    which becomes the survey's current one. Returns its id."""
+    from core.lifting.colony import Colony
+    from services.store.models import Job
+    from services.worker.results import finish_job
+
+    with session_factory() as s:
+        job = Job(survey_id=sid, kind="pipeline", params={"method": "consensus"}, state="running",
+                  worker_id="token-1", log="")
+        s.add(job)
+        s.commit()
+        col = Colony(id=0, class_id=2, class_name="Orbicella", score=0.8, box=np.array([0, 0, 0, 1, 1, 0.1]),
+                     face_ids=np.array([0, 1]), detection_indices=np.array([0]), image_ids=np.array([0]),
+                     measurements={"surface_area": 0.5, "planar_area": 0.4, "height": 0.1})
+        finish_job(s, job.id, "token-1", survey_id=sid, site_id=site, colonies=[col], method="consensus")
+        return job.id
+
+
+def test_track_ids_follow_the_current_results(client, aw, ar, pair, session_factory):
+    """Track ids hold only while the pair's compare job compared both surveys' current results: a new result,
+    choosing another current result, archiving or re-dating a survey clears them (in the same transaction),
+    and choosing back, un-archiving or dating back brings them back."""
+    from services.store.changes import recompute_tracks
+
+    site, s0, s1 = pair
+    ja, (a0, a1) = _result(session_factory, site, s0)
+    jb, (b0, b1) = _result(session_factory, site, s1)
+    _succeeded_compare(session_factory, site, s0, s1, ja, jb,
+                       [("grow", [a0], [b0], 0.5, 0.6), ("dead", [a1], [], 0.5, 0.0), ("born", [], [b1], 0.0, 0.5)])
+    with session_factory() as s:  # what the compare job's result transaction does (finish_compare)
+        recompute_tracks(s, site)
+        s.commit()
+    linked = {a0: 0, a1: 1, b0: 0, b1: 2}  # numbered in order of first appearance; a0 grew into b0
+
+    def assert_tracks(expected_linked: bool):
+        got = {**_tracks(client, ar, ja), **_tracks(client, ar, jb)}
+        assert got == (linked if expected_linked else dict.fromkeys(linked)), got
+
+    assert_tracks(True)
+    newer = _finish_pipeline(session_factory, site, s1)  # s1's current result is no longer the compared one
+    assert_tracks(False)
+    assert list(_tracks(client, ar, newer).values()) == [None]
+    r = client.put(f"{API}/surveys/{s1}/current", json={"job_id": jb}, headers=aw)
+    assert r.status_code == 200, r.text
+    assert_tracks(True)
+    assert client.put(f"{API}/surveys/{s1}/current", json={"job_id": newer}, headers=aw).status_code == 200
+    assert_tracks(False)
+    assert client.put(f"{API}/surveys/{s1}/current", json={"job_id": jb}, headers=aw).status_code == 200
+    assert_tracks(True)
+    r = client.delete(f"{API}/surveys/{s0}", headers=aw)  # it has succeeded jobs: archived
+    assert r.status_code == 200 and r.json()["archived"] is True
+    assert_tracks(False)
+    assert client.patch(f"{API}/surveys/{s0}", json={"archived": False}, headers=aw).status_code == 200
+    assert_tracks(True)
+    assert client.patch(f"{API}/surveys/{s0}", json={"date": "2026-01-01"}, headers=aw).status_code == 200
+    assert_tracks(False)  # s0 now follows s1: the compared pair is no longer consecutive in that order
+    assert client.patch(f"{API}/surveys/{s0}", json={"date": "2024-05-01"}, headers=aw).status_code == 200
+    assert_tracks(True)
