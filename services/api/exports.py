@@ -122,7 +122,8 @@ _EDGES = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4)
 
 
 @router.get("/exports/colonies.ply", summary="Colony world boxes as an ASCII PLY wireframe",
-            description="8 vertices and 12 edges per colony; vertex property `colony` carries the colony id. "
+            description="8 vertices and 12 edges per colony; vertex properties `colony` (the colony id) and "
+                        "`track_id` (its track over the site's surveys, -1: none, as in the survey mesh export). "
                         "Coordinates in metres for surveys with a known scale, mesh units otherwise (see the "
                         "CSV's `units`).",
             response_class=StreamingResponse, responses={200: {"content": {"application/octet-stream": {}}}})
@@ -133,6 +134,7 @@ def export_ply(request: Request, key: ReadKey, f: ColonyFilters = Filters):
         yield ("ply\nformat ascii 1.0\ncomment reeflift colony boxes (world coordinates; metres where the survey's "
                "scale is known, mesh units otherwise: see colonies.csv units)\n"
                f"element vertex {8 * n}\nproperty double x\nproperty double y\nproperty double z\nproperty int colony\n"
+               "property int track_id\n"
                f"element edge {12 * n}\nproperty int vertex1\nproperty int vertex2\nend_header\n")
         edges = io.StringIO()
         written = 0
@@ -140,17 +142,17 @@ def export_ply(request: Request, key: ReadKey, f: ColonyFilters = Filters):
             if written >= n:  # rows added since the count: the header is already out
                 break
             base = 8 * written
-            lines = []
+            lines, track = [], -1 if c["track_id"] is None else c["track_id"]
             for k in range(8):
                 x = c["xmax"] if k & 1 else c["xmin"]
                 y = c["ymax"] if k & 2 else c["ymin"]
                 z = c["zmax"] if k & 4 else c["zmin"]
-                lines.append(f"{x!r} {y!r} {z!r} {c['id']}\n")
+                lines.append(f"{x!r} {y!r} {z!r} {c['id']} {track}\n")
             yield "".join(lines)
             edges.write("".join(f"{base + a} {base + b}\n" for a, b in _EDGES))
             written += 1
         for _ in range(written, n):  # rows deleted since the count: pad with degenerate boxes
-            yield "0 0 0 0\n" * 8
+            yield "0 0 0 0 -1\n" * 8
             base = 8 * written
             edges.write("".join(f"{base + a} {base + b}\n" for a, b in _EDGES))
             written += 1

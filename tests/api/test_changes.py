@@ -180,10 +180,9 @@ def _finish_pipeline(session_factory, site, sid) -> int:
         return job.id
 
 
-def test_track_ids_follow_the_current_results(client, aw, ar, pair, session_factory):
-    """Track ids hold only while the pair's compare job compared both surveys' current results: a new result,
-    choosing another current result, archiving or re-dating a survey clears them (in the same transaction),
-    and choosing back, un-archiving or dating back brings them back."""
+def _tracked_pair(session_factory, pair) -> tuple[int, int, dict[int, int]]:
+    """Both surveys' results and a succeeded compare of them (a0 grew into b0, a1 died, b1 was born), with the
+    track ids its result transaction sets. Returns (job a, job b, {colony id: track id})."""
     from services.store.changes import recompute_tracks
 
     site, s0, s1 = pair
@@ -194,7 +193,15 @@ def test_track_ids_follow_the_current_results(client, aw, ar, pair, session_fact
     with session_factory() as s:  # what the compare job's result transaction does (finish_compare)
         recompute_tracks(s, site)
         s.commit()
-    linked = {a0: 0, a1: 1, b0: 0, b1: 2}  # numbered in order of first appearance; a0 grew into b0
+    return ja, jb, {a0: 0, a1: 1, b0: 0, b1: 2}  # numbered in order of first appearance
+
+
+def test_track_ids_follow_the_current_results(client, aw, ar, pair, session_factory):
+    """Track ids hold only while the pair's compare job compared both surveys' current results: a new result,
+    choosing another current result, archiving or re-dating a survey clears them (in the same transaction),
+    and choosing back, un-archiving or dating back brings them back."""
+    site, s0, s1 = pair
+    ja, jb, linked = _tracked_pair(session_factory, pair)
 
     def assert_tracks(expected_linked: bool):
         got = {**_tracks(client, ar, ja), **_tracks(client, ar, jb)}
@@ -220,3 +227,19 @@ def test_track_ids_follow_the_current_results(client, aw, ar, pair, session_fact
     assert_tracks(False)  # s0 now follows s1: the compared pair is no longer consecutive in that order
     assert client.patch(f"{API}/surveys/{s0}", json={"date": "2024-05-01"}, headers=aw).status_code == 200
     assert_tracks(True)
+
+
+def test_exports_carry_track_ids(client, ar, pair, session_factory):
+    site, s0, s1 = pair
+    _, _, linked = _tracked_pair(session_factory, pair)
+    geo = client.get(f"{API}/exports/colonies.geojson", params={"site_id": site}, headers=ar).json()
+    assert {f["id"]: f["properties"]["track_id"] for f in geo["features"]} == linked
+    ply = client.get(f"{API}/exports/colonies.ply", params={"site_id": site}, headers=ar).text
+    header, body = ply.split("end_header\n")
+    assert "property int colony\nproperty int track_id\n" in header
+    vertices = [line.split() for line in body.splitlines()[:8 * len(linked)]]
+    assert {int(v[3]): int(v[4]) for v in vertices} == linked
+    _finish_pipeline(session_factory, site, s1)  # s1's new result: the pair is no longer compared
+    ply = client.get(f"{API}/exports/colonies.ply", params={"site_id": site}, headers=ar).text
+    vertices = [line.split() for line in ply.split("end_header\n")[1].splitlines()[:8 * 3]]
+    assert {int(v[4]) for v in vertices} == {-1}
