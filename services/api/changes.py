@@ -7,7 +7,7 @@ survey's mesh units, converted here with that survey's scale (core/units.py)."""
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Query
-from sqlalchemy import func, select
+from sqlalchemy import and_, func, or_, select
 from sqlalchemy.orm import Session
 
 from core.units import scale_value, units_name
@@ -42,42 +42,65 @@ def facets_problem(session: Session, survey_id: int, job_id: int) -> str | None:
             "its pipeline job with method consensus, refine1 or refine2")
 
 
-def _result_job(session: Session, survey: Survey, given: int | None, field: str, current: int | None) -> int:
+def _result_job(session: Session, survey: Survey, given: int | None, current: int | None) -> tuple[int | None, str]:
+    """(the result job a compare of `survey` would read, "") or (None, why there is none)."""
     if given is None:
         if current is None:
-            raise _gap(field, f"survey {survey.id} has no result yet: run a pipeline job on it first")
-        return current
+            return None, f"survey {survey.id} has no result yet: run a pipeline job on it first"
+        return current, ""
     job = session.get(Job, given)
     if job is None or job.survey_id != survey.id or job.kind not in RESULT_KINDS or job.state != "succeeded":
-        raise _gap(field, f"job {given} is not a succeeded pipeline (or fpointnet) job of survey {survey.id}")
-    return given
+        return None, f"job {given} is not a succeeded pipeline (or fpointnet) job of survey {survey.id}"
+    return given, ""
+
+
+def compare_problems(session: Session, earlier: Survey, survey: Survey, from_job: int | None = None,
+                     to_job: int | None = None) -> tuple[list[tuple[str, str]], dict[str, int]]:
+    """Why a compare job of `earlier` -> `survey` cannot run: (params field, reason) pairs, [] when it can;
+    and the result jobs it would compare ({"from_job": id, "to_job": id}, each survey's current result unless
+    given). Shared by job submission (check_compare) and the survey summary (`ready.compare`)."""
+    if earlier.id == survey.id:
+        return [("params.from_survey", f"survey {survey.id} cannot be compared with itself")], {}
+    if earlier.site_id != survey.site_id:
+        return [("params.from_survey", f"survey {earlier.id} is of site {earlier.site_id}, survey {survey.id} of "
+                 f"site {survey.site_id}: compare two surveys of one site")], {}
+    if (earlier.date, earlier.id) >= (survey.date, survey.id):
+        return [("params.from_survey", f"survey {earlier.id} ({earlier.date}) is not earlier than survey "
+                 f"{survey.id} ({survey.date}): submit the job on the later survey, naming the earlier")], {}
+    problems = []
+    gaps = missing_for("compare", survey_contents(session, earlier.id))
+    if gaps:
+        problems.append(("params.from_survey", f"survey {earlier.id} lacks what a compare job needs: {', '.join(gaps)}"))
+    current = current_jobs(session, [earlier.id, survey.id])
+    jobs = {}
+    for field, s, given in (("from_job", earlier, from_job), ("to_job", survey, to_job)):
+        job, why = _result_job(session, s, given, current[s.id])
+        why = why or facets_problem(session, s.id, job)
+        if why:
+            problems.append((f"params.{field}", why))
+        else:
+            jobs[field] = job
+    return problems, jobs
+
+
+def earlier_survey(session: Session, survey: Survey) -> Survey | None:
+    """The survey just before `survey` at its site (not archived; by date, then id): the one its site's
+    history compares it with (services/store/changes.py site_chain orders the same way)."""
+    before = or_(Survey.date < survey.date, and_(Survey.date == survey.date, Survey.id < survey.id))
+    return session.scalar(select(Survey).where(Survey.site_id == survey.site_id, Survey.archived.is_(False), before)
+                          .order_by(Survey.date.desc(), Survey.id.desc()).limit(1))
 
 
 def check_compare(session: Session, key, survey: Survey, params: CompareParams) -> CompareParams:
-    """Refuse a compare job that cannot run (422 naming the survey and why); returns the params with
-    `from_job` / `to_job` filled in with each survey's current result."""
+    """Refuse a compare job that cannot run (422 naming the survey and why, the first reason); returns the
+    params with `from_job` / `to_job` filled in with each survey's current result."""
     try:
         earlier = load_survey(session, key, params.from_survey)
     except HTTPException:
         raise _gap("params.from_survey", f"no survey {params.from_survey} in this lab") from None
-    if earlier.id == survey.id:
-        raise _gap("params.from_survey", f"survey {survey.id} cannot be compared with itself")
-    if earlier.site_id != survey.site_id:
-        raise _gap("params.from_survey", f"survey {earlier.id} is of site {earlier.site_id}, survey {survey.id} of "
-                   f"site {survey.site_id}: compare two surveys of one site")
-    if (earlier.date, earlier.id) >= (survey.date, survey.id):
-        raise _gap("params.from_survey", f"survey {earlier.id} ({earlier.date}) is not earlier than survey "
-                   f"{survey.id} ({survey.date}): submit the job on the later survey, naming the earlier")
-    gaps = missing_for("compare", survey_contents(session, earlier.id))
-    if gaps:
-        raise _gap("params.from_survey", f"survey {earlier.id} lacks what a compare job needs: {', '.join(gaps)}")
-    current = current_jobs(session, [earlier.id, survey.id])
-    jobs = {}
-    for field, s, given in (("from_job", earlier, params.from_job), ("to_job", survey, params.to_job)):
-        jobs[field] = _result_job(session, s, given, f"params.{field}", current[s.id])
-        problem = facets_problem(session, s.id, jobs[field])
-        if problem:
-            raise _gap(f"params.{field}", problem)
+    problems, jobs = compare_problems(session, earlier, survey, params.from_job, params.to_job)
+    if problems:
+        raise _gap(*problems[0])
     return params.model_copy(update=jobs)
 
 

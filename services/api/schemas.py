@@ -186,6 +186,9 @@ class SurveySummary(BaseModel):
     missing: dict[str, list[str]] = Field(description="per job kind, what is missing or unusable (the reasons "
                                                       "`ready` is false)")
     ready: dict[str, bool]
+    compare_from: int | None = Field(None, description="the survey just before this one at its site (not archived): "
+                                     "the `from_survey` of a compare job on this survey; `missing.compare` says "
+                                     "why one could not run yet (no earlier survey, no result, box-only colonies)")
     warnings: list[str]
 
 

@@ -9,6 +9,7 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from core.units import units_name, unknown_scale_warning
+from services.api.changes import compare_problems, earlier_survey
 from services.api.deps import INT32_MAX, DbDep, ReadKey, SessionDep, StoreDep, SurveyId, WriteKey, load_survey
 from services.api.requirements import all_missing, survey_contents
 from services.api.schemas import SurveyDeleted, SurveyFileOut, SurveyOut, SurveySummary, SurveyUpdate
@@ -100,6 +101,12 @@ def survey_summary(survey_id: SurveyId, session: SessionDep, key: ReadKey) -> Su
     survey = load_survey(session, key, survey_id)
     c = survey_contents(session, survey.id)
     missing = all_missing(c)
+    earlier = earlier_survey(session, survey)
+    if earlier is None:
+        missing["compare"].append(f"an earlier survey of site {survey.site_id} (none before {survey.date}) to "
+                                  "compare with")
+    else:
+        missing["compare"] += [why for _, why in compare_problems(session, earlier, survey)[0]]
     warnings = list(c.warnings)
     if survey.metres_per_unit is None:
         warnings.append(unknown_scale_warning(f"survey {survey.id}"))
@@ -107,7 +114,8 @@ def survey_summary(survey_id: SurveyId, session: SessionDep, key: ReadKey) -> Su
         survey_id=survey.id, present={k: c.counts.get(k, 0) for k in FILE_KINDS}, mesh_has_labels=c.mesh_has_labels,
         n_faces=c.n_faces, detection_sets=c.detection_sets, metres_per_unit=survey.metres_per_unit,
         metres_per_unit_source=survey.metres_per_unit_source, units=units_name(survey.metres_per_unit),
-        missing=missing, ready={k: not v for k, v in missing.items()}, warnings=warnings)
+        missing=missing, ready={k: not v for k, v in missing.items()}, warnings=warnings,
+        compare_from=earlier.id if earlier is not None else None)
 
 
 @router.get("/surveys/{survey_id}/files", response_model=list[SurveyFileOut], summary="The survey's uploaded files")

@@ -243,3 +243,29 @@ def test_exports_carry_track_ids(client, ar, pair, session_factory):
     ply = client.get(f"{API}/exports/colonies.ply", params={"site_id": site}, headers=ar).text
     vertices = [line.split() for line in ply.split("end_header\n")[1].splitlines()[:8 * 3]]
     assert {int(v[4]) for v in vertices} == {-1}
+
+
+def test_summary_says_whether_a_compare_can_run(client, ar, pair, session_factory):
+    """`ready.compare` and `missing.compare` give the reasons check_compare would answer 422 with."""
+    site, s0, s1 = pair
+
+    def summary(sid):
+        r = client.get(f"{API}/surveys/{sid}/summary", headers=ar)
+        assert r.status_code == 200, r.text
+        body = r.json()
+        return body["ready"]["compare"], body["missing"]["compare"], body["compare_from"]
+
+    ready, missing, first = summary(s0)
+    assert (ready, first) == (False, None) and missing == [f"an earlier survey of site {site} (none before "
+                                                           "2024-05-01) to compare with"]
+    ready, missing, earlier = summary(s1)
+    assert (ready, earlier) == (False, s0)
+    assert missing == [f"survey {s0} has no result yet: run a pipeline job on it first",
+                       f"survey {s1} has no result yet: run a pipeline job on it first"]
+    box_job, _ = _result(session_factory, site, s0, face_ids=None, n_faces=None, method="base")
+    _result(session_factory, site, s1)
+    ready, missing, _ = summary(s1)
+    assert ready is False and len(missing) == 1
+    assert f"survey {s0}'s current result (job {box_job}) has box-only colonies (method base)" in missing[0]
+    _result(session_factory, site, s0)
+    assert summary(s1) == (True, [], s0)
