@@ -9,9 +9,11 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from core.units import units_name, unknown_scale_warning
+from services.api.changes import compare_problems, earlier_survey
 from services.api.deps import INT32_MAX, DbDep, ReadKey, SessionDep, StoreDep, SurveyId, WriteKey, load_survey
 from services.api.requirements import all_missing, survey_contents
 from services.api.schemas import SurveyDeleted, SurveyFileOut, SurveyOut, SurveySummary, SurveyUpdate
+from services.store.changes import recompute_tracks
 from services.store.files import LocalFileStore
 from services.store.models import FILE_KINDS, Job, Site, Survey, SurveyFile
 
@@ -57,12 +59,16 @@ async def get_survey(survey_id: SurveyId, db: DbDep, key: ReadKey) -> SurveyOut:
 @router.patch("/surveys/{survey_id}", response_model=SurveyOut, summary="Update a survey (also un-archives)")
 def update_survey(survey_id: SurveyId, body: SurveyUpdate, session: SessionDep, key: WriteKey) -> Survey:
     survey = load_survey(session, key, survey_id)
-    for k, v in body.model_dump(exclude_unset=True).items():
+    changes = body.model_dump(exclude_unset=True)
+    for k, v in changes.items():
         if v is None and k in ("name", "date", "archived"):
             continue
         setattr(survey, k, v)
         if k == "metres_per_unit":  # null clears the scale (back to unknown, model units)
             survey.metres_per_unit_source = "user" if v is not None else None
+    if changes.keys() & {"archived", "date"}:  # the survey leaves, rejoins or moves in the site's chain
+        session.flush()
+        recompute_tracks(session, survey.site_id)
     session.commit()
     return survey
 
@@ -78,6 +84,8 @@ def delete_survey(survey_id: SurveyId, session: SessionDep, store: StoreDep, key
         raise HTTPException(409, detail="the survey has queued or running jobs; cancel them first")
     if states & {"succeeded", "failed"}:
         survey.archived = True
+        session.flush()
+        recompute_tracks(session, survey.site_id)
         session.commit()
         return SurveyDeleted(id=survey.id, deleted=False, archived=True)
     shas = collect_blobs(session, [survey.id])
@@ -93,6 +101,12 @@ def survey_summary(survey_id: SurveyId, session: SessionDep, key: ReadKey) -> Su
     survey = load_survey(session, key, survey_id)
     c = survey_contents(session, survey.id)
     missing = all_missing(c)
+    earlier = earlier_survey(session, survey)
+    if earlier is None:
+        missing["compare"].append(f"an earlier survey of site {survey.site_id} (none before {survey.date}) to "
+                                  "compare with")
+    else:
+        missing["compare"] += [why for _, why in compare_problems(session, earlier, survey)[0]]
     warnings = list(c.warnings)
     if survey.metres_per_unit is None:
         warnings.append(unknown_scale_warning(f"survey {survey.id}"))
@@ -100,7 +114,8 @@ def survey_summary(survey_id: SurveyId, session: SessionDep, key: ReadKey) -> Su
         survey_id=survey.id, present={k: c.counts.get(k, 0) for k in FILE_KINDS}, mesh_has_labels=c.mesh_has_labels,
         n_faces=c.n_faces, detection_sets=c.detection_sets, metres_per_unit=survey.metres_per_unit,
         metres_per_unit_source=survey.metres_per_unit_source, units=units_name(survey.metres_per_unit),
-        missing=missing, ready={k: not v for k, v in missing.items()}, warnings=warnings)
+        missing=missing, ready={k: not v for k, v in missing.items()}, warnings=warnings,
+        compare_from=earlier.id if earlier is not None else None)
 
 
 @router.get("/surveys/{survey_id}/files", response_model=list[SurveyFileOut], summary="The survey's uploaded files")
