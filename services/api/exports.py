@@ -21,9 +21,9 @@ from services.store.models import Colony, Site, Survey
 
 router = APIRouter(tags=["exports"])
 
-CSV_FIELDS = ["site", "survey", "survey_date", "id", "survey_id", "site_id", "job_id", "method", "class_id", "class_name", "track_id", "score",
-              "xmin", "ymin", "zmin", "xmax", "ymax", "zmax", "cx", "cy", "cz", "surface_area", "planar_area",
-              "height", "max_diameter", "perpendicular_width", "hemi_ellipsoid_volume", "convex_hull_volume",
+CSV_FIELDS = ["site", "survey", "survey_date", "plot", "id", "survey_id", "site_id", "job_id", "method", "class_id",
+              "class_name", "track_id", "score", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax", "cx", "cy", "cz",
+              "surface_area", "planar_area", "height", "max_diameter", "perpendicular_width", "hemi_ellipsoid_volume", "convex_hull_volume",
               "outline_area", "perimeter", "rugosity", "n_views", "n_faces", "units", "metres_per_unit"]
 
 
@@ -42,11 +42,11 @@ def _rows(request: Request, f: ColonyFilters, lab_id: int) -> Iterator[dict]:
             scales = survey_scales(session, ids)
             # site and survey on every row, so that a table of several surveys can be told apart
             names = {r.id: r for r in session.execute(
-                select(Survey.id, Survey.name, Survey.date, Site.name.label("site"))
+                select(Survey.id, Survey.name, Survey.date, Survey.plot, Site.name.label("site"))
                 .join(Site, Site.id == Survey.site_id).where(Survey.id.in_(ids)))}
             for c in batch:
                 n = names[c.survey_id]
-                yield {"site": n.site, "survey": n.name, "survey_date": n.date.isoformat(),
+                yield {"site": n.site, "survey": n.name, "survey_date": n.date.isoformat(), "plot": n.plot,
                        **colony_fields(c, scales.get(c.survey_id))}
             last = batch[-1].id
             session.expunge_all()

@@ -233,7 +233,7 @@ def test_exports(client, ar, inventory):
     r = client.get(f"{API}/exports/colonies.csv", params=q, headers=ar)
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
     lines = r.text.strip().splitlines()
-    assert lines[0].startswith("site,survey,survey_date,id,survey_id,site_id") and len(lines) == 41
+    assert lines[0].startswith("site,survey,survey_date,plot,id,survey_id,site_id") and len(lines) == 41
     r = client.get(f"{API}/exports/colonies.geojson", params=q, headers=ar)
     assert r.status_code == 200
     gj = json.loads(r.text)
@@ -484,7 +484,7 @@ def test_exports_carry_outlines_site_and_survey_date(client, aw, ar, session_fac
     import io as _io
 
     site = client.post(f"{API}/sites", json={"name": "outline-site"}, headers=aw).json()["id"]
-    sid = client.post(f"{API}/sites/{site}/surveys", json={"name": "spring", "date": "2024-04-02",
+    sid = client.post(f"{API}/sites/{site}/surveys", json={"name": "spring", "date": "2024-04-02", "plot": "T2",
                                                           "metres_per_unit": 0.5}, headers=aw).json()["id"]
     ring = [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0], [0.0, 0.0]]
     hole = [[1.0, 1.0], [1.0, 3.0], [3.0, 3.0], [3.0, 1.0], [1.0, 1.0]]
@@ -497,10 +497,11 @@ def test_exports_carry_outlines_site_and_survey_date(client, aw, ar, session_fac
     assert feat["geometry"]["type"] == "Polygon" and len(feat["geometry"]["coordinates"]) == 2  # the hole is kept
     assert feat["geometry"]["coordinates"][1][2] == [1.5, 1.5]  # x 0.5 m per unit
     p = feat["properties"]
-    assert (p["site"], p["survey"], p["survey_date"]) == ("outline-site", "spring", "2024-04-02")
+    assert (p["site"], p["survey"], p["survey_date"], p["plot"]) == ("outline-site", "spring", "2024-04-02", "T2")
     assert p["outline_area"] == pytest.approx(3.0) and p["perimeter"] == pytest.approx(12.0) and p["units"] == "m"
     row = list(_csv.DictReader(_io.StringIO(client.get(f"{API}/exports/colonies.csv", params={"survey_id": sid},
                                                        headers=ar).text)))[0]
     assert row["site"] == "outline-site" and row["survey_date"] == "2024-04-02" and float(row["perimeter"]) == 12.0
+    assert row["plot"] == "T2"
     page = client.get(f"{API}/colonies", params={"survey_id": sid}, headers=ar).json()["items"][0]
     assert page["outline"]["coordinates"][0][1] == [2.0, 0.0] and page["outline_area"] == pytest.approx(3.0)
