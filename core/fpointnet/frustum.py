@@ -31,7 +31,7 @@ FRAME_DEFINITION: dict = {
     "x": "horizontal component of the undistorted ray through the 2D box centre; "
          "the camera x axis made horizontal when that ray is vertical",
     "y": "up cross x",
-    "origin": "camera centre",
+    "origin": "camera centre (with a rolling shutter, the centre at the box centre's row)",
     "heading": "about +z, world heading minus the frame azimuth",
 }
 # Below this horizontal length the box-centre ray counts as vertical (its azimuth is noise).
@@ -79,11 +79,21 @@ def project_cloud(camera: Camera, points: np.ndarray, pad: float = 0.0) -> Image
 def frustum_frames(camera: Camera, centers_px: np.ndarray, up: np.ndarray = UP) -> np.ndarray:
     """World-to-frustum rotations for boxes centred at centers_px (K, 2) -> (K, 3, 3), rows = x, y, z axes.
 
-    The origin of every frame is camera.center.
+    The origin of each frame is the origin of the box centre's pixel ray (`frustum_poses`).
+    """
+    return frustum_poses(camera, centers_px, up)[0]
+
+
+def frustum_poses(camera: Camera, centers_px: np.ndarray, up: np.ndarray = UP) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-frustum rotations (K, 3, 3) (rows = x, y, z axes) and frame origins (K, 3) world, for boxes
+    centred at centers_px (K, 2).
+
+    The origin is where the box centre's pixel ray starts: the camera centre, or with a rolling shutter the
+    centre at the box centre's row (so the centre ray lies in the frame's x-z plane).
     """
     centers_px = np.asarray(centers_px, dtype=np.float64).reshape(-1, 2)
     up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
-    _, d = camera.pixel_rays(centers_px)
+    origins, d = camera.pixel_rays(centers_px)
     # Fallback azimuth: the camera's x axis made horizontal (defined for any camera not looking sideways
     # with x vertical; then use its y axis).
     cam_x = camera.rotation[:, 0] - np.dot(camera.rotation[:, 0], up) * up
@@ -96,7 +106,7 @@ def frustum_frames(camera: Camera, centers_px: np.ndarray, up: np.ndarray = UP) 
     x = np.where(bad[:, None], cam_x, h / np.where(bad, 1.0, n)[:, None])
     y = np.cross(up, x)
     z = np.broadcast_to(up, x.shape)
-    return np.stack([x, y, z], axis=1)
+    return np.stack([x, y, z], axis=1), origins
 
 
 def to_frame(points: np.ndarray, rotation: np.ndarray, origin: np.ndarray) -> np.ndarray:
@@ -193,10 +203,10 @@ class FrustumBuilder:
         if len(boxes) == 0:
             return []
         centers = 0.5 * (boxes[:, :2] + boxes[:, 2:])
-        rots = frustum_frames(camera, centers, self.up)
-        origin = camera.center
+        rots, origins = frustum_poses(camera, centers, self.up)
         out: list[Frustum | None] = []
         for k, box in enumerate(boxes):
+            origin = origins[k]
             idx = projection.index[projection.inside(box)]
             if len(idx) < max(1, min_points):
                 out.append(None)

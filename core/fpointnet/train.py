@@ -24,7 +24,7 @@ import torch
 from core.errors import InputError
 from core.fpointnet.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
 from core.fpointnet.encoding import angle_to_class, size_to_class, wrap_angle
-from core.fpointnet.frustum import (FRAME_DEFINITION, FrustumBuilder, frame_azimuth, frustum_frames,
+from core.fpointnet.frustum import (FRAME_DEFINITION, FrustumBuilder, frame_azimuth, frustum_poses,
                                     jitter_boxes, jitter_envelope, point_label_index, project_cloud, resample,
                                     to_frame)
 from core.fpointnet.losses import BoxTargets, frustum_pointnet_loss
@@ -237,8 +237,8 @@ def sample_frustums(ts: TrainingSet, order: np.ndarray, survey, cfg: TrainConfig
         if len(idx) < cfg.min_points:
             continue
         cam = survey.camera(s.image_id)
-        rot = frustum_frames(cam, 0.5 * (box[None, :2] + box[None, 2:]))[0]
-        origin = cam.center
+        rots, origins = frustum_poses(cam, 0.5 * (box[None, :2] + box[None, 2:]))
+        rot, origin = rots[0], origins[0]
         chosen = idx[resample(len(idx), cfg.n_points, rng)]
         feats = builder.features(chosen, rot, origin)
         seg = (ts.point_colony[chosen] == s.colony_id).astype(np.int64)

@@ -137,9 +137,10 @@ class Renderer:
             g = self._grids[key] = np.ascontiguousarray(d, dtype=np.float64)
         return g
 
-    def shade(self, camera: Camera, face_ids: np.ndarray, dist: np.ndarray, dirs: np.ndarray,
+    def shade(self, origins: np.ndarray, face_ids: np.ndarray, dist: np.ndarray, dirs: np.ndarray,
               out: np.ndarray | None = None) -> np.ndarray:
-        """Linear RGB (N, 3) float32 for rays with hit face ids (N,) int (-1 miss), distances (N,), unit
+        """Linear RGB (N, 3) float32 for rays from origins ((3,) or (N, 3) world: a rolling-shutter camera's
+        rays start at the centre of their row) with hit face ids (N,) int (-1 miss), distances (N,), unit
         directions (N, 3) (float32 or float64); written into `out` (N, 3) float32 when given.
 
         Works channel-planar ((k, N) float32 rows): numpy is slow on (N, 3) arrays with a 3-long inner loop.
@@ -149,7 +150,7 @@ class Renderer:
         t = dist.astype(np.float32)  # a copy: misses are zeroed below
         if any_miss:
             t[miss] = 0.0
-        c = camera.center.astype(np.float32)
+        c = np.asarray(origins, dtype=np.float32).T  # (3,) or (3, n): either adds per row below
         d = dirs.T.astype(np.float32)  # (3, n)
         px, py, pz = d * t[None, :]
         px += c[0]
@@ -209,7 +210,7 @@ class Renderer:
         def block(s: int) -> None:
             e = min(s + _BLOCK, h * w)
             out = lin[s:e]
-            self.shade(camera, fid[s:e], t[s:e], d[s:e], out=out)
+            self.shade(o if o.ndim == 1 else o[s:e], fid[s:e], t[s:e], d[s:e], out=out)
             out *= vig[s:e, None]
 
         starts = range(0, h * w, _BLOCK)
