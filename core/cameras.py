@@ -39,6 +39,8 @@ from functools import cached_property
 
 import numpy as np
 
+from core import shutter_rows
+
 # Newton undistortion stops when the pixel residual is below this (the contract is 1e-6 px).
 _UNDISTORT_TOL_PX = 1e-9
 _UNDISTORT_MAX_ITER = 60
@@ -270,8 +272,13 @@ class Intrinsics:
         return float(r[decreasing[0]] ** 2) if decreasing.size else float(r[-1] ** 2)
 
 
-# Points per block in Camera.project.
+# Points per block in Camera.project, global and rolling shutter (measured best on a 2-core Xeon with
+# bench/raycast.py: 2^16 and 2^14).
 _PROJECT_BLOCK = 1 << 16
+_ROLLING_BLOCK = 1 << 14
+# Rodrigues turns of at most this angle use the Taylor series of sin and 1 - cos (exact in float64 to
+# the last bit there, and several times cheaper than numpy's float64 sin and cos).
+_SERIES_MAX_ANGLE = 0.1
 # Rolling-shutter projection: fixed-point then secant steps on the row until it moves less than this.
 _SHUTTER_TOL_PX = 1e-9
 _SHUTTER_MAX_ITER = 30
@@ -326,11 +333,24 @@ class RollingShutter:
             return x.copy(), y.copy(), z.copy()
         a = np.asarray(power, dtype=np.float64) * self._angle
         kx, ky, kz = self._axis
-        c, s = np.cos(a), np.sin(a)
-        along = (kx * x + ky * y + kz * z) * (1.0 - c)
+        s, g = _sin_versin(a)
+        c = 1.0 - g
+        along = (kx * x + ky * y + kz * z) * g
         return (x * c + (ky * z - kz * y) * s + kx * along,
                 y * c + (kz * x - kx * z) * s + ky * along,
                 z * c + (kx * y - ky * x) * s + kz * along)
+
+
+def _sin_versin(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """sin(a) and 1 - cos(a), a (N,) float64 radians: Taylor series up to a^11 / a^12 when every |a| is
+    at most _SERIES_MAX_ANGLE (remainders below 3e-18 relative), numpy's sin and cos otherwise."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.size == 0 or not np.abs(a).max() <= _SERIES_MAX_ANGLE:  # NaN takes numpy's path too
+        return np.sin(a), 1.0 - np.cos(a)
+    a2 = a * a
+    s = a * (1.0 + a2 * (-1 / 6 + a2 * (1 / 120 + a2 * (-1 / 5040 + a2 * (1 / 362880 - a2 / 39916800)))))
+    g = a2 * (0.5 + a2 * (-1 / 24 + a2 * (1 / 720 + a2 * (-1 / 40320 + a2 * (1 / 3628800 - a2 / 479001600)))))
+    return s, g
 
 
 @dataclass(frozen=True, eq=False)
@@ -394,20 +414,31 @@ class Camera:
         the row is solved for (the row whose pose images the point on that row, to 1e-9 px).
         """
         pc = self.world_to_camera(points_world)
-        if len(pc) <= _PROJECT_BLOCK:
+        # The rolling-shutter solve has several times the temporaries: smaller blocks keep them in cache.
+        block = _PROJECT_BLOCK if self.rolling_shutter is None else _ROLLING_BLOCK
+        if len(pc) <= block:
             return self._project_camera_frame(pc)
         # Blocks keep the many temporaries in cache (whole-array temporaries cost page faults on a busy
         # machine); element-wise arithmetic gives the same values either way.
         out = np.empty((len(pc), 2))
-        for start in range(0, len(pc), _PROJECT_BLOCK):
-            out[start:start + _PROJECT_BLOCK] = self._project_camera_frame(pc[start:start + _PROJECT_BLOCK])
+        for start in range(0, len(pc), block):
+            out[start:start + block] = self._project_camera_frame(pc[start:start + block])
         return out
 
     def _project_camera_frame(self, pc: np.ndarray) -> np.ndarray:
-        out = self._camera_frame_to_pixels(pc)
         if self.rolling_shutter is None or self.rolling_shutter.is_zero():
-            return out
-        return self._project_rolling(pc, out)
+            return self._camera_frame_to_pixels(pc)
+        if not shutter_rows.handles(self.intrinsics):
+            return self._project_rolling(pc, self._camera_frame_to_pixels(pc))
+        # The fast solve (core/shutter_rows.py); the points it cannot certify to 1e-9 px take the general one.
+        X, Y, Z = (np.ascontiguousarray(pc[:, i]) for i in range(3))
+        u, v, bad = shutter_rows.solve_rows(self, X, Y, Z)
+        out = np.empty((len(pc), 2))
+        out[:, 0], out[:, 1] = u, v
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            out[idx] = self._project_rolling(pc[idx], self._camera_frame_to_pixels(pc[idx]))
+        return out
 
     def _camera_frame_to_pixels(self, pc: np.ndarray) -> np.ndarray:
         xn, yn, valid = self.intrinsics.normalise(pc)
