@@ -277,8 +277,9 @@ class Intrinsics:
 _PROJECT_BLOCK = 1 << 16
 _ROLLING_BLOCK = 1 << 14
 # Rodrigues turns of at most this angle use the Taylor series of sin and 1 - cos (exact in float64 to
-# the last bit there, and several times cheaper than numpy's float64 sin and cos).
-_SERIES_MAX_ANGLE = 0.1
+# the last bit there, and several times cheaper than numpy's float64 sin and cos). A quarter radian
+# covers the rows a perspective lens images for readouts of up to ~3 degrees.
+_SERIES_MAX_ANGLE = 0.25
 # Rolling-shutter projection: fixed-point then secant steps on the row until it moves less than this.
 _SHUTTER_TOL_PX = 1e-9
 _SHUTTER_MAX_ITER = 30
@@ -334,22 +335,40 @@ class RollingShutter:
         a = np.asarray(power, dtype=np.float64) * self._angle
         kx, ky, kz = self._axis
         s, g = _sin_versin(a)
-        c = 1.0 - g
-        along = (kx * x + ky * y + kz * z) * g
-        return (x * c + (ky * z - kz * y) * s + kx * along,
-                y * c + (kz * x - kx * z) * s + ky * along,
-                z * c + (kx * y - ky * x) * s + kz * along)
+        # Rodrigues, x c + (k x v) s + k (k . v)(1 - c), written in place (half the memory traffic).
+        along = kx * x
+        along += ky * y
+        along += kz * z
+        along *= g
+        c = np.subtract(1.0, g, out=g)
+        out = []
+        for v, cross, k in ((x, ky * z - kz * y, kx), (y, kz * x - kx * z, ky), (z, kx * y - ky * x, kz)):
+            cross *= s
+            cross += v * c
+            cross += k * along
+            out.append(cross)
+        return out[0], out[1], out[2]
 
 
 def _sin_versin(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """sin(a) and 1 - cos(a), a (N,) float64 radians: Taylor series up to a^11 / a^12 when every |a| is
-    at most _SERIES_MAX_ANGLE (remainders below 3e-18 relative), numpy's sin and cos otherwise."""
+    """sin(a) and 1 - cos(a), a (N,) float64 radians: Taylor series up to a^13 / a^14 when every finite
+    |a| is at most _SERIES_MAX_ANGLE (remainders below 3e-21 relative), numpy's sin and cos otherwise."""
     a = np.asarray(a, dtype=np.float64)
-    if a.size == 0 or not np.abs(a).max() <= _SERIES_MAX_ANGLE:  # NaN takes numpy's path too
+    absa = np.abs(a)
+    if a.size == 0 or not np.max(absa, initial=0.0, where=~np.isnan(a)) <= _SERIES_MAX_ANGLE:
         return np.sin(a), 1.0 - np.cos(a)
-    a2 = a * a
-    s = a * (1.0 + a2 * (-1 / 6 + a2 * (1 / 120 + a2 * (-1 / 5040 + a2 * (1 / 362880 - a2 / 39916800)))))
-    g = a2 * (0.5 + a2 * (-1 / 24 + a2 * (1 / 720 + a2 * (-1 / 40320 + a2 * (1 / 3628800 - a2 / 479001600)))))
+    a2 = np.multiply(a, a, out=absa)
+    s, g = a2 * (1 / 6227020800), a2 * (1 / 87178291200)  # Horner in a^2, in place
+    for cs, cg in ((-1 / 39916800, -1 / 479001600), (1 / 362880, 1 / 3628800), (-1 / 5040, -1 / 40320),
+                   (1 / 120, 1 / 720), (-1 / 6, -1 / 24)):
+        s += cs
+        s *= a2
+        g += cg
+        g *= a2
+    s += 1.0
+    s *= a
+    g += 0.5
+    g *= a2
     return s, g
 
 
@@ -436,8 +455,13 @@ class Camera:
         out = np.empty((len(pc), 2))
         out[:, 0], out[:, 1] = u, v
         if bad.any():
+            # Points the middle row does not image stay NaN, as in the general solve (it starts there).
             idx = np.flatnonzero(bad)
-            out[idx] = self._project_rolling(pc[idx], self._camera_frame_to_pixels(pc[idx]))
+            px0 = self._camera_frame_to_pixels(pc[idx])
+            seen = np.isfinite(px0[:, 1])
+            idx, px0 = idx[seen], px0[seen]
+            if len(idx):
+                out[idx] = self._project_rolling(pc[idx], px0)
         return out
 
     def _camera_frame_to_pixels(self, pc: np.ndarray) -> np.ndarray:
@@ -454,8 +478,11 @@ class Camera:
     def _rolling_pixels(self, X, Y, Z, sigma) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (u, v), each (N,), of middle-row camera-frame points (X, Y, Z) seen from row poses sigma."""
         rs, intr = self.rolling_shutter, self.intrinsics
-        tx, ty, tz = rs.translation
-        x, y, z = rs.rotate_xyz(X - sigma * tx, Y - sigma * ty, Z - sigma * tz, sigma)
+        x, y, z = (sigma * -t for t in rs.translation)
+        x += X
+        y += Y
+        z += Z
+        x, y, z = rs.rotate_xyz(x, y, z, sigma)
         xn, yn, valid = intr.normalise_xyz(x, y, z)
         with np.errstate(invalid="ignore", over="ignore"):
             xd, yd = intr.distortion.apply(xn, yn)

@@ -34,108 +34,219 @@ def handles(intrinsics) -> bool:
             and not (d.d1 or d.d2 or d.d3 or d.p3 or d.p4 or d.sx1 or d.sy1))
 
 
-def _y_jacobian(x, y, xy, y2, r2, radial, k1, k2, k3, k4, p1, p2, with_dradial=False):
-    """d yd / dx (which is also d xd / dy) and d yd / dy of the distortion at (x, y), float32 (N,) each."""
-    if k4:
-        dradial = k1 + r2 * (2 * k2 + r2 * (3 * k3 + r2 * (4 * k4)))
-    else:
-        dradial = k1 + r2 * (2 * k2 + r2 * (3 * k3))
-    cross = 2 * xy * dradial + 2 * (p1 * x + p2 * y)
-    dyy = radial + 2 * y2 * dradial + 6 * p1 * y + 2 * p2 * x
-    return (cross, dyy, dradial) if with_dradial else (cross, dyy)
+class _Lens32:
+    """The frame model's distortion in float32, written in place (half the temporaries of the float64
+    expressions in core/cameras.py: the row solve's cost is mostly memory traffic)."""
+
+    def __init__(self, intr) -> None:
+        d, f32 = intr.distortion, np.float32
+        self.k1, self.k2, self.k3, self.k4, self.p1, self.p2 = (f32(v) for v in (d.k1, d.k2, d.k3, d.k4, d.p1, d.p2))
+        self.fx, self.fy, self.cx, self.cy, self.sk = (f32(v) for v in (intr.fx, intr.fy, intr.cx, intr.cy, intr.skew))
+
+    def pixels(self, x, y, jacobian: bool = False):
+        """Undistorted normalised x, y (N,) float32 -> u, v (N,) and, with `jacobian`, (radial, xy, x2, y2,
+        d radial / d r2) for `derivatives`."""
+        xy, x2, y2 = x * y, x * x, y * y
+        r2 = x2 + y2
+        rad = r2 * (self.k4 if self.k4 else self.k3)
+        if self.k4:
+            rad += self.k3
+            rad *= r2
+        rad += self.k2
+        rad *= r2
+        rad += self.k1
+        rad *= r2
+        rad += 1
+        t = y2 * 2
+        t += r2
+        t *= self.p1
+        t += (2 * self.p2) * xy
+        yd = y * rad
+        yd += t
+        t = x2 * 2
+        t += r2
+        t *= self.p2
+        t += (2 * self.p1) * xy
+        xd = x * rad
+        xd += t
+        u = xd * self.fx
+        u += self.sk * yd
+        u += self.cx
+        yd *= self.fy
+        yd += self.cy
+        if not jacobian:
+            return u, yd
+        dr = r2 * (4 * self.k4) if self.k4 else None
+        if dr is None:
+            dr = r2 * (3 * self.k3)
+        else:
+            dr += 3 * self.k3
+            dr *= r2
+        dr += 2 * self.k2
+        dr *= r2
+        dr += self.k1
+        return u, yd, (x, y, rad, xy, x2, y2, dr)
+
+    def derivatives(self, parts, dx, dy):
+        """d u / ds, d v / ds (N,) float32 from d x / ds, d y / ds and `pixels`' parts (the distortion's
+        Jacobian; d xd / dy = d yd / dx for this model)."""
+        x, y, rad, xy, x2, y2, dr = parts
+        cross = xy * dr
+        cross *= 2
+        cross += (2 * self.p1) * x
+        cross += (2 * self.p2) * y
+        dyd = y2 * dr
+        dyd *= 2
+        dyd += rad
+        dyd += (6 * self.p1) * y
+        dyd += (2 * self.p2) * x
+        dyd *= dy
+        dyd += cross * dx
+        dxd = x2 * dr
+        dxd *= 2
+        dxd += rad
+        dxd += (2 * self.p1) * y
+        dxd += (6 * self.p2) * x
+        dxd *= dx
+        dxd += cross * dy
+        dxd *= self.fx
+        dxd += self.sk * dyd
+        dyd *= self.fy
+        return dxd, dyd
 
 
-def solve_rows(camera, X: np.ndarray, Y: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def solve_rows(camera, X: np.ndarray, Y: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pixels (u, v), each (N,) float64, of middle-row camera-frame points X, Y, Z (N,) float64, and a
     (N,) bool of the points this solve could not certify (their pixels are NaN; `Camera` solves them
     the general way). NaN also where the point is not imaged (behind, outside the lens's field)."""
-    intr, rs = camera.intrinsics, camera.rolling_shutter
+    rs = camera.rolling_shutter
     half = 0.5 * camera.height
-    d = intr.distortion
     f32 = np.float32
-    k1, k2, k3, k4, p1, p2 = (f32(v) for v in (d.k1, d.k2, d.k3, d.k4, d.p1, d.p2))
-    fx, fy, cx, cy, sk = (f32(v) for v in (intr.fx, intr.fy, intr.cx, intr.cy, intr.skew))
+    lens = _Lens32(camera.intrinsics)
     kx, ky, kz = (f32(v) for v in rs._axis)
     th = f32(rs._angle)
     wx, wy, wz = th * kx, th * ky, th * kz
     tx, ty, tz = (f32(v) for v in rs.translation)
-    kt = np.cross(rs._axis, rs.translation).astype(f32)
+    ktx, kty, ktz = np.cross(rs._axis, rs.translation).astype(f32)
     ktk = f32(np.dot(rs._axis, rs.translation))
     h32, ih = f32(half), f32(1.0 / half)
 
-    def radial_of(r2):
-        if d.k4:
-            return 1 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
-        return 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         X32, Y32, Z32 = X.astype(f32), Y.astype(f32), Z.astype(f32)
-        # -- step 0, the middle row: exact projection in float32, a cheap slope ---------------------------
-        iz = 1 / Z32
+        # -- step 0, the middle row: exact in float32, Newton without trigonometry (R_rs^0 = I) ---------
+        iz = np.divide(1, Z32)
         x, y = X32 * iz, Y32 * iz
-        xy = x * y
-        x2, y2 = x * x, y * y
-        r2 = x2 + y2
-        radial = radial_of(r2)
-        yd = y * radial + (p1 * (r2 + 2 * y2) + 2 * p2 * xy)
-        xd = x * radial + (2 * p1 * xy + p2 * (r2 + 2 * x2))
-        u0 = cx + fx * xd + sk * yd
-        v0 = cy + fy * yd
-        # Newton from the middle row: dq/ds = omega x p - t there (no trigonometry), then dv/ds.
-        dqz = (wx * Y32 - wy * X32) - tz
-        dx = ((wy * Z32 - wz * Y32) - tx - x * dqz) * iz
-        dy = ((wz * X32 - wx * Z32) - ty - y * dqz) * iz
-        cross, dyy = _y_jacobian(x, y, xy, y2, r2, radial, k1, k2, k3, k4, p1, p2)
-        s1 = -((v0 - h32) * ih) / (fy * (cross * dx + dyy * dy) * ih - 1)
-        # -- step 1: the row pose s1, exact derivatives ------------------------------------------------
+        u0, v0, parts = lens.pixels(x, y, jacobian=True)
+        dqz = wx * Y32
+        dqz -= wy * X32
+        dqz -= tz  # dq/ds = omega x p - t at s = 0
+        dx = wy * Z32
+        dx -= wz * Y32
+        dx -= tx
+        dx -= x * dqz
+        dx *= iz
+        dy = wz * X32
+        dy -= wx * Z32
+        dy -= ty
+        dy -= y * dqz
+        dy *= iz
+        _, dv = lens.derivatives(parts, dx, dy)
+        dv *= ih
+        dv -= 1
+        s1 = v0 - h32
+        s1 *= -ih
+        s1 /= dv
+        # -- step 1: the row pose s1, with the exact derivatives of u and v ---------------------------
         a = s1 * th
         c, sn = np.cos(a), np.sin(a)
-        g = 1 - c
-        px, py, pz = X32 - s1 * tx, Y32 - s1 * ty, Z32 - s1 * tz
-        gk = g * (kx * px + ky * py + kz * pz)
-        qx = c * px + sn * (ky * pz - kz * py) + gk * kx
-        qy = c * py + sn * (kz * px - kx * pz) + gk * ky
-        qz = c * pz + sn * (kx * py - ky * px) + gk * kz
-        iz = 1 / qz
+        g = np.subtract(1, c, out=a)
+        px, py, pz = s1 * -tx, s1 * -ty, s1 * -tz
+        px += X32
+        py += Y32
+        pz += Z32
+        gk = kx * px
+        gk += ky * py
+        gk += kz * pz
+        gk *= g
+        qx, qy, qz = ky * pz, kz * px, kx * py
+        qx -= kz * py
+        qy -= kx * pz
+        qz -= ky * px
+        for q, p, k in ((qx, px, kx), (qy, py, ky), (qz, pz, kz)):
+            q *= sn
+            q += c * p
+            q += k * gk
+        iz = np.divide(1, qz, out=gk)
         x, y = qx * iz, qy * iz
-        xy = x * y
-        x2, y2 = x * x, y * y
-        r2 = x2 + y2
-        radial = radial_of(r2)
-        yd = y * radial + (p1 * (r2 + 2 * y2) + 2 * p2 * xy)
-        xd = x * radial + (2 * p1 * xy + p2 * (r2 + 2 * x2))
-        u1 = cx + fx * xd + sk * yd
-        v1 = cy + fy * yd
-        # dq/ds = omega x q - R^s t
-        gt = g * ktk
-        dqx = (wy * qz - wz * qy) - (c * tx + sn * kt[0] + gt * kx)
-        dqy = (wz * qx - wx * qz) - (c * ty + sn * kt[1] + gt * ky)
-        dqz = (wx * qy - wy * qx) - (c * tz + sn * kt[2] + gt * kz)
-        dx = (dqx - x * dqz) * iz
-        dy = (dqy - y * dqz) * iz
-        cross, dyy, dradial = _y_jacobian(x, y, xy, y2, r2, radial, k1, k2, k3, k4, p1, p2, True)
-        dxd = (radial + 2 * x2 * dradial + 2 * p1 * y + 6 * p2 * x) * dx + cross * dy
-        dyd = cross * dx + dyy * dy
-        du1 = fx * dxd + sk * dyd
-        dv1 = fy * dyd
-        slope1 = dv1 * ih - 1
-        s2 = s1 - ((v1 - h32) * ih - s1) / slope1
+        u1, v1, parts = lens.pixels(x, y, jacobian=True)
+        # dq/ds = omega x q - R^s t, R^s t = c t + sin (k x t) + (1 - c)(k . t) k
+        g *= ktk
+        dqz = wx * qy
+        dqz -= wy * qx
+        dqz -= c * tz
+        dqz -= sn * ktz
+        dqz -= g * kz
+        dx = wy * qz
+        dx -= wz * qy
+        dx -= c * tx
+        dx -= sn * ktx
+        dx -= g * kx
+        dx -= x * dqz
+        dx *= iz
+        dy = wz * qx
+        dy -= wx * qz
+        dy -= c * ty
+        dy -= sn * kty
+        dy -= g * ky
+        dy -= y * dqz
+        dy *= iz
+        du1, dv1 = lens.derivatives(parts, dx, dy)
+        slope1 = dv1 * ih
+        slope1 -= 1
+        s2 = v1 - h32
+        s2 *= ih
+        s2 -= s1
+        s2 /= slope1
+        np.subtract(s1, s2, out=s2)
         # -- the exact projection at s2, one tangent step ----------------------------------------------
         s = s2.astype(np.float64)
         u, v = camera._rolling_pixels(X, Y, Z, s)
-        step = ((v - half) * (1.0 / half) - s) / -slope1
-        u += du1 * step
-        v += dv1 * step
+        corr = v - half
+        corr *= 1.0 / half
+        corr -= s
+        corr /= slope1  # minus the step to the row
+        u -= du1 * corr
+        v -= dv1 * corr
         # Error of that step (float32 suffices): the tangent is taken at s1, not at the root (curvature
         # times the distance, the curvature from the Taylor remainder of the float32 pixels at 0 and s1),
         # the tangent's own float32 error, and the same slope error in the step, all times the step.
-        astep = np.abs(step).astype(f32)
-        curv = np.maximum(np.abs(u0 - u1 + du1 * s1), np.abs(v0 - v1 + dv1 * s1))
-        curv *= 2 / np.maximum(s1 * s1, f32(1e-6))
-        drift = np.abs(s2 - s1) + astep
-        speed = np.maximum(np.abs(du1), np.abs(dv1))
-        err = (curv * drift + f32(1e-6) * speed) * astep * (1 + speed * ih / np.abs(slope1))
-        bad = ~((err < _TOL_PX) & (astep < _MAX_STEP) & np.isfinite(u) & np.isfinite(v))
+        astep = np.abs(corr).astype(f32)
+        cu = du1 * s1
+        cu += u0
+        cu -= u1
+        cv = dv1 * s1
+        cv += v0
+        cv -= v1
+        curv = np.maximum(np.abs(cu, out=cu), np.abs(cv, out=cv), out=cu)
+        den = s1 * s1
+        curv /= np.maximum(den, f32(1e-6), out=den)
+        curv *= 2
+        drift = np.subtract(s2, s1, out=s2)
+        np.abs(drift, out=drift)
+        drift += astep
+        speed = np.maximum(np.abs(du1, out=du1), np.abs(dv1, out=dv1), out=du1)
+        err = curv * drift
+        err += f32(1e-6) * speed
+        err *= astep
+        speed *= ih
+        speed /= np.abs(slope1, out=slope1)
+        speed += 1
+        err *= speed
+        ok = err < _TOL_PX
+        ok &= astep < _MAX_STEP
+        ok &= np.isfinite(u)
+        ok &= np.isfinite(v)
+    bad = ~ok
     u[bad] = np.nan
     v[bad] = np.nan
     return u, v, bad
