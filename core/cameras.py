@@ -351,16 +351,14 @@ class RollingShutter:
 
 
 def _sin_versin(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """sin(a) and 1 - cos(a), a (N,) float64 radians: Taylor series up to a^13 / a^14 when every finite
-    |a| is at most _SERIES_MAX_ANGLE (remainders below 3e-21 relative), numpy's sin and cos otherwise."""
+    """sin(a) and 1 - cos(a), a (N,) float64 radians: Taylor series up to a^11 / a^12 where |a| is at
+    most _SERIES_MAX_ANGLE (the first terms left out are below 1e-17 relative there), numpy's sin and
+    cos elsewhere (per element, so a value does not depend on its neighbours)."""
     a = np.asarray(a, dtype=np.float64)
-    absa = np.abs(a)
-    if a.size == 0 or not np.max(absa, initial=0.0, where=~np.isnan(a)) <= _SERIES_MAX_ANGLE:
-        return np.sin(a), 1.0 - np.cos(a)
-    a2 = np.multiply(a, a, out=absa)
-    s, g = a2 * (1 / 6227020800), a2 * (1 / 87178291200)  # Horner in a^2, in place
-    for cs, cg in ((-1 / 39916800, -1 / 479001600), (1 / 362880, 1 / 3628800), (-1 / 5040, -1 / 40320),
-                   (1 / 120, 1 / 720), (-1 / 6, -1 / 24)):
+    big = np.abs(a) > _SERIES_MAX_ANGLE  # NaN stays in the series: NaN either way
+    a2 = a * a
+    s, g = a2 * (-1 / 39916800), a2 * (-1 / 479001600)  # Horner in a^2, in place
+    for cs, cg in ((1 / 362880, 1 / 3628800), (-1 / 5040, -1 / 40320), (1 / 120, 1 / 720), (-1 / 6, -1 / 24)):
         s += cs
         s *= a2
         g += cg
@@ -369,6 +367,9 @@ def _sin_versin(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     s *= a
     g += 0.5
     g *= a2
+    if big.any():
+        s[big] = np.sin(a[big])
+        g[big] = 1.0 - np.cos(a[big])
     return s, g
 
 

@@ -26,6 +26,8 @@ import numpy as np
 _TOL_PX = 2.5e-10
 # The float32 steps must have left the row this close; larger steps mean a motion too fast for two steps.
 _MAX_STEP = 1e-5
+# Float32 steps (each with its exact check) before the rest goes to the general solve.
+_PASSES = 3
 
 
 def handles(intrinsics) -> bool:
@@ -115,138 +117,186 @@ class _Lens32:
         return dxd, dyd
 
 
+class _Motion32:
+    """The readout motion's constants in float32."""
+
+    def __init__(self, rs) -> None:
+        f32 = np.float32
+        self.k = tuple(f32(v) for v in rs._axis)
+        self.th = f32(rs._angle)
+        self.w = tuple(self.th * k for k in self.k)  # omega = angle * axis
+        self.t = tuple(f32(v) for v in rs.translation)
+        self.kt = tuple(np.cross(rs._axis, rs.translation).astype(f32))
+        self.ktk = f32(np.dot(rs._axis, rs.translation))
+
+
+def _step0(lens: _Lens32, m: _Motion32, X, Y, Z, h32, ih):
+    """The middle row in float32: pixels (u0, v0) and the Newton step from s = 0 (no trigonometry:
+    R_rs^0 = I, dq/ds = omega x p - t) -> u0, v0, s1, each (N,) float32."""
+    (wx, wy, wz), (tx, ty, tz) = m.w, m.t
+    iz = np.divide(1, Z)
+    x, y = X * iz, Y * iz
+    u0, v0, parts = lens.pixels(x, y, jacobian=True)
+    dqz = wx * Y
+    dqz -= wy * X
+    dqz -= tz
+    dx = wy * Z
+    dx -= wz * Y
+    dx -= tx
+    dx -= x * dqz
+    dx *= iz
+    dy = wz * X
+    dy -= wx * Z
+    dy -= ty
+    dy -= y * dqz
+    dy *= iz
+    _, dv = lens.derivatives(parts, dx, dy)
+    dv *= ih
+    dv -= 1
+    s1 = v0 - h32
+    s1 *= -ih
+    s1 /= dv
+    return u0, v0, s1
+
+
+def _step(lens: _Lens32, m: _Motion32, X, Y, Z, s, h32, ih):
+    """A Newton step in float32 from the row pose s (N,): the pixels there, their derivatives along s and
+    the next s -> u, v, du, dv, slope (d residual / ds), s_next, each (N,) float32."""
+    (kx, ky, kz), (wx, wy, wz), (tx, ty, tz), (ktx, kty, ktz) = m.k, m.w, m.t, m.kt
+    a = s * m.th
+    c, sn = np.cos(a), np.sin(a)
+    g = np.subtract(1, c, out=a)
+    px, py, pz = s * -tx, s * -ty, s * -tz
+    px += X
+    py += Y
+    pz += Z
+    gk = kx * px
+    gk += ky * py
+    gk += kz * pz
+    gk *= g
+    qx, qy, qz = ky * pz, kz * px, kx * py  # q = R^s (p - s t), Rodrigues
+    qx -= kz * py
+    qy -= kx * pz
+    qz -= ky * px
+    for q, p, k in ((qx, px, kx), (qy, py, ky), (qz, pz, kz)):
+        q *= sn
+        q += c * p
+        q += k * gk
+    iz = np.divide(1, qz, out=gk)
+    x, y = qx * iz, qy * iz
+    u, v, parts = lens.pixels(x, y, jacobian=True)
+    # dq/ds = omega x q - R^s t, R^s t = c t + sin (k x t) + (1 - c)(k . t) k
+    g *= m.ktk
+    dqz = wx * qy
+    dqz -= wy * qx
+    dqz -= c * tz
+    dqz -= sn * ktz
+    dqz -= g * kz
+    dx = wy * qz
+    dx -= wz * qy
+    dx -= c * tx
+    dx -= sn * ktx
+    dx -= g * kx
+    dx -= x * dqz
+    dx *= iz
+    dy = wz * qx
+    dy -= wx * qz
+    dy -= c * ty
+    dy -= sn * kty
+    dy -= g * ky
+    dy -= y * dqz
+    dy *= iz
+    du, dv = lens.derivatives(parts, dx, dy)
+    slope = dv * ih
+    slope -= 1
+    s_next = v - h32
+    s_next *= ih
+    s_next -= s
+    s_next /= slope
+    np.subtract(s, s_next, out=s_next)
+    return u, v, du, dv, slope, s_next
+
+
+def _certify(camera, X, Y, Z, base, s, step, ih):
+    """The exact float64 projection at the float32 step's s_next and one tangent step along (du, dv).
+
+    base: (s_b, u_b, v_b) float32, pixels at an earlier row pose (for the curvature); s: the row pose
+    the step was taken at; step: `_step`'s output. -> u, v (N,) float64, ok (N,) bool where the error
+    estimate is within _TOL_PX (u, v are not to be used elsewhere).
+    """
+    s_b, u_b, v_b = base
+    u1, v1, du1, dv1, slope1, s2 = step
+    half = 0.5 * camera.height
+    s64 = s2.astype(np.float64)
+    u, v = camera._rolling_pixels(X, Y, Z, s64)
+    corr = v - half
+    corr *= 1.0 / half
+    corr -= s64
+    corr /= slope1  # minus the step to the row
+    u -= du1 * corr
+    v -= dv1 * corr
+    # Error of that step (float32 suffices): the tangent is taken at s, not at the root (curvature
+    # times the distance; the curvature from the Taylor remainder of the float32 pixels at s_b),
+    # the tangent's own float32 error, and the same slope error in the step, all times the step.
+    astep = np.abs(corr).astype(np.float32)
+    h = s_b - s
+    cu = du1 * h
+    cu -= u_b
+    cu += u1
+    cv = dv1 * h
+    cv -= v_b
+    cv += v1
+    curv = np.maximum(np.abs(cu, out=cu), np.abs(cv, out=cv), out=cu)
+    h *= h
+    curv /= np.maximum(h, np.float32(1e-6), out=h)
+    curv *= 2
+    drift = s2 - s
+    np.abs(drift, out=drift)
+    drift += astep
+    speed = np.maximum(np.abs(du1), np.abs(dv1))
+    err = curv * drift
+    err += np.float32(1e-6) * speed
+    err *= astep
+    speed *= ih
+    speed /= np.abs(slope1)
+    speed += 1
+    err *= speed
+    # A point not imaged at s_next has NaN there, hence a NaN error: the comparison is False.
+    ok = err < _TOL_PX
+    ok &= astep < _MAX_STEP
+    return u, v, ok
+
+
 def solve_rows(camera, X: np.ndarray, Y: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pixels (u, v), each (N,) float64, of middle-row camera-frame points X, Y, Z (N,) float64, and a
     (N,) bool of the points this solve could not certify (their pixels are NaN; `Camera` solves them
-    the general way). NaN also where the point is not imaged (behind, outside the lens's field)."""
-    rs = camera.rolling_shutter
-    half = 0.5 * camera.height
-    f32 = np.float32
-    lens = _Lens32(camera.intrinsics)
-    kx, ky, kz = (f32(v) for v in rs._axis)
-    th = f32(rs._angle)
-    wx, wy, wz = th * kx, th * ky, th * kz
-    tx, ty, tz = (f32(v) for v in rs.translation)
-    ktx, kty, ktz = np.cross(rs._axis, rs.translation).astype(f32)
-    ktk = f32(np.dot(rs._axis, rs.translation))
-    h32, ih = f32(half), f32(1.0 / half)
+    the general way). NaN also where the point is not imaged (behind, outside the lens's field).
 
+    Points far outside the image (rows well beyond the sensor, |sigma| of several) may need more than
+    one float32 step from where the first left them: up to _PASSES steps, each on what is left.
+    """
+    lens, m = _Lens32(camera.intrinsics), _Motion32(camera.rolling_shutter)
+    half = 0.5 * camera.height
+    h32, ih = np.float32(half), np.float32(1.0 / half)
+    n = len(X)
+    u_out, v_out = np.full(n, np.nan), np.full(n, np.nan)
+    bad = np.ones(n, dtype=bool)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        X32, Y32, Z32 = X.astype(f32), Y.astype(f32), Z.astype(f32)
-        # -- step 0, the middle row: exact in float32, Newton without trigonometry (R_rs^0 = I) ---------
-        iz = np.divide(1, Z32)
-        x, y = X32 * iz, Y32 * iz
-        u0, v0, parts = lens.pixels(x, y, jacobian=True)
-        dqz = wx * Y32
-        dqz -= wy * X32
-        dqz -= tz  # dq/ds = omega x p - t at s = 0
-        dx = wy * Z32
-        dx -= wz * Y32
-        dx -= tx
-        dx -= x * dqz
-        dx *= iz
-        dy = wz * X32
-        dy -= wx * Z32
-        dy -= ty
-        dy -= y * dqz
-        dy *= iz
-        _, dv = lens.derivatives(parts, dx, dy)
-        dv *= ih
-        dv -= 1
-        s1 = v0 - h32
-        s1 *= -ih
-        s1 /= dv
-        # -- step 1: the row pose s1, with the exact derivatives of u and v ---------------------------
-        a = s1 * th
-        c, sn = np.cos(a), np.sin(a)
-        g = np.subtract(1, c, out=a)
-        px, py, pz = s1 * -tx, s1 * -ty, s1 * -tz
-        px += X32
-        py += Y32
-        pz += Z32
-        gk = kx * px
-        gk += ky * py
-        gk += kz * pz
-        gk *= g
-        qx, qy, qz = ky * pz, kz * px, kx * py
-        qx -= kz * py
-        qy -= kx * pz
-        qz -= ky * px
-        for q, p, k in ((qx, px, kx), (qy, py, ky), (qz, pz, kz)):
-            q *= sn
-            q += c * p
-            q += k * gk
-        iz = np.divide(1, qz, out=gk)
-        x, y = qx * iz, qy * iz
-        u1, v1, parts = lens.pixels(x, y, jacobian=True)
-        # dq/ds = omega x q - R^s t, R^s t = c t + sin (k x t) + (1 - c)(k . t) k
-        g *= ktk
-        dqz = wx * qy
-        dqz -= wy * qx
-        dqz -= c * tz
-        dqz -= sn * ktz
-        dqz -= g * kz
-        dx = wy * qz
-        dx -= wz * qy
-        dx -= c * tx
-        dx -= sn * ktx
-        dx -= g * kx
-        dx -= x * dqz
-        dx *= iz
-        dy = wz * qx
-        dy -= wx * qz
-        dy -= c * ty
-        dy -= sn * kty
-        dy -= g * ky
-        dy -= y * dqz
-        dy *= iz
-        du1, dv1 = lens.derivatives(parts, dx, dy)
-        slope1 = dv1 * ih
-        slope1 -= 1
-        s2 = v1 - h32
-        s2 *= ih
-        s2 -= s1
-        s2 /= slope1
-        np.subtract(s1, s2, out=s2)
-        # -- the exact projection at s2, one tangent step ----------------------------------------------
-        s = s2.astype(np.float64)
-        u, v = camera._rolling_pixels(X, Y, Z, s)
-        corr = v - half
-        corr *= 1.0 / half
-        corr -= s
-        corr /= slope1  # minus the step to the row
-        u -= du1 * corr
-        v -= dv1 * corr
-        # Error of that step (float32 suffices): the tangent is taken at s1, not at the root (curvature
-        # times the distance, the curvature from the Taylor remainder of the float32 pixels at 0 and s1),
-        # the tangent's own float32 error, and the same slope error in the step, all times the step.
-        astep = np.abs(corr).astype(f32)
-        cu = du1 * s1
-        cu += u0
-        cu -= u1
-        cv = dv1 * s1
-        cv += v0
-        cv -= v1
-        curv = np.maximum(np.abs(cu, out=cu), np.abs(cv, out=cv), out=cu)
-        den = s1 * s1
-        curv /= np.maximum(den, f32(1e-6), out=den)
-        curv *= 2
-        drift = np.subtract(s2, s1, out=s2)
-        np.abs(drift, out=drift)
-        drift += astep
-        speed = np.maximum(np.abs(du1, out=du1), np.abs(dv1, out=dv1), out=du1)
-        err = curv * drift
-        err += f32(1e-6) * speed
-        err *= astep
-        speed *= ih
-        speed /= np.abs(slope1, out=slope1)
-        speed += 1
-        err *= speed
-        ok = err < _TOL_PX
-        ok &= astep < _MAX_STEP
-        ok &= np.isfinite(u)
-        ok &= np.isfinite(v)
-    bad = ~ok
-    u[bad] = np.nan
-    v[bad] = np.nan
-    return u, v, bad
+        X32, Y32, Z32 = X.astype(np.float32), Y.astype(np.float32), Z.astype(np.float32)
+        u0, v0, s = _step0(lens, m, X32, Y32, Z32, h32, ih)
+        base = (np.zeros_like(s), u0, v0)
+        idx = None  # all points on the first pass (no gathers), then the indices still uncertified
+        for _ in range(_PASSES):
+            args = (X, Y, Z, X32, Y32, Z32) if idx is None else (X[idx], Y[idx], Z[idx], X32[idx], Y32[idx], Z32[idx])
+            st = _step(lens, m, *args[3:], s, h32, ih)
+            u, v, ok = _certify(camera, *args[:3], base, s, st, ih)
+            where = np.flatnonzero(ok) if idx is None else idx[ok]
+            u_out[where], v_out[where] = u[ok], v[ok]
+            bad[where] = False
+            keep = np.flatnonzero(~ok & np.isfinite(st[5]))
+            if keep.size == 0:
+                break
+            idx = keep if idx is None else idx[keep]
+            base = (s[keep], st[0][keep], st[1][keep])
+            s = st[5][keep]
+    return u_out, v_out, bad
