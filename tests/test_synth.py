@@ -82,7 +82,10 @@ def test_cameras_round_trip(tiny):
 
 def test_boxes_equal_visible_extent(survey, tiny):
     """Re-render the instance map from the written mesh and cameras: every box is its colony's extent."""
-    out, _ = tiny
+    check_boxes_equal_visible_extent(survey)
+
+
+def check_boxes_equal_visible_extent(survey) -> None:
     colony = np.append(survey.truth.face_colony, -1)
     caster = RayCaster(survey.mesh)
     anns = survey.annotations.annotations
@@ -104,6 +107,11 @@ def test_boxes_equal_visible_extent(survey, tiny):
 
 
 def test_visible_truth_facets_inside_boxes(survey):
+    check_visible_truth_facets_inside_boxes(survey)
+
+
+def check_visible_truth_facets_inside_boxes(survey) -> None:
+    """Visible truth facets project (`Camera.project`) into their colony's box in every image."""
     mesh, truth = survey.mesh, survey.truth
     caster = survey.caster
     cents = mesh.face_centroids

@@ -48,6 +48,11 @@ class SynthConfig:
     overhang_fill: float = 0.6                        # hidden substrate under a colony raised by this share of the gap
     oblique_deg: float = 35.0                         # one strip per plot looking this far sideways (0: none)
     view_step: int = 1                                # pixel step of the visibility renders (2 misses thin rods)
+    # -- rolling shutter (docs/synth.md); off by default, and then absent from truth/synth.json ----------
+    rolling_shutter: bool = False                     # render row by row from a moving camera, write <rolling_shutter>
+    readout_ms: float = 20.0                          # first row to last row
+    swim_speed: float = 0.4                           # m/s along the line (horizontal image-top direction)
+    turn_rate_deg: float = 8.0                        # std of each axis of the camera's angular velocity (deg/s)
     # -- detector look-alikes --------------------------------------------------------------------------
     distractor_density: float = 0.2                   # non-colony patches per m^2 a detector may mistake for coral
     train_fraction: float = 0.82                      # "portions" split: first share of each plot (by x) trains
@@ -63,7 +68,14 @@ class SynthConfig:
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if not self.rolling_shutter:  # surveys without it keep the bytes they had before the option existed
+            for k in _ROLLING_SHUTTER_FIELDS:
+                d.pop(k)
+        return d
+
+
+_ROLLING_SHUTTER_FIELDS = ("rolling_shutter", "readout_ms", "swim_speed", "turn_rate_deg")
 
 
 

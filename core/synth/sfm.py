@@ -78,3 +78,17 @@ def plot_scale(points: np.ndarray, plot_bounds: list, scales: np.ndarray) -> np.
     k = plot_of_points(p[:, 0], plot_bounds)
     c = np.array([[0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]), 0.0] for b in plot_bounds])
     return c[k] + np.asarray(scales, float)[k, None] * (p - c[k])
+
+
+def scale_motion(camera, plot_bounds: list, scales: np.ndarray):
+    """The camera with its rolling-shutter travel scaled by its plot's scale error (the reconstruction's
+    units), itself when it has no rolling shutter."""
+    rs = camera.rolling_shutter
+    if rs is None:
+        return camera
+    from dataclasses import replace
+
+    from core.cameras import RollingShutter
+
+    k = plot_of_points(camera.pose[:3, 3][None, 0], plot_bounds)[0]
+    return replace(camera, rolling_shutter=RollingShutter(rs.rotation, float(scales[k]) * rs.translation))

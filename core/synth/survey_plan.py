@@ -111,6 +111,31 @@ def oblique_strip(rng: np.random.Generator, bounds: tuple[float, float, float, f
     return cams
 
 
+def readout_motion(rng: np.random.Generator, cameras: list[Camera], readout_ms: float, swim_speed: float,
+                   turn_rate_deg: float) -> list[Camera]:
+    """Each camera with a rolling shutter: its motion while the rows are read (`RollingShutter`).
+
+    The diver swims along the horizontal direction the image top faces (survey_plan's lines and strips
+    both face the image top forward) at N(swim_speed, 10 %) m/s, bobbing N(0, 0.05) m/s vertically, and
+    the camera turns at N(0, turn_rate_deg) deg/s about each of its axes. Row 0 is read readout_ms / 2
+    before the middle row, the last row as long after: t_rs is the camera-frame travel over that half and
+    R_rs the inverse of the half's turn (the last row's pose is pose @ [R_rs^-1 | t_rs]).
+    """
+    from core.cameras import RollingShutter
+
+    half_s = 0.5e-3 * readout_ms
+    out = []
+    for cam in cameras:
+        rot = cam.pose[:3, :3]
+        ahead = -rot[:, 1]  # the image top, in the world
+        ahead = np.array([ahead[0], ahead[1], 0.0]) / max(np.hypot(ahead[0], ahead[1]), 1e-9)
+        velocity = rng.normal(swim_speed, 0.1 * swim_speed) * ahead + np.array([0.0, 0.0, rng.normal(0.0, 0.05)])
+        turn = rng.normal(0.0, np.radians(turn_rate_deg), 3) * half_s
+        motion = RollingShutter(Rotation.from_rotvec(-turn).as_matrix(), rot.T @ velocity * half_s)
+        out.append(Camera(cam.label, cam.intrinsics, cam.pose, cam.sensor, motion))
+    return out
+
+
 def chunk_transform(rng: np.random.Generator) -> np.ndarray:
     """A non-trivial similarity [s R | t] (4, 4): world = T @ chunk, as Metashape stores it."""
     axis = rng.standard_normal(3)

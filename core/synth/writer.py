@@ -27,13 +27,15 @@ from core.synth import sfm as sfmmod
 from core.synth.distractors import patch_lut, place_distractors
 from core.synth.presets import SynthConfig, preset, sfm_settings
 from core.synth.render import Renderer, encode_jpeg, face_appearance, instance_boxes
-from core.synth.survey_plan import chunk_transform, footprint, gopro_intrinsics, lawnmower, oblique_strip, perturb_poses
+from core.synth.survey_plan import (chunk_transform, footprint, gopro_intrinsics, lawnmower, oblique_strip,
+                                    perturb_poses, readout_motion)
 from core.synth.terrain import make_terrain
 from core.synth.truth import colony_records
 from core.vocabulary import Vocabulary
 
 # component keys of the per-component random generators
-_TERRAIN, _COLONIES, _CAMERAS, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE, _SCALE, _DISTRACT, _OBLIQUE = range(1, 13)
+(_TERRAIN, _COLONIES, _CAMERAS, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE, _SCALE, _DISTRACT, _OBLIQUE,
+ _SHUTTER) = range(1, 14)
 
 
 def component_rng(seed: int, *keys: int) -> np.random.Generator:
@@ -132,6 +134,8 @@ def plan_survey(cfg: SynthConfig, seed: int, reef: Reef) -> tuple[list[Camera], 
         cams.extend(cs)
         plot_of.extend([p] * len(cs))
     split = {k: sorted(v) for k, v in split.items()}
+    if cfg.rolling_shutter:
+        cams = readout_motion(component_rng(seed, _SHUTTER), cams, cfg.readout_ms, cfg.swim_speed, cfg.turn_rate_deg)
     return cams, split, plot_of
 
 
@@ -275,11 +279,15 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
         for cam in xml_cams:
             pose = cam.pose.copy()
             pose[:3, 3] = sfmmod.plot_scale(pose[:3, 3][None], reef.plot_bounds, scales)[0]
-            scaled.append(cam.with_pose(pose))
+            scaled.append(sfmmod.scale_motion(cam.with_pose(pose), reef.plot_bounds, scales))
         xml_cams = scaled
     T = chunk_transform(component_rng(seed, _CHUNK))
     write_metashape_xml(out / "cameras.xml", xml_cams, chunk_transform=T, version="1.4.0")
     _dump(out / "truth" / "true_poses.json", {c.label: [float(v) for v in c.pose.ravel()] for c in cams}, exact=True)
+    if cfg.rolling_shutter:
+        _dump(out / "truth" / "true_rolling_shutter.json",
+              {c.label: {"rotation": [float(v) for v in c.rolling_shutter.rotation.ravel()],
+                         "translation": [float(v) for v in c.rolling_shutter.translation]} for c in cams}, exact=True)
 
     # images and annotations
     t = time.perf_counter()

@@ -35,6 +35,10 @@ def _add_generate_args(p: argparse.ArgumentParser, required: bool) -> None:
     k.add_argument("--sfm", choices=("realistic", "ideal"), default=None,
                    help="realistic (small, standard): pose and scale error, holes and overhangs, an oblique strip "
                         "per plot; ideal: mesh.ply and cameras.xml are the exact reef and poses")
+    k.add_argument("--rolling-shutter", action=argparse.BooleanOptionalAction, default=None,
+                   help="render each image row by row from a moving camera (diver's swim and turn during the "
+                        "readout, docs/synth.md) and write each camera's <rolling_shutter> to cameras.xml")
+    k.add_argument("--readout-ms", type=float, help="rolling shutter: first-to-last-row readout time (ms, default 20)")
     k.add_argument("--no-images", dest="images", action="store_false", default=None,
                    help="write no JPEGs (annotations from the instance maps only; enough to lift and evaluate)")
     k.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -100,8 +104,13 @@ def _generate(args) -> int:
         "pose_noise_deg": args.pose_noise_deg, "pose_noise_m": args.pose_noise_m, "coarse": args.coarse,
         "image_size": tuple(args.image_size) if args.image_size else None, "sensor_noise": args.sensor_noise,
         "split": args.split, "test_area": args.test_area, "sfm": args.sfm,
-        "images": args.images,
+        "images": args.images, "rolling_shutter": args.rolling_shutter, "readout_ms": args.readout_ms,
     }
+    if args.readout_ms is not None and not (args.readout_ms > 0 and args.rolling_shutter):
+        print(f"reeflift synth: --readout-ms must be a positive time and needs --rolling-shutter "
+              f"(got {args.readout_ms} ms{'' if args.rolling_shutter else ' without --rolling-shutter'})",
+              file=sys.stderr)
+        return 2
     cfg = preset(args.preset, **over)
     if args.colony_scale is not None:
         from dataclasses import replace

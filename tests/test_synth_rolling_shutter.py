@@ -1,0 +1,97 @@
+"""`reeflift synth --rolling-shutter`: images rendered row by row from moving cameras, cameras.xml carrying
+each camera's motion, and the truth boxes consistent with both."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from core.synth import generate_survey, preset
+from tests.test_synth import check_boxes_equal_visible_extent, check_visible_truth_facets_inside_boxes
+
+
+@pytest.fixture(scope="module")
+def moving(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth_rs") / "tiny"
+    generate_survey(preset("tiny", rolling_shutter=True), 0, out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def survey(moving):
+    from core.survey import load_survey
+
+    return load_survey(moving)
+
+
+def test_cameras_xml_carries_each_cameras_motion(moving):
+    from core.io.cameras import load_cameras
+
+    xml = (moving / "cameras.xml").read_text()
+    cams = load_cameras(moving / "cameras.xml")
+    assert xml.count("<rolling_shutter>") == len(cams) and 'name="rolling_shutter" value="true"' in xml
+    true = json.loads((moving / "truth" / "true_rolling_shutter.json").read_text())
+    poses = json.loads((moving / "truth" / "true_poses.json").read_text())
+    assert set(true) == set(cams)
+    cfg = json.loads((moving / "truth" / "synth.json").read_text())["config"]
+    assert cfg["rolling_shutter"] is True and cfg["readout_ms"] == 20.0
+    travel = []
+    for label, cam in cams.items():
+        rs = cam.rolling_shutter
+        # Written in chunk units through a scaled chunk transform, read back in world units.
+        np.testing.assert_allclose(rs.translation, true[label]["translation"], atol=1e-12)
+        np.testing.assert_allclose(rs.rotation.ravel(), true[label]["rotation"], atol=1e-12)
+        np.testing.assert_allclose(cam.pose.ravel(), poses[label], atol=1e-9)
+        travel.append(np.linalg.norm(rs.translation))
+        # The diver swims towards the image top (camera -y), about 0.4 m/s for 10 ms.
+        assert rs.translation[1] < -0.6 * 0.004
+    assert 0.0025 < np.median(travel) < 0.006
+
+
+def test_truth_boxes_are_the_row_by_row_renders(survey):
+    """The instance maps re-rendered from mesh.ply + cameras.xml (rays per row) give every box exactly."""
+    check_boxes_equal_visible_extent(survey)
+
+
+def test_truth_facets_project_into_their_boxes(survey):
+    """Camera.project (the row solved per point) puts each visible colony facet inside its box."""
+    check_visible_truth_facets_inside_boxes(survey)
+
+
+def test_ignoring_the_rolling_shutter_misplaces_boxes(survey):
+    from core.raycast import RayCaster
+    from core.synth.render import instance_boxes
+
+    colony = np.append(survey.truth.face_colony, -1)
+    caster = RayCaster(survey.mesh)
+    anns = survey.annotations.annotations
+    moved, boxes, changed = [], 0, 0
+    for image_id, info in survey.images.items():
+        cam = survey.cameras[info.camera_label]
+        still = colony[caster.render_face_ids(replace(cam, rolling_shutter=None))]
+        moved.append((colony[caster.render_face_ids(cam)] != still).mean())
+        seen = {cid: box for cid, box, _ in instance_boxes(still)}
+        for a in (a for a in anns if a["image_id"] == image_id):
+            x0, y0, w, h = a["bbox"]
+            boxes += 1
+            changed += seen.get(a["colony_id"]) != (x0, y0, x0 + w, y0 + h)
+    # 4 mm of travel and a tenth of a degree per half readout: colony edges move in every image, and a
+    # global-shutter reading gets a good share of the boxes wrong.
+    assert min(moved) > 1e-4 and changed > 0.2 * boxes
+
+
+def test_default_surveys_do_not_mention_it(tmp_path):
+    cfg = preset("tiny")
+    assert "rolling_shutter" not in cfg.to_dict() and "readout_ms" not in cfg.to_dict()
+    assert preset("tiny", rolling_shutter=True).to_dict()["swim_speed"] == 0.4
+
+
+def test_cli_refuses_a_readout_without_the_option(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "reeflift", "synth", "--preset", "tiny", "--out", str(tmp_path / "s"),
+                          "--readout-ms", "15"], capture_output=True, text=True)
+    assert run.returncode == 2 and "--readout-ms" in run.stderr and "--rolling-shutter" in run.stderr
+    assert not (tmp_path / "s").exists()
