@@ -95,3 +95,19 @@ def test_cli_refuses_a_readout_without_the_option(tmp_path):
                           "--readout-ms", "15"], capture_output=True, text=True)
     assert run.returncode == 2 and "--readout-ms" in run.stderr and "--rolling-shutter" in run.stderr
     assert not (tmp_path / "s").exists()
+
+
+def test_scale_error_scales_the_written_travel():
+    from core.cameras import Camera, Intrinsics, RollingShutter
+    from core.synth.sfm import scale_motion
+
+    intr = Intrinsics(64, 36, 32.0, 32.0, 32.0, 18.0)
+    motion = RollingShutter(np.eye(3), np.array([0.001, -0.004, 0.0]))
+    bounds = [(0.0, 0.0, 4.0, 3.0), (8.0, 0.0, 12.0, 3.0)]
+    for x, k in ((1.0, 0), (10.5, 1)):
+        pose = np.eye(4)
+        pose[:3, 3] = (x, 1.0, 1.5)
+        got = scale_motion(Camera("c", intr, pose, rolling_shutter=motion), bounds, np.array([1.02, 0.97]))
+        np.testing.assert_allclose(got.rolling_shutter.translation, [1.02, 0.97][k] * motion.translation)
+    still = Camera("s", intr, np.eye(4))
+    assert scale_motion(still, bounds, np.array([1.02, 0.97])) is still
