@@ -59,18 +59,9 @@ class _Lens32:
         rad += self.k1
         rad *= r2
         rad += 1
-        t = y2 * 2
-        t += r2
-        t *= self.p1
-        t += (2 * self.p2) * xy
-        yd = y * rad
-        yd += t
-        t = x2 * 2
-        t += r2
-        t *= self.p2
-        t += (2 * self.p1) * xy
-        xd = x * rad
-        xd += t
+        # yd = y rad + p1 (r2 + 2 y^2) + 2 p2 x y; xd the same with x, y and p1, p2 swapped
+        yd, xd = (_distorted(a, sq, r2, rad, pa, pb, xy)
+                  for a, sq, pa, pb in ((y, y2, self.p1, self.p2), (x, x2, self.p2, self.p1)))
         u = xd * self.fx
         u += self.sk * yd
         u += self.cx
@@ -97,24 +88,37 @@ class _Lens32:
         cross *= 2
         cross += (2 * self.p1) * x
         cross += (2 * self.p2) * y
-        dyd = y2 * dr
-        dyd *= 2
-        dyd += rad
-        dyd += (6 * self.p1) * y
-        dyd += (2 * self.p2) * x
+        # d yd / dy = rad + 2 y^2 rad' + 6 p1 y + 2 p2 x, and d xd / dx the same with x, y and p1, p2 swapped
+        dyd, dxd = (_diagonal(sq, dr, rad, 6 * pa, a, 2 * pb, b)
+                    for sq, pa, a, pb, b in ((y2, self.p1, y, self.p2, x), (x2, self.p2, x, self.p1, y)))
         dyd *= dy
         dyd += cross * dx
-        dxd = x2 * dr
-        dxd *= 2
-        dxd += rad
-        dxd += (2 * self.p1) * y
-        dxd += (6 * self.p2) * x
         dxd *= dx
         dxd += cross * dy
         dxd *= self.fx
         dxd += self.sk * dyd
         dyd *= self.fy
         return dxd, dyd
+
+
+def _distorted(a, sq, r2, rad, pa, pb, xy):
+    """a rad + pa (r2 + 2 sq) + 2 pb xy, (N,) float32, in place."""
+    out = sq * 2
+    out += r2
+    out *= pa
+    out += (2 * pb) * xy
+    out += a * rad
+    return out
+
+
+def _diagonal(sq, dr, rad, ca, a, cb, b):
+    """rad + 2 sq dr + ca a + cb b, (N,) float32, in place."""
+    out = sq * dr
+    out *= 2
+    out += rad
+    out += ca * a
+    out += cb * b
+    return out
 
 
 class _Motion32:
@@ -159,6 +163,16 @@ def _step0(lens: _Lens32, m: _Motion32, X, Y, Z, h32, ih):
     return u0, v0, s1
 
 
+def _rate(wa, qa, wb, qb, c, t, sn, kt, gkt, k):
+    """One component of dq/ds = omega x q - R^s t: wa qa - wb qb - (c t + sin kt + (1 - c)(k . t) k)."""
+    out = wa * qa
+    out -= wb * qb
+    out -= c * t
+    out -= sn * kt
+    out -= gkt * k
+    return out
+
+
 def _step(lens: _Lens32, m: _Motion32, X, Y, Z, s, h32, ih):
     """A Newton step in float32 from the row pose s (N,): the pixels there, their derivatives along s and
     the next s -> u, v, du, dv, slope (d residual / ds), s_next, each (N,) float32."""
@@ -187,23 +201,11 @@ def _step(lens: _Lens32, m: _Motion32, X, Y, Z, s, h32, ih):
     u, v, parts = lens.pixels(x, y, jacobian=True)
     # dq/ds = omega x q - R^s t, R^s t = c t + sin (k x t) + (1 - c)(k . t) k
     g *= m.ktk
-    dqz = wx * qy
-    dqz -= wy * qx
-    dqz -= c * tz
-    dqz -= sn * ktz
-    dqz -= g * kz
-    dx = wy * qz
-    dx -= wz * qy
-    dx -= c * tx
-    dx -= sn * ktx
-    dx -= g * kx
+    dqz = _rate(wx, qy, wy, qx, c, tz, sn, ktz, g, kz)
+    dx = _rate(wy, qz, wz, qy, c, tx, sn, ktx, g, kx)
     dx -= x * dqz
     dx *= iz
-    dy = wz * qx
-    dy -= wx * qz
-    dy -= c * ty
-    dy -= sn * kty
-    dy -= g * ky
+    dy = _rate(wz, qx, wx, qz, c, ty, sn, kty, g, ky)
     dy -= y * dqz
     dy *= iz
     du, dv = lens.derivatives(parts, dx, dy)
