@@ -36,18 +36,19 @@ def handles(intrinsics) -> bool:
             and not (d.d1 or d.d2 or d.d3 or d.p3 or d.p4 or d.sx1 or d.sy1))
 
 
-class _Lens32:
-    """The frame model's distortion in float32, written in place (half the temporaries of the float64
-    expressions in core/cameras.py: the row solve's cost is mostly memory traffic)."""
+class _Lens:
+    """The frame model's distortion (`Distortion.apply`, its k1..k4, p1, p2 terms) in float32 or float64,
+    written in place (half the temporaries of the expressions in core/cameras.py: the row solve's cost
+    is mostly memory traffic)."""
 
-    def __init__(self, intr) -> None:
-        d, f32 = intr.distortion, np.float32
-        self.k1, self.k2, self.k3, self.k4, self.p1, self.p2 = (f32(v) for v in (d.k1, d.k2, d.k3, d.k4, d.p1, d.p2))
-        self.fx, self.fy, self.cx, self.cy, self.sk = (f32(v) for v in (intr.fx, intr.fy, intr.cx, intr.cy, intr.skew))
+    def __init__(self, intr, dtype) -> None:
+        d = intr.distortion
+        self.k1, self.k2, self.k3, self.k4, self.p1, self.p2 = (dtype(v) for v in (d.k1, d.k2, d.k3, d.k4, d.p1, d.p2))
+        self.fx, self.fy, self.cx, self.cy, self.sk = (dtype(v) for v in (intr.fx, intr.fy, intr.cx, intr.cy, intr.skew))
 
     def pixels(self, x, y, jacobian: bool = False):
-        """Undistorted normalised x, y (N,) float32 -> u, v (N,) and, with `jacobian`, (radial, xy, x2, y2,
-        d radial / d r2) for `derivatives`."""
+        """Undistorted normalised x, y (N,) -> u, v (N,) and, with `jacobian`, (x, y, radial, xy, x2, y2,
+        d radial / d r2) for `derivatives`, else r2 (the squared radius, for the field of view)."""
         xy, x2, y2 = x * y, x * x, y * y
         r2 = x2 + y2
         rad = r2 * (self.k4 if self.k4 else self.k3)
@@ -68,7 +69,7 @@ class _Lens32:
         yd *= self.fy
         yd += self.cy
         if not jacobian:
-            return u, yd
+            return u, yd, r2
         dr = r2 * (4 * self.k4) if self.k4 else None
         if dr is None:
             dr = r2 * (3 * self.k3)
@@ -134,7 +135,7 @@ class _Motion32:
         self.ktk = f32(np.dot(rs._axis, rs.translation))
 
 
-def _step0(lens: _Lens32, m: _Motion32, X, Y, Z, h32, ih):
+def _step0(lens: _Lens, m: _Motion32, X, Y, Z, h32, ih):
     """The middle row in float32: pixels (u0, v0) and the Newton step from s = 0 (no trigonometry:
     R_rs^0 = I, dq/ds = omega x p - t) -> u0, v0, s1, each (N,) float32."""
     (wx, wy, wz), (tx, ty, tz) = m.w, m.t
@@ -173,7 +174,7 @@ def _rate(wa, qa, wb, qb, c, t, sn, kt, gkt, k):
     return out
 
 
-def _step(lens: _Lens32, m: _Motion32, X, Y, Z, s, h32, ih):
+def _step(lens: _Lens, m: _Motion32, X, Y, Z, s, h32, ih):
     """A Newton step in float32 from the row pose s (N,): the pixels there, their derivatives along s and
     the next s -> u, v, du, dv, slope (d residual / ds), s_next, each (N,) float32."""
     (kx, ky, kz), (wx, wy, wz), (tx, ty, tz), (ktx, kty, ktz) = m.k, m.w, m.t, m.kt
@@ -219,6 +220,28 @@ def _step(lens: _Lens32, m: _Motion32, X, Y, Z, s, h32, ih):
     return u, v, du, dv, slope, s_next
 
 
+def _exact_pixels(camera, X, Y, Z, s):
+    """Pixels (u, v) (N,) float64 through the exact pose of row s (N,) (`Camera._rolling_pixels`, in
+    place); NaN where the row's camera does not image the point (perspective: behind, or beyond the
+    lens's field)."""
+    rs, intr = camera.rolling_shutter, camera.intrinsics
+    x, y, z = (s * -t for t in rs.translation)
+    x += X
+    y += Y
+    z += Z
+    x, y, z = rs.rotate_xyz(x, y, z, s)
+    valid = z > 0
+    np.divide(1.0, z, out=z)
+    x *= z
+    y *= z
+    u, v, r2 = _Lens(intr, np.float64).pixels(x, y)
+    if np.isfinite(intr.max_valid_r2):
+        valid &= r2 <= intr.max_valid_r2
+    u[~valid] = np.nan
+    v[~valid] = np.nan
+    return u, v
+
+
 def _certify(camera, X, Y, Z, base, s, step, ih):
     """The exact float64 projection at the float32 step's s_next and one tangent step along (du, dv).
 
@@ -230,7 +253,7 @@ def _certify(camera, X, Y, Z, base, s, step, ih):
     u1, v1, du1, dv1, slope1, s2 = step
     half = 0.5 * camera.height
     s64 = s2.astype(np.float64)
-    u, v = camera._rolling_pixels(X, Y, Z, s64)
+    u, v = _exact_pixels(camera, X, Y, Z, s64)
     corr = v - half
     corr *= 1.0 / half
     corr -= s64
@@ -277,28 +300,29 @@ def solve_rows(camera, X: np.ndarray, Y: np.ndarray, Z: np.ndarray) -> tuple[np.
     Points far outside the image (rows well beyond the sensor, |sigma| of several) may need more than
     one float32 step from where the first left them: up to _PASSES steps, each on what is left.
     """
-    lens, m = _Lens32(camera.intrinsics), _Motion32(camera.rolling_shutter)
+    lens, m = _Lens(camera.intrinsics, np.float32), _Motion32(camera.rolling_shutter)
     half = 0.5 * camera.height
     h32, ih = np.float32(half), np.float32(1.0 / half)
-    n = len(X)
-    u_out, v_out = np.full(n, np.nan), np.full(n, np.nan)
-    bad = np.ones(n, dtype=bool)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         X32, Y32, Z32 = X.astype(np.float32), Y.astype(np.float32), Z.astype(np.float32)
         u0, v0, s = _step0(lens, m, X32, Y32, Z32, h32, ih)
-        base = (np.zeros_like(s), u0, v0)
-        idx = None  # all points on the first pass (no gathers), then the indices still uncertified
-        for _ in range(_PASSES):
-            args = (X, Y, Z, X32, Y32, Z32) if idx is None else (X[idx], Y[idx], Z[idx], X32[idx], Y32[idx], Z32[idx])
-            st = _step(lens, m, *args[3:], s, h32, ih)
-            u, v, ok = _certify(camera, *args[:3], base, s, st, ih)
-            where = np.flatnonzero(ok) if idx is None else idx[ok]
-            u_out[where], v_out[where] = u[ok], v[ok]
-            bad[where] = False
-            keep = np.flatnonzero(~ok & np.isfinite(st[5]))
-            if keep.size == 0:
+        # The first pass on every point, its arrays the output (no gathers or scatters)
+        st = _step(lens, m, X32, Y32, Z32, s, h32, ih)
+        u_out, v_out, ok = _certify(camera, X, Y, Z, (np.zeros_like(s), u0, v0), s, st, ih)
+        bad = ~ok
+        u_out[bad] = np.nan
+        v_out[bad] = np.nan
+        idx = np.flatnonzero(bad & np.isfinite(st[5]))
+        s, st = s[idx], tuple(a[idx] for a in st)  # aligned with idx from here on
+        for _ in range(_PASSES - 1):
+            if idx.size == 0:
                 break
-            idx = keep if idx is None else idx[keep]
-            base = (s[keep], st[0][keep], st[1][keep])
-            s = st[5][keep]
+            # The next step from where the last one went, its Taylor base the last one's pixels
+            base, s = (s, st[0], st[1]), st[5]
+            st = _step(lens, m, X32[idx], Y32[idx], Z32[idx], s, h32, ih)
+            u, v, ok = _certify(camera, X[idx], Y[idx], Z[idx], base, s, st, ih)
+            u_out[idx[ok]], v_out[idx[ok]] = u[ok], v[ok]
+            bad[idx[ok]] = False
+            keep = np.flatnonzero(~ok & np.isfinite(st[5]))
+            idx, s, st = idx[keep], s[keep], tuple(a[keep] for a in st)
     return u_out, v_out, bad
