@@ -555,10 +555,8 @@ class Camera:
         xn, yn = self.intrinsics.undistort_pixels(pixels)
         rot = self.pose[:3, :3]
         if self.rolling_shutter is not None:
-            # Row v's pose is pose @ [R_rs^(-sigma) | sigma t_rs]: the camera-frame ray turns by R_rs^(-sigma).
             v = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)[:, 1]
-            d_cam = self.rolling_shutter.rotate(self.intrinsics.directions(xn, yn), -self._sigma(v))
-            return self.centres_at_rows(v), d_cam @ rot.T
+            return self.row_rays(self.intrinsics.directions(xn, yn), v)
         if self.intrinsics.projection == "perspective":
             d_cam = np.stack([xn, yn, np.ones_like(xn)], axis=-1)
             d_world = d_cam @ rot.T
@@ -567,6 +565,15 @@ class Camera:
             d_world = self.intrinsics.directions(xn, yn) @ rot.T
         origins = np.broadcast_to(self.pose[:3, 3], d_world.shape).copy()
         return origins, d_world
+
+    def row_rays(self, d_cam: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World rays (origins (N, 3), directions (N, 3)) of camera-frame unit directions d_cam (N, 3) seen
+        on image rows v (N,): row v's pose is pose @ [R_rs^(-sigma) | sigma t_rs], so the ray turns by
+        R_rs^(-sigma) and starts at the row's centre (the plain pose without a rolling shutter)."""
+        v = np.asarray(v, dtype=np.float64).reshape(-1)
+        if self.rolling_shutter is not None:
+            d_cam = self.rolling_shutter.rotate(d_cam, -self._sigma(v))
+        return self.centres_at_rows(v), d_cam @ self.pose[:3, :3].T
 
     def in_image(self, pixels: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """pixels : (N, 2) -> (N,) bool, inside [margin, size - margin] on both axes (NaN is outside)."""

@@ -113,9 +113,9 @@ class RayCaster:
         """World rays through every `step`-th pixel centre (row-major), reusing the undistortion per sensor.
 
         -> origins ((3,) for a global shutter, (N, 3) per row with a rolling shutter), directions (N, 3)."""
-        if camera.rolling_shutter is not None:
-            return camera.pixel_rays(camera.pixel_grid(step))
         d_cam = _camera_frame_grid(camera.intrinsics, step)
+        if camera.rolling_shutter is not None:  # the same undistorted grid, turned and moved row by row
+            return camera.row_rays(d_cam, camera.pixel_grid(step)[:, 1])
         return camera.center, rotate_directions(d_cam, camera.rotation)
 
     def render_face_ids(self, camera: Camera, step: int = 1) -> np.ndarray:

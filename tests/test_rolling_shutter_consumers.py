@@ -90,3 +90,20 @@ def test_render_uses_the_per_pixel_origins():
     assert np.array_equal(moving, want)
     still = r.render(Camera("g", INTR, cam.pose), None)[0]
     assert (np.abs(still.astype(int) - moving.astype(int)).max(axis=2) > 8).mean() > 0.2
+
+
+def test_exported_cameras_keep_their_row_rays_under_a_scaled_registration():
+    """A survey drawn in another's frame (core/exchange/export.py): every pixel ray of a moving camera is
+    the transformed ray, so the readout travel scales with the registration."""
+    from core.exchange.export import _camera_in
+
+    cam = _camera()
+    T = np.eye(4)
+    T[:3, :3] = 2.5 * Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
+    T[:3, 3] = [4.0, -1.0, 0.5]
+    moved = _camera_in(cam, T)
+    px = cam.pixel_grid(13)
+    o, d = cam.pixel_rays(px)
+    o2, d2 = moved.pixel_rays(px)
+    np.testing.assert_allclose(o2, o @ T[:3, :3].T + T[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(d2, d @ (T[:3, :3] / 2.5).T, atol=1e-12)

@@ -27,11 +27,20 @@ def chain_transforms(pair_transforms: list[np.ndarray]) -> list[np.ndarray]:
 
 
 def _camera_in(cam, transform: np.ndarray):
+    """The camera seen through the similarity `transform` (4, 4); a rolling shutter's travel (camera
+    frame, world units) scales with it."""
+    from dataclasses import replace
+
+    from core.cameras import RollingShutter
+
     s = float(np.cbrt(np.linalg.det(transform[:3, :3])))
     pose = cam.pose.copy()
     pose[:3, :3] = (transform[:3, :3] / s) @ cam.pose[:3, :3]
     pose[:3, 3] = apply(transform, cam.pose[:3, 3][None])[0]
-    return cam.with_pose(pose)
+    rs = cam.rolling_shutter
+    if rs is not None:
+        rs = RollingShutter(rs.rotation, s * rs.translation)
+    return replace(cam, pose=pose, rolling_shutter=rs)
 
 
 def _image_loader(survey):
