@@ -494,7 +494,8 @@ class Camera:
         return u, v
 
     def _project_rolling(self, pc: np.ndarray, px0: np.ndarray) -> np.ndarray:
-        """Solve sigma = sigma(row of the point seen from the pose at sigma), per point, vectorised.
+        """Solve sigma = sigma(row of the point seen from the pose at sigma), per point, vectorised: the
+        general solve, for the lenses core/shutter_rows.py does not handle and the points it leaves.
 
         pc : (N, 3) camera-frame points of the middle row's pose; px0 : (N, 2) their projection there.
         One fixed-point step from sigma = 0, then secant steps on r(sigma) = sigma(v(sigma)) - sigma. A point
