@@ -4,16 +4,22 @@ A point seen by a rolling-shutter camera lands on the row v whose pose images it
 sigma = (v - h/2) / (h/2), the camera-frame point of the middle row's pose p becomes q(s) = R_rs^s (p - s t_rs)
 at row pose s, and the solution is the s with sigma(v(q(s))) = s (core/cameras.py, `RollingShutter`).
 
-Cost is what this module is for (a fixed-point or secant solve in float64 takes 5-6 full projections).
-Here:
+Cost is what this module is for (the general fixed-point/secant solve in float64, `Camera._project_rolling`,
+takes 5-6 full projections per point). Here:
 1. float32, two Newton steps from the middle row (the first without trigonometry: R_rs^0 = I), the
-   second also giving the exact derivatives of u and v along s.
-   float32 trigonometry is vectorised (float64's is not), and float32 leaves the row good to ~1e-7.
-2. float64, one exact projection through the row pose s of step 1, then the exact row residual r of
-   that projection moves s by -r / r' and the pixel along the float32 tangent (du/ds, dv/ds). The
-   tangent's error times that last (float32-sized) step is far below 1e-9 px; it is estimated per
-   point from the curvature the float32 steps saw, and points above 1e-9 px / 4 (or not finite) go to
-   the general solver (`Camera._project_rolling`), as do cameras this module does not handle.
+   second also giving the exact derivatives of u and v along s. float32 trigonometry is vectorised
+   (float64's is not), and float32 leaves the row good to ~1e-7 (~1e-4 px).
+2. float64, one exact projection through the row pose s the steps reached; its exact row residual r
+   moves s by -r / r' and the pixel along the float32 tangent (du/ds, dv/ds). The tangent's error (it is
+   taken at the step's start, not at the root) times that last, float32-sized step is the output's
+   error: estimated per point from the curvature the float32 pixels show (a Taylor remainder), it must
+   be under 1e-9 px / 4.
+3. Points it is not under take another float32 step from where they are, and an exact check (up to
+   _PASSES in all: rows far off the sensor, fast motions); what is left, and cameras this module does
+   not handle, go to the general solve. A drone's readout leaves none on the image and one image size
+   around it (tests/test_shutter_rows.py).
+
+All arithmetic is element-wise: a point's pixel does not depend on the other points in its block.
 
 Handled: the perspective projection with radial k1..k4 and tangential p1, p2 (Metashape's frame model;
 the sensors that write rolling shutters). Fisheye, rational and thin-prism terms take the general solver.

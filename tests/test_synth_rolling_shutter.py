@@ -90,11 +90,20 @@ def test_default_surveys_do_not_mention_it(tmp_path):
     assert preset("tiny", rolling_shutter=True).to_dict()["swim_speed"] == 0.4
 
 
-def test_cli_refuses_a_readout_without_the_option(tmp_path):
-    run = subprocess.run([sys.executable, "-m", "reeflift", "synth", "--preset", "tiny", "--out", str(tmp_path / "s"),
-                          "--readout-ms", "15"], capture_output=True, text=True)
-    assert run.returncode == 2 and "--readout-ms" in run.stderr and "--rolling-shutter" in run.stderr
-    assert not (tmp_path / "s").exists()
+def test_cli_option_and_its_refusals(tmp_path, moving):
+    from reeflift.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["synth", "--preset", "tiny", "--seed", "0", "--out", str(out), "--rolling-shutter", "--no-images",
+                 "--quiet"]) == 0
+    # The same survey as the fixture's (less the JPEGs): same seed, same bytes.
+    assert (out / "cameras.xml").read_bytes() == (moving / "cameras.xml").read_bytes()
+    assert (out / "annotations.json").read_bytes() == (moving / "annotations.json").read_bytes()
+    for bad in (["--readout-ms", "15"], ["--rolling-shutter", "--readout-ms", "-3"]):
+        run = subprocess.run([sys.executable, "-m", "reeflift", "synth", "--preset", "tiny",
+                              "--out", str(tmp_path / "s"), *bad], capture_output=True, text=True)
+        assert run.returncode == 2 and "--readout-ms" in run.stderr, run.stderr
+        assert not (tmp_path / "s").exists()
 
 
 def test_scale_error_scales_the_written_travel():
