@@ -327,6 +327,16 @@ class RollingShutter:
         """R_rs^power applied to each row: v (N, 3), power (N,) -> (N, 3) (Rodrigues, per row)."""
         return np.stack(self.rotate_xyz(v[:, 0], v[:, 1], v[:, 2], power), axis=-1)
 
+    def to_row_frame(self, X: np.ndarray, Y: np.ndarray, Z: np.ndarray, sigma: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Middle-row camera-frame coordinates (N,) each -> the frame of row pose sigma (N,):
+        R_rs^sigma (p - sigma t_rs), the inverse of that row's [R_rs^(-sigma) | sigma t_rs]."""
+        x, y, z = (sigma * -t for t in self.translation)
+        x += X
+        y += Y
+        z += Z
+        return self.rotate_xyz(x, y, z, sigma)
+
     def rotate_xyz(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, power: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """`rotate` on coordinates as separate (N,) arrays (numpy is slow on a 3-long inner axis)."""
@@ -478,12 +488,8 @@ class Camera:
 
     def _rolling_pixels(self, X, Y, Z, sigma) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (u, v), each (N,), of middle-row camera-frame points (X, Y, Z) seen from row poses sigma."""
-        rs, intr = self.rolling_shutter, self.intrinsics
-        x, y, z = (sigma * -t for t in rs.translation)
-        x += X
-        y += Y
-        z += Z
-        x, y, z = rs.rotate_xyz(x, y, z, sigma)
+        intr = self.intrinsics
+        x, y, z = self.rolling_shutter.to_row_frame(X, Y, Z, sigma)
         xn, yn, valid = intr.normalise_xyz(x, y, z)
         with np.errstate(invalid="ignore", over="ignore"):
             xd, yd = intr.distortion.apply(xn, yn)

@@ -230,12 +230,8 @@ def _exact_pixels(camera, X, Y, Z, s):
     """Pixels (u, v) (N,) float64 through the exact pose of row s (N,) (`Camera._rolling_pixels`, in
     place); NaN where the row's camera does not image the point (perspective: behind, or beyond the
     lens's field)."""
-    rs, intr = camera.rolling_shutter, camera.intrinsics
-    x, y, z = (s * -t for t in rs.translation)
-    x += X
-    y += Y
-    z += Z
-    x, y, z = rs.rotate_xyz(x, y, z, s)
+    intr = camera.intrinsics
+    x, y, z = camera.rolling_shutter.to_row_frame(X, Y, Z, s)
     valid = z > 0
     np.divide(1.0, z, out=z)
     x *= z
