@@ -37,6 +37,7 @@ _PASSES = 3
 
 
 def handles(intrinsics) -> bool:
+    """Whether this solve covers the lens: perspective, distortion terms k1..k4, p1, p2 only."""
     d = intrinsics.distortion
     return (intrinsics.projection == "perspective"
             and not (d.d1 or d.d2 or d.d3 or d.p3 or d.p4 or d.sx1 or d.sy1))
