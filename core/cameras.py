@@ -39,6 +39,8 @@ from functools import cached_property
 
 import numpy as np
 
+from core import shutter_rows
+
 # Newton undistortion stops when the pixel residual is below this (the contract is 1e-6 px).
 _UNDISTORT_TOL_PX = 1e-9
 _UNDISTORT_MAX_ITER = 60
@@ -270,8 +272,14 @@ class Intrinsics:
         return float(r[decreasing[0]] ** 2) if decreasing.size else float(r[-1] ** 2)
 
 
-# Points per block in Camera.project.
+# Points per block in Camera.project, global and rolling shutter (measured best on a 2-core Xeon with
+# bench/raycast.py: 2^16 and 2^14).
 _PROJECT_BLOCK = 1 << 16
+_ROLLING_BLOCK = 1 << 14
+# Rodrigues turns of at most this angle use the Taylor series of sin and 1 - cos (exact in float64 to
+# the last bit there, and several times cheaper than numpy's float64 sin and cos). A quarter radian
+# covers the rows a perspective lens images for readouts of up to ~3 degrees.
+_SERIES_MAX_ANGLE = 0.25
 # Rolling-shutter projection: fixed-point then secant steps on the row until it moves less than this.
 _SHUTTER_TOL_PX = 1e-9
 _SHUTTER_MAX_ITER = 30
@@ -319,6 +327,16 @@ class RollingShutter:
         """R_rs^power applied to each row: v (N, 3), power (N,) -> (N, 3) (Rodrigues, per row)."""
         return np.stack(self.rotate_xyz(v[:, 0], v[:, 1], v[:, 2], power), axis=-1)
 
+    def to_row_frame(self, X: np.ndarray, Y: np.ndarray, Z: np.ndarray, sigma: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Middle-row camera-frame coordinates (N,) each -> the frame of row pose sigma (N,):
+        R_rs^sigma (p - sigma t_rs), the inverse of that row's [R_rs^(-sigma) | sigma t_rs]."""
+        x, y, z = (sigma * -t for t in self.translation)
+        x += X
+        y += Y
+        z += Z
+        return self.rotate_xyz(x, y, z, sigma)
+
     def rotate_xyz(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, power: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """`rotate` on coordinates as separate (N,) arrays (numpy is slow on a 3-long inner axis)."""
@@ -326,11 +344,43 @@ class RollingShutter:
             return x.copy(), y.copy(), z.copy()
         a = np.asarray(power, dtype=np.float64) * self._angle
         kx, ky, kz = self._axis
-        c, s = np.cos(a), np.sin(a)
-        along = (kx * x + ky * y + kz * z) * (1.0 - c)
-        return (x * c + (ky * z - kz * y) * s + kx * along,
-                y * c + (kz * x - kx * z) * s + ky * along,
-                z * c + (kx * y - ky * x) * s + kz * along)
+        s, g = _sin_versin(a)
+        # Rodrigues, x c + (k x v) s + k (k . v)(1 - c), written in place (half the memory traffic).
+        along = kx * x
+        along += ky * y
+        along += kz * z
+        along *= g
+        c = np.subtract(1.0, g, out=g)
+        out = []
+        for v, cross, k in ((x, ky * z - kz * y, kx), (y, kz * x - kx * z, ky), (z, kx * y - ky * x, kz)):
+            cross *= s
+            cross += v * c
+            cross += k * along
+            out.append(cross)
+        return out[0], out[1], out[2]
+
+
+def _sin_versin(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """sin(a) and 1 - cos(a), a (N,) float64 radians: Taylor series up to a^11 / a^12 where |a| is at
+    most _SERIES_MAX_ANGLE (the first terms left out are below 1e-17 relative there), numpy's sin and
+    cos elsewhere (per element, so a value does not depend on its neighbours)."""
+    a = np.asarray(a, dtype=np.float64)
+    big = np.abs(a) > _SERIES_MAX_ANGLE  # NaN stays in the series: NaN either way
+    a2 = a * a
+    s, g = a2 * (-1 / 39916800), a2 * (-1 / 479001600)  # Horner in a^2, in place
+    for cs, cg in ((1 / 362880, 1 / 3628800), (-1 / 5040, -1 / 40320), (1 / 120, 1 / 720), (-1 / 6, -1 / 24)):
+        s += cs
+        s *= a2
+        g += cg
+        g *= a2
+    s += 1.0
+    s *= a
+    g += 0.5
+    g *= a2
+    if big.any():
+        s[big] = np.sin(a[big])
+        g[big] = 1.0 - np.cos(a[big])
+    return s, g
 
 
 @dataclass(frozen=True, eq=False)
@@ -394,20 +444,36 @@ class Camera:
         the row is solved for (the row whose pose images the point on that row, to 1e-9 px).
         """
         pc = self.world_to_camera(points_world)
-        if len(pc) <= _PROJECT_BLOCK:
+        # The rolling-shutter solve has several times the temporaries: smaller blocks keep them in cache.
+        block = _PROJECT_BLOCK if self.rolling_shutter is None else _ROLLING_BLOCK
+        if len(pc) <= block:
             return self._project_camera_frame(pc)
         # Blocks keep the many temporaries in cache (whole-array temporaries cost page faults on a busy
         # machine); element-wise arithmetic gives the same values either way.
         out = np.empty((len(pc), 2))
-        for start in range(0, len(pc), _PROJECT_BLOCK):
-            out[start:start + _PROJECT_BLOCK] = self._project_camera_frame(pc[start:start + _PROJECT_BLOCK])
+        for start in range(0, len(pc), block):
+            out[start:start + block] = self._project_camera_frame(pc[start:start + block])
         return out
 
     def _project_camera_frame(self, pc: np.ndarray) -> np.ndarray:
-        out = self._camera_frame_to_pixels(pc)
         if self.rolling_shutter is None or self.rolling_shutter.is_zero():
-            return out
-        return self._project_rolling(pc, out)
+            return self._camera_frame_to_pixels(pc)
+        if not shutter_rows.handles(self.intrinsics):
+            return self._project_rolling(pc, self._camera_frame_to_pixels(pc))
+        # The fast solve (core/shutter_rows.py); the points it cannot certify to 1e-9 px take the general one.
+        X, Y, Z = (np.ascontiguousarray(pc[:, i]) for i in range(3))
+        u, v, bad = shutter_rows.solve_rows(self, X, Y, Z)
+        out = np.empty((len(pc), 2))
+        out[:, 0], out[:, 1] = u, v
+        if bad.any():
+            # Points the middle row does not image stay NaN, as in the general solve (it starts there).
+            idx = np.flatnonzero(bad)
+            px0 = self._camera_frame_to_pixels(pc[idx])
+            seen = np.isfinite(px0[:, 1])
+            idx, px0 = idx[seen], px0[seen]
+            if len(idx):
+                out[idx] = self._project_rolling(pc[idx], px0)
+        return out
 
     def _camera_frame_to_pixels(self, pc: np.ndarray) -> np.ndarray:
         xn, yn, valid = self.intrinsics.normalise(pc)
@@ -422,9 +488,8 @@ class Camera:
 
     def _rolling_pixels(self, X, Y, Z, sigma) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (u, v), each (N,), of middle-row camera-frame points (X, Y, Z) seen from row poses sigma."""
-        rs, intr = self.rolling_shutter, self.intrinsics
-        tx, ty, tz = rs.translation
-        x, y, z = rs.rotate_xyz(X - sigma * tx, Y - sigma * ty, Z - sigma * tz, sigma)
+        intr = self.intrinsics
+        x, y, z = self.rolling_shutter.to_row_frame(X, Y, Z, sigma)
         xn, yn, valid = intr.normalise_xyz(x, y, z)
         with np.errstate(invalid="ignore", over="ignore"):
             xd, yd = intr.distortion.apply(xn, yn)
@@ -435,7 +500,8 @@ class Camera:
         return u, v
 
     def _project_rolling(self, pc: np.ndarray, px0: np.ndarray) -> np.ndarray:
-        """Solve sigma = sigma(row of the point seen from the pose at sigma), per point, vectorised.
+        """Solve sigma = sigma(row of the point seen from the pose at sigma), per point, vectorised: the
+        general solve, for the lenses core/shutter_rows.py does not handle and the points it leaves.
 
         pc : (N, 3) camera-frame points of the middle row's pose; px0 : (N, 2) their projection there.
         One fixed-point step from sigma = 0, then secant steps on r(sigma) = sigma(v(sigma)) - sigma. A point
@@ -496,10 +562,8 @@ class Camera:
         xn, yn = self.intrinsics.undistort_pixels(pixels)
         rot = self.pose[:3, :3]
         if self.rolling_shutter is not None:
-            # Row v's pose is pose @ [R_rs^(-sigma) | sigma t_rs]: the camera-frame ray turns by R_rs^(-sigma).
             v = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)[:, 1]
-            d_cam = self.rolling_shutter.rotate(self.intrinsics.directions(xn, yn), -self._sigma(v))
-            return self.centres_at_rows(v), d_cam @ rot.T
+            return self.row_rays(self.intrinsics.directions(xn, yn), v)
         if self.intrinsics.projection == "perspective":
             d_cam = np.stack([xn, yn, np.ones_like(xn)], axis=-1)
             d_world = d_cam @ rot.T
@@ -508,6 +572,15 @@ class Camera:
             d_world = self.intrinsics.directions(xn, yn) @ rot.T
         origins = np.broadcast_to(self.pose[:3, 3], d_world.shape).copy()
         return origins, d_world
+
+    def row_rays(self, d_cam: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World rays (origins (N, 3), directions (N, 3)) of camera-frame unit directions d_cam (N, 3) seen
+        on image rows v (N,): row v's pose is pose @ [R_rs^(-sigma) | sigma t_rs], so the ray turns by
+        R_rs^(-sigma) and starts at the row's centre (the plain pose without a rolling shutter)."""
+        v = np.asarray(v, dtype=np.float64).reshape(-1)
+        if self.rolling_shutter is not None:
+            d_cam = self.rolling_shutter.rotate(d_cam, -self._sigma(v))
+        return self.centres_at_rows(v), d_cam @ self.pose[:3, :3].T
 
     def in_image(self, pixels: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """pixels : (N, 2) -> (N,) bool, inside [margin, size - margin] on both axes (NaN is outside)."""

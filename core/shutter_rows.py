@@ -1,0 +1,331 @@
+"""Fast row solve of a rolling-shutter projection (`Camera.project`), exact to 1e-9 px.
+
+A point seen by a rolling-shutter camera lands on the row v whose pose images it there: with
+sigma = (v - h/2) / (h/2), the camera-frame point of the middle row's pose p becomes q(s) = R_rs^s (p - s t_rs)
+at row pose s, and the solution is the s with sigma(v(q(s))) = s (core/cameras.py, `RollingShutter`).
+
+Cost is what this module is for (the general fixed-point/secant solve in float64, `Camera._project_rolling`,
+takes 5-6 full projections per point). Here:
+1. float32, two Newton steps from the middle row (the first without trigonometry: R_rs^0 = I), the
+   second also giving the exact derivatives of u and v along s. float32 trigonometry is vectorised
+   (float64's is not), and float32 leaves the row good to ~1e-7 (~1e-4 px).
+2. float64, one exact projection through the row pose s the steps reached; its exact row residual r
+   moves s by -r / r' and the pixel along the float32 tangent (du/ds, dv/ds). The tangent's error (it is
+   taken at the step's start, not at the root) times that last, float32-sized step is the output's
+   error: estimated per point from the curvature the float32 pixels show (a Taylor remainder), it must
+   be under 1e-9 px / 4.
+3. Points it is not under take another float32 step from where they are, and an exact check (up to
+   _PASSES in all: rows far off the sensor, fast motions); what is left, and cameras this module does
+   not handle, go to the general solve. A drone's readout leaves none on the image and one image size
+   around it (tests/test_shutter_rows.py).
+
+All arithmetic is element-wise: a point's pixel does not depend on the other points in its block.
+
+Handled: the perspective projection with radial k1..k4 and tangential p1, p2 (Metashape's frame model;
+the sensors that write rolling shutters). Fisheye, rational and thin-prism terms take the general solver.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# Error budget of the tangent step, in pixels (a quarter of the 1e-9 px contract).
+_TOL_PX = 2.5e-10
+# The float32 steps must have left the row this close; larger steps mean a motion too fast for two steps.
+_MAX_STEP = 1e-5
+# Float32 steps (each with its exact check) before the rest goes to the general solve.
+_PASSES = 3
+
+
+def handles(intrinsics) -> bool:
+    """Whether this solve covers the lens: perspective, distortion terms k1..k4, p1, p2 only."""
+    d = intrinsics.distortion
+    return (intrinsics.projection == "perspective"
+            and not (d.d1 or d.d2 or d.d3 or d.p3 or d.p4 or d.sx1 or d.sy1))
+
+
+class _Lens:
+    """The frame model's distortion (`Distortion.apply`, its k1..k4, p1, p2 terms) in float32 or float64,
+    written in place (half the temporaries of the expressions in core/cameras.py: the row solve's cost
+    is mostly memory traffic)."""
+
+    def __init__(self, intr, dtype) -> None:
+        d = intr.distortion
+        self.k1, self.k2, self.k3, self.k4, self.p1, self.p2 = (dtype(v) for v in (d.k1, d.k2, d.k3, d.k4, d.p1, d.p2))
+        self.fx, self.fy, self.cx, self.cy, self.sk = (dtype(v) for v in (intr.fx, intr.fy, intr.cx, intr.cy, intr.skew))
+
+    def pixels(self, x, y, jacobian: bool = False):
+        """Undistorted normalised x, y (N,) -> u, v (N,) and, with `jacobian`, (x, y, radial, xy, x2, y2,
+        d radial / d r2) for `derivatives`, else r2 (the squared radius, for the field of view)."""
+        xy, x2, y2 = x * y, x * x, y * y
+        r2 = x2 + y2
+        rad = r2 * (self.k4 if self.k4 else self.k3)
+        if self.k4:
+            rad += self.k3
+            rad *= r2
+        rad += self.k2
+        rad *= r2
+        rad += self.k1
+        rad *= r2
+        rad += 1
+        # yd = y rad + p1 (r2 + 2 y^2) + 2 p2 x y; xd the same with x, y and p1, p2 swapped
+        yd, xd = (_distorted(a, sq, r2, rad, pa, pb, xy)
+                  for a, sq, pa, pb in ((y, y2, self.p1, self.p2), (x, x2, self.p2, self.p1)))
+        u = xd * self.fx
+        u += self.sk * yd
+        u += self.cx
+        yd *= self.fy
+        yd += self.cy
+        if not jacobian:
+            return u, yd, r2
+        dr = r2 * (4 * self.k4) if self.k4 else None
+        if dr is None:
+            dr = r2 * (3 * self.k3)
+        else:
+            dr += 3 * self.k3
+            dr *= r2
+        dr += 2 * self.k2
+        dr *= r2
+        dr += self.k1
+        return u, yd, (x, y, rad, xy, x2, y2, dr)
+
+    def derivatives(self, parts, dx, dy):
+        """d u / ds, d v / ds (N,) float32 from d x / ds, d y / ds and `pixels`' parts (the distortion's
+        Jacobian; d xd / dy = d yd / dx for this model)."""
+        x, y, rad, xy, x2, y2, dr = parts
+        cross = xy * dr
+        cross *= 2
+        cross += (2 * self.p1) * x
+        cross += (2 * self.p2) * y
+        # d yd / dy = rad + 2 y^2 rad' + 6 p1 y + 2 p2 x, and d xd / dx the same with x, y and p1, p2 swapped
+        dyd, dxd = (_diagonal(sq, dr, rad, 6 * pa, a, 2 * pb, b)
+                    for sq, pa, a, pb, b in ((y2, self.p1, y, self.p2, x), (x2, self.p2, x, self.p1, y)))
+        dyd *= dy
+        dyd += cross * dx
+        dxd *= dx
+        dxd += cross * dy
+        dxd *= self.fx
+        dxd += self.sk * dyd
+        dyd *= self.fy
+        return dxd, dyd
+
+
+def _distorted(a, sq, r2, rad, pa, pb, xy):
+    """a rad + pa (r2 + 2 sq) + 2 pb xy, (N,) float32, in place."""
+    out = sq * 2
+    out += r2
+    out *= pa
+    out += (2 * pb) * xy
+    out += a * rad
+    return out
+
+
+def _diagonal(sq, dr, rad, ca, a, cb, b):
+    """rad + 2 sq dr + ca a + cb b, (N,) float32, in place."""
+    out = sq * dr
+    out *= 2
+    out += rad
+    out += ca * a
+    out += cb * b
+    return out
+
+
+class _Motion32:
+    """The readout motion's constants in float32."""
+
+    def __init__(self, rs) -> None:
+        f32 = np.float32
+        self.k = tuple(f32(v) for v in rs._axis)
+        self.th = f32(rs._angle)
+        self.w = tuple(self.th * k for k in self.k)  # omega = angle * axis
+        self.t = tuple(f32(v) for v in rs.translation)
+        self.kt = tuple(np.cross(rs._axis, rs.translation).astype(f32))
+        self.ktk = f32(np.dot(rs._axis, rs.translation))
+
+
+def _step0(lens: _Lens, m: _Motion32, X, Y, Z, h32, ih):
+    """The middle row in float32: pixels (u0, v0) and the Newton step from s = 0 (no trigonometry:
+    R_rs^0 = I, dq/ds = omega x p - t) -> u0, v0, s1, each (N,) float32."""
+    (wx, wy, wz), (tx, ty, tz) = m.w, m.t
+    iz = np.divide(1, Z)
+    x, y = X * iz, Y * iz
+    u0, v0, parts = lens.pixels(x, y, jacobian=True)
+    dqz = wx * Y
+    dqz -= wy * X
+    dqz -= tz
+    dx = wy * Z
+    dx -= wz * Y
+    dx -= tx
+    dx -= x * dqz
+    dx *= iz
+    dy = wz * X
+    dy -= wx * Z
+    dy -= ty
+    dy -= y * dqz
+    dy *= iz
+    _, dv = lens.derivatives(parts, dx, dy)
+    dv *= ih
+    dv -= 1
+    s1 = v0 - h32
+    s1 *= -ih
+    s1 /= dv
+    return u0, v0, s1
+
+
+def _rate(wa, qa, wb, qb, c, t, sn, kt, gkt, k):
+    """One component of dq/ds = omega x q - R^s t: wa qa - wb qb - (c t + sin kt + (1 - c)(k . t) k)."""
+    out = wa * qa
+    out -= wb * qb
+    out -= c * t
+    out -= sn * kt
+    out -= gkt * k
+    return out
+
+
+def _step(lens: _Lens, m: _Motion32, X, Y, Z, s, h32, ih):
+    """A Newton step in float32 from the row pose s (N,): the pixels there, their derivatives along s and
+    the next s -> u, v, du, dv, slope (d residual / ds), s_next, each (N,) float32."""
+    (kx, ky, kz), (wx, wy, wz), (tx, ty, tz), (ktx, kty, ktz) = m.k, m.w, m.t, m.kt
+    a = s * m.th
+    c, sn = np.cos(a), np.sin(a)
+    g = np.subtract(1, c, out=a)
+    px, py, pz = s * -tx, s * -ty, s * -tz
+    px += X
+    py += Y
+    pz += Z
+    gk = kx * px
+    gk += ky * py
+    gk += kz * pz
+    gk *= g
+    qx, qy, qz = ky * pz, kz * px, kx * py  # q = R^s (p - s t), Rodrigues
+    qx -= kz * py
+    qy -= kx * pz
+    qz -= ky * px
+    for q, p, k in ((qx, px, kx), (qy, py, ky), (qz, pz, kz)):
+        q *= sn
+        q += c * p
+        q += k * gk
+    iz = np.divide(1, qz, out=gk)
+    x, y = qx * iz, qy * iz
+    u, v, parts = lens.pixels(x, y, jacobian=True)
+    # dq/ds = omega x q - R^s t, R^s t = c t + sin (k x t) + (1 - c)(k . t) k
+    g *= m.ktk
+    dqz = _rate(wx, qy, wy, qx, c, tz, sn, ktz, g, kz)
+    dx = _rate(wy, qz, wz, qy, c, tx, sn, ktx, g, kx)
+    dx -= x * dqz
+    dx *= iz
+    dy = _rate(wz, qx, wx, qz, c, ty, sn, kty, g, ky)
+    dy -= y * dqz
+    dy *= iz
+    du, dv = lens.derivatives(parts, dx, dy)
+    slope = dv * ih
+    slope -= 1
+    s_next = v - h32
+    s_next *= ih
+    s_next -= s
+    s_next /= slope
+    np.subtract(s, s_next, out=s_next)
+    return u, v, du, dv, slope, s_next
+
+
+def _exact_pixels(camera, X, Y, Z, s):
+    """Pixels (u, v) (N,) float64 through the exact pose of row s (N,) (`Camera._rolling_pixels`, in
+    place); NaN where the row's camera does not image the point (perspective: behind, or beyond the
+    lens's field)."""
+    intr = camera.intrinsics
+    x, y, z = camera.rolling_shutter.to_row_frame(X, Y, Z, s)
+    valid = z > 0
+    np.divide(1.0, z, out=z)
+    x *= z
+    y *= z
+    u, v, r2 = _Lens(intr, np.float64).pixels(x, y)
+    if np.isfinite(intr.max_valid_r2):
+        valid &= r2 <= intr.max_valid_r2
+    u[~valid] = np.nan
+    v[~valid] = np.nan
+    return u, v
+
+
+def _certify(camera, X, Y, Z, base, s, step, ih):
+    """The exact float64 projection at the float32 step's s_next and one tangent step along (du, dv).
+
+    base: (s_b, u_b, v_b) float32, pixels at an earlier row pose (for the curvature); s: the row pose
+    the step was taken at; step: `_step`'s output. -> u, v (N,) float64, ok (N,) bool where the error
+    estimate is within _TOL_PX (u, v are not to be used elsewhere).
+    """
+    s_b, u_b, v_b = base
+    u1, v1, du1, dv1, slope1, s2 = step
+    half = 0.5 * camera.height
+    s64 = s2.astype(np.float64)
+    u, v = _exact_pixels(camera, X, Y, Z, s64)
+    corr = v - half
+    corr *= 1.0 / half
+    corr -= s64
+    corr /= slope1  # minus the step to the row
+    u -= du1 * corr
+    v -= dv1 * corr
+    # Error of that step (float32 suffices): the tangent is taken at s, not at the root (curvature
+    # times the distance; the curvature from the Taylor remainder of the float32 pixels at s_b),
+    # the tangent's own float32 error, and the same slope error in the step, all times the step.
+    astep = np.abs(corr).astype(np.float32)
+    h = s_b - s
+    cu = du1 * h
+    cu -= u_b
+    cu += u1
+    cv = dv1 * h
+    cv -= v_b
+    cv += v1
+    curv = np.maximum(np.abs(cu, out=cu), np.abs(cv, out=cv), out=cu)
+    h *= h
+    curv /= np.maximum(h, np.float32(1e-6), out=h)
+    curv *= 2
+    drift = s2 - s
+    np.abs(drift, out=drift)
+    drift += astep
+    speed = np.maximum(np.abs(du1), np.abs(dv1))
+    err = curv * drift
+    err += np.float32(1e-6) * speed
+    err *= astep
+    speed *= ih
+    speed /= np.abs(slope1)
+    speed += 1
+    err *= speed
+    # A point not imaged at s_next has NaN there, hence a NaN error: the comparison is False.
+    ok = err < _TOL_PX
+    ok &= astep < _MAX_STEP
+    return u, v, ok
+
+
+def solve_rows(camera, X: np.ndarray, Y: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels (u, v), each (N,) float64, of middle-row camera-frame points X, Y, Z (N,) float64, and a
+    (N,) bool of the points this solve could not certify (their pixels are NaN; `Camera` solves them
+    the general way). NaN also where the point is not imaged (behind, outside the lens's field).
+
+    Points far outside the image (rows well beyond the sensor, |sigma| of several) may need more than
+    one float32 step from where the first left them: up to _PASSES steps, each on what is left.
+    """
+    lens, m = _Lens(camera.intrinsics, np.float32), _Motion32(camera.rolling_shutter)
+    half = 0.5 * camera.height
+    h32, ih = np.float32(half), np.float32(1.0 / half)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        X32, Y32, Z32 = X.astype(np.float32), Y.astype(np.float32), Z.astype(np.float32)
+        u0, v0, s = _step0(lens, m, X32, Y32, Z32, h32, ih)
+        # The first pass on every point, its arrays the output (no gathers or scatters)
+        st = _step(lens, m, X32, Y32, Z32, s, h32, ih)
+        u_out, v_out, ok = _certify(camera, X, Y, Z, (np.zeros_like(s), u0, v0), s, st, ih)
+        bad = ~ok
+        u_out[bad] = np.nan
+        v_out[bad] = np.nan
+        idx = np.flatnonzero(bad & np.isfinite(st[5]))
+        s, st = s[idx], tuple(a[idx] for a in st)  # aligned with idx from here on
+        for _ in range(_PASSES - 1):
+            if idx.size == 0:
+                break
+            # The next step from where the last one went, its Taylor base the last one's pixels
+            base, s = (s, st[0], st[1]), st[5]
+            st = _step(lens, m, X32[idx], Y32[idx], Z32[idx], s, h32, ih)
+            u, v, ok = _certify(camera, X[idx], Y[idx], Z[idx], base, s, st, ih)
+            u_out[idx[ok]], v_out[idx[ok]] = u[ok], v[ok]
+            bad[idx[ok]] = False
+            keep = np.flatnonzero(~ok & np.isfinite(st[5]))
+            idx, s, st = idx[keep], s[keep], tuple(a[keep] for a in st)
+    return u_out, v_out, bad
