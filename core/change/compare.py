@@ -15,7 +15,7 @@ from core.change.evaluate import score_transitions, stand_for
 from core.change.matching import (DEFAULT_THRESHOLD, DEFAULT_TOL, classify_links, colony_points, link_colonies,
                                   near_fractions)
 from core.change.surface_change import DELTA, SurfaceIndex, pair_change
-from core.change.registration import Registration, register_meshes, transform_error, transform_mesh
+from core.change.registration import Registration, apply, register_meshes, transform_mesh
 from core.errors import InputError
 
 
@@ -73,11 +73,32 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
             "links": [(int(colonies_a[i].id), int(colonies_b[j].id)) for i, j in links]}
 
 
-def _world_to_survey(root: Path) -> np.ndarray:
-    p = Path(root) / "truth" / "misregistration.json"
-    if p.exists():
-        return np.array(json.loads(p.read_text())["world_to_survey"], dtype=np.float64)
-    return np.eye(4)
+def _survey_frame(root: Path):
+    """A synthetic survey's frame as a map of world points (N, 3) -> survey points and back: each plot
+    scaled about its centre by its SfM scale error, then (evolved surveys) the misregistration."""
+    from core.synth.sfm import plot_scale
+
+    root = Path(root)
+    mis = root / "truth" / "misregistration.json"
+    meta = json.loads((root / "truth" / "synth.json").read_text())
+    M, scales, bounds = np.eye(4), None, meta.get("plot_bounds")
+    if mis.exists():
+        d = json.loads(mis.read_text())
+        M = np.array(d["world_to_survey"], dtype=np.float64)
+        scales, bounds = d.get("plot_scales"), d.get("plot_bounds", bounds)
+    else:
+        scales = meta.get("stats", {}).get("sfm", {}).get("plot_scales")
+    if scales is None or not bounds:  # a survey written before SfM scale errors: one similarity
+        scales, bounds = [1.0], [[0.0, 0.0, 0.0, 0.0]]
+    s = np.asarray(scales, dtype=np.float64)
+    Minv = np.linalg.inv(M)
+
+    def forward(w):
+        return apply(M, plot_scale(w, bounds, s))
+
+    def back(x):
+        return plot_scale(apply(Minv, x), bounds, 1.0 / s)
+    return forward, back
 
 
 def truth_report(survey_a, colonies_a, survey_b, colonies_b, result: dict) -> dict | None:
@@ -102,10 +123,14 @@ def truth_report(survey_a, colonies_a, survey_b, colonies_b, result: dict) -> di
     ra, rb = reps(survey_a, colonies_a), reps(survey_b, colonies_b)
     pred = [{"type": t["type"], "a": t["_ia"], "b": t["_ib"]} for t in result["transitions"]]
     rep = score_transitions(pred, truth, ra, rb)
-    true_b_to_a = _world_to_survey(survey_a.root) @ np.linalg.inv(_world_to_survey(survey_b.root))
-    err = transform_error(result["registration"].transform, true_b_to_a, survey_b.mesh.vertices)
-    before = transform_error(np.eye(4), true_b_to_a, survey_b.mesh.vertices)
-    rep["registration_error_rms_m"] = err["rms"]
-    rep["registration_error_max_m"] = err["max"]
-    rep["misregistration_before_rms_m"] = before["rms"]
+    # the true map of b's points into a's frame, point by point (a per-plot scale error is no one similarity)
+    to_a, _ = _survey_frame(survey_a.root)
+    _, from_b = _survey_frame(survey_b.root)
+    x = survey_b.mesh.vertices
+    truth_x = to_a(from_b(x))
+    err = np.linalg.norm(apply(result["registration"].transform, x) - truth_x, axis=1)
+    before = np.linalg.norm(x - truth_x, axis=1)
+    rep["registration_error_rms_m"] = float(np.sqrt(np.mean(err ** 2)))
+    rep["registration_error_max_m"] = float(err.max())
+    rep["misregistration_before_rms_m"] = float(np.sqrt(np.mean(before ** 2)))
     return rep

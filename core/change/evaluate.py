@@ -67,15 +67,15 @@ def score_transitions(predicted: list[dict], truth: list[dict], rep_a: list[int 
     wanted: dict[tuple, list[int]] = {}
     for n, t in enumerate(truth):
         wanted.setdefault((t["type"], tuple(sorted(t["a"])), tuple(sorted(t["b"]))), []).append(n)
-    hit_pred, hit_true = set(), set()
+    hit_pred, hit_true = {}, {}
     for m, p in enumerate(predicted):
         ka, kb = key(p["a"], rep_a), key(p["b"], rep_b)
         if ka is None or kb is None:
             continue
         free = [n for n in wanted.get((p["type"], ka, kb), []) if n not in hit_true]
         if free:
-            hit_true.add(free[0])
-            hit_pred.add(m)
+            hit_true[free[0]] = m
+            hit_pred[m] = free[0]
     types = sorted({t["type"] for t in truth} | {p["type"] for p in predicted})
     per_type = {}
     for ty in types:
@@ -86,4 +86,38 @@ def score_transitions(predicted: list[dict], truth: list[dict], rep_a: list[int 
     return {"transition_precision": len(hit_pred) / len(predicted) if predicted else float("nan"),
             "transition_recall": len(hit_true) / len(truth) if truth else float("nan"),
             "n_true": len(truth), "n_pred": len(predicted), "n_recovered": len(hit_true), "per_type": per_type,
-            "min_iou": MIN_IOU}
+            "min_iou": MIN_IOU, **confusion(predicted, truth, rep_a, rep_b, hit_true, hit_pred)}
+
+
+def confusion(predicted: list[dict], truth: list[dict], rep_a: list[int | None], rep_b: list[int | None],
+              hit_true: dict[int, int], hit_pred: dict[int, int]) -> dict:
+    """What went wrong, for reading (the score above does not use it).
+
+    "confusion"[true type][what]: for each true transition, "ok" when recovered, else the types of the
+    predicted transitions holding any of its true colonies ("fusion+same" for several), or "unseen"
+    when no predicted colony stands for any of them. "false_positives"[predicted type][what]: for each
+    predicted transition that recovered nothing, the types of the true transitions its colonies stand
+    for, or "no true colony"."""
+    owner_a = {k: n for n, t in enumerate(truth) for k in t["a"]}
+    owner_b = {k: n for n, t in enumerate(truth) for k in t["b"]}
+    touches: list[set[int]] = []
+    for p in predicted:
+        touches.append({owner_a[rep_a[k]] for k in p["a"] if rep_a[k] in owner_a}
+                       | {owner_b[rep_b[k]] for k in p["b"] if rep_b[k] in owner_b})
+    conf: dict[str, dict[str, int]] = {}
+    for n, t in enumerate(truth):
+        if n in hit_true:
+            what = "ok"
+        else:
+            kinds = sorted({predicted[m]["type"] for m, ts in enumerate(touches) if n in ts})
+            what = "+".join(kinds) if kinds else "unseen"
+        row = conf.setdefault(t["type"], {})
+        row[what] = row.get(what, 0) + 1
+    fps: dict[str, dict[str, int]] = {}
+    for m, p in enumerate(predicted):
+        if m in hit_pred:
+            continue
+        what = "+".join(sorted({truth[n]["type"] for n in touches[m]})) or "no true colony"
+        row = fps.setdefault(p["type"], {})
+        row[what] = row.get(what, 0) + 1
+    return {"confusion": conf, "false_positives": fps}

@@ -36,14 +36,16 @@ from scipy.spatial.transform import Rotation
 from core.mesh import Mesh
 from core.synth import colonies as colmod
 from core.synth.assembly import MeshParts
+from core.synth.distractors import patch_lut, place_distractors
 from core.synth.labels import noisy_labels
-from core.synth.presets import SynthConfig
+from core.synth import sfm as sfmmod
+from core.synth.presets import SynthConfig, sfm_settings
 from core.synth.render import Renderer, encode_jpeg, face_appearance, instance_boxes
 from core.synth.survey_plan import chunk_transform, perturb_poses
 from core.synth.terrain import RUBBLE, make_terrain
 from core.synth.truth import colony_records
-from core.synth.writer import (Reef, _dump, _rounded, build_reef, component_rng, plan_survey,
-                               terrain_margin)
+from core.synth.writer import (_DISTRACT, Reef, _dump, _rounded, build_reef, component_rng, distractors_record,
+                               plan_survey, terrain_margin)
 from core.vocabulary import Vocabulary
 
 # annual radial extension (m / year) by class id: branching A. palmata fast, massive corals slow,
@@ -56,7 +58,7 @@ FISSION_CLASSES = (1, 2, 4)
 AMBIGUOUS_RATIO = 1.15
 TRANSITION_THRESHOLD = 1.05  # TagLab's
 # component keys of the evolve generators (beside writer.py's 1..9)
-_FATE, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE, _MISREG = range(101, 109)
+_FATE, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE, _MISREG, _SCALE = range(101, 110)
 
 
 @dataclass
@@ -392,32 +394,56 @@ def evolve_survey(survey_dir: str | Path, years: float, seed: int, out: str | Pa
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "truth").mkdir(exist_ok=True)
+    cam_seed = int(np.random.SeedSequence([int(seed), gen]).generate_state(1)[0])
+    cams, split, _ = plan_survey(cfg, cam_seed, reef)
+    # the new reconstruction has the SfM errors of `reeflift synth` (writer.generate_survey): holes and
+    # filled overhangs where this survey's cameras saw little, its own scale error per plot; then the
+    # misregistration M. x_this_survey = M @ plot_scale(x_world).
+    sfm = sfm_settings(cfg)
+    rec_mesh, kept, sfm_stats = reef.mesh, np.arange(reef.mesh.n_faces), {}
+    if sfm["hole_min_views"] > 0:
+        counts = sfmmod.view_counts(reef.mesh, cams, cfg.view_step)
+        rec_mesh, kept, sfm_stats = sfmmod.holes_and_overhangs(reef.mesh, reef.colony, counts, sfm["hole_min_views"],
+                                                               cfg.overhang_fill)
+    scales = np.ones(cfg.n_plots)
+    if sfm["scale_error"] > 0:
+        e = component_rng(seed, _SCALE, gen).normal(0.0, sfm["scale_error"], cfg.n_plots)
+        scales = 1.0 + np.clip(e, -2 * sfm["scale_error"], 2 * sfm["scale_error"])
+    sfm_stats["plot_scales"] = [float(v) for v in scales]
+
+    def to_survey(points: np.ndarray) -> np.ndarray:
+        return _apply(M, sfmmod.plot_scale(points, reef.plot_bounds, scales))
+
     plot_area = cfg.plot_size[0] * cfg.plot_size[1] * cfg.n_plots
-    pred, lstats = noisy_labels(component_rng(seed, _LABELS, gen), reef.mesh.face_centroids, reef.labels, reef.colony,
+    rec_labels, rec_colony = reef.labels[kept], reef.colony[kept]
+    pred, lstats = noisy_labels(component_rng(seed, _LABELS, gen), rec_mesh.face_centroids, rec_labels, rec_colony,
                                 cfg.label_accuracy, cfg.bleed, cfg.substrate_fp_patches, plot_area)
-    moved = Mesh(_apply(M, reef.mesh.vertices), reef.mesh.faces, face_labels=pred)
+    moved = Mesh(to_survey(rec_mesh.vertices), rec_mesh.faces, face_labels=pred)
     save_mesh(out / "mesh.ply", moved)
-    np.save(out / "truth" / "face_labels.npy", reef.labels.astype(np.int64))
-    np.save(out / "truth" / "face_colony.npy", reef.colony.astype(np.int64))
+    np.save(out / "truth" / "face_labels.npy", rec_labels.astype(np.int64))
+    np.save(out / "truth" / "face_colony.npy", rec_colony.astype(np.int64))
     class_of = {b.owner: b.colony.class_id for b in new_state.bodies}
     names = {i: vocab.name(i) for i in vocab.ids}
-    records = colony_records(moved, reef.colony, class_of, names)
+    # every colony, also one the reconstruction lost to holes (writer.py's records are of the full reef too)
+    records = colony_records(Mesh(to_survey(reef.mesh.vertices), reef.mesh.faces), reef.colony, class_of, names)
     plot_of = {b.owner: b.plot for b in new_state.bodies}
     for r in records:
         r["touching"] = -1
         r["plot"] = int(plot_of[r["id"]])
     _dump(out / "truth" / "colonies.json", records, indent=1)
 
-    cam_seed = int(np.random.SeedSequence([int(seed), gen]).generate_state(1)[0])
-    cams, split, _ = plan_survey(cfg, cam_seed, reef)
-    survey_cams = []
-    for c in cams:
+    rot = M[:3, :3] / np.cbrt(np.linalg.det(M[:3, :3]))
+
+    def pose_in_survey(c, with_scale: bool):
         pose = c.pose.copy()
-        s = np.cbrt(np.linalg.det(M[:3, :3]))
-        pose[:3, :3] = (M[:3, :3] / s) @ c.pose[:3, :3]
-        pose[:3, 3] = _apply(M, c.pose[:3, 3][None])[0]
-        survey_cams.append(c.with_pose(pose))
-    xml_cams = perturb_poses(component_rng(seed, _POSE, gen), survey_cams, cfg.pose_noise_deg, cfg.pose_noise_m)
+        pose[:3, :3] = rot @ c.pose[:3, :3]
+        centre = c.pose[:3, 3][None]
+        pose[:3, 3] = (to_survey(centre) if with_scale else _apply(M, centre))[0]
+        return c.with_pose(pose)
+
+    survey_cams = [pose_in_survey(c, False) for c in cams]  # the rendered poses, in this survey's frame
+    xml_cams = [pose_in_survey(c, True) for c in perturb_poses(component_rng(seed, _POSE, gen), cams,
+                                                                 sfm["pose_noise_deg"], sfm["pose_noise_m"])]
     T = chunk_transform(component_rng(seed, _CHUNK, gen))
     write_metashape_xml(out / "cameras.xml", xml_cams, chunk_transform=T, version="1.4.0")
     _dump(out / "split.json", split, indent=1)
@@ -428,15 +454,28 @@ def evolve_survey(survey_dir: str | Path, years: float, seed: int, out: str | Pa
                           reef.render_colony, reef.render_material)
     renderer = Renderer(reef.render_mesh, app, component_rng(seed, _TEXTURE, gen), cfg.sensor_noise)
     colony_lut = np.append(reef.render_colony, -1)
-    images, annotations = [], []
+    # the look-alike patches (sponges, shadows, rubble) a simulated detector fires on: the first survey's
+    # draws (base seed), so a patch still clear of every colony lies where it lay a year before
+    patches = place_distractors(component_rng(state.base_seed, _DISTRACT), reef.render_mesh.face_centroids,
+                                reef.render_colony, reef.plot_bounds, cfg.distractor_density)
+    for p in patches:
+        p["center"] = [float(v) for v in to_survey(np.array([p["center"]]))[0]]
+    dlut = patch_lut(reef.render_mesh.n_faces, patches)
+    images, annotations, distractor_boxes = [], [], []
     with ThreadPoolExecutor(max_workers=1) as pool:
         pending = []
         for i, cam in enumerate(cams):  # rendered in the true world: a similarity changes no pixel
-            rgb, fids = renderer.render(cam, component_rng(seed, _RENDER, gen, i))
             name = cam.label + ".jpg"
-            pending.append(pool.submit(lambda a, p: p.write_bytes(encode_jpeg(a, cfg.jpeg_quality)), rgb,
-                                       out / "images" / name))
+            if cfg.images:
+                rgb, fids = renderer.render(cam, component_rng(seed, _RENDER, gen, i))
+                pending.append(pool.submit(lambda a, p: p.write_bytes(encode_jpeg(a, cfg.jpeg_quality)), rgb,
+                                           out / "images" / name))
+            else:  # a survey synthesized with --no-images: the instance map only, the renderer's own rays
+                fids = renderer.caster.render_face_ids(cam)
             images.append({"id": i + 1, "file_name": name, "width": cam.width, "height": cam.height})
+            for pid, (x0, y0, x1, y1), npx in instance_boxes(dlut[fids], cfg.min_box_pixels, cfg.min_box_side):
+                distractor_boxes.append({"image_id": i + 1, "patch_id": int(pid), "bbox": [x0, y0, x1 - x0, y1 - y0],
+                                         "area": npx})
             for cid, (x0, y0, x1, y1), npx in instance_boxes(colony_lut[fids], cfg.min_box_pixels, cfg.min_box_side):
                 annotations.append({"id": len(annotations) + 1, "image_id": i + 1, "category_id": int(class_of[cid]),
                                     "bbox": [x0, y0, x1 - x0, y1 - y0], "area": npx, "iscrowd": 0,
@@ -448,6 +487,7 @@ def evolve_survey(survey_dir: str | Path, years: float, seed: int, out: str | Pa
     coco = {"info": {"description": f"reeflift synthetic survey, evolved {years} years from {Path(survey_dir).name}"},
             "images": images, "categories": vocab.coco_categories(), "annotations": annotations}
     _dump(out / "annotations.json", coco)
+    _dump(out / "truth" / "distractors.json", distractors_record(patches, distractor_boxes, annotations, len(images)))
 
     counts = {}
     for t in transitions:
@@ -456,14 +496,18 @@ def evolve_survey(survey_dir: str | Path, years: float, seed: int, out: str | Pa
                                                "area": "surface_area (m^2)", "transitions": transitions}, indent=1)
     _dump(out / "truth" / "misregistration.json",
           {"world_to_survey": M.tolist(), "previous_world_to_survey": state.world_to_survey.tolist(),
+           "plot_scales": sfm_stats["plot_scales"], "plot_bounds": [list(b) for b in reef.plot_bounds],
            "shift_m": shift_m, "rotation_deg": rot_deg, "scale": scale,
-           "note": "x_this_survey = world_to_survey @ x_world; the first survey's frame is the world"}, indent=1,
+           "note": "x_this_survey = world_to_survey @ plot_scale(x_world): each plot scaled by its plot_scales "
+                   "entry about its centre (SfM scale error), then the misregistration; the first survey is "
+                   "plot_scale(x_world) with the plot_scales of its truth/synth.json"}, indent=1,
           exact=True)
     (out / "truth" / "evolve.json").write_text(json.dumps({
         "config": cfg.to_dict(), "base_seed": state.base_seed, "generation": gen, "next_id": new_state.next_id,
         "world_to_survey": M.tolist(), "bodies": [b.to_json() for b in new_state.bodies]}, sort_keys=True))
     stats = {"n_faces": int(moved.n_faces), "n_colonies": len(records), "n_images": len(cams),
-             "n_annotations": len(annotations), "transitions": counts, "labels": lstats}
+             "n_annotations": len(annotations), "transitions": counts, "labels": lstats,
+             "sfm": {"mode": cfg.sfm, **sfm, **sfm_stats}}
     meta = {"seed": int(state.base_seed), "evolve_seed": int(seed), "years": years, "generation": gen,
             "evolved_from": str(Path(survey_dir).resolve()), "config": cfg.to_dict(), "stats": _rounded(stats),
             "chunk_transform": T.tolist(), "plot_bounds": [list(b) for b in reef.plot_bounds]}
