@@ -13,7 +13,7 @@ import numpy as np
 
 from core.change.evaluate import score_transitions, stand_for
 from core.change.matching import (DEFAULT_THRESHOLD, DEFAULT_TOL, classify_links, colony_points, link_colonies,
-                                  near_fractions)
+                                  absorb_pieces, interleaved_pieces, near_fractions, prune_links)
 from core.change.surface_change import DELTA, SurfaceIndex, pair_change
 from core.change.registration import Registration, apply, register_meshes, transform_mesh
 from core.errors import InputError
@@ -50,8 +50,10 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
     ca = np.array([c.class_id for c in colonies_a], dtype=np.int64)
     cb = np.array([c.class_id for c in colonies_b], dtype=np.int64)
     near_ab, near_ba = near_fractions(pa, pb, tol)
-    links = link_colonies(near_ab, near_ba, area_a, area_b, ca, cb)
-    trans = classify_links(len(colonies_a), len(colonies_b), links, area_a, area_b, threshold)
+    links = prune_links(link_colonies(near_ab, near_ba, area_a, area_b, ca, cb), near_ab, near_ba, area_a, area_b)
+    pieces_a, pieces_b = interleaved_pieces(len(colonies_a), len(colonies_b), links, pa, pb, area_a, area_b, tol)
+    trans = classify_links(len(colonies_a), len(colonies_b), links, area_a, area_b, threshold, pieces_a, pieces_b)
+    trans = absorb_pieces(trans, pa, pb, ca, cb, tol)
     if method == "surface":
         ia, ib = SurfaceIndex(survey_a.mesh), SurfaceIndex(mesh_b)
         for t in trans:
@@ -65,7 +67,7 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
                     "b": [int(colonies_b[j].id) for j in t["b"]],
                     "class_name": (colonies_a[t["a"][0]] if t["a"] else colonies_b[t["b"][0]]).class_name,
                     "area_a": [float(area_a[i]) for i in t["a"]], "area_b": [float(area_b[j]) for j in t["b"]],
-                    **{k: t[k] for k in ("moved_a", "moved_b", "label_ratio") if k in t},
+                    **{k: t[k] for k in ("moved_a", "moved_b", "label_ratio", "loss", "gain", "body_points") if k in t},
                     **{k: [int((colonies_a if k.endswith("a") else colonies_b)[x].id) for x in t[k]]
                        for k in ("fragments_a", "fragments_b") if k in t},
                     "_ia": t["a"], "_ib": t["b"]})
