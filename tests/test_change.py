@@ -152,3 +152,110 @@ def test_small_fragments_do_not_make_a_fusion_or_fission():
     # two real parents of similar size still fuse
     t = classify_links(2, 1, [(0, 0), (1, 0)], np.array([1.0, 0.4]), np.array([1.5]), 1.05)
     assert t[0]["type"] == "fusion" and "fragments_a" not in t[0]
+
+
+def _dome_mesh(n=61, size=1.2, radius=0.18, height=0.15):
+    """A flat ground grid (2 cm) with a smooth dome (a massive coral) of `radius` at its centre."""
+    from core.synth.terrain import grid_faces
+
+    x, y = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n))
+    r = np.hypot(x - size / 2, y - size / 2)
+    z = np.where(r < radius, height * np.sqrt(np.clip(1 - (r / radius) ** 2, 0, 1)), 0.0)
+    m = Mesh(np.stack([x.ravel(), y.ravel(), z.ravel()], 1), grid_faces(n, n))
+    c = m.face_centroids
+    rc = np.hypot(c[:, 0] - size / 2, c[:, 1] - size / 2)
+    return m, rc, c
+
+
+def _labelled(mesh, labels):
+    return Mesh(mesh.vertices, mesh.faces, face_labels=labels)
+
+
+def test_ground_filter_finds_the_dome_and_not_the_ground():
+    from core.change.surface_change import RAISED, ground_heights
+
+    m, rc, c = _dome_mesh()
+    h = ground_heights(m, np.array([0.0, 0.0, 1.0]))
+    assert np.all(h[rc > 0.2] < 0.01)                       # the ground, bleed's place, is at height 0
+    assert np.mean(h[rc < 0.1] > RAISED) > 0.9               # the dome's body stands off it
+
+
+def test_pair_change_tells_partial_mortality_from_label_bleed_and_holes():
+    from core.change.surface_change import SurfaceIndex, pair_change
+
+    m, rc, c = _dome_mesh()
+    dome = np.flatnonzero(rc < 0.18)
+    wide = np.where(rc < 0.18 + 0.12, 3, 0)      # the earlier survey's labels bleed 12 cm onto the ground
+    narrow = np.where(rc < 0.18 + 0.01, 3, 0)    # the later one's 1 cm: the facet sets differ by 2.4x
+    a = _labelled(m, wide)
+    ia = SurfaceIndex(a)
+    faces_a = np.flatnonzero(wide == 3)
+    rng = np.random.default_rng(0)
+    same = pair_change(ia, SurfaceIndex(_labelled(m, narrow)), faces_a, np.flatnonzero(narrow == 3), 3, rng)
+    assert m.face_areas[narrow == 3].sum() < 0.6 * m.face_areas[wide == 3].sum()  # TagLab's rule: "shrink"
+    assert same["type"] == "same" and same["loss"] < 0.05
+    # partial mortality: a dead disc on the dome's side turns substrate; the skeleton stays in place
+    dead = narrow.copy()
+    dead[np.hypot(c[:, 0] - 0.6 - 0.12, c[:, 1] - 0.6) < 0.1] = 0
+    shrink = pair_change(ia, SurfaceIndex(_labelled(m, dead)), faces_a, np.flatnonzero(dead == 3), 3, rng)
+    assert shrink["type"] == "shrink" and shrink["loss"] > 0.1 and max(shrink["moved_a"], shrink["moved_b"]) < 0.01
+    # a hole in the later survey where the earlier one's labels bled (ground at the dome's foot its
+    # cameras missed): the earlier colony's surface there has no counterpart, which is no change
+    hole_at = (c[:, 0] > 0.55) & (rc > 0.19) & (rc < 0.3)
+    keep = np.flatnonzero(~hole_at)
+    holed = Mesh(m.vertices, m.faces[keep], face_labels=narrow[keep])
+    d_far = SurfaceIndex(holed).closest(c[faces_a])[0] > 0.015
+    assert np.mean(d_far) > 0.1  # a tenth of the earlier colony's facets lie over the hole
+    hole = pair_change(ia, SurfaceIndex(holed), faces_a, np.flatnonzero(holed.face_labels == 3), 3, rng)
+    assert hole["type"] == "same" and hole["moved_a"] < 0.02 and hole["loss"] < 0.05
+    assert len(dome) > 100
+
+
+def test_prune_links_drops_weak_links_and_splits_crossed_pairs():
+    from core.change.matching import classify_links, prune_links
+
+    # a0 -> b0 and a1 -> b1 (two neighbours), plus crossed links from one survey's loose segmentation
+    near_ab = np.array([[0.95, 0.35], [0.72, 0.9]])
+    near_ba = np.array([[0.8, 0.75], [0.2, 0.5]])
+    area_a, area_b = np.array([0.7, 0.17]), np.array([0.9, 0.28])
+    links = [(0, 0), (0, 1), (1, 0), (1, 1)]
+    kept = prune_links(links, near_ab, near_ba, area_a, area_b)
+    assert kept == [(0, 0), (1, 1)]
+    assert {t["type"] for t in classify_links(2, 2, kept, area_a, area_b)} <= {"same", "grow", "shrink"}
+    # a spurious piece a1 lying only partly (0.6 < STRONG) on b0: dropped, a0 -> b0 stays one pair
+    near_ab = np.array([[0.8], [0.6]])
+    near_ba = np.array([[0.7], [0.25]])
+    kept = prune_links([(0, 0), (1, 0)], near_ab, near_ba, np.array([0.7, 0.3]), np.array([0.8]))
+    assert kept == [(0, 0)]
+    # a real fission keeps both children (each lies on the parent)
+    near_ab = np.array([[0.55, 0.45]])
+    near_ba = np.array([[0.99, 0.98]])
+    assert prune_links([(0, 0), (0, 1)], near_ab, near_ba, np.array([0.25]), np.array([0.12, 0.08])) == [(0, 0), (0, 1)]
+    # two colonies left with only weak links, each the other's best: their link comes back
+    near_ab = np.array([[0.59, 0.35]])
+    near_ba = np.array([[0.49, 0.55]])
+    assert prune_links([(0, 0), (0, 1)], near_ab, near_ba, np.array([0.107]), np.array([0.133, 0.05])) == [(0, 0)]
+
+
+def test_interleaved_pieces_ride_along_and_touching_colonies_still_fuse():
+    from core.change.matching import absorb_pieces, classify_links, interleaved_pieces
+
+    rng = np.random.default_rng(1)
+    rods = rng.uniform(0, 0.4, (3000, 3)) * [1, 1, 0.5]            # one colony's branches
+    half_a, half_b = rods[:1800], rods[1800:] + 0.004               # split by one survey's segmentation
+    other = rods + [0.45, 0, 0]                                      # a touching neighbour of its class
+    # split pieces interleave: a fusion of them is one colony that grew
+    pieces = interleaved_pieces(2, 1, [(0, 0), (1, 0)], [half_a, half_b], [rods], np.array([0.6, 0.4]),
+                                np.array([1.2]))
+    assert pieces == ({1}, set())
+    t = classify_links(2, 1, [(0, 0), (1, 0)], np.array([0.6, 0.4]), np.array([1.2]), 1.05, *pieces)
+    assert t[0]["type"] != "fusion" and t[0]["fragments_a"] == [1]
+    # two neighbours that touch do not interleave: a true fusion stays a fusion
+    both = np.concatenate([rods, other])
+    pieces = interleaved_pieces(2, 1, [(0, 0), (1, 0)], [rods, other], [both], np.array([1.0, 1.0]), np.array([2.0]))
+    assert pieces == (set(), set())
+    # a stray piece the links left "born", lying in its colony's branches, joins that colony's transition
+    trans = [{"type": "same", "a": [0], "b": [0]}, {"type": "born", "a": [], "b": [1]},
+             {"type": "born", "a": [], "b": [2]}]
+    out = absorb_pieces(trans, [rods], [half_a, half_b, other + [0.3, 0, 0]], np.array([6]), np.array([6, 6, 6]))
+    assert [t["type"] for t in out] == ["same", "born"] and out[0]["fragments_b"] == [1]

@@ -38,6 +38,7 @@ GROUND_RADIUS = 0.2  # mesh units: the ground filter cuts off what rises less th
 LOSS_MIN = 0.05      # share of the body turned from coral to substrate that is tissue loss
 GAIN_VETO = 2.0      # ... unless the converse turn is at least 1 / GAIN_VETO of it (label noise both ways)
 MIN_BODY = 100       # sample points on the body below which a colony counts as flat
+BODY_SHARE = 0.2     # a colony has a body when this share of its labelled surface stands off the ground
 
 
 class SurfaceIndex:
@@ -155,8 +156,13 @@ def pair_change(index_a: SurfaceIndex, index_b: SurfaceIndex, faces_a: np.ndarra
         seen = ~(other.rim[f] & (other.mesh.face_labels[f] != class_id)) | (d <= delta)
         return float(np.mean(d[seen] > delta)) if seen.any() else 0.0
 
-    pa = sample_surface(ma, live(ma, faces_a), N_POINTS, rng)
-    pb = sample_surface(mb, live(mb, faces_b), N_POINTS, rng)
+    def body_first(index, f):
+        # the colony's body when it has one: label bleed and holes lie on the ground around it
+        up = f[index.height[f] > RAISED]
+        return up if index.mesh.face_areas[up].sum() >= BODY_SHARE * index.mesh.face_areas[f].sum() else f
+
+    pa = sample_surface(ma, body_first(index_a, live(ma, faces_a)), N_POINTS, rng)
+    pb = sample_surface(mb, body_first(index_b, live(mb, faces_b)), N_POINTS, rng)
     moved_a = moved(pa, index_b) if len(pa) else 0.0
     moved_b = moved(pb, index_a) if len(pb) else 0.0
     both = np.concatenate([pa, pb])
