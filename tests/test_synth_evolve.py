@@ -101,3 +101,33 @@ def test_cli_refuses_bad_input(tmp_path):
     assert r.returncode == 2 and "synth.json" in r.stderr
     r = subprocess.run(run[:6] + ["-1"] + run[7:], capture_output=True, text=True)
     assert r.returncode == 2 and "--years" in r.stderr
+
+
+def test_evolved_survey_has_the_sfm_errors_and_look_alikes_of_its_predecessor(tmp_path):
+    from scipy.spatial import cKDTree
+
+    from core.change.compare import _survey_frame
+    from core.synth import preset
+
+    cfg = preset("tiny", sfm="realistic", images=False, distractor_density=2.0)
+    generate_survey(cfg, 1, tmp_path / "a", progress=False)
+    evolve_survey(tmp_path / "a", 1.0, 2, tmp_path / "b")
+    b = load_survey(tmp_path / "b")
+    world = build_state_reef(load_state(tmp_path / "b")).mesh
+    assert b.mesh.n_faces < world.n_faces                       # holes where its cameras saw too little
+    assert len(b.truth.face_colony) == b.mesh.n_faces
+    mis = json.loads((tmp_path / "b" / "truth" / "misregistration.json").read_text())
+    assert mis["plot_scales"][0] != 1.0
+    # the truth's frame map takes the mesh back onto the world reef (overhang vertices were raised)
+    _, back = _survey_frame(tmp_path / "b")
+    d, _ = cKDTree(world.vertices).query(back(b.mesh.vertices))
+    assert np.median(d) < 1e-6
+    m = np.array(mis["world_to_survey"])
+    d_similarity_only, _ = cKDTree(world.vertices).query((b.mesh.vertices - m[:3, 3]) @ np.linalg.inv(m[:3, :3]).T)
+    assert np.median(d_similarity_only) > 1e-3                  # the plot's scale error is part of the frame
+    dis = json.loads((tmp_path / "b" / "truth" / "distractors.json").read_text())
+    assert dis["patches"] and dis["boxes"]                      # what the thesis detector profiles need
+    assert not list((tmp_path / "b" / "images").glob("*.jpg"))  # a survey without images evolves without them
+    r = subprocess.run([sys.executable, "-m", "reeflift", "synth", "detections", str(tmp_path / "b"), "--profile",
+                        "thesis-retinanet", "--out", str(tmp_path / "dets.json")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
