@@ -25,14 +25,16 @@ def _area(mesh, colony) -> float:
 
 def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: float = DEFAULT_THRESHOLD,
                      tol: float = DEFAULT_TOL, seed: int = 0, registration: Registration | None = None,
-                     method: str = "surface") -> dict:
+                     method: str = "surface", up: np.ndarray | None = None) -> dict:
     """{"registration": Registration, "mesh_b": survey b's mesh in a's frame, "transitions": [{"type",
     "a": [colony ids], "b": [colony ids], "area_a": [u^2], "area_b": [u^2]}], "links": [(id a, id b)]}.
 
     Areas are 3D surface areas of the colonies' facets (an upright gorgonian's footprint is a thin strip
     that hardly measures its change). method: "surface" (default) decides same/grow/shrink from the
     registered surfaces and labels (core/change/surface_change.py); "area": from the area ratio of the
-    colonies' facets against `threshold` (TagLab's rule, as noisy as the facet sets)."""
+    colonies' facets against `threshold` (TagLab's rule, as noisy as the facet sets). up: (3,) the first
+    survey's up (default: from its cameras, `core.lifting.measure.estimate_up`), across which the surface
+    rule's ground filter works."""
     if method not in ("surface", "area"):
         raise ValueError(f"method must be 'surface' or 'area', not {method!r}")
     for name, survey, cols in (("first", survey_a, colonies_a), ("second", survey_b, colonies_b)):
@@ -55,7 +57,12 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
     trans = classify_links(len(colonies_a), len(colonies_b), links, area_a, area_b, threshold, pieces_a, pieces_b)
     trans = absorb_pieces(trans, pa, pb, ca, cb, tol)
     if method == "surface":
-        ia, ib = SurfaceIndex(survey_a.mesh), SurfaceIndex(mesh_b)
+        if up is None:
+            from core.lifting.measure import estimate_up
+
+            cams = getattr(survey_a, "cameras", None)
+            up = estimate_up(cams.values() if cams is not None else None, camera_set_up=getattr(cams, "up", None))
+        ia, ib = SurfaceIndex(survey_a.mesh, up), SurfaceIndex(mesh_b, up)
         for t in trans:
             if len(t["a"]) == 1 and len(t["b"]) == 1:
                 i, j = t["a"][0], t["b"][0]
