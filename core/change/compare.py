@@ -53,7 +53,9 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
     cb = np.array([c.class_id for c in colonies_b], dtype=np.int64)
     near_ab, near_ba = near_fractions(pa, pb, tol)
     links = prune_links(link_colonies(near_ab, near_ba, area_a, area_b, ca, cb), near_ab, near_ba, area_a, area_b)
-    pieces_a, pieces_b = interleaved_pieces(len(colonies_a), len(colonies_b), links, pa, pb, area_a, area_b, tol)
+    strength = {(i, j): min(near_ab[i, j], near_ba[i, j]) for i, j in links}
+    pieces_a, pieces_b = interleaved_pieces(len(colonies_a), len(colonies_b), links, pa, pb, area_a, area_b, tol,
+                                            strength)
     trans = classify_links(len(colonies_a), len(colonies_b), links, area_a, area_b, threshold, pieces_a, pieces_b)
     trans = absorb_pieces(trans, pa, pb, ca, cb, tol)
     if method == "surface":

@@ -24,8 +24,9 @@ from core.mesh import Mesh
 
 MIN_SMALL = 0.5
 MIN_LARGE = 0.1
-INTERLEAVE = 0.3            # of the smaller of two colonies of one survey on the other: pieces of one
-STRONG = 0.7                # in a component of three or more: a link's smaller colony on the larger
+INTERLEAVE = 0.5            # of the smaller of two colonies of one survey within tol of the other: pieces of one
+                            # (colonies that touch share a band of tol; on `tiny` fusing ones reach 0.30)
+STRONG = 0.65               # in a component of three or more: a link's smaller colony on the larger
 FRAGMENT = 0.15             # of the largest colony on its side of a component
 DEFAULT_TOL = 0.03          # mesh units (3 cm on a metric mesh): registration error plus SfM surface noise
 DEFAULT_THRESHOLD = 1.05    # TagLab's
@@ -148,21 +149,28 @@ def prune_links(links: list[tuple[int, int]], near_ab: np.ndarray, near_ba: np.n
 
 def interleaved_pieces(n_a: int, n_b: int, links: list[tuple[int, int]], points_a: list[np.ndarray],
                        points_b: list[np.ndarray], area_a: np.ndarray, area_b: np.ndarray,
-                       tol: float = DEFAULT_TOL) -> tuple[set[int], set[int]]:
+                       tol: float = DEFAULT_TOL, strength: dict | None = None) -> tuple[set[int], set[int]]:
     """Colonies of one survey that are pieces of another in that survey's segmentation: in a component,
     two colonies on one side whose surfaces interleave (>= INTERLEAVE of the smaller within tol of the
-    larger; two colonies cannot hold one surface, while colonies that fuse only touch). Returns the
-    smaller of each such pair, on side a and on side b."""
+    larger; two colonies cannot hold one surface, while colonies that fuse only touch). Returns, of
+    each such pair, the one whose strongest link to the other side is the weaker (`strength[(i, j)]`,
+    e.g. the smaller of the link's near fractions; without it, the smaller), on side a and on side b."""
     pieces: tuple[set[int], set[int]] = (set(), set())
     for comp in _components(n_a, n_b, links):
         for side, pts, areas, out in ((comp[0], points_a, area_a, pieces[0]), (comp[1], points_b, area_b, pieces[1])):
             if len(side) < 2:
                 continue
             near, _ = near_fractions([pts[k] for k in side], [pts[k] for k in side], tol)
+            is_a = side is comp[0]
+
+            def rank(k):  # the weaker member of an interleaved pair is the piece
+                own = [v for (i, j), v in (strength or {}).items() if (i if is_a else j) == k]
+                return (max(own) if own else 0.0, float(areas[k]))
+
             for x, i in enumerate(side):
                 for y, j in enumerate(side):
                     if x != y and areas[i] <= areas[j] and near[x, y] >= INTERLEAVE:
-                        out.add(i)
+                        out.add(i if rank(i) <= rank(j) else j)
     return pieces
 
 
