@@ -71,6 +71,10 @@ def test_score_transitions_counts_type_and_sides():
     pred[1]["b"] = [1]        # one child missing: not recovered
     s = score_transitions(pred, truth, rep_a, rep_b)
     assert s["n_recovered"] == 1
+    # what went wrong, for reading: the grow was read as same, the fission lost a child; the dead
+    # colony stands for no true one
+    assert s["confusion"] == {"grow": {"same": 1}, "fission": {"fission": 1}, "born": {"ok": 1}}
+    assert s["false_positives"] == {"same": {"grow": 1}, "fission": {"fission": 1}, "dead": {"no true colony": 1}}
 
 
 def _terrain(n=120, seed=0):
