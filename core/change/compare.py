@@ -14,9 +14,9 @@ import numpy as np
 
 from core.change.evaluate import score_transitions, stand_for
 from core.change.matching import (DEFAULT_THRESHOLD, DEFAULT_TOL, classify_links, colony_points, link_colonies,
-                                  near_fractions)
+                                  absorb_pieces, interleaved_pieces, near_fractions, prune_links)
 from core.change.surface_change import DELTA, SurfaceIndex, pair_change
-from core.change.registration import Registration, register_meshes, transform_error, transform_mesh
+from core.change.registration import Registration, apply, register_meshes, transform_mesh
 from core.errors import InputError
 
 
@@ -26,15 +26,18 @@ def _area(mesh, colony) -> float:
 
 def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: float = DEFAULT_THRESHOLD,
                      tol: float = DEFAULT_TOL, seed: int = 0, registration: Registration | None = None,
-                     method: str = "surface", progress: Callable[[float, str | None], None] | None = None) -> dict:
+                     method: str = "surface", up: np.ndarray | None = None,
+                     progress: Callable[[float, str | None], None] | None = None) -> dict:
     """{"registration": Registration, "mesh_b": survey b's mesh in a's frame, "transitions": [{"type",
     "a": [colony ids], "b": [colony ids], "area_a": [u^2], "area_b": [u^2]}], "links": [(id a, id b)]}.
 
     Areas are 3D surface areas of the colonies' facets (an upright gorgonian's footprint is a thin strip
     that hardly measures its change). method: "surface" (default) decides same/grow/shrink from the
     registered surfaces and labels (core/change/surface_change.py); "area": from the area ratio of the
-    colonies' facets against `threshold` (TagLab's rule, as noisy as the facet sets). progress(fraction,
-    message): called after registration, matching and the same/grow/shrink step."""
+    colonies' facets against `threshold` (TagLab's rule, as noisy as the facet sets). up: (3,) the first
+    survey's up (default: from its cameras, `core.lifting.measure.estimate_up`), across which the surface
+    rule's ground filter works. progress(fraction, message): called after registration, matching and the
+    same/grow/shrink step."""
     say = progress or (lambda f, m=None: None)
     if method not in ("surface", "area"):
         raise ValueError(f"method must be 'surface' or 'area', not {method!r}")
@@ -54,11 +57,20 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
     ca = np.array([c.class_id for c in colonies_a], dtype=np.int64)
     cb = np.array([c.class_id for c in colonies_b], dtype=np.int64)
     near_ab, near_ba = near_fractions(pa, pb, tol)
-    links = link_colonies(near_ab, near_ba, area_a, area_b, ca, cb)
-    trans = classify_links(len(colonies_a), len(colonies_b), links, area_a, area_b, threshold)
+    links = prune_links(link_colonies(near_ab, near_ba, area_a, area_b, ca, cb), near_ab, near_ba, area_a, area_b)
+    strength = {(i, j): min(near_ab[i, j], near_ba[i, j]) for i, j in links}
+    pieces_a, pieces_b = interleaved_pieces(len(colonies_a), len(colonies_b), links, pa, pb, area_a, area_b, tol,
+                                            strength)
+    trans = classify_links(len(colonies_a), len(colonies_b), links, area_a, area_b, threshold, pieces_a, pieces_b)
+    trans = absorb_pieces(trans, pa, pb, ca, cb, tol)
     say(0.7, "matched")
     if method == "surface":
-        ia, ib = SurfaceIndex(survey_a.mesh), SurfaceIndex(mesh_b)
+        if up is None:
+            from core.lifting.measure import estimate_up
+
+            cams = getattr(survey_a, "cameras", None)
+            up = estimate_up(cams.values() if cams is not None else None, camera_set_up=getattr(cams, "up", None))
+        ia, ib = SurfaceIndex(survey_a.mesh, up), SurfaceIndex(mesh_b, up)
         for t in trans:
             if len(t["a"]) == 1 and len(t["b"]) == 1:
                 i, j = t["a"][0], t["b"][0]
@@ -71,7 +83,7 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
                     "b": [int(colonies_b[j].id) for j in t["b"]],
                     "class_name": (colonies_a[t["a"][0]] if t["a"] else colonies_b[t["b"][0]]).class_name,
                     "area_a": [float(area_a[i]) for i in t["a"]], "area_b": [float(area_b[j]) for j in t["b"]],
-                    **{k: t[k] for k in ("moved_a", "moved_b", "label_ratio") if k in t},
+                    **{k: t[k] for k in ("moved_a", "moved_b", "label_ratio", "loss", "gain", "body_points") if k in t},
                     **{k: [int((colonies_a if k.endswith("a") else colonies_b)[x].id) for x in t[k]]
                        for k in ("fragments_a", "fragments_b") if k in t},
                     "_ia": t["a"], "_ib": t["b"]})
@@ -79,11 +91,32 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
             "links": [(int(colonies_a[i].id), int(colonies_b[j].id)) for i, j in links]}
 
 
-def _world_to_survey(root: Path) -> np.ndarray:
-    p = Path(root) / "truth" / "misregistration.json"
-    if p.exists():
-        return np.array(json.loads(p.read_text())["world_to_survey"], dtype=np.float64)
-    return np.eye(4)
+def _survey_frame(root: Path):
+    """A synthetic survey's frame as a map of world points (N, 3) -> survey points and back: each plot
+    scaled about its centre by its SfM scale error, then (evolved surveys) the misregistration."""
+    from core.synth.sfm import plot_scale
+
+    root = Path(root)
+    mis = root / "truth" / "misregistration.json"
+    meta = json.loads((root / "truth" / "synth.json").read_text())
+    M, scales, bounds = np.eye(4), None, meta.get("plot_bounds")
+    if mis.exists():
+        d = json.loads(mis.read_text())
+        M = np.array(d["world_to_survey"], dtype=np.float64)
+        scales, bounds = d.get("plot_scales"), d.get("plot_bounds", bounds)
+    else:
+        scales = meta.get("stats", {}).get("sfm", {}).get("plot_scales")
+    if scales is None or not bounds:  # a survey written before SfM scale errors: one similarity
+        scales, bounds = [1.0], [[0.0, 0.0, 0.0, 0.0]]
+    s = np.asarray(scales, dtype=np.float64)
+    Minv = np.linalg.inv(M)
+
+    def forward(w):
+        return apply(M, plot_scale(w, bounds, s))
+
+    def back(x):
+        return plot_scale(apply(Minv, x), bounds, 1.0 / s)
+    return forward, back
 
 
 def truth_report(survey_a, colonies_a, survey_b, colonies_b, result: dict) -> dict | None:
@@ -108,10 +141,14 @@ def truth_report(survey_a, colonies_a, survey_b, colonies_b, result: dict) -> di
     ra, rb = reps(survey_a, colonies_a), reps(survey_b, colonies_b)
     pred = [{"type": t["type"], "a": t["_ia"], "b": t["_ib"]} for t in result["transitions"]]
     rep = score_transitions(pred, truth, ra, rb)
-    true_b_to_a = _world_to_survey(survey_a.root) @ np.linalg.inv(_world_to_survey(survey_b.root))
-    err = transform_error(result["registration"].transform, true_b_to_a, survey_b.mesh.vertices)
-    before = transform_error(np.eye(4), true_b_to_a, survey_b.mesh.vertices)
-    rep["registration_error_rms_m"] = err["rms"]
-    rep["registration_error_max_m"] = err["max"]
-    rep["misregistration_before_rms_m"] = before["rms"]
+    # the true map of b's points into a's frame, point by point (a per-plot scale error is no one similarity)
+    to_a, _ = _survey_frame(survey_a.root)
+    _, from_b = _survey_frame(survey_b.root)
+    x = survey_b.mesh.vertices
+    truth_x = to_a(from_b(x))
+    err = np.linalg.norm(apply(result["registration"].transform, x) - truth_x, axis=1)
+    before = np.linalg.norm(x - truth_x, axis=1)
+    rep["registration_error_rms_m"] = float(np.sqrt(np.mean(err ** 2)))
+    rep["registration_error_max_m"] = float(err.max())
+    rep["misregistration_before_rms_m"] = float(np.sqrt(np.mean(before ** 2)))
     return rep
