@@ -181,6 +181,15 @@ def _check_regions(got_map, expected):
         assert abs(c["area_px"] - area_px) <= 0.6 * perim_px + 4 * n_parts, (cid, c["area_px"], area_px, perim_px)
 
 
+def _same_colony_offsets_px(stored, maps) -> list[float]:
+    """Distances (map pixels) between the region centroids of each colony pair the truth calls "same"."""
+    cols_a, cols_b = maps["map1"]["colonies"], maps["map2"]["colonies"]
+    same = [t for t in stored["transitions"] if t["type"] == "same" and t["a"][0] in cols_a and t["b"][0] in cols_b]
+    assert same
+    return [float(np.linalg.norm(np.subtract(maps["map1"]["regions"][t["a"][0]]["centroid"],
+                                             maps["map2"]["regions"][t["b"][0]]["centroid"]))) for t in same]
+
+
 def test_site_taglab_project_round_trips_with_correspondences(client, keys, stored, reef, tmp_path):
     r = client.get(f"{API}/sites/{stored['site']}/exports/taglab", params={"mm_per_px": 10, "images": False},
                    headers=H(keys["a_read"]))
@@ -223,20 +232,18 @@ def test_site_taglab_project_round_trips_with_correspondences(client, keys, stor
     assert f"correspondences of compare job {stored['compare_job']}" in readme
     assert "registered onto map1 by ICP on the meshes (from " in readme  # started from the linked colonies
     # a colony the truth calls "same" lands on the same pixels in both maps after that registration (1 px = 1 cm)
-    same = [t for t in stored["transitions"] if t["type"] == "same" and t["a"][0] in cols_a and t["b"][0] in cols_b]
-    assert same
-    err = [np.linalg.norm(np.subtract(maps["map1"]["regions"][t["a"][0]]["centroid"],
-                                      maps["map2"]["regions"][t["b"][0]]["centroid"])) for t in same]
+    err = _same_colony_offsets_px(stored, maps)
     assert np.median(err) < 2.0, err
 
 
 def test_site_taglab_draws_with_the_compare_jobs_own_registration(client, keys, stored, reef, tmp_path,
                                                                   session_factory):
-    from core.change.compare import _world_to_survey
     from services.store.models import EvaluationReport
 
-    # the registration the compare job found its correspondences with; here the true one (exact)
-    true_b_to_a = _world_to_survey(reef / "a") @ np.linalg.inv(_world_to_survey(reef / "b"))
+    # the registration the compare job found its correspondences with; here the true one (exact: `tiny` has no
+    # plot scale error, so survey b's misregistration is its whole map from a's frame)
+    world_to_b = np.array(json.loads((reef / "b" / "truth" / "misregistration.json").read_text())["world_to_survey"])
+    true_b_to_a = np.linalg.inv(world_to_b)
     with session_factory() as s:
         s.add(EvaluationReport(job_id=stored["compare_job"], survey_id=stored["sb"], method="compare",
                                report={"registration": {"transform": true_b_to_a.tolist(), "residual_rms": 0.0005}}))
@@ -252,12 +259,8 @@ def test_site_taglab_draws_with_the_compare_jobs_own_registration(client, keys, 
     got, readme = _read_zip(r.content, tmp_path)
     assert f"map2 drawn on map1 with compare job {stored['compare_job']}'s registration" in readme
     assert "by ICP" not in readme
-    maps = got["maps"]
-    cols_a, cols_b = maps["map1"]["colonies"], maps["map2"]["colonies"]
-    same = [t for t in stored["transitions"] if t["type"] == "same" and t["a"][0] in cols_a and t["b"][0] in cols_b]
-    err = [np.linalg.norm(np.subtract(maps["map1"]["regions"][t["a"][0]]["centroid"],
-                                      maps["map2"]["regions"][t["b"][0]]["centroid"])) for t in same]
-    assert same and np.median(err) < 1.0, err
+    err = _same_colony_offsets_px(stored, got["maps"])
+    assert np.median(err) < 1.0, err
 
 
 def test_site_never_compared_has_no_correspondences_and_says_so(client, keys, stored, reef, tmp_path):
