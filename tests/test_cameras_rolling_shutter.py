@@ -263,3 +263,27 @@ def test_fractional_powers_match_scipy_for_small_and_large_turns():
         rs = RollingShutter(Rotation.from_rotvec(rotvec).as_matrix(), np.zeros(3))
         want = np.array([Rotation.from_rotvec(p * rotvec).apply(x) for p, x in zip(power, v)])
         np.testing.assert_allclose(rs.rotate(v, power), want, atol=1e-12)
+
+
+def test_metashape_sensor_declaring_rolling_shutter_warns_for_cameras_without_motion(tmp_path):
+    # The sensor layout of real 2.x exports: the switch and a flags property (value 63 as seen in public
+    # files). No camera carries a motion block: the sensor is projected with a global shutter, which must
+    # not pass silently.
+    path = tmp_path / "cameras.xml"
+    text = _xml('<property name="rolling_shutter" value="true"/>'
+                '<property name="rolling_shutter_flags" value="63"/>')
+    text = text.split("<rolling_shutter>")[0] + text.split("</rolling_shutter>")[1]
+    path.write_text(text)
+    cs = read_metashape_xml(path)
+    assert cs["DJI_0001"].rolling_shutter is None and cs["DJI_0002"].rolling_shutter is None
+    assert cs.sensors["0"]["rolling_shutter_flags"] == 63
+    gaps = [w for w in cs.warnings if "rolling-shutter" in w]
+    assert len(gaps) == 1 and "none of its 2" in gaps[0] and "DJI_0001" in gaps[0]
+
+
+def test_metashape_sensor_with_some_camera_motion_raises_no_rolling_shutter_warning(tmp_path):
+    path = tmp_path / "cameras.xml"
+    path.write_text(_xml('<property name="rolling_shutter" value="true"/>'))
+    cs = read_metashape_xml(path)
+    assert cs["DJI_0001"].rolling_shutter is not None
+    assert not [w for w in cs.warnings if "rolling-shutter" in w]

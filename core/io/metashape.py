@@ -267,6 +267,40 @@ def _sensor_rolling_shutter(sensor: ET.Element) -> bool | None:
     return value.strip().lower() not in ("false", "0", "disabled", "none", "")
 
 
+def _rolling_shutter_gaps(cameras: list[Camera], rs_switch: dict) -> list[str]:
+    """Warnings for sensors that declare rolling-shutter compensation whose aligned cameras carry no motion.
+
+    Real 2.x exports declare it on the sensor (`<property name="rolling_shutter" value="true"/>`, with a
+    `rolling_shutter_flags` property); the per-camera `<rolling_shutter>` block is what gives the motion.
+    When none of a declaring sensor's cameras has one, the whole sensor is projected with a global shutter,
+    which the user must be told about. (Some cameras without a block is what reeflift's own writer makes
+    for cameras whose motion is unknown, so that alone is not reported.)
+    """
+    out = []
+    for sid, on in rs_switch.items():
+        if on is not True:
+            continue
+        mine = [c for c in cameras if c.sensor == str(sid)]
+        bare = [c.label for c in mine if c.rolling_shutter is None]
+        if mine and len(bare) == len(mine):
+            out.append(f"sensor {sid} declares rolling-shutter compensation but none of its {len(mine)} "
+                       f"aligned camera(s) carries <rolling_shutter> motion (e.g. {bare[0]}): "
+                       "projected with a global shutter")
+    return out
+
+
+def _rolling_shutter_flags(sensor: ET.Element) -> dict:
+    """`{"rolling_shutter_flags": int}` when the sensor has that property (seen as 63 in real 2.x files;
+    which motion terms each bit enables is undocumented, so it is reported, not interpreted)."""
+    for p in sensor.findall("property"):
+        if p.get("name") == "rolling_shutter_flags":
+            try:
+                return {"rolling_shutter_flags": int(p.get("value", ""))}
+            except ValueError:
+                return {}
+    return {}
+
+
 def _to_world(cam_to_chunk: np.ndarray, sim: tuple[np.ndarray, float, np.ndarray] | None) -> np.ndarray:
     """camera-to-chunk (4, 4) -> camera-to-world (4, 4): rotation R @ Rc, centre s R c + t."""
     if sim is None:
@@ -501,6 +535,7 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
             calibration=(calib.get("class", "adjusted") if calib is not None else "none"),
             **({"master_id": s.get("master_id")} if s.get("master_id") is not None else {}),
             **({"rolling_shutter": rs_switch[sid]} if rs_switch[sid] is not None else {}),
+            **_rolling_shutter_flags(s),
         )
 
     # Transforms: chunk, then components (a component's transform replaces the chunk's).
@@ -624,7 +659,7 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
                                     f"scale, {100 * err:+.2f} % from its reference {bar.distance:.6g} m")
     cs = CameraSet(cameras, unaligned=unaligned, disabled=disabled, sensors=descs, source=str(source), up=up,
                    metres_per_unit=mpu, metres_per_unit_source=mpu_source)
-    cs.markers, cs.scale_bars, cs.warnings = markers, bars, warnings
+    cs.markers, cs.scale_bars, cs.warnings = markers, bars, warnings + _rolling_shutter_gaps(cameras, rs_switch)
     cs.crs = _crs_kind(chunk.find("reference"))[0]
     if geo is not None:
         # The references' vertical is the survey's up: outlines then lie in the CRS's horizontal plane.
