@@ -125,6 +125,21 @@ def test_unscaled_chunk_takes_its_scale_from_scale_bars(tmp_path):
         assert bar.length * cs.metres_per_unit == pytest.approx(bar.distance, rel=1e-9)
 
 
+def test_scale_bar_with_endpoint_children(tmp_path):
+    # the layout another public reader expects: <endpoint marker_id=".."/> children instead of attributes
+    d12 = float(np.linalg.norm(TARGETS[0] - TARGETS[1]))
+    text_path = _document(tmp_path, _cameras(), bars=[("marker_ids", "0 1", 0.5)])
+    root = ET.parse(text_path).getroot()
+    bar = root.find("chunk/scalebars/scalebar")
+    del bar.attrib["marker_ids"]
+    for mid in ("0", "1"):
+        ET.SubElement(bar, "endpoint", marker_id=mid)
+    ET.ElementTree(root).write(text_path)
+    cs = read_metashape_xml(text_path)
+    assert cs.scale_bars[0].endpoints == (("marker", 0), ("marker", 1)) and not cs.scale_bars[0].problem
+    assert cs.metres_per_unit == pytest.approx(0.5 / d12, rel=1e-9)
+
+
 def test_disagreeing_scale_bars_warn_and_take_the_median(tmp_path):
     d12 = float(np.linalg.norm(TARGETS[0] - TARGETS[1]))
     d23 = float(np.linalg.norm(TARGETS[1] - TARGETS[2]))

@@ -402,7 +402,8 @@ def _markers(chunk: ET.Element, camera_labels: dict[int, str], source) -> dict[i
     return markers
 
 
-# Attribute pairs naming a scale bar's endpoints [unconfirmed: no public export with scale bars was seen].
+# Attribute pairs naming a scale bar's endpoints [unconfirmed: no public export with scale bars was seen]; two
+# <endpoint marker_id=...> children are read too.
 _SCALE_BAR_ENDS = (("marker_ids", "marker"), ("point_ids", "marker"), ("camera_ids", "camera"))
 _SCALE_BAR_PAIRS = (("point0_id", "point1_id", "marker"), ("marker0_id", "marker1_id", "marker"),
                     ("camera0_id", "camera1_id", "camera"))
@@ -425,6 +426,12 @@ def _scale_bars(chunk: ET.Element, source) -> list[ScaleBar]:
         for a_attr, b_attr, kind in _SCALE_BAR_PAIRS:
             if el.get(a_attr) is not None and el.get(b_attr) is not None:
                 ends = ((kind, _int_attr(el, a_attr, source, where)), (kind, _int_attr(el, b_attr, source, where)))
+        if ends is None:  # the layout another public reader expects: <endpoint marker_id="..."/> children
+            kids = [(k, c.get(f"{k}_id")) for c in el.findall("endpoint") for k in ("marker", "camera")
+                    if c.get(f"{k}_id") is not None]
+            if len(kids) == 2 and kids[0][0] == kids[1][0]:
+                ends = tuple((kind, _int_attr(el.findall("endpoint")[n], f"{kind}_id", source, f"{where}/endpoint[{n}]"))
+                             for n, (kind, _) in enumerate(kids))
         if ends is None:
             problem = f"endpoints not understood (attributes {sorted(el.attrib)})"
         ref_el = el.find("reference")
