@@ -120,3 +120,61 @@ def test_scale_error_scales_the_written_travel():
         np.testing.assert_allclose(got.rolling_shutter.translation, [1.02, 0.97][k] * motion.translation)
     still = Camera("s", intr, np.eye(4))
     assert scale_motion(still, bounds, np.array([1.02, 0.97])) is still
+
+
+@pytest.fixture(scope="module")
+def evolved(moving, tmp_path_factory):
+    from core.synth.evolve import evolve_survey
+
+    out = tmp_path_factory.mktemp("synth_rs_evolved") / "b"
+    evolve_survey(moving, 1.0, 3, out)
+    return out
+
+
+def test_evolved_survey_moves_its_own_way_and_its_truth_boxes_project(moving, evolved):
+    """evolve keeps the rolling shutter: its own readout motion per camera, rendered row by row, the travel
+    written in the misregistered survey's units; boxes and projections agree with mesh.ply + cameras.xml."""
+    from core.io.cameras import load_cameras
+    from core.survey import load_survey
+
+    cams = load_cameras(evolved / "cameras.xml")
+    first = load_cameras(moving / "cameras.xml")
+    true = json.loads((evolved / "truth" / "true_rolling_shutter.json").read_text())
+    assert set(true) == set(cams) and (evolved / "cameras.xml").read_text().count("<rolling_shutter>") == len(cams)
+    for label, cam in cams.items():  # tiny is sfm="ideal": the written motion is the true one
+        np.testing.assert_allclose(cam.rolling_shutter.translation, true[label]["translation"], atol=1e-12)
+        if label in first:  # a new dive, a new motion
+            assert np.abs(cam.rolling_shutter.translation - first[label].rolling_shutter.translation).max() > 1e-4
+    survey = load_survey(evolved)
+    check_boxes_equal_visible_extent(survey)
+    check_visible_truth_facets_inside_boxes(survey)
+
+
+def test_evolved_cameras_see_the_moved_world_as_the_rendering_cameras_saw_the_world(evolved):
+    """Pixel for pixel: a world point through the camera evolve rendered with (world frame, true motion)
+    lands where its misregistered image lands through cameras.xml; a travel left unscaled by the
+    similarity's 1 % misses by hundredths of a pixel."""
+    from core.io.cameras import load_cameras
+    from core.synth.evolve import build_state_reef, load_state
+    from core.synth.writer import plan_survey
+
+    meta = json.loads((evolved / "truth" / "synth.json").read_text())
+    state = load_state(evolved)
+    reef = build_state_reef(state)
+    cam_seed = int(np.random.SeedSequence([meta["evolve_seed"], meta["generation"]]).generate_state(1)[0])
+    world_cams, _, _ = plan_survey(state.config, cam_seed, reef)
+    m = np.array(json.loads((evolved / "truth" / "misregistration.json").read_text())["world_to_survey"])
+    cams = load_cameras(evolved / "cameras.xml")
+    s = np.cbrt(np.linalg.det(m[:3, :3]))
+    worst, unscaled = 0.0, 0.0
+    for wc in world_cams:
+        x = reef.mesh.vertices[::7]
+        px = wc.project(x)
+        ok = np.all(np.isfinite(px), axis=1) & (px[:, 1] >= 0) & (px[:, 1] < wc.height)
+        xb = x[ok] @ m[:3, :3].T + m[:3, 3]
+        cam = cams[wc.label]
+        worst = max(worst, float(np.abs(cam.project(xb) - px[ok]).max()))
+        naive = replace(cam, rolling_shutter=replace(cam.rolling_shutter,
+                                                     translation=cam.rolling_shutter.translation / s))
+        unscaled = max(unscaled, float(np.abs(naive.project(xb) - px[ok]).max()))
+    assert worst < 1e-6 and unscaled > 0.01, (worst, unscaled)

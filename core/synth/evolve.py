@@ -18,7 +18,9 @@ with TagLab's rule (grow if A_b > 1.05 A_a, shrink if A_b < A_a / 1.05).
 The second reconstruction is misregistered: its mesh and cameras are the world moved by a similarity
 (rotation about a random axis through the plots' centre, a translation, a scale), written to
 truth/misregistration.json as `world_to_survey` (4, 4). The images are the same views of the evolved
-reef (a repeat survey flies a new lawn-mower pattern: the cameras' seed is the evolve seed).
+reef (a repeat survey flies a new lawn-mower pattern: the cameras' seed is the evolve seed). A survey
+synthesized with --rolling-shutter evolves into one too: each camera its own readout motion (drawn with
+the evolve seed), rendered row by row, written in the survey's units (truth/true_rolling_shutter.json).
 
 State (every colony's building blocks) lives in truth/evolve.json, so an evolved survey can be evolved
 again for three or more time points.
@@ -45,7 +47,7 @@ from core.synth.survey_plan import chunk_transform, perturb_poses
 from core.synth.terrain import RUBBLE, make_terrain
 from core.synth.truth import colony_records
 from core.synth.writer import (_DISTRACT, Reef, _dump, _rounded, build_reef, component_rng, distractors_record,
-                               plan_survey, terrain_margin)
+                               plan_survey, terrain_margin, write_true_motion)
 from core.vocabulary import Vocabulary
 
 # annual radial extension (m / year) by class id: branching A. palmata fast, massive corals slow,
@@ -432,14 +434,18 @@ def evolve_survey(survey_dir: str | Path, years: float, seed: int, out: str | Pa
         r["plot"] = int(plot_of[r["id"]])
     _dump(out / "truth" / "colonies.json", records, indent=1)
 
-    rot = M[:3, :3] / np.cbrt(np.linalg.det(M[:3, :3]))
+    s_mis = float(np.cbrt(np.linalg.det(M[:3, :3])))
+    rot = M[:3, :3] / s_mis
 
     def pose_in_survey(c, with_scale: bool):
         pose = c.pose.copy()
         pose[:3, :3] = rot @ c.pose[:3, :3]
         centre = c.pose[:3, 3][None]
         pose[:3, 3] = (to_survey(centre) if with_scale else _apply(M, centre))[0]
-        return c.with_pose(pose)
+        # a rolling shutter's travel lies in the camera frame, which turns with the pose: the similarity
+        # only scales it (by its own scale, times the plot's SfM scale error where the centres have it)
+        travel_scale = s_mis * (scales if with_scale else np.ones(cfg.n_plots))
+        return sfmmod.scale_motion(c, reef.plot_bounds, travel_scale).with_pose(pose)
 
     survey_cams = [pose_in_survey(c, False) for c in cams]  # the rendered poses, in this survey's frame
     xml_cams = [pose_in_survey(c, True) for c in perturb_poses(component_rng(seed, _POSE, gen), cams,
@@ -449,6 +455,8 @@ def evolve_survey(survey_dir: str | Path, years: float, seed: int, out: str | Pa
     _dump(out / "split.json", split, indent=1)
     _dump(out / "truth" / "true_poses.json", {c.label: [float(v) for v in c.pose.ravel()] for c in survey_cams},
           exact=True)
+    if cfg.rolling_shutter:  # the motion the images were rendered with, in this survey's frame
+        write_true_motion(out / "truth" / "true_rolling_shutter.json", survey_cams)
 
     app = face_appearance(component_rng(seed, _APPEAR, gen), reef.render_mesh, reef.render_labels,
                           reef.render_colony, reef.render_material)

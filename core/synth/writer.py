@@ -190,6 +190,14 @@ def distractors_record(patches: list[dict], boxes: list[dict], annotations: list
             "boxes": boxes, "class_box_median": med, "n_images": n_images}
 
 
+def write_true_motion(path: Path, cams: list[Camera]) -> None:
+    """truth/true_rolling_shutter.json: each camera's readout motion (camera frame, the frame and units of
+    truth/true_poses.json)."""
+    _dump(path, {c.label: {"rotation": [float(v) for v in c.rolling_shutter.rotation.ravel()],
+                           "translation": [float(v) for v in c.rolling_shutter.translation]} for c in cams},
+          exact=True)
+
+
 def _dump(path: Path, obj, indent: int | None = None, exact: bool = False) -> None:
     """Sorted-key JSON; floats rounded to 7 decimals unless `exact` (shortest round-trip repr)."""
     path.write_text(json.dumps(obj if exact else _rounded(obj), sort_keys=True, indent=indent) + "\n")
@@ -285,9 +293,7 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     write_metashape_xml(out / "cameras.xml", xml_cams, chunk_transform=T, version="1.4.0")
     _dump(out / "truth" / "true_poses.json", {c.label: [float(v) for v in c.pose.ravel()] for c in cams}, exact=True)
     if cfg.rolling_shutter:
-        _dump(out / "truth" / "true_rolling_shutter.json",
-              {c.label: {"rotation": [float(v) for v in c.rolling_shutter.rotation.ravel()],
-                         "translation": [float(v) for v in c.rolling_shutter.translation]} for c in cams}, exact=True)
+        write_true_motion(out / "truth" / "true_rolling_shutter.json", cams)
 
     # images and annotations
     t = time.perf_counter()
