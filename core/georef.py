@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.markers import Marker, geodetic_to_ecef, similarity
+from core.markers import Marker, collinear, geodetic_to_ecef, robust_similarity
 
 # A marker is an outlier only when its residual is also over this (metres): survey-grade references are
 # good to centimetres, so smaller residuals are noise, not a wrongly entered reference.
@@ -187,28 +187,10 @@ def georeference(markers: dict[int, Marker], crs: str) -> tuple[Georeference | N
         origin = (float(lon), float(lat), float(h))
         centre = geodetic_to_ecef(np.array([lon]), np.array([lat]), np.array([h]))[0]
         ref = (ecef - centre) @ enu_frame(lon, lat).T
-    for pts in (pos, ref):
-        sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
-        if sv[1] <= 1e-9 * max(sv[0], 1e-300):
-            return None, "marker references are collinear"
+    if collinear(pos) or collinear(ref):
+        return None, "marker references are collinear"
     floor = RESIDUAL_FLOOR_M / (1.0 if origin is not None else crs_unit_factor(crs))
-    keep = np.ones(len(use), dtype=bool)
-    while keep.sum() > 3:
-        # Leave-one-out: each kept marker predicted by the fit of the others; a least-squares fit of all
-        # would spread one bad reference over every residual.
-        worst, worst_err, spread = -1, 0.0, 0.0
-        for i in np.flatnonzero(keep):
-            others = keep.copy()
-            others[i] = False
-            s, r, t, _ = similarity(pos[others], ref[others])
-            err = np.linalg.norm(ref - (s * pos @ r.T + t), axis=1)
-            if err[i] > worst_err:
-                worst, worst_err, spread = i, float(err[i]), 1.4826 * float(np.median(err[others]))
-        if worst_err <= max(_OUTLIER_FACTOR * spread, floor):
-            break
-        keep[worst] = False
-    s, r, t, _ = similarity(pos[keep], ref[keep])
-    res = np.linalg.norm(ref - (s * pos @ r.T + t), axis=1)
+    s, r, t, keep, res = robust_similarity(pos, ref, floor, _OUTLIER_FACTOR)
     matrix = np.eye(4)
     matrix[:3, :3], matrix[:3, 3] = s * r, t
     geo = Georeference(matrix, crs, kind, origin,

@@ -202,3 +202,36 @@ def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.
     t = mu_d - s * r @ mu_s
     res = dst - (s * src @ r.T + t)
     return s, r, t, float(np.sqrt((res * res).sum(axis=1).mean()))
+
+
+def collinear(points: np.ndarray) -> bool:
+    """Whether points (K, 3) lie on one line (or one point): no similarity is defined by them."""
+    pts = np.asarray(points, dtype=np.float64)
+    sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+    return bool(sv[1] <= 1e-9 * max(sv[0], 1e-300))
+
+
+def robust_similarity(src: np.ndarray, dst: np.ndarray, floor: float, factor: float = 3.0
+                      ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """dst ~ s R src + t over pairs (K, 3), K >= 3, dropping outliers: while four or more are kept, the pair
+    worst predicted by the fit of the others is dropped when that error is over `factor` x the others'
+    robust spread (1.4826 x median residual) and over `floor` (dst units).
+    -> (s, R (3, 3), t (3,), kept (K,) bool, residuals (K,) of every pair under the final fit)."""
+    src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
+    keep = np.ones(len(src), dtype=bool)
+    while keep.sum() > 3:
+        # Leave-one-out: each kept pair predicted by the fit of the others; a least-squares fit of all
+        # would spread one bad pair over every residual.
+        worst, worst_err, spread = -1, 0.0, 0.0
+        for i in np.flatnonzero(keep):
+            others = keep.copy()
+            others[i] = False
+            s, r, t, _ = similarity(src[others], dst[others])
+            err = np.linalg.norm(dst - (s * src @ r.T + t), axis=1)
+            if err[i] > worst_err:
+                worst, worst_err, spread = i, float(err[i]), 1.4826 * float(np.median(err[others]))
+        if worst_err <= max(factor * spread, floor):
+            break
+        keep[worst] = False
+    s, r, t, _ = similarity(src[keep], dst[keep])
+    return s, r, t, keep, np.linalg.norm(dst - (s * src @ r.T + t), axis=1)

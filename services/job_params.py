@@ -165,6 +165,9 @@ class CompareParams(_Params):
     threshold: float = Field(1.05, gt=1, le=10, description="with method area: ratio above which a colony grew")
     tol: float = Field(0.03, gt=0, le=10, description="distance (the earlier survey's mesh units) within which "
                                                       "two colonies' surfaces overlap")
+    registration: Literal["auto", "icp", "markers"] = Field(
+        "auto", description="register the later survey onto the earlier by ICP on the meshes, or by the markers "
+                            "both camera files carry (>= 3 shared labels, refined by ICP); auto: markers when shared")
 
 
 class ProbeParams(_Params):

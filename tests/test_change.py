@@ -126,6 +126,9 @@ def test_compare_cli_on_an_evolved_tiny_survey(runs, tmp_path):
     changes = json.loads((out / "changes.json").read_text())
     pair = changes["pairs"][0]
     assert pair["registration"]["residual_rms"] < 0.01 and changes["units"]["length"] == "m"
+    # synthetic surveys carry no markers: auto registers by ICP and says why
+    assert pair["registration"]["method"] == "icp" and "0 marker label(s)" in pair["registration"]["method_note"]
+    assert "registration (icp)" in r.stdout
     kinds = {t["type"] for t in pair["transitions"]}
     assert {"born", "dead"} <= kinds
     report = json.loads((out / "report.json").read_text())
@@ -147,6 +150,9 @@ def test_compare_cli_refuses_bad_runs(runs, tmp_path):
     r = subprocess.run(py + [str(runs / "run_a"), str(runs / "run_b"), "--survey", str(runs / "a"), "--out",
                              str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode == 2 and "--survey" in r.stderr
+    r = subprocess.run(py + [str(runs / "run_a"), str(runs / "run_b"), "--registration", "markers", "--out",
+                             str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 2 and "markers" in r.stderr and "needs shared markers" in r.stderr
 
 
 def test_small_fragments_do_not_make_a_fusion_or_fission():

@@ -16,7 +16,7 @@ from core.change.evaluate import score_transitions, stand_for
 from core.change.matching import (DEFAULT_THRESHOLD, DEFAULT_TOL, classify_links, colony_points, link_colonies,
                                   absorb_pieces, interleaved_pieces, near_fractions, prune_links)
 from core.change.surface_change import DELTA, SurfaceIndex, pair_change
-from core.change.registration import Registration, apply, register_meshes, transform_mesh
+from core.change.registration import Registration, apply, register_surveys, transform_mesh
 from core.errors import InputError
 
 
@@ -27,7 +27,8 @@ def _area(mesh, colony) -> float:
 def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: float = DEFAULT_THRESHOLD,
                      tol: float = DEFAULT_TOL, seed: int = 0, registration: Registration | None = None,
                      method: str = "surface", up: np.ndarray | None = None,
-                     progress: Callable[[float, str | None], None] | None = None) -> dict:
+                     progress: Callable[[float, str | None], None] | None = None,
+                     registration_method: str = "auto", refine: bool = True) -> dict:
     """{"registration": Registration, "mesh_b": survey b's mesh in a's frame, "transitions": [{"type",
     "a": [colony ids], "b": [colony ids], "area_a": [u^2], "area_b": [u^2]}], "links": [(id a, id b)]}.
 
@@ -37,7 +38,8 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
     colonies' facets against `threshold` (TagLab's rule, as noisy as the facet sets). up: (3,) the first
     survey's up (default: from its cameras, `core.lifting.measure.estimate_up`), across which the surface
     rule's ground filter works. progress(fraction, message): called after registration, matching and the
-    same/grow/shrink step."""
+    same/grow/shrink step. registration_method ("auto", "icp", "markers") and refine: how b is registered
+    onto a when `registration` is not given (core/change/registration.py `register_surveys`)."""
     say = progress or (lambda f, m=None: None)
     if method not in ("surface", "area"):
         raise ValueError(f"method must be 'surface' or 'area', not {method!r}")
@@ -46,7 +48,7 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
         if bad:
             raise InputError(survey.root, "colonies", f"{len(bad)} colonies of the {name} survey have no facets "
                              "(box-only method): compare needs facets (run with consensus, refine1 or refine2)")
-    reg = registration or register_meshes(survey_b.mesh, survey_a.mesh, seed=seed)
+    reg = registration or register_surveys(survey_b, survey_a, registration_method, refine=refine, seed=seed)
     say(0.5, "registered")
     mesh_b = transform_mesh(survey_b.mesh, reg.transform)
     rng = np.random.default_rng(seed)

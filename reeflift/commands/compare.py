@@ -1,7 +1,8 @@
 """`reeflift compare RUN_A RUN_B [RUN_C ...] --out DIR`: what happened to each colony between surveys.
 
 RUN_x is the output folder of `reeflift run` (its colonies.json records the survey folder; `--survey`
-names it instead, once per run, in order). Writes DIR/changes.json (registration, transitions with areas,
+names it instead, once per run, in order). Surveys are registered by shared markers when both camera files
+carry three or more with the same labels, else by ICP on the meshes (--registration). Writes DIR/changes.json (registration, transitions with areas,
 track ids over all surveys), DIR/overlay_<i>_<j>.png and, when a pair has synthetic truth (the second
 survey evolved from the first by `reeflift synth evolve`), DIR/report.json.
 """
@@ -81,7 +82,8 @@ def cmd_compare(args) -> int:
     for k in range(len(loaded) - 1):
         (sa, ca), (sb, cb) = loaded[k], loaded[k + 1]
         try:
-            res = compare_colonies(sa, ca, sb, cb, threshold=args.threshold, tol=args.tol, method=args.change)
+            res = compare_colonies(sa, ca, sb, cb, threshold=args.threshold, tol=args.tol, method=args.change,
+                                   registration_method=args.registration, refine=args.refine)
         except InputError as exc:
             print(f"reeflift compare: {exc}", file=sys.stderr)
             return 2
@@ -99,7 +101,9 @@ def cmd_compare(args) -> int:
             "from": str(runs[k]), "to": str(runs[k + 1]), "survey_from": str(sa.root), "survey_to": str(sb.root),
             "registration": {**reg.to_json(), "unit": unit,
                              "note": "transform maps the second survey's frame onto the first's; residuals are "
-                                     "distances of the second survey's substrate to the first's surface"},
+                                     "distances of the second survey's substrate to the first's surface; "
+                                     "markers' residuals are distances of the second survey's markers, moved, "
+                                     "to the first's"},
             "counts": counts,
             "transitions": [{k2: v for k2, v in t.items() if not k2.startswith("_")} for t in res["transitions"]],
             "outlines_from": {str(c): outline_to_json(p) for c, p in oa.items()},
@@ -107,9 +111,12 @@ def cmd_compare(args) -> int:
         })
         rep = truth_report(sa, ca, sb, cb, res)
         if rep is not None:
-            reports.append({"from": str(runs[k]), "to": str(runs[k + 1]), **rep})
-        residual = f"{1000 * reg.residual_rms:.2f} mm" if unit == "m" else f"{reg.residual_rms:.5f} {unit}"
-        print(f"{runs[k].name} -> {runs[k + 1].name}: registration residual {residual} RMS; " + ", ".join(f"{n} {t}" for t, n in sorted(counts.items()))
+            reports.append({"from": str(runs[k]), "to": str(runs[k + 1]), "registration_method": reg.method,
+                            "registration_note": reg.note, **rep})
+        length = (lambda v: f"{1000 * v:.2f} mm") if unit == "m" else (lambda v: f"{v:.5f} {unit}")
+        by = reg.method + (f", marker residual {length(reg.markers.rms)} RMS" if reg.markers is not None else "")
+        print(f"{runs[k].name} -> {runs[k + 1].name}: registration ({by}) residual {length(reg.residual_rms)} RMS; "
+              + ", ".join(f"{n} {t}" for t, n in sorted(counts.items()))
               + (f"; transition precision {rep['transition_precision']:.3f} recall {rep['transition_recall']:.3f}"
                  f" (registration error {1000 * rep['registration_error_rms_m']:.2f} mm RMS)" if rep else ""))
     tracks = assign_tracks([[c.id for c in cols] for _, cols in loaded], links)
@@ -140,4 +147,11 @@ def register(subparsers) -> None:
                         "facet sets' area ratio against --threshold (docs/change.md)")
     p.add_argument("--tol", type=float, default=0.03,
                    help="distance (mesh units) within which two colonies' surfaces count as overlapping")
+    p.add_argument("--registration", choices=("auto", "icp", "markers"), default="auto",
+                   help="register each later survey onto the earlier by ICP on the meshes, or by the markers both "
+                        "camera files carry (same labels, >= 3 triangulated in both); auto (default): markers "
+                        "when shared, else ICP")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                   help="with markers: refine their similarity by ICP on the meshes (default; --no-refine keeps "
+                        "the markers' similarity as is)")
     p.set_defaults(func=cmd_compare)

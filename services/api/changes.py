@@ -156,7 +156,10 @@ def site_changes(site_id: SiteId, session: SessionDep, key: ReadKey,
         units=units_name(mpu), counts=rep.get("counts", {}), transitions=out, warnings=warnings,
         registration=ChangeRegistration(
             **{k: _length(reg.get(k), mpu) for k in ("residual_rms", "residual_median", "residual_p90")},
-            scale=reg.get("scale"), transform=reg.get("transform")))
+            scale=reg.get("scale"), transform=reg.get("transform"), method=reg.get("method"),
+            note=reg.get("method_note"),
+            marker_rms=_length((reg.get("markers") or {}).get("rms"), mpu),
+            markers_dropped=(reg.get("markers") or {}).get("dropped")))
 
 
 def inventory_steps(session: Session, items: list[SurveyInventory], jobs: dict[int, int | None],

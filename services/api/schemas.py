@@ -405,6 +405,12 @@ class ChangeRegistration(BaseModel):
     scale: float | None = Field(None, description="the registration's scale (later -> earlier)")
     transform: list[list[float]] | None = Field(None, description="4x4 similarity mapping the later survey's mesh "
                                                                   "coordinates onto the earlier's (mesh units)")
+    method: str | None = Field(None, description='how it was registered: "icp" (the meshes), "markers" (the shared '
+                                                 'markers\' similarity) or "markers+icp" (ICP from it)')
+    note: str | None = Field(None, description="why that method (e.g. too few shared markers for markers)")
+    marker_rms: float | None = Field(None, description="RMS residual of the shared markers used (`units`)")
+    markers_dropped: list[str] | None = Field(None, description="labels of shared markers dropped as moved or "
+                                                                "mislabelled (their residual too large)")
 
 
 class SiteChanges(BaseModel):

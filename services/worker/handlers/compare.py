@@ -88,21 +88,23 @@ def run_compare(ctx: JobContext, job: Job, params: CompareParams, scratch: Path)
     (sa, ca), (sb, cb) = loaded
     p = ctx.stage("compare", 0.15, 0.95)  # registration (about half), matching, same/grow/shrink
     res = compare_colonies(sa, ca, sb, cb, threshold=params.threshold, tol=params.tol, method=params.method,
-                           progress=p)
+                           progress=p, registration_method=params.registration)
     ctx.check()
     reg = res["registration"]
     counts: dict[str, int] = {}
     for t in res["transitions"]:
         counts[t["type"]] = counts.get(t["type"], 0) + 1
     truth = truth_report(sa, ca, sb, cb, res)  # None unless the stored surveys carry a synthetic pair's truth
-    ctx.log(f"registration residual {reg.residual_rms:.6g} (survey {a}'s mesh units) RMS; "
+    ctx.log(f"registration ({reg.method}: {reg.note}) residual {reg.residual_rms:.6g} (survey {a}'s mesh units) RMS; "
             + ", ".join(f"{n} {t}" for t, n in sorted(counts.items())))
     report = Report(method="compare", counts=counts, report={
         "from_survey": a, "to_survey": b, "from_job": ja, "to_job": jb, "method": params.method,
         "threshold": params.threshold, "tol": params.tol, "counts": counts,
         "registration": {**reg.to_json(), "units": f"survey {a}'s mesh units",
                          "note": "transform maps the later survey's frame onto the earlier's; residuals are "
-                                 "distances of the later survey's substrate to the earlier's surface"},
+                                 "distances of the later survey's substrate to the earlier's surface; "
+                                 "markers' residuals (when markers were used) are distances of the later "
+                                 "survey's moved markers to the earlier's"},
         "truth": truth})
     ctx.stage("store", 0.95, 1.0)
     with db.session() as s:
