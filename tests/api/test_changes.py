@@ -90,7 +90,7 @@ def test_compare_refused_naming_the_survey_and_why(client, aw, bw, pair, new_sur
     r = _compare(client, aw, s1, from_survey=s0, method="area")
     assert r.status_code == 202, r.text
     assert r.json()["params"] == {"from_survey": s0, "from_job": good, "to_job": later, "method": "area",
-                                  "threshold": 1.05, "tol": 0.03}
+                                  "threshold": 1.05, "tol": 0.03, "registration": "auto"}
     assert dispatched == [r.json()["id"]]
 
 

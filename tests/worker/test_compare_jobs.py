@@ -134,6 +134,8 @@ def test_compare_needs_results_then_finds_changes_and_tracks(stack, site, tiny_e
         mpu = c.survey_summary(changes["from_survey"]).get("metres_per_unit")
         assert changes["units"] == ("m" if mpu else "model")
         assert 0 < changes["registration"]["residual_rms"] < 0.01  # m, or the synthetic mesh's metre units
+        # synthetic camera files carry no markers: registered by ICP, saying why
+        assert changes["registration"]["method"] == "icp" and "marker" in changes["registration"]["note"]
         for t in changes["transitions"]:
             assert abs(t["area_change"] - (t["area_b"] - t["area_a"])) < 1e-9
             assert (t["area_a"] > 0) == bool(t["colonies_a"]) and (t["area_b"] > 0) == bool(t["colonies_b"])
