@@ -402,16 +402,9 @@ def evolve_survey(survey_dir: str | Path, years: float, seed: int, out: str | Pa
     # filled overhangs where this survey's cameras saw little, its own scale error per plot; then the
     # misregistration M. x_this_survey = M @ plot_scale(x_world).
     sfm = sfm_settings(cfg)
-    rec_mesh, kept, sfm_stats = reef.mesh, np.arange(reef.mesh.n_faces), {}
-    if sfm["hole_min_views"] > 0:
-        counts = sfmmod.view_counts(reef.mesh, cams, cfg.view_step)
-        rec_mesh, kept, sfm_stats = sfmmod.holes_and_overhangs(reef.mesh, reef.colony, counts, sfm["hole_min_views"],
-                                                               cfg.overhang_fill)
-    scales = np.ones(cfg.n_plots)
-    if sfm["scale_error"] > 0:
-        e = component_rng(seed, _SCALE, gen).normal(0.0, sfm["scale_error"], cfg.n_plots)
-        scales = 1.0 + np.clip(e, -2 * sfm["scale_error"], 2 * sfm["scale_error"])
-    sfm_stats["plot_scales"] = [float(v) for v in scales]
+    rec_mesh, kept, sfm_stats, scales = sfmmod.reconstruct(
+        reef.mesh, reef.colony, cams, cfg.n_plots, component_rng(seed, _SCALE, gen), sfm["hole_min_views"],
+        cfg.overhang_fill, sfm["scale_error"], cfg.view_step)
 
     def to_survey(points: np.ndarray) -> np.ndarray:
         return _apply(M, sfmmod.plot_scale(points, reef.plot_bounds, scales))

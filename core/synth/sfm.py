@@ -66,6 +66,25 @@ def holes_and_overhangs(mesh: Mesh, colony: np.ndarray, counts: np.ndarray, min_
     return out, kept, stats
 
 
+def reconstruct(mesh: Mesh, colony: np.ndarray, cameras, n_plots: int, rng: np.random.Generator,
+                hole_min_views: int, overhang_fill: float, scale_error: float, view_step: int = 2
+                ) -> tuple[Mesh, np.ndarray, dict, np.ndarray]:
+    """The SfM reconstruction of the world `mesh` (F faces) as `cameras` saw it: holes and filled-in overhangs
+    (`holes_and_overhangs`; none when hole_min_views is 0) and each plot's scale error (std `scale_error`,
+    clipped at 2 std, drawn from `rng`). Returns (the reconstructed mesh, not yet scaled; kept (K,) int64 world
+    face ids; stats incl. "plot_scales"; scales (n_plots,) float64, to apply with `plot_scale`)."""
+    rec_mesh, kept, stats = mesh, np.arange(mesh.n_faces), {}
+    if hole_min_views > 0:
+        counts = view_counts(mesh, cameras, view_step)
+        rec_mesh, kept, stats = holes_and_overhangs(mesh, colony, counts, hole_min_views, overhang_fill)
+    scales = np.ones(n_plots)
+    if scale_error > 0:
+        e = rng.normal(0.0, scale_error, n_plots)
+        scales = 1.0 + np.clip(e, -2 * scale_error, 2 * scale_error)
+    stats["plot_scales"] = [float(v) for v in scales]
+    return rec_mesh, kept, stats, scales
+
+
 def plot_of_points(x: np.ndarray, plot_bounds: list) -> np.ndarray:
     """(N,) index of the plot whose centre is nearest along x (plots lie side by side along x)."""
     cx = np.array([0.5 * (b[0] + b[2]) for b in plot_bounds])

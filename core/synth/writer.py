@@ -247,17 +247,11 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
 
     # the reconstruction: holes and overhangs where the cameras saw little, a scale error per plot
     t = time.perf_counter()
-    rec_mesh, kept, sfm_stats = reef.mesh, np.arange(reef.mesh.n_faces), {}
-    if sfm["hole_min_views"] > 0:
-        counts = sfmmod.view_counts(reef.mesh, cams, cfg.view_step)
-        rec_mesh, kept, sfm_stats = sfmmod.holes_and_overhangs(reef.mesh, reef.colony, counts, sfm["hole_min_views"],
-                                                               cfg.overhang_fill)
-    scales = np.ones(cfg.n_plots)
+    rec_mesh, kept, sfm_stats, scales = sfmmod.reconstruct(
+        reef.mesh, reef.colony, cams, cfg.n_plots, component_rng(seed, _SCALE), sfm["hole_min_views"],
+        cfg.overhang_fill, sfm["scale_error"], cfg.view_step)
     if sfm["scale_error"] > 0:
-        e = component_rng(seed, _SCALE).normal(0.0, sfm["scale_error"], cfg.n_plots)
-        scales = 1.0 + np.clip(e, -2 * sfm["scale_error"], 2 * sfm["scale_error"])
         rec_mesh = Mesh(sfmmod.plot_scale(rec_mesh.vertices, reef.plot_bounds, scales), rec_mesh.faces)
-    sfm_stats["plot_scales"] = [float(v) for v in scales]
     timings["sfm_s"] = time.perf_counter() - t
 
     # facet labels the pipeline gets
