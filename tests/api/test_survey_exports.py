@@ -190,12 +190,18 @@ def _same_colony_offsets_px(stored, maps) -> list[float]:
                                              maps["map2"]["regions"][t["b"][0]]["centroid"]))) for t in same]
 
 
-def test_site_taglab_project_round_trips_with_correspondences(client, keys, stored, reef, tmp_path):
-    r = client.get(f"{API}/sites/{stored['site']}/exports/taglab", params={"mm_per_px": 10, "images": False},
+def _site_project(client, keys, site: int, mm_per_px: float, tmp_path):
+    """GET the site's TagLab project (no images): (response, project read back, README.txt)."""
+    r = client.get(f"{API}/sites/{site}/exports/taglab", params={"mm_per_px": mm_per_px, "images": False},
                    headers=H(keys["a_read"]))
     assert r.status_code == 200, r.text
-    assert r.headers["content-type"] == "application/zip" and r.headers["x-reeflift-uncompared-pairs"] == "0"
     got, readme = _read_zip(r.content, tmp_path)
+    return r, got, readme
+
+
+def test_site_taglab_project_round_trips_with_correspondences(client, keys, stored, reef, tmp_path):
+    r, got, readme = _site_project(client, keys, stored["site"], 10, tmp_path)
+    assert r.headers["content-type"] == "application/zip" and r.headers["x-reeflift-uncompared-pairs"] == "0"
     maps = got["maps"]
     assert list(maps) == ["map1", "map2"]
     assert [maps[m]["date"] for m in maps] == ["2025-01-01", "2026-01-01"]
@@ -249,14 +255,11 @@ def test_site_taglab_draws_with_the_compare_jobs_own_registration(client, keys, 
                                report={"registration": {"transform": true_b_to_a.tolist(), "residual_rms": 0.0005}}))
         s.commit()
     try:
-        r = client.get(f"{API}/sites/{stored['site']}/exports/taglab", params={"mm_per_px": 10, "images": False},
-                       headers=H(keys["a_read"]))
+        _, got, readme = _site_project(client, keys, stored["site"], 10, tmp_path)
     finally:
         with session_factory() as s:
             s.query(EvaluationReport).filter_by(job_id=stored["compare_job"]).delete()
             s.commit()
-    assert r.status_code == 200, r.text
-    got, readme = _read_zip(r.content, tmp_path)
     assert f"map2 drawn on map1 with compare job {stored['compare_job']}'s registration" in readme
     assert "by ICP" not in readme
     err = _same_colony_offsets_px(stored, got["maps"])
@@ -264,11 +267,8 @@ def test_site_taglab_draws_with_the_compare_jobs_own_registration(client, keys, 
 
 
 def test_site_never_compared_has_no_correspondences_and_says_so(client, keys, stored, reef, tmp_path):
-    r = client.get(f"{API}/sites/{stored['site2']}/exports/taglab", params={"mm_per_px": 20, "images": False},
-                   headers=H(keys["a_read"]))
-    assert r.status_code == 200, r.text
+    r, got, readme = _site_project(client, keys, stored["site2"], 20, tmp_path)
     assert r.headers["x-reeflift-uncompared-pairs"] == "1" and r.headers["x-reeflift-correspondences"] == "0"
-    got, readme = _read_zip(r.content, tmp_path)
     assert len(got["maps"]) == 2 and all(m["regions"] for m in got["maps"].values())
     assert not any(got["correspondences"].values())
     assert "not compared" in readme and "(from the surveys' scale ratio)" in readme
