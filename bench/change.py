@@ -10,7 +10,7 @@ runs are cached under --root (delete a folder to redo it); compare always reruns
 recall, registration error per type and a confusion of what went wrong (report.json's `confusion` and
 `false_positives`), and writes the table to OUT/change_bench.json.
 
-The change rules (core/change) were tuned on TUNING_SEED; figures on other seeds are held out.
+The change rules (core/change) were tuned on TUNING_SEEDS (0, 1, 2); figures on other seeds (3, 4) are held out.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILES = ("oracle", "thesis-retinanet")
-TUNING_SEED = 0
+TUNING_SEEDS = (0, 1, 2)   # seeds the change rules were tuned on; 3 and 4 held out
 TYPES = ("born", "dead", "fission", "fusion", "grow", "same", "shrink")
 
 
@@ -70,7 +70,7 @@ def _fmt_counts(d: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="small", choices=("tiny", "small", "standard"))
-    ap.add_argument("--seeds", type=int, nargs="+", default=[TUNING_SEED])
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(TUNING_SEEDS))
     ap.add_argument("--years", type=float, default=1.0)
     ap.add_argument("--profiles", nargs="+", default=list(PROFILES))
     ap.add_argument("--root", default=str(ROOT / "var" / "change"), help="cache of surveys and runs")
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for seed in args.seeds:
-        tag = "tuning seed" if seed == TUNING_SEED else "held out"
+        tag = "tuning seed" if seed in TUNING_SEEDS else "held out"
         print(f"{args.preset} seed {seed} ({tag}), evolved {args.years:g} yr with seed {seed + 1}", flush=True)
         prep = prepare(root, args.preset, seed, args.years, args.profiles, print)
         truth = json.loads((prep["b"] / "truth" / "transitions.json").read_text())["transitions"]
@@ -98,7 +98,7 @@ def main(argv=None) -> int:
             rep = json.loads((cmp_dir / "report.json").read_text())
             reg = json.loads((cmp_dir / "changes.json").read_text())["pairs"][0]["registration"]
             row = {"preset": args.preset, "seed": seed, "evolve_seed": seed + 1, "years": args.years, "profile": prof,
-                   "tuning": seed == TUNING_SEED, "precision": rep["transition_precision"],
+                   "tuning": seed in TUNING_SEEDS, "precision": rep["transition_precision"],
                    "recall": rep["transition_recall"], "registration_error_rms_mm": 1000 * rep["registration_error_rms_m"],
                    "misregistration_before_rms_mm": 1000 * rep["misregistration_before_rms_m"],
                    "substrate_residual_rms_mm": 1000 * reg["residual_rms"], "per_type": rep["per_type"],

@@ -263,3 +263,56 @@ def test_interleaved_pieces_ride_along_and_touching_colonies_still_fuse():
              {"type": "born", "a": [], "b": [2]}]
     out = absorb_pieces(trans, [rods], [half_a, half_b, other + [0.3, 0, 0]], np.array([6]), np.array([6, 6, 6]))
     assert [t["type"] for t in out] == ["same", "born"] and out[0]["fragments_b"] == [1]
+
+
+def test_held_by_other_tells_a_recruit_from_tissue_both_surveys_hold():
+    from core.change.rejoin import HELD_CORAL, HELD_ON, held_by_other
+    from core.change.surface_change import SurfaceIndex
+
+    m, rc, c = _dome_mesh()
+    dome = np.flatnonzero(rc < 0.18)
+    rng = np.random.default_rng(0)
+    # the earlier survey has the dome, labelled coral (here as a similar class, 4): tissue it holds
+    on, coral = held_by_other(m, SurfaceIndex(_labelled(m, np.where(rc < 0.18, 4, 0))), dome, rng, 0.015)
+    assert on > HELD_ON and coral > 0.95
+    # the same place labelled substrate in the earlier survey: a colony newly labelled there
+    on, coral = held_by_other(m, SurfaceIndex(_labelled(m, np.zeros(m.n_faces, np.int64))), dome, rng, 0.015)
+    assert on > HELD_ON and coral < HELD_CORAL
+    # a recruit: the earlier survey's ground is flat where the dome now stands
+    flat = Mesh(m.vertices * [1, 1, 0], m.faces, face_labels=np.where(rc < 0.18, 3, 0))
+    on, _ = held_by_other(m, SurfaceIndex(flat), dome, rng, 0.015)
+    assert on < HELD_ON
+
+
+def test_rejoin_held_makes_fission_fusion_and_keeps_pieces_and_recruits():
+    from core.change.rejoin import rejoin_held
+
+    rng = np.random.default_rng(2)
+    body = rng.uniform(0, 0.4, (4000, 3)) * [1, 1, 0.3]
+    left, right = body[body[:, 0] < 0.18], body[body[:, 0] > 0.22]     # a dead band splits it in two
+    far = body + [3, 0, 0]
+    cls = np.array([2, 2])
+    held = {("b", 1): (1.0, 0.9), ("b", 2): (0.3, 0.0)}                # b2: new geometry, a recruit
+    trans = [{"type": "shrink", "a": [0], "b": [0]}, {"type": "born", "a": [], "b": [1]},
+             {"type": "born", "a": [], "b": [2]}]
+    out = rejoin_held(trans, [body], [left, right, far], cls[:1], np.array([2, 2, 2]), np.array([0.16]),
+                      np.array([0.07, 0.07, 0.16]), held, 0.03)
+    assert sorted((t["type"], tuple(t["a"]), tuple(t["b"])) for t in out) == [("born", (), (2,)), ("fission", (0,), (0, 1))]
+    # not held (labelled substrate in the other survey): the born colony stays born
+    out = rejoin_held(trans, [body], [left, right, far], cls[:1], np.array([2, 2, 2]), np.array([0.16]),
+                      np.array([0.07, 0.07, 0.16]), {("b", 1): (1.0, 0.1)}, 0.03)
+    assert [t["type"] for t in out] == ["shrink", "born", "born"]
+    # fusion: a0 left dead on the fused colony b0, which holds both parents' area
+    trans = [{"type": "same", "a": [1], "b": [0]}, {"type": "dead", "a": [0], "b": []}]
+    out = rejoin_held(trans, [left, right], [body], cls, cls[:1], np.array([0.07, 0.07]), np.array([0.16]),
+                      {("a", 0): (1.0, 0.8)}, 0.03)
+    assert [(t["type"], t["a"], t["b"]) for t in out] == [("fusion", [0, 1], [0])]
+    # ... but a fused colony far smaller than its would-be parents: a0 is a piece of a1's colony
+    out = rejoin_held(trans, [left, right], [body], cls, cls[:1], np.array([0.07, 0.07]), np.array([0.08]),
+                      {("a", 0): (1.0, 0.8)}, 0.03)
+    assert [(t["type"], t["a"], t["b"], t["fragments_a"]) for t in out] == [("same", [1], [0], [0])]
+    # a dead and a born colony of one class lying on each other: one colony, matched 1 -> 1
+    trans = [{"type": "dead", "a": [0], "b": []}, {"type": "born", "a": [], "b": [0]}]
+    out = rejoin_held(trans, [body], [body + 0.002], cls[:1], cls[:1], np.array([0.16]), np.array([0.16]),
+                      {("a", 0): (1.0, 0.9), ("b", 0): (1.0, 0.9)}, 0.03)
+    assert [(t["a"], t["b"]) for t in out] == [([0], [0])]

@@ -15,6 +15,7 @@ import numpy as np
 from core.change.evaluate import score_transitions, stand_for
 from core.change.matching import (DEFAULT_THRESHOLD, DEFAULT_TOL, classify_links, colony_points, link_colonies,
                                   absorb_pieces, interleaved_pieces, near_fractions, prune_links)
+from core.change.rejoin import held_by_other, rejoin_held
 from core.change.surface_change import DELTA, SurfaceIndex, pair_change
 from core.change.registration import Registration, apply, register_meshes, transform_mesh
 from core.errors import InputError
@@ -27,7 +28,7 @@ def _area(mesh, colony) -> float:
 def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: float = DEFAULT_THRESHOLD,
                      tol: float = DEFAULT_TOL, seed: int = 0, registration: Registration | None = None,
                      method: str = "surface", up: np.ndarray | None = None,
-                     progress: Callable[[float, str | None], None] | None = None) -> dict:
+                     progress: Callable[[float, str | None], None] | None = None, rejoin: bool = True) -> dict:
     """{"registration": Registration, "mesh_b": survey b's mesh in a's frame, "transitions": [{"type",
     "a": [colony ids], "b": [colony ids], "area_a": [u^2], "area_b": [u^2]}], "links": [(id a, id b)]}.
 
@@ -37,7 +38,9 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
     colonies' facets against `threshold` (TagLab's rule, as noisy as the facet sets). up: (3,) the first
     survey's up (default: from its cameras, `core.lifting.measure.estimate_up`), across which the surface
     rule's ground filter works. progress(fraction, message): called after registration, matching and the
-    same/grow/shrink step."""
+    same/grow/shrink step. rejoin (surface method only): a colony left born or dead that the other survey
+    still holds (its surface, labelled coral) joins the transition of the colony it lies on
+    (core/change/rejoin.py)."""
     say = progress or (lambda f, m=None: None)
     if method not in ("surface", "area"):
         raise ValueError(f"method must be 'surface' or 'area', not {method!r}")
@@ -71,11 +74,20 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
             cams = getattr(survey_a, "cameras", None)
             up = estimate_up(cams.values() if cams is not None else None, camera_set_up=getattr(cams, "up", None))
         ia, ib = SurfaceIndex(survey_a.mesh, up), SurfaceIndex(mesh_b, up)
+        delta = max(DELTA, 3 * reg.residual_p90)
+        if rejoin:
+            held, rng_held = {}, np.random.default_rng(seed + 1)  # its own draws: the rule below keeps its samples
+            for t in trans:
+                if t["type"] in ("born", "dead") and len(t["a"]) + len(t["b"]) == 1:
+                    side, k = ("a", t["a"][0]) if t["a"] else ("b", t["b"][0])
+                    own, other, cols = (survey_a.mesh, ib, colonies_a) if side == "a" else (mesh_b, ia, colonies_b)
+                    held[(side, k)] = held_by_other(own, other, cols[k].face_ids, rng_held, delta)
+            trans = rejoin_held(trans, pa, pb, ca, cb, area_a, area_b, held, tol)
         for t in trans:
             if len(t["a"]) == 1 and len(t["b"]) == 1:
                 i, j = t["a"][0], t["b"][0]
                 t.update(pair_change(ia, ib, colonies_a[i].face_ids, colonies_b[j].face_ids, int(ca[i]), rng,
-                                     max(DELTA, 3 * reg.residual_p90)))
+                                     delta))
     say(1.0, "classified")
     out = []
     for t in trans:
