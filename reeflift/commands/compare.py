@@ -81,7 +81,8 @@ def cmd_compare(args) -> int:
     for k in range(len(loaded) - 1):
         (sa, ca), (sb, cb) = loaded[k], loaded[k + 1]
         try:
-            res = compare_colonies(sa, ca, sb, cb, threshold=args.threshold, tol=args.tol, method=args.change)
+            res = compare_colonies(sa, ca, sb, cb, threshold=args.threshold, tol=args.tol, method=args.change,
+                                   rejoin=args.rejoin)
         except InputError as exc:
             print(f"reeflift compare: {exc}", file=sys.stderr)
             return 2
@@ -138,6 +139,9 @@ def register(subparsers) -> None:
     p.add_argument("--change", choices=("surface", "area"), default="surface",
                    help="same/grow/shrink from the registered surfaces and labels (default) or from the "
                         "facet sets' area ratio against --threshold (docs/change.md)")
+    p.add_argument("--no-rejoin", dest="rejoin", action="store_false",
+                   help="keep colonies the links left born or dead as they are, even where the other survey "
+                        "still holds their surface (docs/change.md, Rejoin)")
     p.add_argument("--tol", type=float, default=0.03,
                    help="distance (mesh units) within which two colonies' surfaces count as overlapping")
     p.set_defaults(func=cmd_compare)
