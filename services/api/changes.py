@@ -16,7 +16,7 @@ from services.api.requirements import missing_for, survey_contents
 from services.api.schemas import ChangeRegistration, InventoryStep, SiteChanges, SurveyInventory, TransitionOut
 from services.job_params import CompareParams
 from services.store.changes import latest_compare, transitions_of
-from services.store.current import RESULT_KINDS, current_jobs
+from services.store.current import RESULT_KINDS, current_jobs, mesh_newer_than
 from services.store.models import Colony, EvaluationReport, Job, Survey
 
 router = APIRouter(tags=["colonies"])
@@ -40,6 +40,15 @@ def facets_problem(session: Session, survey_id: int, job_id: int) -> str | None:
                 "rerun its pipeline job")
     return (f"survey {survey_id}'s current result (job {job_id}) has box-only colonies (method {method}): rerun "
             "its pipeline job with method consensus, refine1 or refine2")
+
+
+def mesh_problem(session: Session, survey_id: int, job_id: int) -> str | None:
+    """Why result `job_id`'s facet ids do not index survey `survey_id`'s stored mesh (None: they do)."""
+    mesh = mesh_newer_than(session, survey_id, job_id)
+    if mesh is None:
+        return None
+    return (f"survey {survey_id}'s mesh ({mesh.original_name}) was uploaded after job {job_id}, whose colonies "
+            "index the facets of the mesh it ran on: rerun the pipeline job on the current mesh")
 
 
 def _result_job(session: Session, survey: Survey, given: int | None, current: int | None) -> tuple[int | None, str]:
@@ -68,6 +77,9 @@ def compare_problems(session: Session, earlier: Survey, survey: Survey, from_job
         return [("params.from_survey", f"survey {earlier.id} ({earlier.date}) is not earlier than survey "
                  f"{survey.id} ({survey.date}): submit the job on the later survey, naming the earlier")], {}
     problems = []
+    if earlier.archived:  # the site's chain skips it: a compare with it would never count (track ids, inventory)
+        problems.append(("params.from_survey", f"survey {earlier.id} is archived: un-archive it (PATCH "
+                         f"/surveys/{earlier.id} {{\"archived\": false}}) or compare with another survey"))
     gaps = missing_for("compare", survey_contents(session, earlier.id))
     if gaps:
         problems.append(("params.from_survey", f"survey {earlier.id} lacks what a compare job needs: {', '.join(gaps)}"))
@@ -75,7 +87,7 @@ def compare_problems(session: Session, earlier: Survey, survey: Survey, from_job
     jobs = {}
     for field, s, given in (("from_job", earlier, from_job), ("to_job", survey, to_job)):
         job, why = _result_job(session, s, given, current[s.id])
-        why = why or facets_problem(session, s.id, job)
+        why = why or facets_problem(session, s.id, job) or mesh_problem(session, s.id, job)
         if why:
             problems.append((f"params.{field}", why))
         else:
@@ -128,6 +140,10 @@ def site_changes(site_id: SiteId, session: SessionDep, key: ReadKey,
             raise HTTPException(422, detail=[{"loc": ["query", name], "type": "value_error",
                                               "msg": f"survey {s.id} is not a survey of site {site.id}"}])
     pc = latest_compare(session, sa.id, sb.id)
+    if pc is None and (sa.date, sa.id) >= (sb.date, sb.id):  # no compare job can have this pair: not "submit one"
+        raise HTTPException(422, detail=[{"loc": ["query", "from"], "type": "value_error",
+                                          "msg": f"survey {sa.id} ({sa.date}) is not earlier than survey {sb.id} "
+                                                 f"({sb.date}): `from` names the earlier survey, `to` the later"}])
     if pc is None:
         raise HTTPException(404, detail=f"no succeeded compare job of surveys {sa.id} -> {sb.id}: submit one with "
                                         f"POST /surveys/{sb.id}/jobs {{\"kind\": \"compare\", \"params\": "
@@ -139,6 +155,8 @@ def site_changes(site_id: SiteId, session: SessionDep, key: ReadKey,
     is_current = pc.is_current(current, sa.id, sb.id)
     warnings = [] if is_current else [f"the compared results (jobs {pc.from_job}, {pc.to_job}) are no longer both "
                                       "surveys' current results: submit a new compare job"]
+    warnings += [w for w in (mesh_problem(session, sa.id, pc.from_job) if pc.from_job else None,
+                             mesh_problem(session, sb.id, pc.to_job) if pc.to_job else None) if w]
     if mpu is None:
         warnings.append(f"survey {sa.id}'s scale is unknown: areas and residuals are in its mesh units")
     out = []

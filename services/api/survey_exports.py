@@ -308,12 +308,19 @@ def _taglab(session: Session, store: LocalFileStore, maps: list[_Map], mm_per_px
                                     scales[k], scales[k + 1], k, notes, known[k], pairs[k][0])
                           for k in range(len(maps) - 1)]
             res = mm_per_px / 1000.0 / scales[0]
-            grid = taglab_frame(loaded, transforms, res)[3]
-            if grid.width * grid.height > MAX_PIXELS:
-                least = mm_per_px * float(np.sqrt(grid.width * grid.height / MAX_PIXELS)) * 1.01
+            grid = None
+            if np.isfinite(res) and res > 0:  # else it underflowed (a tiny mm_per_px, or a huge metres_per_unit)
+                try:
+                    grid = taglab_frame(loaded, transforms, res)[3]
+                except OverflowError:  # more pixels than a float counts
+                    pass
+            pixels = float(grid.width) * float(grid.height) if grid is not None else float("inf")
+            if pixels > MAX_PIXELS:
+                least = mm_per_px * np.sqrt(pixels / MAX_PIXELS) * 1.01
+                size = f"{grid.width}x{grid.height} px maps" if grid is not None else "the maps"
                 raise HTTPException(422, detail=[{"loc": ["query", "mm_per_px"], "type": "value_error",
-                                                  "msg": f"{grid.width}x{grid.height} px maps exceed {MAX_PIXELS} px; "
-                                                         f"ask for mm_per_px >= {least:.3g}"}])
+                                                  "msg": f"{size} exceed {MAX_PIXELS} px; ask for mm_per_px >= "
+                                                         + (f"{least:.3g}" if np.isfinite(least) else "a larger one")}])
             out = folder / "taglab.zip"
             summary = taglab_export(out, loaded, colonies, [m.survey.date.isoformat() for m in maps],
                                     [m.survey.name for m in maps], transforms, [p[1] for p in pairs], res=res,
@@ -354,7 +361,7 @@ def survey_taglab(survey_id: SurveyId, session: SessionDep, store: StoreDep, key
 
 
 @router.get("/sites/{site_id}/exports/taglab", summary="Every surveyed time point of a site as one TagLab project",
-            description=TAGLAB_DOC + " One map per survey with a current result, oldest first; between consecutive "
+            description=TAGLAB_DOC + " One map per non-archived survey with a current result, oldest first; between consecutive "
             "maps, TagLab's correspondences from the latest compare job of that pair (none, and README.txt and "
             "`X-Reeflift-Uncompared-Pairs` say so, when the pair was not compared). Each later map is drawn onto "
             "the earlier with that compare job's registration (else ICP on the meshes, started from the colonies "
@@ -365,7 +372,8 @@ def survey_taglab(survey_id: SurveyId, session: SessionDep, store: StoreDep, key
 def site_taglab(site_id: SiteId, session: SessionDep, store: StoreDep, key: ReadKey,
                 mm_per_px: float = MM_PER_PX, images: bool = IMAGES) -> FileResponse:
     site = load_site(session, key, site_id)
-    surveys = list(session.scalars(select(Survey).where(Survey.site_id == site.id).order_by(Survey.date, Survey.id)))
+    surveys = list(session.scalars(select(Survey).where(Survey.site_id == site.id, Survey.archived.is_(False))
+                                   .order_by(Survey.date, Survey.id)))  # the site's chain (services/store/changes.py)
     jobs = current_jobs(session, [s.id for s in surveys])
     maps = [_Map(s, jobs[s.id], _result_rows(session, jobs[s.id])) for s in surveys if jobs[s.id] is not None]
     if not maps:

@@ -30,3 +30,21 @@ def current_jobs(session: Session, survey_ids: list[int]) -> dict[int, int | Non
         return {}
     rows = session.execute(select(Survey.id, current_job_column()).where(Survey.id.in_(survey_ids)))
     return {sid: jid for sid, jid in rows}
+
+
+def mesh_newer_than(session: Session, survey_id: int, job_id: int):
+    """The survey's latest mesh upload when it was stored after result job `job_id` was created (the job's
+    colonies then index the facets of a mesh the survey no longer has), else None."""
+    import datetime as dt
+
+    from services.store.models import SurveyFile
+
+    def utc(t):
+        return t if t.tzinfo is not None else t.replace(tzinfo=dt.timezone.utc)
+
+    mesh = session.scalar(select(SurveyFile).where(SurveyFile.survey_id == survey_id, SurveyFile.kind == "mesh")
+                          .order_by(SurveyFile.id.desc()).limit(1))
+    job = session.get(Job, job_id)
+    if mesh is None or job is None or mesh.created_at is None or job.created_at is None:
+        return None
+    return mesh if utc(mesh.created_at) > utc(job.created_at) else None

@@ -269,3 +269,33 @@ def test_summary_says_whether_a_compare_can_run(client, ar, pair, session_factor
     assert f"survey {s0}'s current result (job {box_job}) has box-only colonies (method base)" in missing[0]
     _result(session_factory, site, s0)
     assert summary(s1) == (True, [], s0)
+
+
+def test_pair_order_archived_and_replaced_meshes_are_refused_not_compared(client, aw, ar, pair, session_factory):
+    site, s0, s1 = pair
+    ja, (a0, a1) = _result(session_factory, site, s0)
+    jb, (b0, b1) = _result(session_factory, site, s1)
+    # /changes of one survey with itself, or later -> earlier: 422 naming `from`, not 404 "submit one"
+    for params in ({"from": s0, "to": s0}, {"from": s1, "to": s0}):
+        r = client.get(f"{API}/sites/{site}/changes", params=params, headers=ar)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "from"], r.text
+        assert "is not earlier than" in _msg(r)
+    # an archived earlier survey: the site's chain skips it, so its compare would never count
+    assert client.patch(f"{API}/surveys/{s0}", json={"archived": True}, headers=aw).status_code == 200
+    r = _compare(client, aw, s1, from_survey=s0)
+    assert r.status_code == 422 and f"survey {s0} is archived" in _msg(r), r.text
+    assert client.patch(f"{API}/surveys/{s0}", json={"archived": False}, headers=aw).status_code == 200
+    assert _compare(client, aw, s1, from_survey=s0).status_code == 202
+    job = _succeeded_compare(session_factory, site, s0, s1, ja, jb, [("same", [a0], [b0], 0.5, 0.5)])
+    assert client.get(f"{API}/sites/{site}/changes", params={"from": s0, "to": s1}, headers=ar).json()["warnings"] \
+        == [f"survey {s0}'s scale is unknown: areas and residuals are in its mesh units"]
+    # a mesh uploaded after the result job: its colonies' facet ids index a mesh the survey no longer has
+    r = client.put(f"{API}/surveys/{s0}/mesh", files={"file": ("reef2.ply", data.PLY_LABELLED)}, headers=aw)
+    assert r.status_code == 200, r.text
+    r = _compare(client, aw, s1, from_survey=s0)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "from_job", r.text
+    assert f"survey {s0}'s mesh (reef2.ply) was uploaded after job {ja}" in _msg(r)
+    ch = client.get(f"{API}/sites/{site}/changes", params={"from": s0, "to": s1}, headers=ar).json()
+    assert ch["job_id"] == job and any(f"uploaded after job {ja}" in w for w in ch["warnings"]), ch["warnings"]
+    summary = client.get(f"{API}/surveys/{s1}/summary", headers=ar).json()
+    assert summary["ready"]["compare"] is False and any("uploaded after" in m for m in summary["missing"]["compare"])

@@ -276,6 +276,15 @@ def test_site_never_compared_has_no_correspondences_and_says_so(client, keys, st
     small = _expected_regions(reef / "a", stored["ids_a"], 20.0)[1] + \
         _expected_regions(reef / "b", stored["ids_b"], 20.0, world=reef / "a")[1]
     assert small > 0 and f"outline parts under 1 px (a pixel: 20 x 20 mm) left out: {small}\n" in readme, readme
+    # an archived survey leaves the site's project, as it leaves the site's chain
+    aw = H(keys["a_write"])
+    sb2 = max(client.get(f"{API}/sites/{stored['site2']}/surveys", headers=aw).json(), key=lambda x: x["date"])
+    assert client.patch(f"{API}/surveys/{sb2['id']}", json={"archived": True}, headers=aw).status_code == 200
+    try:
+        r, got, readme = _site_project(client, keys, stored["site2"], 20, tmp_path)
+        assert r.headers["x-reeflift-maps"] == "1" and len(got["maps"]) == 1 and f"survey {sb2['id']}" not in readme
+    finally:
+        assert client.patch(f"{API}/surveys/{sb2['id']}", json={"archived": False}, headers=aw).status_code == 200
 
 
 def test_survey_taglab_is_one_map_of_its_current_result(client, keys, stored, reef, tmp_path):
@@ -301,6 +310,9 @@ def test_taglab_refusals(client, keys, stored, new_survey, session_factory):
     assert r.status_code == 409 and "metres_per_unit" in r.json()["detail"], r.text
     r = client.get(f"{API}/surveys/{stored['sa']}/exports/taglab", params={"mm_per_px": 0.01}, headers=ar)
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "mm_per_px"], r.text
+    for tiny in (1e-200, 1e-320):  # pixel counts past int64, and a pixel size that underflows: 422, not 500
+        r = client.get(f"{API}/surveys/{stored['sa']}/exports/taglab", params={"mm_per_px": tiny}, headers=ar)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "mm_per_px"], r.text
     assert client.get(f"{API}/surveys/{stored['sa']}/exports/taglab", headers=H(keys["b_read"])).status_code == 404
 
 

@@ -16,7 +16,7 @@ from sqlalchemy.orm import undefer
 
 from core.errors import InputError
 from services.job_params import CompareParams
-from services.store.current import current_jobs
+from services.store.current import RESULT_KINDS, current_jobs, mesh_newer_than
 from services.store.faces import decode_face_ids
 from services.store.models import Colony as ColonyRow
 from services.store.models import Job, Survey
@@ -64,10 +64,15 @@ def _sides(job: Job, params: CompareParams) -> tuple[int, int, int, int, int]:
         ja = params.from_job if params.from_job is not None else current[a]
         jb = params.to_job if params.to_job is not None else current[b]
         for sid, jid in ((a, ja), (b, jb)):
-            if jid is None or s.scalar(select(Job.id).where(Job.id == jid, Job.survey_id == sid,
-                                                            Job.state == "succeeded")) is None:
-                raise InputError("params", "from_job" if sid == a else "to_job",
-                                 f"survey {sid} has no succeeded result job {jid or ''}".rstrip())
+            field = "from_job" if sid == a else "to_job"
+            if jid is None or s.scalar(select(Job.id).where(Job.id == jid, Job.survey_id == sid, Job.kind.in_(
+                    RESULT_KINDS), Job.state == "succeeded")) is None:
+                raise InputError("params", field, f"survey {sid} has no succeeded result job {jid or ''}".rstrip())
+            mesh = mesh_newer_than(s, sid, jid)
+            if mesh is not None:  # its colonies' facet ids index the mesh it ran on, not the stored one
+                raise InputError(f"survey {sid}", "mesh", f"the mesh ({mesh.original_name}) was uploaded after "
+                                 f"job {jid}, whose colonies index the facets of the mesh it ran on: rerun the "
+                                 "pipeline job on the current mesh")
         return sb.site_id, a, b, ja, jb
 
 
