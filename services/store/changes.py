@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from sqlalchemy import or_, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, load_only
 
 from core.change.tracks import assign_tracks
 from services.store.current import current_jobs
@@ -33,8 +33,10 @@ class PairCompare:
 
 def latest_compare(session: Session, survey_a: int, survey_b: int) -> PairCompare | None:
     """The latest succeeded compare job of survey_b whose params name survey_a as `from_survey`, or None."""
-    jobs = session.scalars(select(Job).where(Job.survey_id == survey_b, Job.kind == "compare",
-                                             Job.state == "succeeded").order_by(Job.id.desc()))
+    # id and params only: a job's log and traceback can be long, and this runs per pair in request paths
+    jobs = session.scalars(select(Job).options(load_only(Job.id, Job.params))
+                           .where(Job.survey_id == survey_b, Job.kind == "compare", Job.state == "succeeded")
+                           .order_by(Job.id.desc()))
     for job in jobs:  # few per survey: params are JSON, filtered here rather than in SQL (SQLite and PostgreSQL)
         p = job.params or {}
         if p.get("from_survey") == survey_a:
