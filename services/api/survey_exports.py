@@ -24,6 +24,7 @@ from services.api.current import current_jobs
 from services.api.deps import (ColonyId, ReadKey, SessionDep, SiteId, StoreDep, SurveyId, load_colony, load_site,
                                load_survey)
 from services.api.views import latest_file, load_stored_mesh
+from services.store.changes import latest_compare, transitions_of
 from services.store.faces import decode_face_ids
 from services.store.files import LocalFileStore
 from services.store.models import Colony, ColonyTransition, EvaluationReport, Job, Survey
@@ -193,16 +194,17 @@ class _Map:
 
 
 def _latest_transitions(session: Session, a: _Map, b: _Map) -> tuple[int | None, list[dict], str | None]:
-    """(compare job, [{"type", "a", "b"}], why none) of the latest compare job of the pair (a, b) whose colonies
-    are those of both current results."""
-    job_id = session.scalar(select(func.max(ColonyTransition.job_id)).where(
-        ColonyTransition.survey_a_id == a.survey.id, ColonyTransition.survey_b_id == b.survey.id))
-    if job_id is None:
+    """(compare job, [{"type", "a", "b"}], why none) of the latest succeeded compare job of the pair (a, b),
+    when its colonies are those of both current results."""
+    found = latest_compare(session, a.survey.id, b.survey.id)
+    if found is None:
         return None, [], "not compared (no compare job of this pair): no correspondences"
-    rows = session.scalars(select(ColonyTransition).where(ColonyTransition.job_id == job_id,
-                                                          ColonyTransition.survey_a_id == a.survey.id,
-                                                          ColonyTransition.survey_b_id == b.survey.id)
-                           .order_by(ColonyTransition.id)).all()
+    job_id = found.job.id
+    if (found.from_job, found.to_job) != (a.job_id, b.job_id):
+        return job_id, [], (f"compare job {job_id} compared results {found.from_job} and {found.to_job}, not the "
+                            f"current {a.job_id} and {b.job_id}: no correspondences; submit a compare job of the "
+                            "current results")
+    rows = transitions_of(session, job_id)
     ids_a, ids_b = {r.id for r in a.rows}, {r.id for r in b.rows}
     stale = [i for t in rows for i in t.colonies_a if i not in ids_a] + \
             [j for t in rows for j in t.colonies_b if j not in ids_b]

@@ -116,7 +116,9 @@ def stored(client, keys, session_factory, reef):
         for k, cid in enumerate(tracked):
             s.get(Colony, cid).track_id = 500 + k
         # "compare" (the job kind that writes transitions; not a colony-producing kind, so b's result stays put)
-        compare = Job(survey_id=sb, kind="compare", params={"from_survey": sa}, state="succeeded", progress=1.0, log="")
+        jobs = {side: s.get(Colony, next(iter(ids.values()))).job_id for side, ids in (("a", ids_a), ("b", ids_b))}
+        compare = Job(survey_id=sb, kind="compare", state="succeeded", progress=1.0, log="",
+                      params={"from_survey": sa, "from_job": jobs["a"], "to_job": jobs["b"]})
         s.add(compare)
         s.flush()
         rows = [{"type": t["type"], "a": [ids_a[i] for i in t["a"]], "b": [ids_b[j] for j in t["b"]]} for t in trans]
@@ -264,6 +266,26 @@ def test_site_taglab_draws_with_the_compare_jobs_own_registration(client, keys, 
     assert "by ICP" not in readme
     err = _same_colony_offsets_px(stored, got["maps"])
     assert np.median(err) < 1.0, err
+
+
+def test_site_taglab_takes_the_latest_compare_of_the_pair(client, keys, stored, tmp_path, session_factory):
+    # a later succeeded compare of other results (no transition rows) wins over the earlier one: no table
+    from services.store.models import Job
+
+    with session_factory() as s:
+        later = Job(survey_id=stored["sb"], kind="compare", state="succeeded", progress=1.0, log="",
+                    params={"from_survey": stored["sa"], "from_job": -1, "to_job": -2})
+        s.add(later)
+        s.commit()
+        later_id = later.id
+    try:
+        r, got, readme = _site_project(client, keys, stored["site"], 20, tmp_path)
+    finally:
+        with session_factory() as s:
+            s.query(Job).filter_by(id=later_id).delete()
+            s.commit()
+    assert not any(got["correspondences"].values()) and r.headers["x-reeflift-correspondences"] == "0"
+    assert f"compare job {later_id} compared results -1 and -2, not the current" in readme
 
 
 def test_site_never_compared_has_no_correspondences_and_says_so(client, keys, stored, reef, tmp_path):
