@@ -44,6 +44,7 @@ from core.synth import sfm as sfmmod
 from core.synth.presets import SynthConfig, sfm_settings
 from core.synth.render import Renderer, encode_jpeg, face_appearance, instance_boxes
 from core.synth.survey_plan import chunk_transform, perturb_poses
+from core.synth.targets import with_targets
 from core.synth.terrain import RUBBLE, make_terrain
 from core.synth.truth import colony_records
 from core.synth.writer import (_DISTRACT, Reef, _dump, _rounded, build_reef, component_rng, distractors_record,
@@ -60,7 +61,7 @@ FISSION_CLASSES = (1, 2, 4)
 AMBIGUOUS_RATIO = 1.15
 TRANSITION_THRESHOLD = 1.05  # TagLab's
 # component keys of the evolve generators (beside writer.py's 1..9)
-_FATE, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE, _MISREG, _SCALE = range(101, 110)
+_FATE, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE, _MISREG, _SCALE, _TARGETS = range(101, 111)
 
 
 @dataclass
@@ -365,6 +366,17 @@ def _apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return pts @ m[:3, :3].T + m[:3, 3]
 
 
+def previous_targets(survey_dir: str | Path) -> np.ndarray:
+    """(N, 3) world positions of the coded targets of a synthetic survey (its truth/markers.json)."""
+    from core.errors import InputError
+
+    path = Path(survey_dir) / "truth" / "markers.json"
+    try:
+        return np.array([m["world"] for m in json.loads(path.read_text())["markers"]], dtype=np.float64).reshape(-1, 3)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(path, "markers", f"unreadable, but the survey's config has markers: {exc}") from exc
+
+
 def evolve_survey(survey_dir: str | Path, years: float, seed: int, out: str | Path, shift_m: float = 0.10,
                   rot_deg: float = 2.0, scale: float = 0.01, progress: bool = False,
                   vocabulary: Vocabulary | None = None) -> dict:
@@ -444,7 +456,13 @@ def evolve_survey(survey_dir: str | Path, years: float, seed: int, out: str | Pa
     xml_cams = [pose_in_survey(c, True) for c in perturb_poses(component_rng(seed, _POSE, gen), cams,
                                                                  sfm["pose_noise_deg"], sfm["pose_noise_m"])]
     T = chunk_transform(component_rng(seed, _CHUNK, gen))
-    write_metashape_xml(out / "cameras.xml", xml_cams, chunk_transform=T, version="1.4.0")
+    written = xml_cams
+    if cfg.markers > 0:  # the same targets, in the same world place (the first survey's draws), seen anew
+        world = previous_targets(survey_dir)
+        written, record = with_targets(component_rng(seed, _TARGETS, gen), xml_cams, cams, reef.render_mesh, world,
+                                       to_survey(world), cfg.marker_noise_px)
+        _dump(out / "truth" / "markers.json", record, indent=1, exact=True)
+    write_metashape_xml(out / "cameras.xml", written, chunk_transform=T, version="1.4.0")
     _dump(out / "split.json", split, indent=1)
     _dump(out / "truth" / "true_poses.json", {c.label: [float(v) for v in c.pose.ravel()] for c in survey_cams},
           exact=True)

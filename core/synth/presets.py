@@ -53,6 +53,9 @@ class SynthConfig:
     readout_ms: float = 20.0                          # first row to last row
     swim_speed: float = 0.4                           # m/s along the line (horizontal image-top direction)
     turn_rate_deg: float = 8.0                        # std of each axis of the camera's angular velocity (deg/s)
+    # -- coded targets (docs/synth.md); none by default, and then absent from truth/synth.json ----------
+    markers: int = 0                                  # targets on the substrate along the plot edges
+    marker_noise_px: float = 0.2                      # std of each axis of their image projections (px)
     # -- detector look-alikes --------------------------------------------------------------------------
     distractor_density: float = 0.2                   # non-colony patches per m^2 a detector may mistake for coral
     train_fraction: float = 0.82                      # "portions" split: first share of each plot (by x) trains
@@ -72,9 +75,13 @@ class SynthConfig:
         if not self.rolling_shutter:  # surveys without it keep the bytes they had before the option existed
             for k in _ROLLING_SHUTTER_FIELDS:
                 d.pop(k)
+        if not self.markers:
+            for k in _MARKER_FIELDS:
+                d.pop(k)
         return d
 
 
+_MARKER_FIELDS = ("markers", "marker_noise_px")
 _ROLLING_SHUTTER_FIELDS = ("rolling_shutter", "readout_ms", "swim_speed", "turn_rate_deg")
 
 

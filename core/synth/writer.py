@@ -29,13 +29,14 @@ from core.synth.presets import SynthConfig, preset, sfm_settings
 from core.synth.render import Renderer, encode_jpeg, face_appearance, instance_boxes
 from core.synth.survey_plan import (chunk_transform, footprint, gopro_intrinsics, lawnmower, oblique_strip,
                                     perturb_poses, readout_motion)
+from core.synth.targets import place_targets, with_targets
 from core.synth.terrain import make_terrain
 from core.synth.truth import colony_records
 from core.vocabulary import Vocabulary
 
 # component keys of the per-component random generators
 (_TERRAIN, _COLONIES, _CAMERAS, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE, _SCALE, _DISTRACT, _OBLIQUE,
- _SHUTTER) = range(1, 14)
+ _SHUTTER, _MARKERS) = range(1, 15)
 
 
 def component_rng(seed: int, *keys: int) -> np.random.Generator:
@@ -284,7 +285,14 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
             scaled.append(sfmmod.scale_motion(cam.with_pose(pose), reef.plot_bounds, scales))
         xml_cams = scaled
     T = chunk_transform(component_rng(seed, _CHUNK))
-    write_metashape_xml(out / "cameras.xml", xml_cams, chunk_transform=T, version="1.4.0")
+    written = xml_cams
+    if cfg.markers > 0:  # coded targets: drawn here, at generation 0; evolve reads them from truth/markers.json
+        world = place_targets(component_rng(seed, _MARKERS), reef.mesh, reef.colony, reef.plot_bounds, cfg.markers)
+        survey = sfmmod.plot_scale(world, reef.plot_bounds, scales)
+        written, record = with_targets(component_rng(seed, _MARKERS, 1), xml_cams, cams, reef.render_mesh, world,
+                                       survey, cfg.marker_noise_px)
+        _dump(out / "truth" / "markers.json", record, indent=1, exact=True)
+    write_metashape_xml(out / "cameras.xml", written, chunk_transform=T, version="1.4.0")
     _dump(out / "truth" / "true_poses.json", {c.label: [float(v) for v in c.pose.ravel()] for c in cams}, exact=True)
     if cfg.rolling_shutter:
         write_true_motion(out / "truth" / "true_rolling_shutter.json", cams)

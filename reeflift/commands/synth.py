@@ -39,6 +39,11 @@ def _add_generate_args(p: argparse.ArgumentParser, required: bool) -> None:
                    help="render each image row by row from a moving camera (diver's swim and turn during the "
                         "readout, docs/synth.md) and write each camera's <rolling_shutter> to cameras.xml")
     k.add_argument("--readout-ms", type=float, help="rolling shutter: first-to-last-row readout time (ms, default 20)")
+    k.add_argument("--markers", type=int, default=None, metavar="N",
+                   help="N coded targets on the substrate along the plot edges, with their pinned projections, "
+                        "references and scale bars (pairs 1-2, 3-4, ...) in cameras.xml (default 0)")
+    k.add_argument("--marker-noise-px", type=float, default=None,
+                   help="--markers: std of each axis of the targets' image positions (px, default 0.2)")
     k.add_argument("--no-images", dest="images", action="store_false", default=None,
                    help="write no JPEGs (annotations from the instance maps only; enough to lift and evaluate)")
     k.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -105,7 +110,13 @@ def _generate(args) -> int:
         "image_size": tuple(args.image_size) if args.image_size else None, "sensor_noise": args.sensor_noise,
         "split": args.split, "test_area": args.test_area, "sfm": args.sfm,
         "images": args.images, "rolling_shutter": args.rolling_shutter, "readout_ms": args.readout_ms,
+        "markers": args.markers, "marker_noise_px": args.marker_noise_px,
     }
+    if args.markers is not None and args.markers < 0 or args.marker_noise_px is not None and not (
+            args.marker_noise_px >= 0 and args.markers):
+        print(f"reeflift synth: --markers must be >= 0 and --marker-noise-px >= 0 needs --markers "
+              f"(got --markers {args.markers}, --marker-noise-px {args.marker_noise_px})", file=sys.stderr)
+        return 2
     if args.readout_ms is not None and not (args.readout_ms > 0 and args.rolling_shutter):
         print(f"reeflift synth: --readout-ms must be a positive time and needs --rolling-shutter "
               f"(got {args.readout_ms} ms{'' if args.rolling_shutter else ' without --rolling-shutter'})",

@@ -1,0 +1,118 @@
+"""`reeflift synth --markers N`: coded targets with pinned projections, references and scale bars in
+cameras.xml, carried by evolved surveys, triangulated and used by `reeflift compare --registration markers`."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from core.io.metashape import read_metashape_xml
+
+PY = [sys.executable, "-m", "reeflift"]
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    root = tmp_path_factory.mktemp("markers")
+    subprocess.run(PY + ["synth", "--preset", "tiny", "--seed", "1", "--rolling-shutter", "--markers", "8",
+                         "--no-images", "--quiet", "--out", str(root / "a")], check=True, capture_output=True)
+    subprocess.run(PY + ["synth", "evolve", str(root / "a"), "--years", "1", "--seed", "2", "--out", str(root / "b")],
+                   check=True, capture_output=True)
+    return root
+
+
+def _truth(survey):
+    return json.loads((survey / "truth" / "markers.json").read_text())
+
+
+def test_markers_and_scale_bars_read_back(pair):
+    for s in ("a", "b"):
+        cs = read_metashape_xml(pair / s / "cameras.xml")
+        truth = _truth(pair / s)
+        assert sorted(m.label for m in cs.markers.values()) == sorted(f"target {k}" for k in range(1, 9))
+        for m, t in zip(sorted(cs.markers.values(), key=lambda m: m.id), truth["markers"]):
+            # references: the true site positions, the same in both surveys
+            assert m.reference_enabled and np.array_equal(m.reference, t["world"])
+            assert sorted(p.camera for p in m.projections) == sorted(t["cameras"])
+            assert all(p.pinned for p in m.projections)
+            assert all(0 <= p.u <= 640 and 0 <= p.v <= 360 for p in m.projections)
+        assert len(cs.scale_bars) == 4
+        for bar, t in zip(cs.scale_bars, truth["scale_bars"]):
+            assert bar.endpoints == (("marker", t["markers"][0]), ("marker", t["markers"][1]))
+            assert bar.distance == t["distance_m"] and bar.enabled
+    # the same world places in both generations
+    assert [m["world"] for m in _truth(pair / "a")["markers"]] == [m["world"] for m in _truth(pair / "b")["markers"]]
+
+
+def test_triangulated_markers_lie_at_the_truth_and_bars_measure_their_length(pair):
+    for s in ("a", "b"):
+        cs = read_metashape_xml(pair / s / "cameras.xml")
+        truth = {m["label"]: (np.array(m["survey"]), len(m["cameras"])) for m in _truth(pair / s)["markers"]}
+        done = [m for m in cs.markers.values() if m.position is not None]
+        assert len(done) >= 6  # a few targets may be seen once or hidden under a grown colony
+        err = []
+        for m in done:
+            pos, n_views = truth[m.label]
+            assert n_views >= 2 and m.rms_px < 0.8
+            err.append(np.linalg.norm(m.position - pos))
+        # 0.2 px noise at ~1.2 m with f = 320 px: about a millimetre across the rays, more in depth with
+        # two views on a short baseline
+        assert max(err) < 0.015 and np.sqrt(np.mean(np.square(err))) < 0.006, err
+        # the bars measure the survey's own scale: 1 for the first, the misregistration's for the evolved one
+        scale = 1.0
+        if s == "b":
+            m = np.array(json.loads((pair / s / "truth" / "misregistration.json").read_text())["world_to_survey"])
+            scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
+        measured = [bar.length * cs.metres_per_unit / bar.distance for bar in cs.scale_bars if bar.length is not None]
+        assert len(measured) >= 3
+        assert all(abs(v / scale - 1) < 0.005 for v in measured), (measured, scale)
+
+
+def test_rolling_shutter_ignored_triangulates_worse(pair):
+    from dataclasses import replace
+
+    from core.markers import triangulate_markers
+
+    cs = read_metashape_xml(pair / "a" / "cameras.xml")
+    flat = {k: replace(c, rolling_shutter=None) for k, c in cs.items()}
+    markers = {k: replace(m, position=None, rms_px=None, used=0) for k, m in cs.markers.items()}
+    triangulate_markers(markers, flat)
+
+    def pooled(ms):
+        used = [m for m in ms.values() if m.position is not None]
+        return np.sqrt(sum(m.rms_px ** 2 * m.used for m in used) / sum(m.used for m in used))
+
+    assert pooled(markers) > 1.3 * pooled(cs.markers)
+
+
+def test_compare_registers_by_the_markers(pair, tmp_path):
+    for s in ("a", "b"):
+        subprocess.run(PY + ["synth", "detections", str(pair / s), "--profile", "oracle", "--out",
+                             str(pair / s / "dets.json")], check=True, capture_output=True)
+        subprocess.run(PY + ["run", str(pair / s), "--detections", str(pair / s / "dets.json"), "--method",
+                             "consensus", "--tau-merge", "0.8", "--out", str(pair / f"run_{s}")], check=True,
+                       capture_output=True)
+    out = tmp_path / "cmp"
+    r = subprocess.run(PY + ["compare", str(pair / "run_a"), str(pair / "run_b"), "--registration", "markers",
+                             "--no-refine", "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    reg = json.loads((out / "changes.json").read_text())["pairs"][0]["registration"]
+    assert reg["method"] == "markers" and reg["markers"]["n_used"] >= 6
+    report = json.loads((out / "report.json").read_text())
+    # a 10 cm / 2 degree / 1 % misregistration recovered by the targets alone to a few millimetres
+    assert report["misregistration_before_rms_m"] > 0.05
+    assert report["registration_error_rms_m"] < 0.005
+
+
+def test_no_markers_by_default(tmp_path):
+    subprocess.run(PY + ["synth", "--preset", "tiny", "--seed", "1", "--no-images", "--quiet", "--out",
+                         str(tmp_path / "s")], check=True, capture_output=True)
+    assert not (tmp_path / "s" / "truth" / "markers.json").exists()
+    assert "<markers" not in (tmp_path / "s" / "cameras.xml").read_text()
+    assert "markers" not in json.loads((tmp_path / "s" / "truth" / "synth.json").read_text())["config"]
+    r = subprocess.run(PY + ["synth", "--preset", "tiny", "--markers", "-1", "--out", str(tmp_path / "t")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--markers" in r.stderr
