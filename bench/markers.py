@@ -9,7 +9,7 @@ evolution (`reeflift synth evolve --years 1 --seed S+1`), then
    modelled and with it ignored (the cameras' motion dropped), and the 3D error against truth/markers.json;
 2. the scale bars: length x the reported metres_per_unit vs the true length, as written (chunk transform:
    metres) and with the chunk transform removed (an unscaled chunk: metres_per_unit from the bars, vs the
-   chunk's true scale);
+   chunk's true scale; the evolved survey's bars measure its misregistration's 1 % scale);
 3. `reeflift compare` of the two surveys' runs (oracle detections, `run --method consensus`) with
    `--registration icp`, `markers` (markers, then ICP) and `markers --no-refine`: report.json's registration
    error against the true misregistration (mm RMS over the first survey's vertices).
@@ -132,7 +132,7 @@ def main(argv=None) -> int:
         if not (b / "truth" / "markers.json").exists():
             _run(["synth", "evolve", str(a), "--years", "1", "--seed", str(seed + 1), "--out", str(b)])
         row = {"seed": seed, "markers": args.markers, "triangulation": {s.name: triangulation(s) for s in (a, b)},
-               "scale_bars": scale_bars(a), "registration": registration(root, a, b, seed)}
+               "scale_bars": {s.name: scale_bars(s) for s in (a, b)}, "registration": registration(root, a, b, seed)}
         rows.append(row)
         for s in (a, b):
             t = row["triangulation"][s.name]
@@ -140,13 +140,14 @@ def main(argv=None) -> int:
                   f"reprojection {t['rolling_shutter']['rms_px']:.3f} px RMS with the rolling shutter, "
                   f"{t['ignored']['rms_px']:.3f} px ignoring it ({t['rolling_shutter']['n_projections']} projections); "
                   f"3D error {t['rolling_shutter']['error_rms_mm']:.2f} mm RMS vs {t['ignored']['error_rms_mm']:.2f} mm")
-        for name, sb in row["scale_bars"].items():
-            if name == "chunk_scale_true":
-                continue
-            print(f"  scale bars, {name}: metres_per_unit {sb['metres_per_unit']:.6g} ({sb['source']}); "
-                  + ", ".join(f"{b['label']} {b['measured_m']:.4f} m vs {b['true_m']:.4f} ({b['error_pct']:+.3f} %)"
-                              for b in sb["bars"]))
-        print(f"  true chunk scale {row['scale_bars']['chunk_scale_true']:.6g}")
+        for survey, bars in row["scale_bars"].items():
+            for name, sb in bars.items():
+                if name == "chunk_scale_true":
+                    continue
+                print(f"  {survey} scale bars, {name}: metres_per_unit {sb['metres_per_unit']:.6g} ({sb['source']}); "
+                      + ", ".join(f"{b['label']} {b['measured_m']:.4f} m vs {b['true_m']:.4f} ({b['error_pct']:+.3f} %)"
+                                  for b in sb["bars"]))
+            print(f"  {survey} true chunk scale {bars['chunk_scale_true']:.6g}")
         for name, r in row["registration"].items():
             print(f"  compare --registration {name}: error {r['error_rms_mm']:.2f} mm RMS (max {r['error_max_mm']:.2f}; "
                   f"{r['before_rms_mm']:.0f} mm before), substrate residual {r['substrate_residual_rms_mm']:.2f} mm"

@@ -2,7 +2,8 @@
 
 Layout (docs/interfaces.md): mesh.ply, cameras.xml, images/*.jpg, annotations.json, split.json,
 truth/{face_labels.npy, face_colony.npy, colonies.json}, plus truth/synth.json (config, seed, statistics,
-chunk transform) and truth/true_poses.json (the poses the images were rendered with, world frame).
+chunk transform), truth/true_poses.json (the poses the images were rendered with, world frame) and, with
+`markers`, truth/markers.json (core/synth/targets.py; the targets are in cameras.xml too).
 
 Determinism: every random component draws from its own generator seeded by (seed, component, plot or
 image), JPEG quality is fixed, JSON is written with sorted keys and no timestamps.
