@@ -4,6 +4,7 @@ to the end, open the colony table and a colony, draw the reef in WebGL, and chec
 Screenshots of each page go to $REEFLIFT_SCREENSHOTS (default var/screenshots)."""
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -195,4 +196,95 @@ def test_a_read_key_sees_everything_and_cannot_submit(browser, stack, tiny_surve
         headers: {'Authorization': `Bearer ${sessionStorage.getItem('reeflift.key')}`, 'Content-Type': 'application/json'},
         body: JSON.stringify({kind: 'pipeline', params: {detections: 'oracle'}})})).status""", seeded["survey"]["id"])
     assert status == 403
+    ctx.close()
+
+
+def test_change_over_time_on_the_site_page(browser, stack, tiny_evolved, tmp_path):
+    """Two surveys of a site with results: the site's change table says "not compared", its Compare button runs
+    the compare job, then the table gives births and deaths, the changes view the transitions with their units,
+    and the site's TagLab download is a zip (a bad pixel size shows the API's 422)."""
+    import zipfile
+
+    c = stack.client
+    site = c.create_site("change-web")
+    sids = []
+    for k, (tiny, date) in enumerate(zip(tiny_evolved[:2], ("2024-05-01", "2026-05-01"))):
+        sv = c.create_survey(site["id"], f"t{k}", date)
+        c.upload_survey(sv["id"], tiny["dir"], detections={"oracle": tiny["detections"]})
+        sids.append(sv["id"])
+    pipes = [c.submit_job(sid, "pipeline", {"detections": "oracle"}) for sid in sids]
+    for j in pipes:
+        assert stack.wait(j["id"], timeout=240)["state"] == "succeeded"
+
+    ctx = browser.new_context(viewport={"width": 1280, "height": 900}, accept_downloads=True)
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    _sign_in(page, stack.url, stack.key)
+    page.goto(f"{stack.url}/#/sites/{site['id']}")
+    row = page.get_by_test_id("change-steps").locator(f"tbody tr[data-from='{sids[0]}'][data-to='{sids[1]}']")
+    row.wait_for()
+    assert "not compared: submit a compare job" in row.inner_text()
+    _shot(page, "07-site-not-compared")
+    row.get_by_role("button", name="Compare").click()
+    page.wait_for_url(re.compile(r"#/jobs/\d+$"))
+    page.get_by_test_id("job-state").filter(has_text=re.compile("succeeded|failed")).wait_for(timeout=240_000)
+    assert page.get_by_test_id("job-state").inner_text() == "succeeded", page.locator("pre.log").inner_text()
+
+    page.get_by_role("link", name="Changes found").click()
+    page.get_by_test_id("transitions").wait_for()
+    ch = c.changes(site["id"], sids[0], sids[1])
+    assert ch["units"] == "m"
+    counts = page.get_by_test_id("change-counts")
+    for t, n in ch["counts"].items():
+        assert counts.locator("tr", has=page.locator(f"th:text-is('{t}')")).locator("td").inner_text() == str(n)
+    reg = page.get_by_test_id("registration").inner_text()
+    assert re.search(r"substrate residual RMS\s+[\d.e+-]+ mm\b", reg), reg
+    head = page.get_by_test_id("transitions").locator("thead").inner_text()
+    assert "Area change (m²)" in head and "Colonies in t0" in head
+    assert page.get_by_test_id("transitions").locator("tbody tr").count() == len(ch["transitions"]) > 0
+    first = ch["transitions"][0]
+    cells = page.get_by_test_id("transitions").locator("tbody tr").first.locator("td")
+    assert cells.nth(0).inner_text() == first["type"]
+    assert cells.nth(2).inner_text() == (", ".join(f"#{i}" for i in first["colonies_a"]) or "—")
+    _shot(page, "08-changes")
+    # a colony of the later survey: its track id (set by the compare) and its facets as PLY
+    later = next(t["colonies_b"][0] for t in ch["transitions"] if t["colonies_b"])
+    page.get_by_test_id("transitions").get_by_role("link", name=f"#{later}", exact=True).click()
+    page.get_by_role("heading", name=re.compile(rf"Colony #{later}")).wait_for()
+    track = c.get(f"/colonies/{later}")["track_id"]
+    assert track is not None and page.locator("tr", has=page.locator("th:text-is('track')")).locator("td").inner_text() == str(track)
+    with page.expect_download() as dl:
+        page.get_by_role("button", name="PLY", exact=True).click()
+    assert dl.value.suggested_filename == f"colony-{later}.ply" and Path(dl.value.path()).read_bytes().startswith(b"ply\n")
+
+    page.goto(f"{stack.url}/#/sites/{site['id']}")
+    row.wait_for()
+    step = c.inventory(site["id"])["changes"][0]
+    assert step["compared"] is True
+    cells = row.locator("td")
+    assert cells.nth(1).inner_text() == str(step["births"]) and cells.nth(2).inner_text() == str(step["deaths"])
+    assert f"{step['transitions'].get('same', 0)} same" in cells.nth(3).inner_text()
+    assert cells.nth(5).inner_text().endswith(" m²")
+    assert row.get_by_role("link", name="Changes of this pair").count() == 1
+    _shot(page, "09-site-changes")
+
+    # a bad pixel size shows the API's 422, then the project downloads as a zip
+    taglab = page.locator("div.taglab")
+    taglab.get_by_label("Pixel size (mm per px)").fill("0")
+    taglab.get_by_role("button", name="Download TagLab project (all surveys)").click()
+    taglab.locator(".error").wait_for()
+    assert taglab.locator(".error").inner_text().startswith("422: ")
+    taglab.get_by_label("Pixel size (mm per px)").fill("10")
+    taglab.get_by_role("checkbox").uncheck()
+    with page.expect_download(timeout=180_000) as dl:
+        taglab.get_by_role("button", name="Download TagLab project (all surveys)").click()
+    path = tmp_path / dl.value.suggested_filename
+    dl.value.save_as(path)
+    assert path.name == f"site-{site['id']}-taglab.zip"
+    with zipfile.ZipFile(path) as z:
+        assert {"project.json", "README.txt"} <= set(z.namelist())
+        summary = json.loads(z.read("reeflift_export.json"))
+    assert summary["maps"] == 2 and summary["rows"] > 0, summary  # both surveys, the compare's correspondences
+    assert errors == [], errors
     ctx.close()

@@ -1,6 +1,7 @@
 // reeflift's web page: a hash-routed single page over the API (/api/v1, Authorization: Bearer <key>).
 // Every request goes through `api()`; nothing here talks to any other origin.
 import { el, clear, fmt, unitOf, chart } from "/static/ui.js";
+import { changeSteps, changesPage } from "/static/change.js";
 
 const API = "/api/v1";
 const KEY = "reeflift.key";
@@ -57,6 +58,7 @@ const errorText = (e) => (e instanceof ApiError ? `${e.status}: ${e.message}` : 
 const showError = (node, e) => { clear(node); node.append(el("p", { class: "error", role: "alert" }, errorText(e))); };
 const canWrite = () => me && me.can_write;
 const writeOnly = (node) => { if (!canWrite()) { node.disabled = true; node.title = "needs a write key"; } return node; };
+const ctx = { api, showError, canWrite, writeOnly };
 
 // Objects behind the key (images, downloads) become blob: URLs, so no request goes out without the header.
 async function blobUrl(path, query) { return URL.createObjectURL(await api(path, { as: "blob", query })); }
@@ -64,12 +66,33 @@ async function download(path, query, filename) {
   const a = el("a", { href: await blobUrl(path, query), download: filename });
   document.body.append(a); a.click(); a.remove();
 }
+// A button that downloads `path` (errors from the API shown in `out`, never swallowed).
+function downloadButton(label, path, filename, out, query) {
+  const btn = el("button", { type: "button", class: "secondary" }, label);
+  btn.addEventListener("click", async () => {
+    btn.disabled = true; clear(out); out.append(el("span", { class: "muted" }, `preparing ${filename}…`));
+    try { await download(path, typeof query === "function" ? query() : query, filename); clear(out); out.append(el("span", { class: "ok" }, `downloaded ${filename}`)); } catch (e) { showError(out, e); } finally { btn.disabled = false; }
+  });
+  return btn;
+}
+// A TagLab project download: TagLab needs the ground size of a pixel (map_px_to_mm_factor), so it is asked for.
+function taglabForm(path, filename, label) {
+  const out = el("div", { "aria-live": "polite" });
+  const mm = el("input", { type: "number", name: "mm_per_px", step: "any", min: 0, value: 5, size: 6 });
+  const images = el("input", { type: "checkbox", name: "images", checked: true });
+  const btn = downloadButton(label, path, filename, out, () => ({ mm_per_px: mm.value.trim(), images: images.checked }));
+  return el("div", { class: "taglab" }, el("form", { class: "inline", onsubmit: (e) => { e.preventDefault(); btn.click(); } },
+    el("label", {}, "Pixel size (mm per px)", mm), el("label", { class: "check" }, images, "colour the maps from the survey images (slower)"), btn), out);
+}
+const SURVEY_FIELDS = [["name", "text", "Name"], ["date", "date", "Date"], ["plot", "text", "Plot (transect, quadrat)"],
+  ["metres_per_unit", "number", "Metres per mesh unit (blank: unknown)"]];
 
 // ------------------------------------------------------------------------------------------- router
 const routes = [
   [/^#\/signin$/, signIn],
   [/^#\/?$/, sites],
   [/^#\/sites\/(\d+)$/, site],
+  [/^#\/sites\/(\d+)\/changes\/(\d+)\/(\d+)$/, (siteId, from, to) => changesPage(ctx, main, siteId, from, to)],
   [/^#\/surveys\/(\d+)$/, survey],
   [/^#\/surveys\/(\d+)\/3d$/, reef3d],
   [/^#\/jobs$/, jobs],
@@ -162,12 +185,10 @@ async function site(id) {
     [["name", "text", "Name"], ["region", "text", "Region"], ["latitude", "number", "Latitude (°)"], ["longitude", "number", "Longitude (°)"]],
     s, "Save", async (body) => { await api(`/sites/${id}`, { method: "PATCH", body }); render(); })));
   main.append(el("h2", {}, "Surveys"));
-  main.append(el("table", {}, el("thead", {}, el("tr", {}, ...["Survey", "Date", "Scale"].map((h) => el("th", {}, h)))),
+  main.append(el("table", {}, el("thead", {}, el("tr", {}, ...["Survey", "Date", "Plot", "Scale"].map((h) => el("th", {}, h)))),
     el("tbody", {}, ...surveys.map((v) => el("tr", {}, el("td", {}, el("a", { href: `#/surveys/${v.id}` }, v.name)),
-      el("td", {}, v.date), el("td", {}, scaleText(v)))))));
-  main.append(el("h2", {}, "New survey"), fieldForm(
-    [["name", "text", "Name"], ["date", "date", "Date"], ["metres_per_unit", "number", "Metres per mesh unit (blank: unknown)"]],
-    undefined, "Create survey", async (body) => { const v = await api(`/sites/${id}/surveys`, { method: "POST", body }); location.hash = `#/surveys/${v.id}`; }));
+      el("td", {}, v.date), el("td", {}, v.plot ?? ""), el("td", {}, scaleText(v)))))));
+  main.append(el("h2", {}, "New survey"), fieldForm(SURVEY_FIELDS, undefined, "Create survey", async (body) => { const v = await api(`/sites/${id}/surveys`, { method: "POST", body }); location.hash = `#/surveys/${v.id}`; }));
   main.append(el("h2", {}, "Inventory over time"));
   const items = inv.surveys || [];
   if (!items.length || items.every((x) => !x.count)) { main.append(el("p", { class: "muted" }, "No colonies yet.")); return; }
@@ -180,9 +201,13 @@ async function site(id) {
       return el("td", { class: "num" }, t ? `${t.count} / ${fmt(t.planar_area, 3)}` : "0");
     }))))));
   if (inv.changes?.length) {
+    const names = Object.fromEntries(items.map((x) => [x.survey_id, `${x.name} (${x.date})`]));
     main.append(el("h2", {}, "Change between consecutive surveys"),
-      el("pre", {}, JSON.stringify(inv.changes, null, 1)));
+      el("p", { class: "muted" }, "Births and deaths come from a compare job of the pair; net changes are the differences of the totals above."),
+      changeSteps(ctx, id, inv.changes, names));
   }
+  main.append(el("h2", {}, "Export"),
+    taglabForm(`/sites/${id}/exports/taglab`, `site-${id}-taglab.zip`, "Download TagLab project (all surveys)"));
 }
 
 const scaleText = (v) => (v.metres_per_unit ? `${v.metres_per_unit} m per mesh unit` : "unknown (figures in model units)");
@@ -242,9 +267,9 @@ async function survey(id) {
   const [v, summary, jobList] = await Promise.all([api(`/surveys/${id}`), api(`/surveys/${id}/summary`), api("/jobs", { query: { survey_id: id, limit: 20 } })]);
   main.append(el("p", {}, el("a", { href: `#/sites/${v.site_id}` }, "← site")),
     el("h1", {}, v.name, el("span", { class: "muted" }, ` · ${v.date}`)),
-    el("p", {}, "Scale: ", el("strong", {}, scaleText(v)), v.metres_per_unit_source ? el("span", { class: "muted" }, ` (from ${v.metres_per_unit_source})`) : ""));
-  main.append(el("details", {}, el("summary", {}, "Edit survey"), fieldForm(
-    [["name", "text", "Name"], ["date", "date", "Date"], ["metres_per_unit", "number", "Metres per mesh unit (blank: unknown)"]],
+    el("p", {}, "Scale: ", el("strong", {}, scaleText(v)), v.metres_per_unit_source ? el("span", { class: "muted" }, ` (from ${v.metres_per_unit_source})`) : "",
+      v.plot ? ` · Plot: ${v.plot}` : ""));
+  main.append(el("details", {}, el("summary", {}, "Edit survey"), fieldForm(SURVEY_FIELDS,
     v, "Save", async (body) => { await api(`/surveys/${id}`, { method: "PATCH", body }); render(); })));
   main.append(el("p", {}, el("a", { href: `#/surveys/${id}/3d` }, "Open the reef in 3D"), " · ",
     el("a", { href: `#/colonies?survey_id=${id}` }, "Colonies of this survey")));
@@ -262,6 +287,12 @@ async function survey(id) {
   main.append(el("h2", {}, "Upload"));
   main.append(el("div", { class: "grid" }, ...UPLOADS.map((u) => dropZone(id, u, () => {}))));
   main.append(el("p", {}, el("button", { class: "secondary", type: "button", onclick: () => render() }, "Refresh the summary")));
+
+  const meshOut = el("div", { "aria-live": "polite" });
+  main.append(el("h2", {}, "Downloads of the current result"),
+    taglabForm(`/surveys/${id}/exports/taglab`, `survey-${id}-taglab.zip`, "Download TagLab project"),
+    el("p", {}, downloadButton("Download mesh PLY with colony ids", `/surveys/${id}/exports/mesh.ply`, `survey-${id}-colonies.ply`, meshOut),
+      el("span", { class: "muted" }, " face properties colony_id and track_id (-1: none); in the mesh's own units and frame")), meshOut);
 
   main.append(el("h2", {}, "Run a pipeline job"));
   main.append(await jobForm(id, summary));
@@ -351,6 +382,10 @@ async function job(id) {
     if (j.state === "succeeded" && (j.kind === "pipeline" || j.kind === "evaluate")) {
       actions.append(" ", el("a", { href: `#/reports/${id}` }, "Report"), " · ", el("a", { href: `#/colonies?job_id=${id}&survey_id=${j.survey_id}` }, "Colonies"));
     }
+    if (j.state === "succeeded" && j.kind === "compare" && j.params?.from_survey) {
+      const v = await api(`/surveys/${j.survey_id}`);
+      actions.append(" ", el("a", { href: `#/sites/${v.site_id}/changes/${j.params.from_survey}/${j.survey_id}` }, "Changes found"));
+    }
     if (active) timer = setTimeout(() => refresh().catch((e) => showError(out, e)), 1000);
   };
   stopPage = () => clearTimeout(timer);
@@ -416,7 +451,7 @@ async function colonies(query) {
   main.append(form);
   const exportsQuery = Object.fromEntries(filters.map((f) => [f, query[f]]));
   const out = el("div");
-  const dl = (fmtName, label) => el("button", { type: "button", class: "secondary", onclick: () => download(`/exports/colonies.${fmtName}`, exportsQuery, `colonies.${fmtName}`).catch((e) => showError(out, e)) }, label);
+  const dl = (fmtName, label) => downloadButton(label, `/exports/colonies.${fmtName}`, `colonies.${fmtName}`, out, exportsQuery);
   main.append(el("p", {}, "Download: ", dl("csv", "CSV"), " ", dl("geojson", "GeoJSON"), " ", dl("ply", "PLY")), out);
   const units = page.items[0]?.units;
   const head = el("tr", {}, ...COLONY_COLUMNS.map(([key, label, power]) => {
@@ -444,11 +479,16 @@ async function colony(id) {
     ["outline area", c.outline_area, unitOf(u, 2)], ["perimeter", c.perimeter, unitOf(u, 1)], ["height", c.height, unitOf(u, 1)],
     ["max diameter", c.max_diameter, unitOf(u, 1)], ["perpendicular width", c.perpendicular_width, unitOf(u, 1)],
     ["hemi-ellipsoid volume", c.hemi_ellipsoid_volume, unitOf(u, 3)], ["convex hull volume", c.convex_hull_volume, unitOf(u, 3)],
-    ["rugosity", c.rugosity, ""], ["views", c.n_views, ""], ["facets", c.n_faces, ""], ["method", c.method, ""], ["job", c.job_id, ""]]
+    ["rugosity", c.rugosity, ""], ["views", c.n_views, ""], ["facets", c.n_faces, ""], ["method", c.method, ""], ["job", c.job_id, ""],
+    ["track", c.track_id == null ? "none (its survey was not compared with a neighbour)" : String(c.track_id), ""]]
     .filter(([, v]) => v !== undefined && v !== null);
   main.append(el("div", { class: "split" },
-    el("table", {}, el("tbody", {}, ...rows.map(([k, v, unit]) => el("tr", {}, el("th", {}, k), el("td", { class: "num" }, typeof v === "number" ? `${fmt(v, 4)} ${unit}` : String(v)))))),
+    el("table", {}, el("tbody", {}, ...rows.map(([k, v, unit]) => el("tr", {}, el("th", {}, k), el("td", { class: "num" }, typeof v !== "number" ? String(v) : unit ? `${fmt(v, 4)} ${unit}` : Number.isInteger(v) ? String(v) : fmt(v, 4)))))),
     outlineSvg(c)));
+  const facetsOut = el("div", { "aria-live": "polite" });
+  main.append(el("p", {}, "Facets (the colony cut out of the survey mesh, mesh units): ",
+    downloadButton("PLY", `/colonies/${id}/facets.ply`, `colony-${id}.ply`, facetsOut), " ",
+    downloadButton("OBJ", `/colonies/${id}/facets.obj`, `colony-${id}.obj`, facetsOut)), facetsOut);
   main.append(el("h2", {}, `Detections (${c.detections.length})`));
   const crops = el("div", { class: "crops" });
   main.append(crops);

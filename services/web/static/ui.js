@@ -36,7 +36,7 @@ export function chart(items, what) {
   items.forEach((it, k) => {
     const y = 20 + 28 * k;
     g.fillStyle = "#102a33"; g.fillText(it.label, 4, y + 14);
-    const bw = ((w - 300) * it.value) / max;
+    const bw = ((w - 360) * it.value) / max;  // room for the figure after the longest bar
     g.fillStyle = "#0a6e8a"; g.fillRect(240, y, bw, 18);
     g.fillStyle = "#102a33"; g.fillText(`${it.value} ${what}`, 246 + bw, y + 14);
   });
