@@ -1,15 +1,16 @@
 """Markers and scale bars of synthetic surveys: triangulation, scale, and registration by markers.
 
-    .venv/bin/python bench/markers.py [--seeds 0] [--markers 8] [--root var/markers] [--out bench/out]
+    .venv/bin/python bench/markers.py [--seeds 0] [--markers 8] [--sfm ideal] [--root var/markers] [--out bench/out]
 
-For each seed S: `reeflift synth --preset tiny --seed S --rolling-shutter --markers N --no-images` and its
+For each seed S: `reeflift synth --preset tiny --sfm SFM --seed S --rolling-shutter --markers N --no-images` and its
 evolution (`reeflift synth evolve --years 1 --seed S+1`), then
 1. the markers triangulated by the reader (`read_metashape_xml`, through `Camera.pixel_rays`) from their
    pinned projections: reprojection RMS (px, pooled over every projection used) with the rolling shutter
    modelled and with it ignored (the cameras' motion dropped), and the 3D error against truth/markers.json;
 2. the scale bars: length x the reported metres_per_unit vs the true length, as written (chunk transform:
    metres) and with the chunk transform removed (an unscaled chunk: metres_per_unit from the bars, vs the
-   chunk's true scale; the evolved survey's bars measure its misregistration's 1 % scale);
+   chunk's true scale; the evolved survey's bars measure its misregistration's 1 % scale; under
+   `--sfm realistic` they measure the plot's scale error too, recorded as `plot_scales`);
 3. `reeflift compare` of the two surveys' runs (oracle detections, `run --method consensus`) with
    `--registration icp`, `markers` (markers, then ICP) and `markers --no-refine`: report.json's registration
    error against the true misregistration (mm RMS over the first survey's vertices).
@@ -75,7 +76,10 @@ def scale_bars(survey: Path) -> dict:
     assert unscaled != text, "chunk transform not found"
     chunk_scale = float(np.cbrt(np.linalg.det(np.array(
         json.loads((survey / "truth" / "synth.json").read_text())["chunk_transform"])[:3, :3])))
-    out = {"chunk_scale_true": chunk_scale}
+    synth = json.loads((survey / "truth" / "synth.json").read_text())
+    mis = survey / "truth" / "misregistration.json"
+    plot_scales = (json.loads(mis.read_text())["plot_scales"] if mis.exists() else synth["stats"]["sfm"]["plot_scales"])
+    out = {"chunk_scale_true": chunk_scale, "plot_scales": plot_scales}
     for name, xml in (("as_written", text), ("unscaled_chunk", unscaled)):
         cs = parse_metashape_xml(xml.encode(), f"{survey}/cameras.xml ({name})")
         bars = [{"label": b.label, "true_m": b.distance, "measured_m": b.length * cs.metres_per_unit,
@@ -116,6 +120,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--markers", type=int, default=8)
+    ap.add_argument("--sfm", choices=["ideal", "realistic"], default="ideal")
     ap.add_argument("--root", default=str(ROOT / "var" / "markers"))
     ap.add_argument("--out", default=str(ROOT / "bench" / "out"))
     args = ap.parse_args(argv)
@@ -124,14 +129,15 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for seed in args.seeds:
-        a = root / f"tiny_rs_m{args.markers}_s{seed}"
+        a = root / f"tiny_rs_m{args.markers}_s{seed}" if args.sfm == "ideal" else \
+            root / f"tiny_{args.sfm}_rs_m{args.markers}_s{seed}"
         b = root / f"{a.name}_e{seed + 1}"
         if not (a / "truth" / "markers.json").exists():
-            _run(["synth", "--preset", "tiny", "--seed", str(seed), "--rolling-shutter", "--markers", str(args.markers),
+            _run(["synth", "--preset", "tiny", "--sfm", args.sfm, "--seed", str(seed), "--rolling-shutter", "--markers", str(args.markers),
                   "--no-images", "--quiet", "--out", str(a)])
         if not (b / "truth" / "markers.json").exists():
             _run(["synth", "evolve", str(a), "--years", "1", "--seed", str(seed + 1), "--out", str(b)])
-        row = {"seed": seed, "markers": args.markers, "triangulation": {s.name: triangulation(s) for s in (a, b)},
+        row = {"seed": seed, "sfm": args.sfm, "markers": args.markers, "triangulation": {s.name: triangulation(s) for s in (a, b)},
                "scale_bars": {s.name: scale_bars(s) for s in (a, b)}, "registration": registration(root, a, b, seed)}
         rows.append(row)
         for s in (a, b):
@@ -142,20 +148,22 @@ def main(argv=None) -> int:
                   f"3D error {t['rolling_shutter']['error_rms_mm']:.2f} mm RMS vs {t['ignored']['error_rms_mm']:.2f} mm")
         for survey, bars in row["scale_bars"].items():
             for name, sb in bars.items():
-                if name == "chunk_scale_true":
+                if name in ("chunk_scale_true", "plot_scales"):
                     continue
                 print(f"  {survey} scale bars, {name}: metres_per_unit {sb['metres_per_unit']:.6g} ({sb['source']}); "
                       + ", ".join(f"{b['label']} {b['measured_m']:.4f} m vs {b['true_m']:.4f} ({b['error_pct']:+.3f} %)"
                                   for b in sb["bars"]))
-            print(f"  {survey} true chunk scale {bars['chunk_scale_true']:.6g}")
+            print(f"  {survey} true chunk scale {bars['chunk_scale_true']:.6g}, plot scales "
+                  + ", ".join(f"{v:.5f}" for v in bars["plot_scales"]))
         for name, r in row["registration"].items():
             print(f"  compare --registration {name}: error {r['error_rms_mm']:.2f} mm RMS (max {r['error_max_mm']:.2f}; "
                   f"{r['before_rms_mm']:.0f} mm before), substrate residual {r['substrate_residual_rms_mm']:.2f} mm"
                   + (f", marker residual {r['marker_rms_mm']:.2f} mm over {r['n_shared_markers']}"
                      if r["marker_rms_mm"] is not None else "")
                   + f"; precision {r['precision']:.3f} recall {r['recall']:.3f}")
-    (out / "markers_bench.json").write_text(json.dumps(rows, indent=1))
-    print(f"-> {out / 'markers_bench.json'}")
+    dest = out / ("markers_bench.json" if args.sfm == "ideal" else f"markers_bench_{args.sfm}.json")
+    dest.write_text(json.dumps(rows, indent=1))
+    print(f"-> {dest}")
     return 0
 
 

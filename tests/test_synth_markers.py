@@ -116,3 +116,43 @@ def test_no_markers_by_default(tmp_path):
     r = subprocess.run(PY + ["synth", "--preset", "tiny", "--markers", "-1", "--out", str(tmp_path / "t")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "--markers" in r.stderr
+
+
+def test_realistic_sfm_markers_agree_with_their_cameras_and_bars_reveal_the_plot_scale(tmp_path):
+    """`--sfm realistic`: the pinned projections are those a bundle-adjusted project holds (the targets'
+    reconstruction positions through the written cameras), so they reproject at the pixel noise; the error
+    lies in the reconstruction's scale, which the bars (true lengths) reveal."""
+    import re
+
+    from core.io.metashape import parse_metashape_xml
+
+    s = tmp_path / "r"
+    subprocess.run(PY + ["synth", "--preset", "tiny", "--sfm", "realistic", "--seed", "4", "--rolling-shutter",
+                         "--markers", "8", "--no-images", "--quiet", "--out", str(s)], check=True, capture_output=True)
+    synth = json.loads((s / "truth" / "synth.json").read_text())
+    (plot_scale,) = synth["stats"]["sfm"]["plot_scales"]  # tiny has one plot
+    assert abs(plot_scale - 1) > 0.01  # seed 4's plot is 2 % large: a scale the bars must see
+    cs = read_metashape_xml(s / "cameras.xml")
+    cams = dict(cs.items())
+    truth = {m["label"]: np.array(m["survey"]) for m in _truth(s)["markers"]}
+    # the truth (reconstruction-frame) positions through the written, perturbed cameras: the 0.2 px noise
+    # only (2D RMS sqrt(2) x 0.2 = 0.28 px); through the true poses they would be 3-8 px off
+    res = np.array([cams[p.camera].project(truth[m.label][None])[0] - (p.u, p.v)
+                    for m in cs.markers.values() for p in m.projections])
+    assert len(res) >= 30 and np.sqrt(np.mean(np.sum(res ** 2, axis=1))) < 0.4 and np.abs(res).max() < 1.0
+    done = [m for m in cs.markers.values() if m.position is not None]
+    assert len(done) >= 6 and all(m.rms_px < 1.0 for m in done)
+    assert max(np.linalg.norm(m.position - truth[m.label]) for m in done) < 0.015
+    # the bars, read with the chunk transform removed, give metres_per_unit; over the chunk's true scale that
+    # is 1 / plot scale. 0.3 %: the median of 4 bars is set by the middle two (0.7-0.9 m), whose ends lie
+    # 1-2 mm off (the 3D error above): 2 mm over 0.7 m is 0.3 %; 7 x below the 2 % being measured
+    text = (s / "cameras.xml").read_text()
+    unscaled = re.sub(r"\n\s*<transform>\s*<rotation locked.*?</transform>", "", text, flags=re.S)
+    assert unscaled != text
+    mpu = parse_metashape_xml(unscaled.encode(), "unscaled").metres_per_unit
+    chunk_scale = float(np.cbrt(np.linalg.det(np.array(synth["chunk_transform"])[:3, :3])))
+    assert abs(mpu / chunk_scale * plot_scale - 1) < 0.003, (mpu / chunk_scale, 1 / plot_scale)
+    # as written (metres by the chunk transform) the long bars read the plot's scale error
+    for bar in cs.scale_bars:
+        if bar.distance > 0.5:
+            assert abs(bar.length * cs.metres_per_unit / bar.distance / plot_scale - 1) < 0.005

@@ -3,9 +3,11 @@
 - `place_targets`: N targets lying on bare substrate along the plots' edges (a band from 0.1 m inside to
   0.2 m outside each plot, spread around its perimeter so that they are not collinear), drawn from the
   survey's base seed, so every evolved generation of the site has them in the same world place.
-- `observe`: each target's projection in each camera that sees it: through the true camera (the pose the
-  image was rendered with, its rolling-shutter motion included), inside the image by a margin, not hidden
-  by the reef (a ray from the camera, at the pixel's row, reaches the target), plus Gaussian pixel noise.
+- `observe`: each target's projection in each camera that sees it: seen (decided by the true camera, the
+  pose the image was rendered with, its rolling-shutter motion included) when inside the image by a margin
+  and not hidden by the reef (a ray from the camera, at the pixel's row, reaches the target); the position
+  written is the target's in the reconstruction projected through the written camera (what a bundle
+  adjustment makes the cameras and the pinned projections agree on), plus Gaussian pixel noise.
 - `camera_set`: the cameras.xml cameras with those markers (references: the targets' true positions in
   metres in the site frame, as a surveyor measures them) and scale bars between consecutive pairs of
   targets with their true lengths, for `write_metashape_xml`.
@@ -65,10 +67,15 @@ def place_targets(rng: np.random.Generator, mesh: Mesh, colony: np.ndarray, plot
     return out
 
 
-def observe(rng: np.random.Generator, cameras: list[Camera], mesh: Mesh, points: np.ndarray, noise_px: float
-            ) -> list[list[tuple[int, float, float]]]:
+def observe(rng: np.random.Generator, cameras: list[Camera], mesh: Mesh, points: np.ndarray, noise_px: float,
+            written: tuple[list[Camera], np.ndarray] | None = None) -> list[list[tuple[int, float, float]]]:
     """Per target, [(camera index, u, v)] in the cameras (true poses, world frame of `points` (N, 3) and of
-    `mesh`, what the images show) that see it; u, v with N(0, noise_px) noise on each axis."""
+    `mesh`, what the images show) that see it; u, v with N(0, noise_px) noise on each axis.
+
+    `written` = (cameras as written, same order; the points (N, 3) in their frame): u, v are then the
+    points' projections through those cameras (a bundle-adjusted project: cameras and pinned projections
+    agree, the error lies in the reconstruction's shape and scale), and a target whose written projection
+    leaves the image is not seen. Which cameras see a target is still decided by the true camera."""
     from core.raycast import RayCaster
 
     caster = RayCaster(mesh)
@@ -86,6 +93,11 @@ def observe(rng: np.random.Generator, cameras: list[Camera], mesh: Mesh, points:
         hits = caster.cast(origins, dirs)
         reach = np.linalg.norm(points[idx] - origins, axis=1)
         visible = np.isfinite(hits.distances) & (hits.distances >= reach - OCCLUSION_TOL)
+        if written is not None:
+            wcam = written[0][i]
+            uv = wcam.project(written[1])
+            visible &= np.all(np.isfinite(uv[idx]), axis=1) & (uv[idx, 0] >= 0) & (uv[idx, 0] <= wcam.width) \
+                & (uv[idx, 1] >= 0) & (uv[idx, 1] <= wcam.height)
         for k in idx[visible]:
             seen[k].append((i, float(uv[k, 0] + noise[k, 0]), float(uv[k, 1] + noise[k, 1])))
     return seen
@@ -109,8 +121,9 @@ def with_targets(rng: np.random.Generator, xml_cams: list[Camera], true_cams: li
                  world: np.ndarray, survey: np.ndarray, noise_px: float) -> tuple[CameraSet, dict]:
     """The targets at `world` (N, 3) seen by `true_cams` (world frame, with `render_mesh`), written with
     `xml_cams` (same labels and order, survey frame) -> (CameraSet for cameras.xml, truth/markers.json dict
-    with `survey` (N, 3): the targets in the survey's frame)."""
-    seen = observe(rng, true_cams, render_mesh, world, noise_px)
+    with `survey` (N, 3): the targets in the survey's frame, the reconstruction's, projected through
+    `xml_cams` for the pinned projections)."""
+    seen = observe(rng, true_cams, render_mesh, world, noise_px, (xml_cams, survey))
     return camera_set(xml_cams, world, seen), truth_record(world, survey, seen, noise_px, true_cams)
 
 

@@ -289,7 +289,9 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     written = xml_cams
     if cfg.markers > 0:  # coded targets: drawn here, at generation 0; evolve reads them from truth/markers.json
         world = place_targets(component_rng(seed, _MARKERS), reef.mesh, reef.colony, reef.plot_bounds, cfg.markers)
-        survey = sfmmod.plot_scale(world, reef.plot_bounds, scales)
+        # where the reconstruction has them, as the mesh and the camera centres above (unscaled without a
+        # scale error: exactly the world, so `--sfm ideal` projections are those of the true cameras)
+        survey = sfmmod.plot_scale(world, reef.plot_bounds, scales) if sfm["scale_error"] > 0 else world
         written, record = with_targets(component_rng(seed, _MARKERS, 1), xml_cams, cams, reef.render_mesh, world,
                                        survey, cfg.marker_noise_px)
         _dump(out / "truth" / "markers.json", record, indent=1, exact=True)
