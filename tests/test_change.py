@@ -14,6 +14,7 @@ from core.change.matching import classify_links, link_colonies, near_fractions
 from core.change.registration import apply, register_meshes, transform_error
 from core.change.tracks import assign_tracks
 from core.mesh import Mesh
+from fixtures_runs import oracle_run
 
 
 def test_classify_links_gives_every_kind():
@@ -108,13 +109,8 @@ def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("change")
     generate_survey("tiny", 0, root / "a", progress=False)
     evolve_survey(root / "a", 2.0, 3, root / "b")
-    py = [sys.executable, "-m", "reeflift"]
     for s in ("a", "b"):
-        subprocess.run(py + ["synth", "detections", str(root / s), "--profile", "oracle", "--out",
-                             str(root / s / "dets.json")], check=True, capture_output=True)
-        subprocess.run(py + ["run", str(root / s), "--detections", str(root / s / "dets.json"), "--method",
-                             "consensus", "--tau-merge", "0.8", "--out", str(root / f"run_{s}")], check=True,
-                       capture_output=True)
+        oracle_run(root / s, root / f"run_{s}")
     return root
 
 

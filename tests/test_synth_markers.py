@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from core.io.metashape import read_metashape_xml
+from fixtures_runs import oracle_run
 
 PY = [sys.executable, "-m", "reeflift"]
 
@@ -90,11 +91,7 @@ def test_rolling_shutter_ignored_triangulates_worse(pair):
 
 def test_compare_registers_by_the_markers(pair, tmp_path):
     for s in ("a", "b"):
-        subprocess.run(PY + ["synth", "detections", str(pair / s), "--profile", "oracle", "--out",
-                             str(pair / s / "dets.json")], check=True, capture_output=True)
-        subprocess.run(PY + ["run", str(pair / s), "--detections", str(pair / s / "dets.json"), "--method",
-                             "consensus", "--tau-merge", "0.8", "--out", str(pair / f"run_{s}")], check=True,
-                       capture_output=True)
+        oracle_run(pair / s, pair / f"run_{s}")
     out = tmp_path / "cmp"
     r = subprocess.run(PY + ["compare", str(pair / "run_a"), str(pair / "run_b"), "--registration", "markers",
                              "--no-refine", "--out", str(out)], capture_output=True, text=True)
