@@ -21,13 +21,14 @@ from sqlalchemy.orm import Session, undefer
 from starlette.background import BackgroundTask
 
 from services.api.current import current_jobs
+from services.store.current import mesh_newer_than
 from services.api.deps import (ColonyId, ReadKey, SessionDep, SiteId, StoreDep, SurveyId, load_colony, load_site,
                                load_survey)
 from services.api.views import latest_file, load_stored_mesh
 from services.store.changes import latest_compare, transitions_of
 from services.store.faces import decode_face_ids
 from services.store.files import LocalFileStore
-from services.store.models import Colony, ColonyTransition, EvaluationReport, Job, Survey
+from services.store.models import Colony, ColonyTransition, EvaluationReport, Survey
 from services.worker.materialize import load_materialized, materialize_survey, scratch_root
 
 router = APIRouter(tags=["exports"])
@@ -76,22 +77,14 @@ def _mesh_file(session: Session, survey: Survey):
     return mesh
 
 
-def _check_mesh_fits(session: Session, survey: Survey, job_id: int | None, mesh_file, n_faces: int, colonies) -> None:
+def _check_mesh_fits(session: Session, survey: Survey, job_id: int | None, n_faces: int, colonies) -> None:
     """409 when the colonies' facet ids are not facets of the stored mesh (a mesh uploaded after the job)."""
-    job = session.get(Job, job_id) if job_id is not None else None
     top = max((int(c.face_ids.max()) for c in colonies if c.face_ids is not None and len(c.face_ids)), default=-1)
-    newer = job is not None and mesh_file.created_at is not None and job.created_at is not None \
-        and _utc(mesh_file.created_at) > _utc(job.created_at)
+    newer = job_id is not None and mesh_newer_than(session, survey.id, job_id) is not None
     if top >= n_faces or newer:
         raise HTTPException(409, detail=f"survey {survey.id}'s mesh was uploaded after job {job_id}, whose colonies "
                                         f"index its facets (largest facet id {top}, mesh has {n_faces} faces): rerun "
                                         "the pipeline job on the current mesh")
-
-
-def _utc(t):
-    import datetime as dt
-
-    return t if t.tzinfo is not None else t.replace(tzinfo=dt.timezone.utc)
 
 
 def _scratch(store: LocalFileStore) -> Path:
@@ -130,7 +123,7 @@ def survey_mesh_ply(survey_id: SurveyId, session: SessionDep, store: StoreDep, k
         comments.append(f"{box_only} box-only colonies of job {job_id} have no facets: no face carries their id")
     with _renders:
         mesh = load_stored_mesh(store, mesh_file, labels, vocab)
-        _check_mesh_fits(session, survey, job_id, mesh_file, mesh.n_faces, colonies)
+        _check_mesh_fits(session, survey, job_id, mesh.n_faces, colonies)
         session.commit()  # the transaction ends here: no connection held while the file is written
         folder = _scratch(store)
         out = folder / "mesh.ply"
@@ -155,7 +148,7 @@ def _colony_facets(colony_id: int, session: Session, store: LocalFileStore, key,
                 f"job {row.job_id}: {len(colony.face_ids)} facets of the survey mesh, vertices renumbered"]
     with _renders:
         mesh = load_stored_mesh(store, mesh_file, labels, vocab)
-        _check_mesh_fits(session, survey, row.job_id, mesh_file, mesh.n_faces, [colony])
+        _check_mesh_fits(session, survey, row.job_id, mesh.n_faces, [colony])
         session.commit()
         folder = _scratch(store)
         out = folder / f"facets.{fmt}"
@@ -299,10 +292,11 @@ def _taglab(session: Session, store: LocalFileStore, maps: list[_Map], mm_per_px
             for k, m in enumerate(maps):
                 mat = materialize_survey(session, store, m.survey.id, folder / f"survey{k}")
                 loaded.append(load_materialized(mat))
-            mesh_files = [_mesh_file(session, m.survey) for m in maps]
+            for m in maps:
+                _mesh_file(session, m.survey)  # 404 when a survey has no mesh
             colonies = [[_core_colony(r) for r in m.rows] for m in maps]
-            for m, s, mf, cols in zip(maps, loaded, mesh_files, colonies):
-                _check_mesh_fits(session, m.survey, m.job_id, mf, s.mesh.n_faces, cols)
+            for m, s, cols in zip(maps, loaded, colonies):
+                _check_mesh_fits(session, m.survey, m.job_id, s.mesh.n_faces, cols)
             scales = [float(m.survey.metres_per_unit) for m in maps]
             known = [_compare_registration(session, job) if why is None else None for job, _, why in pairs]
             session.commit()  # everything is read: no connection held while the maps are drawn
