@@ -1,0 +1,87 @@
+"""The import graph's shape: the contracts in `.importlinter` (floors, a pure core, a store below the routes) and
+no import cycles between the project's modules, imports inside functions included (grimp reads them all)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import grimp
+from importlinter.cli import lint_imports
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Cycles that exist today and are to be broken (issue 23). A new cycle fails the test; so does a listed one that
+# is gone, so that this list only ever shrinks.
+KNOWN_CYCLES: set[frozenset[str]] = {
+    frozenset({"core.evaluation.evaluate", "core.evaluation.report", "core.fpointnet.evaluate"}),
+    frozenset({"services.worker.fanout", "services.worker.handlers.pipeline"}),
+    frozenset({"services.worker.reaper", "services.worker.tasks"}),
+}
+
+
+def strongly_connected(graph: grimp.ImportGraph) -> list[frozenset[str]]:
+    """The graph's strongly connected components of more than one module (Tarjan's algorithm, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[frozenset[str]] = []
+    counter = 0
+    for start in sorted(graph.modules):
+        if start in index:
+            continue
+        work = [(start, iter(sorted(graph.find_modules_directly_imported_by(start))))]
+        index[start] = low[start] = counter
+        counter += 1
+        stack.append(start)
+        on_stack.add(start)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = counter
+                    counter += 1
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph.find_modules_directly_imported_by(child)))))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                comp = set()
+                while True:
+                    m = stack.pop()
+                    on_stack.discard(m)
+                    comp.add(m)
+                    if m == node:
+                        break
+                if len(comp) > 1:
+                    found.append(frozenset(comp))
+    return found
+
+
+def test_strongly_connected_finds_a_hand_built_cycle():
+    graph = grimp.ImportGraph()
+    for m in ("a", "b", "c", "d"):
+        graph.add_module(m)
+    graph.add_import(importer="a", imported="b")
+    graph.add_import(importer="b", imported="c")
+    graph.add_import(importer="c", imported="a")
+    graph.add_import(importer="c", imported="d")
+    assert strongly_connected(graph) == [frozenset({"a", "b", "c"})]
+
+
+def test_import_contracts_are_kept(monkeypatch):
+    monkeypatch.chdir(ROOT)
+    assert lint_imports(config_filename=str(ROOT / ".importlinter"), no_cache=True) == 0
+
+
+def test_no_new_import_cycles(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT))
+    cycles = set(strongly_connected(grimp.build_graph("core", "services", "reeflift", cache_dir=None)))
+    assert cycles - KNOWN_CYCLES == set(), f"new import cycles: {[sorted(c) for c in cycles - KNOWN_CYCLES]}"
+    assert KNOWN_CYCLES - cycles == set(), (
+        f"cycles broken: remove them from KNOWN_CYCLES: {[sorted(c) for c in KNOWN_CYCLES - cycles]}")
