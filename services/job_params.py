@@ -3,15 +3,21 @@
 The API validates a submission with `JobCreate` (unknown keys, wrong types and values out of range are
 422 naming the field) and stores `params` as the model's JSON; the worker parses the stored params
 again with `parse_params(kind, params)` and hands the handler the typed model, so the two agree on
-every name and default. Heavy core modules (torch, Open3D) are imported only to check training and
-consensus options, when those are given.
+every name and default. Heavy core modules (torch) are imported only to check training options, when
+those are given; the consensus parameters are a model built from core's own declaration (core/params.py).
 """
 from __future__ import annotations
 
 import dataclasses
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, TypeAdapter, field_validator
+from pydantic import (AfterValidator, BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag, TypeAdapter,
+                      create_model, field_validator)
+
+from core.errors import InputError
+
+from core.lifting.consensus_params import ConsensusParams, consensus_params_from_dict
+from core.params import param_specs, parse_value
 
 LiftMethod = Literal["base", "refine1", "refine2", "consensus"]
 Split = Literal["all", "test", "train"]
@@ -35,21 +41,39 @@ class _Params(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
-def _consensus_options(v: dict[str, Any]) -> dict[str, Any]:
-    from core.errors import InputError
-    from core.lifting.consensus import consensus_params_from_dict
+def model_of_params(cls: type, name: str) -> type[BaseModel]:
+    """A pydantic model of core parameter dataclass `cls` (core/params.py) with every field optional: the
+    annotations' types, ranges and descriptions become the model's, so OpenAPI and the web page's forms show
+    them, and each value is judged by core's own `parse_value` (booleans are not numbers), so the API and the
+    CLI accept exactly the same values."""
+    fields = {}
+    for spec in param_specs(cls):
+        default = str(spec.default).lower() if isinstance(spec.default, bool) else spec.default
+        described = f"{spec.description} (default {default})" if spec.description else f"default {default}"
+        fields[spec.name] = (Annotated[spec.kind, *spec.constraints, BeforeValidator(_core_judged(spec))] | None,
+                             Field(None, description=described))
+    return create_model(name, __config__=ConfigDict(extra="forbid", allow_inf_nan=False), __doc__=cls.__doc__,
+                        **fields)
 
-    try:
-        consensus_params_from_dict(v)
-    except InputError as exc:
-        raise ValueError(f"{exc.element}: {exc.problem}") from None
-    return v
+
+def _core_judged(spec):
+    def check(value):
+        if value is None:
+            return None
+        try:
+            return parse_value(spec, value, "params")
+        except InputError as exc:
+            raise ValueError(exc.problem) from None
+    return check
 
 
-def consensus_params(options: dict[str, Any] | None):
+ConsensusOptions = model_of_params(ConsensusParams, "ConsensusOptions")
+
+
+def consensus_params(options: BaseModel | dict[str, Any] | None) -> ConsensusParams | None:
     """core.lifting.consensus.ConsensusParams of validated options (None: the defaults)."""
-    from core.lifting.consensus import consensus_params_from_dict
-
+    if isinstance(options, BaseModel):
+        options = options.model_dump(exclude_none=True)
     return consensus_params_from_dict(options) if options else None
 
 
@@ -66,8 +90,8 @@ class LiftParams(_Params):
     overlap: Literal["iou", "ios"] | None = Field(None, description="merge overlap measure (default iou)")
     in_sample: bool = Field(False, description="score every image when the survey has no test split (the report "
                                                 "says in_sample: true); without it such a survey is not scored")
-    consensus: Annotated[dict[str, Any], AfterValidator(_consensus_options)] | None = Field(
-        None, description="core.lifting.consensus.ConsensusParams fields, e.g. {\"grid\": 16}")
+    consensus: ConsensusOptions | None = Field(  # type: ignore[valid-type]
+        None, description="consensus method parameters (method consensus only), e.g. {\"grid\": 16}")
 
     @field_validator("method", mode="before")
     @classmethod
@@ -98,7 +122,6 @@ class DetectParams(_Params):
 
 def _detector_config(v: dict[str, Any]) -> dict[str, Any]:
     from core.detection.train import TrainConfig
-    from core.errors import InputError
 
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(v) - known)

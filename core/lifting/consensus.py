@@ -42,79 +42,11 @@ from core.boxes import Detections2D
 from core.cameras import Camera
 from core.errors import Cancelled
 from core.lifting.canonical import content_order
+from core.lifting.consensus_params import ConsensusParams, consensus_params_from_dict  # noqa: F401 (re-exported)
 from core.lifting.lift import cast_box_samples, grid_offsets
 from core.lifting.refine import faces_aabb
 from core.mesh import Mesh
 from core.raycast import RayCaster
-
-
-@dataclass
-class ConsensusParams:
-    grid: int = 16
-    inset: float = 0.05
-    ellipse_scale: float = 1.0
-    min_share: float = 0.5
-    facet_vote: float = 0.34
-    min_faces: int = 3
-    min_view_ratio: float = 0.34
-    n_samples: int = 16
-    one_per_view: bool = True
-    min_kept: float = 0.0
-    same_view_iou: float = 0.6
-    keep_single_view: bool = False
-
-
-# Valid range of each numeric field: (low, high, low inclusive); high None = unbounded.
-_RANGES = {
-    "grid": (1, 256, True), "inset": (0.0, 0.5, True), "ellipse_scale": (0.0, None, False),
-    "min_share": (0.0, None, True), "facet_vote": (0.0, 1.0, True), "min_faces": (1, None, True),
-    "min_view_ratio": (0.0, 1.0, True), "n_samples": (1, 4096, True), "min_kept": (0.0, 1.0, True),
-    "same_view_iou": (0.0, None, False),
-}
-_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
-
-
-def consensus_params_from_dict(values: Mapping[str, object], source: str = "params.consensus") -> ConsensusParams:
-    """ConsensusParams from {field name: value}, every field optional. Values are JSON values (int, float,
-    bool) or strings as typed on a command line ("0.8", "true"). An unknown name, a value of the wrong
-    type or out of range raises InputError(source, name, problem)."""
-    from dataclasses import fields
-
-    from core.errors import InputError
-
-    # field types are strings under `from __future__ import annotations`, classes without it
-    kinds = {f.name: f.type if isinstance(f.type, str) else f.type.__name__ for f in fields(ConsensusParams)}
-    out = {}
-    for name, raw in values.items():
-        if name not in kinds:
-            raise InputError(source, str(name), f"unknown consensus parameter (known: {', '.join(kinds)})")
-        kind = kinds[name]
-        expected = {"int": "an integer", "float": "a number", "bool": "true or false"}[kind]
-        bad = InputError(source, name, f"expected {expected}, got {raw!r}")
-        if kind == "bool":
-            if isinstance(raw, bool):
-                value = raw
-            elif isinstance(raw, str) and raw.strip().lower() in _TRUE + _FALSE:
-                value = raw.strip().lower() in _TRUE
-            else:
-                raise bad
-        else:
-            if isinstance(raw, bool) or not isinstance(raw, (int, float, str)):
-                raise bad
-            try:
-                value = (int if kind == "int" else float)(raw.strip() if isinstance(raw, str) else raw)
-            except (TypeError, ValueError, OverflowError):
-                raise bad from None
-            if kind == "int" and isinstance(raw, float) and raw != value:
-                raise bad
-            if not np.isfinite(value):
-                raise InputError(source, name, f"must be finite, got {raw!r}")
-            lo, hi, lo_incl = _RANGES[name]
-            if (value < lo if lo_incl else value <= lo) or (hi is not None and value > hi):
-                rng = f"{'>=' if lo_incl else '>'} {lo}" + ("" if hi is None else f" and <= {hi}")
-                raise InputError(source, name, f"must be {rng}, got {raw!r}")
-        out[name] = value
-    return ConsensusParams(**out)
 
 
 @dataclass

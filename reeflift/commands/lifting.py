@@ -113,22 +113,19 @@ def read_survey_detections(path, survey):
     return canonical_detections(dets, {i: im.file_name for i, im in survey.images.items()})[0]
 
 
-def _param_options(items: list[str], method: str):
-    """ConsensusParams from repeated `--param NAME=VALUE` (None when there are none)."""
+def _param_options(items: list[str], method: str | None):
+    """ConsensusParams from repeated `--param NAME=VALUE` (None when there are none). `method`: the one
+    method lifted (run), or None when consensus is one of several (evaluate)."""
     from core.errors import InputError
-    from core.lifting.consensus import consensus_params_from_dict
+    from core.lifting.consensus_params import ConsensusParams
+    from core.params import params_from_assignments
 
     if not items:
         return None
-    values = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep or not name.strip():
-            raise InputError("--param", item, "expected NAME=VALUE")
-        values[name.strip()] = value
-    if method != "consensus":
-        raise InputError("--param", ", ".join(values), f"consensus parameters do not apply to --method {method}")
-    return consensus_params_from_dict(values, source="--param")
+    if method not in (None, "consensus"):
+        names = ", ".join(item.partition("=")[0] for item in items)
+        raise InputError("--param", names, f"consensus parameters do not apply to --method {method}")
+    return params_from_assignments(ConsensusParams, items, "--param", "consensus parameter")
 
 
 def cmd_run(args) -> int:
@@ -172,24 +169,6 @@ def _metres_per_unit(text: str) -> float:
 
 
 
-def _consensus_params(text: str | None):
-    """ConsensusParams from --consensus JSON (None: the defaults); InputError naming the bad field."""
-    import json
-
-    from core.errors import InputError
-    from core.lifting.consensus import consensus_params_from_dict
-
-    if text is None:
-        return None
-    try:
-        d = json.loads(text)
-    except ValueError as exc:
-        raise InputError("--consensus", "JSON", f"not JSON: {exc}") from None
-    if not isinstance(d, dict):
-        raise InputError("--consensus", "JSON", "must be an object of ConsensusParams fields")
-    return consensus_params_from_dict(d, source="--consensus")
-
-
 def cmd_evaluate(args) -> int:
     from core.evaluation.evaluate import evaluate_survey
     from core.survey import load_survey
@@ -202,7 +181,11 @@ def cmd_evaluate(args) -> int:
             name = name.replace(suffix, "")
         sets[name] = read_survey_detections(path, survey)
     methods = tuple(args.methods.split(","))
-    consensus = _consensus_params(args.consensus)
+    if args.param and "consensus" not in methods:
+        from core.errors import InputError
+
+        raise InputError("--param", ", ".join(args.param), "consensus parameters need consensus in --methods")
+    consensus = _param_options(args.param or [], None)
     taus = tuple(float(t) for t in args.tau_merge.split(","))
     report = evaluate_survey(survey, sets, args.out, methods=methods, taus=taus, overlap=args.overlap,
                             lift_scope=args.lift_scope, plots=not args.no_plots, progress=print,
@@ -250,6 +233,6 @@ def register(subparsers) -> None:
     e.add_argument("--fpointnet", metavar="CKPT", default=None,
                    help="a Frustum PointNet checkpoint: add its rows (Table 4.2) beside the mesh-based methods")
     e.add_argument("--fpointnet-tau-merge", default="0.5", help="tau_merge for Frustum PointNet (thesis: 0.5)")
-    e.add_argument("--consensus", metavar="JSON", default=None,
-                   help='ConsensusParams fields as a JSON object, e.g. \'{"grid": 8}\' (a job\'s params.consensus)')
+    e.add_argument("--param", action="append", metavar="NAME=VALUE",
+                   help="a consensus parameter (repeatable), as for `reeflift run`; see docs/lifting.md")
     e.set_defaults(func=cmd_evaluate)

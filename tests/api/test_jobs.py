@@ -131,8 +131,9 @@ def _add_checkpoint(session_factory, sid: int) -> int:
     ("pipeline", {"overlap": "bogus"}, "overlap"), ("detect", {"score_threshold": -5}, "score_threshold"),
     ("evaluate", {"methods": "bogus"}, "methods"), ("train_detector", {"config": "x"}, "config"),
     ("train_detector", {"config": {"epochs": 0}}, "config"), ("train_detector", {"config": {"epoch": 3}}, "config"),
-    ("pipeline", {"method": "fpointnet"}, "method"), ("pipeline", {"consensus": {"gridd": 8}}, "consensus"),
-    ("pipeline", {"consensus": {"grid": "many"}}, "consensus"), ("pipeline", {"detector": 0}, "detector"),
+    ("pipeline", {"method": "fpointnet"}, "method"), ("pipeline", {"consensus": {"gridd": 8}}, "gridd"),
+    ("pipeline", {"consensus": {"grid": "many"}}, "grid"), ("pipeline", {"consensus": {"grid": True}}, "grid"),
+    ("pipeline", {"consensus": {"facet_vote": 1.5}}, "facet_vote"), ("pipeline", {"detector": 0}, "detector"),
 ])
 def test_typed_params_refuse_unknown_and_invalid(client, aw, ready_survey, dispatched, kind, params, field):
     """Issue 12 row 7: one typed model per kind; unknown keys and bad values are 422 naming the field."""
@@ -188,3 +189,12 @@ def test_detect_job_writes_a_new_set_and_refuses_an_existing_one(client, aw, rea
     r = client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": "detect", "params": {"name": "fresh"}},
                     headers=aw)
     assert r.status_code == 202 and r.json()["params"]["name"] == "fresh"
+
+
+def test_consensus_parameters_are_typed_in_openapi(client):
+    """Issue 23: params.consensus is the core declaration's own model: each field with its range and meaning."""
+    schema = client.get("/openapi.json").json()["components"]["schemas"]["ConsensusOptions"]
+    facet_vote = schema["properties"]["facet_vote"]["anyOf"][0]
+    assert (facet_vote["type"], facet_vote["minimum"], facet_vote["maximum"]) == ("number", 0.0, 1.0)
+    assert "best facet's votes" in schema["properties"]["facet_vote"]["description"]
+    assert schema["additionalProperties"] is False
