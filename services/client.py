@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import tarfile
 import tempfile
 import time
@@ -19,6 +18,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import httpx
+
+from services.settings import Settings
 
 API = "/api/v1"
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
@@ -35,8 +36,9 @@ class ApiError(RuntimeError):
 class Client:
     def __init__(self, url: str | None = None, key: str | None = None, timeout: float = 300.0,
                  transport: httpx.BaseTransport | None = None):
-        self.url = (url or os.environ.get("REEFLIFT_URL") or "http://127.0.0.1:8000").rstrip("/")
-        self.key = key or os.environ.get("REEFLIFT_API_KEY")
+        settings = Settings()  # read now, not cached: a client may be made after the environment changed
+        self.url = (url or settings.url).rstrip("/")
+        self.key = key or settings.api_key
         headers = {"Authorization": f"Bearer {self.key}"} if self.key else {}
         self.http = httpx.Client(base_url=self.url, headers=headers, timeout=httpx.Timeout(timeout, connect=10.0),
                                  transport=transport)

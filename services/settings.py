@@ -7,12 +7,26 @@
     REEFLIFT_MAX_PAGE_SIZE     1000                          colony list `limit` ceiling
     REEFLIFT_AUTH_CACHE_SECONDS 10                           in-process cache of resolved API keys (0: off)
     REEFLIFT_SERVER_TIMING     0                             1: `Server-Timing: app;dur=MS` (app entry to response start)
+  worker:
+    REEFLIFT_SCRATCH_DIR       <storage dir>/scratch         per-job working folders
+    REEFLIFT_JOB_STALE_SECONDS 60                            a running job whose heartbeat is older is re-queued
+    REEFLIFT_REAPER            1                             0: this worker runs no reaper thread
+    REEFLIFT_DETECT_CHUNK      16                            images per detection task (detection fans out)
+    REEFLIFT_TIME_LIMITS       (per kind, services/worker/app.py)  JSON {kind: [soft s, hard s]} overrides
+    REEFLIFT_VISIBILITY_TIMEOUT longest hard limit + 1 h     Redis redelivery timeout of an unacknowledged task
+    REEFLIFT_REDIS_PREFIX      (none)                        key prefix of every broker key (shared Redis)
+    REEFLIFT_RESULT_BACKEND    (from the broker)             Celery result backend URL
+    REEFLIFT_BROKER_POLL       0.25                          seconds between polls of an SQL broker
+  client (`reeflift client`, services/client.py):
+    REEFLIFT_URL               http://127.0.0.1:8000         the API
+    REEFLIFT_API_KEY           (none)                        the key sent as X-API-Key
 """
 from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
 
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -29,6 +43,24 @@ class Settings(BaseSettings):
     db_echo: bool = False
     ready_timeout_seconds: float = 2.0
     server_timing: bool = False  # REEFLIFT_SERVER_TIMING=1: a `Server-Timing: app;dur=MS` header on every response
+    # worker
+    scratch_dir: Path | None = None
+    job_stale_seconds: float = 60.0
+    reaper: bool = True
+    detect_chunk: int = Field(16, ge=1)
+    time_limits: dict[str, tuple[int, int]] = Field(default_factory=dict)
+    visibility_timeout: float | None = None
+    redis_prefix: str | None = None
+    result_backend: str | None = None
+    broker_poll: float = 0.25
+    # client
+    url: str = "http://127.0.0.1:8000"
+    api_key: str | None = None
+
+    @field_validator("scratch_dir", "visibility_timeout", "redis_prefix", "result_backend", "api_key", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, v):
+        return None if v == "" else v
 
 
 @lru_cache(maxsize=1)

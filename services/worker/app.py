@@ -15,7 +15,6 @@ Configuration (environment, prefix `REEFLIFT_`; see docs/jobs.md):
 """
 from __future__ import annotations
 
-import json
 import os
 
 from celery import Celery
@@ -38,22 +37,13 @@ TIME_LIMITS: dict[str, tuple[int, int]] = {
 GPU_KINDS = {"detect", "train_detector", "train_fpointnet", "fpointnet"}
 
 
-def env_float(name: str, default: float) -> float:
-    v = os.environ.get(name)
-    return float(v) if v not in (None, "") else default
-
-
 def time_limits() -> dict[str, tuple[int, int]]:
-    out = dict(TIME_LIMITS)
-    raw = os.environ.get("REEFLIFT_TIME_LIMITS")
-    if raw:
-        for k, (soft, hard) in json.loads(raw).items():
-            out[k] = (int(soft), int(hard))
-    return out
+    """TIME_LIMITS with the settings' overrides (REEFLIFT_TIME_LIMITS)."""
+    return {**TIME_LIMITS, **{k: (int(soft), int(hard)) for k, (soft, hard) in get_settings().time_limits.items()}}
 
 
 def stale_seconds() -> float:
-    return env_float("REEFLIFT_JOB_STALE_SECONDS", 60.0)
+    return get_settings().job_stale_seconds
 
 
 def queue_for(kind: str, params: dict | None = None) -> str:
@@ -64,7 +54,7 @@ def queue_for(kind: str, params: dict | None = None) -> str:
 
 
 def result_backend(broker: str) -> str:
-    explicit = os.environ.get("REEFLIFT_RESULT_BACKEND")
+    explicit = get_settings().result_backend
     if explicit:
         return explicit
     if broker.startswith(("redis://", "rediss://")):
@@ -88,19 +78,18 @@ def make_celery() -> Celery:
             os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     limits = time_limits()
     longest_hard = max(h for _, h in limits.values())
-    visibility = int(env_float("REEFLIFT_VISIBILITY_TIMEOUT", longest_hard + 3600))
+    visibility = int(settings.visibility_timeout or longest_hard + 3600)
     transport_options: dict = {}
     if broker.startswith(("redis://", "rediss://")):
         transport_options["visibility_timeout"] = visibility
-        prefix = os.environ.get("REEFLIFT_REDIS_PREFIX")
-        if prefix:
-            transport_options["global_keyprefix"] = prefix
+        if settings.redis_prefix:
+            transport_options["global_keyprefix"] = settings.redis_prefix
     elif broker.startswith("sqla+"):
         # kombu hands every transport option of this transport to create_engine(), so the poll interval
         # (1 s by default: up to 1 s queue latency) is set on the transport class instead.
         from kombu.transport import sqlalchemy as kombu_sqla
 
-        kombu_sqla.Transport.polling_interval = env_float("REEFLIFT_BROKER_POLL", 0.25)
+        kombu_sqla.Transport.polling_interval = settings.broker_poll
     app = Celery("reeflift", broker=broker, backend=result_backend(broker), include=["services.worker.tasks"])
     app.conf.update(
         task_serializer="json",

@@ -5,7 +5,6 @@ the execution token of the job that fanned out."""
 from __future__ import annotations
 
 import json
-import os
 import traceback
 import uuid
 from pathlib import Path
@@ -15,6 +14,7 @@ from sqlalchemy import delete, func, insert, select, update
 
 from core.errors import InputError
 from services.job_params import parse_params
+from services.settings import get_settings
 from services.store.models import Detection, Job, SurveyFile, utcnow
 from services.worker import db
 from services.worker.app import app
@@ -26,7 +26,7 @@ from services.worker.results import finish_job
 
 
 def chunk_size() -> int:
-    return max(1, int(os.environ.get("REEFLIFT_DETECT_CHUNK", "16")))
+    return get_settings().detect_chunk
 
 
 def set_name_for(job: Job, params) -> str:

@@ -23,6 +23,7 @@ from sqlalchemy.orm import Session
 
 from core.errors import InputError
 from services.store.files import LocalFileStore, _suffix
+from services.settings import get_settings
 from services.store.models import SurveyFile
 
 _TRUTH = {"truth_face_labels": "face_labels.npy", "truth_face_colony": "face_colony.npy",
@@ -41,8 +42,8 @@ class Materialized:
 
 
 def scratch_root(storage_dir: Path) -> Path:
-    env = os.environ.get("REEFLIFT_SCRATCH_DIR")
-    return Path(env) if env else Path(storage_dir) / "scratch"
+    chosen = get_settings().scratch_dir
+    return Path(chosen) if chosen else Path(storage_dir) / "scratch"
 
 
 def job_scratch(storage_dir: Path, job_id: int) -> Path:

@@ -3,7 +3,6 @@ worker died) and fails those past their hard time limit or recovered too often."
 from __future__ import annotations
 
 import logging
-import os
 import re
 import threading
 import time
@@ -11,6 +10,7 @@ from pathlib import Path
 
 from sqlalchemy import select, update
 
+from services.settings import get_settings
 from services.store.models import Job, utcnow
 from services.worker import db
 from services.worker.app import stale_seconds, time_limits
@@ -115,7 +115,7 @@ def _loop(interval: float) -> None:
 
 def start_reaper() -> None:
     """Start the reaper thread once per worker process (REEFLIFT_REAPER=0 turns it off)."""
-    if os.environ.get("REEFLIFT_REAPER", "1") == "0" or _started.is_set():
+    if not get_settings().reaper or _started.is_set():
         return
     _started.set()
     interval = max(1.0, stale_seconds() / 3)
