@@ -53,7 +53,7 @@ def small_jobs(stack, n: int) -> dict:
         s.add(sv)
         s.commit()
         survey_id = sv.id
-    env_code = ("import sys, json; from services.worker.tasks import enqueue\n"
+    env_code = ("import sys, json; from services.worker.app import enqueue\n"
                 "ids = json.loads(sys.stdin.read())\n"
                 "for i in ids: enqueue(i, 'probe')\n")
     # rows first, then the messages (as the API does: enqueue after commit), from one producer process
@@ -110,7 +110,7 @@ def latency_probe(stack, n: int = 10) -> dict:
 
     with stack.Session() as s:
         survey_id = s.scalar(select(Survey.id).order_by(Survey.id.desc()))
-    code = ("import sys; from services.worker.tasks import enqueue\n"
+    code = ("import sys; from services.worker.app import enqueue\n"
             "for line in sys.stdin:\n    enqueue(int(line), 'probe')\n")
     prod = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=stack.env, stdin=subprocess.PIPE, text=True)
     out = []

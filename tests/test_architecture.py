@@ -14,7 +14,6 @@ ROOT = Path(__file__).resolve().parents[1]
 KNOWN_CYCLES: set[frozenset[str]] = {
     frozenset({"core.evaluation.evaluate", "core.evaluation.report", "core.fpointnet.evaluate"}),
     frozenset({"services.worker.fanout", "services.worker.handlers.pipeline"}),
-    frozenset({"services.worker.reaper", "services.worker.tasks"}),
 }
 
 

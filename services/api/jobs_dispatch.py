@@ -16,7 +16,7 @@ def dispatch_job(job_id: int) -> None:
 
     from services.store.models import Job, utcnow
     from services.worker import db
-    from services.worker.tasks import enqueue
+    from services.worker.app import enqueue
 
     with db.session() as s:
         row = s.execute(select(Job.kind, Job.params).where(Job.id == job_id)).first()

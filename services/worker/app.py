@@ -53,6 +53,14 @@ def queue_for(kind: str, params: dict | None = None) -> str:
     return "cpu"
 
 
+def enqueue(job_id: int, kind: str, params: dict | None = None) -> None:
+    """Send `run_job` (services/worker/tasks.py, by its name) to the kind's queue with the kind's time limits."""
+    soft, hard = time_limits().get(kind, time_limits()["pipeline"])
+    queue = queue_for(kind, params)
+    app.send_task("reeflift.run_job", args=[job_id], queue=queue, routing_key=queue,
+                  soft_time_limit=soft, time_limit=hard)
+
+
 def result_backend(broker: str) -> str:
     explicit = get_settings().result_backend
     if explicit:

@@ -13,7 +13,7 @@ from sqlalchemy import select, update
 from services.settings import get_settings
 from services.store.models import Job, utcnow
 from services.worker import db
-from services.worker.app import stale_seconds, time_limits
+from services.worker.app import enqueue, stale_seconds, time_limits
 from services.worker.claim import age_s
 from services.worker.materialize import remove_scratch, scratch_root
 from services.worker.progress import stamp
@@ -26,7 +26,6 @@ def reap_stale_jobs(max_recoveries: int = 3) -> list[int]:
     """Re-queue running jobs whose heartbeat is stale (their worker died); fail those past their hard
     time limit or recovered `max_recoveries` times already. Safe to run on every worker at once
     (compare-and-swap on the job row). Returns the re-queued job ids."""
-    from services.worker.tasks import enqueue
 
     stale = stale_seconds()
     now = utcnow()

@@ -13,7 +13,7 @@ from pydantic import ValidationError
 
 from services.job_params import parse_params
 from services.worker import db
-from services.worker.app import app, queue_for, stale_seconds, time_limits
+from services.worker.app import app, stale_seconds
 from services.worker.claim import claim, mark_end, run_guarded
 from services.worker.fanout import run_chunk, run_done
 from services.worker.lifetime import die_with_parent
@@ -21,14 +21,6 @@ from services.worker.handlers import HANDLERS
 from services.worker.materialize import job_scratch, remove_scratch
 from services.worker.progress import JobContext
 from services.worker.reaper import clean_scratch, start_reaper
-
-
-def enqueue(job_id: int, kind: str, params: dict | None = None) -> None:
-    """Send `run_job` to the kind's queue with the kind's time limits."""
-    soft, hard = time_limits().get(kind, time_limits()["pipeline"])
-    queue = queue_for(kind, params)
-    app.send_task("reeflift.run_job", args=[job_id], queue=queue, routing_key=queue,
-                  soft_time_limit=soft, time_limit=hard)
 
 
 @app.task(name="reeflift.run_job", bind=True, acks_late=True, ignore_result=True, max_retries=None)

@@ -32,7 +32,7 @@ def survey(stack, tiny_survey):
 
 
 def _enqueue_again(stack, job_id: int, kind: str = "pipeline") -> None:
-    subprocess.run([PY, "-c", f"from services.worker.tasks import enqueue; enqueue({job_id}, {kind!r})"],
+    subprocess.run([PY, "-c", f"from services.worker.app import enqueue; enqueue({job_id}, {kind!r})"],
                    cwd=ROOT, env=stack.env, check=True, timeout=60)
 
 
