@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from core.detection.checkpoint import load_detector, resolve_device  # noqa: E402
+from core.detection.checkpoint import detector_device, load_detector  # noqa: E402
 from core.detection.data import AugmentConfig, DetectionDataset, LabelMap, collate, collect_targets, read_image, to_tensor  # noqa: E402
 from core.detection.evaluate import THESIS_2D, THESIS_IOUS, evaluate_survey, write_report  # noqa: E402
 from core.detection.models import ModelSpec, build_model  # noqa: E402
@@ -170,7 +170,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "detector")
     args = ap.parse_args()
 
-    device = resolve_device(args.device)
+    device = detector_device(args.device)
     batch_size = None if args.batch_size == "auto" else int(args.batch_size)
     survey_dir = args.survey or default_survey()
     survey = load_image_survey(survey_dir)

@@ -21,7 +21,8 @@ from torchvision.models.detection import (  # noqa: E402
     fasterrcnn_mobilenet_v3_large_fpn, fasterrcnn_resnet50_fpn, retinanet_resnet50_fpn,
 )
 
-from core.detection.checkpoint import load_checkpoint, resolve_device  # noqa: E402
+from core.detection.checkpoint import load_checkpoint  # noqa: E402
+from core.devices import resolve_device  # noqa: E402
 from core.detection.data import AugmentConfig  # noqa: E402
 from core.detection.models import ModelSpec, build_model  # noqa: E402
 from core.detection.pretrained import (  # noqa: E402

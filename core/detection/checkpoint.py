@@ -22,6 +22,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from core.devices import resolve_device
 from core.errors import InputError
 from core.vocabulary import Vocabulary
 
@@ -139,27 +140,17 @@ def detector_from_state(
         model.load_state_dict(state["model"])
     except (RuntimeError, ValueError) as exc:
         raise InputError(where, "model", f"weights do not fit architecture {spec.arch}: {exc}") from exc
-    model.to(resolve_device(device)).eval()
+    model.to(detector_device(device)).eval()
     return Detector(model=model, spec=spec, vocabulary=voc, label_map=LabelMap(voc), checkpoint=state, path=path)
 
 
-def resolve_device(device: str | torch.device | None) -> torch.device:
-    """None / "auto": CUDA when present, else the CPU with every core (torch defaults to the physical-core
-    count). "cuda" without a CUDA device is an InputError, not a crash in the first forward pass."""
-    if device is not None and str(device) != "auto":
-        try:
-            dev = torch.device(device)
-        except (RuntimeError, TypeError) as exc:
-            raise InputError("arguments", "device", f"auto, cpu or cuda, not {device!r}") from exc
-        if dev.type == "cuda" and not torch.cuda.is_available():
-            raise InputError("arguments", "device", "cuda was asked for but torch sees no CUDA device")
-        if dev.type not in ("cpu", "cuda"):
-            raise InputError("arguments", "device", f"auto, cpu or cuda, not {device!r}")
-        return dev
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    torch.set_num_threads(os.cpu_count() or 1)
-    return torch.device("cpu")
+def detector_device(device: str | torch.device | None) -> torch.device:
+    """core.devices.resolve_device; an automatic choice of the CPU also gives torch every core (its default
+    is the physical-core count)."""
+    dev = resolve_device(device)
+    if (device is None or str(device) == "auto") and dev.type == "cpu":
+        torch.set_num_threads(os.cpu_count() or 1)
+    return dev
 
 
 def training_images(state: dict) -> list[str] | None:

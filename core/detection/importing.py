@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ._shared import Detections2D
+from core.boxes import Detections2D
 from .surveyview import SurveyLike
 
 

@@ -12,10 +12,11 @@ from typing import Callable, Mapping
 import numpy as np
 import torch
 
+from core.boxes import Detections2D
 from core.errors import InputError
+from core.io.coco import write_coco_results
 from core.vocabulary import Vocabulary
 
-from ._shared import Detections2D, write_coco_results
 from .checkpoint import Detector, check_vocabulary, load_detector
 from .data import resized_image, to_tensor
 from .models import set_inference_params

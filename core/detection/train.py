@@ -35,7 +35,7 @@ from core.errors import Cancelled, InputError  # noqa: F401 - Cancelled re-expor
 from core.vocabulary import Vocabulary
 
 from .checkpoint import (
-    FORMAT, checkpoint_vocabulary, check_vocabulary, load_checkpoint, resolve_device, save_checkpoint,
+    FORMAT, checkpoint_vocabulary, check_vocabulary, load_checkpoint, detector_device, save_checkpoint,
     vocabulary_dict,
 )
 from .data import AugmentConfig, DetectionDataset, EpochBatches, LabelMap, collate, collect_targets
@@ -370,7 +370,7 @@ def train_detector(
     else:
         config, plan = resolve_weights(config, survey.vocabulary, log)
     config.validate()
-    dev = resolve_device(device)
+    dev = detector_device(device)
     use_amp = dev.type == "cuda" and config.amp is not False
     if config.amp and dev.type != "cuda" and log is not None:
         log("amp: off (mixed precision needs CUDA)")

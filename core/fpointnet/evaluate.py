@@ -15,7 +15,7 @@ from pathlib import Path
 from core.boxes import Detections2D
 from core.fpointnet.checkpoint import load_checkpoint
 from core.fpointnet.predict import METHOD_NAME, mesh_scale, merge_frustum_boxes, predict_boxes
-from core.fpointnet.train import pick_device
+from core.devices import resolve_device
 
 
 def fpointnet_rows(survey, detections: Detections2D, detections_name: str, checkpoint_path: str | Path,
@@ -33,7 +33,7 @@ def fpointnet_rows(survey, detections: Detections2D, detections_name: str, check
 
     image_ids = eval_image_ids(survey)
     lift = detections.for_images(image_ids) if lift_scope == "test" else detections
-    dev = pick_device(device)
+    dev = resolve_device(device)
     model, meta, _ = load_checkpoint(checkpoint_path, dev)
     overlap_names = refuse_training_overlap(meta.train_images, [survey.images[i].file_name for i in image_ids],
                                             str(checkpoint_path), allow_in_sample)

@@ -23,7 +23,7 @@ from core.fpointnet.frustum import FrustumBuilder, frame_azimuth, from_frame, po
 from core.fpointnet.model import FrustumPointNetV1, decode_boxes
 from core.fpointnet.pointcloud import PointCloud, mesh_point_cloud
 from core.errors import Cancelled  # noqa: F401 - raised here, re-exported for callers
-from core.fpointnet.train import pick_device
+from core.devices import resolve_device
 
 ProgressFn = Callable[[float, str], None]
 CancelFn = Callable[[], bool]
@@ -168,7 +168,7 @@ def predict_colonies(survey, detections: Detections2D, checkpoint: str | Path, t
                      overlap: str | None = None, batch_size: int = 32, seed: int = 0, device: str | None = None,
                      progress: ProgressFn | None = None, should_cancel: CancelFn | None = None) -> list:
     """Checkpoint + detections -> merged colonies (list of Colony), as `reeflift run` produces."""
-    dev = pick_device(device)
+    dev = resolve_device(device)
     model, meta, _ = load_checkpoint(checkpoint, dev)
     fb = predict_boxes(survey, detections, model, meta, batch_size=batch_size, seed=seed, device=dev,
                        progress=progress, should_cancel=should_cancel)

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from core.errors import InputError
+from core.devices import resolve_device
 from core.fpointnet.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
 from core.fpointnet.encoding import angle_to_class, size_to_class, wrap_angle
 from core.fpointnet.frustum import (FRAME_DEFINITION, FrustumBuilder, frame_azimuth, frustum_poses,
@@ -120,12 +121,6 @@ class TrainResult:
     history: list[dict]
     stopped: str  # "done", "budget" or "cancelled"
     n_train_frustums: int
-
-
-def pick_device(device: str | None = None) -> torch.device:
-    if device:
-        return torch.device(device)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 def class_mean_sizes(truth, class_ids: list[int], colony_ids: set[int] | None = None) -> np.ndarray:
@@ -300,7 +295,7 @@ def train(survey, out: str | Path, cfg: TrainConfig = TrainConfig(), resume: boo
     prog = progress or (lambda f, m: None)
     cancel = should_cancel or (lambda: False)
     torch.set_num_threads(max(1, int(cfg.threads)))
-    device = pick_device(cfg.device)
+    device = resolve_device(cfg.device)
     state = None
     start_epoch, samples_seen, history = 0, 0, []
     mean_sizes = None

@@ -52,7 +52,7 @@ def cmd_train(args) -> int:
 def cmd_predict(args) -> int:
     from core.fpointnet.checkpoint import load_checkpoint
     from core.fpointnet.predict import mesh_scale, merge_frustum_boxes, predict_boxes
-    from core.fpointnet.train import pick_device
+    from core.devices import resolve_device
     from core.io.coco import read_coco_results
     from core.survey import load_survey
 
@@ -60,7 +60,7 @@ def cmd_predict(args) -> int:
     dets = read_coco_results(args.detections, survey.annotations)
     if args.images != "all":
         dets = dets.for_images(survey.image_ids(args.images))
-    dev = pick_device(args.device)
+    dev = resolve_device(args.device)
     model, meta, _ = load_checkpoint(args.checkpoint, dev)
     fb = predict_boxes(survey, dets, model, meta, batch_size=args.batch_size, seed=args.seed, device=dev)
     colonies = merge_frustum_boxes(fb, survey.vocabulary, args.tau_merge, args.overlap, scale=mesh_scale(survey))

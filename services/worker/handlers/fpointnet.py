@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from core.errors import InputError
+from core.fpointnet.predict import predict_colonies
 from services.job_params import FpointnetParams
 from services.store.models import Job
 from services.worker import db
@@ -13,10 +14,6 @@ from services.worker.results import Report, finish_job
 
 
 def run_fpointnet(ctx: JobContext, job: Job, params: FpointnetParams, scratch: Path) -> None:
-    try:
-        from core.fpointnet.predict import predict_colonies  # type: ignore[import-not-found]
-    except ImportError as exc:
-        raise InputError("kind", "fpointnet", f"core.fpointnet.predict is not available: {exc}") from exc
     ckpt = checkpoint_file(job, "fpointnet_checkpoint", "checkpoint", params.checkpoint)
     _, survey = materialize(ctx, job, scratch)
     set_name = params.detections
