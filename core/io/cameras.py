@@ -55,15 +55,18 @@ def detect_format(path: str | Path) -> str:
                      "or reeflift camera JSON)")
 
 
-def load_cameras(path: str | Path, chunk: str | None = None) -> CameraSet:
+def load_cameras(path: str | Path, chunk: str | None = None, frame: int | None = None) -> CameraSet:
     """Read cameras from a Metashape XML or project, a COLMAP model (folder or one of its files) or
-    reeflift JSON. `chunk`: the chunk label of a Metashape project (InputError for other formats)."""
+    reeflift JSON. `chunk`: the chunk label of a Metashape project, `frame`: the id of the chunk's frame
+    (needed for a multi-frame chunk); InputError for other formats."""
     path = Path(path)
     fmt = detect_format(path)
     if fmt == "metashape-project":
-        return read_metashape_project(path, chunk)
+        return read_metashape_project(path, chunk, frame=frame)
     if chunk is not None:
         raise InputError(path, "chunk", "a chunk can only be chosen in a Metashape project (.psx, .psz)")
+    if frame is not None:
+        raise InputError(path, "frame", "a frame can only be chosen in a Metashape project (.psx, .psz)")
     if fmt == "metashape":
         return read_metashape_xml(path)
     if fmt == "reeflift-cameras":

@@ -48,6 +48,7 @@ from core.errors import InputError
 from core.georef import crs_kind, crs_linear_unit, geocentric_frame_georeference, georeference
 from core.markers import Marker, MarkerProjection, ScaleBar, scale_from_bars, triangulate_markers
 from core.io.camjson import assign_sensors, sensor_description
+from core.io.xmlsafe import parse_user_xml
 
 # Sensor / calibration type -> Intrinsics.projection (core/cameras.py). `fisheye` is the name before 2.3
 # of what 2.3 calls `equidistant_fisheye`. Spherical, cylindrical and RPC sensors are refused by name.
@@ -450,12 +451,7 @@ def _scale_bars(chunk: ET.Element, source) -> list[ScaleBar]:
 # -- reader ----------------------------------------------------------------------------------------------
 def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
     """Metashape XML text -> CameraSet (pure; `read_metashape_xml` adds the file handling)."""
-    try:
-        root = ET.fromstring(text)
-    except ET.ParseError as exc:
-        raise InputError(source, "xml", f"not well-formed XML (truncated?): {exc}") from None
-    except (LookupError, ValueError) as exc:  # e.g. an unknown encoding in the XML declaration
-        raise InputError(source, "xml", f"cannot decode XML: {exc}") from None
+    root = parse_user_xml(text, source, "xml")
     if root.tag != "document":
         raise InputError(source, root.tag, "not a Metashape camera file (root element must be <document>)")
     version = _version(root.get("version"), source)

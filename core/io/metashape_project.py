@@ -1,7 +1,8 @@
 """Metashape projects opened directly: `.psx` (with its `NAME.files/` folder) or `.psz` (one zip).
 
-Layout read [unconfirmed against a real project; written from Metashape's documented project structure,
-so every missing piece is refused by name]:
+Layout read (the tree, the documents' versions and the `<meta>` as a real Metashape 1.7.0 project has them,
+per issue 25; the model entry is from Metashape's documented structure [unconfirmed]); every missing piece is
+refused by name:
 
     NAME.psx                 <document version=... path="{projectname}.files/project.zip"/>
     NAME.files/project.zip   doc.xml: <document><chunks active_id=..><chunk id=.. path="0/chunk.zip"/>
@@ -9,6 +10,12 @@ so every missing piece is refused by name]:
                              reference, transform, <frames><frame id=.. path="0/frame.zip"/></frames>
     NAME.files/0/0/frame.zip doc.xml: <frame> cameras/camera[camera_id]/photo[path], markers/marker
                              [marker_id]/location, model[path] (model.zip with the mesh as PLY)
+
+The documents' `version` attributes (`<document version="1.2.0">` in the .psx and project.zip, `<chunk
+version="1.2.0">`) are the project *schema's* version (1.2.0 in that 1.7.0 project), not the software's; the saving
+software's version is in project.zip's `<meta>` (`Info/LastSavedSoftwareVersion`, e.g. 1.7.0.11736, and
+`Info/OriginalSoftwareVersion`). The calibration layout follows
+the software (`read_metashape_project`).
 
 A `.psz` holds the same tree in one zip (doc.xml at its root). Paths inside are relative to the file
 that names them. The mesh in model.zip is in the chunk's internal frame (as Metashape stores models;
@@ -27,6 +34,7 @@ from pathlib import Path
 from core.cameras import CameraSet
 from core.errors import ExpansionLimit, InputError
 from core.io.metashape import parse_metashape_xml
+from core.io.xmlsafe import parse_user_xml
 
 PROJECT_SUFFIXES = (".psx", ".psz")
 # Document versions this reader accepts (the chunk layout of 1.x and 2.x camera exports).
@@ -84,10 +92,7 @@ def _doc_in_zip(tree: _Tree, name: str, what: str) -> ET.Element:
 
 
 def _parse(text: bytes, source, element: str) -> ET.Element:
-    try:
-        return ET.fromstring(text)
-    except ET.ParseError as exc:
-        raise InputError(source, element, f"not well-formed XML: {exc}") from None
+    return parse_user_xml(text, source, element)
 
 
 def _check_version(el: ET.Element, source, element: str) -> str:
@@ -153,42 +158,95 @@ def _chunk(tree: _Tree, project: ET.Element, chunk_label: str | None) -> tuple[s
     return posixpath.dirname(entry.get("path")), doc
 
 
-def read_metashape_project(path: str | Path, chunk_label: str | None = None, max_bytes: int | None = None
-                           ) -> CameraSet:
-    """A `.psx` or `.psz` -> CameraSet of one chunk (`chunk_label`, default the active chunk).
+def software_version(project: ET.Element) -> tuple[str | None, str]:
+    """The version of the Metashape that last saved the project (its calibration layout follows it), from
+    the project document's `<meta>`: `Info/LastSavedSoftwareVersion`, else `Info/OriginalSoftwareVersion`.
+    -> (version text or None, which property gave it)."""
+    props = {}
+    for meta in project.iter("meta"):
+        for p in meta.iter("property"):
+            if p.get("name") and p.get("value"):
+                props[p.get("name")] = p.get("value").strip()
+    for name in ("Info/LastSavedSoftwareVersion", "Info/OriginalSoftwareVersion"):
+        if props.get(name):
+            return props[name], name
+    return None, ""
 
-    Adds `photos` (camera label -> photo path as the project stores it) and `mesh_member` (the path of
-    the frame's model.zip inside the project tree, or None) to the returned set. `max_bytes`: what any one
-    member of a .psz may expand to (ExpansionLimit past it; None: no limit).
+
+def _pick_frame(tree: _Tree, chunk: ET.Element, frame_id: int | None) -> ET.Element | None:
+    """The chunk's frame to read (`frame_id`: its `id`); the others are removed from `chunk`. A chunk of
+    several frames (a time series / 4D project) needs `frame_id`; None when the chunk has no frame."""
+    frames_el = chunk.find("frames")
+    frames = frames_el.findall("frame") if frames_el is not None else []
+    ids = [f.get("id") for f in frames]
+    if frame_id is None:
+        if len(frames) > 1:
+            raise InputError(tree.source, "chunk/frames", f"the chunk has {len(frames)} frames (ids {', '.join(ids)}): "
+                             "reeflift reads one; choose it with --frame ID (API: the `frame` field)")
+        chosen = frames[0] if frames else None
+    else:
+        match = [f for f in frames if f.get("id") == str(frame_id)]
+        if not match:
+            raise InputError(tree.source, "chunk/frames", f"no frame with id {frame_id} (the chunk has "
+                             f"{len(frames)} frame(s): ids {', '.join(ids) or 'none'})")
+        chosen = match[0]
+    for f in frames:
+        if f is not chosen:
+            frames_el.remove(f)
+    return chosen
+
+
+def read_metashape_project(path: str | Path, chunk_label: str | None = None, max_bytes: int | None = None,
+                           frame: int | None = None) -> CameraSet:
+    """A `.psx` or `.psz` -> CameraSet of one chunk (`chunk_label`, default the active chunk) at one frame
+    (`frame`: the frame's id; needed when the chunk has several, InputError naming their count otherwise).
+
+    The calibration layout (`<f>` and cx/cy offsets with Metashape's tangential order from 1.4 on, `<fx>`
+    before) follows the software that saved the project (`software_version`), not the `version` of the
+    project's documents (the project schema, 1.2.0 in 1.x and 2.x projects alike). Without that `<meta>`
+    the layout is decided from the calibration's own elements and a warning says so.
+
+    Adds `photos` (camera label -> photo path as the project stores it), `mesh_member` (the path of the
+    frame's model.zip inside the project tree, or None), `chunk_label`, `frame_id`, `schema_version` and
+    `software_version` to the returned set. `max_bytes`: what any one member of a .psz may expand to
+    (ExpansionLimit past it; None: no limit).
     """
     path = Path(path)
     tree, project = _open(path, max_bytes)
     try:
+        software, from_prop = software_version(project)
         folder, chunk = _chunk(tree, project, chunk_label)
-        version = _check_version(chunk, path, "chunk")
+        schema = _check_version(chunk, path, "chunk")
         photos: dict[int, str] = {}
         mesh_member = None
-        frames_el = chunk.find("frames")
-        for frame in (frames_el.findall("frame") if frames_el is not None else [])[:1]:
-            if not frame.get("path"):
-                continue  # an exported chunk document already carries the frame inline
-            frame_path = posixpath.join(folder, frame.get("path"))
-            doc = _doc_in_zip(tree, frame_path, f"frame {frame.get('id')}")
+        picked = _pick_frame(tree, chunk, frame)
+        if picked is not None and picked.get("path"):  # an exported chunk document carries the frame inline
+            frame_path = posixpath.join(folder, picked.get("path"))
+            doc = _doc_in_zip(tree, frame_path, f"frame {picked.get('id')}")
             for cam in doc.findall("cameras/camera"):
                 photo = cam.find("photo")
                 if photo is not None and photo.get("path") and cam.get("camera_id") is not None:
                     photos[int(cam.get("camera_id"))] = photo.get("path")
             # The exported layout: marker projections under chunk/frames/frame/markers.
-            del frame.attrib["path"]
+            del picked.attrib["path"]
             markers = doc.find("markers")
             if markers is not None:
-                frame.append(markers)
+                picked.append(markers)
             model = doc.find("model")
             if model is None:
                 model = doc.find("models/model")
             if model is not None and model.get("path"):
                 mesh_member = posixpath.join(posixpath.dirname(frame_path), model.get("path"))
-        document = ET.Element("document", version=version)
+        notes = []
+        if software is not None:
+            document = ET.Element("document", version=software)
+        else:
+            # No version to go by: parse_metashape_xml decides from the calibration's elements.
+            document = ET.Element("document")
+            layout = "1.4+ (<f>)" if chunk.find("sensors/sensor/calibration/f") is not None else "pre-1.4 (<fx>/<fy>)"
+            notes.append(f"the project names no saving software (no Info/LastSavedSoftwareVersion or "
+                         f"Info/OriginalSoftwareVersion in its <meta>): calibration layout {layout} decided from "
+                         "the calibration's elements")
         document.append(chunk)
         cs = parse_metashape_xml(ET.tostring(document), str(path))
     finally:
@@ -198,16 +256,23 @@ def read_metashape_project(path: str | Path, chunk_label: str | None = None, max
     cs.photos = {labels[i]: p for i, p in photos.items() if i in labels}
     cs.mesh_member = mesh_member
     cs.chunk_label = chunk.get("label")
+    cs.frame_id = int(picked.get("id")) if picked is not None and (picked.get("id") or "").isdigit() else None
+    cs.schema_version, cs.software_version = schema, software
+    cs.warnings = notes + list(cs.warnings)
     cs.format = "metashape-project"
+    # The software's version where the project names it (what the layout followed), else the schema's.
+    cs.format_version = software or schema
+    cs.version_source = (f"{from_prop} {software} (project schema {schema})" if software
+                         else f"project schema {schema}; saving software not named")
     return cs
 
 
-def read_project_mesh(path: str | Path, chunk_label: str | None = None, max_bytes: int | None = None
-                      ) -> tuple[bytes, CameraSet]:
+def read_project_mesh(path: str | Path, chunk_label: str | None = None, max_bytes: int | None = None,
+                      frame: int | None = None) -> tuple[bytes, CameraSet]:
     """(the chunk's mesh as PLY bytes, as stored: the .ply inside the frame's model.zip, in the chunk's
     internal frame; the chunk's CameraSet). InputError when the chunk has none; ExpansionLimit when
     model.zip or its PLY would expand past `max_bytes` (None: no limit)."""
-    cs = read_metashape_project(path, chunk_label, max_bytes)
+    cs = read_metashape_project(path, chunk_label, max_bytes, frame)
     path = Path(path)
     if cs.mesh_member is None:
         raise InputError(path, "model", "the chunk has no mesh (build or import one, or upload a mesh file)")
@@ -228,12 +293,12 @@ def read_project_mesh(path: str | Path, chunk_label: str | None = None, max_byte
 
 
 def extract_project_mesh(path: str | Path, dest: str | Path, chunk_label: str | None = None,
-                         max_bytes: int | None = None) -> CameraSet:
+                         max_bytes: int | None = None, frame: int | None = None) -> CameraSet:
     """Write the chunk's mesh to `dest` (.ply) in the cameras' world frame (chunk transform applied;
     integer face properties such as `label` kept) and return the chunk's CameraSet."""
     from core.io.mesh import load_mesh, save_mesh
 
-    data, cs = read_project_mesh(path, chunk_label, max_bytes)
+    data, cs = read_project_mesh(path, chunk_label, max_bytes, frame)
     if cs.chunk_to_world is None:
         raise InputError(path, "components", "the chunk's cameras use different component transforms: the "
                          "project's mesh cannot be placed; export the mesh from Metashape instead")

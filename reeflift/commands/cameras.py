@@ -19,6 +19,8 @@ def register(subparsers) -> None:
     info.add_argument("path", metavar="FILE", help="Metashape XML, COLMAP model folder or file, reeflift JSON")
     info.add_argument("--json", action="store_true", help="machine-readable output")
     info.add_argument("--chunk", metavar="LABEL", help="chunk of a Metashape project (default: the active one)")
+    info.add_argument("--frame", metavar="ID", type=int, default=None,
+                      help="frame of a multi-frame chunk (its id; a chunk of several frames needs it)")
     info.set_defaults(func=_info)
     group.set_defaults(func=lambda args: (group.print_help(), 2)[1])
 
@@ -30,6 +32,8 @@ def summary(cs: CameraSet) -> dict:
         "source": cs.source,
         "format": getattr(cs, "format", "unknown"),
         "version": getattr(cs, "format_version", ""),
+        **({"version_source": cs.version_source} if getattr(cs, "version_source", None) else {}),
+        **({"chunk": cs.chunk_label, "frame": getattr(cs, "frame_id", None)} if cs.chunk_label is not None else {}),
         "sensors": list(cs.sensors.values()),
         "counts": {"aligned": len(cs), "unaligned": len(cs.unaligned), "disabled": len(cs.disabled)},
         "unaligned": list(cs.unaligned),
@@ -125,6 +129,6 @@ def format_summary(s: dict) -> str:
 
 
 def _info(args: argparse.Namespace) -> int:
-    s = summary(load_cameras(args.path, chunk=args.chunk))
+    s = summary(load_cameras(args.path, chunk=args.chunk, frame=args.frame))
     print(json.dumps(s, indent=1) if args.json else format_summary(s))
     return 0
