@@ -6,31 +6,41 @@ kept, the marker worst predicted by the fit of the others is dropped when that e
 others' robust spread (1.4826 x median residual) and over `RESIDUAL_FLOOR_M`. Every referenced marker's
 residual is reported, dropped ones marked. The target frame by CRS kind:
 
-- projected (PROJCS / PROJCRS) and local (LOCAL_CS / ENGCRS): the CRS's own coordinates (easting,
-  northing, height in the CRS unit). A map projection is a similarity only locally; over a reef plot the
-  residuals say how good that is.
-- geographic (GEOGCS / GEOGCRS, references longitude, latitude, ellipsoidal height on WGS84) and
-  geocentric (GEOCCS / GEODCRS, references ECEF metres): a local east-north-up tangent plane (metres) at
-  the references' mean position. ENU is a rigid rotation of ECEF, so nothing is approximated by fitting
-  in it; `to_crs` goes back to WGS84 longitude, latitude, height exactly (the datum is taken as WGS84:
-  another datum's ellipsoid shifts positions by metres at most, and pyproj is not a dependency).
-- compound CRSs (COMPD_CS / COMPOUNDCRS) take their horizontal part's kind.
+- local (LOCAL_CS / ENGCRS): the CRS's own coordinates in its unit (a local grid is Cartesian).
+- projected (PROJCS / PROJCRS), geographic (GEOGCS / GEOGCRS: longitude, latitude, ellipsoidal height) and
+  geocentric (GEOCCS / GEODCRS: ECEF): the references are converted by PROJ (pyproj's Transformer, with the
+  CRS's datum shift to WGS84) to WGS84 ECEF metres, then to a local east-north-up tangent plane (metres) at
+  their mean position. ENU is a rigid rotation of ECEF, so fitting in it approximates nothing: a projection's
+  scale factor (UTM's 0.9996 to 1.001) and a vertical unit (US survey feet) no longer leak into the scale.
+  `to_crs` goes back the same way: WGS84 longitude, latitude, height for geographic and geocentric CRSs, the
+  CRS's own easting, northing (and height) for projected ones.
+- compound CRSs (COMPD_CS / COMPOUNDCRS) take their horizontal part's kind and unit (pyproj's
+  `sub_crs_list`); their vertical part's unit converts the heights. A vertical datum (NAVD88, EGM96) to
+  the ellipsoid needs geoid grids PROJ does not ship: PROJ's "ballpark" transformation then converts the
+  unit only, so heights keep the geoid separation (a constant offset over a plot: the fit's translation,
+  not its scale or rotation) and `to_crs` undoes it exactly.
+
+WGS84 itself (ECEF <-> geodetic, the ellipsoid's normal) is here and nowhere else: `geodetic_to_ecef`,
+`ecef_to_geodetic`, `ellipsoid_up`.
 """
 from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
+from pyproj import CRS, Transformer
+from pyproj.exceptions import CRSError, ProjError
 
-from core.markers import Marker, collinear, geodetic_to_ecef, robust_similarity
+from core.markers import Marker, collinear, robust_similarity
 
 # A marker is an outlier only when its residual is also over this (metres): survey-grade references are
 # good to centimetres, so smaller residuals are noise, not a wrongly entered reference.
 RESIDUAL_FLOOR_M = 0.05
 _OUTLIER_FACTOR = 3.0
-_WGS84_A = 6378137.0
-_WGS84_E2 = 6.69437999014e-3
+WGS84_GEODETIC = "EPSG:4979"  # WGS84 longitude, latitude (degrees), ellipsoidal height (m)
+WGS84_ECEF = "EPSG:4978"  # WGS84 geocentric metres
 
 _KINDS = {"PROJCS": "projected", "PROJCRS": "projected", "PROJECTEDCRS": "projected",
           "LOCAL_CS": "local", "ENGCRS": "local", "ENGINEERINGCRS": "local",
@@ -38,9 +48,38 @@ _KINDS = {"PROJCS": "projected", "PROJCRS": "projected", "PROJECTEDCRS": "projec
           "GEOCCS": "geocentric", "GEODCRS": "geocentric", "GEODETICCRS": "geocentric"}
 
 
+@lru_cache(maxsize=64)
+def parse_crs(wkt: str) -> CRS | None:
+    """The WKT (1 or 2) as pyproj reads it, None when PROJ cannot (an incomplete WKT, or none)."""
+    if not (wkt or "").strip():
+        return None
+    try:
+        return CRS.from_wkt(wkt)
+    except CRSError:
+        return None
+
+
+def horizontal_crs(wkt: str) -> CRS | None:
+    """The horizontal CRS of the WKT: a compound CRS's first component (`sub_crs_list`), else itself."""
+    crs = parse_crs(wkt)
+    if crs is not None and crs.is_compound:
+        return crs.sub_crs_list[0]
+    return crs
+
+
 def crs_kind(wkt: str) -> str:
     """"projected", "local", "geographic", "geocentric", or "" (no CRS / unknown keyword). A compound
     CRS answers for its first (horizontal) component."""
+    crs = horizontal_crs(wkt)
+    if crs is not None:
+        if crs.is_projected:
+            return "projected"
+        if crs.is_geocentric:
+            return "geocentric"
+        if crs.is_geographic:
+            return "geographic"
+        if crs.type_name.startswith("Engineering"):
+            return "local"
     words = re.findall(r"([A-Z_]+)\s*\[", (wkt or "").upper())
     if not words:
         return ""
@@ -62,10 +101,20 @@ _ANGULAR_UNITS = ("degree", "grad", "radian", "arc-second")
 
 
 def crs_linear_unit(wkt: str) -> tuple[str, float] | None:
-    """(name, metres per unit) of a projected or local WKT CRS's linear unit: its last WKT1 `UNIT` or WKT2
-    `LENGTHUNIT` that is not angular (WKT1 writes the whole CRS's unit last); None without one. The factor
-    is as written (nan where it is no number): readers check it is > 0."""
-    units = re.findall(r'(?:UNIT|LENGTHUNIT)\[\s*"([^"]*)"\s*,\s*([-+0-9.eE]+)', wkt or "")
+    """(name, metres per unit) of the horizontal axes of a projected or local WKT CRS (a compound CRS's
+    horizontal part: UTM 17N + NAVD88 in US survey feet is metres); None for angular axes or without a
+    unit. From pyproj's axis information; a WKT PROJ cannot read falls back to its last WKT1 `UNIT` or WKT2
+    `LENGTHUNIT` that is not angular, before any vertical component. The factor is as written (nan where it
+    is no number): readers check it is > 0."""
+    crs = horizontal_crs(wkt)
+    if crs is not None and crs.axis_info:
+        axis = crs.axis_info[0]
+        if axis.unit_name.lower() in _ANGULAR_UNITS or axis.unit_name.lower().startswith(("degree", "arc")):
+            return None
+        if axis.unit_name and axis.unit_name.lower() != "unknown":
+            return axis.unit_name, float(axis.unit_conversion_factor)
+    head = re.split(r"\b(?:VERT_CS|VERTCRS|VERTICALCRS)\s*\[", wkt or "", maxsplit=1)[0]
+    units = re.findall(r'(?:UNIT|LENGTHUNIT)\[\s*"([^"]*)"\s*,\s*([-+0-9.eE]+)', head)
     linear = [(name, _number(factor)) for name, factor in units if name.lower() not in _ANGULAR_UNITS]
     return linear[-1] if linear else None
 
@@ -83,18 +132,45 @@ def _number(text: str) -> float:
         return float("nan")
 
 
+@lru_cache(maxsize=64)
+def _transformer(src: str, dst: str) -> Transformer:
+    """A 3D Transformer between two CRSs given as WKT or "EPSG:code" (2D ones promoted to 3D, so heights
+    travel), x/y in easting-northing / longitude-latitude order."""
+    def crs3d(text: str) -> CRS:
+        crs = CRS.from_user_input(text)
+        return crs.to_3d() if len(crs.axis_info) == 2 else crs
+
+    return Transformer.from_crs(crs3d(src), crs3d(dst), always_xy=True)
+
+
+def transform_points(points: np.ndarray, src: str, dst: str) -> np.ndarray:
+    """(N, 3) from CRS `src` to `dst` (WKT or "EPSG:code") through PROJ. ValueError when PROJ cannot
+    read a CRS or gives no finite result."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    try:
+        out = np.column_stack(_transformer(src, dst).transform(p[:, 0], p[:, 1], p[:, 2], errcheck=True))
+    except (CRSError, ProjError) as exc:
+        raise ValueError(f"PROJ cannot transform these coordinates: {exc}") from None
+    if not np.all(np.isfinite(out)):
+        raise ValueError("PROJ gave no finite coordinates (outside the CRS's area, or a missing grid)")
+    return out
+
+
+def geodetic_to_ecef(lon_deg: np.ndarray, lat_deg: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """WGS84 longitude, latitude (degrees), ellipsoidal height (m), each (N,) -> (N, 3) ECEF metres."""
+    return transform_points(np.column_stack([np.ravel(lon_deg), np.ravel(lat_deg), np.ravel(h)]),
+                            WGS84_GEODETIC, WGS84_ECEF)
+
+
 def ecef_to_geodetic(p: np.ndarray) -> np.ndarray:
     """(N, 3) ECEF metres -> (N, 3) WGS84 longitude, latitude (degrees), ellipsoidal height (m)."""
-    p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
-    lon = np.arctan2(p[:, 1], p[:, 0])
-    rho = np.hypot(p[:, 0], p[:, 1])
-    lat = np.arctan2(p[:, 2], rho * (1 - _WGS84_E2))
-    h = np.zeros(len(p))
-    for _ in range(8):  # converges to well below a millimetre in 3-4 steps near the surface
-        n = _WGS84_A / np.sqrt(1 - _WGS84_E2 * np.sin(lat) ** 2)
-        h = rho / np.cos(lat) - n
-        lat = np.arctan2(p[:, 2], rho * (1 - _WGS84_E2 * n / (n + h)))
-    return np.column_stack([np.degrees(lon), np.degrees(lat), h])
+    return transform_points(p, WGS84_ECEF, WGS84_GEODETIC)
+
+
+def ellipsoid_up(ecef_point: np.ndarray) -> np.ndarray:
+    """(3,) the WGS84 ellipsoid normal (unit, ECEF) at the geodetic position of an ECEF point."""
+    lon, lat, _ = ecef_to_geodetic(np.asarray(ecef_point, dtype=np.float64)[None])[0]
+    return enu_frame(lon, lat)[2]
 
 
 def enu_frame(lon_deg: float, lat_deg: float) -> np.ndarray:
@@ -129,7 +205,7 @@ class Georeference:
 
     @property
     def metres_per_target_unit(self) -> float:
-        return 1.0 if self.origin is not None else crs_unit_factor(self.crs)
+        return 1.0 if self.origin is not None else crs_unit_factor(self.crs)  # ENU metres, or a local grid
 
     @property
     def up(self) -> np.ndarray:
@@ -138,23 +214,45 @@ class Georeference:
         return v / np.linalg.norm(v)
 
     @property
+    def _projects(self) -> bool:
+        """True when `to_crs` goes from the ENU plane back into a projected CRS PROJ reads."""
+        return self.origin is not None and self.kind == "projected" and parse_crs(self.crs) is not None
+
+    @property
     def output_crs(self) -> str:
         """The CRS `to_crs` answers in: "EPSG:4326" (lon, lat) for geographic/geocentric, else crs_name."""
-        return "EPSG:4326" if self.origin is not None else crs_name(self.crs)
+        return "EPSG:4326" if self.origin is not None and not self._projects else crs_name(self.crs)
 
     def to_target(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) world -> (N, 3) target coordinates."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         return p @ self.matrix[:3, :3].T + self.matrix[:3, 3]
 
+    def from_target(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) target coordinates -> (N, 3) world (the similarity's inverse)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        return np.linalg.solve(self.matrix[:3, :3], (p - self.matrix[:3, 3]).T).T
+
+    def to_ecef(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world -> (N, 3) WGS84 ECEF metres (earth CRSs only: `origin` set)."""
+        lon, lat, h = self.origin
+        centre = geodetic_to_ecef(np.array([lon]), np.array([lat]), np.array([h]))[0]
+        return centre + self.to_target(points) @ enu_frame(lon, lat)
+
+    def from_ecef(self, ecef: np.ndarray) -> np.ndarray:
+        """(N, 3) WGS84 ECEF metres -> (N, 3) world (earth CRSs only)."""
+        lon, lat, h = self.origin
+        centre = geodetic_to_ecef(np.array([lon]), np.array([lat]), np.array([h]))[0]
+        return self.from_target((np.asarray(ecef, dtype=np.float64).reshape(-1, 3) - centre) @ enu_frame(lon, lat).T)
+
     def to_crs(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) world -> (N, 3) in `output_crs`: longitude, latitude (degrees), height (m) for geographic
-        and geocentric CRSs, the CRS's own coordinates otherwise."""
-        t = self.to_target(points)
+        and geocentric CRSs, the CRS's own coordinates (by PROJ from the ENU plane) otherwise."""
         if self.origin is None:
-            return t
-        lon, lat, h = self.origin
-        ecef = geodetic_to_ecef(np.array([lon]), np.array([lat]), np.array([h]))[0] + t @ enu_frame(lon, lat)
+            return self.to_target(points)
+        ecef = self.to_ecef(points)
+        if self._projects:
+            return transform_points(ecef, WGS84_ECEF, self.crs)
         return ecef_to_geodetic(ecef)
 
     def to_dict(self) -> dict:
@@ -180,9 +278,11 @@ def georeference(markers: dict[int, Marker], crs: str) -> tuple[Georeference | N
         return None, f"{len(use)} triangulated marker(s) with enabled references (3 needed)"
     pos = np.array([m.position for m in use])
     ref = np.array([m.reference for m in use], dtype=np.float64)
-    origin = None
-    if kind in ("geographic", "geocentric"):
-        ecef = geodetic_to_ecef(ref[:, 0], ref[:, 1], ref[:, 2]) if kind == "geographic" else ref
+    origin, how = None, ""
+    if kind != "local":  # earth CRSs: fitted in an ENU plane of WGS84 ECEF metres
+        ecef, how = _references_to_ecef(ref, crs, kind)
+        if ecef is None:
+            return None, how
         lon, lat, h = ecef_to_geodetic(ecef.mean(axis=0)[None])[0]
         origin = (float(lon), float(lat), float(h))
         centre = geodetic_to_ecef(np.array([lon]), np.array([lat]), np.array([h]))[0]
@@ -198,7 +298,22 @@ def georeference(markers: dict[int, Marker], crs: str) -> tuple[Georeference | N
     dropped = [m.label for m, k in zip(use, keep) if not k]
     unit = "m" if origin is not None or crs_unit_factor(crs) == 1.0 else "CRS units"
     note = f"; outliers dropped: {', '.join(dropped)}" if dropped else ""
-    return geo, f"{int(keep.sum())} marker references (similarity, RMS {geo.rms:.3g} {unit}{note})"
+    return geo, f"{int(keep.sum())} marker references (similarity, RMS {geo.rms:.3g} {unit}{how}{note})"
+
+
+def _references_to_ecef(ref: np.ndarray, crs: str, kind: str) -> tuple[np.ndarray | None, str]:
+    """Marker references (K, 3) in an earth CRS -> (WGS84 ECEF metres (K, 3), a note for the summary), or
+    (None, why not). Through PROJ; a geographic or geocentric WKT PROJ cannot read is taken as WGS84 (and
+    the note says so); a projected one it cannot read cannot be converted."""
+    if parse_crs(crs) is None:
+        if kind == "projected":
+            return None, "the chunk's projected CRS cannot be read by PROJ (incomplete WKT?): references not converted"
+        note = "; CRS not readable by PROJ: taken as WGS84"
+        return (geodetic_to_ecef(ref[:, 0], ref[:, 1], ref[:, 2]) if kind == "geographic" else ref), note
+    try:
+        return transform_points(ref, crs, WGS84_ECEF), f"; {crs_name(crs) or kind} to WGS84 by PROJ"
+    except ValueError as exc:
+        return None, f"marker references not converted to WGS84: {exc}"
 
 
 def geocentric_frame_georeference(crs: str, centroid: np.ndarray) -> tuple[Georeference, str]:

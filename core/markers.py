@@ -175,19 +175,6 @@ def scale_from_bars(bars: list[ScaleBar], markers: dict[int, Marker], camera_cen
     return value, f"{len(estimates)} scale bar(s) ({names}), median", warnings
 
 
-# WGS84, for marker references in a geographic CRS (longitude, latitude in degrees, height in metres).
-_WGS84_A = 6378137.0
-_WGS84_E2 = 6.69437999014e-3
-
-
-def geodetic_to_ecef(lon_deg: np.ndarray, lat_deg: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """WGS84 longitude, latitude (degrees), ellipsoidal height (m), each (N,) -> (N, 3) ECEF metres."""
-    lon, lat = np.radians(lon_deg), np.radians(lat_deg)
-    n = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * np.sin(lat) ** 2)
-    return np.column_stack([(n + h) * np.cos(lat) * np.cos(lon), (n + h) * np.cos(lat) * np.sin(lon),
-                            (n * (1.0 - _WGS84_E2) + h) * np.sin(lat)])
-
-
 def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, float]:
     """Least-squares dst ~ s R src + t (Umeyama 1991). src, dst (K, 3), K >= 3 not collinear ->
     (s, R (3, 3), t (3,), RMS residual in dst units)."""

@@ -12,10 +12,14 @@ from core.georef import Georeference, crs_kind, crs_name, ecef_to_geodetic, enu_
 from core.io.metashape import read_metashape_xml
 from tests.test_markers import TARGETS, _cameras, _document, _ecef_to_geodetic, _with_references
 
+# EPSG:32755 as Metashape writes it (WKT1, with the projection's parameters)
 UTM = ('PROJCS["WGS 84 / UTM zone 55S",GEOGCS["WGS 84",DATUM["WGS_1984",SPHEROID["WGS 84",6378137,298.257223563,'
-       'AUTHORITY["EPSG","7030"]],AUTHORITY["EPSG","6326"]],UNIT["degree",0.0174532925199433,'
-       'AUTHORITY["EPSG","9122"]],AUTHORITY["EPSG","4326"]],PROJECTION["Transverse_Mercator"],'
-       'UNIT["metre",1,AUTHORITY["EPSG","9001"]],AUTHORITY["EPSG","32755"]]')
+       'AUTHORITY["EPSG","7030"]],AUTHORITY["EPSG","6326"]],PRIMEM["Greenwich",0,AUTHORITY["EPSG","8901"]],'
+       'UNIT["degree",0.0174532925199433,AUTHORITY["EPSG","9122"]],AUTHORITY["EPSG","4326"]],'
+       'PROJECTION["Transverse_Mercator"],PARAMETER["latitude_of_origin",0],PARAMETER["central_meridian",147],'
+       'PARAMETER["scale_factor",0.9996],PARAMETER["false_easting",500000],PARAMETER["false_northing",10000000],'
+       'UNIT["metre",1,AUTHORITY["EPSG","9001"]],AXIS["Easting",EAST],AXIS["Northing",NORTH],'
+       'AUTHORITY["EPSG","32755"]]')
 WGS84 = 'GEOGCS["WGS 84",DATUM["World Geodetic System 1984",SPHEROID["WGS 84",6378137,298.257223563]],' \
         'AUTHORITY["EPSG","4326"]]'
 ROT = Rotation.from_rotvec([0.05, -0.08, 0.9]).as_matrix()  # mostly a turn about the vertical
@@ -44,15 +48,26 @@ def test_crs_kind_and_name_read_wkt1_wkt2_and_compound():
 
 
 def test_projected_references_give_the_similarity_and_the_vertical(tmp_path):
+    """Projected references are converted (PROJ) to ground metres, not fitted in grid coordinates: a UTM grid
+    metre is k ground metres (k, the point scale factor: 0.99981 here, 132 km from the central meridian)."""
+    from pyproj import Proj
+
     refs = 0.25 * TARGETS @ ROT.T + [368200.0, 8131500.0, -4.0]
     cs = read_metashape_xml(_document(tmp_path, _cameras(), extra=_with_references(refs, UTM)))
     geo = cs.georeference
-    assert geo.kind == "projected" and geo.output_crs == "EPSG:32755" and geo.origin is None
-    assert geo.scale == pytest.approx(0.25, rel=1e-9) and cs.metres_per_unit == pytest.approx(0.25, rel=1e-9)
-    np.testing.assert_allclose(geo.to_crs(TARGETS), refs, atol=1e-6)
+    assert geo.kind == "projected" and geo.output_crs == "EPSG:32755" and geo.origin is not None
+    lon, lat = Proj("EPSG:32755")(368200.0, 8131500.0, inverse=True)
+    k = Proj("EPSG:32755").get_factors(lon, lat).meridional_scale
+    assert k == pytest.approx(0.99981, abs=1e-5)
+    assert geo.scale == pytest.approx(0.25 / k, rel=1e-5) and cs.metres_per_unit == pytest.approx(0.25 / k, rel=1e-5)
+    np.testing.assert_allclose(geo.origin[:2], [lon, lat], atol=1e-4)
+    # these references are a similarity of grid coordinates, so in ground metres (grid / k horizontally,
+    # heights as they are) they are not quite one: 1 - k of 0.5 m leaves ~10 micrometres
+    np.testing.assert_allclose(geo.to_crs(TARGETS), refs, atol=5e-5)
     assert set(geo.residuals) == {f"target {j}" for j in range(1, 6)}
-    assert all(r < 1e-6 and used for r, used in geo.residuals.values())
-    np.testing.assert_allclose(cs.up, ROT.T @ [0, 0, 1], atol=1e-9)  # the CRS's vertical, in the world frame
+    assert all(r < 5e-5 and used for r, used in geo.residuals.values())
+    # the CRS's vertical in the world frame (to 1e-4 rad: the grid's anisotropy above tilts the fit by 1.4e-5)
+    np.testing.assert_allclose(cs.up, ROT.T @ [0, 0, 1], atol=1e-4)
     back = Georeference.from_dict(geo.to_dict())
     np.testing.assert_array_equal(back.matrix, geo.matrix)
     assert back.residuals == geo.residuals and back.output_crs == "EPSG:32755"
@@ -66,7 +81,7 @@ def test_a_wrong_reference_is_dropped_and_reported(tmp_path):
     assert geo.residuals["target 3"][1] is False and geo.residuals["target 3"][0] == pytest.approx(1.58, rel=0.02)
     assert all(used and r < 0.01 for k, (r, used) in geo.residuals.items() if k != "target 3")
     assert "outliers dropped: target 3" in cs.georeference_summary and geo.rms < 0.01
-    assert geo.scale == pytest.approx(0.25, rel=1e-3)
+    assert geo.scale == pytest.approx(0.25, rel=1e-3)  # 0.25 / k, k = 0.99981
 
 
 @pytest.mark.parametrize("kind", ["geographic", "geocentric"])
@@ -89,7 +104,7 @@ def test_geographic_and_geocentric_references_go_through_an_enu_plane(tmp_path, 
 
 
 def test_ecef_to_geodetic_inverts_the_forward_formula():
-    from core.markers import geodetic_to_ecef
+    from core.georef import geodetic_to_ecef
 
     lon, lat, h = np.array([145.8, -3.0, 0.0]), np.array([-16.9, 51.5, 89.0]), np.array([-30.0, 120.0, 5.0])
     got = ecef_to_geodetic(geodetic_to_ecef(lon, lat, h))
@@ -123,7 +138,7 @@ def test_cameras_info_reports_the_georeference_and_each_residual(tmp_path, capsy
 def test_a_chunk_transformed_to_geocentric_coordinates_is_georeferenced_without_markers(tmp_path):
     from core.cameras import Camera
     from core.georef import enu_frame
-    from core.markers import geodetic_to_ecef
+    from core.georef import geodetic_to_ecef
 
     lon, lat, h = 145.8, -16.9, -5.0
     centre = geodetic_to_ecef(np.array([lon]), np.array([lat]), np.array([h]))[0]

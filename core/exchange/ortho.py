@@ -58,18 +58,37 @@ def grid_for(meshes: list[Mesh], up: np.ndarray, res: float) -> OrthoGrid:
                      float(lo[0]), float(hi[1]), float(res), max(w, 1), max(h, 1))
 
 
+@dataclass
+class DownCast:
+    """What vertical rays found below a set of ground points: `rgb` (N, 3) uint8, `face_ids` (N,) int64 (-1:
+    off the mesh), `points` (N, 3) world hit points (nan off the mesh)."""
+
+    rgb: np.ndarray
+    face_ids: np.ndarray
+    points: np.ndarray
+
+
 def orthomosaic(mesh: Mesh, grid: OrthoGrid, cameras=None, image_loader=None, vocabulary=None) -> np.ndarray:
     """(H, W, 3) uint8. mesh in the grid's frame; cameras: Camera objects in that frame with
     image_loader(camera) -> (h, w, 3) uint8 array or None."""
+    cast = cast_down(mesh, grid.centres(), grid.frame[2], cameras, image_loader, vocabulary)
+    return cast.rgb.reshape(grid.height, grid.width, 3)
+
+
+def cast_down(mesh: Mesh, ground: np.ndarray, up: np.ndarray, cameras=None, image_loader=None,
+              vocabulary=None) -> DownCast:
+    """Cast a ray down (along -up (3,)) through each of `ground` (N, 3) world points onto the mesh and colour
+    the hits (module docstring): the pixels of an orthographic map whatever its pixel grid."""
     from core.raycast import RayCaster
     from core.vocabulary import Vocabulary
 
-    f = grid.frame
-    ground = grid.centres()
-    top = float((mesh.vertices @ f[2]).max()) + 1.0
-    origins = ground + top * f[2]
+    up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    ground = np.asarray(ground, dtype=np.float64).reshape(-1, 3)
+    f = up_frame(up)
+    top = float((mesh.vertices @ up).max() - (ground @ up).min()) + 1.0
+    origins = ground + top * up
     caster = RayCaster(mesh)
-    hits = caster.cast(origins, np.broadcast_to(-f[2], origins.shape))
+    hits = caster.cast(origins, np.broadcast_to(-up, origins.shape))
     fid = hits.face_ids
     hit = fid >= 0
     out = np.zeros((len(ground), 3), np.uint8)
@@ -106,4 +125,6 @@ def orthomosaic(mesh: Mesh, grid: OrthoGrid, cameras=None, image_loader=None, vo
                 y = np.clip(np.floor(px[:, 1] * img.shape[0] / cam.height).astype(int), 0, img.shape[0] - 1)
                 out[idx_hit[sel]] = img[y, x]
                 todo[sel] = False
-    return out.reshape(grid.height, grid.width, 3)
+    points = np.full((len(ground), 3), np.nan)
+    points[hit] = hits.points[hit]
+    return DownCast(out, np.where(hit, fid, -1).astype(np.int64), points)

@@ -45,7 +45,7 @@ import numpy as np
 
 from core.cameras import Camera, CameraSet, Distortion, Intrinsics, RollingShutter
 from core.errors import InputError
-from core.georef import crs_kind, crs_linear_unit, geocentric_frame_georeference, georeference
+from core.georef import crs_kind, crs_linear_unit, ellipsoid_up, geocentric_frame_georeference, georeference
 from core.markers import Marker, MarkerProjection, ScaleBar, scale_from_bars, triangulate_markers
 from core.io.camjson import assign_sensors, sensor_description
 from core.io.xmlsafe import parse_user_xml
@@ -59,8 +59,6 @@ SUPPORTED_SENSOR_TYPES = tuple(SENSOR_PROJECTIONS)
 _TYPE_OF_PROJECTION = {"perspective": "frame", "equidistant": "fisheye", "equisolid": "equisolid_fisheye"}
 # CRS kinds whose frame is the earth's (core.georef.crs_kind): the chunk transform maps to geocentric metres
 _EARTH_CRS_KINDS = ("projected", "geographic", "geocentric")
-_WGS84_A = 6378137.0
-_WGS84_B = 6356752.314245179
 # Relative spread of singular values tolerated in a rotation / similarity block (text rounding).
 _SIMILARITY_TOL = 1e-4
 
@@ -351,10 +349,7 @@ def _up_vector(reference: ET.Element | None, geocentric_centroid: np.ndarray | N
     if not crs:
         return None
     if kind in _EARTH_CRS_KINDS and geocentric_centroid is not None and np.linalg.norm(geocentric_centroid) > 1e6:
-        x, y, z = geocentric_centroid
-        # Gradient of the ellipsoid equation: its normal for points near the surface (heights << 6000 km).
-        n = np.array([x / _WGS84_A**2, y / _WGS84_A**2, z / _WGS84_B**2])
-        return n / np.linalg.norm(n)
+        return ellipsoid_up(geocentric_centroid)
     return np.array([0.0, 0.0, 1.0])
 
 

@@ -69,7 +69,8 @@ def test_projected_markers_give_easting_northing_and_mixed_exports_stay_local(cl
     frame = up_frame(ROT.T @ [0, 0, 1.0])
     world = np.array(RING) @ frame[:2] + (np.array([1.0, 0.75, 0.1]) @ frame[2]) * frame[2]
     want = (0.25 * world @ ROT.T + [368200.0, 8131500.0, -4.0])[:, :2]
-    np.testing.assert_allclose(got, want, atol=1e-6)
+    # fitted in ground metres (PROJ), these grid-similar references leave ~10 micrometres (tests/test_georef.py)
+    np.testing.assert_allclose(got, want, atol=1e-4)
     # a survey without references: alone it is site-local; exported with the UTM one (same site), both stay local
     site = client.get(f"{API}/surveys/{sid}", headers=ar).json()["site_id"]
     plain, meta2 = _survey_with(client, aw, session_factory, tmp_path, "plain", site=site)
@@ -81,4 +82,5 @@ def test_projected_markers_give_easting_northing_and_mixed_exports_stay_local(cl
     both = _export(client, ar, {"site_id": site})["features"]
     assert {f["properties"]["survey_id"] for f in both} == {sid, plain}
     local = [f for f in both if f["properties"]["survey_id"] == sid][0]
-    assert local["geometry"]["coordinates"][0][1] == pytest.approx([0.5, 0.0], abs=1e-9)  # 2 units x 0.25 m
+    # 2 units x 0.25 grid metres / k (UTM's point scale factor there, 0.999819): ground metres
+    assert local["geometry"]["coordinates"][0][1] == pytest.approx([0.5 / 0.999819, 0.0], abs=1e-6)
