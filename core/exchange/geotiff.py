@@ -60,7 +60,8 @@ def utm_zone_epsg(lon: float, lat: float) -> str:
 def map_frame(up: np.ndarray, georeference: Georeference | None = None,
               metres_per_unit: float | None = None) -> MapFrame:
     """The frame of the maps (module docstring). up (3,): the survey's up (used without a georeference);
-    metres_per_unit: the survey's scale (None: unknown, the local frame is then in mesh units)."""
+    metres_per_unit: the survey's scale (None: unknown, the local frame is then in mesh units, and so is
+    the resolution given to `render_maps`)."""
     geo = georeference
     if geo is None:
         f = up_frame(np.asarray(up, dtype=np.float64))
@@ -69,7 +70,8 @@ def map_frame(up: np.ndarray, georeference: Georeference | None = None,
         what = (f"local frame: reeflift ground plane of the survey (x = {_vec(f[0])}, y = {_vec(f[1])}, up = "
                 f"{_vec(f[2])} in the mesh frame, origin at the mesh origin), "
                 + (f"metres (metres_per_unit {s:.9g})" if metres_per_unit is not None else "mesh units (scale unknown)"))
-        return MapFrame(None, what, unit, unit, s, f[2], lambda p: (np.asarray(p).reshape(-1, 3) @ f.T) * s,
+        # map units are metres (scale known) or mesh units: a map unit is the unit `res_m` is read in
+        return MapFrame(None, what, unit, unit, 1.0, f[2], lambda p: (np.asarray(p).reshape(-1, 3) @ f.T) * s,
                         lambda m: (np.asarray(m).reshape(-1, 3) / s) @ f)
     if geo.origin is None:  # a local CRS: its own grid coordinates
         unit = crs_linear_unit(geo.crs)
