@@ -12,7 +12,7 @@ import numpy as np
 
 from core.change.registration import apply, transform_mesh
 from core.exchange import taglab as tl
-from core.exchange.ortho import grid_for, orthomosaic
+from core.exchange.ortho import cast_down, grid_for
 from core.lifting.measure import estimate_up
 from core.lifting.outline import colony_outline
 from core.mesh import Mesh
@@ -129,6 +129,33 @@ def taglab_frame(surveys: list, pair_transforms: list[np.ndarray] | None, res: f
     return transforms, up, meshes, grid_for(meshes, up, res)
 
 
+def taglab_geotiffs(cast, grid, metres_per_unit: float, name: str) -> tuple[bytes, bytes]:
+    """(ortho GeoTIFF, DEM GeoTIFF) bytes of a TagLab map on its OrthoGrid: a local frame in metres (the grid's
+    ground plane, survey 0's frame), heights in metres along up; no CRS (the maps of several surveys share
+    survey 0's frame, which is not a CRS), said in the files' metadata."""
+    import tempfile
+
+    from core.exchange.geotiff import MapFrame, MapGrid, write_geotiff
+
+    s = float(metres_per_unit)
+    f = grid.frame
+    frame = MapFrame(None, f"local frame of the TagLab project (ground plane of survey 0: x = {f[0].tolist()}, "
+                     f"y = {f[1].tolist()}, up = {f[2].tolist()} in its mesh frame), metres", "m", "m", 1.0, f[2],
+                     lambda p: (np.asarray(p).reshape(-1, 3) @ f.T) * s, lambda m: (np.asarray(m).reshape(-1, 3) / s) @ f)
+    mgrid = MapGrid(grid.u0 * s, grid.v0 * s, grid.res * s, grid.width, grid.height)
+    dem = np.full(len(cast.face_ids), np.nan, np.float32)
+    hit = cast.face_ids >= 0
+    dem[hit] = (cast.points[hit] @ f[2]) * s
+    out = []
+    with tempfile.TemporaryDirectory(prefix="reeflift-taglab-") as tmp:
+        for kind, data, nodata in (("ortho", cast.rgb.reshape(grid.height, grid.width, 3), None),
+                                   ("dem", dem.reshape(grid.height, grid.width), float("nan"))):
+            path = Path(tmp) / f"{kind}.tif"
+            write_geotiff(path, data, mgrid, frame, f"{kind} of TagLab map {name}", nodata=nodata)
+            out.append(path.read_bytes())
+    return out[0], out[1]
+
+
 def taglab_export(path: str | Path, surveys: list, colonies: list[list], dates: list[str], names: list[str],
                   pair_transforms: list[np.ndarray] | None = None, pair_transitions: list[list[dict]] | None = None,
                   res: float = 0.005, metres_per_unit: float = 1.0, images: bool = True) -> dict:
@@ -157,11 +184,11 @@ def taglab_export(path: str | Path, surveys: list, colonies: list[list], dates: 
         blobs.append(parts)
         class_names.append({tl.region_colony(r): r["class name"] for r in regions})
         cams = [_camera_in(c, transforms[k]) for c in s.cameras.values()] if images else None
-        rgb = orthomosaic(mesh, grid, cams, _image_loader(s) if images else None, vocab)
-        png = f"ortho_{map_ids[k]}.png"
-        pngs[png] = tl.png_bytes(rgb)
-        image_blocks.append(tl.image_block(map_ids[k], names[k], dates[k], png, grid.width, grid.height, mm_per_px,
-                                           regions))
+        cast = cast_down(mesh, grid.centres(), grid.frame[2], cams, _image_loader(s) if images else None, vocab)
+        ortho, dem = f"ortho_{map_ids[k]}.tif", f"dem_{map_ids[k]}.tif"
+        pngs[ortho], pngs[dem] = taglab_geotiffs(cast, grid, metres_per_unit, f"{names[k]} ({dates[k]})")
+        image_blocks.append(tl.image_block(map_ids[k], names[k], dates[k], ortho, grid.width, grid.height, mm_per_px,
+                                           regions, dem))
     corr, n_rows = {}, 0
     for k, trans in enumerate(pair_transitions or []):
         keep = []

@@ -5,7 +5,8 @@ Format (TagLab source/Project.py, Image.py, Blob.py, Label.py, Correspondences.p
 - top level: only Project's keys (an unknown key makes TagLab's Project(**data) fail);
 - `labels`: {class name: {id, name, fill [r,g,b], border, visible, description}};
 - `images`: one map per survey: id, name, acquisition_date "YYYY-MM-DD", map_px_to_mm_factor (mm per
-  pixel, a string), width, height, channels [{filename, type "RGB"}], georef_filename "", annotations
+  pixel, a string), width, height, channels [{filename, type "RGB"}, {filename, type "DEM"}] (the ortho and
+  DEM GeoTIFFs, core/exchange/export.py `taglab_geotiffs`), georef_filename "", annotations
   {"regions": [...], "points": []};
 - region (TagLab's Blob: one connected region; a colony whose outline has several parts is several regions
   tied by data.reeflift_colony_id, "instance name" and note, `region_colony`): bbox [top, left, width, height]
@@ -207,10 +208,13 @@ def labels_block(vocabulary) -> dict:
 
 
 def image_block(map_id: str, name: str, date: str, png_name: str, width: int, height: int, mm_per_px: float,
-                regions: list[dict]) -> dict:
+                regions: list[dict], dem_name: str | None = None) -> dict:
+    """A map: channel 0 the RGB image `png_name` (a PNG or GeoTIFF), then the DEM GeoTIFF `dem_name` when given
+    (TagLab's 2.5D surface area reads band 1 of a channel of type "DEM")."""
+    channels = [{"filename": png_name, "type": "RGB"}] + ([{"filename": dem_name, "type": "DEM"}] if dem_name else [])
     return {"rect": [0.0, 0.0, float(width), float(height)], "map_px_to_mm_factor": f"{mm_per_px:.6g}",
             "width": int(width), "height": int(height), "annotations": {"regions": regions, "points": []},
-            "layers": [], "channels": [{"filename": png_name, "type": "RGB"}], "id": map_id, "name": name,
+            "layers": [], "channels": channels, "id": map_id, "name": name,
             "acquisition_date": date, "georef_filename": "", "metadata": {}}
 
 

@@ -2,6 +2,7 @@
 
     reeflift export taglab RUN [RUN ...] --out project.zip [--changes DIR/changes.json] [--date YYYY-MM-DD ...]
     reeflift export ply RUN --out mesh.ply [--changes DIR/changes.json]
+    reeflift export geotiff RUN --out DIR [--res-mm 5] [--metres-per-unit S] [--no-images]
 
 RUN is an output folder of `reeflift run`; several runs (oldest first) need the changes.json that
 `reeflift compare` wrote for them (registrations, transitions, track ids).
@@ -106,8 +107,35 @@ def cmd_ply(args) -> int:
     return 0
 
 
+def cmd_geotiff(args) -> int:
+    from core.errors import InputError
+    from core.exchange.geotiff import survey_maps, write_survey_geotiffs
+
+    try:
+        runs, loaded, _ = _load(args)
+    except (InputError, ValueError, KeyError) as exc:
+        return _fail(str(exc))
+    if len(runs) != 1:
+        return _fail("give one run: its survey's maps are written")
+    if args.res_mm <= 0 or (args.metres_per_unit is not None and args.metres_per_unit <= 0):
+        return _fail("--res-mm and --metres-per-unit must be positive")
+    survey, colonies = loaded[0]
+    mpu = args.metres_per_unit if args.metres_per_unit is not None else survey.metres_per_unit
+    georeferenced = getattr(survey.cameras, "georeference", None) is not None
+    if mpu is None and not georeferenced:
+        return _fail("the survey's scale is unknown (metres_per_unit): give --metres-per-unit S, so that "
+                     "--res-mm means millimetres")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    maps = survey_maps(survey, colonies, args.res_mm / 1000.0, mpu, images=not args.no_images)
+    paths = write_survey_geotiffs(out, maps, extra_tags={"REEFLIFT_RUN": Path(args.runs[0]).resolve()})
+    print(f"{out}: ortho.tif, dem.tif, colonies.tif, {maps.grid.width}x{maps.grid.height} px at {args.res_mm:g} mm; "
+          f"{maps.frame.description}")
+    return 0 if all(p.exists() for p in paths.values()) else 1
+
+
 def register(subparsers) -> None:
-    group = subparsers.add_parser("export", help="colonies as a TagLab project or a mesh PLY with per-face ids",
+    group = subparsers.add_parser("export", help="colonies as a TagLab project, a mesh PLY with per-face ids, GeoTIFFs",
                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = group.add_subparsers(dest="export_command", metavar="FORMAT", required=True)
     t = sub.add_parser("taglab", help="TagLab project zip: orthographic PNG per survey, regions, correspondences")
@@ -125,3 +153,11 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--changes", help="changes.json of `reeflift compare` (for track ids)")
     p.set_defaults(func=cmd_ply)
+    g = sub.add_parser("geotiff", help="orthomosaic, DEM and colony-id GeoTIFFs (the survey's CRS, else a local frame)")
+    g.add_argument("runs", nargs=1, metavar="RUN")
+    g.add_argument("--out", required=True, help="folder to write ortho.tif, dem.tif, colonies.tif into")
+    g.add_argument("--res-mm", type=float, default=5.0, help="ground size of a pixel, millimetres (default 5)")
+    g.add_argument("--metres-per-unit", type=float, default=None,
+                   help="metres per mesh unit (default: the survey's own scale)")
+    g.add_argument("--no-images", action="store_true", help="label-coloured ortho instead of survey colours")
+    g.set_defaults(func=cmd_geotiff, changes=None)

@@ -179,6 +179,14 @@ def colony_facets_obj(colony_id: ColonyId, session: SessionDep, store: StoreDep,
 
 
 # -------------------------------------------------------------------------------------------- TagLab
+def require_scale(surveys: list[Survey], why: str) -> None:
+    """409 naming the surveys whose scale (metres_per_unit) is unknown."""
+    no_scale = [s.id for s in surveys if s.metres_per_unit is None]
+    if no_scale:
+        raise HTTPException(409, detail=f"survey(s) {no_scale} have no scale (metres_per_unit unknown): {why}; "
+                                        "set it with PATCH /surveys/{id} {\"metres_per_unit\": S}")
+
+
 @dataclass
 class _Map:
     survey: Survey
@@ -250,7 +258,8 @@ def _register(survey_a, survey_b, cols_a, cols_b, transitions: list[dict], scale
 
 
 def _readme(maps: list[_Map], mm_per_px: float, summary: dict, notes: list[str]) -> bytes:
-    lines = ["reeflift TagLab export", "", "Open project.json in TagLab (File > Open Project); the PNGs are its maps.",
+    lines = ["reeflift TagLab export", "", "Open project.json in TagLab (File > Open Project); ortho_mapN.tif are its maps "
+             "and dem_mapN.tif their DEMs (GeoTIFFs in a local frame, metres: no CRS).",
              f"Pixel size: {mm_per_px:.6g} mm (map_px_to_mm_factor), from each survey's metres_per_unit.",
              "Regions: the colonies of each survey's current result. A TagLab region is one connected outline, so a",
              "colony seen from above in several parts is one region per part, of its class: the largest part has",
@@ -274,10 +283,7 @@ def _taglab(session: Session, store: LocalFileStore, maps: list[_Map], mm_per_px
     from core.exchange.export import taglab_export, taglab_frame
 
     notes = list(notes or [])
-    no_scale = [m.survey.id for m in maps if m.survey.metres_per_unit is None]
-    if no_scale:
-        raise HTTPException(409, detail=f"survey(s) {no_scale} have no scale (metres_per_unit unknown): TagLab needs "
-                                        "map_px_to_mm_factor; set it with PATCH /surveys/{id} {\"metres_per_unit\": S}")
+    require_scale([m.survey for m in maps], "TagLab needs map_px_to_mm_factor")
     for m in maps:
         n_box = sum(r.face_ids is None for r in m.rows)
         if n_box:
