@@ -117,3 +117,44 @@ def test_projected_crs_maps_carry_the_crs_and_a_north_up_transform(tmp_path):
     with rasterio.open(paths["dem"]) as ds:
         assert ds.crs.to_epsg() == 32617 and "ellipsoidal" in ds.tags()["REEFLIFT_HEIGHT_UNIT"]
         assert np.nanmax(ds.read(1)) == pytest.approx(h + 0.5 * 0.3, abs=0.01)
+
+
+def test_cli_writes_the_three_maps_and_taglab_points_at_geotiffs(tmp_path):
+    """`reeflift export geotiff` on a run of the `tiny` survey (its true colonies as the run's colonies), and the
+    TagLab project's channels: the ortho and DEM GeoTIFFs, on its map's pixel grid."""
+    import json
+    import zipfile
+
+    from core.exchange.export import taglab_export
+    from core.exchange.taglab import read_taglab_project
+    from core.lifting.colony import colonies_to_json
+    from core.survey import load_survey
+    from core.synth import generate_survey
+    from reeflift.cli import main
+    from tests.test_exchange import _true_colonies
+
+    generate_survey("tiny", 0, tmp_path / "reef", progress=False)
+    survey = load_survey(tmp_path / "reef")
+    cols = _true_colonies(survey)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "colonies.json").write_text(json.dumps({"survey": str(tmp_path / "reef"), "colonies": colonies_to_json(cols)}))
+    assert main(["export", "geotiff", str(run), "--out", str(tmp_path / "maps"), "--res-mm", "20", "--no-images",
+                 "--metres-per-unit", "1"]) == 0
+    with rasterio.open(tmp_path / "maps" / "colonies.tif") as ds:
+        assert ds.crs is None and ds.transform.a == pytest.approx(0.02) and "local frame" in ds.tags()["REEFLIFT_FRAME"]
+        found = set(np.unique(ds.read(1))) - {-1}
+        assert len(found) >= 0.8 * len(cols) and found <= {c.id for c in cols}
+    for name in ("ortho.tif", "dem.tif"):
+        with rasterio.open(tmp_path / "maps" / name) as ds:
+            assert ds.transform.a == pytest.approx(0.02)
+    taglab_export(tmp_path / "p.zip", [survey], [cols], ["2025-01-01"], ["reef"], res=0.02, images=False)
+    project = read_taglab_project(tmp_path / "p.zip")
+    image = json.loads(zipfile.ZipFile(tmp_path / "p.zip").read("project.json"))["images"][0]
+    assert [c["type"] for c in image["channels"]] == ["RGB", "DEM"]
+    assert [c["filename"] for c in image["channels"]] == ["ortho_map1.tif", "dem_map1.tif"]
+    with zipfile.ZipFile(tmp_path / "p.zip") as z, rasterio.MemoryFile(z.read("dem_map1.tif")) as mem, mem.open() as ds:
+        assert (ds.width, ds.height) == (image["width"], image["height"]) and ds.dtypes[0] == "float32"
+        assert ds.transform.a == pytest.approx(0.02)  # the map's mm_per_px, in metres
+    assert project["maps"]
+    assert main(["export", "geotiff", str(run), "--out", str(tmp_path / "m2"), "--res-mm", "0"]) == 2
