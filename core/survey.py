@@ -98,7 +98,7 @@ def load_truth(root: Path) -> Truth | None:
 
 def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_path: str | Path | None = None,
                 labels_path: str | Path | None = None, geometry: bool = True,
-                metres_per_unit: float | None = None, chunk: str | None = None) -> Survey:
+                metres_per_unit: float | None = None, chunk: str | None = None, frame: int | None = None) -> Survey:
     """Load a survey folder. Images are matched to cameras by file stem == camera label, or for a
     Metashape project by the file name of the camera's photo (core/names.py).
 
@@ -107,7 +107,7 @@ def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_p
     metres_per_unit: the survey's scale (overrides the camera file's `CameraSet.metres_per_unit`).
     cameras_path may be a Metashape project (.psx with its .files/ folder, or .psz; without cameras_path
     the folder's one project is used when it has no other camera file); `chunk` picks its chunk by label
-    (default: the active one). Without a mesh file (mesh_path, or mesh.ply|obj|off in the folder) the
+    (default: the active one) and `frame` its frame (the id; a multi-frame chunk needs it). Without a mesh file (mesh_path, or mesh.ply|obj|off in the folder) the
     project's own mesh is read, in the cameras' world frame.
 
     geometry=False reads only the image half (vocabulary, annotations, split, images/): no mesh, cameras
@@ -127,14 +127,14 @@ def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_p
         cameras_path = Path(cameras_path) if cameras_path else _find_cameras(root)
         if cameras_path.name == "cameras.txt":
             cameras_path = cameras_path.parent
-        cameras = load_cameras(cameras_path, chunk=chunk)
+        cameras = load_cameras(cameras_path, chunk=chunk, frame=frame)
         if labels_path is None:
             for cand in ("labels.npy", "labels.txt", "labels.csv"):
                 if (root / cand).exists():
                     labels_path = root / cand
         mesh = _load_survey_mesh(root, mesh_path, cameras_path, cameras, labels_path, vocab)
-    elif chunk is not None:
-        raise InputError(root, "chunk", "a chunk is only chosen with the survey's geometry (cameras and mesh)")
+    elif chunk is not None or frame is not None:
+        raise InputError(root, "chunk", "a chunk or frame is only chosen with the survey's geometry (cameras and mesh)")
     annotations = read_coco(root / "annotations.json") if (root / "annotations.json").exists() else None
     split = {}
     if (root / "split.json").exists():
@@ -214,7 +214,7 @@ def _load_survey_mesh(root: Path, mesh_path, cameras_path: Path, cameras: Camera
 
     with tempfile.TemporaryDirectory(prefix="reeflift-project-mesh-") as tmp:
         extracted = Path(tmp) / "mesh.ply"
-        extract_project_mesh(cameras_path, extracted, cameras.chunk_label)
+        extract_project_mesh(cameras_path, extracted, cameras.chunk_label, frame=getattr(cameras, "frame_id", None))
         return load_mesh(extracted, labels=labels_path, vocabulary=vocab)
 
 

@@ -20,7 +20,8 @@ from services.api.surveys import gc_blobs
 from services.api.uploading import UploadedPart
 from services.store import validation as v
 from services.store.files import LocalFileStore, TempBlob
-from services.store.projects import extract_project_mesh, project_kind, refuse_psx, validate_project_cameras
+from services.store.projects import (extract_project_mesh, project_frame, project_kind, refuse_psx,
+                                     validate_project_cameras)
 from services.store.models import Detection, DetectionLift, Survey, SurveyFile
 
 router = APIRouter(tags=["uploads"])
@@ -97,19 +98,23 @@ def _image_names(session: Session, survey_id: int) -> list[str]:
                 {"file": "mesh: PLY (face property `label`), OBJ, OFF, or a Metashape project archive (.psz: "
                          "its chunk's mesh, extracted in the cameras' frame)",
                  "labels": "optional per-face labels sidecar (.txt, .csv or .npy), one per face"}, ["file"],
-                texts={"chunk": "a .psz's chunk label (default: its active chunk)"}))
+                texts={"chunk": "a .psz's chunk label (default: its active chunk)",
+                       "frame": "a .psz's frame id (needed for a multi-frame chunk)"}))
 def put_mesh(survey: WritableSurvey, form: UploadForm, session: SessionDep, store: StoreDep,
              settings: SettingsDep) -> UploadOut:
     mesh = form.one("file")
     labels = form.one("labels", required=False)
     chunk = None
     if project_kind(mesh.filename):  # a Metashape archive: its chunk's mesh is what is stored
-        mesh, chunk = _project_mesh(mesh, form.fields.get("chunk") or None, store, settings)
+        frame = project_frame(form.fields, mesh.filename)
+        mesh, chunk = _project_mesh(mesh, form.fields.get("chunk") or None, store, settings, frame)
         form.files["file"] = [mesh]  # removed with the form's other temporary files unless it is stored
     meta, warnings = v.validate_mesh(mesh.temp.path, mesh.filename, labels.temp.path if labels else None,
                                      labels.filename if labels else None)
     if chunk is not None:
         meta["chunk"] = chunk
+        if frame is not None:
+            meta["frame"] = frame
     for kind in ("truth_face_colony", "truth_face_labels"):
         t = _latest(session, survey.id, kind)
         if t is not None and t.meta.get("length") != meta["n_faces"]:
@@ -122,14 +127,15 @@ def put_mesh(survey: WritableSurvey, form: UploadForm, session: SessionDep, stor
     return _out(survey, objs, replaced, warnings)
 
 
-def _project_mesh(part: UploadedPart, chunk: str | None, store: LocalFileStore, settings) -> tuple[UploadedPart, str]:
+def _project_mesh(part: UploadedPart, chunk: str | None, store: LocalFileStore, settings,
+                  frame: int | None = None) -> tuple[UploadedPart, str]:
     """(the mesh of a .psz's chunk, extracted in the world frame into a new temporary file that replaces the
     upload; the chunk's label)."""
     refuse_psx(part.filename)
     scratch = store.new_temp_dir()
     try:
         label = extract_project_mesh(part.temp.path, part.filename, chunk, scratch / "mesh.ply",
-                                     settings.max_upload_bytes)
+                                     settings.max_upload_bytes, frame)
         temp = store.new_temp("mesh.ply")
         with open(scratch / "mesh.ply", "rb") as fh:
             for block in v.iter_chunks(fh):
@@ -145,7 +151,8 @@ def _project_mesh(part: UploadedPart, chunk: str | None, store: LocalFileStore, 
 @router.put("/surveys/{survey_id}/cameras", response_model=UploadOut, summary="Upload the cameras",
             responses=_ERRORS, openapi_extra=multipart_body(
                 {"file": "Metashape XML or project archive (.psz), a zip/tar of a COLMAP model, or reeflift "
-                         "camera JSON"}, ["file"], texts={"chunk": "a .psz's chunk label (default: its active chunk)"}))
+                         "camera JSON"}, ["file"], texts={"chunk": "a .psz's chunk label (default: its active chunk)",
+                                         "frame": "a .psz's frame id (needed for a multi-frame chunk)"}))
 def put_cameras(survey: WritableSurvey, form: UploadForm, session: SessionDep, store: StoreDep,
                 settings: SettingsDep) -> UploadOut:
     part = form.one("file")
@@ -153,9 +160,11 @@ def put_cameras(survey: WritableSurvey, form: UploadForm, session: SessionDep, s
     if project_kind(part.filename):
         refuse_psx(part.filename)
         meta, warnings = validate_project_cameras(part.temp.path, part.filename, _image_names(session, survey.id),
-                                                  chunk, settings.max_upload_bytes)
-    elif chunk is not None:
-        raise v.UploadError(part.filename, "chunk", "a chunk can only be chosen in a Metashape project (.psz)")
+                                                  chunk, settings.max_upload_bytes,
+                                                  project_frame(form.fields, part.filename))
+    elif chunk is not None or form.fields.get("frame"):
+        raise v.UploadError(part.filename, "chunk" if chunk is not None else "frame",
+                            "a chunk or frame can only be chosen in a Metashape project (.psz)")
     else:
         meta, warnings = v.validate_cameras(part.temp.path, part.filename, _image_names(session, survey.id))
     scale_note = _take_camera_scale(survey, meta, part.filename)  # not stored: the scale may change later

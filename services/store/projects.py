@@ -39,28 +39,45 @@ def _upload_error(exc: Exception, name: str, element: str) -> UploadError:
     return err
 
 
+def project_frame(fields: dict, name: str) -> int | None:
+    """The optional `frame` form field (a multi-frame chunk's frame id) of an upload of `name`."""
+    text = (fields.get("frame") or "").strip()
+    if not text:
+        return None
+    if project_kind(name) != "psz":
+        raise UploadError(name, "frame", "a frame can only be chosen in a Metashape project (.psz)")
+    try:
+        return int(text)
+    except ValueError:
+        raise UploadError(name, "frame", f"expected a frame id (an integer), found {text!r}") from None
+
+
 def validate_project_cameras(path: Path, name: str, image_names: list[str], chunk: str | None,
-                             max_upload_bytes: int) -> tuple[dict, list[str]]:
-    """The chunk's cameras (`chunk` label, default the active one) -> (meta, warnings) as for a camera file,
-    plus `chunk` (its label) and `photos` (camera label -> photo base name, for matching images)."""
+                             max_upload_bytes: int, frame: int | None = None) -> tuple[dict, list[str]]:
+    """The chunk's cameras (`chunk` label, default the active one; `frame`: its frame id, needed for a
+    multi-frame chunk) -> (meta, warnings) as for a camera file, plus `chunk` (its label), `frame` and
+    `photos` (camera label -> photo base name, for matching images)."""
     from core.io.metashape_project import read_metashape_project
     from core.names import image_name_keys
 
     try:
-        cams = read_metashape_project(path, chunk, expansion_cap(path, max_upload_bytes))
+        cams = read_metashape_project(path, chunk, expansion_cap(path, max_upload_bytes), frame)
     except Exception as exc:
         raise _upload_error(exc, name, "cameras") from exc
     photos = {label: image_name_keys(p)[1] for label, p in cams.photos.items()}
     meta, warnings = _camera_meta(cams, name, image_names, photos)
     meta["chunk"], meta["photos"] = cams.chunk_label, photos
+    if frame is not None:
+        meta["frame"] = frame
     return meta, warnings
 
 
-def extract_project_mesh(path: Path, name: str, chunk: str | None, dest: Path, max_upload_bytes: int) -> str:
+def extract_project_mesh(path: Path, name: str, chunk: str | None, dest: Path, max_upload_bytes: int,
+                         frame: int | None = None) -> str:
     """Write the chunk's mesh (world frame, core/io/metashape_project.py) to `dest` (.ply); -> the chunk label."""
     from core.io.metashape_project import extract_project_mesh as extract
 
     try:
-        return extract(path, dest, chunk, expansion_cap(path, max_upload_bytes)).chunk_label
+        return extract(path, dest, chunk, expansion_cap(path, max_upload_bytes), frame).chunk_label
     except Exception as exc:
         raise _upload_error(exc, name, "mesh") from exc

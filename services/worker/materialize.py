@@ -131,8 +131,9 @@ def load_materialized(m: Materialized):
         raise InputError("survey", "mesh", "the survey has no mesh")
     if m.cameras is None:
         raise InputError("survey", "cameras", "the survey has no cameras")
-    chunk = (m.files["cameras"].meta or {}).get("chunk") if m.cameras.suffix.lower() == ".psz" else None
-    return load_survey(m.root, mesh_path=m.mesh, cameras_path=m.cameras, labels_path=m.labels, chunk=chunk)
+    meta = (m.files["cameras"].meta or {}) if m.cameras.suffix.lower() == ".psz" else {}
+    return load_survey(m.root, mesh_path=m.mesh, cameras_path=m.cameras, labels_path=m.labels, chunk=meta.get("chunk"),
+                       frame=meta.get("frame"))
 
 
 def remove_scratch(root: Path) -> None:
