@@ -114,20 +114,22 @@ class Client:
 
     # -- uploads ------------------------------------------------------------------------------------
     def upload_mesh(self, survey_id: int, mesh: str | Path, labels: str | Path | None = None,
-                    chunk: str | None = None) -> dict:
-        """A mesh file, or a Metashape .psz whose chunk (`chunk`, default the active one) has a mesh."""
+                    chunk: str | None = None, frame: int | None = None) -> dict:
+        """A mesh file, or a Metashape .psz whose chunk (`chunk`, default the active one; `frame`: its frame
+        id, for a multi-frame chunk) has a mesh."""
         return self._files("PUT", f"/surveys/{survey_id}/mesh", {"file": Path(mesh),
                                                                   "labels": Path(labels) if labels else None},
-                           data={"chunk": chunk} if chunk else None)
+                           data=_project_fields(chunk, frame))
 
-    def upload_cameras(self, survey_id: int, path: str | Path, chunk: str | None = None) -> dict:
+    def upload_cameras(self, survey_id: int, path: str | Path, chunk: str | None = None,
+                       frame: int | None = None) -> dict:
         """A camera file (Metashape XML or .psz, camera JSON, or a zip/tar of a COLMAP model), or a COLMAP
         model folder (cameras + images, .txt or .bin, in it or in sparse/0), sent as a tar archive.
-        `chunk`: the chunk label of a .psz (default: its active chunk)."""
+        `chunk`: the chunk label of a .psz (default: its active chunk), `frame` its frame id."""
         path = Path(path)
         if not path.is_dir():
             return self._files("PUT", f"/surveys/{survey_id}/cameras", {"file": path},
-                               data={"chunk": chunk} if chunk else None)
+                               data=_project_fields(chunk, frame))
         files = colmap_model_files(path)
         with tempfile.TemporaryDirectory() as tmp:
             arc = Path(tmp) / f"{path.resolve().name or 'colmap'}.tar"
@@ -173,7 +175,8 @@ class Client:
         return self._files("PUT", f"/surveys/{survey_id}/truth", {k: v for k, v in fields.items() if v.exists()})
 
     def upload_survey(self, survey_id: int, folder: str | Path, detections: dict[str, str | Path] | None = None,
-                      truth: bool = True, log: Callable[[str], None] | None = None, chunk: str | None = None) -> None:
+                      truth: bool = True, log: Callable[[str], None] | None = None, chunk: str | None = None,
+                      frame: int | None = None) -> None:
         """Upload a survey folder (the layout `reeflift synth` writes) file by file. Without a mesh or camera
         file the folder's one Metashape archive (.psz) gives them; `chunk`: its chunk (default: the active one)."""
         folder = Path(folder)
@@ -183,15 +186,17 @@ class Client:
         missing = " or ".join(w for w, f in (("mesh (mesh.ply|obj|off)", mesh),
                                              ("cameras (cameras.xml|json|txt)", cams)) if f is None)
         project = folder_project(folder, missing) if missing else None
-        if chunk is not None and project is None:
+        if (chunk is not None or frame is not None) and project is None:
             raise ValueError(f"{folder}: a chunk is chosen in a Metashape project (.psz), and the folder's mesh "
                              "and cameras are other files")
         mesh, cams = mesh or project, cams or project
         labels = next((folder / n for n in ("labels.npy", "labels.txt", "labels.csv") if (folder / n).exists()), None)
         say(f"mesh {mesh.name}")
-        self.upload_mesh(survey_id, mesh, labels, chunk=chunk if mesh == project else None)
+        self.upload_mesh(survey_id, mesh, labels, chunk=chunk if mesh == project else None,
+                         frame=frame if mesh == project else None)
         say(f"cameras {cams.name}")
-        self.upload_cameras(survey_id, cams, chunk=chunk if cams == project else None)
+        self.upload_cameras(survey_id, cams, chunk=chunk if cams == project else None,
+                            frame=frame if cams == project else None)
         say("images")
         self.upload_images(survey_id, folder / "images")
         if (folder / "annotations.json").exists():
@@ -307,3 +312,9 @@ def progress_bar(job: dict, width: int = 30) -> str:
     f = float(job.get("progress") or 0.0)
     n = int(round(f * width))
     return f"[{'#' * n}{'.' * (width - n)}] {100 * f:5.1f}% {job['state']:<9} {job.get('stage') or ''}"
+
+
+def _project_fields(chunk: str | None, frame: int | None) -> dict | None:
+    """The form fields choosing a .psz's chunk and frame (None: the defaults)."""
+    fields = {**({"chunk": chunk} if chunk else {}), **({"frame": str(frame)} if frame is not None else {})}
+    return fields or None

@@ -341,9 +341,12 @@ def read_taglab_project(path: str | Path) -> dict:
             _bad(src, f"{where}.channels", "empty: TagLab displays channel 0")
         picture = None
         if files:
+            for k, ch in enumerate(img["channels"]):  # TagLab opens every channel (a missing one: a file dialog)
+                if ch.get("filename") not in files:
+                    _bad(src, f"{where}.channels[{k}].filename", f"{ch.get('filename')} not in the zip")
+                if ch.get("type") not in ("RGB", "DEM"):
+                    _bad(src, f"{where}.channels[{k}].type", f"{ch.get('type')!r}: TagLab knows RGB and DEM")
             fn = img["channels"][0]["filename"]
-            if fn not in files:
-                _bad(src, f"{where}.channels[0].filename", f"{fn} not in the zip")
             picture = cv2.imdecode(np.frombuffer(files[fn], np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
             if picture.shape[1] != img["width"] or picture.shape[0] != img["height"]:
                 _bad(src, f"{where}.width/height", f"{img['width']}x{img['height']} but the image is "

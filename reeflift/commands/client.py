@@ -129,15 +129,15 @@ def _upload(c, a):
     done = []
     if a.survey_dir:
         try:
-            c.upload_survey(sid, a.survey_dir, chunk=a.chunk, log=lambda s: print(f"uploading {s}"))
+            c.upload_survey(sid, a.survey_dir, chunk=a.chunk, frame=a.frame, log=lambda s: print(f"uploading {s}"))
         except (FileNotFoundError, ValueError) as exc:
             print(f"reeflift client: {exc}", file=sys.stderr)
             return 2
     if a.mesh:
-        done.append(("mesh", c.upload_mesh(sid, a.mesh, a.labels, chunk=a.chunk)))
+        done.append(("mesh", c.upload_mesh(sid, a.mesh, a.labels, chunk=a.chunk, frame=a.frame)))
     if a.cameras:
         try:
-            done.append(("cameras", c.upload_cameras(sid, a.cameras, chunk=a.chunk)))
+            done.append(("cameras", c.upload_cameras(sid, a.cameras, chunk=a.chunk, frame=a.frame)))
         except FileNotFoundError as exc:
             print(f"reeflift client: {exc}", file=sys.stderr)
             return 2
@@ -315,6 +315,7 @@ def register(subparsers) -> None:
                                      "model, or a COLMAP model folder (sent as an archive)")
     q.add_argument("--chunk", metavar="LABEL", help="chunk of a .psz given as --cameras or --mesh or found in "
                                                     "--survey-dir (default: its active chunk)")
+    q.add_argument("--frame", type=int, metavar="ID", help="frame of a multi-frame chunk of that .psz (its id)")
     q.add_argument("--images", help="a folder of images or one zip/tar archive")
     q.add_argument("--annotations")
     q.add_argument("--detections", action="append", metavar="NAME=FILE", help="a COCO results file (repeatable)")

@@ -30,3 +30,10 @@ def test_frames_of_an_uploaded_project(client, keys, new_survey, tmp_path):
     r = client.put(f"{API}/surveys/{sid}/cameras", files={"file": ("cameras.xml", export.read_bytes())},
                    data={"frame": "0"}, headers=aw)
     assert r.status_code == 422 and "frame" in r.text, r.text
+
+
+def test_the_client_sends_frame_zero():
+    from services.client import _project_fields
+
+    assert _project_fields("Chunk 1", 0) == {"chunk": "Chunk 1", "frame": "0"}  # frame 0 is a choice, not "none"
+    assert _project_fields(None, None) is None
