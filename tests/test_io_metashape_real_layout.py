@@ -193,3 +193,11 @@ def test_project_documents_with_a_dtd_are_refused(tmp_path, export):
     with pytest.raises(InputError) as exc:
         read_metashape_project(_psx(tmp_path, files))
     assert exc.value.source.endswith("reef.psx") and exc.value.element == "0/chunk.zip/doc.xml"
+
+
+def test_cameras_info_says_which_version_the_layout_followed(tmp_path, export, capsys):
+    path = _psx(tmp_path, _tree(tmp_path, export))
+    assert main(["cameras", "info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "metashape-project 1.7.0.11736 (from Info/LastSavedSoftwareVersion; project schema 1.2.0)" in out
+    assert "chunk:    'Chunk 1', frame 0" in out

@@ -262,7 +262,7 @@ def read_metashape_project(path: str | Path, chunk_label: str | None = None, max
     cs.format = "metashape-project"
     # The software's version where the project names it (what the layout followed), else the schema's.
     cs.format_version = software or schema
-    cs.version_source = (f"{from_prop} {software} (project schema {schema})" if software
+    cs.version_source = (f"from {from_prop}; project schema {schema}" if software
                          else f"project schema {schema}; saving software not named")
     return cs
 

@@ -64,7 +64,10 @@ def _labels(labels: list[str]) -> str:
 
 
 def format_summary(s: dict) -> str:
-    lines = [f"file:     {s['source']}", f"format:   {s['format']}" + (f" {s['version']}" if s["version"] else "")]
+    lines = [f"file:     {s['source']}", f"format:   {s['format']}" + (f" {s['version']}" if s["version"] else "")
+             + (f" ({s['version_source']})" if s.get("version_source") else "")]
+    if s.get("chunk") is not None:
+        lines.append(f"chunk:    {s['chunk']!r}" + (f", frame {s['frame']}" if s.get("frame") is not None else ""))
     lines.append(f"sensors:  {len(s['sensors'])}")
     for sen in s["sensors"]:
         head = f"  [{sen['id']}] {sen['label']} ({sen['type']}), {sen['cameras']} camera(s)"
