@@ -45,9 +45,10 @@ import numpy as np
 
 from core.cameras import Camera, CameraSet, Distortion, Intrinsics, RollingShutter
 from core.errors import InputError
-from core.georef import crs_kind, crs_linear_unit, geocentric_frame_georeference, georeference
+from core.georef import crs_kind, crs_linear_unit, ellipsoid_up, geocentric_frame_georeference, georeference
 from core.markers import Marker, MarkerProjection, ScaleBar, scale_from_bars, triangulate_markers
 from core.io.camjson import assign_sensors, sensor_description
+from core.io.xmlsafe import parse_user_xml
 
 # Sensor / calibration type -> Intrinsics.projection (core/cameras.py). `fisheye` is the name before 2.3
 # of what 2.3 calls `equidistant_fisheye`. Spherical, cylindrical and RPC sensors are refused by name.
@@ -58,8 +59,6 @@ SUPPORTED_SENSOR_TYPES = tuple(SENSOR_PROJECTIONS)
 _TYPE_OF_PROJECTION = {"perspective": "frame", "equidistant": "fisheye", "equisolid": "equisolid_fisheye"}
 # CRS kinds whose frame is the earth's (core.georef.crs_kind): the chunk transform maps to geocentric metres
 _EARTH_CRS_KINDS = ("projected", "geographic", "geocentric")
-_WGS84_A = 6378137.0
-_WGS84_B = 6356752.314245179
 # Relative spread of singular values tolerated in a rotation / similarity block (text rounding).
 _SIMILARITY_TOL = 1e-4
 
@@ -350,10 +349,7 @@ def _up_vector(reference: ET.Element | None, geocentric_centroid: np.ndarray | N
     if not crs:
         return None
     if kind in _EARTH_CRS_KINDS and geocentric_centroid is not None and np.linalg.norm(geocentric_centroid) > 1e6:
-        x, y, z = geocentric_centroid
-        # Gradient of the ellipsoid equation: its normal for points near the surface (heights << 6000 km).
-        n = np.array([x / _WGS84_A**2, y / _WGS84_A**2, z / _WGS84_B**2])
-        return n / np.linalg.norm(n)
+        return ellipsoid_up(geocentric_centroid)
     return np.array([0.0, 0.0, 1.0])
 
 
@@ -450,12 +446,7 @@ def _scale_bars(chunk: ET.Element, source) -> list[ScaleBar]:
 # -- reader ----------------------------------------------------------------------------------------------
 def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
     """Metashape XML text -> CameraSet (pure; `read_metashape_xml` adds the file handling)."""
-    try:
-        root = ET.fromstring(text)
-    except ET.ParseError as exc:
-        raise InputError(source, "xml", f"not well-formed XML (truncated?): {exc}") from None
-    except (LookupError, ValueError) as exc:  # e.g. an unknown encoding in the XML declaration
-        raise InputError(source, "xml", f"cannot decode XML: {exc}") from None
+    root = parse_user_xml(text, source, "xml")
     if root.tag != "document":
         raise InputError(source, root.tag, "not a Metashape camera file (root element must be <document>)")
     version = _version(root.get("version"), source)
