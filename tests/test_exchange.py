@@ -10,7 +10,8 @@ from shapely.geometry import MultiPolygon, Polygon
 
 from core.change.registration import apply
 from core.evaluation.truth3d import truth_colonies
-from core.exchange.export import face_ids_of, taglab_export, write_mesh_ply
+from core.exchange.export import taglab_export, write_mesh_ply
+from core.exchange.facets import face_ids_of
 from core.exchange.ortho import OrthoGrid
 from core.exchange import taglab as tl
 from core.exchange.taglab import area_cm2, read_taglab_project, region_from_polygon

@@ -12,7 +12,9 @@ import numpy as np
 
 from core.change.registration import apply, transform_mesh
 from core.exchange import taglab as tl
-from core.exchange.ortho import cast_down, grid_for
+from core.exchange.facets import face_ids_of
+from core.exchange.geotiff import MapFrame, MapGrid, write_geotiff
+from core.exchange.ortho import cast_down, grid_for, image_loader
 from core.lifting.measure import estimate_up
 from core.lifting.outline import colony_outline
 from core.mesh import Mesh
@@ -71,37 +73,6 @@ def _camera_in(cam, transform: np.ndarray):
     return replace(cam, pose=pose, rolling_shutter=rs)
 
 
-def _image_loader(survey):
-    import cv2
-
-    paths = {im.camera_label: im.path for im in survey.images.values() if im.path is not None}
-    cache: dict[str, np.ndarray | None] = {}
-
-    def load(cam):
-        if cam.label not in cache:
-            p = paths.get(cam.label)
-            img = cv2.imread(str(p), cv2.IMREAD_COLOR) if p is not None else None
-            cache.clear()  # one image in memory at a time: callers go camera by camera
-            cache[cam.label] = None if img is None else img[:, :, ::-1]
-        return cache[cam.label]
-
-    return load
-
-
-def face_ids_of(n_faces: int, colonies, track_of: dict[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(F,) colony id and (F,) track id per facet (-1 none); a facet claimed by two colonies goes to the
-    higher-scoring one (the colonies' order after sorting by score)."""
-    colony = np.full(n_faces, -1, np.int64)
-    track = np.full(n_faces, -1, np.int64)
-    for c in sorted(colonies, key=lambda c: c.score):  # best last, so it wins
-        if c.face_ids is None:
-            continue
-        colony[c.face_ids] = c.id
-        if track_of is not None and c.id in track_of:
-            track[c.face_ids] = track_of[c.id]
-    return colony, track
-
-
 def write_mesh_ply(path: str | Path, mesh: Mesh, colonies, track_of: dict[int, int] | None = None,
                    comments: list[str] | None = None) -> None:
     """The survey's mesh with per-face properties label, colony_id and track_id (-1 none); `comments`: more
@@ -135,7 +106,6 @@ def taglab_geotiffs(cast, grid, metres_per_unit: float, name: str) -> tuple[byte
     survey 0's frame, which is not a CRS), said in the files' metadata."""
     import tempfile
 
-    from core.exchange.geotiff import MapFrame, MapGrid, write_geotiff
 
     s = float(metres_per_unit)
     f = grid.frame
@@ -184,7 +154,7 @@ def taglab_export(path: str | Path, surveys: list, colonies: list[list], dates: 
         blobs.append(parts)
         class_names.append({tl.region_colony(r): r["class name"] for r in regions})
         cams = [_camera_in(c, transforms[k]) for c in s.cameras.values()] if images else None
-        cast = cast_down(mesh, grid.centres(), grid.frame[2], cams, _image_loader(s) if images else None, vocab)
+        cast = cast_down(mesh, grid.centres(), grid.frame[2], cams, image_loader(s) if images else None, vocab)
         ortho, dem = f"ortho_{map_ids[k]}.tif", f"dem_{map_ids[k]}.tif"
         pngs[ortho], pngs[dem] = taglab_geotiffs(cast, grid, metres_per_unit, f"{names[k]} ({dates[k]})")
         image_blocks.append(tl.image_block(map_ids[k], names[k], dates[k], ortho, grid.width, grid.height, mm_per_px,

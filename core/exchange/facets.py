@@ -42,3 +42,17 @@ def write_facets_obj(path: str | Path, mesh: Mesh, face_ids: np.ndarray, comment
         fh.writelines(f"v {x!r} {y!r} {z!r}\n" for x, y, z in verts.tolist())
         fh.writelines(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces.tolist())
     return len(faces)
+
+
+def face_ids_of(n_faces: int, colonies, track_of: dict[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(F,) colony id and (F,) track id per facet (-1 none); a facet claimed by two colonies goes to the
+    higher-scoring one (the colonies' order after sorting by score)."""
+    colony = np.full(n_faces, -1, np.int64)
+    track = np.full(n_faces, -1, np.int64)
+    for c in sorted(colonies, key=lambda c: c.score):  # best last, so it wins
+        if c.face_ids is None:
+            continue
+        colony[c.face_ids] = c.id
+        if track_of is not None and c.id in track_of:
+            track[c.face_ids] = track_of[c.id]
+    return colony, track

@@ -26,8 +26,8 @@ import rasterio
 from rasterio.crs import CRS as RasterCRS
 from rasterio.transform import Affine
 
-from core.exchange.export import face_ids_of
-from core.exchange.ortho import cast_down
+from core.exchange.facets import face_ids_of
+from core.exchange.ortho import cast_down, image_loader
 from core.georef import WGS84_ECEF, Georeference, crs_linear_unit, horizontal_crs, parse_crs, transform_points
 from core.lifting.measure import up_frame
 from core.mesh import Mesh
@@ -215,7 +215,6 @@ def survey_maps(survey, colonies, res_m: float, metres_per_unit: float | None = 
     """The maps of a loaded survey (core.survey.Survey: mesh, cameras, images) and its colonies at `res_m`
     ground metres per pixel: in its georeference's frame when its cameras carry one, else the local frame
     at `metres_per_unit` (default the survey's). images=False colours the ortho by label (faster)."""
-    from core.exchange.export import _image_loader
     from core.lifting.measure import estimate_up
 
     cams = survey.cameras
@@ -224,7 +223,7 @@ def survey_maps(survey, colonies, res_m: float, metres_per_unit: float | None = 
     up = estimate_up(cams.values(), camera_set_up=getattr(cams, "up", None))
     frame = map_frame(up, geo, mpu)
     return render_maps(survey.mesh, colonies, frame, res_m, list(cams.values()) if images else None,
-                       _image_loader(survey) if images else None, survey.vocabulary)
+                       image_loader(survey) if images else None, survey.vocabulary)
 
 
 def map_pixels(survey, res_m: float, metres_per_unit: float | None = None) -> int:

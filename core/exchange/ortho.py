@@ -128,3 +128,21 @@ def cast_down(mesh: Mesh, ground: np.ndarray, up: np.ndarray, cameras=None, imag
     points = np.full((len(ground), 3), np.nan)
     points[hit] = hits.points[hit]
     return DownCast(out, np.where(hit, fid, -1).astype(np.int64), points)
+
+
+def image_loader(survey):
+    """camera -> its survey image as (H, W, 3) uint8 RGB, or None; one image held at a time."""
+    import cv2  # here, not at the top: maps without images never load OpenCV
+
+    paths = {im.camera_label: im.path for im in survey.images.values() if im.path is not None}
+    cache: dict[str, np.ndarray | None] = {}
+
+    def load(cam):
+        if cam.label not in cache:
+            p = paths.get(cam.label)
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR) if p is not None else None
+            cache.clear()  # one image in memory at a time: callers go camera by camera
+            cache[cam.label] = None if img is None else img[:, :, ::-1]
+        return cache[cam.label]
+
+    return load
