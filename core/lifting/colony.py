@@ -13,6 +13,8 @@ class Colony:
     box : (6,) float64 [xmin, ymin, zmin, xmax, ymax, zmax] world; face_ids : (K,) int64 facets of the
     colony, or None for box-only methods (base); detection_indices : (D,) int64 rows of the input
     Detections2D that support it; image_ids : (V,) int64 the views those detections come from.
+    review: None, or {"confidence": float in [0, 1], "doubts": [{"code", "text"}, ...]} from
+    `core.review.confidence.colony_confidence` (docs/review.md).
     """
 
     id: int
@@ -24,6 +26,7 @@ class Colony:
     detection_indices: np.ndarray
     image_ids: np.ndarray
     measurements: dict = field(default_factory=dict)
+    review: dict | None = None
 
     def __post_init__(self) -> None:
         self.box = np.asarray(self.box, dtype=np.float64).reshape(6)
@@ -56,6 +59,7 @@ def colonies_to_json(colonies: list[Colony]) -> list[dict]:
             "face_ids": None if c.face_ids is None else c.face_ids.tolist(),
             "detection_indices": c.detection_indices.tolist(), "image_ids": c.image_ids.tolist(),
             "measurements": _plain(c.measurements),
+            "review": None if c.review is None else _plain(c.review),
         }
         for c in colonies
     ]
@@ -68,6 +72,7 @@ def colonies_from_json(data: list[dict]) -> list[Colony]:
                face_ids=None if d.get("face_ids") is None else np.array(d["face_ids"], dtype=np.int64),
                detection_indices=np.array(d.get("detection_indices", []), dtype=np.int64),
                image_ids=np.array(d.get("image_ids", []), dtype=np.int64),
-               measurements=dict(d.get("measurements", {})))
+               measurements=dict(d.get("measurements", {})),
+               review=None if d.get("review") is None else dict(d["review"]))
         for d in data
     ]
