@@ -56,7 +56,8 @@ def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float
     measurement up direction. scope_image_ids: images the detector ran on (consensus's view test).
     refine1/refine2 raise `InputError` ("mesh labels") on a mesh without facet labels or when no facet
     carries a detected class; base and consensus run on any mesh (consensus claims facets by geometry for
-    classes no facet carries).
+    classes no facet carries). With `measure`, every colony with facets also gets `review` (confidence and
+    doubts, core/review/confidence.py).
     """
     from core.lifting.lift import lift_base, survey_cameras
     from core.lifting.measure import estimate_up, measure_colonies
@@ -134,5 +135,11 @@ def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float
         prog(0.9, "measure")
         measure_colonies(mesh, colonies, upv)
         add_outlines(mesh, colonies, upv)
+        from core.review.confidence import colony_confidence
+
+        # the review queue's order and reasons (docs/review.md); detection_indices are rows of `detections`
+        with_faces = [c for c in colonies if c.face_ids is not None and len(c.face_ids)]
+        for c, r in zip(with_faces, colony_confidence(mesh, with_faces, detections, cameras, caster)):
+            c.review = r
     prog(1.0, "done")
     return colonies
