@@ -1,7 +1,8 @@
 """How much review buys: a simulated expert corrects the automatic colonies of synthetic surveys.
 
-    .venv/bin/python bench/review.py run --preset small --seeds 3 4 [--root var/review] [--out OUT]
-    .venv/bin/python bench/review.py calibrate --preset small --seeds 0 1 2 [--root var/review]
+    .venv/bin/python bench/review.py run --preset small --seeds 3 4 [--root var/review] [--out OUT] [--no-reshape]
+    .venv/bin/python bench/review.py calibrate --preset small --seeds 0 1 2 [--root var/review] [--check]
+    .venv/bin/python bench/review.py timing --preset small --seeds 0 [--repeats 3]
 
 Surveys: `reeflift synth --preset P --seed S --no-images` and `reeflift synth detections --profile
 thesis-retinanet --seed S` under --root (cached: delete a folder to redo it); the automatic result is
@@ -17,6 +18,9 @@ the edits an expert would, with the core edit operations (core/review/ops.py):
 - a colony whose true colony has other fragments in the result (other colonies mostly of it): **merge**
   them, with the true class;
 - else a wrong class: **reclassify**; else **confirm**;
+- a colony (kept, merged, split or added) that misses its true colony at 3D IoU 0.5: **reshape** it to the
+  true colony's facets, as a reviewer picking facets in 3D would fix its outline (`--no-reshape`: issue 28's
+  list without this edit; the expert then confirms such colonies as they are);
 - then **add** each missed true colony (no colony is mostly of it) whose true box lies within the reviewed
   colony's surroundings (its box padded by its horizontal size: what its image crops show), from that
   colony's largest true box in the images (`lift_box`, the pipeline's lifting of one detection).
@@ -33,6 +37,8 @@ review_curves.png to --out.
 logistic regression of "matches a true colony of its class at 3D IoU >= 0.5" on the standardised evidence,
 and prints the fit, its reliability table and the ranking AUC; with --check, only the table of the current
 calibration (held-out seeds).
+
+`timing`: run_pipeline with and without the confidence hook, alternating, CPU and wall time.
 
 Tuning seeds: small 0, 1, 2 (the calibration, the expert's thresholds); 3 and 4 are held out.
 """
@@ -101,6 +107,7 @@ class Scene:
         self.up = estimate_up(s.cameras.values(), camera_set_up=getattr(s.cameras, "up", None))
         self.load_s = time.perf_counter() - t
         self.mesh = s.mesh
+        self._dominant: dict[bytes, tuple[int, float]] = {}
         cache = folder / "auto_consensus.json"
         if cache.exists():  # the automatic result is the pipeline's; its review is recomputed (calibration)
             data = json.loads(cache.read_text())
@@ -142,11 +149,19 @@ class Scene:
         return dict(zip(u.tolist(), n.tolist()))
 
     def dominant(self, c) -> tuple[int, float]:
-        ov = self.overlaps(c)
-        if not ov:
-            return -1, 0.0
-        t = max(ov, key=lambda k: (ov[k], -k))
-        return t, ov[t] / len(c.face_ids)
+        """(the true colony holding most of the colony's facets or -1, the share of its facets there);
+        cached by facet set (every step asks it of every colony)."""
+        key = c.face_ids.tobytes()
+        hit = self._dominant.get(key)
+        if hit is None:
+            ov = self.overlaps(c)
+            if not ov:
+                hit = (-1, 0.0)
+            else:
+                t = max(ov, key=lambda k: (ov[k], -k))
+                hit = (t, ov[t] / len(c.face_ids))
+            self._dominant[key] = hit
+        return hit
 
     def true_class(self, t: int) -> int:
         return int(self.true_cls[self.true_row[t]])
@@ -554,23 +569,50 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def cmd_timing(args) -> int:
+    """run_pipeline on one survey with and without the confidence hook, alternating (CPU and wall time)."""
+    import core.review.confidence as confidence
+
+    log = lambda s: print(s, file=sys.stderr, flush=True)
+    folder = prepare(Path(args.root), args.preset, args.seeds[0], log)
+    s = load_survey(folder)
+    dets = read_detections(folder / "dets.json", ImageTable.from_survey(s), s.vocabulary.ids)
+    run_pipeline(s, dets, "consensus")  # warm: ray caster, label components, adjacency
+    real = confidence.colony_confidence
+    times: dict[str, list] = {"with": [], "without": []}
+    for _ in range(args.repeats):
+        for mode in ("with", "without"):
+            confidence.colony_confidence = real if mode == "with" else (lambda *a, **k: [])
+            c0, w0 = time.process_time(), time.perf_counter()
+            run_pipeline(s, dets, "consensus")
+            times[mode].append((time.process_time() - c0, time.perf_counter() - w0))
+    confidence.colony_confidence = real
+    print(f"run_pipeline consensus, {args.preset} seed {args.seeds[0]}, {args.repeats} runs each (median):")
+    for mode, t in times.items():
+        a = np.array(t)
+        print(f"  {mode} confidence: CPU {np.median(a[:, 0]):.2f} s, wall {np.median(a[:, 1]):.2f} s")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("run", "calibrate"):
+    for name in ("run", "calibrate", "timing"):
         p = sub.add_parser(name)
         p.add_argument("--preset", default="small")
         p.add_argument("--seeds", type=int, nargs="+", default=[3, 4] if name == "run" else list(TUNING_SEEDS))
         p.add_argument("--root", default=str(ROOT / "var" / "review"))
         if name == "run":
             p.add_argument("--out", default=str(ROOT / "var" / "review" / "out"))
-            p.add_argument("--reshape", action="store_true",
-                           help="the expert also fixes outlines that miss their true colony at 3D IoU 0.5")
-        else:
+            p.add_argument("--no-reshape", dest="reshape", action="store_false",
+                           help="only issue 28's edit list: no outline fixes (reshape)")
+        elif name == "calibrate":
             p.add_argument("--check", action="store_true", help="the current calibration's table only")
             p.add_argument("--l2", type=float, default=1.0)
+        else:
+            p.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
-    return cmd_run(args) if args.cmd == "run" else cmd_calibrate(args)
+    return {"run": cmd_run, "calibrate": cmd_calibrate, "timing": cmd_timing}[args.cmd](args)
 
 
 if __name__ == "__main__":
