@@ -374,9 +374,25 @@ def _reviews_to(curve: list[dict], target: float) -> int | None:
     return None
 
 
+def facet_ceiling(scene: Scene) -> float:
+    """AP3D@0.5 of the true colonies as facet colonies (each true colony's facets of mesh.ply, box = their
+    aabb): the most any result built of mesh facets can reach. Below 100 where a true colony's reconstructed
+    facets span a box far from its true one (a colony mostly hidden under another's plates)."""
+    from core.lifting.colony import Colony
+    from core.lifting.refine import faces_aabb
+
+    cols = []
+    for k, t in enumerate(scene.true_ids.tolist()):
+        f = np.flatnonzero(scene.face_colony == t)
+        if f.size:
+            cols.append(Colony(id=k, class_id=int(scene.true_cls[k]), class_name="", score=1.0,
+                               box=faces_aabb(scene.mesh, f), face_ids=f, detection_indices=[], image_ids=[]))
+    return evaluate_truth3d(cols, scene.survey.truth, scene.class_ids, (0.5,))["ap3d"][0.5]["map"]
+
+
 def bench_seed(scene: Scene, seed: int, log, reshape: bool = False) -> dict:
     out = {"n_colonies": len(scene.auto), "n_true": int(len(scene.true_ids)), "pipeline_s": scene.pipeline_s,
-           "orders": {}}
+           "facet_ceiling_ap50": facet_ceiling(scene), "orders": {}}
     for name, perms in orders(scene, seed).items():
         t = time.perf_counter()
         runs = [simulate(scene, p, reshape) for p in perms]
@@ -405,7 +421,8 @@ def bench_seed(scene: Scene, seed: int, log, reshape: bool = False) -> dict:
 
 def print_seed(label: str, res: dict) -> None:
     n = res["n_colonies"]
-    print(f"\n## {label}: {n} automatic colonies, {res['n_true']} true; pipeline {res['pipeline_s']:.0f} s")
+    print(f"\n## {label}: {n} automatic colonies, {res['n_true']} true; pipeline {res['pipeline_s']:.0f} s; "
+          f"AP3D@0.5 of the true colonies' own facets (the ceiling): {res['facet_ceiling_ap50']:.1f}")
     head = "| order | " + " | ".join(f"{int(100 * s)} %" for s in CHECKPOINTS) + " | + sweep |"
     for key, title in (("ap50", "AP3D@0.5"), ("count_error", "count error %"), ("class_accuracy", "class accuracy %")):
         print(f"\n{title} after reviewing a share of the colonies\n")
