@@ -376,8 +376,9 @@ def _reviews_to(curve: list[dict], target: float) -> int | None:
 
 def facet_ceiling(scene: Scene) -> float:
     """AP3D@0.5 of the true colonies as facet colonies (each true colony's facets of mesh.ply, box = their
-    aabb): the most any result built of mesh facets can reach. Below 100 where a true colony's reconstructed
-    facets span a box far from its true one (a colony mostly hidden under another's plates)."""
+    aabb), all scored 1: what a review that gets every colony's facets exactly right ends at. Below 100 where
+    a true colony's facets in the mesh span a box far from its true aabb (3D IoU < 0.5). Not a ceiling for
+    a partial review: unreviewed colonies keep lower scores, which ranks such misses below the hits."""
     from core.lifting.colony import Colony
     from core.lifting.refine import faces_aabb
 
@@ -422,7 +423,7 @@ def bench_seed(scene: Scene, seed: int, log, reshape: bool = False) -> dict:
 def print_seed(label: str, res: dict) -> None:
     n = res["n_colonies"]
     print(f"\n## {label}: {n} automatic colonies, {res['n_true']} true; pipeline {res['pipeline_s']:.0f} s; "
-          f"AP3D@0.5 of the true colonies' own facets (the ceiling): {res['facet_ceiling_ap50']:.1f}")
+          f"AP3D@0.5 of the true colonies' own facets, all scored 1: {res['facet_ceiling_ap50']:.1f}")
     head = "| order | " + " | ".join(f"{int(100 * s)} %" for s in CHECKPOINTS) + " | + sweep |"
     for key, title in (("ap50", "AP3D@0.5"), ("count_error", "count error %"), ("class_accuracy", "class accuracy %")):
         print(f"\n{title} after reviewing a share of the colonies\n")
