@@ -111,6 +111,7 @@ def colony_evidence(mesh: Mesh, colonies: Sequence[Colony], detections: Detectio
     One projection and one visibility cast per image, for all the colonies it detected."""
     m = len(colonies)
     ev = np.zeros((m, len(FEATURES)), dtype=np.float64)
+    own_w = np.zeros(m)
     contacts = _contacts(mesh, colonies)
     owner = _owner_of_detection(colonies, len(detections))
     lift = 1e-4 * (caster.scale if caster is not None else 1.0)
@@ -121,7 +122,9 @@ def colony_evidence(mesh: Mesh, colonies: Sequence[Colony], detections: Detectio
         n_seen = int(c.measurements.get("n_seen_views", max(n_det, 1)))
         ev[k, 0] = min(1.0, n_det / max(n_seen, 1))
         ev[k, 1] = np.log1p(n_det)
-        ev[k, 2] = float(detections.scores[sup].mean()) if sup.size else float(c.score)
+        # sums over sorted values: the same bits for any order of the detections (run outputs are byte-stable)
+        ev[k, 2] = float(np.sort(detections.scores[sup]).mean()) if sup.size else float(c.score)
+        own_w[k] = float(np.sort(detections.scores[sup]).sum())
         ev[k, 8] = 1.0 if contacts[k] else 0.0
         has = c.face_ids is not None and len(c.face_ids) > 0
         s = _sample(np.asarray(c.face_ids), _SAMPLES) if has else None
@@ -130,20 +133,19 @@ def colony_evidence(mesh: Mesh, colonies: Sequence[Colony], detections: Detectio
     ratios: list[list] = [[] for _ in range(m)]
     ious: list[list] = [[] for _ in range(m)]
     cont: list[list] = [[] for _ in range(m)]
-    other_w = np.zeros(m)
-    own_w = np.zeros(m)
+    other_w: list[list] = [[] for _ in range(m)]
     supported = np.flatnonzero(owner >= 0)
     for iid in np.unique(detections.image_ids[supported]):
         rows = np.flatnonzero(detections.image_ids == iid)
         mine = rows[owner[rows] >= 0]
         cam = cameras.get(int(iid))
         ks = owner[mine]
-        np.add.at(own_w, ks, detections.scores[mine])
         # other-class boxes at the same place
         near = (iou_2d(detections.boxes[mine], detections.boxes[rows]) >= _CLASS_IOU) \
             & (owner[rows][None, :] != ks[:, None]) \
             & (detections.class_ids[rows][None, :] != detections.class_ids[mine][:, None])
-        np.add.at(other_w, ks, near.astype(np.float64) @ detections.scores[rows])
+        for r, k in zip(*np.nonzero(near)):
+            other_w[ks[r]].append(float(detections.scores[rows[k]]))
         if cam is None:
             continue
         todo = [(d, k) for d, k in zip(mine, ks) if samples[k] is not None]
@@ -177,11 +179,12 @@ def colony_evidence(mesh: Mesh, colonies: Sequence[Colony], detections: Detectio
             other = (owner[claimed] != k) & (detections.class_ids[claimed] == colonies[k].class_id)
             cont[k].append(float(inside[a:a + n][sel][:, other].any(axis=1).mean()) if other.any() else 0.0)
     for k in range(m):
-        ev[k, 3] = own_w[k] / (own_w[k] + other_w[k]) if own_w[k] + other_w[k] > 0 else 1.0
+        ow = float(np.sum(np.sort(other_w[k])))
+        ev[k, 3] = own_w[k] / (own_w[k] + ow) if own_w[k] + ow > 0 else 1.0
         ev[k, 4] = float(np.median(ratios[k])) if ratios[k] else 0.0
         ev[k, 5] = abs(ev[k, 4])
         ev[k, 6] = float(np.median(ious[k])) if ious[k] else 0.0
-        ev[k, 7] = float(np.mean(cont[k])) if cont[k] else 0.0
+        ev[k, 7] = float(np.mean(np.sort(cont[k]))) if cont[k] else 0.0
     return ev, contacts
 
 
