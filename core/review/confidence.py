@@ -24,9 +24,10 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from core.boxes import Detections2D, iou_2d, iou_3d
+from core.boxes import Detections2D, iou_2d
 from core.cameras import Camera
 from core.lifting.colony import Colony
+from core.lifting.merge import candidate_pairs
 from core.mesh import Mesh
 from core.raycast import RayCaster
 
@@ -94,11 +95,15 @@ def _contacts(mesh: Mesh, colonies: Sequence[Colony]) -> list[set]:
         out[i].add(j)
         out[j].add(i)
     boxes = np.array([c.box for c in colonies], dtype=np.float64)
-    ov = iou_3d(boxes, boxes) > 0
-    np.fill_diagonal(ov, False)
-    ov &= cls[:, None] == cls[None, :]
-    for i, j in zip(*np.nonzero(ov)):
-        out[int(i)].add(int(j))
+    i, j = candidate_pairs(boxes)  # x ranges overlap: a small share of the M^2 pairs on a survey
+    keep = cls[i] == cls[j]
+    i, j = i[keep], j[keep]
+    lo = np.maximum(boxes[i, :3], boxes[j, :3])
+    hi = np.minimum(boxes[i, 3:], boxes[j, 3:])
+    hit = np.all(hi > lo, axis=1)  # the boxes share volume
+    for a, b in zip(i[hit].tolist(), j[hit].tolist()):
+        out[a].add(b)
+        out[b].add(a)
     return out
 
 
