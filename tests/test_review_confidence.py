@@ -54,7 +54,9 @@ def test_pipeline_fills_review_and_json_keeps_it(scene):
     # the two touching class-1 mounds flag each other
     ones = [c for c in cols if c.class_id == 1]
     assert len(ones) == 2 and all("same_class_overlap" in _codes(c.review) for c in ones)
-    assert f"#{ones[1].id}" in next(d["text"] for d in ones[0].review["doubts"] if d["code"] == "same_class_overlap")
+    # a count, not the pipeline's colony ids (the store numbers colonies its own way)
+    assert next(d["text"] for d in ones[0].review["doubts"] if d["code"] == "same_class_overlap").startswith(
+        "touches or overlaps 1 ")
     # box-only colonies (base) get no review
     assert all(c.review is None for c in run_pipeline(survey, dets, "base"))
 

@@ -225,10 +225,10 @@ def doubts_from_evidence(row: np.ndarray, colony: Colony, contacts: set, colonie
         out.append({"code": "contested", "text": f"contested facets ({100 * e['contested']:.0f} % lie in boxes "
                                                  "of other colonies)"})
     if contacts:
-        ids = sorted(int(colonies[j].id) for j in contacts)
-        shown = ", ".join(f"#{i}" for i in ids[:5]) + (" ..." if len(ids) > 5 else "")
-        out.append({"code": "same_class_overlap", "text": f"touches or overlaps a {colony.class_name} "
-                                                          f"neighbour ({shown})"})
+        # a count, not ids: the pipeline's colony ids are not the ones the store gives them
+        n = len(contacts)
+        out.append({"code": "same_class_overlap", "text": f"touches or overlaps {n} {colony.class_name} "
+                                                          f"neighbour{'s' if n > 1 else ''}"})
     return out
 
 
