@@ -16,7 +16,7 @@ from services.api.requirements import missing_for, survey_contents
 from services.api.schemas import ChangeRegistration, InventoryStep, SiteChanges, SurveyInventory, TransitionOut
 from services.job_params import CompareParams
 from services.store.changes import latest_compare, transitions_of
-from services.store.current import RESULT_KINDS, current_jobs, mesh_newer_than
+from services.store.current import RESULT_KINDS, current_jobs, mesh_newer_than, reviewed_result
 from services.store.models import Colony, EvaluationReport, Job, Survey
 
 router = APIRouter(tags=["colonies"])
@@ -30,7 +30,7 @@ def facets_problem(session: Session, survey_id: int, job_id: int) -> str | None:
     """Why the colonies of result `job_id` cannot be compared (None: every colony has its facets)."""
     job = session.get(Job, job_id)
     method = (job.params or {}).get("method", "?") if job is not None else "?"
-    rows = session.execute(select(Colony.n_faces, func.count()).where(Colony.job_id == job_id,
+    rows = session.execute(select(Colony.n_faces, func.count()).where(*reviewed_result([job_id]),
                                                                       Colony.face_ids.is_(None))
                            .group_by(Colony.n_faces)).all()
     if not rows:

@@ -14,7 +14,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query
 from sqlalchemy import Select, false, func, select, tuple_
 
 from services.api.changes import inventory_steps
-from services.api.current import current_job_column, current_jobs, result_conditions
+from services.api.current import current_job_column, current_jobs, result_conditions, reviewed_result
 from services.api.deps import INT32_MAX, ColonyId, ReadKey, SessionDep, SiteId, load_colony, load_site, load_survey
 from services.api.schemas import (
     ClassChange,
@@ -262,7 +262,7 @@ def _class_totals(session, survey_ids: list[int], method: str | None, job_ids: d
         return {}
     q = (select(Colony.survey_id, Colony.class_name, func.count(), func.coalesce(func.sum(Colony.planar_area), 0.0),
                 func.coalesce(func.sum(Colony.surface_area), 0.0))
-         .where(Colony.survey_id.in_(survey_ids), Colony.job_id.in_(jobs)).group_by(Colony.survey_id, Colony.class_name))
+         .where(Colony.survey_id.in_(survey_ids), *reviewed_result(jobs)).group_by(Colony.survey_id, Colony.class_name))
     if method is not None:
         q = q.where(Colony.method == method)
     out: dict[int, dict[str, tuple[int, float, float]]] = defaultdict(dict)

@@ -11,7 +11,8 @@ from sqlalchemy.orm import Session
 from services.api.deps import DbDep, ReadKey, SessionDep, SurveyId, WriteKey, load_survey
 from services.api.schemas import CurrentResult, CurrentResultChoice
 from services.store.changes import recompute_tracks
-from services.store.current import RESULT_KINDS, current_job_column, current_jobs  # noqa: F401 (re-exported)
+from services.store.current import (RESULT_KINDS, current_job_column, current_jobs,  # noqa: F401 (re-exported)
+                                    reviewed_result)
 from services.store.models import Colony, Job, Survey
 
 router = APIRouter(tags=["surveys"])
@@ -26,18 +27,15 @@ def result_conditions(session: Session, scope: list[tuple[int, int | None]], job
     (sort key, id) index walk for a bitmap scan and a sort: 2-10x slower per page.)"""
     if job_id is not None:
         owner = session.scalar(select(Job.survey_id).where(Job.id == job_id))
-        return [Colony.job_id == job_id] if owner in {sid for sid, _ in scope} else [false()]
-    ids = sorted({j for _, j in scope if j is not None})
-    if not ids:
-        return [false()]
-    return [Colony.job_id == ids[0] if len(ids) == 1 else Colony.job_id.in_(ids)]
+        return reviewed_result([job_id]) if owner in {sid for sid, _ in scope} else [false()]
+    return reviewed_result(j for _, j in scope)
 
 
 def _current(session: Session, survey: Survey) -> CurrentResult:
     job_id = current_jobs(session, [survey.id])[survey.id]
     n = 0
     if job_id is not None:
-        n = int(session.scalar(select(func.count()).select_from(Colony).where(Colony.job_id == job_id)))
+        n = int(session.scalar(select(func.count()).select_from(Colony).where(*reviewed_result([job_id]))))
     return CurrentResult(survey_id=survey.id, job_id=job_id, chosen=survey.current_job_id is not None, n_colonies=n)
 
 

@@ -131,6 +131,9 @@ class CurrentResultChoice(_In):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"job_id": 7}]})
     job_id: int | None = Field(..., ge=1, le=2**31 - 1,
                                description="a succeeded pipeline job of the survey; null: its latest (the default)")
+    carry_edits: bool | None = Field(None, description="when the current result has reviewers' edits: true "
+                                     "re-applies them to the new result by facet overlap, false leaves them with the "
+                                     "old result; null (default) answers 409 with how many edits would be left behind")
 
 
 class CurrentResult(BaseModel):
@@ -278,6 +281,14 @@ class ColonyOut(_Out):
         "model", description='unit of the coordinates and lengths (areas: its square, volumes: its cube): "m" '
                              'when the survey\'s scale is known, "model" (mesh units) when not')
     metres_per_unit: float | None = Field(None, description="the survey's scale the figures were converted with")
+    origin: Literal["lifted", "edited", "added"] = Field(
+        "lifted", description="lifted by the pipeline; edited (a reviewer changed it, or merged/split it from "
+                              "`parent_ids`); added (a reviewer added a missed colony)")
+    version: int = Field(1, description="+1 on every change: send it back with an edit (optimistic concurrency)")
+    review_status: Literal["unreviewed", "confirmed", "edited"] = "unreviewed"
+    parent_ids: list[int] | None = Field(None, description="the colonies a merge or split made it from")
+    confidence: float | None = Field(None, description="how sure the lifting is of it, in [0, 1] (docs/review.md)")
+    doubts: list[dict[str, str]] | None = Field(None, description='why it may be wrong: [{"code", "text"}]')
 
 
 class ColonyPage(BaseModel):

@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, undefer
 from starlette.background import BackgroundTask
 
 from services.api.current import current_jobs
-from services.store.current import mesh_newer_than
+from services.store.current import mesh_newer_than, reviewed_result
 from services.api.deps import (ColonyId, ReadKey, SessionDep, SiteId, StoreDep, SurveyId, load_colony, load_site,
                                load_survey)
 from services.api.views import latest_file, load_stored_mesh
@@ -66,7 +66,7 @@ def _result_job(session: Session, survey: Survey) -> int:
 
 
 def _result_rows(session: Session, job_id: int) -> list[Colony]:
-    return list(session.scalars(select(Colony).options(undefer(Colony.face_ids)).where(Colony.job_id == job_id)
+    return list(session.scalars(select(Colony).options(undefer(Colony.face_ids)).where(*reviewed_result([job_id]))
                                 .order_by(Colony.id)))
 
 

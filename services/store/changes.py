@@ -14,7 +14,7 @@ from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session, load_only
 
 from core.change.tracks import assign_tracks
-from services.store.current import current_jobs
+from services.store.current import current_jobs, reviewed_result
 from services.store.models import Colony, ColonyTransition, Job, Site, Survey
 
 
@@ -96,10 +96,12 @@ def recompute_tracks(session: Session, site_id: int) -> dict:
             links.append([])
     ids = []
     for sid, job in chain:
-        ids.append(list(session.scalars(select(Colony.id).where(Colony.job_id == job))) if sid in compared else [])
+        ids.append(list(session.scalars(select(Colony.id).where(*reviewed_result([job])))) if sid in compared else [])
     tracks = assign_tracks(ids, links)
     jobs = [job for _, job in chain]
-    stale = [or_(Colony.job_id.is_(None), Colony.job_id.not_in(jobs))] if jobs else []
+    # colonies of other results, and those a reviewer's edit retired, are in no track
+    stale = [or_(Colony.job_id.is_(None), Colony.job_id.not_in(jobs), Colony.retired_by_edit_id.is_not(None))] \
+        if jobs else []
     session.execute(update(Colony).where(Colony.site_id == site_id, Colony.track_id.is_not(None), *stale)
                     .values(track_id=None))
     values = [{"id": cid, "track_id": tid} for m in tracks for cid, tid in m.items()]

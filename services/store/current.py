@@ -6,10 +6,21 @@ from __future__ import annotations
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from services.store.models import Job, Survey
+from services.store.models import Colony, Job, Survey
 
 # The job kinds that write colonies (the 2D->3D pipeline, and the Frustum PointNet pipeline).
 RESULT_KINDS = ("pipeline", "fpointnet")
+
+
+def reviewed_result(job_ids) -> list:
+    """WHERE clauses for the *reviewed result* of result jobs `job_ids`: their colonies that no reviewer's edit
+    retired (rejected, merged or split away; services/store/edits.py). Everything that counts colonies uses it."""
+    ids = sorted({int(j) for j in job_ids if j is not None})
+    if not ids:
+        from sqlalchemy import false
+
+        return [false()]
+    return [Colony.job_id == ids[0] if len(ids) == 1 else Colony.job_id.in_(ids), Colony.retired_by_edit_id.is_(None)]
 
 
 def latest_result_job():

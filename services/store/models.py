@@ -191,6 +191,7 @@ class Colony(Base):
         Index("ix_colonies_survey_class", "survey_id", "class_name"),
         Index("ix_colonies_job", "job_id"),
         Index("ix_colonies_site_track", "site_id", "track_id"),
+        Index("ix_colonies_job_retired", "job_id", "retired_by_edit_id"),
         NEVER_REUSE_IDS,
     )
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
@@ -228,7 +229,47 @@ class Colony(Base):
     # services.store.faces encodes them; None for box-only colonies
     face_ids: Mapped[bytes | None] = mapped_column(LargeBinary, deferred=True)
     track_id: Mapped[int | None] = mapped_column(Integer)  # set by compare jobs; one id per site
+    # The review loop (services/store/edits.py): where the colony came from, its version (+1 on every change, the
+    # optimistic-concurrency check), whether a reviewer looked at it, and the edit that took it out of the
+    # reviewed result (NULL: part of it). parent_ids: the colonies a merge/split made it from.
+    origin: Mapped[str] = mapped_column(String(8), default="lifted", server_default="lifted")
+    version: Mapped[int] = mapped_column(Integer, default=1, server_default="1")
+    review_status: Mapped[str] = mapped_column(String(12), default="unreviewed", server_default="unreviewed")
+    retired_by_edit_id: Mapped[int | None] = mapped_column(Integer)
+    parent_ids: Mapped[list | None] = mapped_column(JSON)
+    confidence: Mapped[float | None] = mapped_column(Float)  # core/review/confidence.py, in [0, 1]
+    doubts: Mapped[list | None] = mapped_column(JSON)  # [{"code", "text"}, ...]
     created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
+
+
+ORIGINS = ("lifted", "edited", "added")
+REVIEW_STATUSES = ("unreviewed", "confirmed", "edited")
+EDIT_KINDS = ("confirm", "reject", "reclassify", "merge", "split", "add", "reshape")
+
+
+class ColonyEdit(Base):
+    """One reviewer's edit of a survey's result (services/store/edits.py): who (key, lab), when (UTC), what was
+    asked (`params`), the colonies before and after (snapshots of their rows, mesh units, facet ids kept so an
+    undo restores them exactly), `inputs`/`outputs`: the colony ids acted on and those it left changed or made."""
+
+    __tablename__ = "colony_edits"
+    __table_args__ = (Index("ix_colony_edits_survey", "survey_id", "id"), Index("ix_colony_edits_job", "job_id", "id"),
+                      NEVER_REUSE_IDS)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"))
+    kind: Mapped[str] = mapped_column(String(16))
+    key_id: Mapped[int | None] = mapped_column(ForeignKey("api_keys.id", ondelete="SET NULL"))
+    lab_id: Mapped[int] = mapped_column(ForeignKey("labs.id", ondelete="CASCADE"))
+    created_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow)
+    params: Mapped[dict] = mapped_column(JSON, default=dict)
+    before: Mapped[list] = mapped_column(JSON, default=list)
+    after: Mapped[list] = mapped_column(JSON, default=list)
+    touched: Mapped[dict] = mapped_column(JSON, default=dict)  # {"inputs": [ids], "outputs": [ids]}
+    note: Mapped[str | None] = mapped_column(Text)
+    undone_at: Mapped[dt.datetime | None] = mapped_column(UtcDateTime)
+    undone_by_key_id: Mapped[int | None] = mapped_column(ForeignKey("api_keys.id", ondelete="SET NULL"))
+    carried_from_id: Mapped[int | None] = mapped_column(ForeignKey("colony_edits.id", ondelete="SET NULL"))
 
 
 class Detection(Base):

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import undefer
 
 from core.errors import InputError
 from services.job_params import CompareParams
-from services.store.current import RESULT_KINDS, current_jobs, mesh_newer_than
-from services.store.faces import decode_face_ids
+from services.store.current import RESULT_KINDS, current_jobs, mesh_newer_than, reviewed_result
+from services.store.faces import core_colony, decode_face_ids
 from services.store.models import Colony as ColonyRow
 from services.store.models import Job, Survey
 from services.worker import db
@@ -30,11 +29,9 @@ from services.worker.results import Report
 def _colonies(survey_id: int, job_id: int, n_faces: int) -> list:
     """The job's stored colonies as core Colony objects (mesh units, facets decoded); InputError naming the
     survey and job when one has no facets or names facets the survey's mesh does not have."""
-    from core.lifting.colony import Colony
-
-    with db.session() as s:
+    with db.session() as s:  # the job's reviewed colonies (services/store/current.py)
         rows = list(s.scalars(select(ColonyRow).options(undefer(ColonyRow.face_ids))
-                              .where(ColonyRow.job_id == job_id).order_by(ColonyRow.id)))
+                              .where(*reviewed_result([job_id])).order_by(ColonyRow.id)))
     out = []
     for r in rows:
         faces = decode_face_ids(r.face_ids)
@@ -44,9 +41,7 @@ def _colonies(survey_id: int, job_id: int, n_faces: int) -> list:
         if len(faces) and faces[-1] >= n_faces:
             raise InputError(f"survey {survey_id}", "mesh", f"colony {r.id} of job {job_id} names facet "
                              f"{int(faces[-1])} but the mesh has {n_faces}: the mesh changed since; rerun the pipeline")
-        out.append(Colony(id=int(r.id), class_id=int(r.class_id), class_name=r.class_name, score=float(r.score),
-                          box=np.array([r.xmin, r.ymin, r.zmin, r.xmax, r.ymax, r.zmax]), face_ids=faces,
-                          detection_indices=np.zeros(0, np.int64), image_ids=np.zeros(0, np.int64)))
+        out.append(core_colony(r, faces))
     return out
 
 
