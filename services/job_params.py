@@ -185,6 +185,9 @@ class _Job(BaseModel):
 class PipelineJob(_Job):
     kind: Literal["pipeline"]
     params: PipelineParams = Field(default_factory=PipelineParams)
+    carry_edits: bool | None = Field(None, description="when the survey's current result has reviewers' edits: "
+                                     "true re-applies them to this job's result, false leaves them with the old "
+                                     "result; null (default) refuses the job with 409")
 
 
 class EvaluateJob(_Job):
@@ -210,6 +213,9 @@ class TrainFpointnetJob(_Job):
 class FpointnetJob(_Job):
     kind: Literal["fpointnet"]
     params: FpointnetParams = Field(default_factory=FpointnetParams)
+    carry_edits: bool | None = Field(None, description="when the survey's current result has reviewers' edits: "
+                                     "true re-applies them to this job's result, false leaves them with the old "
+                                     "result; null (default) refuses the job with 409")
 
 
 class CompareJob(_Job):

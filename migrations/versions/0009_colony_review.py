@@ -1,5 +1,6 @@
 """The review loop (issue 28): colonies' review columns (origin, version, review_status, retired_by_edit_id,
-parent_ids, confidence, doubts) and colony_edits, the stored record of every reviewer's edit
+parent_ids, confidence, doubts), colony_edits (the stored record of every reviewer's edit), and a pipeline job's
+choice of what happens to the edits of the result it replaces (jobs.carry_edits, jobs.carry_from_job_id)
 
 Revision ID: 0009
 Revises: 0007 (the lead re-points it at '0008' at merge)
@@ -57,9 +58,15 @@ def upgrade() -> None:
         batch.add_column(sa.Column('confidence', sa.Float(), nullable=True))
         batch.add_column(sa.Column('doubts', sa.JSON(), nullable=True))
         batch.create_index('ix_colonies_job_retired', ['job_id', 'retired_by_edit_id'])
+    with op.batch_alter_table('jobs', table_kwargs=_KEEP) as batch:
+        batch.add_column(sa.Column('carry_edits', sa.Boolean(), nullable=True))
+        batch.add_column(sa.Column('carry_from_job_id', sa.Integer(), nullable=True))
 
 
 def downgrade() -> None:
+    with op.batch_alter_table('jobs', table_kwargs=_KEEP) as batch:
+        batch.drop_column('carry_from_job_id')
+        batch.drop_column('carry_edits')
     with op.batch_alter_table('colonies', table_kwargs=_KEEP) as batch:
         batch.drop_index('ix_colonies_job_retired')
         for c in ('doubts', 'confidence', 'parent_ids', 'retired_by_edit_id', 'review_status', 'version', 'origin'):

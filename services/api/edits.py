@@ -3,11 +3,6 @@
 another lab's survey, colony or edit 404."""
 from __future__ import annotations
 
-import hashlib
-import threading
-from collections import OrderedDict
-from pathlib import Path
-
 from typing import Annotated
 
 from fastapi import APIRouter, Body, HTTPException, Query
@@ -16,23 +11,16 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
 from services.api.colonies import colony_fields
-from services.api.current import current_jobs
 from services.api.deps import ColonyId, ReadKey, SessionDep, StoreDep, SurveyId, WriteKey, load_colony, load_survey
 from services.api.edit_schemas import EditOut, EditPage, EditRequest
-from services.api.views import latest_file
-from services.store.current import mesh_newer_than
-from services.store.edits import Conflict, FieldError, Geometry, apply_edit, edits_page, public, undo_edit
-from services.store.files import LocalFileStore
+from services.api.survey_geometry import class_lookup, survey_geometry, survey_vocabulary
+from services.store.current import current_jobs, mesh_newer_than
+from services.store.edits import Conflict, FieldError, apply_edit, edits_page, public, undo_edit
 from services.store.models import ColonyEdit, Lab, Survey
 
 router = APIRouter(tags=["review"])
 EditId = Annotated[int, PathParam(ge=1, le=2**31 - 1, description="Edit id")]
 GEOMETRIC = ("merge", "split", "add", "reshape")
-
-_geometry_lock = threading.Lock()
-_geometry_cache: OrderedDict[str, Geometry] = OrderedDict()
-GEOMETRY_CACHE_SIZE = 2  # loaded surveys (mesh, cameras, ray caster) kept per API process
-
 
 def conflict(exc: Conflict) -> JSONResponse:
     return JSONResponse({"detail": exc.detail, **exc.extra}, status_code=409)
@@ -40,51 +28,6 @@ def conflict(exc: Conflict) -> JSONResponse:
 
 def field_error(exc: FieldError) -> HTTPException:
     return HTTPException(422, detail=[{"loc": exc.loc, "msg": exc.msg, "type": "value_error"}])
-
-
-def survey_vocabulary(session: Session, store: LocalFileStore, survey_id: int):
-    """The survey's uploaded vocabulary, else the default one (as the pipeline reads it)."""
-    from core.vocabulary import Vocabulary, load_vocabulary
-
-    f = latest_file(session, survey_id, "vocabulary")
-    if f is None:
-        return Vocabulary.default()
-    with store.materialize(f.sha256, ".json") as path:
-        return load_vocabulary(path)
-
-
-def class_lookup(vocab):
-    def class_id_of(name: str) -> int:
-        try:
-            return int(vocab.id(name))
-        except KeyError:
-            raise FieldError(["body", "class_name"], f"class {name!r} is not in the survey's vocabulary (one of "
-                                                     f"{', '.join(vocab.name(i) for i in vocab.ids if i != 0)})") from None
-    return class_id_of
-
-
-def survey_geometry(session: Session, store: LocalFileStore, survey_id: int) -> Geometry:
-    """The survey loaded as the worker loads it (services/worker/materialize.py: its folder of hard links, then
-    core.survey.load_survey) with the up direction the pipeline measures with; kept for the next edit while the
-    mesh, labels, cameras and vocabulary uploads stay the same."""
-    from core.lifting.measure import estimate_up
-    from services.worker.materialize import load_materialized, materialize_survey
-
-    files = [latest_file(session, survey_id, k) for k in ("mesh", "labels", "cameras", "vocabulary")]
-    tag = hashlib.sha256("|".join(f.sha256 if f else "-" for f in files).encode()).hexdigest()[:16]
-    key = f"{survey_id}-{tag}"
-    with _geometry_lock:
-        if key in _geometry_cache:
-            _geometry_cache.move_to_end(key)
-            return _geometry_cache[key]
-        root = Path(store.root) / "scratch" / f"review-{key}"
-        survey = load_materialized(materialize_survey(session, store, survey_id, root))
-        up = estimate_up(survey.cameras.values(), camera_set_up=getattr(survey.cameras, "up", None))
-        geo = Geometry(mesh=survey.mesh, up=up, survey=survey)
-        _geometry_cache[key] = geo
-        while len(_geometry_cache) > GEOMETRY_CACHE_SIZE:
-            _geometry_cache.popitem(last=False)
-        return geo
 
 
 def edit_out(session: Session, edit: ColonyEdit, metres_per_unit: float | None) -> EditOut:

@@ -3,6 +3,7 @@ the commit that creates or re-queues one."""
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Query
+from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
 from services.api import jobs_dispatch
@@ -11,6 +12,8 @@ from services.api.deps import INT32_MAX, DbDep, JobId, ReadKey, SessionDep, Surv
 from services.api.requirements import missing_for, survey_contents
 from services.api.schemas import JobKind, JobList, JobOut, JobState
 from services.job_params import JobCreate, stored
+from services.store.current import RESULT_KINDS, current_jobs
+from services.store.edits import edits_on
 from services.store.models import Job, Site, Survey, SurveyFile, utcnow
 
 router = APIRouter(tags=["jobs"])
@@ -58,6 +61,24 @@ def _resolve_inputs(kind: str, params, contents, survey_id: int):
     return params, detects
 
 
+def carry_choice(session, survey, body) -> dict | JSONResponse:
+    """A result job replaces the current result: when that one has reviewers' edits the request must say what
+    becomes of them (`carry_edits`), else 409 with how many would be left behind. Returns the job's columns."""
+    if body.kind not in RESULT_KINDS:
+        return {}
+    old = current_jobs(session, [survey.id])[survey.id]
+    n = edits_on(session, old) if old is not None else 0
+    if n == 0:
+        return {}
+    choice = getattr(body, "carry_edits", None)
+    if choice is None:
+        return JSONResponse({"detail": f"survey {survey.id}'s current result (job {old}) has {n} reviewers' edits: "
+                                       "say `carry_edits: true` to re-apply them to the new result, or false to "
+                                       "leave them with the old one (it stays selectable)", "edits": n},
+                            status_code=409)
+    return {"carry_edits": bool(choice), "carry_from_job_id": old}
+
+
 def _free_set_name(base: str, taken: list[str]) -> str:
     name, k = base, 1
     while name in taken:
@@ -69,7 +90,8 @@ def _free_set_name(base: str, taken: list[str]) -> str:
 @router.post("/surveys/{survey_id}/jobs", response_model=JobOut, status_code=202, summary="Submit a job",
              description="Checks the kind's typed params (unknown keys 422) and that the survey has what the job "
                          "needs (422 naming the gap), then queues the job.",
-             responses={409: {"description": "the survey is archived, or a detect job names an existing set"},
+             responses={409: {"description": "the survey is archived, a detect job names an existing set, or the "
+                                             "current result has reviewers' edits and `carry_edits` is not given"},
                         422: {"description": "bad params, or the survey lacks inputs the kind needs"}})
 def submit_job(survey_id: SurveyId, body: JobCreate, session: SessionDep, key: WriteKey) -> Job:
     survey = load_survey(session, key, survey_id)
@@ -92,7 +114,11 @@ def submit_job(survey_id: SurveyId, body: JobCreate, session: SessionDep, key: W
     if kind == "compare":
         params = check_compare(session, key, survey, params)
     params, detects = _resolve_inputs(kind, params, contents, survey.id)
-    job = Job(survey_id=survey.id, kind=kind, params=stored(params), state="queued", progress=0.0, log="", attempts=1)
+    carry = carry_choice(session, survey, body)
+    if isinstance(carry, JSONResponse):
+        return carry
+    job = Job(survey_id=survey.id, kind=kind, params=stored(params), state="queued", progress=0.0, log="", attempts=1,
+              **carry)
     session.add(job)
     session.flush()
     if detects and params.name is None:

@@ -142,7 +142,13 @@ class CurrentResult(BaseModel):
     survey_id: int
     job_id: int | None = Field(description="the job whose colonies are the survey's result; null: no result yet")
     chosen: bool = Field(description="true: picked with PUT; false: the latest succeeded pipeline job")
-    n_colonies: int
+    n_colonies: int = Field(description="colonies of its reviewed result")
+    edits: int = Field(0, description="reviewers' edits in force on it")
+    edits_carried: list[dict[str, int]] | None = Field(
+        None, description='PUT with carry_edits: the edits re-applied, [{"edit": old id, "as": new id}]')
+    edits_not_carried: list[dict[str, Any]] | None = Field(
+        None, description='PUT with carry_edits: those that could not be, [{"edit", "kind", "reason"}]; they stay '
+                          'with the old result')
 
 
 class SurveyDeleted(BaseModel):

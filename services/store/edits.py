@@ -60,6 +60,17 @@ class Geometry:
     survey: Any = None
 
 
+def class_lookup(vocab) -> Callable[[str], int]:
+    """name -> class id in the core Vocabulary `vocab`; FieldError on `class_name` for a name it lacks."""
+    def class_id_of(name: str) -> int:
+        try:
+            return int(vocab.id(name))
+        except KeyError:
+            raise FieldError(["body", "class_name"], f"class {name!r} is not in the survey's vocabulary (one of "
+                                                     f"{', '.join(vocab.name(i) for i in vocab.ids if i != 0)})") from None
+    return class_id_of
+
+
 # ------------------------------------------------------------------------------------------ snapshots
 def _columns() -> list[str]:
     return [a.key for a in Colony.__mapper__.column_attrs if a.key not in _SKIP]

@@ -171,6 +171,11 @@ class Job(Base):
     started_at: Mapped[dt.datetime | None] = mapped_column(UtcDateTime)
     finished_at: Mapped[dt.datetime | None] = mapped_column(UtcDateTime)
     updated_at: Mapped[dt.datetime] = mapped_column(UtcDateTime, default=utcnow, onupdate=utcnow)
+    # A result job submitted while the survey's current result (`carry_from_job_id`) had reviewers' edits: true
+    # re-applies them to this job's result when it finishes, false leaves them with the old one
+    # (services/store/carry.py). NULL: no edits to carry.
+    carry_edits: Mapped[bool | None] = mapped_column(Boolean)
+    carry_from_job_id: Mapped[int | None] = mapped_column(Integer)
 
 
 class Colony(Base):
