@@ -7,11 +7,13 @@ import threading
 from collections import OrderedDict
 from pathlib import Path
 
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from services.api.views import latest_file
 from services.store.edits import Geometry, class_lookup  # noqa: F401 (re-exported)
 from services.store.files import LocalFileStore
+from services.store.models import SurveyFile
 
 _geometry_lock = threading.Lock()
 _geometry_cache: OrderedDict[str, Geometry] = OrderedDict()
@@ -37,7 +39,10 @@ def survey_geometry(session: Session, store: LocalFileStore, survey_id: int) -> 
     from services.worker.materialize import load_materialized, materialize_survey
 
     files = [latest_file(session, survey_id, k) for k in ("mesh", "labels", "cameras", "vocabulary")]
-    tag = hashlib.sha256("|".join(f.sha256 if f else "-" for f in files).encode()).hexdigest()[:16]
+    images = session.execute(select(func.count(), func.max(SurveyFile.id)).where(
+        SurveyFile.survey_id == survey_id, SurveyFile.kind == "images")).one()  # an image uploaded: load again
+    tag = hashlib.sha256(("|".join(f.sha256 if f else "-" for f in files) + f"|{tuple(images)}").encode()
+                         ).hexdigest()[:16]
     key = f"{survey_id}-{tag}"
     with _geometry_lock:
         if key in _geometry_cache:

@@ -9,7 +9,7 @@ from typing import Callable
 
 import numpy as np
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session, undefer
+from sqlalchemy.orm import Session
 
 from core.errors import InputError
 from core.review.carry import best_match, reshape_delta, split_parts
@@ -34,7 +34,7 @@ def edits_in_force(session: Session, job_id: int) -> list[ColonyEdit]:
 
 
 def _live(session: Session, job_id: int) -> tuple[dict[int, np.ndarray], dict[int, int]]:
-    rows = session.execute(select(Colony.id, Colony.face_ids, Colony.version).options(undefer(Colony.face_ids))
+    rows = session.execute(select(Colony.id, Colony.face_ids, Colony.version)
                            .where(*reviewed_result([job_id]))).all()
     faces = {cid: decode_face_ids(f) for cid, f, _ in rows if f is not None}
     return faces, {cid: v for cid, _, v in rows}
