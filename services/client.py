@@ -26,10 +26,14 @@ FINISHED = ("succeeded", "failed", "cancelled")
 
 
 class ApiError(RuntimeError):
-    def __init__(self, status: int, detail: Any, method: str, path: str):
+    """extra: the answer's other fields (a 409's `newer_edit`, `dependants` or `edits`)."""
+
+    def __init__(self, status: int, detail: Any, method: str, path: str, extra: dict | None = None):
         self.status = status
         self.detail = detail
-        super().__init__(f"{method} {path}: HTTP {status}: {detail}")
+        self.extra = extra or {}
+        more = "".join(f"; {k}: {v}" for k, v in self.extra.items())
+        super().__init__(f"{method} {path}: HTTP {status}: {detail}{more}")
 
 
 class Client:
@@ -55,11 +59,14 @@ class Client:
         full = path if path in ("/health", "/ready") or path.startswith(API) else API + path
         r = self.http.request(method, full, **kw)
         if r.status_code >= 400:
+            extra = {}
             try:
-                detail = r.json().get("detail", r.text)
+                body = r.json()
+                detail = body.get("detail", r.text)
+                extra = {k: v for k, v in body.items() if k != "detail"}
             except Exception:  # noqa: BLE001
                 detail = r.text
-            raise ApiError(r.status_code, detail, method, full)
+            raise ApiError(r.status_code, detail, method, full, extra)
         if r.status_code == 204 or not r.content:
             return None
         ctype = r.headers.get("content-type", "")
@@ -208,8 +215,13 @@ class Client:
             self.upload_detections(survey_id, name, path)
 
     # -- jobs ---------------------------------------------------------------------------------------
-    def submit_job(self, survey_id: int, kind: str, params: dict | None = None) -> dict:
-        return self.post(f"/surveys/{survey_id}/jobs", {"kind": kind, "params": params or {}})
+    def submit_job(self, survey_id: int, kind: str, params: dict | None = None, carry_edits: bool | None = None
+                   ) -> dict:
+        """carry_edits: what becomes of the current result's reviewers' edits (pipeline jobs; see edit())."""
+        body = {"kind": kind, "params": params or {}}
+        if carry_edits is not None:
+            body["carry_edits"] = carry_edits
+        return self.post(f"/surveys/{survey_id}/jobs", body)
 
     def job(self, job_id: int) -> dict:
         return self.get(f"/jobs/{job_id}")
@@ -264,9 +276,41 @@ class Client:
     def current_result(self, survey_id: int) -> dict:
         return self.get(f"/surveys/{survey_id}/current")
 
-    def set_current_result(self, survey_id: int, job_id: int | None) -> dict:
-        """Make `job_id` (a succeeded pipeline job of the survey) its current result; None: back to the latest."""
-        return self.request("PUT", f"/surveys/{survey_id}/current", json={"job_id": job_id})
+    def set_current_result(self, survey_id: int, job_id: int | None, carry_edits: bool | None = None) -> dict:
+        """Make `job_id` (a succeeded pipeline job of the survey) its current result; None: back to the latest.
+        carry_edits: true re-applies the old result's reviewers' edits, false leaves them with it."""
+        body = {"job_id": job_id}
+        if carry_edits is not None:
+            body["carry_edits"] = carry_edits
+        return self.request("PUT", f"/surveys/{survey_id}/current", json=body)
+
+    # -- review (docs/review.md) --------------------------------------------------------------------
+    def edit(self, survey_id: int, kind: str, colonies: list[dict] | None = None, **fields) -> dict:
+        """One edit of the survey's current result: kind confirm|reject|reclassify|merge|split|add|reshape;
+        colonies [{"id", "version"}]; fields class_name, parts, cut, faces, box, add_faces, remove_faces, note."""
+        body = {"kind": kind, "colonies": colonies or [], **{k: v for k, v in fields.items() if v is not None}}
+        return self.post(f"/surveys/{survey_id}/edits", body)
+
+    def refs(self, colony_ids: list[int]) -> list[dict]:
+        """[{"id", "version"}] of colonies as they are now (an edit sent with them fails if they change first)."""
+        return [{"id": int(i), "version": self.get(f"/colonies/{int(i)}")["version"]} for i in colony_ids]
+
+    def edits(self, survey_id: int | None = None, colony_id: int | None = None) -> Iterable[dict]:
+        """The edits of a survey (or those of one colony), newest first."""
+        path = f"/colonies/{colony_id}/history" if colony_id is not None else f"/surveys/{survey_id}/edits"
+        params: dict = {}
+        while True:
+            page = self.get(path, **params)
+            yield from page["items"]
+            if not page.get("next_cursor"):
+                return
+            params["cursor"] = page["next_cursor"]
+
+    def undo_edit(self, edit_id: int) -> dict:
+        return self.post(f"/edits/{edit_id}/undo")
+
+    def review_queue(self, survey_id: int, **params) -> dict:
+        return self.get(f"/surveys/{survey_id}/review", **{k: v for k, v in params.items() if v is not None})
 
     def report(self, job_id: int) -> dict:
         return self.get(f"/reports/{job_id}")

@@ -13,6 +13,9 @@
     reeflift client inventory SITE_ID [--job-id J]
     reeflift client compare FROM_SURVEY TO_SURVEY [--method surface|area] [--wait]   (a compare job on TO_SURVEY)
     reeflift client changes SITE_ID --from FROM_SURVEY --to TO_SURVEY
+    reeflift client edits (confirm|reject) SURVEY_ID COLONY_ID... | edits reclassify SURVEY_ID CLASS COLONY_ID...
+    reeflift client edits merge SURVEY_ID COLONY_ID COLONY_ID... [--class-name N] | edits undo EDIT_ID
+    reeflift client edits history (--survey-id ID | --colony-id ID) | edits queue SURVEY_ID [--all] [--limit N]
 
 Exit status: 0 done; 1 the API refused the request (its answer is printed); 2 a problem on this side (the API
 unreachable, bad --params JSON, a missing file, a closed output pipe), in one line.
@@ -251,6 +254,34 @@ def _surveys_current(c, a):
         _print(c.current_result(a.survey_id))
 
 
+def _edit(c, a):
+    _print(c.edit(a.survey_id, a.kind, c.refs(a.colony_ids), class_name=getattr(a, "class_name", None),
+                  note=a.note))
+
+
+def _edits_undo(c, a):
+    _print(c.undo_edit(a.edit_id))
+
+
+def _edits_history(c, a):
+    if (a.survey_id is None) == (a.colony_id is None):
+        raise UsageError("edits history: give --survey-id or --colony-id")
+    for e in c.edits(survey_id=a.survey_id, colony_id=a.colony_id):
+        ids = [x["id"] for x in e["before"]], [x["id"] for x in e["after"]]
+        print(f"edit {e['id']}  {e['created_at']}  {e['kind']:<10} {ids[0]} -> {ids[1]}  key {e['key_id']} "
+              f"({e['lab']}){'  UNDONE ' + e['undone_at'] if e['undone_at'] else ''}")
+
+
+def _edits_queue(c, a):
+    q = c.review_queue(a.survey_id, status="all" if a.all else None, limit=a.limit)
+    p = q["progress"]
+    print(f"{p['reviewed']} of {p['total']} reviewed")
+    for col in q["items"]:
+        doubts = ", ".join(d["text"] for d in col.get("doubts") or [])
+        conf = "-" if col.get("confidence") is None else f"{col['confidence']:.2f}"
+        print(f"colony {col['id']} v{col['version']}  {col['class_name']:<20} confidence {conf}  {doubts}")
+
+
 def _report(c, a):
     if a.markdown:
         print(c.report_markdown(a.job_id))
@@ -357,6 +388,27 @@ def register(subparsers) -> None:
     q.add_argument("--threshold", type=float, default=None, help="with --method area: TagLab's ratio (1.05)")
     q.add_argument("--tol", type=float, default=None, help="surface overlap distance (mesh units, 0.03)")
     q.add_argument("--wait", action="store_true", help="show progress until the job finishes")
+    edits = sub.add_parser("edits", help="review a survey's colonies (docs/review.md)").add_subparsers(
+        metavar="ACTION")
+    for kind, h in (("confirm", "confirm colonies"), ("reject", "reject colonies (false positives)"),
+                    ("reclassify", "give colonies another class"), ("merge", "merge colonies into one")):
+        q = cmd(edits, kind, _edit, h)
+        q.set_defaults(kind=kind)
+        q.add_argument("survey_id", type=int)
+        if kind == "reclassify":
+            q.add_argument("class_name")
+        q.add_argument("colony_ids", type=int, nargs="+", metavar="COLONY_ID")
+        if kind == "merge":
+            q.add_argument("--class-name", default=None, help="the merged colony's class (default: the largest's)")
+        q.add_argument("--note")
+    cmd(edits, "undo", _edits_undo, "undo an edit").add_argument("edit_id", type=int)
+    q = cmd(edits, "history", _edits_history, "the edits of a survey or of one colony, newest first")
+    q.add_argument("--survey-id", type=int)
+    q.add_argument("--colony-id", type=int)
+    q = cmd(edits, "queue", _edits_queue, "the review queue: most doubtful colonies first")
+    q.add_argument("survey_id", type=int)
+    q.add_argument("--all", action="store_true", help="reviewed colonies too")
+    q.add_argument("--limit", type=int, default=20)
     q = cmd(sub, "changes", _changes, "the transitions of the latest compare job of two surveys")
     q.add_argument("site_id", type=int)
     q.add_argument("--from", dest="from_survey", type=int, required=True, help="the earlier survey")

@@ -14,6 +14,7 @@ from services.api.colonies import colony_fields
 from services.api.deps import ColonyId, ReadKey, SessionDep, StoreDep, SurveyId, WriteKey, load_colony, load_survey
 from services.api.edit_schemas import EditOut, EditPage, EditRequest
 from services.api.survey_geometry import class_lookup, survey_geometry, survey_vocabulary
+from services.store.changes import recompute_tracks
 from services.store.current import current_jobs, mesh_newer_than
 from services.store.edits import Conflict, FieldError, apply_edit, edits_page, public, undo_edit
 from services.store.models import ColonyEdit, Lab, Survey
@@ -67,6 +68,7 @@ def post_edit(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: Wr
                           kind=body.kind, params=params, note=body.note,
                           class_id_of=class_lookup(survey_vocabulary(session, store, survey.id)),
                           geometry=lambda: survey_geometry(session, store, survey.id), metres_per_unit=mpu)
+        recompute_tracks(session, survey.site_id)  # a compare made before this edit no longer counts
         session.commit()
     except FieldError as e:
         session.rollback()
@@ -118,6 +120,7 @@ def undo(edit_id: EditId, session: SessionDep, key: WriteKey):
     survey = load_survey(session, key, edit.survey_id)
     try:
         undo_edit(session, edit, key.key_id)
+        recompute_tracks(session, survey.site_id)
         session.commit()
     except FieldError as e:
         session.rollback()

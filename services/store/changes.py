@@ -3,8 +3,8 @@
 A compare job runs on the later survey of a pair (`jobs.survey_id`) and names the earlier one in its params
 (`from_survey`), with the result jobs it compared (`from_job`, `to_job`). Its transitions are
 `colony_transitions` rows. A pair's compare *counts* for the site's chain (track ids, births and deaths in
-the inventory) only while both results it compared are still the surveys' current results; otherwise the
-pair reads as not compared, and nothing is carried over from colonies that are no longer counted.
+the inventory) only while both results it compared are still the surveys' current results, with no reviewer's
+edit of either made or undone since the job was submitted; otherwise the pair reads as not compared, and nothing is carried over from colonies that are no longer counted.
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session, load_only
 
 from core.change.tracks import assign_tracks
 from services.store.current import current_jobs, reviewed_result
-from services.store.models import Colony, ColonyTransition, Job, Site, Survey
+from services.store.models import Colony, ColonyEdit, ColonyTransition, Job, Site, Survey
 
 
 @dataclass
@@ -25,22 +25,29 @@ class PairCompare:
     job: Job
     from_job: int | None
     to_job: int | None
+    edited_since: bool = False  # a reviewer edited (or undid an edit of) either result after the job was made
 
     def is_current(self, current: dict[int, int | None], a: int, b: int) -> bool:
-        """Both compared results are still the surveys' current results."""
-        return self.from_job is not None and self.from_job == current.get(a) and self.to_job == current.get(b)
+        """Both compared results are still the surveys' current results, as reviewed when it was made."""
+        return (self.from_job is not None and self.from_job == current.get(a) and self.to_job == current.get(b)
+                and not self.edited_since)
 
 
 def latest_compare(session: Session, survey_a: int, survey_b: int) -> PairCompare | None:
     """The latest succeeded compare job of survey_b whose params name survey_a as `from_survey`, or None."""
     # id and params only: a job's log and traceback can be long, and this runs per pair in request paths
-    jobs = session.scalars(select(Job).options(load_only(Job.id, Job.params))
+    jobs = session.scalars(select(Job).options(load_only(Job.id, Job.params, Job.created_at))
                            .where(Job.survey_id == survey_b, Job.kind == "compare", Job.state == "succeeded")
                            .order_by(Job.id.desc()))
     for job in jobs:  # few per survey: params are JSON, filtered here rather than in SQL (SQLite and PostgreSQL)
         p = job.params or {}
         if p.get("from_survey") == survey_a:
-            return PairCompare(job=job, from_job=p.get("from_job"), to_job=p.get("to_job"))
+            results = [j for j in (p.get("from_job"), p.get("to_job")) if j is not None]
+            edited = session.scalar(select(ColonyEdit.id).where(
+                ColonyEdit.job_id.in_(results),
+                or_(ColonyEdit.created_at > job.created_at, ColonyEdit.undone_at > job.created_at)).limit(1))
+            return PairCompare(job=job, from_job=p.get("from_job"), to_job=p.get("to_job"),
+                               edited_since=edited is not None)
     return None
 
 

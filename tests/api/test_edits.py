@@ -4,10 +4,12 @@ the history per survey and per colony; the review queue in doubt order with its 
 the listings and the inventory. Geometric edits (merge, split, add, reshape) are in test_edits_geometry.py."""
 from __future__ import annotations
 
+import json
 import random
 
 import pytest
 
+from test_client_cli import served  # noqa: F401 (a fixture)
 from test_colonies import colony, result_job
 
 API = "/api/v1"
@@ -254,3 +256,63 @@ def test_undo_of_a_colony_later_rejected_names_the_reject(client, aw, result):
     rej = _edit(client, aw, sid, {"kind": "reject", "colonies": [{"id": ids[0], "version": 2}]}).json()
     blocked = client.post(f"{API}/edits/{c['id']}/undo", headers=aw)
     assert blocked.status_code == 409 and blocked.json()["dependants"] == [rej["id"]], blocked.text
+
+
+def test_cli_edits(client, keys, result, served, db_url):
+    """`reeflift client edits ...` as a user runs it, over a real socket."""
+    from test_client_cli import _one_backend, cli
+
+    _one_backend(db_url)
+    sid, _, ids = result
+    w, r = keys["a_write"], keys["a_read"]
+    out = cli("edits", "confirm", str(sid), str(ids[0]), str(ids[1]), "--note", "fine", key=w, url=served)
+    assert out.returncode == 0, out.stderr
+    confirm = json.loads(out.stdout)
+    assert confirm["kind"] == "confirm" and [c["id"] for c in confirm["after"]] == ids[:2]
+    out = cli("edits", "reclassify", str(sid), "Sea Rods", str(ids[0]), key=w, url=served)
+    assert out.returncode == 0 and json.loads(out.stdout)["after"][0]["class_name"] == "Sea Rods", out.stderr
+    out = cli("edits", "reject", str(sid), str(ids[2]), key=w, url=served)
+    assert out.returncode == 0, out.stderr
+    reject = json.loads(out.stdout)["id"]
+    out = cli("edits", "merge", str(sid), str(ids[3]), str(ids[4]), key=w, url=served)
+    assert out.returncode == 1 and "has no mesh" in out.stderr  # said, not a crash
+    out = cli("edits", "reject", str(sid), str(ids[3]), key=r, url=served)
+    assert out.returncode == 1 and "403" in out.stderr
+    out = cli("edits", "undo", str(confirm["id"]), key=w, url=served)
+    assert out.returncode == 1 and "dependants" in out.stderr  # the reclassify came after
+    out = cli("edits", "undo", str(reject), key=w, url=served)
+    assert out.returncode == 0 and json.loads(out.stdout)["undone_at"], out.stderr
+    out = cli("edits", "history", "--colony-id", str(ids[0]), key=r, url=served)
+    assert out.returncode == 0 and [ln.split()[0:2] for ln in out.stdout.splitlines()][0][0] == "edit", out.stdout
+    assert len(out.stdout.splitlines()) == 2 and "reclassify" in out.stdout.splitlines()[0]
+    out = cli("edits", "queue", str(sid), key=r, url=served)
+    assert out.returncode == 0 and out.stdout.splitlines()[0] == "2 of 6 reviewed", out.stdout
+    assert f"colony {ids[5]} " in out.stdout.splitlines()[1]  # confidence 0.1: first
+    out = cli("edits", "history", key=r, url=served)
+    assert out.returncode == 2
+
+
+def test_two_reviewers_at_once_never_lose_an_update(client, aw, ar, result):
+    """Six reviewers send an edit of one colony at version 1 at the same moment: exactly one wins (201), the
+    others get 409 naming its edit, and the colony is the winner's."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    sid, _, ids = result
+    names = ["Orbicella", "Siderastrea", "Porites astreoides", "Gorgonia ventalina", "Sea Rods", "Antillogorgia"]
+    barrier = __import__("threading").Barrier(len(names))
+
+    def send(name):
+        barrier.wait()
+        return name, _edit(client, aw, sid, {"kind": "reclassify", "colonies": [{"id": ids[0], "version": 1}],
+                                             "class_name": name})
+
+    with ThreadPoolExecutor(len(names)) as pool:
+        answers = list(pool.map(send, names))
+    won = [(n, r) for n, r in answers if r.status_code == 201]
+    lost = [r for _, r in answers if r.status_code != 201]
+    assert len(won) == 1 and all(r.status_code == 409 for r in lost), [r.text for _, r in answers]
+    winner, w = won[0]
+    assert all(r.json()["newer_edit"] == w.json()["id"] for r in lost)
+    got = _get(client, ar, ids[0])
+    assert (got["class_name"], got["version"]) == (winner, 2)
+    assert len(client.get(f"{API}/colonies/{ids[0]}/history", headers=ar).json()["items"]) == 1

@@ -8,6 +8,7 @@ from services.job_params import FpointnetParams
 from services.store.models import Job
 from services.worker import db
 from services.worker.common import checkpoint_file, lifts, load_detection_set, materialize, survey_site
+from services.worker.handlers.pipeline import settle_edits
 from services.worker.progress import JobContext
 from services.worker.results import Report, finish_job
 
@@ -40,3 +41,4 @@ def run_fpointnet(ctx: JobContext, job: Job, params: FpointnetParams, scratch: P
     with db.session() as s:
         finish_job(s, job.id, ctx.token, survey_id=survey_id, site_id=site_id, colonies=colonies, method="fpointnet",
                    lifts=lifts(colonies, det_ids), report=report, message=f"finished: {len(colonies)} colonies")
+    settle_edits(job.id, survey)  # the replaced result's reviewers' edits, as the request said
