@@ -36,7 +36,7 @@ def survey_geometry(session: Session, store: LocalFileStore, survey_id: int) -> 
     core.survey.load_survey) with the up direction the pipeline measures with; kept for the next edit while the
     mesh, labels, cameras and vocabulary uploads stay the same."""
     from core.lifting.measure import estimate_up
-    from services.worker.materialize import load_materialized, materialize_survey
+    from services.worker.materialize import load_materialized, materialize_survey, remove_scratch
 
     files = [latest_file(session, survey_id, k) for k in ("mesh", "labels", "cameras", "vocabulary")]
     images = session.execute(select(func.count(), func.max(SurveyFile.id)).where(
@@ -49,7 +49,10 @@ def survey_geometry(session: Session, store: LocalFileStore, survey_id: int) -> 
             _geometry_cache.move_to_end(key)
             return _geometry_cache[key]
         root = Path(store.root) / "scratch" / f"review-{key}"
-        survey = load_materialized(materialize_survey(session, store, survey_id, root))
+        try:
+            survey = load_materialized(materialize_survey(session, store, survey_id, root))
+        finally:  # everything an edit needs is in memory now (an add-by-box reads no pixels)
+            remove_scratch(root)
         up = estimate_up(survey.cameras.values(), camera_set_up=getattr(survey.cameras, "up", None))
         geo = Geometry(mesh=survey.mesh, up=up, survey=survey)
         _geometry_cache[key] = geo
