@@ -153,6 +153,8 @@ def _faces_in_range(faces, n_faces: int, loc: list) -> np.ndarray:
 def _new_row(session: Session, c, template: dict, *, origin: str, parents: list[int], job_method: str) -> Colony:
     vals = colony_row(c, survey_id=template["survey_id"], site_id=template["site_id"], job_id=template["job_id"],
                       method=job_method)
+    if not len(c.image_ids):  # rebuilt from rows, which keep no detections: the views are not known
+        vals["n_views"] = None
     row = Colony(**vals, origin=origin, version=1, review_status="edited", parent_ids=parents, confidence=None,
                  doubts=[])
     session.add(row)
@@ -206,8 +208,7 @@ def apply_edit(session: Session, *, survey_id: int, job_id: int, key_id: int, la
                 r.review_status = "confirmed"
             changed = rows
         elif kind == "reject":
-            for r in rows:
-                r.retired_by_edit_id = edit.id
+            pass  # retired below, with merge's and split's inputs
         elif kind == "reclassify":
             for r in rows:
                 r.class_name, r.class_id = params["class_name"], class_id

@@ -9,7 +9,7 @@ and a cancelled or superseded execution writes nothing.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 from sqlalchemy import delete, insert, update
 from sqlalchemy.orm import Session
@@ -57,12 +57,14 @@ def finish_job(session: Session, job_id: int, token: str, *, survey_id: int, sit
                colonies: Sequence | None = None, method: str | None = None,
                lifts: Sequence[tuple[int, int | None]] | None = None,
                report: Report | None = None, detections: tuple[str, list[dict]] | None = None,
-               message: str = "finished") -> dict:
+               message: str = "finished", settle: Callable[[Session], str | None] | None = None) -> dict:
     """Replace the job's results and mark it succeeded, atomically. Returns counts written.
 
     colonies: core Colony objects (None: leave the job's colonies alone). Writing colonies also recomputes
         the site's track ids (services/store/changes.py recompute_tracks) in the same transaction.
     lifts: (detection row id, index into `colonies` or None) per detection supporting a colony.
+    settle(session) -> log line: run after the colonies are written, before the commit (pipeline jobs carry the
+        replaced result's edits: services/worker/handlers/pipeline.py settle_edits).
     detections: (set_name, rows) to replace a detection set's rows (detect jobs); rows carry
         image_name, class_id, class_name, x0, y0, x1, y1, score.
     Raises OwnershipLost when the job is no longer this execution's (nothing written).
@@ -88,6 +90,10 @@ def finish_job(session: Session, job_id: int, token: str, *, survey_id: int, sit
                 counts["lifts"] = len(batch)
             session.flush()
             recompute_tracks(session, site_id)  # a new result may be the survey's current one now
+            if settle is not None:  # what becomes of the replaced result's reviewers' edits, in this transaction
+                note = settle(session)
+                if note:
+                    session.execute(update(Job).where(Job.id == job_id).values(log=Job.log + f"{stamp()} {note}\n"))
         if report is not None:
             write_report(session, job_id, survey_id, report)
             counts["report"] = 1

@@ -40,5 +40,5 @@ def run_fpointnet(ctx: JobContext, job: Job, params: FpointnetParams, scratch: P
     survey_id, site_id = survey_site(job)
     with db.session() as s:
         finish_job(s, job.id, ctx.token, survey_id=survey_id, site_id=site_id, colonies=colonies, method="fpointnet",
-                   lifts=lifts(colonies, det_ids), report=report, message=f"finished: {len(colonies)} colonies")
-    settle_edits(job.id, survey)  # the replaced result's reviewers' edits, as the request said
+                   lifts=lifts(colonies, det_ids), report=report, message=f"finished: {len(colonies)} colonies",
+                   settle=lambda session: settle_edits(session, job.id, survey))

@@ -15,8 +15,6 @@ from pathlib import Path
 
 from core.errors import InputError
 from services.job_params import EvaluateParams, LiftParams, PipelineParams, consensus_params
-from sqlalchemy import update
-
 from services.store.carry import carry_edits
 from services.store.changes import recompute_tracks
 from services.store.edits import Geometry, class_lookup
@@ -25,7 +23,7 @@ from services.store.models import Survey as SurveyRow
 from services.worker import db
 from services.worker.common import lifts, load_detection_set, materialize, pipeline_progress, survey_site
 from services.worker.materialize import job_scratch
-from services.worker.progress import JobContext, stamp
+from services.worker.progress import JobContext
 from services.worker.results import Report, finish_job
 
 log = logging.getLogger("reeflift.worker")
@@ -113,46 +111,42 @@ def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_na
     with db.session() as s:
         counts = finish_job(s, job.id, ctx.token, survey_id=survey_id, site_id=site_id, colonies=colonies,
                             method=method, lifts=lifts(colonies, det_ids) if colonies is not None else None,
-                            report=report,
+                            report=report, settle=(lambda session: settle_edits(session, job.id, survey)) if is_pipeline else None,
                             message=(f"finished: {len(colonies)} colonies" if colonies is not None else "finished")
                                     + (f", thesis-protocol mAP_3D {report.map}" if report is not None and report.map is not None else ""))
     log.info("job %s: %s", job.id, counts)
-    if is_pipeline:
-        settle_edits(job.id, survey)
     return counts
 
 
-def settle_edits(job_id: int, survey) -> None:
-    """After a result job that was submitted while the current result had reviewers' edits: the new result
-    becomes current, and with `carry_edits` true the edits are re-applied to it (services/store/carry.py); the
-    job log lists those that could not be. (A transaction of its own, after the result's: a failure here leaves
-    the edits with the old result, said in the log.)"""
+def settle_edits(session, job_id: int, survey) -> str | None:
+    """Inside the result's transaction (services/worker/results.py finish_job), for a result job submitted while
+    the current result had reviewers' edits: the new result becomes current and, with `carry_edits` true, the edits
+    are re-applied to it (services/store/carry.py). Returns the job log's line, None when there was nothing to do.
+    A failure while carrying rolls back to before it: the result stands, the edits stay with the old one."""
     from core.lifting.measure import estimate_up
 
-    with db.session() as s:
-        job = s.get(Job, job_id)
-        if job is None or job.carry_edits is None or job.carry_from_job_id is None:
-            return
-        sv = s.get(SurveyRow, job.survey_id)
-        lines = []
-        if sv.current_job_id is not None:  # a chosen result: the new one replaces it, as the request asked
-            sv.current_job_id = job.id
-        if job.carry_edits:
-            up = estimate_up(survey.cameras.values(), camera_set_up=getattr(survey.cameras, "up", None))
-            geo = Geometry(mesh=survey.mesh, up=up, survey=survey)
-            try:
-                res = carry_edits(s, survey_id=job.survey_id, from_job=job.carry_from_job_id, to_job=job.id,
+    job = session.get(Job, job_id)
+    if job is None or job.carry_edits is None or job.carry_from_job_id is None:
+        return None
+    sv = session.get(SurveyRow, job.survey_id)
+    if sv.current_job_id is not None:  # a chosen result: the new one replaces it, as the request asked
+        sv.current_job_id = job.id
+    if not job.carry_edits:
+        line = f"edits of job {job.carry_from_job_id} left with that result (carry_edits false)"
+    else:
+        up = estimate_up(survey.cameras.values(), camera_set_up=getattr(survey.cameras, "up", None))
+        geo = Geometry(mesh=survey.mesh, up=up, survey=survey)
+        try:
+            with session.begin_nested():
+                res = carry_edits(session, survey_id=job.survey_id, from_job=job.carry_from_job_id, to_job=job.id,
                                   geometry=lambda: geo, class_id_of=class_lookup(survey.vocabulary),
                                   metres_per_unit=sv.metres_per_unit)
-            except Exception as exc:  # noqa: BLE001 - the result stands; the edits stay with the old one
-                s.rollback()
-                log.exception("job %s: carrying edits failed", job_id)
-                res = {"carried": [], "not_carried": [], "error": str(exc)}
-            lines.append(f"edits of job {job.carry_from_job_id}: {len(res['carried'])} carried over"
-                         + (f"; not carried: {res['not_carried']}" if res["not_carried"] else "")
-                         + (f"; failed: {res['error']}" if res.get("error") else ""))
-        else:
-            lines.append(f"edits of job {job.carry_from_job_id} left with that result (carry_edits false)")
-        s.execute(update(Job).where(Job.id == job_id).values(log=Job.log + "".join(f"{stamp()} {x}\n" for x in lines)))
-        recompute_tracks(s, sv.site_id)
-        s.commit()
+        except Exception as exc:  # noqa: BLE001 - the result stands; the edits stay with the old one
+            log.exception("job %s: carrying edits failed", job_id)
+            res = {"carried": [], "not_carried": [], "error": f"{type(exc).__name__}: {exc}"}
+        line = (f"edits of job {job.carry_from_job_id}: {len(res['carried'])} carried over"
+                + (f"; not carried: {res['not_carried']}" if res["not_carried"] else "")
+                + (f"; carrying failed: {res['error']}" if res.get("error") else ""))
+    session.flush()
+    recompute_tracks(session, sv.site_id)
+    return line
