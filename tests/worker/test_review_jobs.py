@@ -49,8 +49,12 @@ def test_reviewed_result_flows_into_compare_tracks_and_carry_over(stack, tiny_ev
     s0, s1 = sids
     jobs = {sid: _ok(stack, c.submit_job(sid, "pipeline", PIPELINE))["id"] for sid in sids}
     cols0 = list(c.colonies(survey_id=s0))
-    # pipeline results carry a confidence per colony
+    # pipeline results carry a confidence per colony (core/review/confidence.py), the queue orders by it
     assert cols0 and all(col["origin"] == "lifted" and col["version"] == 1 for col in cols0)
+    assert all(0 <= col["confidence"] <= 1 and isinstance(col["doubts"], list) for col in cols0)
+    queue = c.review_queue(s0, limit=500)
+    assert [q["confidence"] for q in queue["items"]] == sorted(col["confidence"] for col in cols0)
+    assert queue["progress"] == {"reviewed": 0, "total": len(cols0)}
     rejected = min(cols0, key=lambda col: col["planar_area"])
     a, b = _neighbours([col for col in cols0 if col["id"] != rejected["id"]])
     c.edit(s0, "reject", c.refs([rejected["id"]]))
