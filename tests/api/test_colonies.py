@@ -433,13 +433,15 @@ def test_each_survey_has_one_current_result(client, aw, ar, keys, new_survey, se
 
     # default: the latest succeeded pipeline job
     cur = client.get(f"{API}/surveys/{sid}/current", headers=ar).json()
-    assert cur == {"survey_id": sid, "job_id": second, "chosen": False, "n_colonies": 34}
+    assert cur == {"survey_id": sid, "job_id": second, "chosen": False, "n_colonies": 34, "edits": 0,
+                   "edits_carried": None, "edits_not_carried": None}
     assert inv()["count"] == 34 and {c["job_id"] for c in listed()} == {second} and csv_rows() == 34
 
     # choose the first job: every view follows
     r = client.put(f"{API}/surveys/{sid}/current", json={"job_id": first}, headers=aw)
     assert r.status_code == 200, r.text
-    assert r.json() == {"survey_id": sid, "job_id": first, "chosen": True, "n_colonies": 30}
+    assert r.json() == {"survey_id": sid, "job_id": first, "chosen": True, "n_colonies": 30, "edits": 0,
+                       "edits_carried": None, "edits_not_carried": None}
     assert inv()["count"] == 30 and {c["job_id"] for c in listed()} == {first} and csv_rows() == 30
     geo = client.get(f"{API}/exports/colonies.geojson", params={"survey_id": sid}, headers=ar).json()
     assert {f["properties"]["job_id"] for f in geo["features"]} == {first}

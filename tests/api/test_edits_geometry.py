@@ -335,3 +335,51 @@ def test_carry_edits_to_another_result(client, aw, ar, survey, truth, session_fa
     # back to the old result, leaving the new one's edits with it: the old one still has its own
     back = client.put(f"{API}/surveys/{sid}/current", json={"job_id": old_job, "carry_edits": False}, headers=aw)
     assert back.status_code == 200 and back.json()["edits"] == 3
+
+
+def test_every_kind_read_key_other_lab_stale_and_undo(client, aw, ar, bw, survey, truth):
+    """Each kind: a read key 403, another lab 404 (nothing written), then valid (201), stale when sent again
+    (409), and undone (the reviewed result as before)."""
+    sid, ids, lo = survey["sid"], survey["ids"], survey["left_out"]
+    ts = [t["id"] for t in truth["colonies"]]
+    f0 = _faces(truth, ts[0])
+    half = len(f0) // 2
+    coco = truth["coco"]
+    ann = max((a for a in coco["annotations"] if a["colony_id"] == lo), key=lambda a: a["area"])
+    image = next(i["file_name"] for i in coco["images"] if i["id"] == ann["image_id"])
+    r = client.post(f"{API}/surveys/{sid}/images", files=[("files", (image, (truth["root"] / "images" / image)
+                                                                      .read_bytes()))], headers=aw)
+    assert r.status_code == 201, r.text
+    cls = truth["colonies"][0]["class_name"]
+    bodies = [
+        {"kind": "confirm", "colonies": [{"id": ids[ts[0]], "version": 1}]},
+        {"kind": "reject", "colonies": [{"id": ids[ts[0]], "version": 1}]},
+        {"kind": "reclassify", "colonies": [{"id": ids[ts[0]], "version": 1}], "class_name": "Sea Rods"},
+        {"kind": "merge", "colonies": [{"id": ids[ts[0]], "version": 1}, {"id": ids[ts[1]], "version": 1}]},
+        {"kind": "split", "colonies": [{"id": ids[ts[0]], "version": 1}], "parts": [f0[:half].tolist(),
+                                                                                  f0[half:].tolist()]},
+        {"kind": "add", "class_name": cls, "faces": _faces(truth, lo).tolist()},
+        {"kind": "add", "class_name": cls, "box": {"image": image, "bbox": ann["bbox"]}},
+        {"kind": "reshape", "colonies": [{"id": ids[ts[0]], "version": 1}], "remove_faces": f0[:5].tolist()},
+    ]
+    base = _live_ids(client, ar, sid)
+    version = 1
+    for body in bodies:
+        for c in body.get("colonies", []):
+            if c["id"] == ids[ts[0]]:
+                c["version"] = version
+        assert _edit(client, ar, sid, body).status_code == 403
+        assert _edit(client, bw, sid, body).status_code == 404
+        r = _edit(client, aw, sid, body)
+        assert r.status_code == 201, (body["kind"], r.text)
+        if body.get("colonies"):
+            again = _edit(client, aw, sid, body)
+            assert again.status_code == 409 and again.json()["newer_edit"] == r.json()["id"], again.text
+        assert client.post(f"{API}/edits/{r.json()['id']}/undo", headers=ar).status_code == 403
+        assert client.post(f"{API}/edits/{r.json()['id']}/undo", headers=bw).status_code == 404
+        u = client.post(f"{API}/edits/{r.json()['id']}/undo", headers=aw)
+        assert u.status_code == 200, (body["kind"], u.text)
+        assert _live_ids(client, ar, sid) == base, body["kind"]
+        got = client.get(f"{API}/colonies/{ids[ts[0]]}", headers=ar).json()
+        assert (got["n_faces"], got["class_name"], got["review_status"]) == (len(f0), cls, "unreviewed")
+        version = got["version"]
