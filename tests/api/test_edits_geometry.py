@@ -351,6 +351,7 @@ def test_every_kind_read_key_other_lab_stale_and_undo(client, aw, ar, bw, survey
                                                                       .read_bytes()))], headers=aw)
     assert r.status_code == 201, r.text
     cls = truth["colonies"][0]["class_name"]
+    cls_lo = next(t["class_name"] for t in truth["colonies"] if t["id"] == lo)
     bodies = [
         {"kind": "confirm", "colonies": [{"id": ids[ts[0]], "version": 1}]},
         {"kind": "reject", "colonies": [{"id": ids[ts[0]], "version": 1}]},
@@ -358,8 +359,8 @@ def test_every_kind_read_key_other_lab_stale_and_undo(client, aw, ar, bw, survey
         {"kind": "merge", "colonies": [{"id": ids[ts[0]], "version": 1}, {"id": ids[ts[1]], "version": 1}]},
         {"kind": "split", "colonies": [{"id": ids[ts[0]], "version": 1}], "parts": [f0[:half].tolist(),
                                                                                   f0[half:].tolist()]},
-        {"kind": "add", "class_name": cls, "faces": _faces(truth, lo).tolist()},
-        {"kind": "add", "class_name": cls, "box": {"image": image, "bbox": ann["bbox"]}},
+        {"kind": "add", "class_name": cls_lo, "faces": _faces(truth, lo).tolist()},
+        {"kind": "add", "class_name": cls_lo, "box": {"image": image, "bbox": ann["bbox"]}},
         {"kind": "reshape", "colonies": [{"id": ids[ts[0]], "version": 1}], "remove_faces": f0[:5].tolist()},
     ]
     base = _live_ids(client, ar, sid)
