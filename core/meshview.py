@@ -13,13 +13,15 @@ from core.mesh import Mesh
 class ViewMesh:
     """vertices : (V, 3) float32, relative to `origin`; faces : (F, 3) uint32; face_class : (F,) uint8 (0 where the
     source mesh has no labels); origin : (3,) float64 in the survey's mesh units; source_faces: the facet count
-    before decimation."""
+    before decimation; source_face : (F,) uint32, the survey mesh facet each kept facet stands for (its nearest;
+    the identity when nothing was decimated), so a facet picked in the view names a survey facet."""
 
     vertices: np.ndarray
     faces: np.ndarray
     face_class: np.ndarray
     origin: np.ndarray
     source_faces: int
+    source_face: np.ndarray | None = None
 
 
 def decimate_for_view(mesh: Mesh, target_faces: int = 200_000) -> ViewMesh:
@@ -56,16 +58,19 @@ def decimate_for_view(mesh: Mesh, target_faces: int = 200_000) -> ViewMesh:
         vertices = np.asarray(small.vertices)
         faces = np.asarray(small.triangles)
     face_class = np.zeros(len(faces), dtype=np.uint8)
+    if faces is mesh.faces:
+        nearest = np.arange(mesh.n_faces, dtype=np.int64)
+    elif len(faces):
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(local.astype(np.float32)),
+                            o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+        centroids = vertices[faces].mean(axis=1).astype(np.float32)
+        nearest = scene.compute_closest_points(o3d.core.Tensor(centroids))["primitive_ids"].numpy().astype(np.int64)
+    else:
+        nearest = np.zeros(0, dtype=np.int64)
     if mesh.face_labels is not None and len(faces):
-        if faces is mesh.faces:
-            nearest = np.arange(mesh.n_faces)
-        else:
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(o3d.core.Tensor(local.astype(np.float32)),
-                                o3d.core.Tensor(mesh.faces.astype(np.uint32)))
-            centroids = vertices[faces].mean(axis=1).astype(np.float32)
-            nearest = scene.compute_closest_points(o3d.core.Tensor(centroids))["primitive_ids"].numpy()
-        face_class = np.clip(mesh.face_labels[nearest.astype(np.int64)], 0, 255).astype(np.uint8)
+        face_class = np.clip(mesh.face_labels[nearest], 0, 255).astype(np.uint8)
     return ViewMesh(vertices=np.ascontiguousarray(vertices, dtype=np.float32),
                     faces=np.ascontiguousarray(faces, dtype=np.uint32), face_class=face_class,
-                    origin=np.asarray(origin, dtype=np.float64), source_faces=mesh.n_faces)
+                    origin=np.asarray(origin, dtype=np.float64), source_faces=mesh.n_faces,
+                    source_face=nearest.astype(np.uint32))

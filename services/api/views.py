@@ -6,7 +6,9 @@ from __future__ import annotations
 import io
 import math
 import os
+import tempfile
 import threading
+from pathlib import Path
 
 from fastapi import APIRouter, HTTPException, Query, Response
 from sqlalchemy import select
@@ -56,7 +58,9 @@ def _view_mesh_bytes(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile
     from core.io.viewmesh import pack_view_mesh
     from core.meshview import decimate_for_view
 
-    tag = f"{mesh.sha256}-{labels.sha256 if labels else 'none'}-{target}"
+    from core.io.viewmesh import MAGIC
+
+    tag = f"{MAGIC.decode()}-{mesh.sha256}-{labels.sha256 if labels else 'none'}-{target}"
     cache = store.root / "cache" / f"view-{tag}.bin"
     if cache.is_file():
         return cache.read_bytes()
@@ -73,8 +77,10 @@ def _view_mesh_bytes(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile
 
 @router.get("/surveys/{survey_id}/view/mesh", summary="A decimated copy of the survey mesh for the 3D view",
             response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}},
-            description="Binary, little-endian: `RLVM0001`, uint32 V, uint32 F, float64 origin[3] (mesh units), "
-                        "float32 vertices[V*3] relative to the origin, uint32 faces[F*3], uint8 class[F]. "
+            description="Binary, little-endian: `RLVM0002`, uint32 V, uint32 F, float64 origin[3] (mesh units), "
+                        "float32 vertices[V*3] relative to the origin, uint32 faces[F*3], uint8 class[F], "
+                        "uint32 source_face[F] (the survey mesh facet each view facet stands for: picks and "
+                        "colony facets map through it). "
                         "Built once per mesh and labels (Open3D vertex clustering, then quadric decimation) and cached.")
 def view_mesh(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: ReadKey,
               faces: int = Query(VIEW_FACES, ge=1000, le=2_000_000, description="facet budget")) -> Response:
@@ -87,22 +93,35 @@ def view_mesh(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: Re
     return Response(data, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
 
 
-@router.get("/surveys/{survey_id}/view/cameras", summary="Camera positions and orientations for the 3D view")
+@router.get("/surveys/{survey_id}/view/cameras", summary="Camera positions and orientations for the 3D view",
+            description="`up`: the survey's up in mesh coordinates, the one its measurements use "
+                        "(`core.lifting.measure.estimate_up`: the camera file's reference system when it has one, "
+                        "else the mean of the cameras' backward directions, else +z). The 3D view looks down it.")
 def view_cameras(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: ReadKey) -> dict:
     from core.io.cameras import load_cameras
+    from core.lifting.measure import estimate_up
 
     survey = load_survey(session, key, survey_id)
     f = latest_file(session, survey.id, "cameras")
     if f is None:
-        return {"cameras": []}
-    with store.materialize(f.sha256, _suffix(f.original_name) or ".xml") as path:
-        cams = load_cameras(path)
+        return {"cameras": [], "up": [0.0, 0.0, 1.0]}
+    suffix = _suffix(f.original_name) or ".xml"
+    if (f.meta or {}).get("format") == "colmap-archive":  # a zip/tar of a COLMAP model: read its folder
+        from services.store.validation import extract_colmap_archive
+
+        with tempfile.TemporaryDirectory(dir=store.root) as tmp:
+            cams = load_cameras(extract_colmap_archive(store.local_path(f.sha256), f.original_name, Path(tmp) / "model"))
+    else:
+        chunk = (f.meta or {}).get("chunk") if suffix.lower() == ".psz" else None
+        with store.materialize(f.sha256, suffix) as path:
+            cams = load_cameras(path, chunk=chunk)
     out = []
     for label, cam in sorted(cams.items()):
         k = cam.intrinsics
         out.append({"label": label, "pose": cam.pose.tolist(), "width": k.width, "height": k.height,
                     "fov_y_deg": math.degrees(2 * math.atan2(k.height / 2, k.fy))})
-    return {"units": "mesh", "cameras": out}
+    up = estimate_up(cams.values(), camera_set_up=getattr(cams, "up", None))
+    return {"units": "mesh", "cameras": out, "up": [float(v) for v in up]}
 
 
 @router.get("/colonies/{colony_id}/crops/{detection_id}", summary="A JPEG crop of one of a colony's detections",

@@ -390,7 +390,7 @@ def test_view_mesh_reads_the_stored_mesh_as_the_exports_do(client, keys, stored)
     r = client.get(f"{API}/surveys/{stored['sa']}/view/mesh", headers=H(keys["a_read"]))
     assert r.status_code == 200, r.text
     magic, n_v, n_f = r.content[:8], *struct.unpack("<II", r.content[8:16])
-    assert magic == b"RLVM0001" and n_v > 0 and 0 < n_f <= 25704
+    assert magic == b"RLVM0002" and n_v > 0 and 0 < n_f <= 25704
 
 
 def test_a_mesh_uploaded_after_the_job_is_409_not_wrong_facets(client, keys, new_survey, session_factory):
