@@ -2,6 +2,8 @@
 // Every request goes through `api()`; nothing here talks to any other origin.
 import { el, clear, fmt, unitOf, chart } from "/static/ui.js";
 import { changeSteps, changesPage } from "/static/change.js";
+import { colonyCrops } from "/static/crops.js";
+import { reviewPage } from "/static/review.js";
 
 const API = "/api/v1";
 const KEY = "reeflift.key";
@@ -95,6 +97,7 @@ const routes = [
   [/^#\/sites\/(\d+)\/changes\/(\d+)\/(\d+)$/, (siteId, from, to) => changesPage(ctx, main, siteId, from, to)],
   [/^#\/surveys\/(\d+)$/, survey],
   [/^#\/surveys\/(\d+)\/3d$/, reef3d],
+  [/^#\/surveys\/(\d+)\/review$/, async (id, query) => { stopPage = await reviewPage(ctx, main, id, query); }],
   [/^#\/jobs$/, jobs],
   [/^#\/jobs\/(\d+)$/, job],
   [/^#\/reports\/(\d+)$/, report],
@@ -272,6 +275,7 @@ async function survey(id) {
   main.append(el("details", {}, el("summary", {}, "Edit survey"), fieldForm(SURVEY_FIELDS,
     v, "Save", async (body) => { await api(`/surveys/${id}`, { method: "PATCH", body }); render(); })));
   main.append(el("p", {}, el("a", { href: `#/surveys/${id}/3d` }, "Open the reef in 3D"), " · ",
+    el("a", { href: `#/surveys/${id}/review` }, "Review its colonies"), " · ",
     el("a", { href: `#/colonies?survey_id=${id}` }, "Colonies of this survey")));
 
   main.append(el("h2", {}, "What is uploaded"));
@@ -489,14 +493,9 @@ async function colony(id) {
   main.append(el("p", {}, "Facets (the colony cut out of the survey mesh, mesh units): ",
     downloadButton("PLY", `/colonies/${id}/facets.ply`, `colony-${id}.ply`, facetsOut), " ",
     downloadButton("OBJ", `/colonies/${id}/facets.obj`, `colony-${id}.obj`, facetsOut)), facetsOut);
-  main.append(el("h2", {}, `Detections (${c.detections.length})`));
-  const crops = el("div", { class: "crops" });
-  main.append(crops);
-  for (const d of c.detections.slice(0, 24)) {
-    const img = el("img", { alt: `${d.image_name}, ${d.class_name ?? d.class_id}, score ${fmt(d.score, 2)}` });
-    crops.append(el("figure", {}, img, el("figcaption", {}, `${d.image_name} · ${fmt(d.score, 2)}`)));
-    blobUrl(`/colonies/${id}/crops/${d.detection_id}`).then((url) => { img.src = url; }).catch(() => { img.alt += " (image not uploaded)"; });
-  }
+  main.append(el("h2", {}, `In the images (${c.detections.length} detections)`),
+    el("p", { class: "muted" }, "Its outline (its facets the camera sees, projected through it) on each image that sees it; dashed: the detection's box."),
+    colonyCrops(api, id));
 }
 
 function outlineSvg(c) {
@@ -519,12 +518,12 @@ function outlineSvg(c) {
 
 async function reef3d(id, query) {
   const v = await api(`/surveys/${id}`);
+  const { showReef, HELP } = await import("/static/reef3d.js");
   const viewer = el("div", { id: "viewer", "data-testid": "viewer" });
   const info = el("div", { class: "overlay", "aria-live": "polite" }, "loading the mesh…");
   viewer.append(info);
   main.append(el("p", {}, el("a", { href: `#/surveys/${id}` }, "← survey")), el("h1", {}, `${v.name}: the reef in 3D`), viewer,
-    el("p", { class: "muted" }, "Drag to orbit, wheel to zoom, right-drag to pan; click a colony box to select it. Keyboard: arrow keys orbit, +/- zoom."));
-  const { showReef } = await import("/static/reef3d.js");
+    el("p", { class: "muted", "data-testid": "help3d" }, "Click a colony box to select it. ", HELP));
   const stop = await showReef(viewer, info, { api, surveyId: id, survey: v, selected: query.colony ? Number(query.colony) : null });
   stopPage = stop;
 }

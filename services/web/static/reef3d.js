@@ -1,47 +1,67 @@
 // The reef in 3D: the survey's decimated mesh coloured by facet class, colonies as clickable boxes, cameras as
-// small frusta. Coordinates are shown in the survey's units: metres when its scale is known, model units if not.
+// small frusta (a toggle), a legend of the class colours. "Up" is the survey's up as its measurements derive it
+// (GET /view/cameras `up`), so a chunk whose cameras look along +z is still seen from above, lit from the viewer.
+// Coordinates are shown in the survey's units: metres when its scale is known, model units if not.
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 
+export const HELP = "Drag to orbit, wheel to zoom, right-drag (or Shift+drag) to pan. Keyboard (click the view first): "
+  + "arrow keys pan, Shift+arrow keys orbit, + and - zoom, 0 fits the reef, f fits the selected colony.";
+// The selected colony: a colour no class and no frustum has, so it cannot be mistaken for either.
+export const HIGHLIGHT = [1.0, 0.17, 0.84];
+const FRUSTUM = 0xffffff;
+
 function parseViewMesh(buf) {
   const magic = new TextDecoder().decode(new Uint8Array(buf, 0, 8));
-  if (magic !== "RLVM0001") throw new Error("not a reeflift view mesh");
+  if (magic !== "RLVM0002") throw new Error("not a reeflift view mesh (RLVM0002)");
   const dv = new DataView(buf);
   const nv = dv.getUint32(8, true), nf = dv.getUint32(12, true);
   const origin = [dv.getFloat64(16, true), dv.getFloat64(24, true), dv.getFloat64(32, true)];
   let off = 40;
   const vertices = new Float32Array(buf.slice(off, off + nv * 12)); off += nv * 12;
   const faces = new Uint32Array(buf.slice(off, off + nf * 12)); off += nf * 12;
-  const cls = new Uint8Array(buf, off, nf);
-  return { origin, vertices, faces, cls };
+  const cls = new Uint8Array(buf, off, nf); off += nf;
+  const source = new Uint32Array(buf.slice(off, off + nf * 4));
+  return { origin, vertices, faces, cls, source };
 }
 
-export async function showReef(viewer, info, { api, surveyId, survey, selected }) {
+// Camera distance that shows a box of half-extents (hx, hy) across and hz deep, seen along -up.
+function fitDistance(camera, hx, hy, hz) {
+  const ty = Math.tan((camera.fov * Math.PI) / 360), tx = ty * camera.aspect;
+  return Math.max(hx / tx, hy / ty) * 1.08 + hz;
+}
+
+export async function showReef(viewer, info, { api, surveyId, survey, selected, onPick, pickActive, onColony }) {
   const t0 = performance.now();
   const scale = survey.metres_per_unit || 1;
   const units = survey.metres_per_unit ? "m" : "model units";
-  const [buf, legend, cams, page] = await Promise.all([
+  const [buf, legend, cams] = await Promise.all([
     api(`/surveys/${surveyId}/view/mesh`, { as: "arraybuffer" }),
     api(`/surveys/${surveyId}/view/legend`),
-    api(`/surveys/${surveyId}/view/cameras`).catch(() => ({ cameras: [] })),
-    api("/colonies", { query: { survey_id: surveyId, limit: 1000 } }),
+    api(`/surveys/${surveyId}/view/cameras`).catch(() => ({ cameras: [], up: [0, 0, 1] })),
   ]);
   const m = parseViewMesh(buf);
+  const up = new THREE.Vector3(...(cams.up || [0, 0, 1])).normalize();
   const colours = new Map(legend.classes.map((c) => [c.id, c.colour.map((x) => x / 255)]));
   const nf = m.faces.length / 3;
   const pos = new Float32Array(nf * 9), col = new Float32Array(nf * 9);
+  const classColour = (f) => colours.get(m.cls[f]) || [0.55, 0.5, 0.42];
+  const paint = (f, c) => { for (let k = 0; k < 3; k++) for (let a = 0; a < 3; a++) col[9 * f + 3 * k + a] = c[a]; };
   for (let f = 0; f < nf; f++) {
-    const c = colours.get(m.cls[f]) || [0.55, 0.5, 0.42];
     for (let k = 0; k < 3; k++) {
       const vi = m.faces[3 * f + k];
-      for (let a = 0; a < 3; a++) { pos[9 * f + 3 * k + a] = m.vertices[3 * vi + a] * scale; col[9 * f + 3 * k + a] = c[a]; }
+      for (let a = 0; a < 3; a++) pos[9 * f + 3 * k + a] = m.vertices[3 * vi + a] * scale;
     }
+    paint(f, classColour(f));
   }
   const geo = new THREE.BufferGeometry();
   geo.setAttribute("position", new THREE.BufferAttribute(pos, 3));
   geo.setAttribute("color", new THREE.BufferAttribute(col, 3));
   geo.computeVertexNormals();
   geo.computeBoundingSphere();
+  // survey facet -> view facets standing for it (the view may be decimated)
+  const viewFacets = new Map();
+  for (let f = 0; f < nf; f++) { const s = m.source[f]; const l = viewFacets.get(s); if (l) l.push(f); else viewFacets.set(s, [f]); }
 
   const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
   renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
@@ -51,37 +71,71 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected }
   renderer.domElement.setAttribute("aria-label", "3D view of the reef");
   const scene = new THREE.Scene();
   scene.background = new THREE.Color(0x0b2530);
-  scene.add(new THREE.HemisphereLight(0xffffff, 0x334455, 1.2));
-  const sun = new THREE.DirectionalLight(0xffffff, 1.6); sun.position.set(1, 0.5, 2); scene.add(sun);
-  scene.add(new THREE.Mesh(geo, new THREE.MeshLambertMaterial({ vertexColors: true, side: THREE.DoubleSide })));
-
-  const r = geo.boundingSphere.radius, centre = geo.boundingSphere.center;
-  const camera = new THREE.PerspectiveCamera(45, viewer.clientWidth / viewer.clientHeight, r / 1000, r * 20);
-  camera.up.set(0, 0, 1);
-  camera.position.set(centre.x, centre.y - 1.6 * r, centre.z + 1.4 * r);
+  const sky = new THREE.HemisphereLight(0xffffff, 0x334455, 1.1);
+  sky.position.copy(up);  // the sky is up the survey's up, not +z
+  scene.add(sky);
+  const camera = new THREE.PerspectiveCamera(45, viewer.clientWidth / viewer.clientHeight, 1e-4, 1e4);
+  camera.up.copy(up);
+  // A light that travels with the viewer, a little above its eye: the reef is lit from the front.
+  const head = new THREE.DirectionalLight(0xffffff, 1.7);
+  head.position.set(0.3, 0.6, 1);
+  camera.add(head, head.target);
+  head.target.position.set(0, 0, -1);
+  scene.add(camera);
+  const reef = new THREE.Mesh(geo, new THREE.MeshLambertMaterial({ vertexColors: true, side: THREE.DoubleSide }));
+  scene.add(reef);
   const controls = new OrbitControls(camera, renderer.domElement);
-  controls.target.copy(centre);
   controls.listenToKeyEvents(renderer.domElement);
-  controls.update();
+
+  // The frame the view is fitted in: e1, e2 across the ground, up.
+  const a = Math.abs(up.x) < 0.9 ? new THREE.Vector3(1, 0, 0) : new THREE.Vector3(0, 1, 0);
+  const e1 = a.clone().addScaledVector(up, -a.dot(up)).normalize(), e2 = new THREE.Vector3().crossVectors(up, e1);
+  const extents = (points) => {
+    const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity], p = new THREE.Vector3();
+    for (let i = 0; i < points.length; i += 3) {
+      p.set(points[i], points[i + 1], points[i + 2]);
+      const q = [p.dot(e1), p.dot(e2), p.dot(up)];
+      for (let k = 0; k < 3; k++) { lo[k] = Math.min(lo[k], q[k]); hi[k] = Math.max(hi[k], q[k]); }
+    }
+    return { lo, hi };
+  };
+  // Look down the survey's up, tilted 25° so relief reads, at the box [lo, hi] (e1, e2, up coordinates).
+  const fit = ({ lo, hi }, margin = 1) => {
+    const c = [0, 1, 2].map((k) => (lo[k] + hi[k]) / 2), h = [0, 1, 2].map((k) => ((hi[k] - lo[k]) / 2) * margin);
+    const centre = e1.clone().multiplyScalar(c[0]).addScaledVector(e2, c[1]).addScaledVector(up, c[2]);
+    const d = fitDistance(camera, Math.max(h[0], 1e-6), Math.max(h[1] / Math.cos(0.44), 1e-6), h[2]);
+    const dir = up.clone().multiplyScalar(Math.cos(0.44)).addScaledVector(e2, -Math.sin(0.44));
+    camera.position.copy(centre).addScaledVector(dir, d);
+    camera.near = d / 1000; camera.far = d * 50; camera.updateProjectionMatrix();
+    controls.target.copy(centre);
+    controls.update();
+  };
+  const reefBox = extents(pos);
+  fit(reefBox);
 
   // Colonies: box outlines coloured by class; an invisible solid box per colony is what clicks hit.
   const o = m.origin.map((x) => x * scale);
-  const pickables = [];
-  const boxes = new Map();
-  for (const c of page.items) {
-    const size = [c.xmax - c.xmin, c.ymax - c.ymin, c.zmax - c.zmin];
-    const mid = [(c.xmin + c.xmax) / 2 - o[0], (c.ymin + c.ymax) / 2 - o[1], (c.zmin + c.zmax) / 2 - o[2]];
-    const rgb = colours.get(c.class_id) || [1, 1, 1];
-    const lines = new THREE.LineSegments(new THREE.EdgesGeometry(new THREE.BoxGeometry(...size)),
-      new THREE.LineBasicMaterial({ color: new THREE.Color(...rgb) }));
-    lines.position.set(...mid);
-    const solid = new THREE.Mesh(new THREE.BoxGeometry(...size), new THREE.MeshBasicMaterial({ visible: false }));
-    solid.position.set(...mid); solid.userData.colony = c;
-    scene.add(lines, solid);
-    pickables.push(solid); boxes.set(c.id, lines);
-  }
+  let pickables = [], boxes = new Map(), colonies = [];
+  const colonyGroup = new THREE.Group();
+  scene.add(colonyGroup);
+  const setColonies = (items) => {
+    colonyGroup.clear();
+    pickables = []; boxes = new Map(); colonies = items;
+    for (const c of items) {
+      const size = [c.xmax - c.xmin, c.ymax - c.ymin, c.zmax - c.zmin].map((v) => Math.max(v, 1e-6));
+      const mid = [(c.xmin + c.xmax) / 2 - o[0], (c.ymin + c.ymax) / 2 - o[1], (c.zmin + c.zmax) / 2 - o[2]];
+      const rgb = colours.get(c.class_id) || [0.8, 0.8, 0.8];
+      const lines = new THREE.LineSegments(new THREE.EdgesGeometry(new THREE.BoxGeometry(...size)),
+        new THREE.LineBasicMaterial({ color: new THREE.Color(...rgb) }));
+      lines.position.set(...mid); lines.userData.rgb = rgb;
+      const solid = new THREE.Mesh(new THREE.BoxGeometry(...size), new THREE.MeshBasicMaterial({ visible: false }));
+      solid.position.set(...mid); solid.userData.colony = c;
+      colonyGroup.add(lines, solid);
+      pickables.push(solid); boxes.set(c.id, lines);
+    }
+  };
   // Cameras: a small frustum per image, pointing along the camera's +z (x right, y down).
-  const frustumLen = r * 0.04;
+  const frustumLen = geo.boundingSphere.radius * 0.04;
   const camLines = [];
   for (const cam of cams.cameras) {
     const P = cam.pose;
@@ -93,24 +147,76 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected }
     });
     for (let k = 0; k < 4; k++) camLines.push(...C, ...corners[k], ...corners[k], ...corners[(k + 1) % 4]);
   }
-  if (camLines.length) {
-    const g = new THREE.BufferGeometry();
-    g.setAttribute("position", new THREE.BufferAttribute(new Float32Array(camLines), 3));
-    scene.add(new THREE.LineSegments(g, new THREE.LineBasicMaterial({ color: 0xffffff, transparent: true, opacity: 0.5 })));
-  }
+  const frusta = new THREE.LineSegments(new THREE.BufferGeometry(), new THREE.LineBasicMaterial({ color: FRUSTUM, transparent: true, opacity: 0.45 }));
+  frusta.geometry.setAttribute("position", new THREE.BufferAttribute(new Float32Array(camLines), 3));
+  frusta.visible = false;  // clutter until asked for
+  scene.add(frusta);
 
-  const describe = (c) => `colony #${c.id}: ${c.class_name}, planar area ${c.planar_area.toPrecision(3)} ${c.units === "m" ? "m²" : "model units²"}`;
+  // Tools over the view: the frusta toggle and the legend of the classes this reef shows.
+  const shown = new Set(m.cls);
+  const legendBox = document.createElement("div");
+  legendBox.className = "legend overlay-legend";
+  legendBox.setAttribute("aria-label", "class colours");
+  for (const c of legend.classes.filter((k) => shown.has(k.id))) {
+    const row = document.createElement("div"), sw = document.createElement("span");
+    sw.style.background = `rgb(${c.colour.join(",")})`;
+    row.append(sw, c.name);
+    legendBox.append(row);
+  }
+  const selRow = document.createElement("div"), selSw = document.createElement("span");
+  selSw.style.background = `rgb(${HIGHLIGHT.map((x) => Math.round(255 * x)).join(",")})`;
+  selRow.append(selSw, "selected colony");
+  legendBox.append(selRow);
+  const toggle = document.createElement("label");
+  toggle.className = "frusta-toggle";
+  const box = document.createElement("input");
+  box.type = "checkbox"; box.name = "frusta";
+  box.addEventListener("change", () => { frusta.visible = box.checked; });
+  toggle.append(box, ` camera frusta (${cams.cameras.length})`);
+  legendBox.prepend(toggle);
+  viewer.append(legendBox);
+
+  // The selected colony: its facets repainted in HIGHLIGHT, its box too, the view zoomed to it.
+  // Facet layers drawn unlit over the reef (polygon offset), so shading never dims them towards a class colour:
+  // "colony" (the selected one, HIGHLIGHT) and any the review view adds (facets picked to add or remove).
+  const layers = new Map();
+  const highlightFaces = (faceIds, rgb = HIGHLIGHT, name = "colony") => {
+    let layer = layers.get(name);
+    if (!layer) {
+      layer = new THREE.Mesh(new THREE.BufferGeometry(), new THREE.MeshBasicMaterial({ side: THREE.DoubleSide,
+        polygonOffset: true, polygonOffsetFactor: -2 - layers.size, polygonOffsetUnits: -2 - layers.size }));
+      layers.set(name, layer); scene.add(layer);
+    }
+    const lit = [];
+    for (const s of faceIds) for (const f of viewFacets.get(s) || []) lit.push(f);
+    const p = new Float32Array(lit.length * 9);
+    lit.forEach((f, i) => p.set(pos.subarray(9 * f, 9 * f + 9), 9 * i));
+    layer.geometry.dispose();
+    layer.geometry = new THREE.BufferGeometry();
+    layer.geometry.setAttribute("position", new THREE.BufferAttribute(p, 3));
+    layer.material.color.setRGB(...rgb, THREE.SRGBColorSpace);
+    viewer.dataset[name === "colony" ? "highlighted" : `layer${name}`] = String(lit.length);
+    return lit.length;
+  };
+  const unlight = () => highlightFaces([]);
   let current = null;
-  const select = (c) => {
-    if (current) boxes.get(current.id)?.material.color.set(...(colours.get(current.class_id) || [1, 1, 1]));
+  const describe = (c) => `colony #${c.id}: ${c.class_name}, planar area ${c.planar_area.toPrecision(3)} ${c.units === "m" ? "m²" : "model units²"}`;
+  const status = () => `${nf.toLocaleString()} facets shown (of ${legend.source_faces?.toLocaleString?.() ?? "?"}), ${colonies.length} colonies, ${cams.cameras.length} cameras; units: ${units}; ready in ${((performance.now() - t0) / 1000).toFixed(1)} s`;
+  const colonyBox = (c) => extents([c.xmin, c.ymin, c.zmin, c.xmax, c.ymin, c.zmin, c.xmin, c.ymax, c.zmin, c.xmax, c.ymax, c.zmin,
+    c.xmin, c.ymin, c.zmax, c.xmax, c.ymin, c.zmax, c.xmin, c.ymax, c.zmax, c.xmax, c.ymax, c.zmax].map((v, i) => v - o[i % 3]));
+  const select = async (c, { zoom = false } = {}) => {
+    if (current) boxes.get(current.id)?.material.color.set(...boxes.get(current.id).userData.rgb);
     current = c;
     info.replaceChildren();
-    if (!c) { info.append(status()); return; }
-    boxes.get(c.id)?.material.color.set(1, 1, 1);
-    const a = document.createElement("a"); a.href = `#/colonies/${c.id}`; a.textContent = describe(c); a.style.color = "#fff";
-    info.append(a);
+    if (!c) { unlight(); info.append(status()); return; }
+    boxes.get(c.id)?.material.color.set(...HIGHLIGHT);
+    const link = document.createElement("a"); link.href = `#/colonies/${c.id}`; link.textContent = describe(c); link.style.color = "#fff";
+    info.append(link);
+    if (zoom) fit(colonyBox(c), 1.8);
+    const { face_ids: ids } = await api(`/colonies/${c.id}/faces`);
+    if (current === c) highlightFaces(ids);
+    viewer.dataset.selected = String(c.id);
   };
-  const status = () => `${nf.toLocaleString()} facets shown (of ${legend.source_faces?.toLocaleString?.() ?? "?"}), ${page.items.length} colonies, ${cams.cameras.length} cameras; units: ${units}; ready in ${((performance.now() - t0) / 1000).toFixed(1)} s`;
 
   const ray = new THREE.Raycaster(), ndc = new THREE.Vector2();
   let down = null;
@@ -120,19 +226,46 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected }
     const rect = renderer.domElement.getBoundingClientRect();
     ndc.set(((e.clientX - rect.left) / rect.width) * 2 - 1, -((e.clientY - rect.top) / rect.height) * 2 + 1);
     ray.setFromCamera(ndc, camera);
+    if (onPick && (!pickActive || pickActive())) {  // facet picking: the survey facet under the pointer, and the point in mesh units
+      const hit = ray.intersectObject(reef, false)[0];
+      if (!hit) return;
+      const f = hit.faceIndex;
+      const point = [hit.point.x, hit.point.y, hit.point.z].map((v, k) => (v + o[k]) / scale);
+      viewer.dataset.pickedFace = String(m.source[f]);
+      onPick({ faceId: m.source[f], viewFace: f, point, shift: e.shiftKey });
+      return;
+    }
     const hit = ray.intersectObjects(pickables, false)[0];
-    select(hit ? hit.object.userData.colony : null);
+    const c = hit ? hit.object.userData.colony : null;
+    if (onColony) onColony(c); else select(c);
+  });
+  renderer.domElement.addEventListener("keydown", (e) => {
+    const toTarget = controls.target.clone().sub(camera.position);
+    if (e.key === "+" || e.key === "=") { camera.position.addScaledVector(toTarget, 0.2); controls.update(); }
+    else if (e.key === "-" || e.key === "_") { camera.position.addScaledVector(toTarget, -0.25); controls.update(); }
+    else if (e.key === "0") fit(reefBox);
+    else if (e.key === "f" && current) fit(colonyBox(current), 1.8);
   });
 
   let running = true;
   const loop = () => { if (!running) return; controls.update(); renderer.render(scene, camera); requestAnimationFrame(loop); };
   const onResize = () => { camera.aspect = viewer.clientWidth / viewer.clientHeight; camera.updateProjectionMatrix(); renderer.setSize(viewer.clientWidth, viewer.clientHeight); };
   window.addEventListener("resize", onResize);
+  const page = await api("/colonies", { query: { survey_id: surveyId, limit: 1000 } });
+  setColonies(page.items);
   renderer.render(scene, camera);
   viewer.dataset.ready = "1";
   viewer.dataset.faces = String(nf);
+  viewer.dataset.up = [up.x, up.y, up.z].map((v) => v.toFixed(3)).join(",");
   viewer.dataset.seconds = ((performance.now() - t0) / 1000).toFixed(2);
-  select(selected ? page.items.find((c) => c.id === selected) || null : null);
+  const first = selected ? colonies.find((c) => c.id === selected) || null : null;
+  await select(first, { zoom: !!first });
   loop();
-  return () => { running = false; window.removeEventListener("resize", onResize); renderer.dispose(); };
+  const stop = () => { running = false; window.removeEventListener("resize", onResize); renderer.dispose(); };
+  // The review view drives the same view: refresh the colonies, focus one, paint picked facets.
+  return Object.assign(stop, {
+    setColonies, highlightFaces, fitReef: () => fit(reefBox),
+    focus: (c) => select(c, { zoom: true }),
+    reloadColonies: async () => { setColonies((await api("/colonies", { query: { survey_id: surveyId, limit: 1000 } })).items); },
+  });
 }
