@@ -15,6 +15,7 @@ function svgNode(tag, attrs) {
 function cropFigure(api, colonyId, v, { boxTool, onBox, size }) {
   const [x0, y0, x1, y1] = v.crop, w = x1 - x0, h = y1 - y0;
   const img = el("img", { alt: `${v.image}: colony #${colonyId}, outline drawn`, width: w, height: h });
+  img.style.height = `${Math.round(Math.min(160, (320 * h) / w))}px`;  // small crops enlarged, wide ones kept narrow
   const svg = svgNode("svg", { viewBox: `0 0 ${w} ${h}`, preserveAspectRatio: "none", class: "crop-overlay" });
   if (v.outline.length) {
     svg.append(svgNode("path", { d: v.outline.map((r) => "M" + r.map((p) => `${p[0]},${p[1]}`).join("L") + "Z").join(""),

@@ -29,7 +29,9 @@ function topView(c, neighbours, onCut) {
   const S = 300 / Math.max(x1 - x0, y1 - y0);
   const W = (x1 - x0) * S, H = (y1 - y0) * S;
   const X = (p) => `${(p[0] - x0) * S},${(y1 - p[1]) * S}`;
+  // data-*: the mapping from outline coordinates to the SVG's, for scripted reviewers (the browser test)
   const svg = svgNode("svg", { viewBox: `0 0 ${W} ${H}`, width: "100%", role: "img", class: "topview",
+    "data-x0": x0, "data-y1": y1, "data-scale": S, "data-width": W,
     "aria-label": `top view of colony #${c.id}: click to draw a cut line, double-click or Enter to finish` });
   svg.append(svgNode("rect", { x: 0, y: 0, width: W, height: H, fill: "#0b2530" }));
   for (const n of neighbours) {
@@ -136,13 +138,15 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
       const undo = ctx.writeOnly(el("button", { type: "button", class: "secondary" }, "Undo"));
       undo.disabled ||= !!e.undone_at;
       undo.addEventListener("click", () => undoEdit(e.id));
+      const open = (cs) => (cs || []).map((k) => el("button", { type: "button", class: "link", "data-open": k.id, onclick: () => selectById(k.id) }, `#${k.id}`));
       historyList.append(el("li", { class: e.undone_at ? "undone" : "", "data-edit": e.id, "data-kind": e.kind },
-        el("span", {}, editLine(e)), e.undone_at ? el("span", { class: "muted" }, ` · undone ${String(e.undone_at).slice(0, 19).replace("T", " ")}`) : "", " ", undo));
+        el("span", {}, editLine(e)), " · open ", ...open(e.before), " → ", ...open(e.after), e.undone_at ? el("span", { class: "muted" }, ` · undone ${String(e.undone_at).slice(0, 19).replace("T", " ")}`) : "", " ", undo));
     }
     if (!h.items.length) historyList.append(el("li", { class: "muted" }, "No edits yet."));
   }
 
-  const selectById = (id) => { const c = state.queue.find((k) => k.id === id) || state.all.find((k) => k.id === id); if (c) select(c); };
+  // A colony out of the reviewed result (rejected, merged away) opens too: its crops are where a box adds it back.
+  const selectById = (id) => select(state.queue.find((k) => k.id === id) || state.all.find((k) => k.id === id) || { id });
 
   async function select(c) {
     state.current = c; state.cut = null; state.mode = null; state.add.clear(); state.remove.clear();
@@ -163,6 +167,7 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
     const c = state.detail;
     clear(panel);
     const u = c.units || "model";
+    const retired = !state.all.some((k) => k.id === c.id);
     const near = neighbours(c);
     const classSel = el("select", { name: "class_name", "aria-label": "class" }, ...classNames.map((n) => el("option", { value: n, selected: n === c.class_name }, n)));
     const mergeSel = el("select", { name: "merge_with", "aria-label": "neighbour to merge with" },
@@ -199,7 +204,7 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
       if (finished && cut) say(`Cut line of ${cut.length} points drawn: press s or "Split along the cut".`, "muted");
     });
     panel.append(
-      el("h2", { "data-testid": "current" }, `Colony #${c.id}: ${c.class_name}`),
+      el("h2", { "data-testid": "current" }, `Colony #${c.id}: ${c.class_name}`, retired ? el("span", { class: "muted" }, " (not in the reviewed result)") : ""),
       el("p", {}, `planar area ${fmt(c.planar_area, 3)} ${unitOf(u, 2)} · ${c.n_views ?? "?"} views · confidence ${c.confidence == null ? "?" : fmt(c.confidence, 2)} · ${c.review_status || "unreviewed"}`,
         c.origin && c.origin !== "lifted" ? ` · ${c.origin}` : "", " · ", el("a", { href: `#/colonies/${c.id}` }, "colony page")),
       doubtChips(c),
