@@ -116,3 +116,173 @@ def test_colony_crops_show_the_outline_and_the_3d_view_zooms_to_it(browser, stac
     _shot(page, "11-reef3d-colony")
     assert errors == [], errors
     ctx.close()
+
+
+def _neighbours(c, cols):
+    """The review view's neighbours of c (boxes within a quarter of its size), nearest first."""
+    def gap(a, b):
+        return sum(max(0.0, a[f"{k}min"] - b[f"{k}max"], b[f"{k}min"] - a[f"{k}max"]) for k in "xyz")
+    lim = 0.25 * max(c["max_diameter"] or 0, c["xmax"] - c["xmin"], c["ymax"] - c["ymin"])
+    return sorted((k for k in cols if k["id"] != c["id"] and gap(c, k) <= lim), key=lambda k: (gap(c, k), k["id"]))
+
+
+def _centroid(c):
+    import numpy as np
+
+    rings = c["outline"]["coordinates"] if c["outline"]["type"] == "Polygon" else [r for p in c["outline"]["coordinates"] for r in p]
+    return np.concatenate([np.array(r) for r in rings[:1]]).mean(axis=0)
+
+
+def _edits(page, n: int, kind: str) -> None:
+    page.locator(f"[data-testid=history] li[data-edit]").nth(n - 1).wait_for(timeout=60_000)
+    assert page.locator("[data-testid=history] li[data-edit]").first.get_attribute("data-kind") == kind, \
+        page.get_by_test_id("review-msg").inner_text()
+
+
+def _cut_clicks(page, a, b):
+    """Client points of the perpendicular bisector of a-b (outline coordinates) inside the top view."""
+    import numpy as np
+
+    svg = page.locator("svg.topview")
+    d = {k: float(svg.get_attribute(f"data-{k}")) for k in ("x0", "y1", "scale", "width")}
+    vb = [float(v) for v in svg.get_attribute("viewBox").split()]
+    W, H = vb[2], vb[3]
+    lo = np.array([d["x0"], d["y1"] - H / d["scale"]])
+    hi = np.array([d["x0"] + W / d["scale"], d["y1"]])
+    mid, v = (a + b) / 2, b - a
+    perp = np.array([-v[1], v[0]]) / np.linalg.norm(v)
+    t = min(min(hi[i] - mid[i], mid[i] - lo[i]) / abs(perp[i]) for i in range(2) if abs(perp[i]) > 1e-12)
+    ends = [mid - 0.9 * t * perp, mid + 0.9 * t * perp]
+    box = svg.bounding_box()
+    return [(box["x"] + (p[0] - d["x0"]) * d["scale"] * box["width"] / W,
+             box["y"] + (d["y1"] - p[1]) * d["scale"] * box["height"] / H) for p in ends]
+
+
+def test_a_reviewer_rejects_merges_splits_adds_and_undoes(browser, stack, result, tmp_path):
+    import zipfile
+
+    from core.exchange.taglab import read_taglab_project
+
+    c, sid = stack.client, result["survey"]
+    total = c.get(f"/surveys/{sid}/review", params={"status": "all"})["progress"]["total"]
+    ctx = browser.new_context(viewport={"width": 1280, "height": 900}, accept_downloads=True)
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    _sign_in(page, stack.url, stack.key)
+    page.goto(f"{stack.url}/#/surveys/{sid}")
+    page.get_by_role("link", name="Review its colonies").click()
+    page.get_by_test_id("queue").locator("button").first.wait_for(timeout=60_000)
+    page.locator("[data-testid=crops][data-ready]").wait_for(timeout=60_000)
+    page.locator("#viewer[data-ready='1']").wait_for(timeout=60_000)
+    assert page.get_by_test_id("progress").inner_text() == f"0 of {total} reviewed"
+    page.wait_for_timeout(500)
+    _no_overflow(page)
+    _shot(page, "review-1280", doc=True)
+    page.set_viewport_size({"width": 800, "height": 900})
+    page.wait_for_timeout(500)
+    _no_overflow(page)
+    _shot(page, "review-800", doc=True)
+    page.set_viewport_size({"width": 1280, "height": 900})
+
+    def reviewed():
+        return {k["id"]: k for k in c.colonies(survey_id=sid)}
+
+    # reject the colony the queue puts first (the page selects it): key x
+    first = int(page.get_by_test_id("queue").locator("button").first.get_attribute("data-colony"))
+    page.locator("h2[data-testid=current]", has_text=f"Colony #{first}:").wait_for()
+    page.keyboard.press("x")
+    _edits(page, 1, "reject")
+    cols = reviewed()
+    assert first not in cols and len(cols) == total - 1
+    prog = c.get(f"/surveys/{sid}/review")["progress"]
+    assert prog["reviewed"] == 1  # a rejected colony counts as reviewed
+    page.get_by_test_id("progress").filter(has_text=f"{prog['reviewed']} of {prog['total']} reviewed").wait_for()
+
+    # merge a colony with its nearest neighbour: key m
+    a = next(k for k in sorted(cols.values(), key=lambda k: -k["planar_area"]) if _neighbours(k, cols.values()))
+    b = _neighbours(a, cols.values())[0]
+    page.locator(f"button.queue-item[data-colony='{a['id']}']").click()
+    page.locator("h2[data-testid=current]", has_text=f"Colony #{a['id']}:").wait_for()
+    page.locator("select[name=merge_with]").select_option(str(b["id"]))
+    page.keyboard.press("m")
+    _edits(page, 2, "merge")
+    cols = reviewed()
+    merged = [k for k in cols.values() if sorted(k["parent_ids"]) == sorted([a["id"], b["id"]])]
+    assert a["id"] not in cols and b["id"] not in cols and len(merged) == 1 and len(cols) == total - 2
+    m = merged[0]
+    assert m["origin"] == "edited"
+
+    # split it again along the line between the two: clicks in the top view, Enter, key s
+    page.locator("h2[data-testid=current]", has_text=f"Colony #{m['id']}:").wait_for()
+    page.locator("svg.topview").wait_for()
+    p, q = _cut_clicks(page, _centroid(a), _centroid(b))
+    page.mouse.click(*p)
+    page.mouse.click(*q)
+    page.keyboard.press("Enter")
+    page.keyboard.press("s")
+    _edits(page, 3, "split")
+    cols = reviewed()
+    pieces = [k for k in cols.values() if k["parent_ids"] == [m["id"]]]
+    assert m["id"] not in cols and len(pieces) == 2 and len(cols) == total - 1
+    _shot(page, "12-review-split")
+
+    # add the rejected colony back from a box drawn on one of its crops (opened from the history)
+    page.locator(f"[data-testid=history] li[data-kind=reject] button[data-open='{first}']").click()
+    page.locator("h2[data-testid=current]", has_text=f"Colony #{first}:").wait_for()
+    page.locator("[data-testid=crops][data-ready]").wait_for(timeout=60_000)
+    views = c.get(f"/colonies/{first}/views")["views"]
+    v = next(x for x in views if x["detection_box"])
+    frame = page.locator(f".crop-frame[data-image='{v['image']}'] svg")
+    frame.scroll_into_view_if_needed()
+    box = frame.bounding_box()
+    w, h = v["crop"][2] - v["crop"][0], v["crop"][3] - v["crop"][1]
+    x0, y0, x1, y1 = v["detection_box"]
+    page.keyboard.press("a")
+    frame.scroll_into_view_if_needed()
+    box = frame.bounding_box()
+    page.mouse.move(box["x"] + x0 * box["width"] / w, box["y"] + y0 * box["height"] / h)
+    page.mouse.down()
+    page.mouse.move(box["x"] + x1 * box["width"] / w, box["y"] + y1 * box["height"] / h, steps=5)
+    page.mouse.up()
+    _edits(page, 4, "add")
+    cols = reviewed()
+    added = [k for k in cols.values() if k["origin"] == "added"]
+    assert len(added) == 1 and len(cols) == total
+    edit = c.get(f"/surveys/{sid}/edits")["items"][0]
+    bx, by, bw, bh = edit["params"]["box"]["bbox"]
+    assert edit["params"]["box"]["image"] == v["image"]
+    assert abs(bx - (v["crop"][0] + x0)) < 3 and abs(by - (v["crop"][1] + y0)) < 3 and abs(bw - (x1 - x0)) < 4
+
+    # undo the add: key u
+    page.keyboard.press("u")
+    page.locator("[data-testid=history] li.undone[data-kind=add]").wait_for(timeout=60_000)
+    cols = reviewed()
+    assert len(cols) == total - 1 and not any(k["origin"] == "added" for k in cols.values())
+    _shot(page, "13-review-history")
+
+    # the colony table, the inventory and the TagLab export show the reviewed result
+    page.goto(f"{stack.url}/#/colonies?survey_id={sid}")
+    table = page.get_by_test_id("colonies")
+    table.locator("tbody tr").first.wait_for()
+    shown = {int(t.lstrip("#")) for t in table.locator("tbody tr td:first-child a").all_inner_texts()}
+    assert shown == set(cols)
+    page.goto(f"{stack.url}/#/sites/{result['site']}")
+    page.get_by_role("heading", name="Inventory over time").wait_for()
+    assert f" {len(cols)}" in page.locator("canvas[role=img]").first.get_attribute("aria-label")
+    counts = page.locator("table").nth(1).locator("tbody td.num").all_inner_texts()
+    assert sum(int(t.split(" / ")[0]) for t in counts) == len(cols)
+    taglab = page.locator("div.taglab")
+    taglab.get_by_role("checkbox").uncheck()
+    with page.expect_download(timeout=180_000) as dl:
+        taglab.get_by_role("button", name=re.compile("Download TagLab project")).click()
+    path = tmp_path / "project.zip"
+    dl.value.save_as(path)
+    with zipfile.ZipFile(path):
+        pass
+    project = read_taglab_project(path)
+    (only,) = project["maps"].values()
+    assert set(only["colonies"]) == {i for i, k in cols.items() if k["outline"]}
+    assert first not in only["colonies"] and m["id"] not in only["colonies"]
+    assert errors == [], errors
+    ctx.close()
