@@ -50,7 +50,7 @@ def result(stack, tiny_survey):
 
 def _shot(page, name: str, doc: bool = False) -> None:
     SHOTS.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True)
+    page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True, timeout=120_000)
     if doc and os.environ.get("REEFLIFT_DOC_SCREENSHOTS"):
         DOC_IMG.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(SHOTS / f"{name}.png", DOC_IMG / f"{name}.png")
@@ -208,7 +208,7 @@ def test_a_reviewer_rejects_merges_splits_adds_and_undoes(browser, stack, result
     page.keyboard.press("m")
     _edits(page, 2, "merge")
     cols = reviewed()
-    merged = [k for k in cols.values() if sorted(k["parent_ids"]) == sorted([a["id"], b["id"]])]
+    merged = [k for k in cols.values() if sorted(k["parent_ids"] or []) == sorted([a["id"], b["id"]])]
     assert a["id"] not in cols and b["id"] not in cols and len(merged) == 1 and len(cols) == total - 2
     m = merged[0]
     assert m["origin"] == "edited"
@@ -223,9 +223,30 @@ def test_a_reviewer_rejects_merges_splits_adds_and_undoes(browser, stack, result
     page.keyboard.press("s")
     _edits(page, 3, "split")
     cols = reviewed()
-    pieces = [k for k in cols.values() if k["parent_ids"] == [m["id"]]]
+    pieces = [k for k in cols.values() if (k["parent_ids"] or []) == [m["id"]]]
     assert m["id"] not in cols and len(pieces) == 2 and len(cols) == total - 1
     _shot(page, "12-review-split")
+
+    # reshape the selected piece: pick facets in 3D (Shift+click removes its own under the brush), apply
+    cur = int(re.search(r"Colony #(\d+)", page.get_by_test_id("current").inner_text()).group(1))
+    before = c.get(f"/colonies/{cur}/faces")["face_ids"]
+    page.get_by_role("button", name="Pick facets in 3D").click()
+    canvas = page.locator("#viewer canvas")
+    cb = canvas.bounding_box()
+    page.keyboard.down("Shift")
+    page.mouse.click(cb["x"] + cb["width"] / 2, cb["y"] + cb["height"] / 2)
+    page.keyboard.up("Shift")
+    page.get_by_test_id("pick-info").filter(has_text=re.compile(r"[1-9]\d* to remove|0 to remove")).wait_for()
+    page.wait_for_function("() => document.querySelector('#viewer').dataset.pickedFace !== undefined")
+    if "0 to remove" in page.get_by_test_id("pick-info").inner_text():  # the centre was not on it: add there
+        page.mouse.click(cb["x"] + cb["width"] / 2, cb["y"] + cb["height"] / 2)
+        page.get_by_test_id("pick-info").filter(has_text=re.compile(r"[1-9]\d* facets to add")).wait_for()
+    picked = int(page.locator("#viewer").get_attribute("data-picked-face"))
+    assert 0 <= picked < c.get(f"/surveys/{sid}/view/pick", params={"x": 0, "y": 0, "z": 0})["n_faces"]
+    page.get_by_role("button", name="Apply reshape").click()
+    _edits(page, 4, "reshape")
+    after = c.get(f"/colonies/{cur}/faces")["face_ids"]
+    assert after != before and c.get(f"/colonies/{cur}")["version"] == 2
 
     # add the rejected colony back from a box drawn on one of its crops (opened from the history)
     page.locator(f"[data-testid=history] li[data-kind=reject] button[data-open='{first}']").click()
@@ -245,7 +266,7 @@ def test_a_reviewer_rejects_merges_splits_adds_and_undoes(browser, stack, result
     page.mouse.down()
     page.mouse.move(box["x"] + x1 * box["width"] / w, box["y"] + y1 * box["height"] / h, steps=5)
     page.mouse.up()
-    _edits(page, 4, "add")
+    _edits(page, 5, "add")
     cols = reviewed()
     added = [k for k in cols.values() if k["origin"] == "added"]
     assert len(added) == 1 and len(cols) == total

@@ -69,6 +69,13 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
   viewer.prepend(renderer.domElement);
   renderer.domElement.tabIndex = 0;
   renderer.domElement.setAttribute("aria-label", "3D view of the reef");
+  // Drawn on demand (a change of view, of highlight, of size), not every frame: an idle view costs nothing.
+  let running = true, pending = false;
+  const requestRender = () => {
+    if (pending || !running) return;
+    pending = true;
+    requestAnimationFrame(() => { pending = false; if (running) renderer.render(scene, camera); });
+  };
   const scene = new THREE.Scene();
   scene.background = new THREE.Color(0x0b2530);
   const sky = new THREE.HemisphereLight(0xffffff, 0x334455, 1.1);
@@ -86,6 +93,7 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
   scene.add(reef);
   const controls = new OrbitControls(camera, renderer.domElement);
   controls.listenToKeyEvents(renderer.domElement);
+  controls.addEventListener("change", requestRender);
 
   // The frame the view is fitted in: e1, e2 across the ground, up.
   const a = Math.abs(up.x) < 0.9 ? new THREE.Vector3(1, 0, 0) : new THREE.Vector3(0, 1, 0);
@@ -105,9 +113,21 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
     const centre = e1.clone().multiplyScalar(c[0]).addScaledVector(e2, c[1]).addScaledVector(up, c[2]);
     const d = fitDistance(camera, Math.max(h[0], 1e-6), Math.max(h[1] / Math.cos(0.44), 1e-6), h[2]);
     const dir = up.clone().multiplyScalar(Math.cos(0.44)).addScaledVector(e2, -Math.sin(0.44));
-    camera.position.copy(centre).addScaledVector(dir, d);
-    camera.near = d / 1000; camera.far = d * 50; camera.updateProjectionMatrix();
     controls.target.copy(centre);
+    // Tighten on the box's projected corners (perspective makes the first distance a little generous).
+    const corners = [];
+    for (const i of [0, 1]) for (const j of [0, 1]) for (const k of [0, 1]) {
+      corners.push(e1.clone().multiplyScalar(c[0] + (i ? h[0] : -h[0])).addScaledVector(e2, c[1] + (j ? h[1] : -h[1])).addScaledVector(up, c[2] + (k ? h[2] : -h[2])));
+    }
+    let dist = d;
+    for (let it = 0; it < 3; it++) {
+      camera.position.copy(centre).addScaledVector(dir, dist);
+      camera.near = dist / 1000; camera.far = dist * 50; camera.updateProjectionMatrix();
+      camera.lookAt(centre); camera.updateMatrixWorld();
+      const ext = Math.max(...corners.map((q) => { const n = q.clone().project(camera); return Math.max(Math.abs(n.x), Math.abs(n.y)); }));
+      if (!(ext > 0) || Math.abs(ext - 0.92) < 0.02) break;
+      dist *= ext / 0.92;
+    }
     controls.update();
   };
   const reefBox = extents(pos);
@@ -133,6 +153,7 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
       colonyGroup.add(lines, solid);
       pickables.push(solid); boxes.set(c.id, lines);
     }
+    requestRender();
   };
   // Cameras: a small frustum per image, pointing along the camera's +z (x right, y down).
   const frustumLen = geo.boundingSphere.radius * 0.04;
@@ -171,7 +192,7 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
   toggle.className = "frusta-toggle";
   const box = document.createElement("input");
   box.type = "checkbox"; box.name = "frusta";
-  box.addEventListener("change", () => { frusta.visible = box.checked; });
+  box.addEventListener("change", () => { frusta.visible = box.checked; requestRender(); });
   toggle.append(box, ` camera frusta (${cams.cameras.length})`);
   legendBox.prepend(toggle);
   viewer.append(legendBox);
@@ -196,6 +217,7 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
     layer.geometry.setAttribute("position", new THREE.BufferAttribute(p, 3));
     layer.material.color.setRGB(...rgb, THREE.SRGBColorSpace);
     viewer.dataset[name === "colony" ? "highlighted" : `layer${name}`] = String(lit.length);
+    requestRender();
     return lit.length;
   };
   const unlight = () => highlightFaces([]);
@@ -210,6 +232,7 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
     info.replaceChildren();
     if (!c) { unlight(); info.append(status()); return; }
     boxes.get(c.id)?.material.color.set(...HIGHLIGHT);
+    requestRender();
     const link = document.createElement("a"); link.href = `#/colonies/${c.id}`; link.textContent = describe(c); link.style.color = "#fff";
     info.append(link);
     if (zoom) fit(colonyBox(c), 1.8);
@@ -247,9 +270,7 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
     else if (e.key === "f" && current) fit(colonyBox(current), 1.8);
   });
 
-  let running = true;
-  const loop = () => { if (!running) return; controls.update(); renderer.render(scene, camera); requestAnimationFrame(loop); };
-  const onResize = () => { camera.aspect = viewer.clientWidth / viewer.clientHeight; camera.updateProjectionMatrix(); renderer.setSize(viewer.clientWidth, viewer.clientHeight); };
+  const onResize = () => { camera.aspect = viewer.clientWidth / viewer.clientHeight; camera.updateProjectionMatrix(); renderer.setSize(viewer.clientWidth, viewer.clientHeight); requestRender(); };
   window.addEventListener("resize", onResize);
   const page = await api("/colonies", { query: { survey_id: surveyId, limit: 1000 } });
   setColonies(page.items);
@@ -260,7 +281,7 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
   viewer.dataset.seconds = ((performance.now() - t0) / 1000).toFixed(2);
   const first = selected ? colonies.find((c) => c.id === selected) || null : null;
   await select(first, { zoom: !!first });
-  loop();
+  requestRender();
   const stop = () => { running = false; window.removeEventListener("resize", onResize); renderer.dispose(); };
   // The review view drives the same view: refresh the colonies, focus one, paint picked facets.
   return Object.assign(stop, {
