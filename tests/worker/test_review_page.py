@@ -236,11 +236,11 @@ def test_a_reviewer_rejects_merges_splits_adds_and_undoes(browser, stack, result
     page.keyboard.down("Shift")
     page.mouse.click(cb["x"] + cb["width"] / 2, cb["y"] + cb["height"] / 2)
     page.keyboard.up("Shift")
-    page.get_by_test_id("pick-info").filter(has_text=re.compile(r"[1-9]\d* to remove|0 to remove")).wait_for()
-    page.wait_for_function("() => document.querySelector('#viewer').dataset.pickedFace !== undefined")
+    page.locator("[data-testid=pick-info][data-picks='1']").wait_for()
     if "0 to remove" in page.get_by_test_id("pick-info").inner_text():  # the centre was not on it: add there
         page.mouse.click(cb["x"] + cb["width"] / 2, cb["y"] + cb["height"] / 2)
-        page.get_by_test_id("pick-info").filter(has_text=re.compile(r"[1-9]\d* facets to add")).wait_for()
+        page.locator("[data-testid=pick-info][data-picks='2']").wait_for()
+        assert not page.get_by_test_id("pick-info").inner_text().startswith("0 facets to add")
     picked = int(page.locator("#viewer").get_attribute("data-picked-face"))
     assert 0 <= picked < c.get(f"/surveys/{sid}/view/pick", params={"x": 0, "y": 0, "z": 0})["n_faces"]
     page.get_by_role("button", name="Apply reshape").click()

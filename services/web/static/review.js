@@ -235,6 +235,8 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
         else if (!own.has(f)) { state.add.add(f); state.remove.delete(f); }
       }
       state.updatePick();
+      const info = panel.ownerDocument.querySelector("[data-testid=pick-info]");
+      if (info) info.dataset.picks = String(Number(info.dataset.picks || 0) + 1);
     } catch (e) { fail(e); }
   }
 
