@@ -2,14 +2,12 @@
 with its outline projected into each crop (`core.imageview`), the crop itself, its facet ids, and the survey facets
 near a point picked in the 3D view (the view mesh may be decimated; picks name the survey mesh's facets).
 
-The survey's geometry (mesh, cameras, a ray caster) is loaded once per set of stored files and kept for the next
-request: a 914K-facet mesh takes seconds to read, a crop must not."""
+The survey (mesh, cameras, a ray caster) is the one the edits load (services/api/survey_geometry.py: once per set
+of stored files, kept for the next request): a 914K-facet mesh takes seconds to read, a crop must not."""
 from __future__ import annotations
 
-import hashlib
 import io
 import math
-import shutil
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -22,41 +20,35 @@ from sqlalchemy.orm import Session
 
 from core.errors import InputError
 from services.api.deps import ColonyId, ReadKey, SessionDep, StoreDep, SurveyId, load_colony, load_survey
+from services.api.survey_geometry import survey_geometry
+from services.store.edits import Geometry
 from services.store.faces import decode_face_ids
 from services.store.files import LocalFileStore
-from services.store.models import Colony, Detection, DetectionLift, SurveyFile
+from services.store.models import Colony, Detection, DetectionLift
 
 router = APIRouter(tags=["views"])
-_GEOMETRY_KINDS = ("mesh", "labels", "cameras", "vocabulary", "images")
-_KEEP = 2  # surveys kept loaded per API process
-_cache: OrderedDict[str, "SurveyGeometry"] = OrderedDict()
-_cache_lock = threading.Lock()
+_KEEP = 2  # surveys' view helpers kept per API process, as many as services.api.survey_geometry keeps surveys
+_views: OrderedDict[int, "SurveyViews"] = OrderedDict()
+_views_lock = threading.Lock()
 
 
 @dataclass
-class SurveyGeometry:
-    """A survey loaded for views: `survey` (core.survey.Survey), cameras by image file name, the survey's up."""
+class SurveyViews:
+    """What the views need beyond the loaded survey (services.api.survey_geometry, shared with the edits): its
+    cameras by image file name, and a tree of facet centroids for picking."""
 
-    survey: object
-    root: Path
+    geometry: Geometry
     by_image: dict[str, object]
-    up: np.ndarray
-    _caster: object = None
     _tree: object = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
     def mesh(self):
-        return self.survey.mesh
+        return self.geometry.mesh
 
     @property
     def caster(self):
-        from core.raycast import RayCaster
-
-        with self._lock:
-            if self._caster is None:
-                self._caster = RayCaster(self.mesh)
-            return self._caster
+        return self.geometry.survey.caster
 
     @property
     def tree(self):
@@ -68,41 +60,23 @@ class SurveyGeometry:
             return self._tree
 
 
-def _geometry_key(session: Session, survey_id: int) -> str:
-    rows = session.execute(select(SurveyFile.kind, SurveyFile.name, SurveyFile.sha256)
-                           .where(SurveyFile.survey_id == survey_id, SurveyFile.kind.in_(_GEOMETRY_KINDS))
-                           .order_by(SurveyFile.id)).all()
-    return hashlib.sha256(repr([tuple(r) for r in rows]).encode()).hexdigest()[:24]
-
-
-def survey_geometry(session: Session, store: LocalFileStore, survey_id: int) -> SurveyGeometry:
-    """The survey's mesh and cameras, loaded by the worker's own code (the same image-to-camera matching the
-    pipeline used), cached per set of stored files. 404 without a mesh or cameras."""
-    from core.lifting.measure import estimate_up
-    from services.worker.materialize import load_materialized, materialize_survey
-
-    key = f"{survey_id}-{_geometry_key(session, survey_id)}"
-    with _cache_lock:
-        if key in _cache:
-            _cache.move_to_end(key)
-            return _cache[key]
-        root = store.root / "cache" / f"geometry-{key}"
-        m = materialize_survey(session, store, survey_id, root)
-        try:
-            survey = load_materialized(m)
-        except InputError as e:
-            shutil.rmtree(root, ignore_errors=True)
-            raise HTTPException(404, detail=f"survey {survey_id}: {e}") from e
-        by_image = {}
-        for info in survey.images.values():
-            by_image[Path(info.file_name).name] = survey.cameras[info.camera_label]
-        up = estimate_up(survey.cameras.values(), camera_set_up=getattr(survey.cameras, "up", None))
-        geo = SurveyGeometry(survey=survey, root=root, by_image=by_image, up=up)
-        _cache[key] = geo
-        while len(_cache) > _KEEP:
-            _, old = _cache.popitem(last=False)
-            shutil.rmtree(old.root, ignore_errors=True)
-        return geo
+def survey_views(session: Session, store: LocalFileStore, survey_id: int) -> SurveyViews:
+    """The survey as the edits load it (the worker's image-to-camera matching, cached per set of stored files),
+    with the views' helpers. 404 without a mesh or cameras."""
+    try:
+        geo = survey_geometry(session, store, survey_id)
+    except InputError as e:
+        raise HTTPException(404, detail=f"survey {survey_id}: {e}") from e
+    with _views_lock:
+        v = _views.get(id(geo))
+        if v is None or v.geometry is not geo:
+            survey = geo.survey
+            v = SurveyViews(geometry=geo, by_image={Path(i.file_name).name: survey.cameras[i.camera_label]
+                                                    for i in survey.images.values()})
+            _views[id(geo)] = v
+            while len(_views) > _KEEP:
+                _views.popitem(last=False)
+        return v
 
 
 def _face_ids(row: Colony, n_faces: int) -> np.ndarray:
@@ -122,7 +96,7 @@ def _detections(session: Session, colony_id: int) -> list[Detection]:
         .where(DetectionLift.colony_id == colony_id).order_by(Detection.score.desc(), Detection.id)).scalars())
 
 
-def _view(geo: SurveyGeometry, image: str, face_ids: np.ndarray, det: Detection | None, margin: float) -> dict | None:
+def _view(geo: SurveyViews, image: str, face_ids: np.ndarray, det: Detection | None, margin: float) -> dict | None:
     """One image's view of the colony: crop box, outline and detection box in crop pixels (None: not seen)."""
     from core.imageview import outline_pixels
 
@@ -163,7 +137,7 @@ def colony_views(colony_id: ColonyId, session: SessionDep, store: StoreDep, key:
     from core.imageview import best_views
 
     row = load_colony(session, key, colony_id)
-    geo = survey_geometry(session, store, row.survey_id)
+    geo = survey_views(session, store, row.survey_id)
     face_ids = _face_ids(row, geo.mesh.n_faces)
     dets = {}
     for d in _detections(session, row.id):
@@ -194,7 +168,7 @@ def colony_view_crop(colony_id: ColonyId, session: SessionDep, store: StoreDep, 
     from services.api.views import latest_file
 
     row = load_colony(session, key, colony_id)
-    geo = survey_geometry(session, store, row.survey_id)
+    geo = survey_views(session, store, row.survey_id)
     det = next((d for d in _detections(session, row.id) if Path(d.image_name).name == image), None)
     if image not in geo.by_image:
         raise HTTPException(404, detail=f"image {image!r} has no camera in survey {row.survey_id}")
@@ -229,7 +203,7 @@ def view_pick(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: Re
               z: float = Query(..., allow_inf_nan=False),
               radius: float = Query(0.0, ge=0, allow_inf_nan=False, description="mesh units")) -> dict:
     survey = load_survey(session, key, survey_id)
-    geo = survey_geometry(session, store, survey.id)
+    geo = survey_views(session, store, survey.id)
     p = np.array([x, y, z])
     _, nearest = geo.tree.query(p)
     ids = sorted(int(i) for i in geo.tree.query_ball_point(p, radius)) if radius > 0 else []
