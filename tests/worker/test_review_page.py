@@ -164,7 +164,7 @@ def test_a_reviewer_rejects_merges_splits_adds_and_undoes(browser, stack, result
     from core.exchange.taglab import read_taglab_project
 
     c, sid = stack.client, result["survey"]
-    total = c.get(f"/surveys/{sid}/review", params={"status": "all"})["progress"]["total"]
+    total = c.get(f"/surveys/{sid}/review", status="all")["progress"]["total"]
     ctx = browser.new_context(viewport={"width": 1280, "height": 900}, accept_downloads=True)
     page = ctx.new_page()
     errors: list[str] = []
@@ -242,7 +242,7 @@ def test_a_reviewer_rejects_merges_splits_adds_and_undoes(browser, stack, result
         page.locator("[data-testid=pick-info][data-picks='2']").wait_for()
         assert not page.get_by_test_id("pick-info").inner_text().startswith("0 facets to add")
     picked = int(page.locator("#viewer").get_attribute("data-picked-face"))
-    assert 0 <= picked < c.get(f"/surveys/{sid}/view/pick", params={"x": 0, "y": 0, "z": 0})["n_faces"]
+    assert 0 <= picked < c.get(f"/surveys/{sid}/view/pick", x=0, y=0, z=0)["n_faces"]
     page.get_by_role("button", name="Apply reshape").click()
     _edits(page, 4, "reshape")
     after = c.get(f"/colonies/{cur}/faces")["face_ids"]

@@ -135,7 +135,7 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
 
   // Colonies: box outlines coloured by class; an invisible solid box per colony is what clicks hit.
   const o = m.origin.map((x) => x * scale);
-  let pickables = [], boxes = new Map(), colonies = [];
+  let pickables = [], boxes = new Map(), colonies = [], current = null;
   const colonyGroup = new THREE.Group();
   scene.add(colonyGroup);
   const setColonies = (items) => {
@@ -153,6 +153,7 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
       colonyGroup.add(lines, solid);
       pickables.push(solid); boxes.set(c.id, lines);
     }
+    if (current) boxes.get(current.id)?.material.color.set(...HIGHLIGHT);
     requestRender();
   };
   // Cameras: a small frustum per image, pointing along the camera's +z (x right, y down).
@@ -221,7 +222,6 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
     return lit.length;
   };
   const unlight = () => highlightFaces([]);
-  let current = null;
   const describe = (c) => `colony #${c.id}: ${c.class_name}, planar area ${c.planar_area.toPrecision(3)} ${c.units === "m" ? "m²" : "model units²"}`;
   const status = () => `${nf.toLocaleString()} facets shown (of ${legend.source_faces?.toLocaleString?.() ?? "?"}), ${colonies.length} colonies, ${cams.cameras.length} cameras; units: ${units}; ready in ${((performance.now() - t0) / 1000).toFixed(1)} s`;
   const colonyBox = (c) => extents([c.xmin, c.ymin, c.zmin, c.xmax, c.ymin, c.zmin, c.xmin, c.ymax, c.zmin, c.xmax, c.ymax, c.zmin,

@@ -205,8 +205,8 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
     });
     panel.append(
       el("h2", { "data-testid": "current" }, `Colony #${c.id}: ${c.class_name}`, retired ? el("span", { class: "muted" }, " (not in the reviewed result)") : ""),
-      el("p", {}, `planar area ${fmt(c.planar_area, 3)} ${unitOf(u, 2)} · ${c.n_views ?? "?"} views · confidence ${c.confidence == null ? "?" : fmt(c.confidence, 2)} · ${c.review_status || "unreviewed"}`,
-        c.origin && c.origin !== "lifted" ? ` · ${c.origin}` : "", " · ", el("a", { href: `#/colonies/${c.id}` }, "colony page")),
+      el("p", {}, `planar area ${fmt(c.planar_area, 3)} ${unitOf(u, 2)} · ${c.n_views ?? "?"} views · confidence ${c.confidence == null ? "?" : fmt(c.confidence, 2)} · review: ${c.review_status || "unreviewed"}`,
+        c.origin && c.origin !== "lifted" ? ` · origin: ${c.origin}` : "", " · ", el("a", { href: `#/colonies/${c.id}` }, "colony page")),
       doubtChips(c),
       el("div", { class: "actions" }, btn("Confirm", "c", () => act("confirm")), btn("Reject", "x", () => act("reject")),
         el("span", { class: "group" }, classSel, btn("Reclassify", "r", () => act("reclassify", { class_name: classSel.value }))),
