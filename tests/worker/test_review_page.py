@@ -74,7 +74,7 @@ def _canvas_colour_fraction(page, rgb, tol=40) -> float:
     }""", [rgb, tol])
 
 
-def test_colony_crops_show_the_outline_and_the_3d_view_zooms_to_it(browser, stack, result):
+def test_colony_crops_show_the_outline_and_the_3d_view_zooms_to_it(browser, stack, result, tiny_survey, tmp_path):
     c = stack.client
     biggest = next(iter(c.colonies(survey_id=result["survey"], sort="planar_area", order="desc")))
     ctx = browser.new_context(viewport={"width": 1280, "height": 900})
@@ -114,8 +114,43 @@ def test_colony_crops_show_the_outline_and_the_3d_view_zooms_to_it(browser, stac
     page.wait_for_timeout(300)
     assert _canvas_colour_fraction(page, [255, 255, 255], tol=160) > white_before
     _shot(page, "11-reef3d-colony")
+    assert viewer.get_attribute("data-eye-side") == "1"
+
+    # a chunk whose cameras look along +z (the tiny survey turned over): seen from the cameras' side, not from under
+    flipped = _flipped_survey(stack, tiny_survey, tmp_path)
+    page.goto(f"{stack.url}/#/surveys/{flipped}/3d")
+    page.locator("#viewer[data-ready='1']").wait_for(timeout=60_000)
+    up = [float(x) for x in page.locator("#viewer").get_attribute("data-up").split(",")]
+    assert up[2] < -0.99 and page.locator("#viewer").get_attribute("data-eye-side") == "1"
+    page.wait_for_timeout(300)
+    _shot(page, "11-reef3d-flipped")
     assert errors == [], errors
     ctx.close()
+
+
+def _flipped_survey(stack, tiny_survey, tmp_path) -> int:
+    """The tiny survey's mesh and cameras turned 180 degrees about x: its cameras look along +z."""
+    import json
+
+    import numpy as np
+
+    from core.io.camjson import cameras_to_json
+    from core.io.cameras import load_cameras
+    from core.io.mesh import load_mesh
+    from core.io.ply import write_ply
+
+    turn = np.diag([1.0, -1.0, -1.0, 1.0])
+    d = Path(tiny_survey["dir"])
+    mesh = load_mesh(d / "mesh.ply")
+    write_ply(tmp_path / "mesh.ply", mesh.vertices @ turn[:3, :3].T, mesh.faces)
+    cams = load_cameras(d / "cameras.xml")
+    assert cams.up is None  # the up comes from the cameras' directions, as for an unreferenced chunk
+    (tmp_path / "cameras.json").write_text(json.dumps(cameras_to_json([k.with_pose(turn @ k.pose) for k in cams.values()])))
+    c = stack.client
+    sv = c.create_survey(c.create_site("flipped")["id"], "flipped", "2024-05-01")
+    c.upload_mesh(sv["id"], tmp_path / "mesh.ply")
+    c.upload_cameras(sv["id"], tmp_path / "cameras.json")
+    return sv["id"]
 
 
 def _neighbours(c, cols):

@@ -95,6 +95,8 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
   controls.listenToKeyEvents(renderer.domElement);
   controls.addEventListener("change", requestRender);
 
+  const camMean = cams.cameras.length ? cams.cameras.reduce((acc, k) => acc.add(new THREE.Vector3(k.pose[0][3], k.pose[1][3], k.pose[2][3])
+    .multiplyScalar(scale).sub(new THREE.Vector3(...m.origin).multiplyScalar(scale))), new THREE.Vector3()).divideScalar(cams.cameras.length) : null;
   // The frame the view is fitted in: e1, e2 across the ground, up.
   const a = Math.abs(up.x) < 0.9 ? new THREE.Vector3(1, 0, 0) : new THREE.Vector3(0, 1, 0);
   const e1 = a.clone().addScaledVector(up, -a.dot(up)).normalize(), e2 = new THREE.Vector3().crossVectors(up, e1);
@@ -129,6 +131,8 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
       dist *= ext / 0.92;
     }
     controls.update();
+    // which side of the reef the eye is on, against the cameras' (1: theirs, as it should be)
+    if (camMean) viewer.dataset.eyeSide = String(Math.sign(camera.position.clone().sub(centre).dot(camMean.clone().sub(centre))));
   };
   const reefBox = extents(pos);
   fit(reefBox);
