@@ -38,26 +38,20 @@ def up_frame(up: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(u, e1), u])
 
 
-def rasterised_area(tri2d: np.ndarray, cells: int = RASTER_CELLS) -> float:
-    """Area of the union of 2D triangles (T, 3, 2), by counting grid-cell centres inside any triangle."""
+def raster_triangles(tri2d: np.ndarray, lo: np.ndarray, h: float, nx: int, ny: int) -> np.ndarray:
+    """(ny, nx) bool grid: cell (iy, ix), centre lo + ((ix, iy) + 0.5) * h, is inside some triangle of
+    tri2d (T, 3, 2) (edges included)."""
+    grid = np.zeros(ny * nx, dtype=bool)
     if len(tri2d) == 0:
-        return 0.0
-    lo = tri2d.reshape(-1, 2).min(axis=0)
-    hi = tri2d.reshape(-1, 2).max(axis=0)
-    size = float(max(hi[0] - lo[0], hi[1] - lo[1]))
-    if size <= 0:
-        return 0.0
-    h = size / cells
-    nx = int(np.ceil((hi[0] - lo[0]) / h)) + 1
-    ny = int(np.ceil((hi[1] - lo[1]) / h)) + 1
-    t = (tri2d - lo) / h - 0.5  # cell (i, j) centre at integer coords
+        return grid.reshape(ny, nx)
+    t = (np.asarray(tri2d, dtype=np.float64) - lo) / h - 0.5  # cell (i, j) centre at integer coords
     tmin = np.clip(np.ceil(t.min(axis=1)), 0, None).astype(np.int64)
     tmax = np.minimum(np.floor(t.max(axis=1)).astype(np.int64), [nx - 1, ny - 1])
     cnt = np.clip(tmax - tmin + 1, 0, None)
     n_per = cnt[:, 0] * cnt[:, 1]
     tri_idx = np.repeat(np.arange(len(t)), n_per)
     if tri_idx.size == 0:
-        return 0.0
+        return grid.reshape(ny, nx)
     start = np.r_[0, np.cumsum(n_per)[:-1]]
     local = np.arange(tri_idx.size) - np.repeat(start, n_per)
     w = cnt[tri_idx, 0]
@@ -76,9 +70,23 @@ def rasterised_area(tri2d: np.ndarray, cells: int = RASTER_CELLS) -> float:
         neg |= d < -eps
         pos |= d > eps
     inside = ~(neg & pos)
-    grid = np.zeros(nx * ny, dtype=bool)
     grid[cy[inside] * nx + cx[inside]] = True
-    return float(grid.sum() * h * h)
+    return grid.reshape(ny, nx)
+
+
+def rasterised_area(tri2d: np.ndarray, cells: int = RASTER_CELLS) -> float:
+    """Area of the union of 2D triangles (T, 3, 2), by counting grid-cell centres inside any triangle."""
+    if len(tri2d) == 0:
+        return 0.0
+    lo = tri2d.reshape(-1, 2).min(axis=0)
+    hi = tri2d.reshape(-1, 2).max(axis=0)
+    size = float(max(hi[0] - lo[0], hi[1] - lo[1]))
+    if size <= 0:
+        return 0.0
+    h = size / cells
+    nx = int(np.ceil((hi[0] - lo[0]) / h)) + 1
+    ny = int(np.ceil((hi[1] - lo[1]) / h)) + 1
+    return float(raster_triangles(tri2d, lo, h, nx, ny).sum() * h * h)
 
 
 def _hull_volume(points: np.ndarray) -> float:
