@@ -133,6 +133,6 @@ def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float
 
         prog(0.9, "measure")
         measure_colonies(mesh, colonies, upv)
-        add_outlines(mesh, colonies, upv)
+        add_outlines(mesh, colonies, upv, survey.metres_per_unit)  # the scale sets the smallest hole kept
     prog(1.0, "done")
     return colonies

@@ -13,6 +13,7 @@ import numpy as np
 
 from core.boxes import Detections2D
 from core.evaluation.ap import evaluate_2d
+from core.evaluation.outlines import outline_errors
 from core.evaluation.protocol import evaluate_protocol
 from core.evaluation.thesis import THESIS_MODEL, thesis_tables
 from core.evaluation.truth3d import evaluate_truth3d
@@ -43,7 +44,8 @@ def evaluate_colonies(survey, colonies, detections_name: str, method_name: str, 
                       image_ids=None, extra: dict | None = None, keep_curves: bool = False) -> dict:
     """One report row: thesis protocol (map_3d/ap_3d, 11-point, tau_IoU 0.25; also all-point and
     occlusion-aware), 2D mAP of `detections` on the same images (tau_IoU 0.5), and true 3D scores when
-    survey.truth exists. `tau` may be None for methods without merging."""
+    survey.truth exists, with outline area / perimeter errors against the true outlines
+    (core.evaluation.outlines: outline_area_error, perimeter_error, perimeter_within_25, per class). `tau` may be None for methods without merging."""
     image_ids = eval_image_ids(survey) if image_ids is None else list(image_ids)
     class_ids = list(survey.vocabulary.ids)
     row: dict = {"detections": detections_name, "method": method_name, "tau_merge": tau,
@@ -74,6 +76,9 @@ def evaluate_colonies(survey, colonies, detections_name: str, method_name: str, 
         row["ap3d_iou25_per_class"] = _by_name(survey, t["ap3d"][0.25]["ap"])
         row["n_pred"], row["n_true"] = t["n_pred"], t["n_true"]
         row["count_error"] = _num(100 * t["count_error"])
+        o = outline_errors(survey, colonies, class_ids, true_ids=true_ids)
+        for k, v in o.items():
+            row[k] = _by_name(survey, v) if k.endswith("_per_class") else (v if k == "n_outline_pairs" else _num(v))
     else:
         row["n_pred"] = len(colonies)
     if extra:
@@ -173,6 +178,18 @@ def markdown_report(rows: list[dict], thesis: dict | None, class_names: list[str
             rr = f"{occl / ref['map_3d_occl']:.2f}" if ref and ref.get("map_3d_occl") and occl is not None else "-"
             out.append(f"| {r['detections']} | {_f(m2)} | {_f(m3)} | {rat} | {_f(occl)} | {rr} | "
                        f"{_f(r.get('ap3d_iou25'))} | {_f(r.get('ap3d_iou50'))} | {_f(r.get('count_error'))} |")
+    orows = [r for r in rows if r.get("n_outline_pairs")]
+    if orows:
+        out += ["", "## Outlines against the true outlines", "",
+                "Colonies paired with a true colony at facet IoU >= 0.5, both outlines by the same rule "
+                "(docs/lifting.md). Median relative errors (%) and the share of pairs within 25 % perimeter "
+                "error; goals: perimeter <= 10, area <= 5, within 25 % >= 90.", "",
+                "| detections | method | tau_merge | pairs | area err % | perimeter err % | within 25 % |",
+                "|---|---|---|---|---|---|---|"]
+        for r in orows:
+            out.append(f"| {r['detections']} | {r['method']} | {r['tau_merge'] if r['tau_merge'] is not None else '-'} | "
+                       f"{r['n_outline_pairs']} | {_f(r.get('outline_area_error'))} | {_f(r.get('perimeter_error'))} | "
+                       f"{_f(r.get('perimeter_within_25'))} |")
     if timings:
         out += ["", "## Timings (s)", ""] + [f"- {k}: {v:.2f}" for k, v in timings.items()]
     if thesis is None:

@@ -35,8 +35,9 @@ from core.mesh import Mesh
 _SLIVER_FRACTION = 1e-4
 # Raster cells per mesh resolution: fine enough that the cells do not show in area or perimeter.
 CELLS_PER_EDGE = 4
-# Radius of the closing and the opening, in mesh resolutions: gaps and spurs narrower than a facet go.
-SMOOTH_RADIUS = 0.5
+# Radius of the closing and the opening, in mesh resolutions: gaps and spurs narrower than 1.5 facets go
+# (chosen on the tuning seeds small 0-2: docs/lifting.md).
+SMOOTH_RADIUS = 0.75
 # A part the opening removes (most of) is kept when at least this many facets project into it ...
 MIN_PART_FACETS = 3
 # ... and when the opening left less than this share of its area.
