@@ -89,15 +89,34 @@ def match_ranked(
     return tp
 
 
-def class_curves_2d(pred: Detections2D, gt: Detections2D, iou_threshold: float, class_ids) -> dict[int, ClassCurve]:
-    """Per-class curves of 2D detections against 2D ground truth boxes (matched within each image)."""
+def _cached_iou_2d(cache: dict, class_id: int, groups: np.ndarray, pb: np.ndarray, gb: np.ndarray):
+    """overlap(pi, gi) for match_ranked that computes each image's IoU block once into `cache`."""
+    def overlap(pi: np.ndarray, gi: np.ndarray) -> np.ndarray:
+        key = (class_id, int(groups[pi[0]]))
+        if key not in cache:
+            members = np.flatnonzero(groups == groups[pi[0]])
+            cache[key] = (members, iou_2d(pb[members], gb[gi]))
+        members, block = cache[key]
+        return block[np.searchsorted(members, pi)]
+    return overlap
+
+
+def class_curves_2d(pred: Detections2D, gt: Detections2D, iou_threshold: float, class_ids,
+                    iou_cache: dict | None = None) -> dict[int, ClassCurve]:
+    """Per-class curves of 2D detections against 2D ground truth boxes (matched within each image).
+
+    iou_cache: a dict kept between calls whose detections differ only in their scores (the truth
+    reference's draws): the IoUs of each image are computed once. The curves are the same either way."""
     curves = {}
     for c in class_ids:
         pm = pred.class_ids == c
         gm = gt.class_ids == c
         pb, gb = pred.boxes[pm], gt.boxes[gm]
-        tp = match_ranked(pred.image_ids[pm], pred.scores[pm], gt.image_ids[gm],
-                          lambda pi, gi: iou_2d(pb[pi], gb[gi]), iou_threshold)
+        if iou_cache is None:
+            overlap = lambda pi, gi: iou_2d(pb[pi], gb[gi])  # noqa: E731
+        else:
+            overlap = _cached_iou_2d(iou_cache, int(c), pred.image_ids[pm], pb, gb)
+        tp = match_ranked(pred.image_ids[pm], pred.scores[pm], gt.image_ids[gm], overlap, iou_threshold)
         order = np.argsort(-pred.scores[pm], kind="stable")
         curves[int(c)] = ClassCurve(int(c), pred.scores[pm][order], tp[order], int(gm.sum()))
     return curves

@@ -103,63 +103,97 @@ def face_render(survey, image_id: int, step: int | None = None) -> tuple[np.ndar
     return cache[key], step
 
 
+_VISIBLE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def visible_faces(survey, image_id: int, step: int | None = None) -> tuple[np.ndarray, ...]:
+    """What a test image's face-id render shows, per facet (cached per survey): faces (U,) sorted ids
+    of the visible facets, and for each its pixel count and pixel bbox x0, y0, x1, y1 (U,) (render
+    pixels, inclusive), all int32. Every colony's visible box in that image is made from these."""
+    cache = _VISIBLE.setdefault(survey.mesh, {})
+    ids, step = face_render(survey, image_id, step)
+    key = (int(image_id), step)
+    if key not in cache:
+        flat = ids.ravel()
+        pix = np.flatnonzero(flat >= 0)
+        order = np.argsort(flat[pix], kind="stable")
+        faces = flat[pix][order]
+        py, px = np.divmod(pix[order], ids.shape[1])
+        uniq, start = np.unique(faces, return_index=True)
+        cnt = np.diff(np.r_[start, len(faces)])
+        red = lambda op, v: op.reduceat(v, start) if len(start) else v[:0]  # noqa: E731
+        cache[key] = tuple(np.asarray(v, dtype=np.int32) for v in (
+            uniq, cnt, red(np.minimum, px), red(np.minimum, py), red(np.maximum, px), red(np.maximum, py)))
+    return cache[key]
+
+
 def visible_boxes(survey, image_id: int, face_sets: list[np.ndarray | None], min_pixels: int = 2,
                   step: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Bounding boxes of the visible pixels of each facet set in a test image.
 
     Returns xyxy (M, 4) and valid (M,) bool (at least `min_pixels` render pixels; False for None sets).
     """
-    ids, step = face_render(survey, image_id, step)
+    _, step = face_render(survey, image_id, step)
+    faces, cnt, fx0, fy0, fx1, fy1 = visible_faces(survey, image_id, step)
     m = len(face_sets)
     out = np.zeros((m, 4))
     valid = np.zeros(m, dtype=bool)
     rows = [np.full(len(fs), k) for k, fs in enumerate(face_sets) if fs is not None]
-    if not rows:
+    if not rows or len(faces) == 0:
         return out, valid
-    cols = np.concatenate([fs for fs in face_sets if fs is not None])
-    r = np.concatenate(rows)
-    f = survey.mesh.n_faces
-    inc = sparse.csc_matrix((np.ones(len(r), dtype=np.int8), (r, cols)), shape=(m, f))
-    flat = ids.ravel()
-    pix = np.flatnonzero(flat >= 0)
-    sub = inc[:, flat[pix]].tocoo()  # (M, P): colony k sees pixel p
-    if sub.nnz == 0:
+    f = np.int64(survey.mesh.n_faces)
+    pairs = np.unique(np.concatenate(rows).astype(np.int64) * f
+                      + np.concatenate([np.asarray(fs, dtype=np.int64) for fs in face_sets if fs is not None]))
+    k, col = np.divmod(pairs, f)  # distinct (colony, facet), by colony
+    pos = np.minimum(np.searchsorted(faces, col), len(faces) - 1)
+    seen = faces[pos] == col
+    k, pos = k[seen], pos[seen]
+    if len(k) == 0:
         return out, valid
-    w = ids.shape[1]
-    py, px = np.divmod(pix[sub.col], w)
-    k = sub.row
-    cnt = np.bincount(k, minlength=m)
-    x0 = np.full(m, np.inf); y0 = np.full(m, np.inf); x1 = np.full(m, -np.inf); y1 = np.full(m, -np.inf)
-    np.minimum.at(x0, k, px); np.minimum.at(y0, k, py); np.maximum.at(x1, k, px); np.maximum.at(y1, k, py)
-    valid = cnt >= min_pixels
+    n = np.bincount(k, weights=cnt[pos], minlength=m)
+    start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    who = k[start]
+    box = np.stack([np.minimum.reduceat(fx0[pos], start), np.minimum.reduceat(fy0[pos], start),
+                    np.maximum.reduceat(fx1[pos], start) + 1, np.maximum.reduceat(fy1[pos], start) + 1], axis=1)
+    valid = n >= min_pixels
     cam = survey.camera(image_id)
-    out[valid] = np.stack([x0 * step, y0 * step, (x1 + 1) * step, (y1 + 1) * step], axis=1)[valid]
+    out[who] = box.astype(np.float64) * step
+    out[~valid] = 0.0
     out[:, [0, 2]] = out[:, [0, 2]].clip(0, cam.width)
     out[:, [1, 3]] = out[:, [1, 3]].clip(0, cam.height)
     return out, valid
+
+
+def project_colony_modes(survey, colonies, image_ids, modes=(False, True)) -> dict:
+    """{occlusion_aware: (Detections2D, (K,) colony index)} for each mode in `modes`, projecting every
+    colony's box once per image for all of them (see `project_colonies`)."""
+    boxes = np.array([c.box for c in colonies]).reshape(-1, 6)
+    cls = np.array([c.class_id for c in colonies], dtype=np.int64)
+    scores = np.array([c.score for c in colonies], dtype=np.float64)
+    has_faces = np.array([c.face_ids is not None and len(c.face_ids) > 0 for c in colonies], dtype=bool)
+    face_sets = [c.face_ids if h else None for c, h in zip(colonies, has_faces)]
+    parts = {mode: ([], []) for mode in modes}
+    for image_id in image_ids:
+        cam = survey.camera(image_id)
+        xy, ok = project_boxes(cam, boxes)
+        for mode in modes:
+            mxy, mok = xy, ok
+            if mode and has_faces.any():
+                vxy, vok = visible_boxes(survey, image_id, face_sets)
+                mxy = np.where(has_faces[:, None], vxy, xy)
+                mok = np.where(has_faces, vok, ok)
+            idx = np.flatnonzero(mok)
+            parts[mode][0].append(Detections2D(np.full(len(idx), int(image_id)), cls[idx], mxy[idx], scores[idx]))
+            parts[mode][1].append(idx)
+    return {mode: (Detections2D.concatenate(d), np.concatenate(o) if o else np.zeros(0, np.int64))
+            for mode, (d, o) in parts.items()}
 
 
 def project_colonies(survey, colonies, image_ids, occlusion_aware: bool = False) -> tuple[Detections2D, np.ndarray]:
     """Projected colonies as 2D detections in every image of `image_ids` (score = colony score).
 
     Returns the detections and (K,) colony index of each."""
-    boxes = np.array([c.box for c in colonies]).reshape(-1, 6)
-    cls = np.array([c.class_id for c in colonies], dtype=np.int64)
-    scores = np.array([c.score for c in colonies], dtype=np.float64)
-    has_faces = np.array([c.face_ids is not None and len(c.face_ids) > 0 for c in colonies], dtype=bool)
-    parts, owners = [], []
-    for image_id in image_ids:
-        cam = survey.camera(image_id)
-        xy, ok = project_boxes(cam, boxes)
-        if occlusion_aware and has_faces.any():
-            vxy, vok = visible_boxes(survey, image_id, [c.face_ids if h else None for c, h in zip(colonies, has_faces)])
-            xy = np.where(has_faces[:, None], vxy, xy)
-            ok = np.where(has_faces, vok, ok)
-        idx = np.flatnonzero(ok)
-        parts.append(Detections2D(np.full(len(idx), int(image_id)), cls[idx], xy[idx], scores[idx]))
-        owners.append(idx)
-    dets = Detections2D.concatenate(parts)
-    return dets, (np.concatenate(owners) if owners else np.zeros(0, np.int64))
+    return project_colony_modes(survey, colonies, image_ids, (bool(occlusion_aware),))[bool(occlusion_aware)]
 
 
 @dataclass
@@ -175,10 +209,11 @@ class ProtocolResult:
 
 
 def evaluate_protocol(survey, colonies, image_ids, class_ids, iou_threshold: float = 0.25,
-                      occlusion_aware: bool = False) -> ProtocolResult:
-    """Score colonies by the thesis protocol on `image_ids` against the survey's 2D annotations."""
+                      occlusion_aware: bool = False, projected: Detections2D | None = None) -> ProtocolResult:
+    """Score colonies by the thesis protocol on `image_ids` against the survey's 2D annotations.
+    projected: the colonies' projections when already made (`project_colony_modes`)."""
     gt = survey.annotations.boxes_for(image_ids) if survey.annotations is not None else Detections2D.empty()
-    pred, _ = project_colonies(survey, colonies, image_ids, occlusion_aware)
+    pred = project_colonies(survey, colonies, image_ids, occlusion_aware)[0] if projected is None else projected
     curves = class_curves_2d(pred, gt, iou_threshold, class_ids)
     m11, ap11 = mean_ap(curves, "11point")
     mall, apall = mean_ap(curves, "all")

@@ -14,7 +14,7 @@ import numpy as np
 from core.boxes import Detections2D
 from core.evaluation.ap import evaluate_2d
 from core.evaluation.outlines import outline_errors
-from core.evaluation.protocol import evaluate_protocol
+from core.evaluation.protocol import evaluate_protocol, project_colony_modes
 from core.evaluation.thesis import THESIS_MODEL, thesis_tables
 from core.evaluation.truth3d import evaluate_truth3d
 
@@ -58,10 +58,12 @@ def evaluate_colonies(survey, colonies, detections_name: str, method_name: str, 
     else:
         row["map_2d"] = None
     if survey.annotations is not None:
-        p = evaluate_protocol(survey, colonies, image_ids, class_ids, 0.25)
+        projected = project_colony_modes(survey, colonies, image_ids, (False, True))  # boxes projected once
+        p = evaluate_protocol(survey, colonies, image_ids, class_ids, 0.25, projected=projected[False][0])
         row["map_3d"], row["ap_3d"] = _num(p.map), _by_name(survey, p.ap)
         row["map_3d_allpoint"], row["ap_3d_allpoint"] = _num(p.map_all), _by_name(survey, p.ap_all)
-        o = evaluate_protocol(survey, colonies, image_ids, class_ids, 0.25, occlusion_aware=True)
+        o = evaluate_protocol(survey, colonies, image_ids, class_ids, 0.25, occlusion_aware=True,
+                              projected=projected[True][0])
         row["map_3d_occl"], row["ap_3d_occl"] = _num(o.map), _by_name(survey, o.ap)
         if keep_curves:
             row["_curves"] = p.curves

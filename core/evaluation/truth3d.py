@@ -34,7 +34,7 @@ def dont_care_mask(pb: np.ndarray, pc: np.ndarray, tp: np.ndarray, ob: np.ndarra
 
 
 def evaluate_truth3d(colonies, truth, class_ids, thresholds=(0.25, 0.5), method: str = "11point",
-                     true_ids=None) -> dict:
+                     true_ids=None, iou_cache: dict | None = None) -> dict:
     """{"ap3d": {thr: {"map": %, "ap": {cid: %}, "n_dont_care"}}, "n_pred", "n_true", "count_error" (relative)}.
 
     true_ids: optional ids of the true colonies in scope (e.g. those annotated in the evaluation images);
@@ -42,7 +42,8 @@ def evaluate_truth3d(colonies, truth, class_ids, thresholds=(0.25, 0.5), method:
     of its class at IoU >= the AP threshold is "don't care" at that threshold (KITTI's rule): it found a
     real colony this evaluation does not cover. One that merely touches such a colony (IoU below the
     threshold) stays a false positive. n_pred and count_error leave out the don't-care predictions at the
-    lowest threshold."""
+    lowest threshold. iou_cache: a dict kept between calls whose colonies differ only in their scores
+    (the truth reference's draws): each class's IoUs are computed once; the result is the same."""
     tb, tc = truth_boxes(truth)
     pb = np.array([c.box for c in colonies], dtype=np.float64).reshape(-1, 6)
     pc = np.array([c.class_id for c in colonies], dtype=np.int64)
@@ -60,8 +61,14 @@ def evaluate_truth3d(colonies, truth, class_ids, thresholds=(0.25, 0.5), method:
         dc_all = np.zeros(len(pb), dtype=bool)
         for c in class_ids:
             pi, gi = np.flatnonzero(pc == c), np.flatnonzero(tc == c)
-            tp = match_ranked(np.zeros(len(pi)), ps[pi], np.zeros(len(gi)),
-                              lambda a, b: iou_3d(pb[pi][a], tb[gi][b]), thr)
+            if iou_cache is None:
+                overlap = lambda a, b: iou_3d(pb[pi][a], tb[gi][b])  # noqa: E731
+            else:
+                if ("truth", int(c)) not in iou_cache:
+                    iou_cache[("truth", int(c))] = iou_3d(pb[pi], tb[gi])
+                full = iou_cache[("truth", int(c))]
+                overlap = lambda a, b: full[a][:, b]  # noqa: E731
+            tp = match_ranked(np.zeros(len(pi)), ps[pi], np.zeros(len(gi)), overlap, thr)
             dc = dont_care_mask(pb[pi], pc[pi], tp, ob, oc, thr)
             dc_all[pi] = dc
             keep = ~dc
@@ -118,7 +125,7 @@ def truth_reference(survey, image_ids, n_draws: int = REFERENCE_DRAWS, seed: int
     from dataclasses import replace
 
     from core.evaluation.ap import class_curves_2d
-    from core.evaluation.protocol import project_colonies
+    from core.evaluation.protocol import project_colony_modes
 
     if survey.annotations is None or survey.truth is None:
         raise ValueError("the truth reference needs a survey with annotations and truth")
@@ -127,7 +134,10 @@ def truth_reference(survey, image_ids, n_draws: int = REFERENCE_DRAWS, seed: int
     scope = _scope_ids(survey, image_ids)
     cols = truth_colonies(survey.truth, scope)
     gt = survey.annotations.boxes_for(image_ids)
-    projected = {occl: project_colonies(survey, cols, image_ids, occlusion_aware=occl) for occl in (False, True)}
+    # what does not change between draws: the projections, their IoUs with the annotations, the 3D IoUs
+    projected = project_colony_modes(survey, cols, image_ids, (False, True))
+    iou_2d_cache = {occl: {} for occl in projected}
+    iou_3d_cache: dict = {}
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 4711]))
     name = survey.vocabulary.name
     draws: dict[str, list] = {k: [] for k in ("map_3d", "map_3d_allpoint", "map_3d_occl", "ap3d_iou25", "ap3d_iou50")}
@@ -136,7 +146,7 @@ def truth_reference(survey, image_ids, n_draws: int = REFERENCE_DRAWS, seed: int
         scores = (rng.permutation(len(cols)) + 1.0) / max(len(cols), 1)
         for occl, (dets, owner) in projected.items():
             d = type(dets)(dets.image_ids, dets.class_ids, dets.boxes, scores[owner])
-            curves = class_curves_2d(d, gt, 0.25, class_ids)
+            curves = class_curves_2d(d, gt, 0.25, class_ids, iou_cache=iou_2d_cache[occl])
             m11, ap11 = mean_ap(curves, "11point")
             if occl:
                 draws["map_3d_occl"].append(100 * m11)
@@ -145,7 +155,7 @@ def truth_reference(survey, image_ids, n_draws: int = REFERENCE_DRAWS, seed: int
                 draws["map_3d_allpoint"].append(100 * mean_ap(curves, "all")[0])
                 per_class.append([100 * ap11[c] for c in class_ids])
         scored = [replace(c, score=float(s)) for c, s in zip(cols, scores)]
-        t = evaluate_truth3d(scored, survey.truth, class_ids, (0.25, 0.5), true_ids=scope)
+        t = evaluate_truth3d(scored, survey.truth, class_ids, (0.25, 0.5), true_ids=scope, iou_cache=iou_3d_cache)
         draws["ap3d_iou25"].append(t["ap3d"][0.25]["map"])
         draws["ap3d_iou50"].append(t["ap3d"][0.5]["map"])
     rnd = lambda v: None if not np.isfinite(v) else round(float(v), 3)
