@@ -133,18 +133,30 @@ def visible_boxes(survey, image_id: int, face_sets: list[np.ndarray | None], min
 
     Returns xyxy (M, 4) and valid (M,) bool (at least `min_pixels` render pixels; False for None sets).
     """
-    _, step = face_render(survey, image_id, step)
-    faces, cnt, fx0, fy0, fx1, fy1 = visible_faces(survey, image_id, step)
-    m = len(face_sets)
-    out = np.zeros((m, 4))
-    valid = np.zeros(m, dtype=bool)
+    return _visible_boxes(survey, image_id, len(face_sets), *_colony_facets(face_sets, survey.mesh.n_faces),
+                          min_pixels, step)
+
+
+def _colony_facets(face_sets: list[np.ndarray | None], n_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct (colony index, facet id) pairs of `face_sets`, sorted by colony: (P,), (P,) int64."""
     rows = [np.full(len(fs), k) for k, fs in enumerate(face_sets) if fs is not None]
-    if not rows or len(faces) == 0:
-        return out, valid
-    f = np.int64(survey.mesh.n_faces)
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    f = np.int64(n_faces)
     pairs = np.unique(np.concatenate(rows).astype(np.int64) * f
                       + np.concatenate([np.asarray(fs, dtype=np.int64) for fs in face_sets if fs is not None]))
-    k, col = np.divmod(pairs, f)  # distinct (colony, facet), by colony
+    return np.divmod(pairs, f)
+
+
+def _visible_boxes(survey, image_id: int, m: int, k: np.ndarray, col: np.ndarray, min_pixels: int = 2,
+                   step: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """visible_boxes of m facet sets given as their (colony, facet) pairs (`_colony_facets`)."""
+    _, step = face_render(survey, image_id, step)
+    faces, cnt, fx0, fy0, fx1, fy1 = visible_faces(survey, image_id, step)
+    out = np.zeros((m, 4))
+    valid = np.zeros(m, dtype=bool)
+    if len(k) == 0 or len(faces) == 0:
+        return out, valid
     pos = np.minimum(np.searchsorted(faces, col), len(faces) - 1)
     seen = faces[pos] == col
     k, pos = k[seen], pos[seen]
@@ -171,7 +183,7 @@ def project_colony_modes(survey, colonies, image_ids, modes=(False, True)) -> di
     cls = np.array([c.class_id for c in colonies], dtype=np.int64)
     scores = np.array([c.score for c in colonies], dtype=np.float64)
     has_faces = np.array([c.face_ids is not None and len(c.face_ids) > 0 for c in colonies], dtype=bool)
-    face_sets = [c.face_ids if h else None for c, h in zip(colonies, has_faces)]
+    pairs = _colony_facets([c.face_ids if h else None for c, h in zip(colonies, has_faces)], survey.mesh.n_faces)
     parts = {mode: ([], []) for mode in modes}
     for image_id in image_ids:
         cam = survey.camera(image_id)
@@ -179,7 +191,7 @@ def project_colony_modes(survey, colonies, image_ids, modes=(False, True)) -> di
         for mode in modes:
             mxy, mok = xy, ok
             if mode and has_faces.any():
-                vxy, vok = visible_boxes(survey, image_id, face_sets)
+                vxy, vok = _visible_boxes(survey, image_id, len(colonies), *pairs)
                 mxy = np.where(has_faces[:, None], vxy, xy)
                 mok = np.where(has_faces, vok, ok)
             idx = np.flatnonzero(mok)
