@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from core.lifting.measure import measure_colony
-from core.lifting.outline import (add_outlines, colony_outline, outline_from_json, outline_measurements,
-                                  outline_to_json)
+from core.lifting.outline import (MIN_HOLE_M2, add_outlines, colony_outline, facet_union, ground_coordinates,
+                                  min_hole_area, outline_from_json, outline_measurements, outline_to_json)
 from core.mesh import Mesh
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -106,9 +106,71 @@ def test_synthetic_colonies_outline_area_agrees_with_rasterised_planar_area(tmp_
     generate_survey("tiny", 0, root, progress=False)
     survey = load_survey(root)
     fc = survey.truth.face_colony
+    hard = {1, 2, 3, 4}  # stony corals; fans, rods and plumes are thinner than tiny's facets from above
+    errors = []
     for rec in survey.truth.colonies:
         faces = np.flatnonzero(fc == rec["id"])
-        m = outline_measurements(survey.mesh, faces, UP)
+        m = outline_measurements(survey.mesh, faces, UP, survey.metres_per_unit)
         planar = measure_colony(survey.mesh, faces, UP)["planar_area"]
-        assert abs(m["outline_area"] - planar) / planar < 0.02, rec["id"]
+        union = facet_union(ground_coordinates(survey.mesh.triangles[faces], UP))
         assert m["perimeter"] >= 2 * np.sqrt(np.pi * m["outline_area"]) * 0.999  # isoperimetric bound
+        assert m["perimeter"] <= union.length * 1.05, rec["id"]  # never spikier than the facets' union
+        if rec["class_id"] in hard:
+            errors.append(abs(m["outline_area"] - planar) / planar)
+    # the opening rounds colonies only a few facets across: each within 8 %, the median within 2 %
+    assert max(errors) < 0.08 and np.median(errors) < 0.02, errors
+
+
+def _disc_with_spur(r=0.3, spur=0.25):
+    """A disc (polar mesh) and one long thin facet hanging on to its rim by a vertex."""
+    disc = polar_mesh(0.0, r, 6, 96)
+    v = np.concatenate([disc.vertices, [[r + spur, 0.01, 0.0], [r + spur, -0.01, 0.0]]])
+    rim = disc.n_vertices - 96  # first vertex of the outer ring, at angle 0
+    f = np.concatenate([disc.faces, [[rim, disc.n_vertices, disc.n_vertices + 1]]])
+    return Mesh(v, f)
+
+
+def test_single_facet_sliver_is_cut_off_but_the_union_keeps_it():
+    r = 0.3
+    mesh = _disc_with_spur(r)
+    faces = np.arange(mesh.n_faces)
+    union = facet_union(ground_coordinates(mesh.triangles[faces], UP))
+    m = outline_measurements(mesh, faces, UP)
+    assert union.length > 2 * np.pi * r + 0.45  # the sliver's two long sides
+    assert abs(m["perimeter"] - 2 * np.pi * r) / (2 * np.pi * r) < 0.02
+    assert m["n_outline_parts"] == 1
+
+
+def test_holes_below_the_minimum_are_filled_and_the_minimum_is_in_metres_when_scaled():
+    r0, r1 = 0.06, 0.3  # hole area 0.0113 u^2, facets ~0.06 u: a hole the mesh resolves
+    mesh = polar_mesh(r0, r1, 4, 64)
+    faces = np.arange(mesh.n_faces)
+    hole = np.pi * r0 ** 2
+    assert min_hole_area(0.06) < hole
+    assert len(colony_outline(mesh, faces, UP).geoms[0].interiors) == 1  # scale unknown: resolution floor
+    # 1 u = 0.1 m: the hole is 1.1e-4 m^2, under MIN_HOLE_M2, so it is no hole
+    assert hole * 0.1 ** 2 < MIN_HOLE_M2
+    assert len(colony_outline(mesh, faces, UP, metres_per_unit=0.1).geoms[0].interiors) == 0
+    # 1 u = 1 m: 113 cm^2 is kept
+    assert len(colony_outline(mesh, faces, UP, metres_per_unit=1.0).geoms[0].interiors) == 1
+
+
+def test_a_missing_facet_is_no_hole():
+    mesh = polar_mesh(0.0, 0.3, 6, 96)
+    faces = np.delete(np.arange(mesh.n_faces), 96 + 2 * 96 + 10)  # one facet of the second ring
+    poly = colony_outline(mesh, faces, UP)
+    assert len(poly.geoms) == 1 and len(poly.geoms[0].interiors) == 0
+    assert len(facet_union(ground_coordinates(mesh.triangles[faces], UP)).geoms[0].interiors) == 1
+
+
+def test_thin_upright_fan_keeps_a_thin_outline():
+    # a vertical wavy strip 0.6 u long, 0.2 u high: its footprint is far thinner than its facets
+    x = np.linspace(0, 0.6, 13)
+    y = 0.004 * np.sin(x * 20)
+    v = np.concatenate([np.stack([x, y, 0 * x], 1), np.stack([x, y + 0.003, 0 * x + 0.2], 1)])
+    n = len(x)
+    f = [[i, i + 1, n + i] for i in range(n - 1)] + [[i + 1, n + i + 1, n + i] for i in range(n - 1)]
+    mesh = Mesh(v, np.array(f))
+    m = outline_measurements(mesh, np.arange(mesh.n_faces), UP)
+    assert m["n_outline_parts"] >= 1 and m["outline_area"] > 0
+    assert 1.0 < m["perimeter"] < 1.6  # about twice its length

@@ -14,7 +14,7 @@ The rule, with r = the mesh's resolution (median edge length of the colony's fac
    rod), not a sliver: it is kept as closed when at least MIN_PART_FACETS facets project into it;
 3. a hole is kept only where the colony really has one: at least `min_hole_area` (MIN_HOLE_M2 m^2 when the
    survey's scale is known, never less than (MIN_HOLE_EDGES * r)^2);
-4. traced with sub-cell accuracy (marching squares at 1/2 on the mask smoothed by a one-cell Gaussian), so
+4. traced with sub-cell accuracy (marching squares at 1/2 on the mask smoothed by a TRACE_SIGMA Gaussian), so
    the perimeter is measured on that outline, not on a staircase.
 
 `facet_union` is the exact union of the projected facets (the outline before this rule).
@@ -35,9 +35,9 @@ from core.mesh import Mesh
 _SLIVER_FRACTION = 1e-4
 # Raster cells per mesh resolution: fine enough that the cells do not show in area or perimeter.
 CELLS_PER_EDGE = 4
-# Radius of the closing and the opening, in mesh resolutions: gaps and spurs narrower than 1.5 facets go
+# Radius of the closing and the opening, in mesh resolutions: gaps and spurs narrower than two facets go
 # (chosen on the tuning seeds small 0-2: docs/lifting.md).
-SMOOTH_RADIUS = 0.75
+SMOOTH_RADIUS = 1.0
 # A part the opening removes (most of) is kept when at least this many facets project into it ...
 MIN_PART_FACETS = 3
 # ... and when the opening left less than this share of its area.
@@ -45,6 +45,9 @@ THIN_SHARE = 0.5
 # Smallest hole kept: MIN_HOLE_M2 when metres per unit are known, and never under (MIN_HOLE_EDGES r)^2.
 MIN_HOLE_M2 = 25e-4
 MIN_HOLE_EDGES = 1.5
+# Gaussian (in cells) smoothing the mask before it is traced at 1/2: the staircase of the cells goes, a
+# part one cell wide (a fan seen edge-on) stays.
+TRACE_SIGMA = 0.6
 # Largest raster side in cells: a huge facet set is traced on a coarser grid rather than run out of memory.
 _MAX_CELLS = 2048
 
@@ -170,7 +173,7 @@ def outline_polygon(triangles2d: np.ndarray, resolution: float | None = None,
     mask = outline_mask(mask, radius / h, centre, MIN_PART_FACETS, min_hole / (h * h), lines)
     if not mask.any():
         return MultiPolygon()
-    field = cv2.GaussianBlur(mask.astype(np.float64), (7, 7), 1.0, borderType=cv2.BORDER_CONSTANT)
+    field = cv2.GaussianBlur(mask.astype(np.float64), (7, 7), TRACE_SIGMA, borderType=cv2.BORDER_CONSTANT)
     gen = contourpy.contour_generator(z=field, fill_type=contourpy.FillType.OuterOffset, name="serial")
     points, offsets = gen.filled(0.5, 2.0)
     polys = []
