@@ -142,16 +142,16 @@ def test_single_facet_sliver_is_cut_off_but_the_union_keeps_it():
 
 
 def test_holes_below_the_minimum_are_filled_and_the_minimum_is_in_metres_when_scaled():
-    r0, r1 = 0.06, 0.3  # hole area 0.0113 u^2, facets ~0.06 u: a hole the mesh resolves
+    r0, r1 = 0.1, 0.3  # hole area 0.031 u^2, facets ~0.04 u: a hole the mesh resolves
     mesh = polar_mesh(r0, r1, 4, 64)
     faces = np.arange(mesh.n_faces)
     hole = np.pi * r0 ** 2
     assert min_hole_area(0.06) < hole
     assert len(colony_outline(mesh, faces, UP).geoms[0].interiors) == 1  # scale unknown: resolution floor
-    # 1 u = 0.1 m: the hole is 1.1e-4 m^2, under MIN_HOLE_M2, so it is no hole
+    # 1 u = 0.1 m: the hole is 3.1e-4 m^2, under MIN_HOLE_M2, so it is no hole
     assert hole * 0.1 ** 2 < MIN_HOLE_M2
     assert len(colony_outline(mesh, faces, UP, metres_per_unit=0.1).geoms[0].interiors) == 0
-    # 1 u = 1 m: 113 cm^2 is kept
+    # 1 u = 1 m: 314 cm^2 is kept
     assert len(colony_outline(mesh, faces, UP, metres_per_unit=1.0).geoms[0].interiors) == 1
 
 

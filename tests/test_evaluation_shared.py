@@ -1,0 +1,98 @@
+"""The evaluation's shared work gives the figures of the work done afresh; outline errors in report rows (tiny)."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from core.evaluation.ap import class_curves_2d, mean_ap
+from core.evaluation.outlines import outline_errors, outline_pairs
+from core.evaluation.protocol import evaluate_protocol, evaluation_images, face_render, project_colonies, visible_boxes
+from core.evaluation.report import evaluate_colonies, markdown_report
+from core.evaluation.truth3d import evaluate_truth3d, truth_colonies, truth_reference
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from core.survey import load_survey
+    from core.synth import generate_survey
+
+    root = tmp_path_factory.mktemp("tiny")
+    generate_survey("tiny", 0, root, progress=False)
+    return load_survey(root)
+
+
+def _scope(survey, image_ids):
+    ids = survey.annotations.colony_ids(image_ids)
+    return np.unique(ids[ids >= 0])
+
+
+def test_visible_boxes_are_the_bbox_of_each_sets_pixels(tiny):
+    image_ids, _ = evaluation_images(tiny, in_sample=True)
+    fc = tiny.truth.face_colony
+    sets = [np.flatnonzero(fc == rec["id"]) for rec in tiny.truth.colonies] + [None, np.array([0, 0, 1])]
+    for image_id in image_ids[:4]:
+        ids, step = face_render(tiny, image_id)
+        xy, ok = visible_boxes(tiny, image_id, sets)
+        cam = tiny.camera(image_id)
+        for k, fs in enumerate(sets):
+            if fs is None:
+                assert not ok[k]
+                continue
+            ys, xs = np.nonzero(np.isin(ids, fs))
+            assert ok[k] == (len(xs) >= 2)
+            if ok[k]:
+                want = np.clip([xs.min() * step, ys.min() * step, (xs.max() + 1) * step, (ys.max() + 1) * step],
+                               0, [cam.width, cam.height, cam.width, cam.height])
+                np.testing.assert_array_equal(xy[k], want)
+
+
+def test_truth_reference_equals_its_draws_scored_afresh(tiny):
+    image_ids, _ = evaluation_images(tiny, in_sample=True)
+    class_ids = list(tiny.vocabulary.ids)
+    ref = truth_reference(tiny, image_ids, n_draws=3, seed=5)
+    scope = _scope(tiny, image_ids)
+    cols = truth_colonies(tiny.truth, scope)
+    gt = tiny.annotations.boxes_for(image_ids)
+    rng = np.random.default_rng(np.random.SeedSequence([5, 4711]))
+    got = {"map_3d": [], "map_3d_occl": [], "ap3d_iou50": []}
+    for _ in range(3):
+        scores = (rng.permutation(len(cols)) + 1.0) / len(cols)
+        scored = [replace(c, score=float(s)) for c, s in zip(cols, scores)]
+        for occl, key in ((False, "map_3d"), (True, "map_3d_occl")):
+            dets, _ = project_colonies(tiny, scored, image_ids, occlusion_aware=occl)
+            got[key].append(100 * mean_ap(class_curves_2d(dets, gt, 0.25, class_ids), "11point")[0])
+        got["ap3d_iou50"].append(evaluate_truth3d(scored, tiny.truth, class_ids, (0.25, 0.5), true_ids=scope)
+                                 ["ap3d"][0.5]["map"])
+    for key, vals in got.items():
+        assert ref[key] == pytest.approx(round(float(np.mean(vals)), 3), abs=1e-9), key
+        assert ref[f"{key}_sd"] == pytest.approx(round(float(np.std(vals, ddof=1)), 3), abs=1e-9), key
+
+
+def test_report_row_protocol_and_outline_errors(tiny):
+    image_ids, _ = evaluation_images(tiny, in_sample=True)
+    class_ids = list(tiny.vocabulary.ids)
+    scope = _scope(tiny, image_ids)
+    cols = truth_colonies(tiny.truth, scope, scores=np.linspace(1, 0.1, len(scope)))
+    row = evaluate_colonies(tiny, cols, "truth-sets", "truth", None, image_ids=image_ids)
+    p = evaluate_protocol(tiny, cols, image_ids, class_ids, 0.25)
+    o = evaluate_protocol(tiny, cols, image_ids, class_ids, 0.25, occlusion_aware=True)
+    assert row["map_3d"] == round(p.map, 3) and row["map_3d_occl"] == round(o.map, 3)
+    # the true facet sets are their own truth: every one pairs, with no error
+    pairs = outline_pairs(tiny, cols, scope)
+    assert row["n_outline_pairs"] == len(pairs) == sum(1 for p in pairs if p["true_area"] > 0) > 0
+    assert row["outline_area_error"] == 0 and row["perimeter_error"] == 0 and row["perimeter_within_25"] == 100
+    assert set(row["perimeter_error_per_class"]) == set(tiny.vocabulary.names)
+    # a colony leaking onto the substrate beside it pairs with a larger outline
+    big = max(cols, key=lambda c: len(c.face_ids))
+    c = tiny.mesh.face_centroids
+    x0, y0, _, x1, y1, _ = big.box
+    strip = np.flatnonzero((c[:, 0] > x1) & (c[:, 0] < x1 + 0.1 * (x1 - x0)) & (c[:, 1] > y0) & (c[:, 1] < y1)
+                           & (tiny.truth.face_colony < 0))
+    assert len(strip) > 0
+    grown = replace(big, face_ids=np.union1d(big.face_ids, strip))
+    e = outline_errors(tiny, [grown], class_ids, scope)
+    assert e["n_outline_pairs"] == 1 and e["outline_area_error"] > 0
+    md = markdown_report([row], None, list(tiny.vocabulary.names))
+    assert "## Outlines against the true outlines" in md
