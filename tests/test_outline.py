@@ -174,3 +174,11 @@ def test_thin_upright_fan_keeps_a_thin_outline():
     m = outline_measurements(mesh, np.arange(mesh.n_faces), UP)
     assert m["n_outline_parts"] >= 1 and m["outline_area"] > 0
     assert 1.0 < m["perimeter"] < 1.6  # about twice its length
+
+
+def test_a_colony_of_single_slivers_still_has_an_outline():
+    # two separate thin facets: each a sliver, together a colony whose outline must not vanish
+    v = np.array([[0, 0, 0], [0.3, 0.01, 0], [0.3, -0.01, 0], [1, 0, 0], [1.3, 0.01, 0], [1.3, -0.01, 0.0]])
+    mesh = Mesh(v, np.array([[0, 1, 2], [3, 4, 5]]))
+    m = outline_measurements(mesh, np.arange(2), UP)
+    assert m["outline_area"] > 0 and m["perimeter"] > 0

@@ -11,7 +11,9 @@ The rule, with r = the mesh's resolution (median edge length of the colony's fac
    than a facet are filled, slivers and spurs of single projected facets (a facet hanging on by a vertex,
    a steep facet projected long and thin) are cut off. A connected part of which the opening would
    remove most (more than 1 - THIN_SHARE of its area) is a thin colony (a sea fan seen from above, a sea
-   rod), not a sliver: it is kept as closed when at least MIN_PART_FACETS facets project into it;
+   rod), not a sliver: it is kept as closed when at least MIN_PART_FACETS facets project into it. A colony
+   of slivers only keeps its closed mask (and one too thin to trace, its facets' union): a colony with
+   facets always has an outline;
 3. a hole is kept only where the colony really has one: at least `min_hole_area` (MIN_HOLE_M2 m^2 when the
    survey's scale is known, never less than (MIN_HOLE_EDGES * r)^2);
 4. traced with sub-cell accuracy (marching squares at 1/2 on the mask smoothed by a TRACE_SIGMA Gaussian), so
@@ -129,6 +131,8 @@ def outline_mask(mask: np.ndarray, radius: float, part_of: np.ndarray, min_facet
         thin = (left < THIN_SHARE * size) & (facets >= min_facets)
         thin[0] = False
         opened |= thin[parts].astype(np.uint8)
+    if not opened.any():  # a colony of a few slivers only: it keeps them rather than vanish
+        opened = whole
     n, holes = cv2.connectedComponents(1 - opened, connectivity=4)
     if n > 2:
         size = np.bincount(holes.ravel(), minlength=n)
@@ -163,7 +167,7 @@ def outline_polygon(triangles2d: np.ndarray, resolution: float | None = None,
     centre = np.clip(((tri.mean(axis=1) - lo) / h).astype(np.int64), 0, [nx - 1, ny - 1])
     # a facet projected thinner than a cell may cover no cell centre: the cells its edges cross stand for it
     a, b = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    small = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) < h * h
+    small = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) < 2 * h * h  # area under a cell
     if small.any():
         lines = np.zeros(mask.shape, dtype=np.uint8)
         cv2.polylines(lines, list(np.round(((tri[small] - lo) / h - 0.5) * 16).astype(np.int32)), True, 1,
@@ -172,7 +176,7 @@ def outline_polygon(triangles2d: np.ndarray, resolution: float | None = None,
         lines = None
     mask = outline_mask(mask, radius / h, centre, MIN_PART_FACETS, min_hole / (h * h), lines)
     if not mask.any():
-        return MultiPolygon()
+        return facet_union(tri)
     field = cv2.GaussianBlur(mask.astype(np.float64), (7, 7), TRACE_SIGMA, borderType=cv2.BORDER_CONSTANT)
     gen = contourpy.contour_generator(z=field, fill_type=contourpy.FillType.OuterOffset, name="serial")
     points, offsets = gen.filled(0.5, 2.0)
@@ -183,7 +187,9 @@ def outline_polygon(triangles2d: np.ndarray, resolution: float | None = None,
         poly = Polygon(rings[0], [r for r in rings[1:] if len(r) >= 4])
         if poly.area > 0:
             polys.append(poly)
-    out = as_multipolygon(shapely.make_valid(MultiPolygon(polys))) if polys else MultiPolygon()
+    if not polys:  # thinner than the trace resolves: the facets themselves
+        return facet_union(tri)
+    out = as_multipolygon(shapely.make_valid(MultiPolygon(polys)))
     # vertices closer than a quarter cell to the chord are marching-squares steps, not shape
     return as_multipolygon(shapely.simplify(out, 0.25 * h, preserve_topology=True))
 
