@@ -8,8 +8,8 @@ perimeter u.
 The rule, with r = the mesh's resolution (median edge length of the colony's facets):
 1. the projected facets are rasterised at r / CELLS_PER_EDGE;
 2. closed then opened by a disc of radius SMOOTH_RADIUS * r: cracks between facets and notches narrower
-   than a facet are filled, slivers and spurs of single projected facets (a facet hanging on by a vertex,
-   a steep facet projected long and thin) are cut off. A connected part of which the opening would
+   than two facets are filled, slivers and spurs of single projected facets (a facet hanging on by a
+   vertex, a steep facet projected long and thin) are cut off. A connected part of which the opening would
    remove most (more than 1 - THIN_SHARE of its area) is a thin colony (a sea fan seen from above, a sea
    rod), not a sliver: it is kept as closed when at least MIN_PART_FACETS facets project into it. A colony
    of slivers only keeps its closed mask (and one too thin to trace, its facets' union): a colony with
