@@ -18,7 +18,6 @@ import weakref
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import sparse
 
 from core.boxes import Detections2D
 from core.cameras import Camera
