@@ -134,7 +134,7 @@ def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float
 
         prog(0.9, "measure")
         measure_colonies(mesh, colonies, upv)
-        add_outlines(mesh, colonies, upv)
+        add_outlines(mesh, colonies, upv, survey.metres_per_unit)  # the scale sets the smallest hole kept
         from core.review.confidence import colony_confidence
 
         # the review queue's order and reasons (docs/review.md); detection_indices are rows of `detections`
