@@ -48,6 +48,21 @@ def units_name(metres_per_unit: float | None) -> str:
     return "m" if metres_per_unit is not None else "model"
 
 
+def scale_sentence(metres_per_unit: float | None, source: str | None) -> str:
+    """One plain sentence: the scale and where it came from ("0.25 m per model unit, set by the user")."""
+    src = (source or "").strip()
+    if metres_per_unit is None:
+        why = src[len("unknown"):].lstrip(" :;,") if src.lower().startswith("unknown") else src
+        return "unknown, so lengths stay in model units" + (f": {why}" if why else "")
+    if src in ("user", ""):
+        src = "set by the user" if src == "user" else "where it came from is not recorded"
+    elif src.startswith("cameras:"):
+        src = "from the camera file: " + src[len("cameras:"):]
+    elif src == "cameras":
+        src = "from the camera file"
+    return f"{metres_per_unit:.6g} m per model unit, {src}"
+
+
 def unit_label(power: int, metres_per_unit: float | None) -> str:
     """Column label of a field of `power`: "m", "m^2", "m^3" or "model", "model^2", "model^3"."""
     return units_name(metres_per_unit) + UNIT_SUFFIX[power]

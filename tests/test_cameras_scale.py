@@ -178,13 +178,14 @@ def test_info_shows_scale_and_source(tmp_path, capsys):
     path.write_text(_document(_transform(12.354), LOCAL_M))
     assert main(["cameras", "info", str(path)]) == 0
     out = capsys.readouterr().out
-    assert "scale:    1 m per model unit [chunk transform (scale 12.354)" in out
+    # one plain sentence: the scale, then where it came from
+    assert "scale:    1 m per model unit, the chunk transform (scale 12.354) places the model in a coordinate system" in out
     path.write_text(_document())
     assert main(["cameras", "info", str(path), "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["metres_per_unit"] is None and s["metres_per_unit_source"].startswith("unknown")
     assert main(["cameras", "info", str(path)]) == 0
-    assert "scale:    unknown (lengths in model units)" in capsys.readouterr().out
+    assert "scale:    unknown, so lengths stay in model units: the chunk has no transform" in capsys.readouterr().out
 
 
 def test_camera_set_refuses_bad_scale():

@@ -328,21 +328,22 @@ def _metres_per_unit(scaled: bool, chunk_scale: float | None, reference: ET.Elem
     local CRS's own UNIT for a local one (WKT `UNIT["name", metres per unit]`). Without a transform the
     poses are in Metashape's arbitrary internal units: unknown.
     """
+    # The sources are read by people (`reeflift cameras info`, the survey page): one plain sentence each.
     if not scaled:
-        return None, "unknown: no chunk transform (the chunk is not referenced or scaled)"
+        return None, "unknown: the chunk has no transform, as it is neither referenced nor scaled in Metashape"
     crs, kind = _crs_kind(reference)
-    what = f"chunk transform (scale {chunk_scale:.9g})" if chunk_scale is not None else "chunk transform"
+    what = f"the chunk transform (scale {chunk_scale:.6g})" if chunk_scale is not None else "the chunk transform"
     if not crs:
-        return 1.0, f"{what}; no CRS in the file: metres assumed"
+        return 1.0, f"{what} scales the model; the file names no coordinate system, so metres are assumed"
     if kind in _EARTH_CRS_KINDS:
-        return 1.0, f"{what}, geocentric metres ({kind} CRS)"
+        return 1.0, f"{what} georeferences the model ({kind} coordinate system), in geocentric metres"
     unit = crs_linear_unit(crs)
     if unit is None:
-        return 1.0, f"{what}, {kind or 'a'} CRS without a UNIT: metres assumed"
+        return 1.0, f"{what} places the model in a {kind or 'local'} coordinate system that names no unit: metres assumed"
     name, value = unit
     if not (np.isfinite(value) and value > 0):
         raise InputError(source, "chunk/reference", f"CRS unit {name!r} has factor {value!r}, expected > 0")
-    return value, f"{what}, CRS unit {name!r} ({value:.9g} m)"
+    return value, f"{what} places the model in a coordinate system whose unit is {name!r} ({value:.6g} m)"
 
 
 def _up_vector(reference: ET.Element | None, geocentric_centroid: np.ndarray | None) -> np.ndarray | None:

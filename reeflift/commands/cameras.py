@@ -7,6 +7,7 @@ from collections import Counter
 
 from core.cameras import CameraSet
 from core.io.cameras import load_cameras
+from core.units import scale_sentence
 
 # Unaligned / disabled labels listed before "... and N more".
 _MAX_LISTED = 20
@@ -91,9 +92,7 @@ def format_summary(s: dict) -> str:
         lines.append(f"image size: {next(iter(sizes))}")
     elif sizes:
         lines.append("image sizes: " + ", ".join(f"{k} ({n} cameras)" for k, n in sizes.items()))
-    scale = ("unknown (lengths in model units)" if s["metres_per_unit"] is None
-             else f"{s['metres_per_unit']:.9g} m per model unit")
-    lines.append(f"scale:    {scale}" + (f" [{s['metres_per_unit_source']}]" if s["metres_per_unit_source"] else ""))
+    lines.append(f"scale:    {scale_sentence(s['metres_per_unit'], s['metres_per_unit_source'])}")
     if s["markers"]:
         done = [m for m in s["markers"] if m["position"] is not None]
         lines.append(f"markers:  {len(s['markers'])}, {len(done)} triangulated")

@@ -1,10 +1,11 @@
 """`reeflift export`: colonies in formats other tools read.
 
     reeflift export taglab RUN [RUN ...] --out project.zip [--changes DIR/changes.json] [--date YYYY-MM-DD ...]
-    reeflift export ply RUN --out mesh.ply [--changes DIR/changes.json]
+    reeflift export ply RUN [RUN ...] --out mesh.ply [--changes DIR/changes.json]
 
 RUN is an output folder of `reeflift run`; several runs (oldest first) need the changes.json that
-`reeflift compare` wrote for them (registrations, transitions, track ids).
+`reeflift compare` wrote for them (registrations, transitions, track ids). `export ply` takes any of the
+compared runs (one PLY of that survey with its track ids; several runs: OUT_0.ply, OUT_1.ply, ...).
 """
 from __future__ import annotations
 
@@ -35,17 +36,27 @@ def _synthetic_date(root: Path) -> str | None:
     return None
 
 
-def _load(args):
+def _load(args, subset: bool = False):
+    """The runs, their (survey, colonies), the changes.json and, per run, its index among the changes' runs.
+
+    `subset`: the runs may be any of the compared runs (a mesh PLY of one survey of a comparison); otherwise they
+    must be exactly the compared runs, in order (a TagLab project of the whole comparison)."""
     from reeflift.commands.compare import _load_run
 
     runs = [Path(r) for r in args.runs]
     loaded = [_load_run(r, None) for r in runs]
-    changes = None
+    changes, index = None, list(range(len(runs)))
     if args.changes:
         changes = json.loads(Path(args.changes).read_text())
-        if [Path(r).resolve() for r in changes["runs"]] != [r.resolve() for r in runs]:
-            raise ValueError(f"{args.changes}: runs {changes['runs']} are not the runs given ({', '.join(args.runs)})")
-    return runs, loaded, changes
+        compared = [Path(r).resolve() for r in changes["runs"]]
+        given = [r.resolve() for r in runs]
+        if subset and all(r in compared for r in given):
+            index = [compared.index(r) for r in given]
+        elif compared != given:
+            which = "are not among" if subset else "are not"
+            raise ValueError(f"{args.changes}: the runs given ({', '.join(args.runs)}) {which} the compared runs "
+                             f"({', '.join(changes['runs'])})")
+    return runs, loaded, changes, index
 
 
 def cmd_taglab(args) -> int:
@@ -55,7 +66,7 @@ def cmd_taglab(args) -> int:
     from core.exchange.export import taglab_export
 
     try:
-        runs, loaded, changes = _load(args)
+        runs, loaded, changes, _ = _load(args)
     except (InputError, ValueError, KeyError) as exc:
         return _fail(str(exc))
     if len(runs) > 1 and changes is None:
@@ -91,7 +102,7 @@ def cmd_ply(args) -> int:
     from core.exchange.export import write_mesh_ply
 
     try:
-        runs, loaded, changes = _load(args)
+        runs, loaded, changes, index = _load(args, subset=True)
     except (InputError, ValueError, KeyError) as exc:
         return _fail(str(exc))
     if len(runs) != 1 and not args.changes:
@@ -99,7 +110,7 @@ def cmd_ply(args) -> int:
     for k, (survey, colonies) in enumerate(loaded):
         track = None
         if changes:
-            track = {int(c): int(t) for c, t in changes["tracks"][k]["track_of_colony"].items()}
+            track = {int(c): int(t) for c, t in changes["tracks"][index[k]]["track_of_colony"].items()}
         out = Path(args.out) if len(loaded) == 1 else Path(f"{Path(args.out).with_suffix('')}_{k}.ply")
         write_mesh_ply(out, survey.mesh, colonies, track)
         print(f"{out}: {survey.mesh.n_faces} faces with label, colony_id, track_id")
