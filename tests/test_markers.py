@@ -192,7 +192,7 @@ def test_info_lists_markers_and_scale_bars(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "markers:  5, 5 triangulated" in out
     assert f"scale bar bar 0: reference {0.5 * d12:.6g} m, measures {0.5 * d12:.6g} m" in out
-    assert "scale:    0.5 m per model unit [1 scale bar(s)" in out
+    assert "scale:    0.5 m per model unit, 1 scale bar(s)" in out
 
 
 def test_writer_round_trips_markers_and_scale_bars(tmp_path):
