@@ -306,4 +306,6 @@ def folder_project(folder: Path, missing: str) -> Path:
 def progress_bar(job: dict, width: int = 30) -> str:
     f = float(job.get("progress") or 0.0)
     n = int(round(f * width))
-    return f"[{'#' * n}{'.' * (width - n)}] {100 * f:5.1f}% {job['state']:<9} {job.get('stage') or ''}"
+    # the stage only while the job runs: a finished job's last stage name ("done", "store") says nothing more
+    stage = (job.get("stage") or "") if job["state"] == "running" else ""
+    return f"[{'#' * n}{'.' * (width - n)}] {100 * f:5.1f}% {job['state']:<9} {stage}".rstrip()

@@ -24,6 +24,8 @@ import json
 import os
 import sys
 
+from core.units import UNIT_SUFFIX
+
 
 def _client(args):
     from services.client import Client
@@ -80,9 +82,10 @@ def _run(args) -> int:
     except httpx.TransportError as exc:  # refused, unresolvable, timed out, dropped
         return _fail(f"cannot reach the API at {c.url}: {type(exc).__name__}: {exc}".rstrip(": "))
     except BrokenPipeError:
-        # the reader went away (`| head`): nothing more can be written; stop Python's own flush at exit failing too
+        # the reader went away (`| head`): what it read is what it wanted, so stop quietly as `cat` would
+        # (exit 128 + SIGPIPE); stdout to /dev/null so that Python's own flush at exit does not fail too
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return _fail("output closed before everything was written (broken pipe)")
+        return 141
     except OSError as exc:  # a file named on the command line
         name = exc.filename if exc.filename is not None else ""
         return _fail(f"{name}: {exc.strerror or exc}" if name else f"{type(exc).__name__}: {exc}")
@@ -215,22 +218,80 @@ def _colonies_list(c, a):
     if a.json:
         _print(rows)
         return
-    # Each row says its unit: colonies of surveys without a scale are in model units, never "m".
-    print(f"{'id':>8} {'class':<22} {'score':>6} {'planar':>10} {'surface':>10} {'height':>8}  units")
+    # Units in the header when every row shares them; colonies of surveys without a scale are in model units,
+    # never "m", so rows of mixed surveys say their unit each.
+    kinds = {r.get("units", "model") for r in rows}
+    one = next(iter(kinds)) if len(kinds) == 1 else None
+    head = (lambda name, p: f"{name} ({one}{UNIT_SUFFIX[p]})") if one else (lambda name, p: name)
+    print(f"{'id':>8} {'survey':>6} {'class':<22} {'score':>6} {head('planar area', 2):>19} "
+          f"{head('surface area', 2):>20} {head('height', 1):>12}" + ("" if one else "  units"))
     unknown = set()
     for r in rows:
         units = r.get("units", "model")
         if units != "m":
             unknown.add(r["survey_id"])
-        print(f"{r['id']:>8} {r['class_name'][:22]:<22} {r['score']:>6.2f} {r['planar_area']:>10.4f} "
-              f"{r['surface_area']:>10.4f} {r['height']:>8.3f}  {units}^2, {units}^2, {units}")
+        print(f"{r['id']:>8} {r['survey_id']:>6} {r['class_name'][:22]:<22} {r['score']:>6.2f} "
+              f"{r['planar_area']:>19.4f} {r['surface_area']:>20.4f} {r['height']:>12.3f}"
+              + ("" if one else f"  {units}^2, {units}^2, {units}"))
     for sid in sorted(unknown):
         print(f"warning: survey {sid}: scale unknown: figures in model units, not metres "
               f"(reeflift client surveys scale {sid} S)", file=sys.stderr)
 
 
 def _inventory(c, a):
-    _print(c.inventory(a.site_id, job_id=a.job_id))
+    inv = c.inventory(a.site_id, job_id=a.job_id)
+    if a.json:
+        _print(inv)
+        return
+    print(format_inventory(inv))
+
+
+def format_inventory(inv: dict) -> str:
+    """The site inventory as a table per survey (counts, areas with their unit) and the changes between them."""
+    lines = []
+    for sv in inv.get("surveys", []):
+        u = sv.get("units") or inv.get("units") or "model"
+        lines.append(f"survey {sv['survey_id']} '{sv['name']}' ({sv['date']}): {sv['count']} colonies, planar area "
+                     f"{sv.get('planar_area') or 0:.4g} {u}^2, surface area {sv.get('surface_area') or 0:.4g} {u}^2"
+                     + ("" if sv.get("job_id") is None else f" (job {sv['job_id']})"))
+        if sv.get("classes"):
+            lines.append(f"  {'class':<22} {'colonies':>8} {'planar area (' + u + '^2)':>20} "
+                         f"{'surface area (' + u + '^2)':>21}")
+            for r in sv["classes"]:
+                lines.append(f"  {r['class_name'][:22]:<22} {r['count']:>8} {r.get('planar_area') or 0:>20.4f} "
+                             f"{r.get('surface_area') or 0:>21.4f}")
+    if not inv.get("surveys"):
+        lines.append("no surveys")
+    for st in inv.get("changes", []):
+        u = st.get("units")
+        area = "" if st.get("planar_area_change") is None else f", planar area {st['planar_area_change']:+.4g} {u}^2"
+        if st.get("compared"):
+            what = f"{st['births']} born, {st['deaths']} dead (compare job {st['compare_job_id']})"
+        else:
+            what = "not compared"
+        lines.append(f"survey {st['from_survey']} -> {st['to_survey']}: {what}; net {st['count_change']:+d} colonies{area}"
+                     + "".join(f"; {n}" for n in st.get("notes", [])))
+    return "\n".join(lines)
+
+
+def format_changes(ch: dict) -> str:
+    """One compare's registration, counts by type and transitions, areas in the earlier survey's units."""
+    u = ch.get("units", "model")
+    reg = ch.get("registration") or {}
+    rms = reg.get("residual_rms")
+    lines = [f"survey {ch['from_survey']} -> {ch['to_survey']} (compare job {ch['job_id']}, method {ch['method']}"
+             + ("" if ch.get("current") else "; no longer both surveys' current results") + ")",
+             f"registration: {reg.get('method') or '?'}, residual "
+             + ("unknown" if rms is None else f"{rms:.4g} {u} RMS"),
+             "counts: " + ", ".join(f"{n} {k}" for k, n in sorted((ch.get("counts") or {}).items()))]
+    lines.append(f"{'type':<8} {'class':<22} {'before':<14} {'after':<14} {'area before (' + u + '^2)':>20} "
+                 f"{'after (' + u + '^2)':>14}")
+    for t in ch.get("transitions", []):
+        ids = lambda xs: ",".join(str(x) for x in xs) or "-"  # noqa: E731
+        lines.append(f"{t['type']:<8} {t['class_name'][:22]:<22} {ids(t['colonies_a']):<14} {ids(t['colonies_b']):<14} "
+                     f"{t['area_a']:>20.4f} {t['area_b']:>14.4f}")
+    lines += [f"warning: {w}" for w in ch.get("warnings", [])]
+    return "\n".join(lines)
 
 
 def _compare(c, a):
@@ -239,7 +300,11 @@ def _compare(c, a):
 
 
 def _changes(c, a):
-    _print(c.changes(a.site_id, a.from_survey, a.to_survey))
+    ch = c.changes(a.site_id, a.from_survey, a.to_survey)
+    if a.json:
+        _print(ch)
+        return
+    print(format_changes(ch))
 
 
 def _surveys_current(c, a):
@@ -350,6 +415,7 @@ def register(subparsers) -> None:
     q = cmd(sub, "inventory", _inventory, "per-site inventory (each survey's current result)")
     q.add_argument("site_id", type=int)
     q.add_argument("--job-id", type=int, help="count this job's colonies instead of the current results")
+    q.add_argument("--json", action="store_true", help="the API's JSON instead of the tables")
     q = cmd(sub, "compare", _compare, "submit a compare job: what happened to each colony between two surveys")
     q.add_argument("from_survey", type=int, help="the earlier survey")
     q.add_argument("to_survey", type=int, help="the later survey of the same site (the job runs on it)")
@@ -361,6 +427,7 @@ def register(subparsers) -> None:
     q.add_argument("site_id", type=int)
     q.add_argument("--from", dest="from_survey", type=int, required=True, help="the earlier survey")
     q.add_argument("--to", dest="to_survey", type=int, required=True, help="the later survey")
+    q.add_argument("--json", action="store_true", help="the API's JSON instead of the tables")
     q = cmd(sub, "report", _report, "a job's evaluation report")
     q.add_argument("job_id", type=int)
     q.add_argument("--markdown", action="store_true")

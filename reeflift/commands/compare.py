@@ -129,7 +129,7 @@ def cmd_compare(args) -> int:
     if reports:
         top = dict(reports[0]) if len(reports) == 1 else {}
         (out / "report.json").write_text(json.dumps({**top, "pairs": reports}, indent=1))
-    print(f"-> {out}/changes.json" + (", report.json" if reports else "") + ", overlay PNGs")
+    print(f"-> {out / 'changes.json'}" + (", report.json" if reports else "") + ", overlay PNGs")
     return 0
 
 

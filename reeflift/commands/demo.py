@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import socket
@@ -97,12 +98,15 @@ def _demo(args: argparse.Namespace) -> int:
                     _say("the service did not start; see " + str(service / "serve.log"))
                     return 1
                 time.sleep(0.1)
-        _say(f"the web page: {url}/  (sign in with the API key {key})")
+        # the demo's own service stops when it ends; the last lines say how to serve its state again
+        _say(f"while the demo runs, its web page is at {url}/ (sign in with the API key {key})")
         site = client.create_site("Demo reef", region="synthetic")
         survey = client.create_survey(site["id"], f"{args.preset} survey", "2024-05-01", notes="reeflift demo")
         _say(f"uploading {survey_dir.name} to survey {survey['id']} over HTTP ...")
         client.upload_survey(survey["id"], survey_dir, detections={PROFILE: dets}, log=lambda s: _say(f"  {s}"))
-        params = {"detections": PROFILE, "method": args.method, "tau_merge": args.tau_merge}
+        params = {"detections": PROFILE, "method": args.method}
+        if args.method != "consensus":  # consensus groups views by its own rules, with no merge threshold
+            params["tau_merge"] = args.tau_merge
         job = client.submit_job(survey["id"], "pipeline", params)
         _say(f"pipeline job {job['id']}: {params}")
         job = wait_with_bar(client, job["id"], poll=0.3, stream=sys.stdout)
@@ -111,14 +115,15 @@ def _demo(args: argparse.Namespace) -> int:
             print(job.get("log", "")[-3000:])
             return 1
         inv = client.inventory(site["id"], job_id=job["id"])
-        _print_inventory(inv)
+        _print_inventory(inv, _true_count(survey_dir))
         try:
             _print_report(client.report(job["id"]))
         except Exception as exc:  # noqa: BLE001
             _say(f"no evaluation report: {exc}")
-        _say(f"done: job {job['id']} finished at {job['finished_at']}; service state kept in {service} "
-             f"(`reeflift serve --var {service}` serves it again, the web page at http://127.0.0.1:8000/; "
-             f"sign in with the API key {key})")
+        print()
+        _say(f"done: job {job['id']} finished at {job['finished_at']}.")
+        _say(f"to see it on the web page: `reeflift serve --var {service}`, then open http://127.0.0.1:8000/ "
+             f"and sign in with the API key {key}")
         return 0
     finally:
         client.close()
@@ -132,34 +137,52 @@ def _demo(args: argparse.Namespace) -> int:
         _say("service stopped")
 
 
-def _print_inventory(inv: dict) -> None:
-    print("\nColony inventory")
-    for sv in inv.get("surveys", []):
-        # areas in m2 only when the survey's scale is known; never call model units metres
-        area = "m2" if sv.get("units", inv.get("units")) == "m" else "model units^2"
-        print(f"  survey {sv.get('survey_id')} '{sv.get('name')}' ({sv.get('date')}): {sv.get('count')} colonies, "
-              f"planar {sv.get('planar_area', 0):.3f} {area}, surface {sv.get('surface_area', 0):.3f} {area}")
-        rows = sv.get("classes", [])
-        print(f"    {'class':<22} {'count':>6} {'planar ' + area:>18} {'surface ' + area:>19}")
-        for r in rows:
-            print(f"    {r.get('class_name', '?')[:22]:<22} {r.get('count', 0):>6} {r.get('planar_area', 0):>18.3f} "
-                  f"{r.get('surface_area', 0):>19.3f}")
-    if not inv.get("surveys"):
-        print("  ", inv)
+def _true_count(survey_dir: Path) -> int | None:
+    """How many colonies the synthetic survey really has (its truth), None when it does not say."""
+    try:
+        return int(json.loads((survey_dir / "truth" / "synth.json").read_text())["stats"]["n_colonies"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _print_inventory(inv: dict, n_true: int | None) -> None:
+    from reeflift.commands.client import format_inventory
+
+    print("\nColony inventory: the colonies the job found in the whole survey (every image's detections)")
+    print("  " + format_inventory(inv).replace("\n", "\n  "))
+    if n_true is not None:
+        print(f"  (the synthetic survey really has {n_true} colonies: its truth, which a real survey lacks)")
+
+
+def _scope_of_row(row: dict) -> str:
+    """Which colonies a report row scores and on which images, in words."""
+    n_eval = row.get("n_eval_images")
+    scored = f"scored on the {n_eval} test images" if row.get("split") == "test" else f"scored on {n_eval} images"
+    if str(row.get("lift_scope", "")).startswith("none"):
+        return f"reference: the true colonies themselves, {scored}"
+    if row.get("lift_scope") == "all":
+        return (f"whole survey: all {row.get('n_lifted_images')} images' detections lifted (the inventory's "
+                f"colonies), {scored}")
+    return f"test split: only the {row.get('n_lifted_images')} test images' detections lifted, {scored}"
 
 
 def _print_report(rep: dict) -> None:
-    rows = rep.get("report", {}).get("rows", [])
-    print("\nEvaluation (thesis protocol: 3D boxes projected into the test images, 11-point AP, IoU 0.25)")
+    rows = (rep.get("report") or {}).get("rows", [])
+    print("\nEvaluation against the synthetic truth (thesis protocol: 3D boxes projected into the test images, "
+          "11-point AP at IoU 0.25; AP in %)")
     for row in rows:
-        print(f"  detections {row.get('detections')}, method {row.get('method')}, tau_merge {row.get('tau_merge')}")
-        print(f"  mAP 2D (detections, IoU 0.5): {row.get('map_2d')}")
-        print(f"  mAP 3D (projected colonies):  {row.get('map_3d')}   occlusion-aware: {row.get('map_3d_occl')}")
+        method = row.get("method")
+        # consensus has no merge threshold: the job's tau_merge is only used by base/refine1/refine2
+        tau = "" if row.get("tau_merge") is None else f", tau_merge {row['tau_merge']}"
+        print(f"\n  {_scope_of_row(row)}")
+        print(f"  detections {row.get('detections')}, method {method}{tau}")
+        if row.get("map_2d") is not None:
+            print(f"    mAP 2D (the detections themselves, IoU 0.5): {row['map_2d']:.1f}")
+        print(f"    mAP 3D (colonies projected into the test images): {row.get('map_3d'):.1f}, "
+              f"occlusion-aware {row.get('map_3d_occl'):.1f}")
         if row.get("ap3d_iou25") is not None:
-            print(f"  true 3D AP@0.25: {row.get('ap3d_iou25')}  AP@0.5: {row.get('ap3d_iou50')}  "
-                  f"colonies {row.get('n_pred')} found / {row.get('n_true')} true")
-        for name, ap in (row.get("ap_3d") or {}).items():
-            print(f"    AP3D {name:<22} {ap}")
+            print(f"    true 3D AP at IoU 0.25: {row['ap3d_iou25']:.1f}, at IoU 0.5: {row.get('ap3d_iou50'):.1f}; "
+                  f"{row.get('n_pred')} colonies found of the {row.get('n_true')} true ones seen in the test images")
 
 
 def register(subparsers) -> None:
@@ -169,7 +192,8 @@ def register(subparsers) -> None:
                    help="synthetic survey size (tiny: ~15 s to generate; small takes minutes)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--method", default="consensus", choices=["base", "refine1", "refine2", "consensus"])
-    p.add_argument("--tau-merge", type=float, default=0.6)
+    p.add_argument("--tau-merge", type=float, default=0.6, help="merge threshold of base/refine1/refine2 "
+                   "(consensus does not use one)")
     p.add_argument("--port", type=int, default=0, help="default: a free port")
     p.add_argument("--keep", action="store_true", help="keep the service state of earlier demo runs")
     p.set_defaults(func=_demo)

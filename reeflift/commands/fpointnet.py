@@ -67,7 +67,7 @@ def cmd_predict(args) -> int:
     out = Path(args.out)
     _write_colonies(out, survey, colonies)
     print(f"{len(dets)} detections -> {len(fb)} frustum boxes -> {len(colonies)} colonies (tau_merge {args.tau_merge})"
-          f" -> {out}/colonies.json, colonies.csv")
+          f" -> {out / 'colonies.json'}, colonies.csv")
     return 0
 
 

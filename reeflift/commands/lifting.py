@@ -147,7 +147,7 @@ def cmd_run(args) -> int:
     colonies = run_pipeline(survey, dets, args.method, args.tau_merge, overlap=args.overlap, progress=cb,
                             consensus_params=params)
     write_colonies(Path(args.out), survey, colonies)
-    print(f"{len(colonies)} colonies -> {args.out}/colonies.json, colonies.csv, colonies.ply")
+    print(f"{len(colonies)} colonies -> {Path(args.out) / 'colonies.json'}, colonies.csv, colonies.ply")
     print(_scale_line(survey))
     return 0
 
@@ -213,7 +213,7 @@ def cmd_evaluate(args) -> int:
     print(report["scope"]["line"])
     if report["in_sample"]:
         print("warning: in-sample: no test split, every image was scored (the report says in_sample: true)")
-    print(f"{len(report['rows'])} rows -> {args.out}/report.json, report.md")
+    print(f"{len(report['rows'])} rows -> {Path(args.out) / 'report.json'}, report.md")
     return 0
 
 

@@ -68,7 +68,8 @@ def pipeline_progress(ctx: JobContext, start: float, end: float):
 
     def progress(fraction: float, message: str | None = None) -> None:
         name = (message or "").split(" ")[0] if message else None
-        if name and name != state["stage"] and name.isidentifier() and len(name) < 40:
+        # "done" ends core's lifting only: the job goes on (evaluate, store), so it is no stage name of the job
+        if name and name != state["stage"] and name.isidentifier() and len(name) < 40 and name != "done":
             state["stage"] = name
             ctx.rename_stage(name)
         sub(fraction, message)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import socket
 import subprocess
 import sys
@@ -72,7 +73,7 @@ def test_user_side_problems_are_one_line_exit_2(served, keys, tmp_path, db_url):
     _one_line(cli("upload", "1", "--mesh", str(missing), url=served, key=key), str(missing), "No such file")
 
 
-def test_closed_pipe_is_one_line_exit_2(served, client, aw, keys, db_url):
+def test_closed_pipe_stops_quietly(served, client, aw, keys, db_url):
     _one_backend(db_url)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     for i in range(30):  # enough output that it cannot all sit in the pipe's buffer
@@ -82,7 +83,8 @@ def test_closed_pipe_is_one_line_exit_2(served, client, aw, keys, db_url):
     proc.stdout.close()  # the reader is gone before the client writes
     err = proc.stderr.read().decode()
     rc = proc.wait(60)
-    assert rc == 2 and len(err.strip().splitlines()) == 1 and "broken pipe" in err and "Traceback" not in err, err
+    # `| head` closing early is the reader's choice: no line about it, exit 128 + SIGPIPE as `cat` does
+    assert rc == 141 and err == "", err
 
 
 def test_job_id_for_colonies_inventory_and_current(served, client, aw, keys, new_survey, session_factory):
@@ -102,10 +104,17 @@ def test_job_id_for_colonies_inventory_and_current(served, client, aw, keys, new
         return json.loads(r.stdout)
 
     count = lambda inv: next(x["count"] for x in inv["surveys"] if x["survey_id"] == sid)  # noqa: E731
-    assert count(run_json("inventory", str(site))) == 5
-    assert count(run_json("inventory", str(site), "--job-id", str(first))) == 3
+    assert count(run_json("inventory", str(site), "--json")) == 5
+    assert count(run_json("inventory", str(site), "--job-id", str(first), "--json")) == 3
+    # by default a table: the survey's count, then a row per class with its areas' unit in the header
+    table = cli("inventory", str(site), url=served, key=key)
+    assert table.returncode == 0, table.stderr
+    assert f"survey {sid} " in table.stdout and ": 5 colonies, planar area" in table.stdout
+    assert "planar area (model^2)" in table.stdout or "planar area (m^2)" in table.stdout
+    listed = cli("colonies", "list", "--survey-id", str(sid), url=served, key=key)
+    assert listed.returncode == 0 and re.search(r"planar area \((m|model)\^2\)", listed.stdout.splitlines()[0])
     assert len(run_json("colonies", "list", "--survey-id", str(sid), "--job-id", str(first), "--json")) == 3
     assert run_json("surveys", "current", str(sid), "--job-id", str(first))["job_id"] == first
-    assert count(run_json("inventory", str(site))) == 3
+    assert count(run_json("inventory", str(site), "--json")) == 3
     assert len(run_json("colonies", "list", "--survey-id", str(sid), "--json")) == 3
     assert run_json("surveys", "current", str(sid), "--latest")["job_id"] == second

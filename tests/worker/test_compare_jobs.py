@@ -190,8 +190,13 @@ def test_compare_needs_results_then_finds_changes_and_tracks(stack, site, tiny_e
     assert r.returncode == 0, r.stdout + r.stderr
     third = c.job(json.loads(r.stdout)["id"])
     assert third["state"] == "succeeded" and third["params"]["to_job"] == again["id"]
+    r = subprocess.run(cli + ["changes", str(site["id"]), "--from", str(s0), "--to", str(s1), "--json"],
+                       capture_output=True, text=True, timeout=60, env=stack.env)
+    assert r.returncode == 0 and json.loads(r.stdout)["job_id"] == third["id"], r.stderr
+    # without --json a person's table: the pair, the compare job, the registration and a row per transition
     r = subprocess.run(cli + ["changes", str(site["id"]), "--from", str(s0), "--to", str(s1)], capture_output=True,
                        text=True, timeout=60, env=stack.env)
-    assert r.returncode == 0 and json.loads(r.stdout)["job_id"] == third["id"], r.stderr
+    assert r.returncode == 0 and f"survey {s0} -> {s1} (compare job {third['id']}" in r.stdout, r.stderr
+    assert "registration: " in r.stdout and len(r.stdout.splitlines()) > 4
     assert [st["compared"] for st in c.inventory(site["id"])["changes"]] == [True, False]
     assert all(col["track_id"] is None for col in _colonies(stack, s2).values())  # s2 compared with no current s1

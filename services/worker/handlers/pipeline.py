@@ -73,7 +73,8 @@ def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_na
     dets, det_ids, unmatched = load_detection_set(job.survey_id, set_name, survey)
     if unmatched:
         ctx.log(f"warning: {unmatched} detections name images the survey does not have; ignored")
-    ctx.log(f"{len(dets)} detections of set {set_name!r}; method {method}, tau_merge {tau}")
+    ctx.log(f"{len(dets)} detections of set {set_name!r}; method {method}"
+            + (f", tau_merge {tau}" if row_tau is not None else " (no merge threshold)"))
     colonies, extra_rows = None, []
     if is_pipeline:
         colonies = run_pipeline(survey, dets, method, tau, overlap=params.overlap, consensus_params=cparams,
