@@ -112,3 +112,23 @@ def merge_boxes(boxes: np.ndarray, class_ids: np.ndarray, tau: float, overlap: s
     cls = np.array(out_cls, dtype=np.int64)
     order = np.lexsort(tuple(allb.T[::-1]) + (cls,))
     return allb[order], cls[order], [out_groups[i] for i in order]
+
+
+def same_class_overlaps(boxes: np.ndarray, class_ids: np.ndarray, min_overlap: float = 0.5,
+                        overlap: str = "ios") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs of same-class boxes that overlap by at least `min_overlap` (intersection over the smaller volume by
+    default): two colonies of one class where there may be one (a colony split in two, or neighbours fused).
+
+    boxes : (N, 6) float64, class_ids : (N,) int -> (i, j, ratio), each (P,), i < j in input order, ratio
+    descending."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 6)
+    cls = np.asarray(class_ids).reshape(-1)
+    ii, jj = candidate_pairs(b)
+    keep = cls[ii] == cls[jj]
+    ii, jj = ii[keep], jj[keep]
+    ratio = _pair_overlap(b[ii], b[jj], overlap) if len(ii) else np.zeros(0)
+    keep = ratio >= min_overlap
+    ii, jj, ratio = ii[keep], jj[keep], ratio[keep]
+    lo, hi = np.minimum(ii, jj), np.maximum(ii, jj)
+    order = np.argsort(-ratio, kind="stable")
+    return lo[order], hi[order], ratio[order]
