@@ -117,6 +117,41 @@ def consensus_params_from_dict(values: Mapping[str, object], source: str = "para
     return ConsensusParams(**out)
 
 
+# What each field means, for people (the job form, docs/lifting.md's table says the same).
+CONSENSUS_HELP = {
+    "grid": "claim rays per box side",
+    "inset": "grid inset into the box (fraction of its side)",
+    "ellipse_scale": "claim ellipse relative to the box's inscribed ellipse",
+    "min_share": "link two views' detections when their shared claims / the smaller in-frame claims reach this",
+    "facet_vote": "a colony keeps the facets with at least this fraction of its best facet's votes",
+    "min_faces": "smallest colony, in facets",
+    "min_view_ratio": "drop a colony detected in fewer than this fraction of the views that see it",
+    "n_samples": "sampled facets per claim or colony for the in-frame and visibility tests",
+    "one_per_view": "never join two detections of one image (except same_view_iou twins)",
+    "min_kept": "drop a cluster that kept less than this fraction of its voted facets",
+    "same_view_iou": "join two boxes of one image whose claims overlap by at least this Jaccard (> 1: never)",
+    "keep_single_view": "keep a colony detected in one view only when nothing contradicts it",
+}
+
+
+def consensus_params_schema() -> dict:
+    """A JSON schema of ConsensusParams: each field's type, default, range and meaning (for typed forms)."""
+    from dataclasses import fields
+
+    props = {}
+    for f in fields(ConsensusParams):
+        kind = f.type if isinstance(f.type, str) else f.type.__name__
+        p = {"type": {"int": "integer", "float": "number", "bool": "boolean"}[kind], "default": f.default,
+             "title": f.name.replace("_", " ").capitalize(), "description": CONSENSUS_HELP[f.name]}
+        if f.name in _RANGES:
+            lo, hi, lo_incl = _RANGES[f.name]
+            p["minimum" if lo_incl else "exclusiveMinimum"] = lo
+            if hi is not None:
+                p["maximum"] = hi
+        props[f.name] = p
+    return {"title": "ConsensusParams", "type": "object", "additionalProperties": False, "properties": props}
+
+
 @dataclass
 class ConsensusColony:
     """class_id, face_ids (K,), detection_indices (D,), image_ids (D,), score, seen views."""

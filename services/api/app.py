@@ -128,14 +128,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _data_error(_: Request, exc: DataError):
         return JSONResponse({"detail": "a value is out of the database's range"}, status_code=422)
 
-    from services.api import (changes, colonies, current, exports, health, jobs, reports, results, sites,
-                              survey_exports, surveys, uploads, views)
+    from services.api import (changes, colonies, current, exports, health, jobs, param_forms, reports,
+                              results, sites, survey_exports, surveys, uploads, views)
     from services.web import mount_web
 
     app.include_router(health.router)
     app.include_router(health.router, prefix=API, include_in_schema=False)
-    for module in (sites, surveys, current, uploads, jobs, colonies, changes, reports, results, exports,
-                   survey_exports, views):
+    for module in (sites, surveys, current, uploads, jobs, colonies, changes, reports, results, param_forms,
+                   exports, survey_exports, views):
         app.include_router(module.router, prefix=API)
     mount_web(app)
     if settings.server_timing:

@@ -41,3 +41,17 @@ def test_result_of_a_job_without_annotations(client, aw, keys, new_survey, sessi
     assert res["scale"] == "0.5 m per model unit, set by the user" and len(res["warnings"]) == 2
     # another lab's key sees nothing of it
     assert client.get(f"{API}/jobs/{job}/result", headers={"Authorization": f"Bearer {keys['b_read']}"}).status_code == 404
+
+
+def test_consensus_params_schema_is_typed_and_accepted(client, aw, db_url):
+    if not db_url.startswith("sqlite"):
+        pytest.skip("no database involved: run once")
+    from core.lifting.consensus import ConsensusParams, consensus_params_from_dict
+
+    s = client.get(f"{API}/job-kinds/pipeline/consensus-params", headers=aw).json()
+    assert set(s["properties"]) == set(ConsensusParams.__dataclass_fields__)
+    assert s["properties"]["grid"] == {"type": "integer", "default": 16, "title": "Grid", "minimum": 1, "maximum": 256,
+                                       "description": "claim rays per box side"}
+    # every default the form would send is one the job accepts
+    defaults = {k: p["default"] for k, p in s["properties"].items()}
+    assert consensus_params_from_dict(defaults) == ConsensusParams()
