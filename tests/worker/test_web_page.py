@@ -105,9 +105,21 @@ def test_a_lab_member_runs_a_survey_through_the_page(browser, stack, tiny_survey
     zone.locator("input[type=file]").set_input_files(str(bad))
     zone.locator(".error").wait_for()
     assert re.search(r"^4\d\d: ", zone.locator(".error").inner_text())
+    # "What is uploaded" follows every upload with no reload: the pipeline is ready, nothing is missing
+    page.get_by_text("pipeline: ").filter(has_text="ready").wait_for(timeout=10_000)
+    assert page.get_by_test_id("uploaded").get_by_text("not uploaded").count() == 0
+    assert "labels 0" not in page.locator("main").inner_text() and "truth_face_colony" not in page.locator("main").inner_text()
     page.reload()
     page.get_by_text("pipeline: ").wait_for()
     assert "ready" in page.get_by_text("pipeline: ").inner_text()
+    # the form shows what the chosen method uses: consensus has no merge threshold, base has no consensus knobs
+    form = page.get_by_test_id("job-form")
+    assert form.locator("input[name=tau_merge]").is_hidden() and form.get_by_test_id("consensus-params").is_visible()
+    assert form.locator("input[name=score_threshold]").is_hidden()  # detector-only: a detection set is chosen
+    form.locator("select[name=method]").select_option("base")
+    assert form.locator("input[name=tau_merge]").is_visible() and form.get_by_test_id("consensus-params").is_hidden()
+    assert "exclusive" not in form.inner_text() and "range > 0 and ≤ 1" in form.inner_text()
+    form.locator("select[name=method]").select_option("consensus")
     _shot(page, "02-survey")
 
     form = page.get_by_test_id("job-form")
@@ -288,3 +300,73 @@ def test_change_over_time_on_the_site_page(browser, stack, tiny_evolved, tmp_pat
     assert summary["maps"] == 2 and summary["rows"] > 0, summary  # both surveys, the compare's correspondences
     assert errors == [], errors
     ctx.close()
+
+
+PAGE_READY = {"result": "[data-testid=result-total]", "scored": "[data-testid=report-rows]",
+              "colonies": "[data-testid=colonies] tbody tr", "survey": "[data-testid=job-form]"}
+
+
+def test_every_page_fits_at_1280_and_800_px(browser, stack, tiny_survey, tmp_path):
+    """Each page at 1280 and 800 px: no horizontal overflow, a screenshot; the result page of a survey without
+    annotations (what every real survey is) shows what it holds and no scoring, a scored one labels each row's
+    scope."""
+    c = stack.client
+    scored = stack.seed_survey(tiny_survey, name="scored")
+    sid, site = scored["survey"]["id"], scored["site"]["id"]
+    job = stack.wait(c.submit_job(sid, "pipeline", {"detections": "oracle"})["id"], timeout=240)
+    assert job["state"] == "succeeded", job["log"]
+    # a survey as a lab has one: mesh, cameras, images and detections by file name; no annotations, split or truth
+    d = Path(tiny_survey["dir"])
+    ann = json.loads((d / "annotations.json").read_text())
+    names = {im["id"]: im["file_name"] for im in ann["images"]}
+    dets = tmp_path / "by-name.json"
+    dets.write_text(json.dumps([{"file_name": names[a["image_id"]], "category_id": a["category_id"], "bbox": a["bbox"],
+                                 "score": 0.9} for a in ann["annotations"]]))
+    real = c.create_survey(site, "unannotated", "2025-05-01")["id"]
+    c.upload_mesh(real, d / "mesh.ply")
+    c.upload_cameras(real, d / "cameras.xml")
+    c.upload_images(real, d / "images")
+    c.upload_detections(real, "lab", dets)
+    job2 = stack.wait(c.submit_job(real, "pipeline", {"detections": "lab"})["id"], timeout=240)
+    assert job2["state"] == "succeeded", job2["log"]
+    colony = next(iter(c.colonies(survey_id=sid)))["id"]
+    pages = [("sites", "#/", None), ("site", f"#/sites/{site}", None), ("survey", f"#/surveys/{sid}", "survey"),
+             ("survey-unannotated", f"#/surveys/{real}", "survey"), ("jobs", "#/jobs", None),
+             ("job", f"#/jobs/{job['id']}", None), ("result-scored", f"#/results/{job['id']}", "scored"),
+             ("result-unannotated", f"#/results/{job2['id']}", "result"),
+             ("colonies", f"#/colonies?survey_id={sid}", "colonies"), ("colony", f"#/colonies/{colony}", None)]
+    for width in (1280, 800):
+        ctx = browser.new_context(viewport={"width": width, "height": 900})
+        page = ctx.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        _sign_in(page, stack.url, stack.key)
+        for name, route, ready in pages:
+            page.evaluate("h => { document.getElementById('main').replaceChildren(); location.hash = h; }", route)
+            page.locator("main h1").first.wait_for()
+            if ready:
+                page.locator(PAGE_READY[ready]).first.wait_for(timeout=30_000)
+            page.wait_for_load_state("networkidle")
+            page.wait_for_timeout(150)
+            text = page.locator("main").inner_text()
+            assert page.locator("main .error[role=alert]").count() == 0, (name, text[:500])
+            for raw in ("None", "undefined", "NaN", "[object Object]", "{\""):
+                assert raw not in text, f"{name} at {width} px shows {raw!r}"
+            wide = page.evaluate("() => document.documentElement.scrollWidth")
+            assert wide <= width, f"{name} is {wide} px wide in a {width} px window"
+            _shot(page, f"{width}-{name}")
+            if name == "job":
+                assert page.get_by_role("link", name="Result").get_attribute("href") == f"#/results/{job['id']}"
+                assert page.locator("pre.log").evaluate("e => e.scrollWidth <= e.clientWidth")  # lines wrap
+            if name == "result-unannotated":
+                assert "Not scored" in text and page.get_by_test_id("report-rows").count() == 0
+                assert re.search(r"Planar area \((m²|model units²)\)", page.get_by_test_id("result-classes").inner_text())
+                assert page.get_by_test_id("result-classes").locator("tbody tr").count() >= 2
+                assert page.get_by_role("link", name="the reef in 3D").count() == 1
+            if name == "result-scored":
+                rows = page.get_by_test_id("report-rows").inner_text()
+                assert "test split:" in rows and "whole survey:" in rows and "tau_merge" not in rows
+            if name == "survey-unannotated":
+                assert "Annotations" not in page.get_by_test_id("uploaded").inner_text()  # nothing said twice or raw
+        assert errors == [], errors
+        ctx.close()

@@ -1,7 +1,9 @@
 // reeflift's web page: a hash-routed single page over the API (/api/v1, Authorization: Bearer <key>).
 // Every request goes through `api()`; nothing here talks to any other origin.
-import { el, clear, fmt, unitOf, chart } from "/static/ui.js";
+import { el, clear, fmt, degrees, unitOf, chart, scaleSentence } from "/static/ui.js";
 import { changeSteps, changesPage } from "/static/change.js";
+import { resultPage } from "/static/result.js";
+import { jobForm } from "/static/jobform.js";
 
 const API = "/api/v1";
 const KEY = "reeflift.key";
@@ -58,10 +60,10 @@ const errorText = (e) => (e instanceof ApiError ? `${e.status}: ${e.message}` : 
 const showError = (node, e) => { clear(node); node.append(el("p", { class: "error", role: "alert" }, errorText(e))); };
 const canWrite = () => me && me.can_write;
 const writeOnly = (node) => { if (!canWrite()) { node.disabled = true; node.title = "needs a write key"; } return node; };
-const ctx = { api, showError, canWrite, writeOnly };
 
 // Objects behind the key (images, downloads) become blob: URLs, so no request goes out without the header.
 async function blobUrl(path, query) { return URL.createObjectURL(await api(path, { as: "blob", query })); }
+const ctx = { api, showError, canWrite, writeOnly, blobUrl };
 async function download(path, query, filename) {
   const a = el("a", { href: await blobUrl(path, query), download: filename });
   document.body.append(a); a.click(); a.remove();
@@ -97,7 +99,8 @@ const routes = [
   [/^#\/surveys\/(\d+)\/3d$/, reef3d],
   [/^#\/jobs$/, jobs],
   [/^#\/jobs\/(\d+)$/, job],
-  [/^#\/reports\/(\d+)$/, report],
+  [/^#\/results\/(\d+)$/, (id) => resultPage(ctx, main, id)],
+  [/^#\/reports\/(\d+)$/, (id) => resultPage(ctx, main, id)],  // the scoring is part of the result page
   [/^#\/colonies$/, colonies],
   [/^#\/colonies\/(\d+)$/, colony],
 ];
@@ -171,7 +174,7 @@ async function sites() {
   main.append(el("h1", {}, "Sites"));
   main.append(el("table", {}, el("thead", {}, el("tr", {}, ...["Site", "Region", "Latitude (°)", "Longitude (°)"].map((h) => el("th", {}, h)))),
     el("tbody", {}, ...rows.map((s) => el("tr", {}, el("td", {}, el("a", { href: `#/sites/${s.id}` }, s.name)),
-      el("td", {}, s.region ?? ""), el("td", { class: "num" }, fmt(s.latitude, 5)), el("td", { class: "num" }, fmt(s.longitude, 5)))))));
+      el("td", {}, s.region ?? ""), el("td", { class: "num" }, degrees(s.latitude)), el("td", { class: "num" }, degrees(s.longitude)))))));
   if (!rows.length) main.append(el("p", { class: "muted" }, "No sites yet."));
   main.append(el("h2", {}, "New site"), fieldForm(
     [["name", "text", "Name"], ["region", "text", "Region"], ["latitude", "number", "Latitude (°)"], ["longitude", "number", "Longitude (°)"]],
@@ -210,7 +213,7 @@ async function site(id) {
     taglabForm(`/sites/${id}/exports/taglab`, `site-${id}-taglab.zip`, "Download TagLab project (all surveys)"));
 }
 
-const scaleText = (v) => (v.metres_per_unit ? `${v.metres_per_unit} m per mesh unit` : "unknown (figures in model units)");
+const scaleText = (v) => (v.metres_per_unit ? `${fmt(v.metres_per_unit)} m per mesh unit` : "unknown (figures in model units)");
 
 const UPLOADS = [
   { kind: "mesh", label: "Mesh (PLY/OBJ/OFF, + labels sidecar)", method: "PUT", path: "mesh", multiple: true },
@@ -263,30 +266,53 @@ function dropZone(surveyId, u, onDone) {
   return zone;
 }
 
+// What "What is uploaded" calls each stored file kind (the API's FILE_KINDS).
+const FILE_LABELS = {
+  mesh: "Mesh", cameras: "Cameras", images: "Images", annotations: "Annotations (COCO boxes)", split: "Train/test split",
+  detections: "Detection sets", detector_checkpoint: "Detector checkpoints", fpointnet_checkpoint: "Frustum PointNet checkpoints",
+  truth_face_colony: "Truth: colony of each facet", truth_face_labels: "Truth: class of each facet", truth_colonies: "Truth: colonies",
+};
+const SINGLE = new Set(["mesh", "cameras", "annotations", "split", "truth_face_colony", "truth_face_labels", "truth_colonies"]);
+
+// "What is uploaded" and "What each job needs", re-read after every upload.
+function summaryView(summary) {
+  const present = summary.present;
+  const rows = [];
+  for (const [k, n] of Object.entries(present)) {
+    if (k === "labels") continue;  // said by "Facet labels" below, with where they come from
+    if (!n && !["mesh", "cameras", "images"].includes(k)) continue;
+    const text = SINGLE.has(k) ? (n ? "uploaded" : "not uploaded") : String(n);
+    rows.push(el("tr", {}, el("th", {}, FILE_LABELS[k] ?? k.replace(/_/g, " ")), el("td", { class: n ? "" : "error" }, text)));
+  }
+  if (summary.n_faces != null) rows.push(el("tr", {}, el("th", {}, "Facets"), el("td", {}, summary.n_faces.toLocaleString("en"))));
+  const labels = summary.mesh_has_labels ? (present.labels ? "yes (a labels sidecar file)" : "yes (in the mesh file)") : "no (base and consensus work without; refine1 and refine2 need them)";
+  rows.push(el("tr", {}, el("th", {}, "Facet labels"), el("td", {}, labels)));
+  if (summary.detection_sets.length) rows.push(el("tr", {}, el("th", {}, "Detection set names"), el("td", {}, summary.detection_sets.join(", "))));
+  const needs = el("ul", {}, ...Object.entries(summary.missing).map(([kind, miss]) => el("li", {},
+    el("strong", {}, kind), ": ", summary.ready[kind] ? el("span", { class: "ok" }, "ready") : el("span", { class: "error" }, `missing ${miss.join("; ")}`))));
+  return [el("h2", {}, "What is uploaded"), el("table", { class: "kv", "data-testid": "uploaded" }, el("tbody", {}, ...rows)),
+    el("h2", {}, "What each job needs"), needs, ...(summary.warnings || []).map((w) => el("p", { class: "muted" }, "⚠ ", w))];
+}
+
 async function survey(id) {
   const [v, summary, jobList] = await Promise.all([api(`/surveys/${id}`), api(`/surveys/${id}/summary`), api("/jobs", { query: { survey_id: id, limit: 20 } })]);
   main.append(el("p", {}, el("a", { href: `#/sites/${v.site_id}` }, "← site")),
     el("h1", {}, v.name, el("span", { class: "muted" }, ` · ${v.date}`)),
-    el("p", {}, "Scale: ", el("strong", {}, scaleText(v)), v.metres_per_unit_source ? el("span", { class: "muted" }, ` (from ${v.metres_per_unit_source})`) : "",
+    el("p", {}, "Scale: ", el("strong", { "data-testid": "scale" }, scaleSentence(v.metres_per_unit, v.metres_per_unit_source)), ".",
       v.plot ? ` · Plot: ${v.plot}` : ""));
   main.append(el("details", {}, el("summary", {}, "Edit survey"), fieldForm(SURVEY_FIELDS,
     v, "Save", async (body) => { await api(`/surveys/${id}`, { method: "PATCH", body }); render(); })));
   main.append(el("p", {}, el("a", { href: `#/surveys/${id}/3d` }, "Open the reef in 3D"), " · ",
     el("a", { href: `#/colonies?survey_id=${id}` }, "Colonies of this survey")));
 
-  main.append(el("h2", {}, "What is uploaded"));
-  main.append(el("table", { class: "kv" }, el("tbody", {}, ...Object.entries(summary.present).map(([k, n]) => el("tr", {}, el("th", {}, k), el("td", { class: "num" }, String(n)))),
-    el("tr", {}, el("th", {}, "facets"), el("td", { class: "num" }, summary.n_faces == null ? "" : String(summary.n_faces))),
-    el("tr", {}, el("th", {}, "facet labels"), el("td", {}, summary.mesh_has_labels ? "yes" : "no")),
-    el("tr", {}, el("th", {}, "detection sets"), el("td", {}, summary.detection_sets.join(", "))))));
-  main.append(el("h2", {}, "What each job needs"));
-  main.append(el("ul", {}, ...Object.entries(summary.missing).map(([kind, miss]) => el("li", {},
-    el("strong", {}, kind), ": ", summary.ready[kind] ? el("span", { class: "ok" }, "ready") : el("span", { class: "error" }, `missing ${miss.join("; ")}`)))));
-  for (const w of summary.warnings || []) main.append(el("p", { class: "muted" }, "⚠ ", w));
+  const summaryBox = el("div", { "aria-live": "polite" }, ...summaryView(summary));
+  main.append(summaryBox);
+  const refresh = async () => {
+    try { const s = await api(`/surveys/${id}/summary`); clear(summaryBox); summaryBox.append(...summaryView(s)); } catch (e) { showError(summaryBox, e); }
+  };
 
   main.append(el("h2", {}, "Upload"));
-  main.append(el("div", { class: "grid" }, ...UPLOADS.map((u) => dropZone(id, u, () => {}))));
-  main.append(el("p", {}, el("button", { class: "secondary", type: "button", onclick: () => render() }, "Refresh the summary")));
+  main.append(el("div", { class: "grid" }, ...UPLOADS.map((u) => dropZone(id, u, refresh))));
 
   const meshOut = el("div", { "aria-live": "polite" });
   main.append(el("h2", {}, "Downloads of the current result"),
@@ -295,55 +321,8 @@ async function survey(id) {
       el("span", { class: "muted" }, " face properties colony_id and track_id (-1: none); in the mesh's own units and frame")), meshOut);
 
   main.append(el("h2", {}, "Run a pipeline job"));
-  main.append(await jobForm(id, summary));
+  main.append(await jobForm(ctx, id, summary));
   main.append(el("h2", {}, "Jobs"), jobTable(jobList.items ?? jobList));
-}
-
-// A form built from the pipeline's typed parameters (their JSON schema, served by the API).
-async function jobForm(surveyId, summary) {
-  const schema = await api("/job-kinds/pipeline/params");
-  const form = el("form", { class: "inline", "data-testid": "job-form" });
-  const out = el("div");
-  const readers = [];
-  const defs = schema.$defs || {};
-  const resolve = (p) => (p.$ref ? defs[p.$ref.split("/").pop()] : p);
-  const plain = (p) => { p = resolve(p); if (p.anyOf) { const t = p.anyOf.find((x) => x.type !== "null"); return { ...p, ...resolve(t || {}), optional: true }; } return p; };
-  for (const [name, raw] of Object.entries(schema.properties || {})) {
-    const p = plain(raw);
-    let input;
-    if (name === "detections") {
-      input = el("select", { name }, el("option", { value: "" }, "(none)"), ...summary.detection_sets.map((s) => el("option", { value: s, selected: s === summary.detection_sets[0] }, s)));
-    } else if (p.enum) {
-      input = el("select", { name }, ...(p.optional ? [el("option", { value: "" }, "(default)")] : []), ...p.enum.map((o) => el("option", { value: o, selected: o === p.default }, o)));
-    } else if (p.type === "boolean") {
-      input = el("input", { type: "checkbox", name, checked: p.default ? true : undefined });
-    } else if (p.type === "number" || p.type === "integer") {
-      input = el("input", { type: "number", name, step: p.type === "integer" ? 1 : "any", min: p.minimum ?? p.exclusiveMinimum, max: p.maximum, value: p.default ?? "" });
-    } else if (p.type === "object") {
-      input = el("input", { type: "text", name, placeholder: "JSON, e.g. {\"min_views\": 2}", size: 30 });
-    } else {
-      input = el("input", { type: "text", name, value: p.default ?? "" });
-    }
-    readers.push([name, p, input]);
-    form.append(el("label", { title: p.description || "" }, p.title || name, input));
-  }
-  const btn = writeOnly(el("button", { type: "submit" }, "Submit"));
-  form.append(btn, out);
-  form.addEventListener("submit", async (ev) => {
-    ev.preventDefault();
-    const params = {};
-    try {
-      for (const [name, p, input] of readers) {
-        if (p.type === "boolean") { if (input.checked !== !!p.default) params[name] = input.checked; continue; }
-        const v = input.value.trim();
-        if (v === "" || String(p.default ?? "") === v) continue;
-        params[name] = p.type === "number" || p.type === "integer" ? Number(v) : p.type === "object" ? JSON.parse(v) : v;
-      }
-      const j = await api(`/surveys/${surveyId}/jobs`, { method: "POST", body: { kind: "pipeline", params } });
-      location.hash = `#/jobs/${j.id}`;
-    } catch (e) { showError(out, e); }
-  });
-  return form;
 }
 
 function jobTable(list) {
@@ -379,8 +358,8 @@ async function job(id) {
     retry.disabled ||= !(j.state === "failed" || j.state === "cancelled");
     retry.addEventListener("click", async () => { try { const r = await api(`/jobs/${id}/retry`, { method: "POST" }); location.hash = `#/jobs/${r.id ?? id}`; refresh(); } catch (e) { showError(out, e); } });
     actions.append(cancel, " ", retry);
-    if (j.state === "succeeded" && (j.kind === "pipeline" || j.kind === "evaluate")) {
-      actions.append(" ", el("a", { href: `#/reports/${id}` }, "Report"), " · ", el("a", { href: `#/colonies?job_id=${id}&survey_id=${j.survey_id}` }, "Colonies"));
+    if (j.state === "succeeded" && ["pipeline", "evaluate", "fpointnet"].includes(j.kind)) {
+      actions.append(" ", el("a", { href: `#/results/${id}` }, "Result"), " · ", el("a", { href: `#/colonies?job_id=${id}&survey_id=${j.survey_id}` }, "Colonies"));
     }
     if (j.state === "succeeded" && j.kind === "compare" && j.params?.from_survey) {
       const v = await api(`/surveys/${j.survey_id}`);
@@ -390,48 +369,6 @@ async function job(id) {
   };
   stopPage = () => clearTimeout(timer);
   await refresh();
-}
-
-async function report(id) {
-  const r = await api(`/reports/${id}`);
-  main.append(el("p", {}, el("a", { href: `#/jobs/${id}` }, "← job")), el("h1", {}, `Report of job #${id}`));
-  if (r.report?.scope) main.append(el("p", { class: "muted" }, "Scope: ", JSON.stringify(r.report.scope)));
-  if (r.has_markdown) {
-    const md = await api(`/reports/${id}/markdown`, { as: "text" });
-    main.append(el("div", { class: "md card" }, ...markdown(md)));
-  }
-  if (r.plots?.length) {
-    main.append(el("h2", {}, "Plots"));
-    for (const name of r.plots) {
-      const img = el("img", { alt: name });
-      main.append(el("figure", {}, img, el("figcaption", { class: "muted" }, name)));
-      img.src = await blobUrl(`/reports/${id}/plots/${encodeURIComponent(name)}`);
-    }
-  }
-}
-
-// Enough Markdown for the report: headings, pipe tables, paragraphs, lists. Text only, never HTML.
-function markdown(md) {
-  const out = [];
-  const lines = md.split("\n");
-  for (let i = 0; i < lines.length; i++) {
-    const line = lines[i];
-    if (/^#{1,4} /.test(line)) { const n = line.match(/^#+/)[0].length; out.push(el(`h${Math.min(n + 1, 5)}`, {}, line.slice(n + 1))); continue; }
-    if (line.startsWith("|")) {
-      const rows = [];
-      while (i < lines.length && lines[i].startsWith("|")) { rows.push(lines[i]); i++; }
-      i--;
-      const cells = (r) => r.replace(/^\||\|$/g, "").split("|").map((c) => c.trim());
-      const body = rows.filter((r, k) => k !== 1 || !/^[|\s:-]+$/.test(r));
-      out.push(el("table", {}, el("thead", {}, el("tr", {}, ...cells(body[0]).map((c) => el("th", {}, c)))),
-        el("tbody", {}, ...body.slice(1).map((r) => el("tr", {}, ...cells(r).map((c) => el("td", {}, c)))))));
-      continue;
-    }
-    if (/^[-*] /.test(line)) { out.push(el("li", {}, line.slice(2))); continue; }
-    if (/^!\[/.test(line) || !line.trim()) continue;
-    out.push(el("p", {}, line));
-  }
-  return out;
 }
 
 const COLONY_COLUMNS = [
@@ -483,7 +420,7 @@ async function colony(id) {
     ["track", c.track_id == null ? "none (its survey was not compared with a neighbour)" : String(c.track_id), ""]]
     .filter(([, v]) => v !== undefined && v !== null);
   main.append(el("div", { class: "split" },
-    el("table", {}, el("tbody", {}, ...rows.map(([k, v, unit]) => el("tr", {}, el("th", {}, k), el("td", { class: "num" }, typeof v !== "number" ? String(v) : unit ? `${fmt(v, 4)} ${unit}` : Number.isInteger(v) ? String(v) : fmt(v, 4)))))),
+    el("table", {}, el("tbody", {}, ...rows.map(([k, v, unit]) => el("tr", {}, el("th", {}, k), el("td", { class: "num" }, typeof v !== "number" ? String(v) : unit ? `${fmt(v)} ${unit}` : fmt(v)))))),
     outlineSvg(c)));
   const facetsOut = el("div", { "aria-live": "polite" });
   main.append(el("p", {}, "Facets (the colony cut out of the survey mesh, mesh units): ",

@@ -14,10 +14,40 @@ export function el(tag, attrs = {}, ...children) {
 
 export function clear(node) { while (node.firstChild) node.firstChild.remove(); }
 
+// Every measured figure on the page: 3 significant digits (1.14, 0.566, 12.3), exponent outside 1e-3..1e4.
 export function fmt(v, digits = 3) {
   if (v === undefined || v === null || v === "") return "";
   if (typeof v !== "number") return String(v);
-  return Math.abs(v) >= 1e4 || (Math.abs(v) < 1e-3 && v !== 0) ? v.toExponential(digits - 1) : Number(v.toPrecision(digits + 1)).toString();
+  if (Number.isInteger(v) && Math.abs(v) < 1e6) return String(v);
+  return Math.abs(v) >= 1e4 || (Math.abs(v) < 1e-3 && v !== 0) ? v.toExponential(digits - 1) : Number(v.toPrecision(digits)).toString();
+}
+
+// Scores in per cent (AP): one decimal, always.
+export const pct = (v) => (v === undefined || v === null ? "" : Number(v).toFixed(1));
+
+// Degrees of latitude/longitude: 5 decimals (about a metre), not significant digits.
+export const degrees = (v) => (v === undefined || v === null ? "" : Number(v).toFixed(5));
+
+// A table from a header and rows of cells (text or nodes); `num`: indices of right-aligned numeric columns.
+export function table(head, rows, { num = [], testid, cls } = {}) {
+  const td = (tag, c, i) => el(tag, { class: num.includes(i) ? "num" : undefined }, c);
+  return el("div", { class: "table-wrap" }, el("table", { "data-testid": testid, class: cls },
+    el("thead", {}, el("tr", {}, ...head.map((h, i) => td("th", h, i)))),
+    el("tbody", {}, ...rows.map((r) => el("tr", {}, ...r.map((c, i) => td("td", c ?? "", i)))))));
+}
+
+// The survey's scale in one plain sentence (core/units.py scale_sentence says the same for the command line).
+export function scaleSentence(mpu, source) {
+  let src = (source || "").trim();
+  if (mpu == null) {
+    const why = src.toLowerCase().startsWith("unknown") ? src.slice(7).replace(/^[\s:;,]+/, "") : src;
+    return `unknown, so lengths stay in model units${why ? `: ${why}` : ""}`;
+  }
+  if (src === "user") src = "set by the user";
+  else if (src === "") src = "where it came from is not recorded";
+  else if (src.startsWith("cameras:")) src = `from the camera file: ${src.slice(8)}`;
+  else if (src === "cameras") src = "from the camera file";
+  return `${Number(mpu.toPrecision(6))} m per model unit, ${src}`;
 }
 
 // "m" -> m, m², m³; "model" -> model units (never metres when the scale is unknown).
