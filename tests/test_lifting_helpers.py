@@ -101,3 +101,17 @@ def make_survey(blobs, positions, n: int = 60, size: float = 4.0, test_every: in
 
 TWO_BLOBS = ((1.5, 2.0, 0.5, 0.4, 1), (2.5, 2.0, 0.5, 0.4, 1), (1.0, 0.8, 0.3, 0.2, 2), (3.0, 3.2, 0.35, 0.3, 3))
 POSITIONS = [(x, y) for x in (1.0, 2.0, 3.0) for y in (1.0, 2.0, 3.0)]
+
+
+def test_same_class_overlaps_pairs_only_one_class_and_enough_overlap():
+    import numpy as np
+
+    from core.lifting.merge import same_class_overlaps
+
+    boxes = np.array([[0, 0, 0, 2, 2, 1], [0.5, 0.5, 0, 1.5, 1.5, 1],  # 1 inside 0, same class: a pair
+                      [0.2, 0.2, 0, 1, 1, 1],                          # inside 0 too, another class: none
+                      [1.8, 0, 0, 3.8, 2, 1],                          # touches 0 by 10 %: below 0.5
+                      [10, 10, 0, 11, 11, 1]], dtype=np.float64)
+    i, j, r = same_class_overlaps(boxes, np.array([2, 2, 3, 2, 2]), 0.5)
+    assert i.tolist() == [0] and j.tolist() == [1] and r.tolist() == [1.0]
+    assert len(same_class_overlaps(np.zeros((0, 6)), np.zeros(0, int))[0]) == 0

@@ -157,3 +157,16 @@ def test_camera_file_scale_sets_the_survey_unless_the_user_set_one():
     cams.metres_per_unit = -1.0
     with pytest.raises(UploadError, match="metres_per_unit"):
         camera_scale(cams, "c.xml")
+
+
+def test_scale_sentence_says_the_scale_and_where_it_came_from():
+    from core.units import scale_sentence
+
+    assert scale_sentence(0.25, "user") == "0.25 m per model unit, set by the user"
+    assert scale_sentence(1.0, "cameras:the chunk transform (scale 2.5) scales the model; the file names no "
+                               "coordinate system, so metres are assumed") == (
+        "1 m per model unit, from the camera file: the chunk transform (scale 2.5) scales the model; the file names "
+        "no coordinate system, so metres are assumed")
+    assert scale_sentence(None, "unknown: COLMAP models carry no scale") == (
+        "unknown, so lengths stay in model units: COLMAP models carry no scale")
+    assert scale_sentence(None, None) == "unknown, so lengths stay in model units"
