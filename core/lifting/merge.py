@@ -123,6 +123,9 @@ def same_class_overlaps(boxes: np.ndarray, class_ids: np.ndarray, min_overlap: f
     descending."""
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 6)
     cls = np.asarray(class_ids).reshape(-1)
+    if len(b) < 2:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, np.zeros(0)
     ii, jj = candidate_pairs(b)
     keep = cls[ii] == cls[jj]
     ii, jj = ii[keep], jj[keep]
