@@ -3,7 +3,9 @@ temporary folder: a command that stops working (a renamed flag, a step left out,
 and nobody writes) fails here, not on a new user's machine.
 
 Commands run in their document's order, in one folder per document (later blocks read what earlier ones wrote,
-as a reader following the page would). What is changed or left out, and why, is in SUBSTITUTE and SKIP below.
+as a reader following the page would). What is changed or left out, and why, is in SUBSTITUTE, SKIP and
+RUN_END_TO_END below. The README's run takes about 3-8 minutes on the 2-core project machine under load (compare
+and the TagLab export are most of it); every docs page's commands are also parsed by the real argument parser.
 """
 from __future__ import annotations
 
@@ -94,10 +96,30 @@ def test_the_readme_has_commands_and_says_what_it_skips():
 
 
 DOCS_WITH_COMMANDS = [d for d in DOCS if any(why is None for _, why in commands(d))]
+# Run end to end: the README (what a new user follows first). docs/change.md's block is the README's "Colonies
+# over time" again with oracle boxes and other folder names: running it too doubles the test's time (compare and
+# the TagLab export are most of it), so the docs' commands are parsed instead (below), which catches a renamed or
+# removed subcommand or flag but not a step left out.
+RUN_END_TO_END = ["README.md"]
+
+
+@pytest.mark.parametrize("doc", DOCS)
+def test_every_command_of_the_docs_parses(doc):
+    from reeflift.cli import build_parser
+
+    parser = build_parser()
+    for cmd, why in commands(doc):
+        if why == "a syntax line with placeholders, not a command":
+            continue
+        try:
+            parser.parse_args(shlex.split(cmd)[1:])
+        except SystemExit as exc:
+            if exc.code not in (0, None):  # --help exits 0
+                pytest.fail(f"{doc}: `{cmd}` does not parse (exit {exc.code})")
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("doc", DOCS_WITH_COMMANDS)
+@pytest.mark.parametrize("doc", RUN_END_TO_END)
 def test_every_command_of_the_document_runs_as_written(doc, tmp_path_factory):
     work = tmp_path_factory.mktemp(re.sub(r"\W", "_", doc))
     cache = tmp_path_factory.getbasetemp() / "synth-cache"
