@@ -279,7 +279,7 @@ function summaryView(summary) {
   const present = summary.present;
   const rows = [];
   for (const [k, n] of Object.entries(present)) {
-    if (k === "labels") continue;  // said by "Facet labels" below, with where they come from
+    if (k === "labels" || k === "detections") continue;  // said below: facet labels with their source, the sets by name
     if (!n && !["mesh", "cameras", "images"].includes(k)) continue;
     const text = SINGLE.has(k) ? (n ? "uploaded" : "not uploaded") : String(n);
     rows.push(el("tr", {}, el("th", {}, FILE_LABELS[k] ?? k.replace(/_/g, " ")), el("td", { class: n ? "" : "error" }, text)));
@@ -287,7 +287,7 @@ function summaryView(summary) {
   if (summary.n_faces != null) rows.push(el("tr", {}, el("th", {}, "Facets"), el("td", {}, summary.n_faces.toLocaleString("en"))));
   const labels = summary.mesh_has_labels ? (present.labels ? "yes (a labels sidecar file)" : "yes (in the mesh file)") : "no (base and consensus work without; refine1 and refine2 need them)";
   rows.push(el("tr", {}, el("th", {}, "Facet labels"), el("td", {}, labels)));
-  if (summary.detection_sets.length) rows.push(el("tr", {}, el("th", {}, "Detection set names"), el("td", {}, summary.detection_sets.join(", "))));
+  rows.push(el("tr", {}, el("th", {}, "Detection sets"), el("td", {}, summary.detection_sets.length ? summary.detection_sets.join(", ") : "none")));
   const needs = el("ul", {}, ...Object.entries(summary.missing).map(([kind, miss]) => el("li", {},
     el("strong", {}, kind), ": ", summary.ready[kind] ? el("span", { class: "ok" }, "ready") : el("span", { class: "error" }, `missing ${miss.join("; ")}`))));
   return [el("h2", {}, "What is uploaded"), el("table", { class: "kv", "data-testid": "uploaded" }, el("tbody", {}, ...rows)),
@@ -326,6 +326,7 @@ async function survey(id) {
 }
 
 function jobTable(list) {
+  if (!list.length) return el("p", { class: "muted" }, "No jobs yet.");
   return el("table", {}, el("thead", {}, el("tr", {}, ...["Job", "Kind", "State", "Stage", "Progress", "Created"].map((h) => el("th", {}, h)))),
     el("tbody", {}, ...list.map((j) => el("tr", {}, el("td", {}, el("a", { href: `#/jobs/${j.id}` }, `#${j.id}`)), el("td", {}, j.kind),
       el("td", { class: `state-${j.state}` }, j.state), el("td", {}, j.stage ?? ""), el("td", { class: "num" }, `${Math.round(100 * j.progress)} %`),
@@ -346,7 +347,7 @@ async function job(id) {
     const j = await api(`/jobs/${id}`);
     clear(head); clear(actions);
     head.append(el("p", {}, el("a", { href: `#/surveys/${j.survey_id}` }, `survey ${j.survey_id}`), ` · ${j.kind} · `,
-      el("strong", { class: `state-${j.state}`, "data-testid": "job-state" }, j.state), j.stage ? ` · ${j.stage}` : "",
+      el("strong", { class: `state-${j.state}`, "data-testid": "job-state" }, j.state), j.stage && j.state === "running" ? ` · ${j.stage}` : "",
       ` · ${Math.round(100 * j.progress)} %`), j.error ? el("p", { class: "error" }, j.error) : "");
     bar.value = j.progress;
     log.textContent = j.log || "";

@@ -53,6 +53,7 @@ async function scoring(ctx, jobId) {
   const out = [el("h2", { id: "scoring" }, "How well it scored"),
     el("p", { class: "muted" }, "Against the survey's annotations (and its truth, for synthetic surveys): the thesis protocol projects the 3D boxes into the test images and takes 11-point AP at IoU 0.25; true 3D AP compares with the true colony boxes. AP in %.")];
   if (rep.in_sample) out.push(el("p", { class: "error" }, "In-sample: the survey had no test split, so every image was scored, including those a detector may have trained on."));
+  if (!rows.length) { out.push(el("p", { class: "muted" }, "The report holds no scored rows.")); return out; }
   const cell = (v) => (v == null ? "–" : pct(v));
   out.push(table(["Scope", "Detections", "Method", "mAP 2D", "mAP 3D", "mAP 3D occlusion-aware", "AP3D@0.25", "AP3D@0.5", "Colonies found / true"],
     rows.map((x) => [rowScope(x), x.detections, methodText(x), cell(x.map_2d), cell(x.map_3d), cell(x.map_3d_occl), cell(x.ap3d_iou25), cell(x.ap3d_iou50),
