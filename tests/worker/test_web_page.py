@@ -342,7 +342,10 @@ def test_every_page_fits_at_1280_and_800_px(browser, stack, tiny_survey, tmp_pat
         page.on("pageerror", lambda e: errors.append(str(e)))
         _sign_in(page, stack.url, stack.key)
         for name, route, ready in pages:
-            page.evaluate("h => { document.getElementById('main').replaceChildren(); location.hash = h; }", route)
+            # the same hash again fires no hashchange: the page is rendered anew by hand then
+            page.evaluate("""h => { document.getElementById('main').replaceChildren();
+                if (location.hash === h) window.dispatchEvent(new HashChangeEvent('hashchange')); else location.hash = h; }""",
+                          route)
             page.locator("main h1").first.wait_for()
             if ready:
                 page.locator(PAGE_READY[ready]).first.wait_for(timeout=30_000)
