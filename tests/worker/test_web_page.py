@@ -351,7 +351,10 @@ def test_every_page_fits_at_1280_and_800_px(browser, stack, tiny_survey, tmp_pat
                 page.locator(PAGE_READY[ready]).first.wait_for(timeout=30_000)
             page.wait_for_load_state("networkidle")
             page.wait_for_timeout(150)
-            text = page.locator("main").inner_text()
+            # what the page says itself: the job's log is the worker's text, shown as it came
+            text = page.evaluate("""() => { const m = document.getElementById('main').cloneNode(true);
+                m.querySelectorAll('pre.log').forEach((p) => p.remove()); document.body.append(m);
+                const t = m.innerText; m.remove(); return t; }""")
             assert page.locator("main .error[role=alert]").count() == 0, (name, text[:500])
             for raw in ("None", "undefined", "NaN", "[object Object]", "{\""):
                 assert raw not in text, f"{name} at {width} px shows {raw!r}"
