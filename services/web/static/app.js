@@ -121,11 +121,20 @@ async function render() {
     const m = hash.match(re);
     if (m) {
       try { await page(...m.slice(1), query); } catch (e) { showError(main, e); }
+      wrapTables(main);
       main.focus({ preventScroll: true });
       return;
     }
   }
   main.append(el("h1", {}, "Not found"), el("p", {}, el("a", { href: "#/" }, "Back to the sites")));
+}
+// A table wider than the window scrolls inside its own box: the page itself never gets wider than the window.
+function wrapTables(root) {
+  for (const t of root.querySelectorAll("table")) {
+    if (t.parentElement.classList.contains("table-wrap")) continue;
+    const box = el("div", { class: "table-wrap" });
+    t.replaceWith(box); box.append(t);
+  }
 }
 window.addEventListener("hashchange", render);
 document.getElementById("signout").addEventListener("click", () => { sessionStorage.removeItem(KEY); me = null; location.hash = "#/signin"; });
