@@ -30,7 +30,7 @@ SKIP = [
     (r"^reeflift serve\b", "the service stack: tests/worker/test_serve.py starts and stops it"),
     (r"^reeflift client (?!--help)", "needs the service stack running with its key: tests/api/test_client_cli.py and "
                                      "tests/worker/ run these commands against a served API"),
-    (r"^reeflift detector train\b", "a CPU training of 20 epochs (about 70 s an epoch on tiny): "
+    (r"^reeflift detector train\b", "a CPU training of 20 epochs (70-130 s an epoch on tiny): "
                                     "tests/test_detection_train.py trains for a few steps"),
     (r"^reeflift detector info det\.pt\b", "reads the checkpoint of the skipped training: tests/test_detection_train.py"),
     (r"^reeflift fpointnet train\b.*--epochs 20", "a CPU training of 20 epochs: tests/test_fpointnet.py trains briefly"),
