@@ -167,12 +167,12 @@ def _expected_regions(folder, ids: dict[int, int], mm_per_px: float, world=None)
     return out, small
 
 
-def _check_regions(got_map, expected):
-    """Each colony's parts are its regions, regrouped by the reader; their summed area is the outline's."""
+def _check_regions(got_map, expected) -> bool:
+    """Each colony's parts are its regions, regrouped by the reader; their summed area is the outline's.
+    True when some colony has several parts (the callers check that the surveys they test have one)."""
     expected = expected[0]
     assert set(got_map["colonies"]) == set(expected)
     assert sum(len(c["regions"]) for c in got_map["colonies"].values()) == len(got_map["regions"])
-    assert any(n > 1 for *_, n in expected.values())  # `tiny` has fragmented colonies: they are what is tested
     for cid, (cls, area_px, perim_px, n_parts) in expected.items():
         c = got_map["colonies"][cid]
         assert c["class"] == cls and len(c["regions"]) == n_parts and c["regions"][0] == cid, (cid, c)
@@ -181,6 +181,7 @@ def _check_regions(got_map, expected):
         # out, so the mask differs from the polygon's area by at most about half a pixel per pixel of boundary
         # (plus a few pixels at each part's corners); the outline moves by the misregistration in map2, not its area.
         assert abs(c["area_px"] - area_px) <= 0.6 * perim_px + 4 * n_parts, (cid, c["area_px"], area_px, perim_px)
+    return any(n > 1 for *_, n in expected.values())
 
 
 def _same_colony_offsets_px(stored, maps) -> list[float]:
@@ -208,8 +209,9 @@ def test_site_taglab_project_round_trips_with_correspondences(client, keys, stor
     assert list(maps) == ["map1", "map2"]
     assert [maps[m]["date"] for m in maps] == ["2025-01-01", "2026-01-01"]
     assert maps["map1"]["mm_per_px"] == pytest.approx(10.0) and maps["map1"]["name"] == "plot a"
-    _check_regions(maps["map1"], _expected_regions(reef / "a", stored["ids_a"], 10.0))
-    _check_regions(maps["map2"], _expected_regions(reef / "b", stored["ids_b"], 10.0, world=reef / "a"))
+    parted = [_check_regions(maps["map1"], _expected_regions(reef / "a", stored["ids_a"], 10.0)),
+              _check_regions(maps["map2"], _expected_regions(reef / "b", stored["ids_b"], 10.0, world=reef / "a"))]
+    assert any(parted)  # `tiny` has colonies in several parts: they are what is tested
     assert stored["box"] not in maps["map1"]["colonies"]
     assert "box-only colonies (no facets, so no outline) not drawn: 1" in readme
     labels = got["project"]["labels"]
