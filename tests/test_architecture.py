@@ -9,14 +9,6 @@ from importlinter.cli import lint_imports
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# Cycles that exist today and are to be broken (issue 23). A new cycle fails the test; so does a listed one that
-# is gone, so that this list only ever shrinks.
-KNOWN_CYCLES: set[frozenset[str]] = {
-    frozenset({"core.evaluation.evaluate", "core.evaluation.report", "core.fpointnet.evaluate"}),
-    frozenset({"services.worker.fanout", "services.worker.handlers.pipeline"}),
-}
-
-
 def strongly_connected(graph: grimp.ImportGraph) -> list[frozenset[str]]:
     """The graph's strongly connected components of more than one module (Tarjan's algorithm, iterative)."""
     index: dict[str, int] = {}
@@ -78,9 +70,7 @@ def test_import_contracts_are_kept(monkeypatch):
     assert lint_imports(config_filename=str(ROOT / ".importlinter"), no_cache=True) == 0
 
 
-def test_no_new_import_cycles(monkeypatch):
+def test_no_import_cycles(monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT))
-    cycles = set(strongly_connected(grimp.build_graph("core", "services", "reeflift", cache_dir=None)))
-    assert cycles - KNOWN_CYCLES == set(), f"new import cycles: {[sorted(c) for c in cycles - KNOWN_CYCLES]}"
-    assert KNOWN_CYCLES - cycles == set(), (
-        f"cycles broken: remove them from KNOWN_CYCLES: {[sorted(c) for c in KNOWN_CYCLES - cycles]}")
+    cycles = strongly_connected(grimp.build_graph("core", "services", "reeflift", cache_dir=None))
+    assert cycles == [], f"import cycles: {[sorted(c) for c in cycles]}"

@@ -10,7 +10,8 @@ from core.boxes import Detections2D
 from core.cameras import Camera, Intrinsics, look_at
 from core.evaluation.ap import ClassCurve, average_precision, evaluate_2d
 from core.evaluation.protocol import evaluate_protocol, project_boxes, visible_boxes
-from core.evaluation.report import evaluate_colonies, markdown_report, run_evaluation
+from core.evaluation.evaluate import evaluate_survey
+from core.evaluation.report import evaluate_colonies, markdown_report
 from core.evaluation.truth3d import evaluate_truth3d
 from core.lifting.colony import Colony
 from test_lifting_helpers import POSITIONS, TWO_BLOBS, make_survey
@@ -140,7 +141,7 @@ def test_evaluate_colonies_row_and_report(tmp_path):
         assert k in row
     assert row["map_3d"] == pytest.approx(100) and row["map_2d"] == pytest.approx(100)
     json.dumps(row)
-    rep = run_evaluation(survey, {"oracle": dets}, tmp_path, methods=("base", "consensus"), taus=(0.6,), plots=False)
+    rep = evaluate_survey(survey, {"oracle": dets}, tmp_path, methods=("base", "consensus"), taus=(0.6,), plots=False)
     assert {r["method"] for r in rep["rows"]} == {"base", "consensus", "truth (reference)"}
     ceil = next(r for r in rep["rows"] if r["detections"] == "truth")
     assert ceil["ap3d_iou25"] == pytest.approx(100.0) and ceil["count_error"] == 0.0

@@ -197,10 +197,3 @@ def markdown_report(rows: list[dict], thesis: dict | None, class_names: list[str
     if thesis is None:
         out += ["", "(no thesis tables given)"]
     return "\n".join(out) + "\n"
-
-
-def run_evaluation(survey, detection_sets: dict[str, Detections2D], out_dir, **kwargs) -> dict:
-    """`core.evaluation.evaluate.evaluate_survey` (kept for callers of this older name)."""
-    from core.evaluation.evaluate import evaluate_survey
-
-    return evaluate_survey(survey, detection_sets, out_dir, **kwargs)

@@ -13,9 +13,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from core.boxes import Detections2D
+from core.devices import resolve_device
 from core.fpointnet.checkpoint import load_checkpoint
 from core.fpointnet.predict import METHOD_NAME, mesh_scale, merge_frustum_boxes, predict_boxes
-from core.devices import resolve_device
 
 
 def fpointnet_rows(survey, detections: Detections2D, detections_name: str, checkpoint_path: str | Path,
@@ -24,7 +24,7 @@ def fpointnet_rows(survey, detections: Detections2D, detections_name: str, check
     """Report rows (one per tau_merge) for Frustum PointNet on `detections`.
 
     lift_scope "test": only the evaluation (test) images' detections are lifted, as the thesis and
-    run_evaluation do; "all": every detection. With return_colonies, returns (rows, {tau: colonies}).
+    evaluate_survey do; "all": every detection. With return_colonies, returns (rows, {tau: colonies}).
     An evaluation image the checkpoint was trained on raises InputError unless allow_in_sample; the
     rows then carry in_sample True and n_train_overlap.
     """

@@ -20,6 +20,7 @@ from services.worker import db
 from services.worker.app import app
 from services.worker.claim import error_text, is_cancel, mark_end, new_context, run_guarded
 from services.worker.common import checkpoint_file, materialize, survey_site
+from services.worker.lifting import lift_and_store
 from services.worker.materialize import job_scratch, link_blob, load_materialized, materialize_survey, remove_scratch
 from services.worker.progress import JobContext, OwnershipLost, stamp
 from services.worker.results import finish_job
@@ -146,8 +147,6 @@ def finish_detection(ctx: JobContext, job: Job, params, survey, set_name: str, t
     ctx.check()
     refuse_existing_set(job, set_name)
     if then == "pipeline":
-        from services.worker.handlers.pipeline import lift_and_store
-
         with db.session() as s:
             register_detection_set(s, job, set_name)
             s.commit()

@@ -9,7 +9,7 @@ from services.job_params import FpointnetParams
 from services.store.models import Job
 from services.worker import db
 from services.worker.common import checkpoint_file, lifts, load_detection_set, materialize, survey_site
-from services.worker.handlers.pipeline import settle_edits
+from services.worker.lifting import settle_edits
 from services.worker.progress import JobContext
 from services.worker.results import Report, finish_job
 
