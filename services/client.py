@@ -102,8 +102,17 @@ class Client:
                 if v is not None}
         return self.post("/sites", body)
 
+    def _all_pages(self, path: str, page: int = 1000, **params) -> list[dict]:
+        """Every row of a limit/offset listing, page after page (one page would silently stop at its limit)."""
+        rows: list[dict] = []
+        while True:
+            got = self.get(path, limit=page, offset=len(rows), **params)
+            rows += got
+            if len(got) < page:
+                return rows
+
     def list_sites(self) -> list[dict]:
-        return self.get("/sites")
+        return self._all_pages("/sites")
 
     def create_survey(self, site_id: int, name: str, date: str, notes: str | None = None,
                       metres_per_unit: float | None = None, plot: str | None = None) -> dict:
@@ -116,7 +125,7 @@ class Client:
         return self.request("PATCH", f"/surveys/{survey_id}", json=fields)
 
     def list_surveys(self, site_id: int | None = None) -> list[dict]:
-        return self.get("/surveys", site_id=site_id)
+        return self._all_pages("/surveys", site_id=site_id)
 
     def survey_summary(self, survey_id: int) -> dict:
         return self.get(f"/surveys/{survey_id}/summary")

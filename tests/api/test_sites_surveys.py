@@ -1,6 +1,7 @@
 """Sites and surveys CRUD; the access rules between two labs and the two roles."""
 from __future__ import annotations
 
+import pytest
 from data import H
 from sqlalchemy import select
 
@@ -184,3 +185,16 @@ def test_ids_are_never_reused(client, aw, ar, new_survey):
     assert client.delete(f"{API}/surveys/{sv}", headers=aw).json()["deleted"]
     sv2 = client.post(f"{API}/sites/{second}/surveys", json={"name": "y", "date": "2024-01-01"}, headers=aw).json()["id"]
     assert sv2 > sv
+
+
+def test_client_lists_every_site_past_one_page(client, keys, aw, db_url):
+    """Issue 23: the client followed only the first page (100 sites) and said nothing."""
+    if not db_url.startswith("sqlite"):
+        pytest.skip("about the client's paging, not the database: run once")
+    from services.client import Client
+
+    have = {s["name"] for s in client.get(f"{API}/sites", params={"limit": 1000}, headers=aw).json()}
+    for k in range(105 - len(have)):
+        assert client.post(f"{API}/sites", json={"name": f"paging site {k}"}, headers=aw).status_code == 201
+    api = Client("http://testserver", keys["a_write"], transport=client._transport)
+    assert len(api.list_sites()) == len({s["id"] for s in api.list_sites()}) >= 105
