@@ -10,14 +10,14 @@ import anyio.to_thread
 from fastapi import Depends, HTTPException, Path, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from services.api.uploading import ParsedForm, parse_multipart
 from services.settings import Settings
 from services.store.files import LocalFileStore
 from services.store.keys import hash_token, revocation_stamp
-from services.store.models import ApiKey, Colony, Job, Site, Survey
+from services.store.models import ApiKey, Colony, Job, Site, Survey, SurveyFile
 
 INT32_MAX = 2**31 - 1
 INT64_MAX = 2**63 - 1
@@ -202,10 +202,14 @@ def load_colony(session: Session, principal: Principal, colony_id: int) -> Colon
 
 
 def writable_survey(survey_id: SurveyId, session: SessionDep, principal: WriteKey) -> Survey:
-    """The caller's survey, for an upload: checked (auth, role, ownership) before the body is read."""
+    """The caller's survey, for an upload: checked (auth, role, ownership) before the body is read.
+
+    `survey.files_seen`: the survey's highest file id when the request began; an upload that would replace a
+    file stored after that (a concurrent upload of the same file finished first) answers 409."""
     survey = load_survey(session, principal, survey_id)
     if survey.archived:
         raise HTTPException(409, detail=f"survey {survey_id} is archived")
+    survey.files_seen = session.scalar(select(func.max(SurveyFile.id)).where(SurveyFile.survey_id == survey.id)) or 0
     session.commit()  # end the read transaction: the body may take minutes to arrive
     return survey
 

@@ -26,9 +26,14 @@ def collect_blobs(session: Session, survey_ids) -> set[str]:
 
 def gc_blobs(session: Session, store: LocalFileStore, shas: set[str]) -> None:
     """Remove blobs no survey file references any more (content shared with other surveys stays)."""
-    for sha in shas:
-        if session.scalar(select(SurveyFile.id).where(SurveyFile.sha256 == sha).limit(1)) is None:
-            store.delete(sha)
+    if not shas:
+        return
+    session.commit()  # the checks below must see rows committed by others meanwhile (a fresh snapshot)
+    with store.guard(collect=True):
+        for sha in shas:
+            if session.scalar(select(SurveyFile.id).where(SurveyFile.sha256 == sha).limit(1)) is None:
+                store.delete(sha)
+        session.commit()
 
 
 @router.get("/surveys", response_model=list[SurveyOut], summary="List the lab's surveys")

@@ -12,6 +12,7 @@ from typing import Literal
 
 from fastapi import APIRouter, HTTPException, Query
 from sqlalchemy import delete, insert, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from services.api.deps import SessionDep, SettingsDep, StoreDep, UploadForm, WritableSurvey
@@ -58,20 +59,41 @@ def _row(survey: Survey, kind: str, name: str, temp: TempBlob, original: str, me
 def _save(session: Session, store: LocalFileStore, survey: Survey, rows: list[tuple[dict, TempBlob]],
           replace: list, old: list | None = None) -> tuple[list[SurveyFile], int]:
     """Move the temporary files into the store, insert their rows, delete the rows they replace (those
-    matching `replace`, or the (id, sha256) rows in `old` when the caller selected them itself)."""
+    matching `replace`, or the (id, sha256) rows in `old` when the caller selected them itself).
+
+    Concurrent uploads of the same file serialize on the unique (survey_id, kind, name) index: one commits, the
+    others answer 409 (also when the row they would replace was stored after they began: `files_seen`)."""
     if old is None:
         old = session.execute(select(SurveyFile.id, SurveyFile.sha256).where(
             SurveyFile.survey_id == survey.id, *replace)).all() if replace else []
-    for _, temp in rows:
-        store.commit(temp)
-    ids = [r.id for r in old]
-    for i in range(0, len(ids), 500):
-        session.execute(delete(SurveyFile).where(SurveyFile.id.in_(ids[i:i + 500])))
+    if any(r.id > getattr(survey, "files_seen", r.id) for r in old):
+        raise _concurrent(rows)
     objs = [SurveyFile(**r) for r, _ in rows]
-    session.add_all(objs)
-    session.commit()
+    with store.guard():  # no collector removes these blobs before the rows naming them are committed
+        for _, temp in rows:
+            store.commit(temp)
+        ids = [r.id for r in old]
+        for i in range(0, len(ids), 500):
+            session.execute(delete(SurveyFile).where(SurveyFile.id.in_(ids[i:i + 500])))
+        session.add_all(objs)
+        try:
+            session.commit()
+        except IntegrityError:
+            session.rollback()
+            conflict = True
+        else:
+            conflict = False
+    if conflict:
+        gc_blobs(session, store, {r["sha256"] for r, _ in rows})  # committed above, named by no row now
+        raise _concurrent(rows)
     gc_blobs(session, store, {r.sha256 for r in old} - {o.sha256 for o in objs})
     return objs, len(old)
+
+
+def _concurrent(rows: list[tuple[dict, TempBlob]]) -> HTTPException:
+    names = ", ".join(sorted({r["name"] for r, _ in rows})[:5])
+    return HTTPException(409, detail=f"another upload of {names} to this survey finished while this one was "
+                                     "sent; nothing of this upload was stored (send it again to replace that one)")
 
 
 def _out(survey: Survey, objs: list[SurveyFile], replaced: int, warnings: list[str], skipped=()) -> UploadOut:

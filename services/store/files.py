@@ -8,6 +8,7 @@ implements the same methods (`local_path` would download to a cache; `materializ
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import os
 import shutil
@@ -158,6 +159,20 @@ class LocalFileStore:
     def delete(self, sha256: str) -> None:
         with contextlib.suppress(FileNotFoundError):
             self.local_path(sha256).unlink()
+
+    @contextlib.contextmanager
+    def guard(self, *, collect: bool = False) -> Iterator[None]:
+        """Blob collection against writers, across threads and processes (an flock on `root/.blobs.lock`).
+
+        A writer holds it shared from `commit` until the database row that names the blob is committed; the
+        collector (`collect=True`) holds it exclusively while it checks that no row names a blob and removes it.
+        So a blob is never removed between its commit and the commit of a row naming it (issue 26 row 2)."""
+        with open(self.root / ".blobs.lock", "a+b") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX if collect else fcntl.LOCK_SH)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
 
     def ping(self) -> bool:
         probe = self.tmp / f".ping-{uuid.uuid4().hex}"

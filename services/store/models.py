@@ -129,7 +129,9 @@ class SurveyFile(Base):
 
     __tablename__ = "survey_files"
     __table_args__ = (
-        Index("ix_survey_files_survey_kind", "survey_id", "kind", "name"),
+        # one row per (survey, kind, name): one mesh, one cameras file, ... per survey, one image per name, one
+        # detection set per name. Enforced here, so concurrent replaces cannot both insert (migration 0008).
+        Index("uq_survey_files_survey_kind_name", "survey_id", "kind", "name", unique=True),
         Index("ix_survey_files_sha256", "sha256"),
         NEVER_REUSE_IDS,
     )

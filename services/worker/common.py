@@ -105,9 +105,9 @@ def store_checkpoint(ctx: JobContext, job: Job, path: Path, kind: str) -> None:
     """Store a trained checkpoint as the survey's `kind` file and finish the job."""
     ctx.check()
     store = db.store()
-    sha, size = store.put_file(path, path.name)
     survey_id, site_id = survey_site(job)
-    with db.session() as s:
+    with store.guard(), db.session() as s:  # the blob stays until the row naming it is committed
+        sha, size = store.put_file(path, path.name)
         s.execute(delete(SurveyFile).where(SurveyFile.survey_id == job.survey_id, SurveyFile.kind == kind))
         s.add(SurveyFile(survey_id=job.survey_id, kind=kind, name=kind, original_name=f"job{job.id}-{path.name}",
                          sha256=sha, size=size, warnings=[], meta={"job_id": job.id}))
