@@ -30,16 +30,26 @@ POWERS: dict[str, int] = {
 UNIT_SUFFIX = {1: "", 2: "^2", 3: "^3"}
 
 
+# The scales a survey may have, in metres per model unit: from a micrometre to a thousand kilometres per unit.
+# Outside it a figure scaled for output (areas by the square, volumes by the cube) can overflow a float.
+MIN_METRES_PER_UNIT = 1e-6
+MAX_METRES_PER_UNIT = 1e6
+
+
 def check_metres_per_unit(value: Any, source: str = "metres_per_unit") -> float | None:
-    """None, or a finite float > 0; ValueError naming `source` otherwise."""
+    """None, or a finite float in [MIN_METRES_PER_UNIT, MAX_METRES_PER_UNIT]; ValueError naming `source`
+    otherwise (a boolean is not a number here)."""
     if value is None:
         return None
+    if isinstance(value, bool):
+        raise ValueError(f"{source}: not a number: {value!r}")
     try:
         s = float(value)
     except (TypeError, ValueError):
         raise ValueError(f"{source}: not a number: {value!r}") from None
-    if not math.isfinite(s) or s <= 0:
-        raise ValueError(f"{source}: must be a finite number > 0 (metres per model unit), got {value!r}")
+    if not math.isfinite(s) or not MIN_METRES_PER_UNIT <= s <= MAX_METRES_PER_UNIT:
+        raise ValueError(f"{source}: must be a finite number from {MIN_METRES_PER_UNIT:g} to "
+                         f"{MAX_METRES_PER_UNIT:g} (metres per model unit), got {value!r}")
     return s
 
 

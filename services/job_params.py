@@ -32,7 +32,48 @@ FileId = Annotated[int, Field(ge=1, le=2**31 - 1, description="id of one of the 
 
 
 class _Params(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    # strict: `true` is not 1 (nor a file id), "3" is not 3; JSON numbers, strings and lists come through as such
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+
+# Ranges of the training options (core's TrainConfig checks what a run can use; these keep a submission from
+# asking for a run that never ends or a batch no machine holds). Other numeric options: finite, |x| <= 1e6.
+TRAIN_BOUNDS: dict[str, tuple[float, float]] = {
+    "epochs": (1, 1000), "batch_size": (1, 1024), "max_iterations": (1, 10_000_000), "warmup_iters": (0, 1_000_000),
+    "min_size": (16, 16384), "max_size": (16, 16384), "num_workers": (0, 64), "trainable_backbone_layers": (0, 5),
+    "freeze_backbone_epochs": (0, 1000), "checkpoint_every": (1, 1000), "seed": (0, 2**31 - 1),
+    "lr_step_epochs": (1, 1000), "n_points": (16, 1 << 16), "n_object_points": (16, 1 << 16),
+    "n_heading_bins": (1, 360), "min_points": (1, 1 << 16), "threads": (1, 256), "max_seconds": (1, 7 * 24 * 3600),
+    "lr": (0, 10), "width": (0.05, 16),
+}
+MAX_OPTION_MAGNITUDE = 1e6
+
+
+def check_option_ranges(config_cls, v: dict[str, Any], prefix: str = "config") -> None:
+    """ValueError naming the option when a value of `v` (TrainConfig fields) is a boolean where the field is not
+    one, a non-finite number, or outside TRAIN_BOUNDS (else |x| <= MAX_OPTION_MAGNITUDE); nested dicts and
+    lists are checked item by item."""
+    import math
+
+    defaults = {f.name: f.default for f in dataclasses.fields(config_cls)}
+
+    def check(name: str, value, bounds) -> None:
+        if isinstance(value, dict):
+            for k, x in value.items():
+                check(f"{name}.{k}", x, None)
+        elif isinstance(value, (list, tuple)):
+            for i, x in enumerate(value):
+                check(f"{name}[{i}]", x, bounds)
+        elif isinstance(value, bool):
+            if bounds is not None or not isinstance(defaults.get(name.split(".")[-1].split("[")[0], False), bool):
+                raise ValueError(f"{prefix}.{name}: a boolean where a number or name is expected")
+        elif isinstance(value, (int, float)):
+            lo, hi = bounds or (-MAX_OPTION_MAGNITUDE, MAX_OPTION_MAGNITUDE)
+            if not math.isfinite(value) or not lo <= value <= hi:
+                raise ValueError(f"{prefix}.{name}: {value!r} is outside [{lo:g}, {hi:g}]")
+
+    for k, x in v.items():
+        check(k, x, TRAIN_BOUNDS.get(k))
 
 
 def _consensus_options(v: dict[str, Any]) -> dict[str, Any]:
@@ -104,6 +145,7 @@ def _detector_config(v: dict[str, Any]) -> dict[str, Any]:
     unknown = sorted(set(v) - known)
     if unknown:
         raise ValueError(f"unknown training option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    check_option_ranges(TrainConfig, v)
     if "weights" in v and v["weights"] not in PUBLISHED_WEIGHTS:
         # a path would name a file on the worker's disk: not something a lab member may point a job at
         raise ValueError(f"config.weights must be one of {', '.join(PUBLISHED_WEIGHTS)} (a path on the server is "
@@ -124,6 +166,7 @@ def _fpointnet_config(v: dict[str, Any]) -> dict[str, Any]:
     unknown = sorted(set(v) - known)
     if unknown:
         raise ValueError(f"unknown Frustum PointNet training option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    check_option_ranges(TrainConfig, v)
     try:
         TrainConfig.from_dict(v)
     except (TypeError, ValueError) as exc:

@@ -1,4 +1,5 @@
-"""survey_files: one row per (survey_id, kind, name), enforced by a unique index (issue 26 rows 1-2)
+"""survey_files: one row per (survey_id, kind, name), enforced by a unique index (issue 26 rows 1-2); survey scales
+outside 1e-6..1e6 metres per unit dropped (row 5)
 
 Concurrent uploads could each insert their row (two meshes, the same image twice, a detection set twice). Stored
 duplicates are resolved first, keeping the newest row (highest id) of each (survey_id, kind, name); for a
@@ -47,6 +48,11 @@ def upgrade() -> None:
     conn.execute(sa.text(
         "DELETE FROM survey_files WHERE id NOT IN "
         "(SELECT newest FROM (SELECT MAX(id) AS newest FROM survey_files GROUP BY survey_id, kind, name) AS k)"))
+    # a scale outside the documented range (core.units: 1e-6..1e6 metres per unit) made every read of the
+    # lab's colonies fail (issue 26 row 5); such a scale is dropped (unknown: figures in model units)
+    conn.execute(sa.text(
+        "UPDATE surveys SET metres_per_unit = NULL, metres_per_unit_source = NULL WHERE metres_per_unit IS NOT NULL "
+        "AND NOT (metres_per_unit >= 1e-6 AND metres_per_unit <= 1e6)"))
     op.drop_index('ix_survey_files_survey_kind', table_name='survey_files')
     op.create_index('uq_survey_files_survey_kind_name', 'survey_files', ['survey_id', 'kind', 'name'], unique=True)
 

@@ -117,6 +117,7 @@ def missing_for(kind: str, c: SurveyContents, detections: str | None = None, met
         if kind == "evaluate":
             need("annotations")
     elif kind == "detect":
+        need("mesh")  # the worker reads the survey (mesh, cameras, images) to know its images
         need("images")
         need("detector_checkpoint")
     elif kind == "train_detector":

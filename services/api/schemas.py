@@ -6,6 +6,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PlainSerializer, computed_field
 
+from core.units import MAX_METRES_PER_UNIT, MIN_METRES_PER_UNIT
+
 JobKind = Literal["pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate", "compare"]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 Method = Literal["base", "refine1", "refine2", "consensus", "fpointnet"]
@@ -21,7 +23,18 @@ def Text(max_length: int, min_length: int = 0):  # noqa: N802 - a type factory
     return Annotated[str, Field(min_length=min_length, max_length=max_length), AfterValidator(_no_nul)]
 
 
-Name = Text(200, 1)
+def _not_blank(v: str) -> str:
+    if not v.strip():
+        raise ValueError("must contain a character other than white space")
+    return v
+
+
+Name = Annotated[Text(200, 1), AfterValidator(_not_blank)]
+
+
+def Number(ge: float, le: float, default=None, **kw):  # noqa: N802 - a field factory
+    """A finite number in [ge, le]; a boolean is refused (`true` is not 1.0)."""
+    return Field(default, ge=ge, le=le, strict=True, allow_inf_nan=False, **kw)
 
 
 def utc_iso(value: dt.datetime) -> str:
@@ -49,16 +62,16 @@ class SiteCreate(_In):
         "examples": [{"name": "Looe Key", "region": "Florida Keys", "latitude": 24.546, "longitude": -81.406}]})
     name: Name
     region: Text(200) | None = None
-    latitude: float | None = Field(None, ge=-90, le=90)
-    longitude: float | None = Field(None, ge=-180, le=180)
+    latitude: float | None = Number(-90, 90)
+    longitude: float | None = Number(-180, 180)
 
 
 class SiteUpdate(_In):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"region": "Lower Keys"}]})
     name: Name | None = None
     region: Text(200) | None = None
-    latitude: float | None = Field(None, ge=-90, le=90)
-    longitude: float | None = Field(None, ge=-180, le=180)
+    latitude: float | None = Number(-90, 90)
+    longitude: float | None = Number(-180, 180)
 
 
 class SiteOut(_Out):
@@ -75,10 +88,10 @@ class SiteOut(_Out):
 
 # ---------------------------------------------------------------------------------------- surveys
 _date = Annotated[dt.date, Field(ge=dt.date(1900, 1, 1), le=dt.date(2999, 12, 31))]
-MetresPerUnit = Annotated[float | None, Field(
-    gt=0, allow_inf_nan=False,
-    description="metres per mesh (model) unit; null = unknown (outputs then say units \"model\"). "
-                "Overrides the scale read from the camera file.")]
+MetresPerUnit = Annotated[float | None, Number(
+    MIN_METRES_PER_UNIT, MAX_METRES_PER_UNIT,
+    description=f"metres per mesh (model) unit, from {MIN_METRES_PER_UNIT:g} to {MAX_METRES_PER_UNIT:g}; null = "
+                "unknown (outputs then say units \"model\"). Overrides the scale read from the camera file.")]
 
 
 class SurveyCreate(_In):

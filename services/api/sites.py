@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Query, Response
-from sqlalchemy import delete, select
+from sqlalchemy import delete, func, select
 
 from services.api.deps import INT32_MAX, DbDep, ReadKey, SessionDep, SiteId, StoreDep, WriteKey, load_site
 from services.api.schemas import SiteCreate, SiteOut, SiteUpdate, SurveyCreate, SurveyOut
@@ -13,7 +13,8 @@ router = APIRouter(tags=["sites"])
 
 
 def _name_taken(session, lab_id: int, name: str, exclude: int | None = None) -> bool:
-    q = select(Site.id).where(Site.lab_id == lab_id, Site.name == name)
+    # names that differ only in case or surrounding spaces ("LOOE KEY A", "Looe Key A ") name the same site
+    q = select(Site.id).where(Site.lab_id == lab_id, func.lower(func.trim(Site.name)) == name.strip().lower())
     if exclude is not None:
         q = q.where(Site.id != exclude)
     return session.scalar(q) is not None
@@ -22,7 +23,7 @@ def _name_taken(session, lab_id: int, name: str, exclude: int | None = None) -> 
 @router.post("/sites", response_model=SiteOut, status_code=201, summary="Create a site")
 def create_site(body: SiteCreate, session: SessionDep, key: WriteKey) -> Site:
     if _name_taken(session, key.lab_id, body.name):
-        raise HTTPException(409, detail=f"a site named {body.name!r} exists")
+        raise HTTPException(409, detail=f"a site named {body.name!r} exists (names are compared ignoring case)")
     site = Site(lab_id=key.lab_id, **body.model_dump())
     session.add(site)
     session.commit()
@@ -52,7 +53,7 @@ def update_site(site_id: SiteId, body: SiteUpdate, session: SessionDep, key: Wri
     if changes.get("name") is None:
         changes.pop("name", None)
     elif _name_taken(session, key.lab_id, changes["name"], exclude=site.id):
-        raise HTTPException(409, detail=f"a site named {changes['name']!r} exists")
+        raise HTTPException(409, detail=f"a site named {changes['name']!r} exists (names are compared ignoring case)")
     for k, v in changes.items():
         setattr(site, k, v)
     session.commit()

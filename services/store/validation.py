@@ -7,6 +7,7 @@ file, the element and the problem. Core modules are imported lazily inside the f
 from __future__ import annotations
 
 import json
+import math
 import re
 import stat
 import tarfile
@@ -173,6 +174,8 @@ def _camera_meta(cams, name: str, image_names: list[str], photos: dict[str, str]
     orphans = [n for n in image_names if camera_for(n, known) is None]
     if orphans:
         warnings.append(f"{name}: {len(orphans)} uploaded image(s) that no camera names: {_limited(orphans)}")
+    for lab in labels:
+        _check_intrinsics(cams[lab], name, lab)
     meta = {"labels": labels, "unaligned": unaligned, "disabled": disabled, "n_aligned": len(labels),
             "sizes": {lab: [int(cams[lab].width), int(cams[lab].height)] for lab in labels},
             "format": str(getattr(cams, "format", "")), **camera_scale(cams, name)}
@@ -180,6 +183,22 @@ def _camera_meta(cams, name: str, image_names: list[str], photos: dict[str, str]
     if geo is not None:  # world -> the chunk's CRS from the markers (core/georef.py): the GeoJSON export's
         meta["georeference"] = geo.to_dict()
     return meta, warnings
+
+
+MAX_IMAGE_SIDE = 100_000  # pixels: larger than any camera sensor
+
+
+def _check_intrinsics(cam, name: str, label: str) -> None:
+    """An aligned camera's image size is 1..MAX_IMAGE_SIDE pixels and its focal lengths finite and > 0."""
+    k = cam.intrinsics
+    for key in ("width", "height"):
+        v = getattr(k, key)
+        if not 1 <= v <= MAX_IMAGE_SIDE:
+            raise UploadError(name, f"camera {label!r} {key}", f"{v} pixels: outside 1..{MAX_IMAGE_SIDE}")
+    for key in ("fx", "fy"):
+        v = float(getattr(k, key))
+        if not math.isfinite(v) or v <= 0 or v > 1e3 * MAX_IMAGE_SIDE:
+            raise UploadError(name, f"camera {label!r} focal length", f"{v:g} pixels: must be finite and > 0")
 
 
 def camera_scale(cams, name: str) -> dict:
@@ -655,13 +674,32 @@ def validate_truth_colonies(path: Path, name: str) -> tuple[dict, list[str]]:
         raise UploadError(name, "json", f"not JSON: {exc}"[:300]) from exc
     if not isinstance(data, list):
         raise UploadError(name, "colonies", "expected a JSON list of colonies")
+    seen: set[int] = set()
     for i, c in enumerate(data):
         if not isinstance(c, dict) or "id" not in c or "class_id" not in c:
             raise UploadError(name, f"colonies[{i}]", "each colony needs `id` and `class_id`")
+        for key in ("id", "class_id"):
+            if not _is_int(c[key]) or not -1 <= c[key] <= 2**31 - 1:
+                raise UploadError(name, f"colonies[{i}].{key}", f"expected an integer from -1 to 2^31-1, got "
+                                  f"{type(c[key]).__name__} {str(c[key])[:50]}")
+        if c["id"] in seen:
+            raise UploadError(name, f"colonies[{i}].id", f"colony id {c['id']} appears twice")
+        seen.add(c["id"])
         aabb = c.get("aabb")
-        if aabb is not None and (not isinstance(aabb, list) or len(aabb) != 6):
-            raise UploadError(name, f"colonies[{i}].aabb", "expected [xmin,ymin,zmin,xmax,ymax,zmax]")
+        if aabb is not None and (not isinstance(aabb, list) or len(aabb) != 6 or not all(map(_is_finite, aabb))):
+            raise UploadError(name, f"colonies[{i}].aabb", "expected [xmin,ymin,zmin,xmax,ymax,zmax], finite numbers")
+        for key, value in c.items():
+            if isinstance(value, float) and not math.isfinite(value):
+                raise UploadError(name, f"colonies[{i}].{key}", f"non-finite number {value}")
     return {"n_colonies": len(data)}, []
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def iter_chunks(fh, size: int = 1 << 20) -> Iterator[bytes]:
