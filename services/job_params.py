@@ -24,6 +24,10 @@ PUBLISHED_WEIGHTS = ("auto", "coco", "imagenet", "none")
 def _no_nul(v: str) -> str:
     if "\x00" in v:
         raise ValueError("NUL characters are not allowed")
+    try:
+        v.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError("a lone surrogate (\\ud800-\\udfff) is not a character") from None
     return v
 
 

@@ -3,7 +3,8 @@
     REEFLIFT_DATABASE_URL      sqlite:///./var/reeflift.db   (PostgreSQL in production: postgresql+psycopg2://...)
     REEFLIFT_STORAGE_DIR       ./var/store                   content-addressed blobs + upload temp files
     REEFLIFT_BROKER_URL        sqla+sqlite:///./var/broker.db  Celery broker (redis://... in production)
-    REEFLIFT_MAX_UPLOAD_BYTES  4 GiB                         per request body; larger answers 413
+    REEFLIFT_MAX_UPLOAD_BYTES  4 GiB                         per multipart request body; larger answers 413
+    REEFLIFT_MAX_JSON_BYTES    1 MiB                         per JSON (non-multipart) body; larger answers 413
     REEFLIFT_MAX_PAGE_SIZE     1000                          colony list `limit` ceiling
     REEFLIFT_AUTH_CACHE_SECONDS 10                           in-process cache of resolved API keys (0: off)
     REEFLIFT_SERVER_TIMING     0                             1: `Server-Timing: app;dur=MS` (app entry to response start)
@@ -23,6 +24,7 @@ class Settings(BaseSettings):
     storage_dir: Path = Path("./var/store")
     broker_url: str = "sqla+sqlite:///./var/broker.db"
     max_upload_bytes: int = 4 * 1024**3
+    max_json_bytes: int = 1024**2  # a JSON body larger than this answers 413 before it is read
     max_page_size: int = 1000
     auth_cache_seconds: float = 10.0
     db_pool_size: int = 10

@@ -51,11 +51,16 @@ class ServerTiming:
         await self.app(scope, receive, timed_send)
 
 
+_SURROGATE = re.compile("[\ud800-\udfff]")
+
+
 def json_safe(value):
-    """`value` with every non-finite float replaced by its JSON5 spelling ("NaN", "Infinity", "-Infinity"): a 422
-    body echoes the offending input, and strict JSON cannot carry the float itself."""
+    """`value` with every non-finite float replaced by its JSON5 spelling ("NaN", "Infinity", "-Infinity") and every
+    lone surrogate by "?": a 422 body echoes the offending input, and strict JSON (UTF-8) cannot carry them."""
     if isinstance(value, float) and not math.isfinite(value):
         return "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
+    if isinstance(value, str):  # a lone surrogate ("\ud800") has no UTF-8 form: echoed as "?"
+        return value.encode("utf-8", "replace").decode("utf-8") if _SURROGATE.search(value) else value
     if isinstance(value, dict):
         return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -138,6 +143,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                    views):
         app.include_router(module.router, prefix=API)
     mount_web(app)
+    from services.api.guard import Guard
+    from services.web import STATIC
+
+    app.add_middleware(Guard, api_prefix=API, max_json_bytes=settings.max_json_bytes, index_html=STATIC / "index.html")
     if settings.server_timing:
         app.add_middleware(ServerTiming)
     return app

@@ -122,7 +122,11 @@ async def current_key(
 ) -> Principal:
     """The caller's key. 401 without a valid, unrevoked key. Resolved keys are cached briefly in-process; a cache
     hit costs no database session, no thread hop (one stat() of the revocation marker: a revocation through
-    `reeflift keys revoke` holds from the next request)."""
+    `reeflift keys revoke` holds from the next request). A key the API's guard already resolved (before the
+    body was read: services/api/guard.py) is not looked up again."""
+    early = request.scope.get("reeflift.principal")
+    if early is not None:
+        return early
     if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
         raise _unauthorized("missing API key (Authorization: Bearer ...)")
     digest = hash_token(credentials.credentials)

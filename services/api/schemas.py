@@ -16,6 +16,10 @@ Method = Literal["base", "refine1", "refine2", "consensus", "fpointnet"]
 def _no_nul(v: str) -> str:
     if "\x00" in v:
         raise ValueError("NUL characters are not allowed")
+    try:
+        v.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError("a lone surrogate (\\ud800-\\udfff) is not a character") from None
     return v
 
 

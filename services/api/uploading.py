@@ -2,7 +2,8 @@
 
 Nothing is read whole into memory: the request body is fed in ~1 MiB batches to python-multipart's
 parser in a worker thread, which writes file parts to `TempBlob`s (sha256 computed on the way) and
-keeps small text fields in memory. The total body is capped at `Settings.max_upload_bytes` (413).
+keeps small text fields in memory (MAX_FIELD_BYTES each, MAX_TEXT_BYTES in all: 413 past them). The total body is
+capped at `Settings.max_upload_bytes` (413).
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from services.store.files import LocalFileStore, TempBlob, TooLarge
 from services.store.validation import UploadError
 
 MAX_FIELD_BYTES = 64 * 1024
+MAX_TEXT_BYTES = 1 << 20  # all text fields of one body together: they are held in memory, files are not
 MAX_PARTS = 100_000
 BATCH = 1 << 20
 
@@ -63,6 +65,7 @@ class _Collector:
         self._fname: str | None = None
         self._fbuf: bytearray | None = None
         self._nparts = 0
+        self._text_bytes = 0
 
     def callbacks(self) -> dict:
         return {
@@ -117,8 +120,13 @@ class _Collector:
             self._part.temp.write(memoryview(data)[start:end])
         elif self._fbuf is not None:
             self._fbuf += data[start:end]
+            self._text_bytes += end - start
             if len(self._fbuf) > MAX_FIELD_BYTES:
-                raise UploadError(self._fname or "field", "form", f"text field over {MAX_FIELD_BYTES} bytes")
+                raise UploadError(self._fname or "field", "form", f"text field over {MAX_FIELD_BYTES} bytes",
+                                  status=413)
+            if self._text_bytes > MAX_TEXT_BYTES:
+                raise UploadError(self._fname or "field", "form", f"text fields over {MAX_TEXT_BYTES} bytes in "
+                                  "all", status=413)
 
     def on_part_end(self) -> None:
         if self._part is not None:
