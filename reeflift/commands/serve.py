@@ -3,13 +3,23 @@
 Starts the API (uvicorn) and a job worker (Celery) as child processes with SQLite as database
 (VAR/reeflift.db), kombu's SQLAlchemy transport on a SQLite file as broker (VAR/broker.db) and the
 local file store (VAR/store); runs the migrations first. REEFLIFT_* variables already set win.
-SIGINT / SIGTERM stop both children (SIGTERM, then SIGKILL after --grace seconds).
+
+SIGINT / SIGTERM: a clean stop. Each child's main process gets SIGTERM (uvicorn closes its connections, Celery
+stops its pool processes itself: signalling them too is what made Celery log `ForkPoolWorker exited with
+'signal 15'`); whatever is left after --grace seconds is SIGKILLed with its process group. With no job running
+the stop takes a second or two and ends with one line, `reeflift serve: stopped cleanly in S s`. A job running
+at the time is cut off after the grace (its worker would otherwise wait for it to finish) and re-queued by
+the next serve's worker, as below.
 
 Supervision: a worker that dies (kill -9, OOM) is restarted (at most --max-restarts times in a row within
 a minute) while the API stays up; the job it ran is re-queued by the new worker's reaper once its
-heartbeat is stale (REEFLIFT_JOB_STALE_SECONDS, 60 by default). The API dying stops everything. The
-children die with serve even when it is SIGKILLed: each gets the Linux parent-death signal (prctl
-PR_SET_PDEATHSIG), and the worker's pool processes set it too (services.worker.tasks).
+heartbeat is stale (REEFLIFT_JOB_STALE_SECONDS, 60 by default). The API dying stops everything.
+
+kill -9 of serve itself: nothing it started survives it by more than a few seconds. The children get the
+Linux parent-death signal (prctl PR_SET_PDEATHSIG): the worker SIGKILL (a SIGTERM would start Celery's warm
+shutdown, which waits for the running job, for hours), the API SIGTERM with a 3 s graceful-shutdown bound; the
+worker's pool processes get SIGKILL when the worker dies (services.worker.tasks). The job that ran stays
+`running` with a stale heartbeat until the next serve's worker re-queues it (docs/jobs.md).
 """
 from __future__ import annotations
 
@@ -31,30 +41,43 @@ def embedded_env(var: Path, base: dict | None = None) -> dict:
     return env
 
 
-def _child_setup() -> None:
-    from services.worker.lifetime import die_with_parent
+def _child_setup(parent_death_signal: int):
+    def setup() -> None:
+        from services.worker.lifetime import die_with_parent
 
-    os.setsid()  # its own process group: _stop signals the child and everything it started
-    die_with_parent(signal.SIGTERM)
+        os.setsid()  # its own process group: _stop can SIGKILL the child and everything it started
+        die_with_parent(parent_death_signal)
+
+    return setup
 
 
-def _stop(children: list[subprocess.Popen], grace: float) -> None:
+def _killpg(p: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(p.pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def _stop(children: list[subprocess.Popen], grace: float) -> bool:
+    """SIGTERM to each child's main process, SIGKILL to the process groups of those still running after `grace`
+    seconds. True when every child exited by itself."""
     for p in children:
         if p.poll() is None:
             try:
-                os.killpg(p.pid, signal.SIGTERM)
+                p.send_signal(signal.SIGTERM)
             except ProcessLookupError:
                 pass
     deadline = time.monotonic() + grace
+    clean = True
     for p in children:
         try:
             p.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+            clean = False
+            _killpg(p, signal.SIGKILL)
             p.wait()
+        _killpg(p, signal.SIGKILL)  # anything the child left behind in its group
+    return clean
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -71,13 +94,15 @@ def _serve(args: argparse.Namespace) -> int:
     log(f"database {env['REEFLIFT_DATABASE_URL']}, broker {env['REEFLIFT_BROKER_URL']}, store {env['REEFLIFT_STORAGE_DIR']}")
     out = open(var / "serve.log", "ab") if args.quiet else None
     api = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "services.api.app:create_app",
-                            "--host", args.host, "--port", str(args.port), "--log-level", "warning"],
-                           env=env, cwd=root, preexec_fn=_child_setup, stdout=out, stderr=out)
+                            "--host", args.host, "--port", str(args.port), "--log-level", "warning",
+                            "--timeout-graceful-shutdown", "3"],
+                           env=env, cwd=root, preexec_fn=_child_setup(signal.SIGTERM), stdout=out, stderr=out)
     wargs = [sys.executable, "-m", "celery", "-A", "services.worker.app", "worker", "-Q", "cpu,gpu",
              "-c", str(args.concurrency), "-n", f"embedded-{os.getpid()}@%h", "--without-gossip", "--without-mingle",
              "--without-heartbeat", "-l", "warning"]
     def start_worker() -> subprocess.Popen:
-        return subprocess.Popen(wargs, env=env, cwd=root, preexec_fn=_child_setup, stdout=out, stderr=out)
+        return subprocess.Popen(wargs, env=env, cwd=root, preexec_fn=_child_setup(signal.SIGKILL), stdout=out,
+                                stderr=out)
 
     worker = start_worker()
     children = [api, worker]
@@ -113,8 +138,14 @@ def _serve(args: argparse.Namespace) -> int:
                 children[1] = worker
             time.sleep(0.2)
     finally:
-        log("stopping")
-        _stop(children, args.grace)
+        t0 = time.monotonic()
+        clean = _stop(children, args.grace)
+        took = time.monotonic() - t0
+        if clean:
+            log(f"stopped cleanly in {took:.1f} s")
+        else:
+            log(f"stopped in {took:.1f} s; a child still running after --grace {args.grace:g} s was killed (a job "
+                "it ran is re-queued by the next serve)")
         for s, h in old.items():
             signal.signal(s, h)
     return rc
