@@ -54,6 +54,18 @@ def _rows(request: Request, f: ColonyFilters, lab_id: int) -> Iterator[dict]:
         session.close()
 
 
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def spreadsheet_safe(value):
+    """A CSV cell a spreadsheet will not run (OWASP CSV injection): a text starting with = + - @ tab or CR gets a
+    leading `'`, which spreadsheets show as text. Numbers are written as they are (a negative number is data).
+    docs/security.md states the rule."""
+    if isinstance(value, str) and value.startswith(FORMULA_STARTS):
+        return "'" + value
+    return value
+
+
 def _count(request: Request, f: ColonyFilters, lab_id: int) -> int:
     with request.app.state.session_factory() as session:
         return int(session.scalar(select(func.count()).select_from(Colony).where(*colony_conditions(f, lab_id, session))))
@@ -67,7 +79,7 @@ def export_csv(request: Request, key: ReadKey, f: ColonyFilters = Filters):
         w = csv.writer(buf)
         w.writerow(CSV_FIELDS)
         for i, c in enumerate(_rows(request, f, key.lab_id)):
-            w.writerow(["" if c.get(k) is None else c[k] for k in CSV_FIELDS])
+            w.writerow(["" if c.get(k) is None else spreadsheet_safe(c[k]) for k in CSV_FIELDS])
             if i % 500 == 499:
                 yield buf.getvalue()
                 buf.seek(0)
