@@ -11,6 +11,7 @@ import contextlib
 import fcntl
 import hashlib
 import os
+import re
 import shutil
 import stat
 import tempfile
@@ -19,6 +20,13 @@ from pathlib import Path
 from typing import BinaryIO, Iterator, Protocol
 
 CHUNK = 1 << 20
+
+
+def without_paths_under(text: str, root: Path | str) -> str:
+    """`text` with each path inside `root` (the file store: blobs, temporaries, job scratch folders) replaced by
+    its last component, the file's own name: messages users see never show the server's layout."""
+    return re.sub(re.escape(str(root)) + r"[^\s'\":,;()\[\]]*", lambda m: m.group(0).rstrip("/").rsplit("/", 1)[-1],
+                  text)
 
 
 class TooLarge(Exception):

@@ -25,6 +25,7 @@ from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy import update
 
 from core.errors import Cancelled, InputError
+from services.store.files import without_paths_under
 from services.store.models import Job, utcnow
 from services.worker import db
 from services.worker.app import stale_seconds
@@ -111,12 +112,18 @@ def is_cancel(exc: BaseException) -> bool:
 
 
 def error_text(exc: BaseException) -> str:
+    """The job's `error`: what went wrong, naming files by their own names (a stored file's copy in the job's
+    scratch folder is named after its kind and id), never by a path on the server."""
     if isinstance(exc, InputError):
-        return f"input error: {exc}"
+        return public(f"input error: {exc}")
     if isinstance(exc, SoftTimeLimitExceeded):
         return "time limit exceeded"
     msg = str(exc) or repr(exc)
-    return f"{type(exc).__name__}: {msg}"
+    return public(f"{type(exc).__name__}: {msg}")
+
+
+def public(text: str) -> str:
+    return without_paths_under(text, db.store().root)
 
 
 def heartbeat_s() -> float:
@@ -148,7 +155,7 @@ def run_guarded(job_id: int, token: str, fn: Callable[[JobContext], None], *, ct
             outcome = "lost"
         else:
             ctx.flush(force=True)
-            mark_end(job_id, token, "failed", error=error_text(exc), tb=traceback.format_exc())
+            mark_end(job_id, token, "failed", error=error_text(exc), tb=public(traceback.format_exc()))
             outcome = "failed"
             if not isinstance(exc, Exception):
                 raise

@@ -28,7 +28,7 @@ def materialize(ctx: JobContext, job: Job, scratch: Path, load: bool = True):
     p = ctx.stage("materialize", ctx.fraction, ctx.fraction + 0.05)
     with db.session() as s:
         m = materialize_survey(s, db.store(), job.survey_id, scratch / "survey")
-    ctx.log(f"survey folder: {len(m.images)} images at {m.root}")
+    ctx.log(f"survey folder: {len(m.images)} images")  # no server path in what users read
     if not load:
         return m, None
     survey = load_materialized(m)

@@ -19,6 +19,8 @@ from sqlalchemy.orm import Session
 from services.store.changes import recompute_tracks
 from services.store.faces import encode_face_ids
 from services.store.models import Colony, Detection, DetectionLift, EvaluationReport, Job, utcnow
+from services.worker.db import store
+from services.worker.materialize import job_scratch, remove_scratch
 from services.worker.progress import OwnershipLost, stamp
 
 # Colony column <- accepted measurement keys (first present wins).
@@ -171,6 +173,8 @@ def finish_job(session: Session, job_id: int, token: str, *, survey_id: int, sit
             for i in range(0, len(batch), 5000):
                 session.execute(insert(Detection), batch[i:i + 5000])
             counts["detections"] = len(batch)
+        # "succeeded" is seen only once the job's scratch folder is gone (the state implies the clean-up)
+        remove_scratch(job_scratch(store().root, job_id))
         session.commit()
     except BaseException:
         session.rollback()
