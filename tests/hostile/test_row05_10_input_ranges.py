@@ -9,7 +9,7 @@ import pytest
 
 import data
 
-BAD_SCALES = [1e300, 1e-320, True, 0, -1, 1e7, 1e-7]
+BAD_SCALES = [1e300, 1e-320, True, 1e7, 1e-7]  # (0 and negative numbers were refused already)
 
 
 def _names(detail) -> str:
@@ -37,10 +37,20 @@ def test_row05_survey_scale_range(sqlite_api, scale):
 
 def test_row05_camera_file_scale_range(sqlite_api):
     sid = sqlite_api.survey()
-    cams = {"format": "reeflift-cameras", "version": 1, "metres_per_unit": 1e300, "cameras": []}
-    r = sqlite_api.http.put(f"/surveys/{sid}/cameras", files={"file": ("c.json", json.dumps(cams).encode())})
-    assert 400 <= r.status_code < 500, r.text
-    assert sqlite_api.http.get(f"/surveys/{sid}").json()["metres_per_unit"] is None
+    def cams(scale):
+        return json.dumps({
+            "format": "reeflift-cameras", "version": 1, "metres_per_unit": scale,
+            "sensors": {"s": {"width": 640, "height": 480, "fx": 500, "fy": 500, "cx": 320, "cy": 240}},
+            "cameras": [{"label": "img_000", "sensor": "s",
+                         "pose": [[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 10], [0, 0, 0, 1]]}]}).encode()
+
+    for scale in (1e300, 1e-300):
+        r = sqlite_api.http.put(f"/surveys/{sid}/cameras", files={"file": ("c.json", cams(scale))})
+        assert r.status_code == 422 and r.json()["detail"]["file"] == "c.json", r.text
+        assert sqlite_api.http.get(f"/surveys/{sid}").json()["metres_per_unit"] is None
+    r = sqlite_api.http.put(f"/surveys/{sid}/cameras", files={"file": ("c.json", cams(0.25))})
+    assert r.status_code == 200, r.text
+    assert sqlite_api.http.get(f"/surveys/{sid}").json()["metres_per_unit"] == 0.25
 
 
 def _ply_negative_faces() -> bytes:

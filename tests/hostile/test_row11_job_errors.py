@@ -52,3 +52,48 @@ def test_row11_job_errors_name_no_server_path(worker_api):
     for field in ("error", "traceback", "log"):
         assert root not in (j[field] or ""), (field, j[field])
     assert "mesh" in j["error"], j["error"]
+
+
+def test_row13_succeeded_only_after_the_scratch_folder_is_gone(worker_api):
+    """The cause of the flaky `test_worker_killed_mid_job_is_replaced`: a job was marked succeeded before its
+    scratch folder was removed. A folder slow to remove (20,000 files) shows the order deterministically."""
+    import subprocess
+    import sys
+
+    from stack import ROOT
+    from services.store.models import Job
+    from services.worker.materialize import job_scratch
+
+    stack = worker_api.stack
+    sid = worker_api.survey()
+    with stack.Session() as s:
+        row = Job(survey_id=sid, kind="probe", params={"seconds": 8, "steps": 8}, state="queued", progress=0.0,
+                  log="", attempts=1)
+        s.add(row)
+        s.commit()
+        jid = row.id
+    scratch = job_scratch(LocalFileStore(stack.env["REEFLIFT_STORAGE_DIR"]).root, jid)
+    subprocess.run([sys.executable, "-c", f"from services.worker.tasks import enqueue; enqueue({jid}, 'probe')"],
+                   cwd=ROOT, env=stack.env, check=True, timeout=120)
+    t0 = time.monotonic()
+    while True:  # once it runs (the worker's clean-up leaves a running job's folder alone), fill its folder
+        with stack.Session() as s:
+            if s.get(Job, jid).state == "running":
+                break
+        assert time.monotonic() - t0 < 120
+        time.sleep(0.05)
+    for i in range(200):
+        d = scratch / f"d{i}"
+        d.mkdir(parents=True)
+        for k in range(100):
+            (d / f"f{k}").write_bytes(b"x")
+    while True:
+        with stack.Session() as s:
+            state = s.get(Job, jid).state
+        if state in ("succeeded", "failed", "cancelled"):
+            exists = scratch.exists()
+            break
+        assert time.monotonic() - t0 < 120
+        time.sleep(0.02)
+    assert state == "succeeded"
+    assert not exists, "the job was succeeded while its scratch folder was still there"
