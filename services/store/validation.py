@@ -328,12 +328,20 @@ def _archive_members(path: Path, archive_name: str) -> tuple[Archive, list[tuple
                 raise UploadError(archive_name, info.filename, "special file in archive")
             out.append((name, info, info.file_size))
         return arc, out
+    # A tar is read member by member (reaching a member's header means decompressing everything before it): the
+    # declared sizes are summed as the headers come, so a bomb stops at its first huge member, not after
+    # decompressing the whole stream as getmembers() would.
+    limit = MAX_EXPANSION_RATIO * max(path.stat().st_size, 1)
     try:
         tf = tarfile.open(path, "r:*")
-        members = tf.getmembers()
     except (tarfile.TarError, OSError, EOFError, ValueError) as exc:
         raise UploadError(archive_name, "archive", f"not a zip or tar archive: {exc}") from exc
     arc = Archive("tar", tf)
+    try:
+        members = _tar_members(tf, archive_name, limit)
+    except BaseException:
+        tf.close()
+        raise
     for m in members:
         name = _check_member_name(archive_name, m.name)
         if m.issym() or m.islnk():
@@ -344,6 +352,20 @@ def _archive_members(path: Path, archive_name: str) -> tuple[Archive, list[tuple
             raise UploadError(archive_name, m.name, "special file in archive")
         out.append((name, m, m.size))
     return arc, out
+
+
+def _tar_members(tf: tarfile.TarFile, archive_name: str, limit: int) -> list:
+    members, declared = [], 0
+    try:
+        for m in tf:
+            declared += m.size
+            if declared > limit:
+                raise _too_expanded(archive_name, m.name, limit, f"{declared} bytes declared by the first "
+                                    f"{len(members) + 1} members; limit: {MAX_EXPANSION_RATIO} times the archive's size")
+            members.append(m)
+    except (tarfile.TarError, OSError, EOFError, ValueError) as exc:
+        raise UploadError(archive_name, "archive", f"not a zip or tar archive: {exc}") from exc
+    return members
 
 
 def open_image_archive(path: Path, archive_name: str) -> Archive:
