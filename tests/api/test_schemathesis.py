@@ -51,9 +51,14 @@ def _replaced(value, path, new):
     return [*value[:head], _replaced(value[head], rest, new), *value[head + 1:]]
 
 
+# issue 26: values at the edges of what JSON can carry: huge and subnormal numbers, a boolean where a number may
+# stand, a lone surrogate, a string of 300 kB (under the 1 MiB JSON limit)
+EXTREMES = (1e300, -1e300, 1e-320, True, "x\ud800y", "\udfff", "x" * 300_000, 2**70)
+
+
 @st.composite
-def with_non_finite(draw, case_strategy):
-    """A generated case whose JSON body carries one non-finite number (sent as raw bytes: JSON5 `NaN` etc.)."""
+def with_non_finite(draw, case_strategy, values=NON_FINITE):
+    """A generated case whose JSON body carries one of `values` somewhere (sent as raw bytes: JSON5 `NaN` etc.)."""
     case = draw(case_strategy)
     body = case.body
     if not isinstance(body, (dict, list)):
@@ -61,7 +66,7 @@ def with_non_finite(draw, case_strategy):
     paths = list(_paths(body))
     # prefer leaves and direct fields over replacing the whole body
     path = draw(st.sampled_from(paths[1:] or paths))
-    case.body = json.dumps(_replaced(body, path, draw(st.sampled_from(NON_FINITE)))).encode()
+    case.body = json.dumps(_replaced(body, path, draw(st.sampled_from(values)))).encode()
     case.media_type = "application/json"
     return case, path
 
@@ -143,4 +148,31 @@ def test_non_finite_numbers_in_json_bodies_are_422(app, aw, seeded):
     n_cases, failures, elapsed = _fuzz(schema, aw, strategy, check, examples=4 * EXAMPLES_PER_OPERATION)
     print(f"schemathesis (non-finite): {n_cases} cases over {json_ops} JSON-body operations in {elapsed:.1f} s")
     assert json_ops >= 4 and n_cases >= json_ops
+    assert not failures, "\n".join(failures)
+
+
+def test_extreme_values_in_json_bodies_never_5xx(app, aw, seeded):
+    """Issue 26: 1e300, 1e-320, booleans, lone surrogates, huge strings and integers anywhere in a JSON body: a
+    4xx or a success, never a 5xx, and a 422 body is always strict JSON."""
+    import schemathesis
+
+    schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+
+    def strategy(op):
+        body = op.definition.raw.get("requestBody", {}).get("content", {})
+        return with_non_finite(op.as_strategy(), EXTREMES) if "application/json" in body else None
+
+    def check(drawn, headers):
+        case, path = drawn
+        resp = case.call(headers=headers)
+        where = f"{case.method} {case.formatted_path} body{list(path)}"
+        if resp.status_code >= 500:
+            return f"{where} -> {resp.status_code}: {resp.text[:300]}"
+        if resp.status_code == 422:
+            json.loads(resp.text)  # strict JSON (no NaN, no unencodable text)
+        return None
+
+    n_cases, failures, elapsed = _fuzz(schema, aw, strategy, check, examples=3 * EXAMPLES_PER_OPERATION)
+    print(f"extremes: {n_cases} cases in {elapsed:.1f} s")
+    assert n_cases >= 20
     assert not failures, "\n".join(failures)
