@@ -27,7 +27,7 @@ from starlette.requests import Request
 BODY_METHODS_EXEMPT = {"GET", "HEAD", "OPTIONS"}
 PRINCIPAL_SCOPE_KEY = "reeflift.principal"
 DOCS_CSP = ("default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
-            "img-src 'self' data:; frame-ancestors 'none'; base-uri 'self'; form-action 'self'")
+            "img-src 'self' data:; worker-src 'self' blob:; frame-ancestors 'none'; base-uri 'self'; form-action 'self'")
 API_CSP = "default-src 'none'; frame-ancestors 'none'"
 
 
