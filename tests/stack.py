@@ -12,6 +12,8 @@ import sys
 import time
 import uuid
 from pathlib import Path
+
+import httpx
 from typing import Iterator
 
 import pytest
@@ -226,3 +228,23 @@ def make_stack(tmp_path_factory):
         return Stack(backend, tmp_path_factory.mktemp(f"stack-{backend}"))
 
     return make
+
+
+API_PREFIX = "/api/v1"
+
+
+class Api:
+    """httpx against the stack's API with its write key."""
+
+    def __init__(self, stack):
+        self.stack = stack
+        self.url = stack.url + API_PREFIX
+        self.headers = {"Authorization": f"Bearer {stack.key}"}
+        self.http = httpx.Client(base_url=self.url, headers=self.headers, timeout=60)
+
+    def survey(self) -> int:
+        site = self.http.post("/sites", json={"name": f"site-{uuid.uuid4().hex[:8]}"})
+        assert site.status_code == 201, site.text
+        sv = self.http.post(f"/sites/{site.json()['id']}/surveys", json={"name": "s", "date": "2024-05-01"})
+        assert sv.status_code == 201, sv.text
+        return sv.json()["id"]

@@ -3,7 +3,7 @@ parent_ids, confidence, doubts), colony_edits (the stored record of every review
 choice of what happens to the edits of the result it replaces (jobs.carry_edits, jobs.carry_from_job_id)
 
 Revision ID: 0009
-Revises: 0007 (the lead re-points it at '0008' at merge)
+Revises: 0008
 Create Date: 2026-12-22
 """
 from __future__ import annotations
@@ -12,7 +12,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision = '0009'
-down_revision = '0007'
+down_revision = '0008'
 branch_labels = None
 depends_on = None
 

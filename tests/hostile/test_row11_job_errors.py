@@ -7,13 +7,12 @@ import time
 import pytest
 
 import data
+from stack import Api
 from services.store.files import LocalFileStore
 
 
 @pytest.fixture(scope="module")
 def worker_api(make_stack):
-    from conftest import Api
-
     stack = make_stack("sqlite")
     try:
         stack.start_api()
