@@ -272,7 +272,8 @@ def test_a_reviewer_rejects_merges_splits_adds_and_undoes(browser, stack, result
     page.mouse.click(cb["x"] + cb["width"] / 2, cb["y"] + cb["height"] / 2)
     page.keyboard.up("Shift")
     page.locator("[data-testid=pick-info][data-picks='1']").wait_for()
-    if "0 to remove" in page.get_by_test_id("pick-info").inner_text():  # the centre was not on it: add there
+    # "N facets to add, M to remove" (a regex: "190 to remove" holds "0 to remove")
+    if re.search(r"\b0 to remove", page.get_by_test_id("pick-info").inner_text()):  # the centre was not on it: add there
         page.mouse.click(cb["x"] + cb["width"] / 2, cb["y"] + cb["height"] / 2)
         page.locator("[data-testid=pick-info][data-picks='2']").wait_for()
         assert not page.get_by_test_id("pick-info").inner_text().startswith("0 facets to add")
