@@ -7,6 +7,7 @@
     REEFLIFT_MAX_JSON_BYTES    1 MiB                         per JSON (non-multipart) body; larger answers 413
     REEFLIFT_MAX_PAGE_SIZE     1000                          colony list `limit` ceiling
     REEFLIFT_AUTH_CACHE_SECONDS 10                           in-process cache of resolved API keys (0: off)
+    REEFLIFT_VIEW_CACHE_BYTES  2 GiB                         the 3D view's decimated meshes on disk (least recently used out)
     REEFLIFT_SERVER_TIMING     0                             1: `Server-Timing: app;dur=MS` (app entry to response start)
   worker:
     REEFLIFT_SCRATCH_DIR       <storage dir>/scratch         per-job working folders
@@ -45,6 +46,7 @@ class Settings(BaseSettings):
     db_echo: bool = False
     ready_timeout_seconds: float = 2.0
     server_timing: bool = False  # REEFLIFT_SERVER_TIMING=1: a `Server-Timing: app;dur=MS` header on every response
+    view_cache_bytes: int = Field(2 * 1024**3, ge=0)
     # worker
     scratch_dir: Path | None = None
     job_stale_seconds: float = 60.0

@@ -14,13 +14,58 @@ from fastapi import APIRouter, HTTPException, Query, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from services.api.deps import ColonyId, ReadKey, SessionDep, StoreDep, SurveyId, load_colony, load_survey
+from services.api.deps import (ColonyId, ReadKey, SessionDep, SettingsDep, StoreDep, SurveyId, load_colony,
+                               load_survey)
 from services.store.files import LocalFileStore, _suffix
 from services.store.models import Detection, DetectionLift, Lab, SurveyFile
 
 router = APIRouter(tags=["views"])
-_build_lock = threading.Lock()
 VIEW_FACES = 200_000
+# A facet budget is snapped up to one of these, so that a caller cannot make a cache file per integer.
+VIEW_LEVELS = (50_000, 200_000, 1_000_000, 2_000_000)
+
+_locks_guard = threading.Lock()
+_tag_locks: dict[str, threading.Lock] = {}
+_lab_locks: dict[int, threading.Lock] = {}
+
+
+def view_level(faces: int) -> int:
+    """The cached budget that serves a request for `faces` facets: the smallest level at least that large."""
+    return next((level for level in VIEW_LEVELS if level >= faces), VIEW_LEVELS[-1])
+
+
+def _lock(table: dict, key) -> threading.Lock:
+    with _locks_guard:
+        return table.setdefault(key, threading.Lock())
+
+
+def _evict(cache_dir: Path, limit: int, keep: Path) -> None:
+    """Remove the least recently used view files until the folder holds at most `limit` bytes (`keep`, the
+    file just written, stays). Reads touch their file, so its time is the last use."""
+    files = []
+    for f in cache_dir.glob("view-*.bin"):
+        try:
+            st = f.stat()
+        except FileNotFoundError:  # removed by another request meanwhile
+            continue
+        files.append((st.st_mtime, st.st_size, f))
+    total = sum(size for _, size, _ in files)
+    for _, size, f in sorted(files):
+        if total <= limit:
+            break
+        if f == keep:
+            continue
+        f.unlink(missing_ok=True)
+        total -= size
+
+
+def _read_touched(path: Path) -> bytes | None:
+    try:
+        data = path.read_bytes()
+        os.utime(path)
+        return data
+    except FileNotFoundError:  # evicted since it was found
+        return None
 
 
 def latest_file(session: Session, survey_id: int, kind: str, name: str | None = None) -> SurveyFile | None:
@@ -54,24 +99,26 @@ def load_stored_mesh(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile
 
 
 def _view_mesh_bytes(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile | None,
-                     vocabulary: SurveyFile | None, target: int) -> bytes:
-    from core.io.viewmesh import pack_view_mesh
+                     vocabulary: SurveyFile | None, target: int, lab_id: int, cache_bytes: int) -> bytes:
+    """The packed view mesh at budget `target` (a VIEW_LEVELS value), from the cache or built. A build holds
+    its survey's lock (a second request for the same mesh waits for the file) and its lab's (one build at a
+    time per lab), so one lab's builds never queue another lab's."""
+    from core.io.viewmesh import MAGIC, pack_view_mesh
     from core.meshview import decimate_for_view
-
-    from core.io.viewmesh import MAGIC
 
     tag = f"{MAGIC.decode()}-{mesh.sha256}-{labels.sha256 if labels else 'none'}-{target}"
     cache = store.root / "cache" / f"view-{tag}.bin"
-    if cache.is_file():
-        return cache.read_bytes()
-    with _build_lock:  # one build at a time: a second request for the same survey waits for the first's file
-        if cache.is_file():
-            return cache.read_bytes()
+    if cache.is_file() and (data := _read_touched(cache)) is not None:
+        return data
+    with _lock(_tag_locks, tag), _lock(_lab_locks, lab_id):
+        if cache.is_file() and (data := _read_touched(cache)) is not None:
+            return data
         data = pack_view_mesh(decimate_for_view(load_stored_mesh(store, mesh, labels, vocabulary), target))
         cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_suffix(f".{os.getpid()}.tmp")
+        tmp = cache.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")
         tmp.write_bytes(data)
         os.replace(tmp, cache)
+        _evict(cache.parent, cache_bytes, keep=cache)
         return data
 
 
@@ -81,16 +128,22 @@ def _view_mesh_bytes(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile
                         "float32 vertices[V*3] relative to the origin, uint32 faces[F*3], uint8 class[F], "
                         "uint32 source_face[F] (the survey mesh facet each view facet stands for: picks and "
                         "colony facets map through it). "
-                        "Built once per mesh and labels (Open3D vertex clustering, then quadric decimation) and cached.")
-def view_mesh(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: ReadKey,
+                        "Built once per mesh, labels and budget level (Open3D vertex clustering, then quadric "
+                        "decimation) and cached; the cache is bounded (REEFLIFT_VIEW_CACHE_BYTES, least recently "
+                        "used first out). `faces` is snapped up to one of "
+                        f"{', '.join(f'{v:,}' for v in VIEW_LEVELS)} (`X-Reeflift-View-Faces` says which).")
+def view_mesh(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: ReadKey, settings: SettingsDep,
               faces: int = Query(VIEW_FACES, ge=1000, le=2_000_000, description="facet budget")) -> Response:
     survey = load_survey(session, key, survey_id)
     mesh = latest_file(session, survey.id, "mesh")
     if mesh is None:
         raise HTTPException(404, detail=f"survey {survey.id} has no mesh uploaded")
+    level = view_level(faces)
     data = _view_mesh_bytes(store, mesh, latest_file(session, survey.id, "labels"),
-                            latest_file(session, survey.id, "vocabulary"), faces)
-    return Response(data, media_type="application/octet-stream", headers={"Cache-Control": "private, max-age=3600"})
+                            latest_file(session, survey.id, "vocabulary"), level, key.lab_id,
+                            settings.view_cache_bytes)
+    return Response(data, media_type="application/octet-stream",
+                    headers={"Cache-Control": "private, max-age=3600", "X-Reeflift-View-Faces": str(level)})
 
 
 @router.get("/surveys/{survey_id}/view/cameras", summary="Camera positions and orientations for the 3D view",
