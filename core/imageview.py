@@ -12,7 +12,7 @@ import numpy as np
 from shapely.geometry import box
 
 from core.cameras import Camera
-from core.lifting.outline import as_multipolygon, outline_polygon
+from core.lifting.outline import as_multipolygon, facet_union
 from core.mesh import Mesh
 from core.raycast import RayCaster
 
@@ -50,7 +50,8 @@ def outline_pixels(mesh: Mesh, camera: Camera, face_ids: np.ndarray, caster: Ray
     tri = tri[np.isfinite(tri).all(axis=(1, 2))]
     if len(tri) == 0:
         return []
-    seen = as_multipolygon(outline_polygon(tri).intersection(box(0, 0, camera.width, camera.height)))
+    # the exact union: a person checks the drawn facets against the photo, not the smoothed measured outline
+    seen = as_multipolygon(facet_union(tri).intersection(box(0, 0, camera.width, camera.height)))
     rings = []
     for poly in seen.geoms:
         rings.append(np.asarray(poly.exterior.coords, dtype=np.float64))

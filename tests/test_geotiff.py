@@ -11,7 +11,7 @@ from shapely.ops import unary_union
 from core.exchange.geotiff import map_frame, render_maps, write_survey_geotiffs
 from core.georef import Georeference, WGS84_ECEF, enu_frame, geodetic_to_ecef, transform_points
 from core.lifting.colony import Colony
-from core.lifting.outline import colony_outline
+from core.lifting.outline import facet_outline
 from core.mesh import Mesh
 
 
@@ -64,7 +64,7 @@ def test_local_frame_maps_in_metres_with_colonies_on_their_outlines(tmp_path):
         ids = ds.read(1)
         f = frame.world_to_map
         for c in cols:
-            outline = colony_outline(mesh, c.face_ids, up)  # ground plane, mesh units
+            outline = facet_outline(mesh, c.face_ids, up)  # ground plane, mesh units
             ring_map = unary_union([type(p)(f(np.column_stack([np.asarray(p.exterior.coords), np.zeros(len(p.exterior.coords))]))[:, :2])
                                     for p in outline.geoms])
             n = _pixels_on_outline(ds, ids, c.id, ring_map, 0.01)
@@ -108,7 +108,7 @@ def test_projected_crs_maps_carry_the_crs_and_a_north_up_transform(tmp_path):
         assert np.hypot(*(east_north[0, :2] - centre[:2])) < 1e-3  # world origin = the ENU origin
         ids = ds.read(1)
         for c in cols:
-            outline = colony_outline(mesh, c.face_ids, np.array([0, 0, 1.0]))
+            outline = facet_outline(mesh, c.face_ids, np.array([0, 0, 1.0]))
             parts = []
             for p in outline.geoms:
                 ring = np.asarray(p.exterior.coords)

@@ -109,7 +109,8 @@ def test_every_command_of_the_docs_parses(doc):
 
     parser = build_parser()
     for cmd, why in commands(doc):
-        if why == "a syntax line with placeholders, not a command":
+        # a syntax line is no command, whatever else it is skipped for (a `client` line needs the stack too)
+        if why == "a syntax line with placeholders, not a command" or PLACEHOLDER.search(cmd[len("reeflift "):]):
             continue
         try:
             parser.parse_args(shlex.split(cmd)[1:])

@@ -6,7 +6,7 @@ import pytest
 
 from core.errors import InputError
 from core.lifting.measure import measure_colony
-from core.lifting.outline import ground_coordinates, outline_measurements
+from core.lifting.outline import facet_outline, ground_coordinates, outline_measurements
 from core.pipeline import run_pipeline
 from core.review.ops import colony_from_faces, lift_box, merge, reshape, split_by_faces, split_by_line
 from test_lifting_helpers import POSITIONS, TWO_BLOBS, grid_mesh, make_survey, nadir_cameras, oracle_boxes
@@ -65,9 +65,11 @@ def test_merge_is_the_union_measured_by_measure_colony():
     union = _cells(n, 2, 8, 2, 12)
     np.testing.assert_array_equal(m.face_ids, union)
     _same_measurements(m.measurements, _expected(mesh, union, n_views=3))
-    # the union's planar area is the rectangle's: 6 x 10 cells of 1/20
-    assert m.measurements["outline_area"] == pytest.approx(60 / 400)
-    assert m.measurements["perimeter"] == pytest.approx(2 * (6 + 10) / 20)
+    # the union covers the rectangle of 6 x 10 cells of 1/20; the measured outline rounds its corners by
+    # under a facet (core/lifting/outline.py), so it is the rectangle's within 5 %
+    assert facet_outline(mesh, union, UP).area == pytest.approx(60 / 400)
+    assert m.measurements["outline_area"] == pytest.approx(60 / 400, rel=0.05)
+    assert 0.9 * 2 * (6 + 10) / 20 <= m.measurements["perimeter"] <= 2 * (6 + 10) / 20
     assert m.id == -1 and m.score == 0.7
     assert (m.class_id, m.class_name) == (2, "B")  # the larger colony's class
     assert m.image_ids.tolist() == [1, 2, 5] and m.detection_indices.tolist() == [3, 7, 8]
@@ -158,7 +160,7 @@ def test_reshape_round_trip_keeps_id_and_measures_again():
     assert grown.id == 17 and grown.score == 0.8 and grown.class_id == 1
     np.testing.assert_array_equal(grown.face_ids, np.union1d(block, extra))
     _same_measurements(grown.measurements, _expected(mesh, grown.face_ids, n_views=2))
-    assert grown.measurements["outline_area"] == pytest.approx(48 / 400)
+    assert grown.measurements["outline_area"] == pytest.approx(48 / 400, rel=0.05)  # corners rounded, as above
     back = reshape(mesh, grown, UP, remove_faces=extra)
     np.testing.assert_array_equal(back.face_ids, c.face_ids)
     np.testing.assert_allclose(back.box, c.box)

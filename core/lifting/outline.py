@@ -220,6 +220,14 @@ def colony_outline(mesh: Mesh, face_ids: np.ndarray, up: np.ndarray,
     return outline_polygon(ground_coordinates(tri, up), res, min_hole_area(res, metres_per_unit))
 
 
+def facet_outline(mesh: Mesh, face_ids: np.ndarray, up: np.ndarray) -> MultiPolygon:
+    """What facets `face_ids` (K,) of `mesh` cover on the ground plane of `up` (3,): the exact union of the
+    projected facets, spikes and all. The reference for rasters made facet by facet (a GeoTIFF's colony ids);
+    `colony_outline` is the outline a colony is measured by."""
+    tri = mesh.triangles[np.asarray(face_ids, dtype=np.int64).reshape(-1)]
+    return facet_union(ground_coordinates(tri, up))
+
+
 def outline_to_json(outline: MultiPolygon, decimals: int = 6) -> dict:
     """GeoJSON geometry dict (MultiPolygon, rings closed, outer ring counter-clockwise)."""
     geom = MultiPolygon([orient(p, 1.0) for p in outline.geoms])

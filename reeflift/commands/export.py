@@ -123,7 +123,7 @@ def cmd_geotiff(args) -> int:
     from core.exchange.geotiff import survey_maps, write_survey_geotiffs
 
     try:
-        runs, loaded, _ = _load(args)
+        runs, loaded, _, _ = _load(args)
     except (InputError, ValueError, KeyError) as exc:
         return _fail(str(exc))
     if len(runs) != 1:

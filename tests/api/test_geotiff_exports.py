@@ -36,7 +36,7 @@ def _open(content: bytes):
 
 def test_colony_raster_pixels_fall_on_their_outlines(client, keys, survey, reef):
     from core.lifting.measure import estimate_up
-    from core.lifting.outline import colony_outline
+    from core.lifting.outline import facet_outline
     from core.survey import load_survey
 
     sid, ids = survey
@@ -58,7 +58,7 @@ def test_colony_raster_pixels_fall_on_their_outlines(client, keys, survey, reef)
             if len(rows) == 0:
                 continue  # hidden under others from above
             seen += 1
-            outline = colony_outline(s.mesh, np.flatnonzero(face_colony == t["id"]), up)  # mesh units
+            outline = facet_outline(s.mesh, np.flatnonzero(face_colony == t["id"]), up)  # mesh units
             xs, ys = rasterio.transform.xy(ds.transform, rows, cols)
             # map metres -> the ground plane's mesh units (0.5 m per unit), the frame of the outline
             grown = outline.buffer(1e-9)

@@ -131,7 +131,7 @@ def test_row03_sigkill_of_serve_mid_job_leaves_nothing_and_the_job_is_requeued(t
         engine.dispose()
         env = dict(serve.env, REEFLIFT_DATABASE_URL=db_url, REEFLIFT_BROKER_URL=f"sqla+sqlite:///{var.resolve()}/broker.db",
                    REEFLIFT_STORAGE_DIR=str(var.resolve() / "store"))
-        subprocess.run([sys.executable, "-c", f"from services.worker.tasks import enqueue; enqueue({jid}, 'probe')"],
+        subprocess.run([sys.executable, "-c", f"from services.worker.app import enqueue; enqueue({jid}, 'probe')"],
                        cwd=ROOT, env=env, check=True, timeout=120)
         wait_for(lambda: _job(db_url, jid)["progress"] > 0.05, 120, "the job to run")
         everyone = descendants(serve.p.pid)

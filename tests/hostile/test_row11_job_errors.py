@@ -72,7 +72,7 @@ def test_row13_succeeded_only_after_the_scratch_folder_is_gone(worker_api):
         s.commit()
         jid = row.id
     scratch = job_scratch(LocalFileStore(stack.env["REEFLIFT_STORAGE_DIR"]).root, jid)
-    subprocess.run([sys.executable, "-c", f"from services.worker.tasks import enqueue; enqueue({jid}, 'probe')"],
+    subprocess.run([sys.executable, "-c", f"from services.worker.app import enqueue; enqueue({jid}, 'probe')"],
                    cwd=ROOT, env=stack.env, check=True, timeout=120)
     t0 = time.monotonic()
     while True:  # once it runs (the worker's clean-up leaves a running job's folder alone), fill its folder
