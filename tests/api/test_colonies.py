@@ -405,12 +405,17 @@ def test_client_colony_table_says_units_and_never_calls_model_units_metres(clien
     with Client(str(client.base_url), keys["a_read"], transport=client._transport) as c:
         _colonies_list(c, args)
         out = capsys.readouterr()
-        assert "m2" not in out.out and " m " not in out.out and "model^2, model^2, model" in out.out
+        header = out.out.splitlines()[0]
+        assert "(m^2)" not in header and "(m)" not in header and all(f"{name} ({unit})" in header for name, unit in
+                                          (("planar area", "model^2"), ("surface area", "model^2"), ("height", "model")))
         assert "4.0000" in out.out and f"survey {sid}: scale unknown" in out.err
         client.patch(f"{API}/surveys/{sid}", json={"metres_per_unit": 0.5}, headers=aw)
         _colonies_list(c, args)
         out = capsys.readouterr()
-        assert "1.0000" in out.out and "m^2, m^2, m" in out.out and "scale unknown" not in out.err
+        header = out.out.splitlines()[0]
+        assert "1.0000" in out.out and "scale unknown" not in out.err and "model" not in header
+        assert all(f"{name} ({unit})" in header for name, unit in
+                   (("planar area", "m^2"), ("surface area", "m^2"), ("height", "m")))
 
 def test_each_survey_has_one_current_result(client, aw, ar, keys, new_survey, session_factory):
     """Two identical pipeline jobs no longer double the inventory; PUT /current picks the one that counts."""
