@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import re
+import time
 import shutil
 from pathlib import Path
 
@@ -99,9 +100,12 @@ def test_colony_crops_show_the_outline_and_the_3d_view_zooms_to_it(browser, stac
     assert int(viewer.get_attribute("data-highlighted")) > 0
     up = [float(x) for x in viewer.get_attribute("data-up").split(",")]
     assert up == pytest.approx(c.get(f"/surveys/{result['survey']}/view/cameras")["up"], abs=1e-3)
-    page.wait_for_timeout(300)
-    # zoomed in: the highlighted facets cover a good part of the canvas, in a colour no frustum has
-    assert _canvas_colour_fraction(page, [255, 43, 214], tol=90) > 0.02
+    # zoomed in: the highlighted facets cover a good part of the canvas, in a colour no frustum has (polled: on a
+    # loaded machine the first frame after the zoom can take a while)
+    deadline = time.monotonic() + 30
+    while (fraction := _canvas_colour_fraction(page, [255, 43, 214], tol=90)) <= 0.02 and time.monotonic() < deadline:
+        page.wait_for_timeout(250)
+    assert fraction > 0.02
     help_text = page.get_by_test_id("help3d").inner_text()
     assert "arrow keys pan" in help_text and "Shift+arrow keys orbit" in help_text
     legend = page.locator(".overlay-legend").inner_text()
