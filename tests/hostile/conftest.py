@@ -12,9 +12,8 @@ sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE.parent / "api"))
 from stack import Api, make_stack  # noqa: E402,F401  (make_stack: the fixture, shared with tests/worker)
 
-@pytest.fixture(scope="module", params=["sqlite", "pg"])
-def api(request, make_stack):
-    stack = make_stack(request.param)
+def _running_api(make_stack, backend: str):
+    stack = make_stack(backend)
     try:
         stack.start_api()
         a = Api(stack)
@@ -22,16 +21,14 @@ def api(request, make_stack):
         a.http.close()
     finally:
         stack.stop()
+
+
+@pytest.fixture(scope="module", params=["sqlite", "pg"])
+def api(request, make_stack):
+    yield from _running_api(make_stack, request.param)
 
 
 @pytest.fixture(scope="module")
 def sqlite_api(make_stack):
     """For rows that are not about the database."""
-    stack = make_stack("sqlite")
-    try:
-        stack.start_api()
-        a = Api(stack)
-        yield a
-        a.http.close()
-    finally:
-        stack.stop()
+    yield from _running_api(make_stack, "sqlite")
