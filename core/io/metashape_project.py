@@ -32,7 +32,9 @@ import zipfile
 from pathlib import Path
 
 from core.cameras import CameraSet
-from core.errors import ExpansionLimit, InputError
+from core.errors import InputError
+from core.io.archive import read_zip_member
+from core.io.mesh import load_mesh, save_mesh
 from core.io.metashape import parse_metashape_xml
 from core.io.xmlsafe import parse_user_xml
 
@@ -53,7 +55,7 @@ class _Tree:
         name = posixpath.normpath(name)
         try:
             if self.archive is not None:
-                return _bounded(self.archive, self.archive.getinfo(name), self.source,
+                return read_zip_member(self.archive, self.archive.getinfo(name), self.source,
                                 max_bytes if max_bytes is not None else self.max_bytes, what)
             return (self.folder / name).read_bytes()
         except (KeyError, FileNotFoundError, IsADirectoryError):
@@ -62,28 +64,12 @@ class _Tree:
             raise InputError(self.source, name, f"cannot read ({what}): {exc}") from None
 
 
-def _bounded(z: zipfile.ZipFile, info: zipfile.ZipInfo, source, max_bytes: int | None, what: str) -> bytes:
-    """A zip member's bytes, refused (ExpansionLimit) when declared or found larger than `max_bytes`."""
-    if max_bytes is None:
-        return z.read(info)
-    if info.file_size > max_bytes:
-        raise ExpansionLimit(source, info.filename, f"{what} declares {info.file_size} bytes, over the "
-                             f"{max_bytes} bytes it may expand to")
-    out = bytearray()
-    with z.open(info) as fh:
-        while block := fh.read(1 << 20):
-            out += block
-            if len(out) > max_bytes:  # a member may hold more than it declares
-                raise ExpansionLimit(source, info.filename, f"{what} expands past {max_bytes} bytes")
-    return bytes(out)
-
-
 def _doc_in_zip(tree: _Tree, name: str, what: str) -> ET.Element:
     """The doc.xml inside the zip `name` of the tree."""
     data = tree.read(name, what)
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
-            text = _bounded(z, z.getinfo("doc.xml"), tree.source, tree.max_bytes, what)
+            text = read_zip_member(z, z.getinfo("doc.xml"), tree.source, tree.max_bytes, what)
     except KeyError:
         raise InputError(tree.source, f"{name}/doc.xml", f"missing ({what})") from None
     except zipfile.BadZipFile:
@@ -287,7 +273,7 @@ def read_project_mesh(path: str | Path, chunk_label: str | None = None, max_byte
             plys = [i for i in z.infolist() if i.filename.lower().endswith(".ply")]
             if not plys:
                 raise InputError(path, cs.mesh_member, f"no .ply inside (found {z.namelist()})")
-            return _bounded(z, plys[0], path, max_bytes, "the model's PLY"), cs
+            return read_zip_member(z, plys[0], path, max_bytes, "the model's PLY"), cs
     except zipfile.BadZipFile:
         raise InputError(path, cs.mesh_member, "not a zip archive") from None
 
@@ -296,8 +282,6 @@ def extract_project_mesh(path: str | Path, dest: str | Path, chunk_label: str | 
                          max_bytes: int | None = None, frame: int | None = None) -> CameraSet:
     """Write the chunk's mesh to `dest` (.ply) in the cameras' world frame (chunk transform applied;
     integer face properties such as `label` kept) and return the chunk's CameraSet."""
-    from core.io.mesh import load_mesh, save_mesh
-
     data, cs = read_project_mesh(path, chunk_label, max_bytes, frame)
     if cs.chunk_to_world is None:
         raise InputError(path, "components", "the chunk's cameras use different component transforms: the "

@@ -100,7 +100,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.auth_cache = {}
     app.state.auth_revocation_stamp = 0  # see services/store/keys.py: REVOCATION_MARKER
 
-    from core.errors import InputError
+    from core.errors import ExpansionLimit, InputError
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_: Request, exc: RequestValidationError):
@@ -117,7 +117,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(InputError)
     async def _input_error(_: Request, exc: InputError):
-        return JSONResponse({"detail": public(exc.to_dict(), "(uploaded file)")}, status_code=422)
+        return JSONResponse({"detail": public(exc.to_dict(), "(uploaded file)")},
+                            status_code=413 if isinstance(exc, ExpansionLimit) else 422)
 
     @app.exception_handler(TooLarge)
     async def _too_large(_: Request, exc: TooLarge):

@@ -15,6 +15,7 @@ from sqlalchemy import delete, insert, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from core.io.archive import expansion_limit, extract_entry
 from services.api.deps import SessionDep, SettingsDep, StoreDep, UploadForm, WritableSurvey
 from services.api.schemas import UploadOut
 from services.api.surveys import gc_blobs
@@ -263,12 +264,12 @@ def post_images(survey: WritableSurvey, form: UploadForm, session: SessionDep, s
                 if not arc.entries:
                     raise v.UploadError(archive.filename, "archive", "no image entries in the archive")
                 cams = {e.name: v.check_image_camera(e.name, labels) for e in arc.entries}
-                limit = v.expansion_limit(arc, archive.filename, archive.temp.size, settings.max_upload_bytes)
+                limit = expansion_limit(arc, archive.filename, archive.temp.size, settings.max_upload_bytes)
                 budget = limit
                 for e in arc.entries:
                     temp = store.new_temp(e.name)
                     extracted.append(temp)
-                    budget -= v.extract_entry(arc, e, archive.filename, temp, budget, limit)
+                    budget -= extract_entry(arc, e, archive.filename, temp, budget, limit)
                     temp.close()
                     images[e.name] = v.check_image(temp.path, e.name)
                     staged.append((e.name, temp, f"{archive.filename}:{e.name}", cams[e.name]))

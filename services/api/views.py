@@ -14,6 +14,7 @@ from fastapi import APIRouter, HTTPException, Query, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from core.io.archive import extract_colmap_archive
 from services.api.deps import (ColonyId, ReadKey, SessionDep, SettingsDep, StoreDep, SurveyId, load_colony,
                                load_survey)
 from services.store.files import LocalFileStore, _suffix
@@ -160,8 +161,6 @@ def view_cameras(survey_id: SurveyId, session: SessionDep, store: StoreDep, key:
         return {"cameras": [], "up": [0.0, 0.0, 1.0]}
     suffix = _suffix(f.original_name) or ".xml"
     if (f.meta or {}).get("format") == "colmap-archive":  # a zip/tar of a COLMAP model: read its folder
-        from services.store.validation import extract_colmap_archive
-
         with tempfile.TemporaryDirectory(dir=store.root) as tmp:
             cams = load_cameras(extract_colmap_archive(store.local_path(f.sha256), f.original_name, Path(tmp) / "model"))
     else:

@@ -1,15 +1,18 @@
 """Metashape projects uploaded as one `.psz`: the cameras of a chunk, or its mesh, checked as they land.
 
 Reading goes through core/io/metashape_project.py with the expansion limits image archives get
-(validation.MAX_EXPANSION_RATIO times the upload, and the upload limit): a member that would expand past
-them is refused with 413 before it is read whole. A `.psx` alone is refused: its data lie in the
+(core/io/archive.py: MAX_EXPANSION_RATIO times the upload, and the upload limit): a member that would expand
+past them is refused with 413 before it is read whole. A `.psx` alone is refused: its data lie in the
 `.files/` folder beside it, which an upload does not carry.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-from services.store.validation import MAX_EXPANSION_RATIO, UploadError, _as_upload_error, _camera_meta
+from core.io.archive import expansion_cap
+from core.io import metashape_project
+from core.names import image_name_keys
+from services.store.validation import UploadError, _as_upload_error, _camera_meta
 
 
 def project_kind(name: str) -> str | None:
@@ -23,20 +26,6 @@ def refuse_psx(name: str) -> None:
         raise UploadError(name, "file", "a .psx keeps its data in the NAME.files/ folder beside it, which an "
                           "upload does not carry: upload the project as one .psz (File > Save As, Metashape "
                           "archive)")
-
-
-def expansion_cap(path: Path, max_upload_bytes: int) -> int:
-    """What one member of the archive at `path` may expand to."""
-    return min(max_upload_bytes, MAX_EXPANSION_RATIO * max(path.stat().st_size, 1))
-
-
-def _upload_error(exc: Exception, name: str, element: str) -> UploadError:
-    from core.errors import ExpansionLimit
-
-    err = _as_upload_error(exc, name, element)
-    if isinstance(exc, ExpansionLimit):
-        err.status = 413
-    return err
 
 
 def project_frame(fields: dict, name: str) -> int | None:
@@ -57,13 +46,10 @@ def validate_project_cameras(path: Path, name: str, image_names: list[str], chun
     """The chunk's cameras (`chunk` label, default the active one; `frame`: its frame id, needed for a
     multi-frame chunk) -> (meta, warnings) as for a camera file, plus `chunk` (its label), `frame` and
     `photos` (camera label -> photo base name, for matching images)."""
-    from core.io.metashape_project import read_metashape_project
-    from core.names import image_name_keys
-
     try:
-        cams = read_metashape_project(path, chunk, expansion_cap(path, max_upload_bytes), frame)
+        cams = metashape_project.read_metashape_project(path, chunk, expansion_cap(path.stat().st_size, max_upload_bytes), frame)
     except Exception as exc:
-        raise _upload_error(exc, name, "cameras") from exc
+        raise _as_upload_error(exc, name, "cameras") from exc
     photos = {label: image_name_keys(p)[1] for label, p in cams.photos.items()}
     meta, warnings = _camera_meta(cams, name, image_names, photos)
     meta["chunk"], meta["photos"] = cams.chunk_label, photos
@@ -75,9 +61,7 @@ def validate_project_cameras(path: Path, name: str, image_names: list[str], chun
 def extract_project_mesh(path: Path, name: str, chunk: str | None, dest: Path, max_upload_bytes: int,
                          frame: int | None = None) -> str:
     """Write the chunk's mesh (world frame, core/io/metashape_project.py) to `dest` (.ply); -> the chunk label."""
-    from core.io.metashape_project import extract_project_mesh as extract
-
     try:
-        return extract(path, dest, chunk, expansion_cap(path, max_upload_bytes), frame).chunk_label
+        return metashape_project.extract_project_mesh(path, dest, chunk, expansion_cap(path.stat().st_size, max_upload_bytes), frame).chunk_label
     except Exception as exc:
-        raise _upload_error(exc, name, "mesh") from exc
+        raise _as_upload_error(exc, name, "mesh") from exc

@@ -2,23 +2,33 @@
 
 Every check either passes (returning `meta` to keep with the file and `warnings` for usable problems)
 or raises `UploadError` / `core.errors.InputError`, which the API answers with 4xx JSON naming the
-file, the element and the problem. Core modules are imported lazily inside the functions.
+file, the element and the problem. Archives are read by core/io/archive.py (its InputError and ExpansionLimit
+pass through: the API answers them 422 and 413).
 """
 from __future__ import annotations
 
 import json
 import math
-import re
-import stat
-import tarfile
-import zipfile
-from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Iterator
+
+import numpy as np
+from PIL import Image, ImageFile, UnidentifiedImageError
+
+from core.errors import ExpansionLimit, InputError
+from core.io.archive import Archive, ArchiveEntry, extract_colmap_model, is_archive, is_junk, open_archive
+from core.io.cameras import load_cameras
+from core.io.coco import read_coco
+from core.io.detections import ImageTable, read_detections
+from core.io.mesh import load_mesh
+from core.names import image_name_keys
+from core.units import check_metres_per_unit
+from core.vocabulary import Vocabulary
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 _MAGIC = (b"\xff\xd8\xff", b"\x89PNG\r\n\x1a\n", b"II*\x00", b"MM\x00*")
-_JUNK = re.compile(r"(^|/)(__MACOSX/|\.DS_Store$|Thumbs\.db$|\._)")
 
 
 class UploadError(Exception):
@@ -33,11 +43,10 @@ class UploadError(Exception):
 
 
 def _as_upload_error(exc: Exception, name: str, element: str) -> UploadError:
-    """Any loader failure as an UploadError naming the uploaded file (InputError keeps its element/problem)."""
-    from core.errors import InputError
-
+    """Any loader failure as an UploadError naming the uploaded file (InputError keeps its element/problem;
+    an ExpansionLimit is a 413)."""
     if isinstance(exc, InputError):
-        return UploadError(name, exc.element, exc.problem)
+        return UploadError(name, exc.element, exc.problem, 413 if isinstance(exc, ExpansionLimit) else 422)
     return UploadError(name, element, f"could not be read: {type(exc).__name__}: {exc}"[:500])
 
 
@@ -50,13 +59,6 @@ def _limited(names, n: int = 10) -> str:
 # --------------------------------------------------------------------------------------------- mesh
 def validate_mesh(path: Path, name: str, labels_path: Path | None = None, labels_name: str | None = None) -> tuple[dict, list[str]]:
     """Parse the mesh (and its label sidecar). Returns meta {n_vertices, n_faces, has_labels, classes}."""
-    import numpy as np
-    from core.errors import InputError
-
-    try:
-        from core.io.mesh import load_mesh
-    except ImportError as exc:  # core not installed: refuse rather than store something unchecked
-        raise UploadError(name, "mesh", f"mesh loader unavailable on the server: {exc}", status=503) from exc
     try:
         mesh = load_mesh(path, labels=labels_path)
     except InputError as exc:
@@ -89,8 +91,6 @@ def validate_mesh(path: Path, name: str, labels_path: Path | None = None, labels
 # ------------------------------------------------------------------------------------------ cameras
 def camera_for(image_name: str, labels: set[str]) -> str | None:
     """The camera label naming an image: exact, basename, or basename without its extension."""
-    from core.names import image_name_keys
-
     return next((k for k in image_name_keys(image_name) if k in labels), None)
 
 
@@ -98,8 +98,6 @@ def camera_for_meta(image_name: str, meta: dict | None, labels: set[str] | None 
     """The aligned camera (label) of an image per a cameras upload's meta: by the project photo's file name
     (meta `photos`, Metashape projects), else by label (camera_for). `labels`: the labels to accept
     (default: meta `labels`)."""
-    from core.names import image_name_keys
-
     meta = meta or {}
     labels = set(meta.get("labels", [])) if labels is None else labels
     photos = meta.get("photos") or {}
@@ -118,16 +116,10 @@ def validate_cameras(path: Path, name: str, image_names: list[str]) -> tuple[dic
     """Load with `load_cameras`: a Metashape XML, reeflift camera JSON, or a zip/tar of a COLMAP model
     (extract_colmap_archive). Meta {labels, unaligned, disabled, n_aligned, sizes, format, metres_per_unit,
     metres_per_unit_source}; warnings for unusable cameras and for already-uploaded images no camera names."""
-    try:
-        from core.io.cameras import load_cameras
-    except ImportError as exc:
-        raise UploadError(name, "cameras", f"camera loader unavailable on the server: {exc}", status=503) from exc
     if is_archive(path):
-        import tempfile
-
         with tempfile.TemporaryDirectory(prefix="reeflift-colmap-") as tmp:
-            model, members = _extract_colmap(path, name, Path(tmp) / "model")
-            cams = _load_extracted(load_cameras, model, members, name)
+            model, members = extract_colmap_model(path, name, Path(tmp) / "model")
+            cams = _load_extracted(model, members, name)
             meta, warnings = _camera_meta(cams, name, image_names)
         meta["format"] = "colmap-archive"
         return meta, warnings
@@ -138,10 +130,8 @@ def validate_cameras(path: Path, name: str, image_names: list[str]) -> tuple[dic
     return _camera_meta(cams, name, image_names)
 
 
-def _load_extracted(load_cameras, model: Path, members: dict[str, str], name: str):
+def _load_extracted(model: Path, members: dict[str, str], name: str):
     """load_cameras on an extracted model; errors name the archive and its member, not the temporary folder."""
-    from core.errors import InputError
-
     try:
         return load_cameras(model)
     except InputError as exc:
@@ -206,8 +196,6 @@ def camera_scale(cams, name: str) -> dict:
 
     Read with getattr: CameraSet.metres_per_unit (and _source) are set by the camera readers that can find a
     scale (Metashape chunk transform / scale bars, camera JSON); older readers have neither."""
-    from core.units import check_metres_per_unit
-
     try:
         s = check_metres_per_unit(getattr(cams, "metres_per_unit", None), "the camera file's metres_per_unit")
     except ValueError as exc:
@@ -237,8 +225,6 @@ def check_image(path: Path, name: str) -> dict:
     coded stream at 1/8 scale (DCT scaling: about 1/64 of a full decode, yet every byte is read, so a truncated or
     corrupt file fails here, not in a job); PNG and TIFF are verified (chunk CRCs) and decoded. Returns meta
     {format, width, height}; raises UploadError naming `name` (never the server's temporary path)."""
-    from PIL import Image, ImageFile, UnidentifiedImageError
-
     with open(path, "rb") as fh:
         check_image_head(name, fh.read(16))
     ImageFile.LOAD_TRUNCATED_IMAGES = False
@@ -272,243 +258,27 @@ def check_image_camera(name: str, camera_labels: set[str] | None) -> str | None:
     return cam
 
 
-@dataclass
-class ArchiveEntry:
-    name: str  # base name of the image
-    member: Any  # ZipInfo or TarInfo
-    size: int
-
-
-@dataclass
-class Archive:
-    kind: str  # "zip" or "tar"
-    handle: Any
-    entries: list[ArchiveEntry] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
-
-    def open(self, entry: ArchiveEntry):
-        if self.kind == "zip":
-            return self.handle.open(entry.member)
-        return self.handle.extractfile(entry.member)
-
-    def close(self) -> None:
-        self.handle.close()
-
-
-def _check_member_name(archive_name: str, raw: str) -> str:
-    name = raw.replace("\\", "/")
-    if name.startswith("/") or re.match(r"^[A-Za-z]:", name):
-        raise UploadError(archive_name, raw, "absolute path in archive")
-    if ".." in PurePosixPath(name).parts:
-        raise UploadError(archive_name, raw, "path with '..' in archive")
-    if "\x00" in name:
-        raise UploadError(archive_name, raw, "NUL in archive entry name")
-    return name
-
-
-def _archive_members(path: Path, archive_name: str) -> tuple[Archive, list[tuple[str, Any, int]]]:
-    """Open a zip or tar (any compression): the Archive and its regular files as (name, member, size).
-    Refuses absolute paths, '..', NUL, links and special files before anything is extracted."""
-    out = []
-    if zipfile.is_zipfile(path):
-        try:
-            zf = zipfile.ZipFile(path)
-            infos = zf.infolist()
-        except (zipfile.BadZipFile, OSError, ValueError) as exc:
-            raise UploadError(archive_name, "archive", f"not a readable zip: {exc}") from exc
-        arc = Archive("zip", zf)
-        for info in infos:
-            name = _check_member_name(archive_name, info.filename)
-            mode = info.external_attr >> 16
-            if stat.S_ISLNK(mode):
-                raise UploadError(archive_name, info.filename, "symbolic link in archive")
-            if info.is_dir():
-                continue
-            if stat.S_IFMT(mode) and not stat.S_ISREG(mode):
-                raise UploadError(archive_name, info.filename, "special file in archive")
-            out.append((name, info, info.file_size))
-        return arc, out
-    # A tar is read member by member (reaching a member's header means decompressing everything before it): the
-    # declared sizes are summed as the headers come, so a bomb stops at its first huge member, not after
-    # decompressing the whole stream as getmembers() would.
-    limit = MAX_EXPANSION_RATIO * max(path.stat().st_size, 1)
-    try:
-        tf = tarfile.open(path, "r:*")
-    except (tarfile.TarError, OSError, EOFError, ValueError) as exc:
-        raise UploadError(archive_name, "archive", f"not a zip or tar archive: {exc}") from exc
-    arc = Archive("tar", tf)
-    try:
-        members = _tar_members(tf, archive_name, limit)
-    except BaseException:
-        tf.close()
-        raise
-    for m in members:
-        name = _check_member_name(archive_name, m.name)
-        if m.issym() or m.islnk():
-            raise UploadError(archive_name, m.name, "link in archive")
-        if m.isdir():
-            continue
-        if not m.isfile():
-            raise UploadError(archive_name, m.name, "special file in archive")
-        out.append((name, m, m.size))
-    return arc, out
-
-
-def _tar_members(tf: tarfile.TarFile, archive_name: str, limit: int) -> list:
-    members, declared = [], 0
-    try:
-        for m in tf:
-            declared += m.size
-            if declared > limit:
-                raise _too_expanded(archive_name, m.name, limit, f"{declared} bytes declared by the first "
-                                    f"{len(members) + 1} members; limit: {MAX_EXPANSION_RATIO} times the archive's size")
-            members.append(m)
-    except (tarfile.TarError, OSError, EOFError, ValueError) as exc:
-        raise UploadError(archive_name, "archive", f"not a zip or tar archive: {exc}") from exc
-    return members
-
-
 def open_image_archive(path: Path, archive_name: str) -> Archive:
-    """Open a zip or tar (any compression) of images; refuses absolute paths, '..', links, special files and
-    duplicate image names before anything is stored. Non-image entries (and OS junk) are skipped."""
+    """Open a zip or tar (any compression) of images (core/io/archive.py: absolute paths, '..', links and
+    special files refused before anything is stored); its entries are the images by base name, refused when
+    two share one. Non-image entries (and OS junk) are skipped."""
     seen: dict[str, str] = {}
-    arc, members = _archive_members(path, archive_name)
+    arc = open_archive(path, archive_name)
+    members, arc.entries = arc.entries, []
     try:
-        for name, member, size in members:
-            _add_entry(arc, archive_name, name, member, size, seen)
+        for e in members:
+            if is_junk(e.name) or Path(e.name).suffix.lower() not in IMAGE_SUFFIXES:
+                arc.skipped.append(e.name)
+                continue
+            base = e.name.rsplit("/", 1)[-1]
+            if base in seen:
+                raise UploadError(archive_name, e.name, f"duplicate image name {base!r} (also {seen[base]!r})")
+            seen[base] = e.name
+            arc.entries.append(ArchiveEntry(check_image_name(base), e.member, e.size))
     except BaseException:
         arc.close()
         raise
     return arc
-
-
-def is_archive(path: Path) -> bool:
-    """A zip or a tar (any compression) by content."""
-    if zipfile.is_zipfile(path):
-        return True
-    try:
-        return tarfile.is_tarfile(path)
-    except (OSError, ValueError):
-        return False
-
-
-COLMAP_MODEL_FILES = ("cameras", "images")  # each .txt or .bin; points3D is not needed and not extracted
-MAX_MODEL_BYTES = 4 << 30  # a COLMAP cameras+images pair far beyond any survey's: a decompression bomb
-
-
-def _colmap_model_dir(archive_name: str, names: list[str]) -> tuple[str, str]:
-    """(folder inside the archive, extension) of the one COLMAP model: cameras.X + images.X side by side."""
-    found: dict[tuple[str, str], set[str]] = {}
-    for n in names:
-        if _JUNK.search(n):
-            continue
-        folder, _, base = n.rpartition("/")
-        stem, _, ext = base.rpartition(".")
-        if stem in COLMAP_MODEL_FILES and ext in ("txt", "bin"):
-            found.setdefault((folder, ext), set()).add(stem)
-    models = sorted(k for k, v in found.items() if v == set(COLMAP_MODEL_FILES))
-    if not models:
-        partial = sorted(f"{f + '/' if f else ''}{s}.{e}" for (f, e), v in found.items() for s in v)
-        raise UploadError(archive_name, "archive",
-                          "no COLMAP model: the archive needs cameras.txt + images.txt (or cameras.bin + "
-                          "images.bin) at its root or under sparse/0/" + (f"; found only {', '.join(partial)}"
-                                                                          if partial else ""))
-    if len(models) > 1:
-        preferred = [m for m in models if m[0] in ("", "sparse/0")]
-        if len(preferred) != 1:
-            shown = ", ".join(f"{f or '(root)'} ({e})" for f, e in models)
-            raise UploadError(archive_name, "archive", f"several COLMAP models in the archive: {shown}; send one")
-        models = preferred
-    return models[0]
-
-
-def extract_colmap_archive(path: Path, archive_name: str, dest: Path) -> Path:
-    """Extract the COLMAP model (cameras + images, .txt or .bin) of a zip/tar into `dest` (created) with the
-    archive checks of image uploads; returns `dest`, a folder `core.io.cameras.load_cameras` reads.
-    The model may lie at the archive's root, under sparse/0/, or in any one folder."""
-    return _extract_colmap(path, archive_name, dest)[0]
-
-
-def _extract_colmap(path: Path, archive_name: str, dest: Path) -> tuple[Path, dict[str, str]]:
-    """(dest, extracted file name -> archive member name)."""
-    arc, members = _archive_members(path, archive_name)
-    try:
-        folder, ext = _colmap_model_dir(archive_name, [n for n, _, _ in members])
-        wanted = {f"{folder + '/' if folder else ''}{stem}.{ext}": stem for stem in COLMAP_MODEL_FILES}
-        picked = [(n, m, size) for n, m, size in members if n in wanted]
-        cap = min(MAX_MODEL_BYTES, MAX_EXPANSION_RATIO * max(path.stat().st_size, 1))
-        if sum(size for _, _, size in picked) > cap:
-            raise _too_expanded(archive_name, "archive", cap, "declared sizes of the COLMAP model")
-        dest.mkdir(parents=True, exist_ok=True)
-        for n, m, size in picked:
-            written = 0
-            fh = arc.open(ArchiveEntry(n, m, size))
-            try:
-                with open(dest / f"{wanted[n]}.{ext}", "wb") as out:
-                    while chunk := fh.read(1 << 20):
-                        written += len(chunk)
-                        if written > max(size, 0) or written > cap:
-                            raise UploadError(archive_name, n, "member larger than its declared size")
-                        out.write(chunk)
-            except UploadError:
-                raise
-            except Exception as exc:
-                raise UploadError(archive_name, n, f"could not extract: {exc}"[:300]) from exc
-            finally:
-                fh.close()
-        return dest, {f"{stem}.{ext}": n for n, stem in wanted.items()}
-    finally:
-        arc.close()
-
-# Expanded archive members count against the upload limit too, and may be at most this many times the archive's
-# size: photographs barely compress (a zip or tar.gz of JPEGs is about 1:1), a zip bomb expands a thousandfold.
-MAX_EXPANSION_RATIO = 50
-
-
-def _too_expanded(archive_name: str, element: str, limit: int, why: str) -> UploadError:
-    return UploadError(archive_name, element, f"the archive expands past {limit} bytes ({why})", status=413)
-
-
-def expansion_limit(arc: Archive, archive_name: str, archive_size: int, max_bytes: int) -> int:
-    """The bytes the archive's image entries may expand to: the upload limit, and MAX_EXPANSION_RATIO times the
-    archive's size. Declared sizes over it are refused before anything is extracted (413)."""
-    by_ratio = MAX_EXPANSION_RATIO * max(archive_size, 1)
-    limit = min(max_bytes, by_ratio)
-    why = (f"the upload limit of {max_bytes} bytes" if max_bytes <= by_ratio
-           else f"{MAX_EXPANSION_RATIO} times the archive's {archive_size} bytes")
-    declared = sum(e.size for e in arc.entries)
-    if declared > limit:
-        raise _too_expanded(archive_name, "archive", limit, f"{declared} bytes declared; limit: {why}")
-    return limit
-
-
-def extract_entry(arc: Archive, entry: ArchiveEntry, archive_name: str, out, budget: int, limit: int) -> int:
-    """Copy one entry into `out` (anything with `write`), counting what really comes out (a zip may declare less
-    than it holds). Returns the bytes written; 413 once the archive's expansion passes `budget` of `limit`."""
-    written = 0
-    try:
-        with arc.open(entry) as fh:
-            while chunk := fh.read(1 << 20):
-                written += len(chunk)
-                if written > budget:
-                    raise _too_expanded(archive_name, entry.name, limit, "counted while extracting")
-                out.write(chunk)
-    except UploadError:
-        raise
-    except Exception as exc:  # a corrupt member: the archive's problem, named
-        raise UploadError(archive_name, entry.name, f"could not extract: {exc}"[:300]) from exc
-    return written
-
-
-def _add_entry(arc: Archive, archive_name: str, name: str, member, size: int, seen: dict[str, str]) -> None:
-    if _JUNK.search(name) or Path(name).suffix.lower() not in IMAGE_SUFFIXES:
-        arc.skipped.append(name)
-        return
-    base = name.rsplit("/", 1)[-1]
-    if base in seen:
-        raise UploadError(archive_name, name, f"duplicate image name {base!r} (also {seen[base]!r})")
-    seen[base] = name
-    arc.entries.append(ArchiveEntry(check_image_name(base), member, size))
 
 
 # -------------------------------------------------------------------------------------- annotations
@@ -545,10 +315,6 @@ def _coco_categories(ds) -> dict[int, str]:
 
 def validate_annotations(path: Path, name: str, image_names: list[str]) -> tuple[dict, list[str]]:
     try:
-        from core.io.coco import read_coco
-    except ImportError as exc:
-        raise UploadError(name, "annotations", f"COCO reader unavailable on the server: {exc}", status=503) from exc
-    try:
         ds = read_coco(path)
     except Exception as exc:
         raise _as_upload_error(exc, name, "annotations") from exc
@@ -567,8 +333,6 @@ def validate_annotations(path: Path, name: str, image_names: list[str]) -> tuple
 
 def validate_split(path: Path, name: str, image_names: list[str]) -> tuple[dict, list[str]]:
     """`{"train": [image name, ...], "test": [...]}`: the thesis's two portions of a survey."""
-    import json
-
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as exc:
@@ -605,9 +369,6 @@ def detection_image_table(annotations_path: Path | None, image_names: list[str],
     """The images a detection set may name (core.io.detections.ImageTable): the annotations' images and ids
     when annotations are uploaded, else the uploaded images with the documented ids (sorted by file name,
     1..N). Sizes from the annotations, else from the cameras naming the images."""
-    from core.io.coco import read_coco
-    from core.io.detections import ImageTable
-
     cam_sizes = (camera_meta or {}).get("sizes") or {}
     sizes = {}
     for n in image_names:
@@ -626,11 +387,6 @@ def validate_detections(path: Path, name: str, annotations_path: Path | None, im
     (see detection_image_table) and classes (the vocabulary the worker uses). Refused (422 naming the file,
     `detections[i].field` and the problem): unknown images or class ids, boxes outside their image, scores
     NaN or outside [0, 1]; also a file that names images when none are uploaded yet."""
-    try:
-        from core.io.detections import read_detections
-        from core.vocabulary import Vocabulary
-    except ImportError as exc:
-        raise UploadError(name, "detections", f"detection reader unavailable on the server: {exc}", status=503) from exc
     image_names = list(image_names)
     if annotations_path is None and not image_names:
         raise UploadError(name, "detections", "upload the images (or annotations.json) first: detections are "
@@ -673,8 +429,6 @@ def validate_checkpoint(path: Path, name: str) -> tuple[dict, list[str]]:
 
 # -------------------------------------------------------------------------------------------- truth
 def validate_truth_array(path: Path, name: str, n_faces: int | None) -> tuple[dict, list[str]]:
-    import numpy as np
-
     try:
         arr = np.load(path, mmap_mode="r", allow_pickle=False)
     except Exception as exc:

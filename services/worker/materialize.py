@@ -22,6 +22,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from core.errors import InputError
+from core.io.archive import extract_colmap_archive
 from services.store.files import LocalFileStore, _suffix
 from services.settings import get_settings
 from services.store.models import SurveyFile
@@ -99,8 +100,6 @@ def materialize_survey(session: Session, store: LocalFileStore, survey_id: int, 
     if "cameras" in m.files:
         f = m.files["cameras"]
         if (f.meta or {}).get("format") == "colmap-archive":  # a zip/tar of a COLMAP model: its folder
-            from services.store.validation import extract_colmap_archive
-
             m.cameras = extract_colmap_archive(store.local_path(f.sha256), f.original_name, root / "cameras")
         else:
             suffix = _suffix(f.original_name) or ".xml"
