@@ -4,7 +4,8 @@ A field is annotated `Annotated[float, Ge(0), Le(1), Doc("...")]` with annotated
 pydantic honours as they are (the API's models are built from the same annotations: services/job_params.py),
 and `Doc`, this module's marker for the field's description. `params_from_dict` checks values against the
 same annotations without pydantic, for the CLI's `--param NAME=VALUE` strings and for core's own callers, so
-the ranges are written in one place.
+the ranges are written in one place. `check_fields` checks a whole config instance (fields that may be None,
+choices given by `OneOf`) against its annotations, for configs richer than a flat parameter set.
 """
 from __future__ import annotations
 
@@ -29,6 +30,26 @@ class Doc:
 
 
 @dataclass(frozen=True)
+class OneOf:
+    """The values a text field may take; `what` names them in the refusal ("unknown architecture 'x'")."""
+
+    choices: tuple[str, ...]
+    what: str
+
+    def problem(self, value: object) -> str:
+        return f"unknown {self.what} {value!r}; choose one of {', '.join(self.choices)}"
+
+
+def _range_text(constraints) -> str:
+    words = []
+    for c in constraints:
+        for attr, op in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
+            if getattr(c, attr, None) is not None:
+                words.append(f"{op} {getattr(c, attr)}")
+    return " and ".join(words)
+
+
+@dataclass(frozen=True)
 class ParamSpec:
     """One field of a parameter set: its name, base type (int, float, bool or str), default, constraints
     (annotated-types objects) and description."""
@@ -41,12 +62,7 @@ class ParamSpec:
 
     def range_text(self) -> str:
         """The constraints in words, e.g. '>= 0 and <= 1' ('' when unconstrained)."""
-        words = []
-        for c in self.constraints:
-            for attr, op in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
-                if getattr(c, attr, None) is not None:
-                    words.append(f"{op} {getattr(c, attr)}")
-        return " and ".join(words)
+        return _range_text(self.constraints)
 
 
 def param_specs(cls: type) -> list[ParamSpec]:
@@ -128,3 +144,21 @@ def params_from_assignments(cls: type, items: list[str], source: str, what: str 
             raise InputError(source, item, "expected NAME=VALUE")
         values[name.strip()] = value
     return params_from_dict(cls, values, source, what)
+
+
+def check_fields(obj, source: str) -> None:
+    """Every field of dataclass instance `obj` against its annotation: annotated-types bounds and `OneOf`
+    choices. None passes (a field that may be None leaves the choice to the code); unannotated fields are not
+    checked. InputError(source, field name, problem) at the first field that fails."""
+    hints = typing.get_type_hints(type(obj), include_extras=True)
+    for f in dataclasses.fields(obj):
+        hint, value = hints[f.name], getattr(obj, f.name)
+        if value is None or typing.get_origin(hint) is not Annotated:
+            continue
+        extras = typing.get_args(hint)[1:]
+        for choice in (e for e in extras if isinstance(e, OneOf)):
+            if value not in choice.choices:
+                raise InputError(source, f.name, choice.problem(value))
+        bounds = [e for e in extras if isinstance(e, at.BaseMetadata)]
+        if not all(_satisfies(value, c) for c in bounds):
+            raise InputError(source, f.name, f"must be {_range_text(bounds)}, got {value!r}")

@@ -297,3 +297,18 @@ def test_train_config_round_trip():
     assert TrainConfig.from_dict({}) == TrainConfig()
     with pytest.raises(InputError, match="unknown architecture"):
         TrainConfig(arch="yolo").validate()
+
+
+@pytest.mark.parametrize("kw,field,problem", [
+    ({"epochs": 0}, "epochs", "must be >= 1, got 0"), ({"batch_size": 0}, "batch_size", "must be >= 1, got 0"),
+    ({"lr": -0.1}, "lr", "must be > 0, got -0.1"), ({"optimizer": "adam"}, "optimizer", "unknown optimizer 'adam'"),
+    ({"schedule": "linear"}, "schedule", "unknown schedule 'linear'"), ({"norm": "layer"}, "norm", "unknown normalisation"),
+    ({"num_workers": -1}, "num_workers", "must be >= 0"), ({"checkpoint_every": 0}, "checkpoint_every", "must be >= 1"),
+    ({"trainable_backbone_layers": 9}, "trainable_backbone_layers", "0..5 for retinanet_r50, not 9"),
+    ({"weights": "coco", "norm": "group"}, "norm", "'frozen' layout"),
+])
+def test_train_config_refusals_name_the_field(kw, field, problem):
+    with pytest.raises(InputError) as err:
+        TrainConfig(**kw).validate()
+    assert (err.value.source, err.value.element) == ("arguments", field) and problem in err.value.problem
+    TrainConfig(batch_size=None, lr=None, norm=None, num_workers=None).validate()  # None: the code picks

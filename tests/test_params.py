@@ -2,14 +2,18 @@
 the two must agree on every value (a second implementation of the same rules)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Annotated
+
 import pytest
+from annotated_types import Ge, Le
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from core.errors import InputError
 from core.lifting.consensus_params import ConsensusParams, consensus_params_from_dict
-from core.params import param_specs, params_from_assignments
+from core.params import Doc, OneOf, check_fields, param_specs, params_from_assignments
 from services.job_params import ConsensusOptions
 
 SPECS = {s.name: s for s in param_specs(ConsensusParams)}
@@ -61,3 +65,24 @@ def test_core_and_api_agree(name, value):
     except ValidationError:
         api_value = InputError
     assert api_value == core_value, (name, value)
+
+
+@dataclass
+class _Config:
+    kind: Annotated[str, OneOf(("a", "b"), "kind")] = "a"
+    size: Annotated[int | None, Ge(1), Le(8), Doc("may be None: chosen by the code")] = None
+    free: float = -5.0  # unannotated: not checked
+
+
+@pytest.mark.parametrize("kw,name,problem", [
+    ({"kind": "c"}, "kind", "unknown kind 'c'; choose one of a, b"), ({"size": 0}, "size", "must be >= 1 and <= 8, got 0"),
+    ({"size": 9}, "size", "must be >= 1 and <= 8, got 9")])
+def test_check_fields_names_the_field(kw, name, problem):
+    with pytest.raises(InputError) as err:
+        check_fields(_Config(**kw), "arguments")
+    assert (err.value.source, err.value.element, err.value.problem) == ("arguments", name, problem)
+
+
+def test_check_fields_lets_none_and_unannotated_fields_pass():
+    check_fields(_Config(size=None, free=-1e9), "arguments")
+    check_fields(_Config(kind="b", size=8), "arguments")

@@ -23,15 +23,16 @@ import os
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Callable
+from typing import Annotated, Callable
 
-import numpy as np
 import cv2
+import numpy as np
 import torch
+from annotated_types import Ge, Gt
 from tqdm import tqdm
 
 from core.errors import Cancelled, InputError  # noqa: F401 - Cancelled re-exported for callers
-
+from core.params import Doc, OneOf, check_fields
 from core.vocabulary import Vocabulary
 
 from .checkpoint import (
@@ -67,37 +68,43 @@ class TrainConfig:
     threads), min(4, CPUs - 1) on CUDA. amp None: on for CUDA.
     """
 
-    arch: str = "retinanet_r50"
-    epochs: int = 12
-    batch_size: int | None = 4
-    lr: float | None = None
-    optimizer: str = "sgd"  # "sgd" | "adamw"
+    arch: Annotated[str, OneOf(ARCHS, "architecture")] = "retinanet_r50"
+    epochs: Annotated[int, Ge(1)] = 12
+    batch_size: Annotated[int | None, Ge(1)] = 4
+    lr: Annotated[float | None, Gt(0), Doc("learning rate (None: see the class's docstring)")] = None
+    optimizer: Annotated[str, OneOf(("sgd", "adamw"), "optimizer")] = "sgd"
     momentum: float = 0.9
     weight_decay: float = 1e-4
-    schedule: str = "cosine"  # "cosine" | "step"
-    warmup_iters: int = 200  # capped at a third of all iterations for short runs
+    schedule: Annotated[str, OneOf(("cosine", "step"), "schedule")] = "cosine"
+    warmup_iters: Annotated[int, Ge(0), Doc("capped at a third of all iterations for short runs")] = 200
     warmup_factor: float = 0.001
-    step_milestones: tuple[float, ...] = (0.67, 0.89)  # fractions of all iterations, for "step"
+    step_milestones: Annotated[tuple[float, ...], Doc("fractions of all iterations, for 'step'")] = (0.67, 0.89)
     step_gamma: float = 0.1
-    min_lr_factor: float = 0.01  # cosine floor, as a fraction of lr
+    min_lr_factor: Annotated[float, Doc("cosine floor, as a fraction of lr")] = 0.01
     grad_clip: float = 10.0
-    min_size: int = 800
-    max_size: int = 1333
-    norm: str | None = None
+    min_size: Annotated[int, Ge(1), Doc("pixels")] = 800
+    max_size: Annotated[int, Ge(1), Doc("pixels")] = 1333
+    norm: Annotated[str | None, OneOf(NORMS, "normalisation")] = None
     weights: str = "auto"
-    trainable_backbone_layers: int | None = None  # torchvision's meaning; None: 3 pretrained, all from scratch
-    freeze_backbone: bool = False  # the whole trunk frozen for the entire run (FPN and heads train)
-    freeze_backbone_epochs: int = 0  # the whole trunk frozen for the first N epochs, then as above
+    trainable_backbone_layers: Annotated[int | None, Ge(0), Doc(
+        "torchvision's meaning, at most the arch's stage count; None: 3 pretrained, all from scratch")] = None
+    freeze_backbone: Annotated[bool, Doc(
+        "the whole trunk frozen for the entire run (FPN and heads train)")] = False
+    freeze_backbone_epochs: Annotated[int, Ge(0), Doc(
+        "the whole trunk frozen for the first N epochs, then as above")] = 0
     amp: bool | None = None
-    num_workers: int | None = None
+    num_workers: Annotated[int | None, Ge(0)] = None
     anchors: AnchorConfig | None = None
     model_extra: dict = field(default_factory=dict)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     seed: int = 0
     split: str = "train"
-    max_iterations: int | None = None  # cut the schedule short (benches with a time budget); None = all epochs
-    checkpoint_every: int = 1  # epochs between checkpoints (the last one is always written): > 1 for runs of
-    # one-batch epochs, where writing ~340 MB (fasterrcnn_r18 with AdamW state) each batch would dominate
+    max_iterations: Annotated[int | None, Doc(
+        "cut the schedule short (benches with a time budget); None = all epochs")] = None
+    # > 1 for runs of one-batch epochs, where writing ~340 MB (fasterrcnn_r18 with AdamW state) each batch
+    # would dominate
+    checkpoint_every: Annotated[int, Ge(1), Doc(
+        "epochs between checkpoints (the last one is always written)")] = 1
 
     @property
     def pretrained(self) -> bool:
@@ -132,14 +139,9 @@ class TrainConfig:
         return cls(**kw)
 
     def validate(self) -> None:
-        if self.arch not in ARCHS:
-            raise InputError("arguments", "arch", f"unknown architecture {self.arch!r}; choose one of {', '.join(ARCHS)}")
-        for name in ("epochs", "batch_size", "min_size", "max_size", "checkpoint_every"):
-            v = getattr(self, name)
-            if v is not None and int(v) < 1:
-                raise InputError("arguments", name, f"must be at least 1, not {v}")
-        if self.norm is not None and self.norm not in NORMS:
-            raise InputError("arguments", "norm", f"one of {', '.join(NORMS)}, not {self.norm!r}")
+        """The fields' own constraints (their annotations, core/params.py), then the rules between fields;
+        InputError("arguments", field, problem)."""
+        check_fields(self, "arguments")
         if self.weights in ("coco", "imagenet") and self.norm not in (None, "frozen"):
             raise InputError("arguments", "norm", f"{self.weights} weights need torchvision's 'frozen' layout, "
                              f"not {self.norm!r}")
@@ -147,19 +149,9 @@ class TrainConfig:
             raise InputError("arguments", "norm", "'frozen' normalisation cannot train from scratch: use "
                              "'group' or 'batch', or pretrained weights")
         n_layers = backbone_layer_count(self.arch)
-        if self.trainable_backbone_layers is not None and not 0 <= int(self.trainable_backbone_layers) <= n_layers:
+        if self.trainable_backbone_layers is not None and not int(self.trainable_backbone_layers) <= n_layers:
             raise InputError("arguments", "trainable_backbone_layers", f"0..{n_layers} for {self.arch}, not "
                              f"{self.trainable_backbone_layers}")
-        for name in ("freeze_backbone_epochs", "num_workers"):
-            v = getattr(self, name)
-            if v is not None and int(v) < 0:
-                raise InputError("arguments", name, f"must be at least 0, not {v}")
-        if self.optimizer not in ("sgd", "adamw"):
-            raise InputError("arguments", "optimizer", f"'sgd' or 'adamw', not {self.optimizer!r}")
-        if self.schedule not in ("cosine", "step"):
-            raise InputError("arguments", "schedule", f"'cosine' or 'step', not {self.schedule!r}")
-        if not self.resolved_lr() > 0:
-            raise InputError("arguments", "lr", "learning rate must be positive")
 
 
 @dataclass
