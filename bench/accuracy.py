@@ -8,8 +8,8 @@ Held-out seeds (mean +- sd over surveys never used for tuning):
 Method parameters are frozen in code (core.lifting defaults; nothing here overrides them). The tuning
 seed is TUNING_SEED (consensus parameters were chosen on `standard` seed 0, the detector profiles
 calibrated on `small` seed 0): --seeds N uses seeds 1..N, and refuses the tuning seed. Surveys missing
-under --root are generated with `reeflift synth`, detections with `reeflift synth detections` (seed =
-the survey's seed). A survey without a test split is refused (reeflift evaluate's rule).
+under --root are generated with `reeflift synth`; detections are simulated as `reeflift synth detections`
+does (seed = the survey's seed), with `--errors independent` from bench/detector_errors.py's profiles. A survey without a test split is refused (reeflift evaluate's rule).
 """
 from __future__ import annotations
 
@@ -23,6 +23,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from bench.detector_errors import ERRORS, profile  # noqa: E402 - needs ROOT on the path
+
 PROFILES = ("oracle", "thesis-retinanet", "thesis-faster-rcnn")
 TUNING_SEED = 0
 # the figures the held-out table reports per row (percent, except counts)
@@ -36,14 +38,14 @@ def _run(cmd: list[str]) -> None:
 
 
 def detection_sets(survey, survey_dir: Path, out: Path, seed: int, errors: str) -> dict:
-    from core.io.coco import read_coco_results
+    from core.io.coco import read_coco_results, write_coco_results
+    from core.synth.detections import simulate_detections
 
     sets = {}
     for prof in PROFILES:
         f = out / f"{prof}.json"
         if not f.exists():
-            _run([sys.executable, "-m", "reeflift", "synth", "detections", str(survey_dir), "--profile", prof,
-                  "--seed", str(seed), "--errors", errors, "--out", str(f)])
+            write_coco_results(f, simulate_detections(survey_dir, profile(prof, errors), seed))
         sets[prof] = read_coco_results(f, survey.annotations)
     return sets
 
@@ -107,7 +109,8 @@ def main(argv=None) -> int:
     ap.add_argument("--root", default=str(ROOT / "var"), help="where surveys PRESET{seed} live or are generated")
     ap.add_argument("--out", default=None)
     ap.add_argument("--seed", type=int, default=0, help="detection seed of --survey")
-    ap.add_argument("--errors", default="realistic", choices=("realistic", "independent"))
+    ap.add_argument("--errors", default="realistic", choices=ERRORS,
+                    help="detector errors: core's realistic ones, or per-image ones only (bench/detector_errors.py)")
     ap.add_argument("--taus", default="0.4,0.6,0.8")
     ap.add_argument("--methods", default="base,refine1,refine2,consensus")
     ap.add_argument("--no-plots", action="store_true")

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from core.synth.detections import THESIS_AP2D, ap_table, fixture_holder
+from bench.detector_errors import ERRORS, INDEPENDENT_PROFILES, calibration_base, profile
+from core.synth.detections import PROFILES, REALISTIC, THESIS_AP2D, Profile, ap_table, fixture_holder
 
 FIXTURE = Path(__file__).parent / "data" / "detector_calibration_small0_test.json.gz"
 
@@ -39,7 +40,23 @@ def test_thesis_profiles_match_table_3_3(holder, profile):
 
 def test_independent_errors_score_higher_than_realistic(holder):
     # the same difficulty with realistic errors on top can only lose AP on average
-    from core.synth.detections import PROFILES, Profile
-
     real = PROFILES["thesis-retinanet"]
     assert ap_table(holder, Profile(difficulty=real.difficulty), 0)["map"] > ap_table(holder, real, 0)["map"]
+
+
+def test_the_bench_keeps_the_independent_thesis_profiles(holder):
+    """bench/detector_errors.py: core's profiles for "realistic", its own per-image-only thesis profiles
+    for "independent" (they need no look-alike patches), the same oracle and noisy in both."""
+    for name in PROFILES:
+        assert profile(name, "realistic") is PROFILES[name]
+    assert profile("oracle", "independent") is None and profile("noisy", "independent") is PROFILES["noisy"]
+    for name, ind in INDEPENDENT_PROFILES.items():
+        assert profile(name, "independent") is ind
+        assert (ind.persistent_share, ind.loose, ind.colony_confusion) == (0.0, 0.0, 0.0)
+        assert ind.difficulty != PROFILES[name].difficulty  # a calibration of its own
+    assert calibration_base("realistic") == Profile(**REALISTIC) and calibration_base("independent") == Profile()
+    assert ERRORS == ("realistic", "independent")
+    with pytest.raises(ValueError, match="errors must be one of"):
+        profile("thesis-retinanet", "optimistic")
+    no_patches = fixture_holder({**json.loads(gzip.decompress(FIXTURE.read_bytes())), "distractors": None})
+    assert ap_table(no_patches, profile("thesis-retinanet", "independent"), 0)["map"] > 0

@@ -352,15 +352,6 @@ def test_class_confusion_persists_per_colony(survey):
         assert len(by_colony[c]) == 1 and cls[c] not in by_colony[c]
 
 
-def test_independent_errors_are_the_old_model(survey):
-    from core.synth.detections import INDEPENDENT_PROFILES, PROFILES
-
-    a = simulate_detections(survey, "thesis-retinanet", 3, errors="independent")
-    b = simulate_detections(survey, INDEPENDENT_PROFILES["thesis-retinanet"], 3)
-    np.testing.assert_array_equal(a.boxes, b.boxes)
-    assert PROFILES["thesis-retinanet"].persistent_share > 0 and INDEPENDENT_PROFILES["thesis-retinanet"].loose == 0
-
-
 def test_no_images_writes_the_same_annotations(tiny, tmp_path):
     from dataclasses import replace
 

@@ -2,13 +2,13 @@
 
 Profiles:
 - `oracle`: the annotation boxes, score 1 (2D mAP 100).
-- `noisy`: a generic imperfect detector (independent errors).
-- `thesis-retinanet`, `thesis-faster-rcnn`: per-class difficulty calibrated so that the 2D AP per class
-  (IoU 0.5, 11-point, `core.evaluation.ap.evaluate_2d`) on the `standard` preset's test images comes
-  within a few points of the thesis's Table 3.3 AP_2D rows. `errors="realistic"` (the default) or
-  `"independent"` (the error model before realistic errors, with its own calibration).
+- `noisy`: a generic imperfect detector (per-image errors only, none of the realistic ones below).
+- `thesis-retinanet`, `thesis-faster-rcnn`: realistic errors, per-class difficulty calibrated so that the 2D
+  AP per class (IoU 0.5, 11-point, `core.evaluation.ap.evaluate_2d`) on the tuning survey's test images comes
+  within a few points of the thesis's Table 3.3 AP_2D rows. (The thesis profiles with per-image errors only,
+  kept for comparison, are bench/detector_errors.py's.)
 
-Independent error model, per image: same-class neighbours whose boxes touch are boxed as one (union box);
+Per-image errors: same-class neighbours whose boxes touch are boxed as one (union box);
 a colony whose box spans much of the image is split into 2-3 boxes; each remaining colony is missed with
 the class's miss rate, otherwise boxed with edge jitter and, sometimes, a similar class; false positives
 on the substrate at the class's rate with class-typical box sizes. True positives score higher on average
@@ -20,7 +20,7 @@ Realistic errors add what a real detector does across the views of one survey:
   (`truth/distractors.json`: a sponge, a shadow, a rubble pile), each taken for one class and fired on
   in many of the views that show it, with a confident score of its own;
 - loose boxes: each side pushed out into the background by |N(0, loose)| of the box size;
-- large colonies fragmented into 2-3 boxes (as in the independent model);
+- large colonies fragmented into 2-3 boxes (as with per-image errors);
 - colonies cut by the image border are missed more often and boxed short of the border;
 - a share of colonies (`colony_confusion`) is taken for one similar class in most of their views.
 """
@@ -52,7 +52,7 @@ class Profile:
     split_size: float = 0.55
     tp_beta: tuple[float, float] = (5.0, 2.0)
     fp_beta: tuple[float, float] = (2.0, 3.5)
-    # -- realistic errors (all off: the independent model) ---------------------------------------------
+    # -- realistic errors (all off: per-image errors only) ----------------------------------------------
     persistent_share: float = 0.0  # share of false positives on look-alike patches, persistent across views
     patch_fire: float = 0.9        # most views of a patch in which its false positive fires
     patch_beta: tuple[float, float] = (4.0, 3.0)  # a patch's score (confident), times U(0.85, 1) per view
@@ -69,48 +69,31 @@ class Profile:
         return np.minimum(0.02 + 0.55 * d, 0.95), np.minimum(0.01 + 0.9 * d ** 1.5, _FP_POOL), 0.025 + 0.11 * d
 
 
-# Calibrated per-class difficulty (Vocabulary.default() order). Found by `calibrate()` (run as
-# `python -m core.synth.detections DIR`): bisection of each class's difficulty on [0, 2], 14 steps,
-# common random numbers, 3 rounds, until its AP_2D on the test images of
-# `reeflift synth --preset standard --seed 0` (detections seed 0) matched the thesis's Table 3.3 row.
-THESIS_RETINANET = (0.081, 0.442, 0.254, 0.291, 0.443, 0.669, 0.323)
-THESIS_FASTER_RCNN = (0.117, 1.815, 0.0, 0.501, 0.466, 0.745, 0.318)
 THESIS_AP2D = {name: ap2d_per_class(name) for name in ("thesis-retinanet", "thesis-faster-rcnn")}
 
-# What a real detector does beyond independent errors; magnitudes are model choices (no published rates
+# What a real detector does beyond per-image errors; magnitudes are model choices (no published rates
 # of box fragmentation, look-alike or per-colony confusion were found: docs/synth.md).
-# Fragmenting large colonies (split_prob, split_size) is shared with the independent model: more of it caps
-# A. palmata's AP below the thesis's 87 at any difficulty.
+# Fragmenting large colonies (split_prob, split_size) is a per-image error: more of it caps A. palmata's AP
+# below the thesis's 87 at any difficulty.
 REALISTIC = dict(persistent_share=0.5, loose=0.08, border_miss=1.5, border_cut=0.5, colony_confusion=0.08)
-# Calibrated per-class difficulty of the realistic thesis profiles: `bench/calibrate_detectors.py` on the
+# Calibrated per-class difficulty (Vocabulary.default() order) of the thesis profiles: `bench/calibrate_detectors.py` on the
 # test split of `reeflift synth --preset small --seed 0` (the tuning seed; detections seed 0), then a
 # search of single classes for the smallest largest miss (tests/test_detector_calibration.py).
 THESIS_RETINANET_REALISTIC = (0.0, 0.23, 0.38, 0.2, 0.21, 0.3, 0.02)
 THESIS_FASTER_RCNN_REALISTIC = (0.09, 0.76, 0.2, 0.44, 0.34, 0.46, 0.06)
 
-ERRORS = ("realistic", "independent")
 PROFILES: dict[str, Profile | None] = {
     "oracle": None,
     "noisy": Profile(),
     "thesis-retinanet": Profile(difficulty=THESIS_RETINANET_REALISTIC, **REALISTIC),
     "thesis-faster-rcnn": Profile(difficulty=THESIS_FASTER_RCNN_REALISTIC, **REALISTIC),
 }
-INDEPENDENT_PROFILES: dict[str, Profile | None] = {
-    "thesis-retinanet": Profile(difficulty=THESIS_RETINANET),
-    "thesis-faster-rcnn": Profile(difficulty=THESIS_FASTER_RCNN),
-}
-
-
-def _profile(profile: str | Profile | None, errors: str = "realistic") -> Profile | None:
-    """A profile by name; errors "independent" picks the thesis profiles' independent-error variants."""
-    if errors not in ERRORS:
-        raise ValueError(f"errors must be one of {', '.join(ERRORS)}, not {errors!r}")
+def _profile(profile: str | Profile | None) -> Profile | None:
+    """A profile by name (PROFILES), or the Profile (None: the oracle) given."""
     if isinstance(profile, Profile) or profile is None:
         return profile
     if profile not in PROFILES:
         raise KeyError(f"unknown detector profile {profile!r} (choose from {', '.join(PROFILES)})")
-    if errors == "independent":
-        return INDEPENDENT_PROFILES.get(profile, PROFILES[profile])
     return PROFILES[profile]
 
 
@@ -185,17 +168,17 @@ def _patch_plan(prof: Profile, distractors: dict, fp_rate: np.ndarray, n_images:
 
 
 def simulate_detections(survey_or_dir, profile: str | Profile | None, seed: int = 0, split: str | None = None,
-                        image_ids=None, errors: str = "realistic") -> Detections2D:
+                        image_ids=None) -> Detections2D:
     """COCO-style detections for the survey's images (all, a split's, or `image_ids`).
 
     survey_or_dir: a survey folder or an object with `.annotations` (CocoDataset with colony_id), `.split`
-    and `.root` (for truth/distractors.json). errors: "realistic" or "independent" (thesis profiles).
+    and `.root` (for truth/distractors.json).
     Returns Detections2D (image_ids (N,), class_ids (N,), boxes (N, 4) xyxy px, scores (N,)).
     """
     from core.errors import InputError
 
     ann, sp, distractors = _load(survey_or_dir)
-    prof = _profile(profile, errors)
+    prof = _profile(profile)
     ids = image_ids_of(ann, sp, split) if image_ids is None else sorted(int(i) for i in image_ids)
     gt = ann.boxes_for(ids)
     if prof is None:
@@ -219,7 +202,7 @@ def simulate_detections(survey_or_dir, profile: str | Profile | None, seed: int 
             root = getattr(survey_or_dir, "root", survey_or_dir)
             raise InputError(Path(str(root)) / "truth" / "distractors.json", "distractors",
                              "realistic detector errors need the look-alike patches of a synthetic survey "
-                             "(regenerate it with `reeflift synth`, or use errors 'independent')")
+                             "(regenerate it with `reeflift synth`, or use the profile 'noisy')")
         plan, fp_rate = _patch_plan(prof, distractors, fp_rate, int(distractors.get("n_images", len(images))), seed)
         for b in distractors.get("boxes", []):
             patch_boxes.setdefault(int(b["image_id"]), []).append(b)
@@ -236,7 +219,7 @@ def simulate_detections(survey_or_dir, profile: str | Profile | None, seed: int 
         s_tp = rng.beta(*prof.tp_beta, (n, 3))
         u_fp = rng.uniform(0, 1, (N_CLASSES, _FP_POOL, 6))
         s_fp = rng.beta(*prof.fp_beta, (N_CLASSES, _FP_POOL))
-        # realistic errors draw after the independent model's draws, which stay as they were
+        # realistic errors draw after the per-image errors' draws, which stay as they were
         u2 = rng.uniform(0, 1, (n, 4))
         z2 = np.abs(rng.standard_normal((n, 4)))
         pboxes = patch_boxes.get(int(image_id), [])
@@ -343,14 +326,13 @@ def _colony_confusion(prof: Profile, seed: int, colony_id: int, class_id: int) -
     return int(sim[int(u[1] * len(sim)) % len(sim)])
 
 
-def ap_table(survey_or_dir, profile: str | Profile | None, seed: int = 0, split: str | None = "test",
-             errors: str = "realistic") -> dict:
+def ap_table(survey_or_dir, profile: str | Profile | None, seed: int = 0, split: str | None = "test") -> dict:
     """2D AP per class (IoU 0.5, 11-point) of a simulated profile on a split: {'map', 'ap': {class: AP}}."""
     from core.evaluation.ap import evaluate_2d
 
     ann, sp, dis = _load(survey_or_dir)
     ids = image_ids_of(ann, sp, split)
-    dets = simulate_detections(_Holder(ann, sp, dis), profile, seed, image_ids=ids, errors=errors)
+    dets = simulate_detections(_Holder(ann, sp, dis), profile, seed, image_ids=ids)
     res = evaluate_2d(dets, ann.boxes_for(ids), range(1, N_CLASSES + 1), 0.5, "11point")
     return {"map": res["map"], "ap": res["ap"]}
 
@@ -420,14 +402,3 @@ def calibrate(survey_or_dir, target_ap, seed: int = 0, split: str = "test", roun
             d[c] = round(float(fine[int(np.argmin([err(c, v) for v in fine]))]), 4)
     return tuple(float(v) for v in d)
 
-
-if __name__ == "__main__":  # python -m core.synth.detections DIR [independent]: calibrate the thesis profiles
-    import sys
-
-    root = sys.argv[1]
-    mode = sys.argv[2] if len(sys.argv) > 2 else "realistic"
-    base = Profile(**REALISTIC) if mode == "realistic" else Profile()
-    for name, target in THESIS_AP2D.items():
-        d = calibrate(root, target, base=base)
-        tab = ap_table(root, replace(base, difficulty=d))
-        print(name, d, {k: round(v, 2) for k, v in tab["ap"].items()}, round(tab["map"], 2), flush=True)

@@ -63,9 +63,6 @@ def register(subparsers) -> None:
     det.add_argument("--seed", type=int, default=0)
     det.add_argument("--out", required=True, help="COCO results file to write")
     det.add_argument("--split", default="all", choices=("all", "train", "test"), help="images to detect on")
-    det.add_argument("--errors", default="realistic", choices=("realistic", "independent"),
-                     help="thesis profiles: realistic errors (persistent look-alike false positives, loose, split "
-                          "and border-cut boxes, per-colony confusion; default) or independent per-image errors")
     det.set_defaults(func=_detections)
     evo = sub.add_parser("evolve", help="a later survey of the same plots: growth, mortality, fission, fusion, "
                                         "recruits, misregistered (truth/transitions.json)")
@@ -143,8 +140,7 @@ def _detections(args) -> int:
     from core.io.coco import write_coco_results
     from core.synth.detections import simulate_detections
 
-    dets = simulate_detections(args.survey, args.profile, args.seed, split=None if args.split == "all" else args.split,
-                               errors=args.errors)
+    dets = simulate_detections(args.survey, args.profile, args.seed, split=None if args.split == "all" else args.split)
     write_coco_results(args.out, dets)
-    print(json.dumps({"profile": args.profile, "errors": args.errors, "detections": len(dets), "out": args.out}))
+    print(json.dumps({"profile": args.profile, "detections": len(dets), "out": args.out}))
     return 0
