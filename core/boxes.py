@@ -90,16 +90,3 @@ def iou_3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     inter = intersection_3d(a, b)
     union = box3d_volume(a)[:, None] + box3d_volume(b)[None, :] - inter
     return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
-
-
-def box3d_corners(b: np.ndarray) -> np.ndarray:
-    """(6,) axis-aligned box -> (8, 3) corners."""
-    b = np.asarray(b, dtype=np.float64).reshape(6)
-    xs, ys, zs = (b[0], b[3]), (b[1], b[4]), (b[2], b[5])
-    return np.array([[x, y, z] for x in xs for y in ys for z in zs])
-
-
-def points_aabb(points: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (6,) [min, max]."""
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    return np.concatenate([p.min(axis=0), p.max(axis=0)])

@@ -235,16 +235,6 @@ def set_inference_params(model: nn.Module, score_thresh: float, nms_iou: float, 
         raise TypeError(f"not a torchvision detector: {type(model).__name__}")
 
 
-def count_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())
-
-
 def no_frozen_norm(model: nn.Module) -> bool:
     """True when no FrozenBatchNorm2d is left (everything can train from scratch)."""
     return not any(isinstance(m, FrozenBatchNorm2d) for m in model.modules())
-
-
-def forward_images(model: nn.Module, images: list[torch.Tensor]) -> list[dict[str, torch.Tensor]]:
-    """The raw torchvision call (eval mode, no grad): what the bench compares reeflift's predict against."""
-    with torch.inference_mode():
-        return model(images)

@@ -36,11 +36,6 @@ def class_to_angle(cls, residual, n_heading: int, wrap: bool = True):
     return wrap_angle(angle) if wrap else angle
 
 
-def heading_bin_centers(n_heading: int) -> np.ndarray:
-    """(NH,) float64 bin centre angles."""
-    return np.arange(n_heading, dtype=np.float64) * (TWO_PI / n_heading)
-
-
 def size_to_class(size: np.ndarray, cls: np.ndarray, mean_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """size : (..., 3), cls : (...) cluster index, mean_sizes : (NS, 3) -> (cls (...) int64, residual (..., 3))."""
     size = np.asarray(size, dtype=np.float64)

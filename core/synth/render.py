@@ -274,31 +274,3 @@ def instance_boxes(colony_map: np.ndarray, min_pixels: int = 30, min_side: int =
             continue
         out.append((k - 1, (int(x0), int(y0), int(x1), int(y1)), int(counts[k])))
     return out
-
-
-def top_view(mesh: Mesh, labels: np.ndarray, bounds: tuple[float, float, float, float], res: float = 0.015,
-             vocabulary=None, caster: RayCaster | None = None) -> np.ndarray:
-    """Orthographic top view of a labelled mesh over bounds (xmin, ymin, xmax, ymax), `res` m/pixel:
-    (H, W, 3) uint8, each facet in its label's vocabulary colour (substrate grey), shaded by its normal.
-    Image up is +y."""
-    from core.vocabulary import Vocabulary
-
-    vocab = vocabulary or Vocabulary.default()
-    caster = caster or RayCaster(mesh)
-    xmin, ymin, xmax, ymax = bounds
-    xs = np.arange(xmin, xmax, res) + res / 2
-    ys = np.arange(ymax, ymin, -res) - res / 2
-    gx, gy = np.meshgrid(xs, ys)
-    top = mesh.bounds[1, 2] + 1.0
-    o = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, top)], axis=1)
-    d = np.broadcast_to(np.array([0.0, 0.0, -1.0]), o.shape)
-    f = caster.cast(o, d).face_ids
-    lut = np.array([vocab.colour(0)] + [vocab.colour(i) for i in vocab.ids], np.float32)
-    cls_index = {0: 0, **{cid: k + 1 for k, cid in enumerate(vocab.ids)}}
-    lab_idx = np.vectorize(cls_index.get)(labels) if len(labels) else labels
-    col = np.zeros((len(f), 3), np.float32)
-    hit = f >= 0
-    n = mesh.face_normals[f[hit]]
-    shade = 0.45 + 0.55 * np.abs(n @ _SUN)
-    col[hit] = lut[lab_idx[f[hit]]] * shade[:, None]
-    return np.clip(col, 0, 255).astype(np.uint8).reshape(gx.shape + (3,))

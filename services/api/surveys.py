@@ -5,7 +5,7 @@ import datetime as dt
 
 from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import FileResponse
-from sqlalchemy import delete, func, select
+from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
 from core.units import units_name, unknown_scale_warning
@@ -143,7 +143,3 @@ def file_content(survey_id: SurveyId, file_id: SurveyId, session: SessionDep, st
         raise HTTPException(404, detail=f"file {file_id} not found")
     return FileResponse(store.local_path(f.sha256), filename=f.original_name.replace("/", "_"),
                         media_type="application/octet-stream")
-
-
-def count_files(session: Session, survey_id: int, kind: str) -> int:
-    return int(session.scalar(select(func.count()).where(SurveyFile.survey_id == survey_id, SurveyFile.kind == kind)))
