@@ -2,12 +2,20 @@
 no import cycles between the project's modules, imports inside functions included (grimp reads them all)."""
 from __future__ import annotations
 
+import importlib.util
+import subprocess
+import sys
 from pathlib import Path
 
 import grimp
 from importlinter.cli import lint_imports
 
 ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("interfaces_script", ROOT / "scripts" / "interfaces.py")
+interfaces = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = interfaces  # dataclasses look their module up there
+_spec.loader.exec_module(interfaces)
+
 
 def strongly_connected(graph: grimp.ImportGraph) -> list[frozenset[str]]:
     """The graph's strongly connected components of more than one module (Tarjan's algorithm, iterative)."""
@@ -74,3 +82,38 @@ def test_no_import_cycles(monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT))
     cycles = strongly_connected(grimp.build_graph("core", "services", "reeflift", cache_dir=None))
     assert cycles == [], f"import cycles: {[sorted(c) for c in cycles]}"
+
+
+def test_docs_interfaces_draws_the_current_modules():
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "interfaces.py"), "--check"], capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_interfaces_script_finds_packages_and_imports(tmp_path):
+    """New packages and modules appear by themselves; relative and function-level imports are arrows;
+    imports inside one package and of other libraries are not; a folder without __init__.py is no package."""
+    files = {
+        "core/__init__.py": '"""The core. More text."""',
+        "core/a.py": '"""Module a: e.g. this, i.e. that. Second sentence."""\nimport numpy\nfrom core import b\n',
+        "core/b.py": "",
+        "core/io/__init__.py": "",
+        "core/io/x.py": "from ..a import f\nfrom . import y\n",
+        "core/io/y.py": "def g():\n    import core.io.x\n",
+        "services/__init__.py": "",
+        "services/api/__init__.py": "",
+        "services/api/r.py": "def h():\n    from core.io.x import k\n",
+        "services/web/node_modules/pkg/index.py": "import services.api.r\n",
+    }
+    for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    modules = interfaces.find_modules(tmp_path)
+    assert sorted(modules) == ["core", "core.a", "core.b", "core.io", "core.io.x", "core.io.y", "services",
+                               "services.api", "services.api.r"]
+    assert interfaces.package_edges(modules) == {("core.io", "core"), ("services.api", "core.io")}
+    assert interfaces.summary(tmp_path / "core/a.py") == "Module a: e.g. this, i.e. that."
+    block = interfaces.render(modules, tmp_path)
+    assert "services_api --> core_io" in block and '| `core/b.py` | (no docstring) |' in block
+    doc = f"intro\n{interfaces.BEGIN}\nold\n{interfaces.END}\nafter\n"
+    assert interfaces.updated(doc, block) == f"intro\n{block}\nafter\n"
