@@ -19,6 +19,7 @@ size that fits the GPU's free memory (`probe_batch_size`).
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -314,8 +315,6 @@ def probe_batch_size(model: torch.nn.Module, dataset: DetectionDataset, optimize
 
 
 def _auto_workers(device: torch.device) -> int:
-    import multiprocessing
-
     # a daemonic process (a Celery prefork child) may not start processes of its own: load in-process there
     if device.type != "cuda" or multiprocessing.current_process().daemon:
         return 0

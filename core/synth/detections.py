@@ -33,7 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from core.boxes import Detections2D
+from core.errors import InputError
+from core.evaluation.ap import evaluate_2d
 from core.evaluation.thesis import ap2d_per_class
+from core.io.coco import CocoDataset, read_coco
 from core.synth.labels import SIMILAR
 
 N_CLASSES = 7
@@ -103,8 +106,6 @@ def _load(survey_or_dir):
     if isinstance(survey_or_dir, _Holder):
         return survey_or_dir.annotations, survey_or_dir.split, survey_or_dir.distractors
     if isinstance(survey_or_dir, (str, Path)):
-        from core.io.coco import read_coco
-
         root = Path(survey_or_dir)
         ann = read_coco(root / "annotations.json")
         split = json.loads((root / "split.json").read_text()) if (root / "split.json").exists() else {}
@@ -118,8 +119,6 @@ def load_distractors(root) -> dict | None:
     path = Path(root) / "truth" / "distractors.json"
     if not path.exists():
         return None
-    from core.errors import InputError
-
     try:
         return json.loads(path.read_text())
     except ValueError as exc:
@@ -175,8 +174,6 @@ def simulate_detections(survey_or_dir, profile: str | Profile | None, seed: int 
     and `.root` (for truth/distractors.json).
     Returns Detections2D (image_ids (N,), class_ids (N,), boxes (N, 4) xyxy px, scores (N,)).
     """
-    from core.errors import InputError
-
     ann, sp, distractors = _load(survey_or_dir)
     prof = _profile(profile)
     ids = image_ids_of(ann, sp, split) if image_ids is None else sorted(int(i) for i in image_ids)
@@ -328,8 +325,6 @@ def _colony_confusion(prof: Profile, seed: int, colony_id: int, class_id: int) -
 
 def ap_table(survey_or_dir, profile: str | Profile | None, seed: int = 0, split: str | None = "test") -> dict:
     """2D AP per class (IoU 0.5, 11-point) of a simulated profile on a split: {'map', 'ap': {class: AP}}."""
-    from core.evaluation.ap import evaluate_2d
-
     ann, sp, dis = _load(survey_or_dir)
     ids = image_ids_of(ann, sp, split)
     dets = simulate_detections(_Holder(ann, sp, dis), profile, seed, image_ids=ids)
@@ -371,8 +366,6 @@ def calibration_fixture(survey_dir, split: str = "test") -> dict:
 
 def fixture_holder(fixture: dict) -> "_Holder":
     """A survey stand-in for simulate_detections / ap_table from a `calibration_fixture` dict."""
-    from core.io.coco import CocoDataset
-
     ann = CocoDataset(images=fixture["images"], categories=fixture["categories"], annotations=fixture["annotations"])
     return _Holder(ann, fixture["split"], fixture["distractors"])
 
