@@ -1,18 +1,17 @@
-"""Typed job parameters: one pydantic model per job kind, a discriminated union on `kind`.
+"""Typed job parameters: one pydantic model per job kind (services/jobkinds.py declares which).
 
-The API validates a submission with `JobCreate` (unknown keys, wrong types and values out of range are
-422 naming the field) and stores `params` as the model's JSON; the worker parses the stored params
-again with `parse_params(kind, params)` and hands the handler the typed model, so the two agree on
-every name and default. Heavy core modules (torch) are imported only to check training options, when
+The API validates a submission with `services.jobkinds.JobCreate` (unknown keys, wrong types and values out of
+range are 422 naming the field) and stores `params` as the model's JSON; the worker parses the stored params
+again with `services.jobkinds.parse_params(kind, params)` and hands the handler the typed model, so the two
+agree on every name and default. Heavy core modules (torch) are imported only to check training options, when
 those are given; the consensus parameters are a model built from core's own declaration (core/params.py).
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import (AfterValidator, BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag, TypeAdapter,
-                      create_model, field_validator)
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, create_model, field_validator
 
 from core.errors import InputError
 
@@ -145,6 +144,11 @@ class LiftParams(_Params):
             raise ValueError("Frustum PointNet is its own job kind: submit kind `fpointnet`")
         return v
 
+    @property
+    def runs_detector(self) -> bool:
+        """The job detects first (a detector named, no set to lift): it writes a new set and wants the GPU."""
+        return self.detector is not None and self.detections is None
+
 
 class PipelineParams(LiftParams):
     """Colonies from every image (the inventory); the thesis protocol scored on the test images."""
@@ -159,6 +163,8 @@ class EvaluateParams(LiftParams):
 
 
 class DetectParams(_Params):
+    runs_detector: ClassVar[bool] = True
+
     detector: FileId | None = Field(None, description="detector_checkpoint file id (default: the latest)")
     name: SetName | None = Field(None, description="name of the new detection set (default job<ID>-detector)")
     split: Split = "all"
@@ -248,95 +254,6 @@ class ProbeParams(_Params):
     fail: str | None = None
 
 
-class _Job(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-
-class PipelineJob(_Job):
-    kind: Literal["pipeline"]
-    params: PipelineParams = Field(default_factory=PipelineParams)
-    carry_edits: bool | None = Field(None, description="when the survey's current result has reviewers' edits: "
-                                     "true re-applies them to this job's result, false leaves them with the old "
-                                     "result; null (default) refuses the job with 409")
-
-
-class EvaluateJob(_Job):
-    kind: Literal["evaluate"]
-    params: EvaluateParams = Field(default_factory=EvaluateParams)
-
-
-class DetectJob(_Job):
-    kind: Literal["detect"]
-    params: DetectParams = Field(default_factory=DetectParams)
-
-
-class TrainDetectorJob(_Job):
-    kind: Literal["train_detector"]
-    params: TrainDetectorParams = Field(default_factory=TrainDetectorParams)
-
-
-class TrainFpointnetJob(_Job):
-    kind: Literal["train_fpointnet"]
-    params: TrainFpointnetParams = Field(default_factory=TrainFpointnetParams)
-
-
-class FpointnetJob(_Job):
-    kind: Literal["fpointnet"]
-    params: FpointnetParams = Field(default_factory=FpointnetParams)
-    carry_edits: bool | None = Field(None, description="when the survey's current result has reviewers' edits: "
-                                     "true re-applies them to this job's result, false leaves them with the old "
-                                     "result; null (default) refuses the job with 409")
-
-
-class CompareJob(_Job):
-    kind: Literal["compare"]
-    params: CompareParams
-
-
-class ProbeJob(_Job):
-    kind: Literal["probe"]
-    params: ProbeParams = Field(default_factory=ProbeParams)
-
-
-_KINDS = {"pipeline": PipelineJob, "evaluate": EvaluateJob, "detect": DetectJob, "train_detector": TrainDetectorJob,
-          "train_fpointnet": TrainFpointnetJob, "fpointnet": FpointnetJob, "compare": CompareJob}
-
-
-class _UnknownKind(_Job):
-    """Matched when `kind` is missing or unknown, so that the error names the `kind` field."""
-
-    kind: Literal["pipeline", "evaluate", "detect", "train_detector", "train_fpointnet", "fpointnet", "compare"]
-    params: dict[str, Any] = Field(default_factory=dict)
-
-
-def _kind_tag(v: Any) -> str:
-    kind = v.get("kind") if isinstance(v, dict) else getattr(v, "kind", None)
-    return kind if isinstance(kind, str) and kind in _KINDS else "unknown"
-
-
-_PUBLIC = Union[tuple(Annotated[m, Tag(k)] for k, m in _KINDS.items())]
-JobCreate = Annotated[Union[_PUBLIC, Annotated[_UnknownKind, Tag("unknown")]], Discriminator(_kind_tag),
-                      Field(json_schema_extra={"examples": [
-                          {"kind": "pipeline", "params": {"method": "consensus", "tau_merge": 0.5, "detections": "yolo"}}]})]
-"""The body of POST /surveys/{id}/jobs."""
-
-AnyJobParams = Union[PipelineParams, EvaluateParams, DetectParams, TrainDetectorParams, TrainFpointnetParams,
-                     FpointnetParams, CompareParams, ProbeParams]
-_STORED = TypeAdapter(Annotated[Union[PipelineJob, EvaluateJob, DetectJob, TrainDetectorJob, TrainFpointnetJob,
-                                       FpointnetJob, CompareJob, ProbeJob], Field(discriminator="kind")])
-
-
-def parse_params(kind: str, params: dict | None) -> AnyJobParams:
-    """The typed params of a stored job (pydantic.ValidationError when they do not fit the kind)."""
-    return _STORED.validate_python({"kind": kind, "params": dict(params or {})}).params
-
-
 def stored(params: BaseModel) -> dict:
     """What the job row keeps: the JSON of the model, without unset optional values."""
     return params.model_dump(mode="json", exclude_none=True)
-
-
-def params_model(kind: str) -> type[BaseModel] | None:
-    """The typed params model of a public job kind (None for an unknown kind)."""
-    job = _KINDS.get(kind)
-    return None if job is None else job.model_fields["params"].annotation

@@ -357,6 +357,20 @@ def _report(c, a):
         _print(rep)
 
 
+class _JobKinds:
+    """The job kinds the API accepts (services/jobkinds.py) as argparse choices, looked up when argparse first
+    asks (`--kind` given, help, an error): the registry imports pydantic and every params model, about 0.6 s
+    that `reeflift --help` and the other commands should not pay."""
+
+    def __iter__(self):
+        from services.jobkinds import PUBLIC_KINDS
+
+        return iter(PUBLIC_KINDS)
+
+    def __contains__(self, kind) -> bool:
+        return kind in tuple(self)
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("client", help="talk to a reeflift API over HTTP (sites, uploads, jobs, colonies)")
     p.add_argument("--url", default=None, help="API base URL (default REEFLIFT_URL or http://127.0.0.1:8000)")
@@ -421,9 +435,7 @@ def register(subparsers) -> None:
     jobs = sub.add_parser("jobs", help="jobs").add_subparsers(metavar="ACTION")
     q = cmd(jobs, "submit", _jobs_submit, "submit a job")
     q.add_argument("survey_id", type=int)
-    q.add_argument("--kind", required=True,
-                   choices=["pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate",
-                            "compare"])
+    q.add_argument("--kind", required=True, choices=_JobKinds(), metavar="KIND", help="one of %(choices)s")
     q.add_argument("--params", default=None, help='JSON, e.g. \'{"detections": "yolo", "method": "consensus"}\'')
     q.add_argument("--wait", action="store_true", help="show progress until the job finishes")
     q = cmd(jobs, "wait", _jobs_wait, "progress bar until the job finishes (exit 0 if it succeeded)")

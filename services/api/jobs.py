@@ -11,7 +11,8 @@ from services.api.changes import check_compare
 from services.api.deps import INT32_MAX, DbDep, JobId, ReadKey, SessionDep, SurveyId, WriteKey, load_job, load_survey
 from services.api.requirements import missing_for, survey_contents
 from services.api.schemas import JobKind, JobList, JobOut, JobState
-from services.job_params import JobCreate, stored
+from services.job_params import stored
+from services.jobkinds import JobCreate
 from services.store.current import RESULT_KINDS, current_jobs
 from services.store.edits import edits_on
 from services.store.models import Job, Site, Survey, SurveyFile, utcnow
@@ -51,7 +52,7 @@ def _resolve_inputs(kind: str, params, contents, survey_id: int):
         if not contents.detection_sets:
             raise _gap("params.detections", f"survey {survey_id} has no detection set for Frustum PointNet's proposals")
         params = params.model_copy(update={"detections": contents.detection_sets[-1]})
-    detects = kind == "detect" or (kind in _LIFTS and params.detector is not None and params.detections is None)
+    detects = getattr(params, "runs_detector", False)
     if detects and not contents.has("detector_checkpoint"):
         raise _gap("params.detector", f"survey {survey_id} has no detector checkpoint")
     if detects and params.name is not None and params.name in contents.detection_sets:

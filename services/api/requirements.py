@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from services.store.models import JOB_KINDS, Detection, SurveyFile
+from services.jobkinds import PUBLIC_KINDS, job_kind
+from services.store.models import Detection, SurveyFile
 
 
 @dataclass
@@ -67,81 +69,83 @@ def survey_contents(session: Session, survey_id: int) -> SurveyContents:
 
 
 LABELLED_METHODS = ("refine1", "refine2")  # the methods that read facet labels (base/consensus: mesh geometry)
+_FILE_LABELS = {"truth_face_colony": "truth face_colony", "truth_colonies": "truth colonies"}
 
 
-def missing_for(kind: str, c: SurveyContents, detections: str | None = None, method: str | None = None) -> list[str]:
-    """The survey's gaps for a job of `kind` ([] when it can run). `method`: the pipeline job's lifting
-    method (None: the default, consensus); refine1/refine2 need facet labels, base and consensus do not."""
-    gaps: list[str] = []
+@dataclass
+class _Ask:
+    """One readiness question: survey contents `c`, the detection set a job names and its lifting method."""
 
-    def need(k: str, label: str | None = None) -> None:
-        if not c.has(k):
-            gaps.append(label or k)
+    c: SurveyContents
+    detections: str | None
+    method: str | None
 
-    def mesh_with_labels() -> None:
-        if not c.has("mesh"):
-            gaps.append("mesh")
-        elif not c.mesh_has_labels:
-            gaps.append("mesh labels")
+    def file(self, kind: str) -> list[str]:
+        return [] if self.c.has(kind) else [_FILE_LABELS.get(kind, kind)]
 
-    def dets_named() -> bool:
-        if detections is not None and detections not in c.detection_sets:
-            gaps.append(f"detection set {detections!r}")
-            return True
-        return False
+    def labelled_mesh(self) -> list[str]:
+        if not self.c.has("mesh"):
+            return ["mesh"]
+        return [] if self.c.mesh_has_labels else ["mesh labels"]
 
-    def cameras_name_images() -> None:
+    def labelled_mesh_for_method(self) -> list[str]:
+        return self.labelled_mesh() if self.method in LABELLED_METHODS else self.file("mesh")
+
+    def named_set(self) -> list[str]:
+        """The named detection set, when it is not the survey's."""
+        missing = self.detections is not None and self.detections not in self.c.detection_sets
+        return [f"detection set {self.detections!r}"] if missing else []
+
+    def detections_or_detector(self) -> list[str]:
+        if self.detections is not None or self.c.detection_sets or self.c.has("detector_checkpoint"):
+            return self.named_set()
+        return ["detections or detector_checkpoint"]
+
+    def any_detections(self) -> list[str]:
+        if self.detections is not None or self.c.detection_sets:
+            return self.named_set()
+        return ["detections"]
+
+    def aligned_images(self) -> list[str]:
+        c = self.c
         if c.aligned_images is not None and not c.aligned_images:
-            gaps.append(f"an aligned camera naming an uploaded image (the cameras name none of the "
-                        f"{c.counts.get('images', 0)} uploaded images)")
+            return [f"an aligned camera naming an uploaded image (the cameras name none of the "
+                    f"{c.counts.get('images', 0)} uploaded images)"]
+        return []
 
-    def set_names_images(uses_detector: bool) -> None:
+    def usable_set(self, uses_detector: bool = False) -> list[str]:
         """The set the job would lift (named, else the latest) must name an uploaded image with a camera."""
-        name = detections if detections is not None else (
+        c = self.c
+        name = self.detections if self.detections is not None else (
             c.detection_sets[-1] if c.detection_sets and not uses_detector else None)
         if name is not None and name in c.detection_sets and not c.set_usable_images.get(name, 0) \
                 and c.has("images"):
-            gaps.append(f"detection set {name!r} names no uploaded image with an aligned camera")
+            return [f"detection set {name!r} names no uploaded image with an aligned camera"]
+        return []
 
-    if kind in ("pipeline", "evaluate"):
-        if kind == "evaluate" or method in LABELLED_METHODS:
-            mesh_with_labels()
-        else:
-            need("mesh")
-        need("cameras")
-        need("images")
-        cameras_name_images()
-        if not dets_named() and not c.detection_sets and not c.has("detector_checkpoint"):
-            gaps.append("detections or detector_checkpoint")
-        set_names_images(c.has("detector_checkpoint"))
-        if kind == "evaluate":
-            need("annotations")
-    elif kind == "detect":
-        need("mesh")  # the worker reads the survey (mesh, cameras, images) to know its images
-        need("images")
-        need("detector_checkpoint")
-    elif kind == "train_detector":
-        need("images")
-        need("annotations")
-    elif kind == "train_fpointnet":
-        need("mesh")
-        need("cameras")
-        need("annotations")
-        need("truth_face_colony", "truth face_colony")
-        need("truth_colonies", "truth colonies")
-    elif kind == "compare":  # this survey's side; the earlier survey and both results: services/api/changes.py
-        need("mesh")
-        need("cameras")
-    elif kind == "fpointnet":
-        need("fpointnet_checkpoint")
-        if not dets_named() and not c.detection_sets:
-            gaps.append("detections")
-        need("mesh")
-        need("cameras")
-        cameras_name_images()
-        set_names_images(False)
-    return gaps
+
+_FILES = ("mesh", "cameras", "images", "annotations", "detector_checkpoint", "fpointnet_checkpoint",
+          "truth_face_colony", "truth_colonies")
+CHECKS: dict[str, Callable[[_Ask], list[str]]] = {
+    **{k: (lambda ask, k=k: ask.file(k)) for k in _FILES},
+    "labelled mesh": _Ask.labelled_mesh,
+    "labelled mesh for the method": _Ask.labelled_mesh_for_method,
+    "aligned images": _Ask.aligned_images,
+    "detections or detector": _Ask.detections_or_detector,
+    "detections": _Ask.any_detections,
+    "usable set": _Ask.usable_set,
+    "usable set unless detecting": lambda ask: ask.usable_set(uses_detector=ask.c.has("detector_checkpoint")),
+}
+"""What each of services.jobkinds.Need checks: the gaps it finds ([] when it is met)."""
+
+
+def missing_for(kind: str, c: SurveyContents, detections: str | None = None, method: str | None = None) -> list[str]:
+    """The survey's gaps for a job of `kind` ([] when it can run), in the order of the kind's `needs`
+    (services/jobkinds.py). `method`: the pipeline job's lifting method (None: the default, consensus);
+    refine1/refine2 need facet labels, base and consensus do not."""
+    ask = _Ask(c, detections, method)
+    return [gap for need in job_kind(kind).needs for gap in CHECKS[need](ask)]
 
 
 def all_missing(c: SurveyContents) -> dict[str, list[str]]:
-    return {k: missing_for(k, c) for k in JOB_KINDS}
+    return {k: missing_for(k, c) for k in PUBLIC_KINDS}

@@ -7,8 +7,9 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PlainSerializer, computed_field
 
 from core.units import MAX_METRES_PER_UNIT, MIN_METRES_PER_UNIT
+from services.jobkinds import JobCreate, PUBLIC_KINDS  # noqa: F401 - JobCreate: one typed params model per job kind
 
-JobKind = Literal["pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate", "compare"]
+JobKind = Literal[PUBLIC_KINDS]  # type: ignore[valid-type]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 Method = Literal["base", "refine1", "refine2", "consensus", "fpointnet"]
 
@@ -225,9 +226,6 @@ class SurveySummary(BaseModel):
 
 
 # ------------------------------------------------------------------------------------------- jobs
-from services.job_params import JobCreate  # noqa: E402,F401 - one typed params model per job kind
-
-
 class JobOut(_Out):
     model_config = ConfigDict(from_attributes=True, json_schema_extra={"examples": [{
         "id": 7, "survey_id": 3, "kind": "pipeline", "params": {"method": "consensus"}, "state": "queued",

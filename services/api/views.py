@@ -227,7 +227,7 @@ def view_legend(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: 
 @router.get("/job-kinds/{kind}/params", summary="JSON schema of a job kind's typed parameters",
             description="The page builds its job form from it; the same model validates a submission.")
 def job_params_schema(kind: str, key: ReadKey) -> dict:
-    from services.job_params import params_model
+    from services.jobkinds import params_model
 
     model = params_model(kind)
     if model is None:

@@ -6,10 +6,11 @@ from __future__ import annotations
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from services.jobkinds import KINDS
 from services.store.models import Colony, Job, Survey
 
 # The job kinds that write colonies (the 2D->3D pipeline, and the Frustum PointNet pipeline).
-RESULT_KINDS = ("pipeline", "fpointnet")
+RESULT_KINDS = tuple(name for name, kind in KINDS.items() if kind.result)
 
 
 def reviewed_result(job_ids) -> list:

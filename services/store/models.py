@@ -38,7 +38,6 @@ FILE_KINDS = (
     "truth_face_labels",
     "truth_colonies",
 )
-JOB_KINDS = ("pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate", "compare")
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 ROLES = ("read", "write")
 

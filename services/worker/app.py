@@ -7,7 +7,8 @@ Configuration (environment, prefix `REEFLIFT_`; see docs/jobs.md):
                                    URL, or db+sqlite:///<broker dir>/results.db for the SQLAlchemy broker
     REEFLIFT_VISIBILITY_TIMEOUT    Redis: seconds before an unacknowledged message is delivered again
                                    (default: the longest hard time limit + 1 h)
-    REEFLIFT_TIME_LIMITS           JSON {"kind": [soft, hard], ...} overriding TIME_LIMITS
+    REEFLIFT_TIME_LIMITS           JSON {"kind": [soft, hard], ...} overriding the kinds' declared limits
+                                   (services/jobkinds.py)
     REEFLIFT_JOB_STALE_SECONDS     a running job whose heartbeat is older is re-queued by any worker (60; the
                                    reaper looks every third of it, so a lost job is re-queued within 80 s)
     REEFLIFT_REDIS_PREFIX          global key prefix on Redis (tests use a unique one)
@@ -20,26 +21,15 @@ import os
 from celery import Celery
 from kombu import Exchange, Queue
 
+from services.jobkinds import KINDS
 from services.settings import get_settings
-
-# Soft / hard time limits in seconds per job kind. The soft limit raises inside the task (the job ends
-# `failed` with a readable message); the hard limit kills the pool process.
-TIME_LIMITS: dict[str, tuple[int, int]] = {
-    "pipeline": (6 * 3600, 6 * 3600 + 300),
-    "detect": (4 * 3600, 4 * 3600 + 300),
-    "train_detector": (24 * 3600, 24 * 3600 + 600),
-    "train_fpointnet": (24 * 3600, 24 * 3600 + 600),
-    "fpointnet": (4 * 3600, 4 * 3600 + 300),
-    "evaluate": (2 * 3600, 2 * 3600 + 300),
-    "compare": (2 * 3600, 2 * 3600 + 300),
-    "probe": (600, 660),  # internal diagnostic kind (tests, bench): sleeps, reports progress
-}
-GPU_KINDS = {"detect", "train_detector", "train_fpointnet", "fpointnet"}
 
 
 def time_limits() -> dict[str, tuple[int, int]]:
-    """TIME_LIMITS with the settings' overrides (REEFLIFT_TIME_LIMITS)."""
-    return {**TIME_LIMITS, **{k: (int(soft), int(hard)) for k, (soft, hard) in get_settings().time_limits.items()}}
+    """Soft / hard time limits (seconds) per job kind: the declared ones (services/jobkinds.py) with the
+    settings' overrides (REEFLIFT_TIME_LIMITS)."""
+    return {**{name: kind.time_limits for name, kind in KINDS.items()},
+            **{k: (int(soft), int(hard)) for k, (soft, hard) in get_settings().time_limits.items()}}
 
 
 def stale_seconds() -> float:
@@ -47,10 +37,11 @@ def stale_seconds() -> float:
 
 
 def queue_for(kind: str, params: dict | None = None) -> str:
-    """Routing by kind: training and detection (and pipelines that run a detector) go to `gpu`."""
-    if kind in GPU_KINDS:
-        return "gpu"
-    return "cpu"
+    """The kind's queue rule (services/jobkinds.py) over the job's stored params: training and detection, and
+    pipelines and evaluations that run a detector, go to `gpu`. An unknown kind goes to `cpu`, whose worker
+    fails the job saying so."""
+    spec = KINDS.get(kind)
+    return "cpu" if spec is None else spec.queue_for(params)
 
 
 def enqueue(job_id: int, kind: str, params: dict | None = None) -> None:

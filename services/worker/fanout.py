@@ -13,7 +13,7 @@ from celery import chord
 from sqlalchemy import delete, func, insert, select, update
 
 from core.errors import InputError
-from services.job_params import parse_params
+from services.jobkinds import parse_params
 from services.settings import get_settings
 from services.store.models import Detection, Job, SurveyFile, utcnow
 from services.worker import db

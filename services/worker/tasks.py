@@ -11,7 +11,7 @@ import json
 from celery import signals
 from pydantic import ValidationError
 
-from services.job_params import parse_params
+from services.jobkinds import parse_params
 from services.worker import db
 from services.worker.app import app, stale_seconds
 from services.worker.claim import claim, mark_end, run_guarded
@@ -38,7 +38,7 @@ def run_job(self, job_id: int) -> str:
         params = parse_params(job.kind, job.params)
     except ValidationError as exc:  # a row written around the API, or by an older version
         mark_end(job.id, token, "failed", error="input error: params: " + "; ".join(
-            f"{'.'.join(str(x) for x in e['loc'][2:])}: {e['msg']}" for e in exc.errors()))
+            f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors()))
         return "failed"
     scratch = job_scratch(db.store().root, job.id)
     fanned_out = False

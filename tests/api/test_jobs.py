@@ -150,7 +150,8 @@ def test_stored_params_are_the_typed_models(client, aw, ready_survey, dispatched
     p = r.json()["params"]
     assert p["method"] == "consensus" and p["tau_merge"] == 0.6 and p["consensus"] == {"grid": 8}
     assert p["detections"] == "yolo"
-    from services.job_params import PipelineParams, parse_params
+    from services.job_params import PipelineParams
+    from services.jobkinds import parse_params
 
     assert isinstance(parse_params("pipeline", p), PipelineParams)
 
@@ -189,6 +190,19 @@ def test_detect_job_writes_a_new_set_and_refuses_an_existing_one(client, aw, rea
     r = client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": "detect", "params": {"name": "fresh"}},
                     headers=aw)
     assert r.status_code == 202 and r.json()["params"]["name"] == "fresh"
+
+
+def test_a_pipeline_that_detects_first_goes_to_the_gpu_queue(client, aw, ready_survey, session_factory, dispatched):
+    """The queue rule reads the params the API stored: a detector named and no set to lift is GPU work."""
+    from services.worker.app import queue_for
+
+    ckpt = _add_checkpoint(session_factory, ready_survey)
+    queues = {}
+    for label, params in (("detects", {"detector": ckpt}), ("lifts", {"detections": "yolo"}), ("default", {})):
+        r = client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": "pipeline", "params": params}, headers=aw)
+        assert r.status_code == 202, r.text
+        queues[label] = queue_for("pipeline", r.json()["params"])
+    assert queues == {"detects": "gpu", "lifts": "cpu", "default": "cpu"}
 
 
 def test_consensus_parameters_are_typed_in_openapi(client):

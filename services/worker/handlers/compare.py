@@ -21,6 +21,7 @@ from services.store.models import Colony as ColonyRow
 from services.store.models import Job, Survey
 from services.worker import db
 from services.worker.compare_results import finish_compare
+from services.worker.kind_handlers import handles
 from services.worker.materialize import load_materialized, materialize_survey
 from services.worker.progress import JobContext
 from services.worker.results import Report
@@ -71,6 +72,7 @@ def _sides(job: Job, params: CompareParams) -> tuple[int, int, int, int, int]:
         return sb.site_id, a, b, ja, jb
 
 
+@handles("compare")
 def run_compare(ctx: JobContext, job: Job, params: CompareParams, scratch: Path) -> dict:
     from core.change.compare import compare_colonies, truth_report
 

@@ -6,8 +6,10 @@ from pathlib import Path
 from services.job_params import DetectParams
 from services.store.models import Job
 from services.worker.fanout import start_detection
+from services.worker.kind_handlers import handles
 from services.worker.progress import JobContext
 
 
+@handles("detect")
 def run_detect(ctx: JobContext, job: Job, params: DetectParams, scratch: Path):
     return start_detection(ctx, job, params, scratch, then="detect")

@@ -9,11 +9,13 @@ from services.job_params import FpointnetParams
 from services.store.models import Job
 from services.worker import db
 from services.worker.common import checkpoint_file, lifts, load_detection_set, materialize, survey_site
+from services.worker.kind_handlers import handles
 from services.worker.lifting import settle_edits
 from services.worker.progress import JobContext
 from services.worker.results import Report, finish_job
 
 
+@handles("fpointnet")
 def run_fpointnet(ctx: JobContext, job: Job, params: FpointnetParams, scratch: Path) -> None:
     ckpt = checkpoint_file(job, "fpointnet_checkpoint", "checkpoint", params.checkpoint)
     _, survey = materialize(ctx, job, scratch)

@@ -9,10 +9,12 @@ from services.job_params import ProbeParams
 from services.store.models import Job
 from services.worker import db
 from services.worker.common import survey_site
+from services.worker.kind_handlers import handles
 from services.worker.progress import JobContext
 from services.worker.results import finish_job
 
 
+@handles("probe")
 def run_probe(ctx: JobContext, job: Job, params: ProbeParams, scratch: Path) -> None:
     steps, seconds = params.steps, params.seconds
     prog = ctx.stage("probe", 0.0, 1.0)

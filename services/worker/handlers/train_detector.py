@@ -7,9 +7,11 @@ from pathlib import Path
 from services.job_params import TrainDetectorParams
 from services.store.models import Job
 from services.worker.common import materialize, store_checkpoint
+from services.worker.kind_handlers import handles
 from services.worker.progress import JobContext
 
 
+@handles("train_detector")
 def run_train_detector(ctx: JobContext, job: Job, params: TrainDetectorParams, scratch: Path) -> None:
     from core.detection.surveyview import load_image_survey
     from core.detection.train import TrainConfig, train_detector

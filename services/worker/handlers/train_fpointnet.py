@@ -7,9 +7,11 @@ from core.errors import InputError
 from services.job_params import TrainFpointnetParams
 from services.store.models import Job
 from services.worker.common import materialize, store_checkpoint
+from services.worker.kind_handlers import handles
 from services.worker.progress import JobContext
 
 
+@handles("train_fpointnet")
 def run_train_fpointnet(ctx: JobContext, job: Job, params: TrainFpointnetParams, scratch: Path) -> None:
     try:
         from core.fpointnet.train import train_fpointnet  # type: ignore[import-not-found]
