@@ -45,7 +45,7 @@ def gpu_when_detecting(params: LiftParams) -> Queue:
 
 
 @dataclass(frozen=True)
-class JobKind:
+class JobKindSpec:
     name: str
     params: type[BaseModel]
     # `cpu`/`gpu`, or a rule over the typed params
@@ -71,31 +71,32 @@ class JobKind:
 
 
 _DECLARED = (
-    JobKind("pipeline", PipelineParams, gpu_when_detecting, (6 * HOUR, 6 * HOUR + 300), result=True,
+    JobKindSpec("pipeline", PipelineParams, gpu_when_detecting, (6 * HOUR, 6 * HOUR + 300), result=True,
             needs=("labelled mesh for the method", "cameras", "images", "aligned images", "detections or detector",
                    "usable set unless detecting")),
-    JobKind("evaluate", EvaluateParams, gpu_when_detecting, (2 * HOUR, 2 * HOUR + 300),
+    JobKindSpec("evaluate", EvaluateParams, gpu_when_detecting, (2 * HOUR, 2 * HOUR + 300),
             needs=("labelled mesh", "cameras", "images", "aligned images", "detections or detector",
                    "usable set unless detecting", "annotations")),
-    JobKind("detect", DetectParams, "gpu", (4 * HOUR, 4 * HOUR + 300),
+    JobKindSpec("detect", DetectParams, "gpu", (4 * HOUR, 4 * HOUR + 300),
             # the worker reads the survey (mesh, cameras, images) to know its images
             needs=("mesh", "images", "detector_checkpoint")),
-    JobKind("train_detector", TrainDetectorParams, "gpu", (24 * HOUR, 24 * HOUR + 600), needs=("images", "annotations")),
-    JobKind("train_fpointnet", TrainFpointnetParams, "gpu", (24 * HOUR, 24 * HOUR + 600),
+    JobKindSpec("train_detector", TrainDetectorParams, "gpu", (24 * HOUR, 24 * HOUR + 600),
+            needs=("images", "annotations")),
+    JobKindSpec("train_fpointnet", TrainFpointnetParams, "gpu", (24 * HOUR, 24 * HOUR + 600),
             needs=("mesh", "cameras", "annotations", "truth_face_colony", "truth_colonies")),
-    JobKind("fpointnet", FpointnetParams, "gpu", (4 * HOUR, 4 * HOUR + 300), result=True,
+    JobKindSpec("fpointnet", FpointnetParams, "gpu", (4 * HOUR, 4 * HOUR + 300), result=True,
             needs=("fpointnet_checkpoint", "detections", "mesh", "cameras", "aligned images", "usable set")),
     # this survey's side; the earlier survey and both results: services/api/changes.py
-    JobKind("compare", CompareParams, "cpu", (2 * HOUR, 2 * HOUR + 300), needs=("mesh", "cameras")),
+    JobKindSpec("compare", CompareParams, "cpu", (2 * HOUR, 2 * HOUR + 300), needs=("mesh", "cameras")),
     # a diagnostic: sleeps, reports progress
-    JobKind("probe", ProbeParams, "cpu", (600, 660), needs=(), internal=True),
+    JobKindSpec("probe", ProbeParams, "cpu", (600, 660), needs=(), internal=True),
 )
-KINDS: dict[str, JobKind] = {k.name: k for k in _DECLARED}
+KINDS: dict[str, JobKindSpec] = {k.name: k for k in _DECLARED}
 PUBLIC_KINDS: tuple[str, ...] = tuple(k.name for k in _DECLARED if not k.internal)
 """The kinds the API accepts and writes to the jobs table."""
 
 
-def job_kind(name: str) -> JobKind:
+def job_kind(name: str) -> JobKindSpec:
     try:
         return KINDS[name]
     except KeyError:
@@ -121,7 +122,7 @@ CARRY_EDITS = ("when the survey's current result has reviewers' edits: true re-a
                "false leaves them with the old result; null (default) refuses the job with 409")
 
 
-def _submission(spec: JobKind) -> type[_Job]:
+def _submission(spec: JobKindSpec) -> type[_Job]:
     """`<Kind>Job`: the body of a submission of `spec`'s kind (params default to the model's defaults unless
     the model has a required field)."""
     required = any(f.is_required() for f in spec.params.model_fields.values())

@@ -11,7 +11,7 @@ from services.api.changes import check_compare
 from services.api.deps import INT32_MAX, DbDep, JobId, ReadKey, SessionDep, SurveyId, WriteKey, load_job, load_survey
 from services.api.requirements import missing_for, survey_contents
 from services.api.schemas import JobKind, JobList, JobOut, JobState
-from services.job_params import stored
+from services.job_params import LiftParams, stored
 from services.jobkinds import JobCreate
 from services.store.current import RESULT_KINDS, current_jobs
 from services.store.edits import edits_on
@@ -19,7 +19,6 @@ from services.store.models import Job, Site, Survey, SurveyFile, utcnow
 
 router = APIRouter(tags=["jobs"])
 
-_LIFTS = ("pipeline", "evaluate")
 _CHECKPOINT_PARAM = {"detector": "detector_checkpoint", "checkpoint": "fpointnet_checkpoint"}
 
 
@@ -41,7 +40,7 @@ def _check_file_ids(session, survey_id: int, params) -> None:
 def _resolve_inputs(kind: str, params, contents, survey_id: int):
     """Fill the defaults that depend on the survey (the latest detection set) and refuse a job that
     cannot run. Returns the params to store."""
-    if kind in _LIFTS and params.detections is None and params.detector is None:
+    if isinstance(params, LiftParams) and params.detections is None and params.detector is None:  # pipeline, evaluate
         if not contents.detection_sets:
             hint = (" (the survey has a detector checkpoint: pass its file id as `detector` to detect first)"
                     if contents.has("detector_checkpoint") else "")
