@@ -7,7 +7,7 @@ from typing import Callable
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from services.jobkinds import PUBLIC_KINDS, job_kind
+from services.jobkinds import PUBLIC_KINDS, Need, job_kind
 from services.store.models import Detection, SurveyFile
 
 
@@ -126,7 +126,7 @@ class _Ask:
 
 _FILES = ("mesh", "cameras", "images", "annotations", "detector_checkpoint", "fpointnet_checkpoint",
           "truth_face_colony", "truth_colonies")
-CHECKS: dict[str, Callable[[_Ask], list[str]]] = {
+CHECKS: dict[Need, Callable[[_Ask], list[str]]] = {
     **{k: (lambda ask, k=k: ask.file(k)) for k in _FILES},
     "labelled mesh": _Ask.labelled_mesh,
     "labelled mesh for the method": _Ask.labelled_mesh_for_method,
