@@ -56,6 +56,8 @@ class JobKindSpec:
     needs: tuple[Need, ...]
     # its colonies become the survey's current result, so a submission says what becomes of reviewers' edits
     result: bool = False
+    # its job stores colonies (with `result`, or an evaluation's): the web page links its result and colony views
+    colonies: bool = False
     # tests and benchmarks only: the API does not accept it
     internal: bool = False
 
@@ -71,10 +73,10 @@ class JobKindSpec:
 
 
 _DECLARED = (
-    JobKindSpec("pipeline", PipelineParams, gpu_when_detecting, (6 * HOUR, 6 * HOUR + 300), result=True,
+    JobKindSpec("pipeline", PipelineParams, gpu_when_detecting, (6 * HOUR, 6 * HOUR + 300), result=True, colonies=True,
             needs=("labelled mesh for the method", "cameras", "images", "aligned images", "detections or detector",
                    "usable set unless detecting")),
-    JobKindSpec("evaluate", EvaluateParams, gpu_when_detecting, (2 * HOUR, 2 * HOUR + 300),
+    JobKindSpec("evaluate", EvaluateParams, gpu_when_detecting, (2 * HOUR, 2 * HOUR + 300), colonies=True,
             needs=("labelled mesh", "cameras", "images", "aligned images", "detections or detector",
                    "usable set unless detecting", "annotations")),
     JobKindSpec("detect", DetectParams, "gpu", (4 * HOUR, 4 * HOUR + 300),
@@ -84,7 +86,7 @@ _DECLARED = (
             needs=("images", "annotations")),
     JobKindSpec("train_fpointnet", TrainFpointnetParams, "gpu", (24 * HOUR, 24 * HOUR + 600),
             needs=("mesh", "cameras", "annotations", "truth_face_colony", "truth_colonies")),
-    JobKindSpec("fpointnet", FpointnetParams, "gpu", (4 * HOUR, 4 * HOUR + 300), result=True,
+    JobKindSpec("fpointnet", FpointnetParams, "gpu", (4 * HOUR, 4 * HOUR + 300), result=True, colonies=True,
             needs=("fpointnet_checkpoint", "detections", "mesh", "cameras", "aligned images", "usable set")),
     # this survey's side; the earlier survey and both results: services/api/changes.py
     JobKindSpec("compare", CompareParams, "cpu", (2 * HOUR, 2 * HOUR + 300), needs=("mesh", "cameras")),

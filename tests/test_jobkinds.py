@@ -3,6 +3,7 @@ the worker's routing, time limits and handlers, and the CLI's choices all come f
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import get_args
 
 import pytest
@@ -136,3 +137,19 @@ def test_parse_params_locates_the_field_and_refuses_an_unknown_kind():
     assert exc.value.errors()[0]["loc"] == ("steps",)
     with pytest.raises(LookupError, match="no job kind 'bogus'"):
         parse_params("bogus", {})
+
+
+def test_job_out_says_which_kinds_store_colonies():
+    """The web page links a job's result and colonies by `has_colonies`, derived from the registry, not a list
+    of kinds of its own."""
+    import datetime as dt
+
+    from services.api.schemas import JobOut
+
+    base = dict(id=1, survey_id=1, params={}, state="succeeded", stage=None, progress=1.0, error=None, attempts=1,
+                cancel_requested=False, created_at=dt.datetime(2024, 5, 1), started_at=None, finished_at=None)
+    stores = {k for k in PUBLIC_KINDS if JobOut(kind=k, **base).has_colonies}
+    assert stores == {"pipeline", "evaluate", "fpointnet"}
+    assert "has_colonies" in JobOut(kind="compare", **base).model_dump()
+    app_js = (Path(__file__).parents[1] / "services/web/static/app.js").read_text()
+    assert '["pipeline", "evaluate", "fpointnet"]' not in app_js

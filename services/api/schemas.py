@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PlainSerializer, computed_field
 
 from core.units import MAX_METRES_PER_UNIT, MIN_METRES_PER_UNIT
-from services.jobkinds import JobCreate, PUBLIC_KINDS  # noqa: F401 - JobCreate: one typed params model per job kind
+from services.jobkinds import KINDS, JobCreate, PUBLIC_KINDS  # noqa: F401 - JobCreate: one typed params model per job kind
 
 JobKind = Literal[PUBLIC_KINDS]  # type: ignore[valid-type]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
@@ -248,6 +248,12 @@ class JobOut(_Out):
     created_at: UtcDateTime
     started_at: UtcDateTime | None
     finished_at: UtcDateTime | None
+
+    @computed_field(description="the job stores colonies: its result page and colony listing apply once it succeeds")
+    @property
+    def has_colonies(self) -> bool:
+        spec = KINDS.get(self.kind)
+        return bool(spec and spec.colonies)
 
 
 class JobList(BaseModel):

@@ -372,7 +372,7 @@ async function job(id) {
     retry.disabled ||= !(j.state === "failed" || j.state === "cancelled");
     retry.addEventListener("click", async () => { try { const r = await api(`/jobs/${id}/retry`, { method: "POST" }); location.hash = `#/jobs/${r.id ?? id}`; refresh(); } catch (e) { showError(out, e); } });
     actions.append(cancel, " ", retry);
-    if (j.state === "succeeded" && ["pipeline", "evaluate", "fpointnet"].includes(j.kind)) {
+    if (j.state === "succeeded" && j.has_colonies) {
       actions.append(" ", el("a", { href: `#/results/${id}` }, "Result"), " · ", el("a", { href: `#/colonies?job_id=${id}&survey_id=${j.survey_id}` }, "Colonies"));
     }
     if (j.state === "succeeded" && j.kind === "compare" && j.params?.from_survey) {
