@@ -15,7 +15,7 @@ import tarfile
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterator
 
 import httpx
 
@@ -24,6 +24,7 @@ from services.settings import Settings
 API = "/api/v1"
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 FINISHED = ("succeeded", "failed", "cancelled")
+PAGE = 1000  # items per page when walking a list: the API's largest page, the fewest round trips
 
 
 class ApiError(RuntimeError):
@@ -102,17 +103,18 @@ class Client:
                 if v is not None}
         return self.post("/sites", body)
 
-    def _all_pages(self, path: str, page: int = 1000, **params) -> list[dict]:
-        """Every row of a limit/offset listing, page after page (one page would silently stop at its limit)."""
-        rows: list[dict] = []
+    def pages(self, path: str, limit: int = PAGE, **params) -> Iterator[dict]:
+        """Every item of a list, following its pages' `next_cursor` to the last (one page would silently stop at
+        its limit); every list the API answers is a page `{items, next_cursor}`."""
         while True:
-            got = self.get(path, limit=page, offset=len(rows), **params)
-            rows += got
-            if len(got) < page:
-                return rows
+            page = self.get(path, limit=limit, **params)
+            yield from page["items"]
+            if page["next_cursor"] is None:
+                return
+            params["cursor"] = page["next_cursor"]
 
-    def list_sites(self) -> list[dict]:
-        return self._all_pages("/sites")
+    def list_sites(self, region: str | None = None) -> list[dict]:
+        return list(self.pages("/sites", region=region))
 
     def create_survey(self, site_id: int, name: str, date: str, notes: str | None = None,
                       metres_per_unit: float | None = None, plot: str | None = None) -> dict:
@@ -124,8 +126,12 @@ class Client:
         """PATCH /surveys/{id}, e.g. update_survey(3, metres_per_unit=0.25) (None clears the scale)."""
         return self.request("PATCH", f"/surveys/{survey_id}", json=fields)
 
-    def list_surveys(self, site_id: int | None = None) -> list[dict]:
-        return self._all_pages("/surveys", site_id=site_id)
+    def list_surveys(self, site_id: int | None = None, include_archived: bool | None = None) -> list[dict]:
+        return list(self.pages("/surveys", site_id=site_id, include_archived=include_archived))
+
+    def files(self, survey_id: int, kind: str | None = None) -> list[dict]:
+        """The survey's uploaded files, in upload order (`kind`: mesh, cameras, image, ...)."""
+        return list(self.pages(f"/surveys/{survey_id}/files", kind=kind))
 
     def survey_summary(self, survey_id: int) -> dict:
         return self.get(f"/surveys/{survey_id}/summary")
@@ -247,8 +253,10 @@ class Client:
         return self.submit_job(to_survey, "compare", {"from_survey": from_survey,
                                                       **{k: v for k, v in params.items() if v is not None}})
 
-    def list_jobs(self, survey_id: int | None = None, state: str | None = None) -> dict:
-        return self.get("/jobs", survey_id=survey_id, state=state)
+    def list_jobs(self, survey_id: int | None = None, state: str | None = None, kind: str | None = None
+                  ) -> list[dict]:
+        """Jobs newest first."""
+        return list(self.pages("/jobs", survey_id=survey_id, state=state, kind=kind))
 
     def cancel_job(self, job_id: int) -> dict:
         return self.post(f"/jobs/{job_id}/cancel")
@@ -270,17 +278,9 @@ class Client:
             time.sleep(poll)
 
     # -- results ------------------------------------------------------------------------------------
-    def colonies(self, **filters) -> Iterable[dict]:
-        """All colonies matching the filters (follows the keyset cursor)."""
-        params = {k: v for k, v in filters.items() if v is not None}
-        params.setdefault("limit", 1000)
-        while True:
-            page = self.get("/colonies", **params)
-            yield from page["items"]
-            cur = page.get("next_cursor")
-            if not cur:
-                return
-            params["cursor"] = cur
+    def colonies(self, **filters) -> Iterator[dict]:
+        """All colonies matching the filters, page after page (lazily: stop early to fetch less)."""
+        return self.pages("/colonies", **filters)
 
     def inventory(self, site_id: int, **params) -> dict:
         return self.get(f"/sites/{site_id}/inventory", **params)
@@ -311,22 +311,20 @@ class Client:
         """[{"id", "version"}] of colonies as they are now (an edit sent with them fails if they change first)."""
         return [{"id": int(i), "version": self.get(f"/colonies/{int(i)}")["version"]} for i in colony_ids]
 
-    def edits(self, survey_id: int | None = None, colony_id: int | None = None) -> Iterable[dict]:
+    def edits(self, survey_id: int | None = None, colony_id: int | None = None) -> Iterator[dict]:
         """The edits of a survey (or those of one colony), newest first."""
-        path = f"/colonies/{colony_id}/history" if colony_id is not None else f"/surveys/{survey_id}/edits"
-        params: dict = {}
-        while True:
-            page = self.get(path, **params)
-            yield from page["items"]
-            if not page.get("next_cursor"):
-                return
-            params["cursor"] = page["next_cursor"]
+        return self.pages(f"/colonies/{colony_id}/history" if colony_id is not None else f"/surveys/{survey_id}/edits")
 
     def undo_edit(self, edit_id: int) -> dict:
         return self.post(f"/edits/{edit_id}/undo")
 
     def review_queue(self, survey_id: int, **params) -> dict:
+        """One page of the queue with the review's progress: {items, next_cursor, progress}."""
         return self.get(f"/surveys/{survey_id}/review", **{k: v for k, v in params.items() if v is not None})
+
+    def reports(self, survey_id: int | None = None) -> list[dict]:
+        """The lab's evaluation reports, oldest first."""
+        return list(self.pages("/reports", survey_id=survey_id))
 
     def report(self, job_id: int) -> dict:
         return self.get(f"/reports/{job_id}")

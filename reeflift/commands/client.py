@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from itertools import islice
 
 from core.units import UNIT_SUFFIX
 
@@ -213,11 +214,11 @@ def _jobs_retry(c, a):
 
 
 def _colonies_list(c, a):
-    rows = []
-    for i, col in enumerate(c.colonies(survey_id=a.survey_id, class_name=a.class_name, job_id=a.job_id)):
-        if a.limit and i >= a.limit:
-            break
-        rows.append(col)
+    from services.client import PAGE
+
+    page = min(a.limit, PAGE) if a.limit else PAGE  # no more fetched than asked for
+    rows = list(islice(c.colonies(survey_id=a.survey_id, class_name=a.class_name, job_id=a.job_id, limit=page),
+                       a.limit or None))
     if a.json:
         _print(rows)
         return

@@ -2,20 +2,19 @@
 supporting detections; per-site inventory and the comparison of two surveys of a site."""
 from __future__ import annotations
 
-import base64
 import datetime as dt
-import json
 import math
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Query
-from sqlalchemy import Select, false, func, select, tuple_
+from sqlalchemy import Select, false, func, select
 
 from services.api.changes import inventory_steps
 from services.api.current import current_job_column, current_jobs, result_conditions, reviewed_result
 from services.api.deps import INT32_MAX, ColonyId, ReadKey, SessionDep, SiteId, load_colony, load_site, load_survey
+from services.api.pages import Cursor, Key, Limit, Order, id_key
 from services.api.schemas import (
     ClassChange,
     ClassTotals,
@@ -180,25 +179,10 @@ def colony_out(row: Colony, metres_per_unit: float | None) -> ColonyOut:
     return ColonyOut(**colony_fields(row, metres_per_unit))
 
 
-# -------------------------------------------------------------------------------------- pagination
-def encode_cursor(sort: str, order: str, value, ident: int) -> str:
-    raw = json.dumps({"s": sort, "o": order, "v": value, "i": ident}, separators=(",", ":")).encode()
-    return base64.urlsafe_b64encode(raw).decode().rstrip("=")
-
-
-def decode_cursor(cursor: str, sort: str, order: str) -> tuple[float | int, int]:
-    try:
-        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))
-        d = json.loads(raw)
-        s, o, val, ident = d["s"], d["o"], d["v"], d["i"]
-        if not isinstance(ident, int) or isinstance(ident, bool) or not isinstance(val, (int, float)) \
-                or isinstance(val, bool) or not math.isfinite(val) or abs(ident) > 2**63 - 1:
-            raise ValueError
-    except Exception:
-        raise field_error(["query", "cursor"], "not a cursor from this API") from None
-    if s != sort or o != order:
-        raise field_error(["query", "cursor"], f"the cursor was made for sort={s}&order={o}")
-    return val, ident
+def colony_order(sort: str, order: str) -> Order:
+    desc = order == "desc"
+    by = [] if sort == "id" else [Key(SORT_COLUMNS[sort], lambda r: getattr(r, sort), desc)]
+    return Order(f"colonies?sort={sort}&order={order}", [*by, id_key(Colony.id, desc)])
 
 
 @router.get("/colonies", response_model=ColonyPage, summary="List colonies across the lab's sites and surveys",
@@ -207,30 +191,8 @@ def decode_cursor(cursor: str, sort: str, order: str) -> tuple[float | int, int]
 def list_colonies(session: SessionDep, key: ReadKey, f: ColonyFilters = Filters,
                   sort: SortKey = Query("id", description="sort key"),
                   order: Literal["asc", "desc"] = Query("asc"),
-                  limit: int = Query(100, ge=1, le=1000, description="page size (<= 1000)"),
-                  cursor: str | None = Query(None, max_length=500, description="`next_cursor` of the previous page"),
-                  ) -> ColonyPage:
-    col = SORT_COLUMNS[sort]
-    q = filtered_colonies(f, key.lab_id, session)
-    desc = order == "desc"
-    if cursor is not None:
-        val, ident = decode_cursor(cursor, sort, order)
-        if sort == "id":
-            q = q.where(Colony.id < ident if desc else Colony.id > ident)
-        else:
-            key_cols = tuple_(col, Colony.id)
-            q = q.where(key_cols < tuple_(val, ident) if desc else key_cols > tuple_(val, ident))
-    if sort == "id":
-        q = q.order_by(Colony.id.desc() if desc else Colony.id.asc())
-    else:
-        q = q.order_by(*(c.desc() for c in (col, Colony.id))) if desc else q.order_by(col.asc(), Colony.id.asc())
-    rows = list(session.scalars(q.limit(limit + 1)))
-    more = len(rows) > limit
-    rows = rows[:limit]
-    nxt = None
-    if more and rows:
-        last = rows[-1]
-        nxt = encode_cursor(sort, order, getattr(last, sort), last.id)
+                  limit: Limit = 100, cursor: Cursor = None) -> ColonyPage:
+    rows, nxt = colony_order(sort, order).page(session, filtered_colonies(f, key.lab_id, session), cursor, limit)
     scales = survey_scales(session, {r.survey_id for r in rows})
     return ColonyPage(items=[colony_out(r, scales.get(r.survey_id)) for r in rows], next_cursor=nxt)
 

@@ -6,6 +6,7 @@ from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from services.api.pages import Page
 from services.api.schemas import ColonyOut, Name, Text, UtcDateTime, _In
 
 FaceId = Annotated[int, Field(ge=0, le=2**31 - 1)]
@@ -133,9 +134,8 @@ class EditOut(BaseModel):
     carried_from_id: int | None = Field(None, description="the edit of another result this one re-applied")
 
 
-class EditPage(BaseModel):
-    items: list[EditOut]
-    next_cursor: str | None
+class EditPage(Page[EditOut]):
+    """Edits newest first."""
 
 
 class ReviewProgress(BaseModel):
@@ -143,7 +143,6 @@ class ReviewProgress(BaseModel):
     total: int = Field(description="colonies of the reviewed result, plus those rejected")
 
 
-class ReviewPage(BaseModel):
-    items: list[ColonyOut]
-    next_cursor: str | None
+class ReviewPage(Page[ColonyOut]):
+    """A page of the review queue, with the progress of the whole review."""
     progress: ReviewProgress

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Body, HTTPException, Query
+from fastapi import APIRouter, Body, HTTPException
 from fastapi import Path as PathParam
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 from services.api.colonies import colony_fields
 from services.api.deps import ColonyId, ReadKey, SessionDep, StoreDep, SurveyId, WriteKey, load_colony, load_survey
 from services.api.edit_schemas import EditOut, EditPage, EditRequest
+from services.api.pages import Cursor, Limit, Order, id_key
 from services.api.survey_geometry import class_lookup, survey_geometry, survey_vocabulary
 from services.store.changes import recompute_tracks
 from services.store.current import current_jobs, mesh_newer_than
@@ -22,6 +23,7 @@ from services.store.models import ColonyEdit, Lab, Survey
 router = APIRouter(tags=["review"])
 EditId = Annotated[int, PathParam(ge=1, le=2**31 - 1, description="Edit id")]
 GEOMETRIC = ("merge", "split", "add", "reshape")
+EDITS = Order("edits", [id_key(ColonyEdit.id, desc=True)])
 
 def conflict(exc: Conflict) -> JSONResponse:
     return JSONResponse({"detail": exc.detail, **exc.extra}, status_code=409)
@@ -79,36 +81,32 @@ def post_edit(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: Wr
     return edit_out(session, edit, mpu)
 
 
-def _cursor(cursor: str | None) -> int | None:
-    if cursor is None:
-        return None
-    if not cursor.isdigit() or not 0 < int(cursor) < 2**31:
-        raise HTTPException(422, detail=[{"loc": ["query", "cursor"], "msg": "not a cursor from this API",
-                                          "type": "value_error"}])
-    return int(cursor)
+def _before(cursor: str | None) -> int | None:
+    return None if cursor is None else EDITS.decode(cursor)[0]
 
 
-Cursor = Query(None, max_length=20, description="`next_cursor` of the previous page")
-Limit = Query(50, ge=1, le=500)
+def _page(session: Session, rows: list[ColonyEdit], more: int | None, mpu: float | None) -> EditPage:
+    # edits_page (services/store/edits.py) cuts the page itself: it filters a colony's edits in Python
+    return EditPage(items=[edit_out(session, e, mpu) for e in rows],
+                    next_cursor=EDITS.encode(rows[-1]) if more and rows else None)
 
 
 @router.get("/surveys/{survey_id}/edits", response_model=EditPage, summary="The survey's edits, newest first")
-def list_edits(survey_id: SurveyId, session: SessionDep, key: ReadKey, cursor: str | None = Cursor,
-               limit: int = Limit) -> EditPage:
+def list_edits(survey_id: SurveyId, session: SessionDep, key: ReadKey, limit: Limit = 100,
+               cursor: Cursor = None) -> EditPage:
     survey = load_survey(session, key, survey_id)
-    rows, nxt = edits_page(session, survey.id, before_id=_cursor(cursor), limit=limit)
-    return EditPage(items=[edit_out(session, e, survey.metres_per_unit) for e in rows],
-                    next_cursor=str(nxt) if nxt else None)
+    rows, nxt = edits_page(session, survey.id, before_id=_before(cursor), limit=limit)
+    return _page(session, rows, nxt, survey.metres_per_unit)
 
 
 @router.get("/colonies/{colony_id}/history", response_model=EditPage,
             summary="The edits that acted on or made a colony, newest first")
-def colony_history(colony_id: ColonyId, session: SessionDep, key: ReadKey, cursor: str | None = Cursor,
-                   limit: int = Limit) -> EditPage:
+def colony_history(colony_id: ColonyId, session: SessionDep, key: ReadKey, limit: Limit = 100,
+                   cursor: Cursor = None) -> EditPage:
     colony = load_colony(session, key, colony_id)
     mpu = session.get(Survey, colony.survey_id).metres_per_unit
-    rows, nxt = edits_page(session, colony.survey_id, colony_id=colony.id, before_id=_cursor(cursor), limit=limit)
-    return EditPage(items=[edit_out(session, e, mpu) for e in rows], next_cursor=str(nxt) if nxt else None)
+    rows, nxt = edits_page(session, colony.survey_id, colony_id=colony.id, before_id=_before(cursor), limit=limit)
+    return _page(session, rows, nxt, mpu)
 
 
 @router.post("/edits/{edit_id}/undo", response_model=EditOut, summary="Undo an edit",

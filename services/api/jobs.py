@@ -9,14 +9,16 @@ from sqlalchemy import select
 from services.api import jobs_dispatch
 from services.api.changes import check_compare
 from services.api.deps import INT32_MAX, DbDep, JobId, ReadKey, SessionDep, SurveyId, WriteKey, load_job, load_survey
+from services.api.pages import Cursor, Limit, Order, id_key
 from services.api.requirements import missing_for, survey_contents
-from services.api.schemas import JobKind, JobList, JobOut, JobState
+from services.api.schemas import JobKind, JobOut, JobPage, JobState
 from services.job_params import JobCreate, stored
 from services.store.current import RESULT_KINDS, current_jobs
 from services.store.edits import edits_on
 from services.store.models import Job, Site, Survey, SurveyFile, utcnow
 
 router = APIRouter(tags=["jobs"])
+JOBS = Order("jobs", [id_key(Job.id, desc=True)])
 
 _LIFTS = ("pipeline", "evaluate")
 _CHECKPOINT_PARAM = {"detector": "detector_checkpoint", "checkpoint": "fpointnet_checkpoint"}
@@ -134,11 +136,11 @@ async def get_job(job_id: JobId, db: DbDep, key: ReadKey) -> JobOut:
     return await db.run(lambda session: JobOut.model_validate(load_job(session, key, job_id)))
 
 
-@router.get("/jobs", response_model=JobList, summary="List jobs (newest first)")
+@router.get("/jobs", response_model=JobPage, summary="List jobs (newest first)")
 async def list_jobs(db: DbDep, key: ReadKey,
                     survey_id: int | None = Query(None, ge=1, le=INT32_MAX),
                     state: JobState | None = None, kind: JobKind | None = None,
-                    limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0, le=INT32_MAX)) -> JobList:
+                    limit: Limit = 100, cursor: Cursor = None) -> JobPage:
     q = (select(Job).join(Survey, Survey.id == Job.survey_id).join(Site, Site.id == Survey.site_id)
          .where(Site.lab_id == key.lab_id))
     if survey_id is not None:
@@ -147,12 +149,10 @@ async def list_jobs(db: DbDep, key: ReadKey,
         q = q.where(Job.state == state)
     if kind is not None:
         q = q.where(Job.kind == kind)
-    q = q.order_by(Job.id.desc()).limit(limit + 1).offset(offset)
 
-    def run(session) -> JobList:
-        rows = list(session.scalars(q))
-        return JobList(items=[JobOut.model_validate(r) for r in rows[:limit]],
-                       next_offset=offset + limit if len(rows) > limit else None)
+    def run(session) -> JobPage:
+        rows, nxt = JOBS.page(session, q, cursor, limit)
+        return JobPage(items=[JobOut.model_validate(r) for r in rows], next_cursor=nxt)
 
     return await db.run(run)
 

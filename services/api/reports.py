@@ -8,10 +8,12 @@ from fastapi.responses import FileResponse, PlainTextResponse
 from sqlalchemy import select
 
 from services.api.deps import INT32_MAX, JobId, ReadKey, SessionDep, SettingsDep, load_job
+from services.api.pages import Cursor, Limit, Order, Page, id_key
 from services.api.schemas import ReportOut
 from services.store.models import EvaluationReport, Site, Survey
 
 router = APIRouter(tags=["reports"])
+REPORTS = Order("reports", [id_key(EvaluationReport.id)])
 
 
 def _resolve(path: str | None, storage_dir: Path) -> Path | None:
@@ -38,15 +40,16 @@ def _report(session, key, job_id: int) -> EvaluationReport:
     return r
 
 
-@router.get("/reports", response_model=list[ReportOut], summary="List evaluation reports")
+@router.get("/reports", response_model=Page[ReportOut], summary="List evaluation reports (oldest first)")
 def list_reports(session: SessionDep, key: ReadKey, settings: SettingsDep,
                  survey_id: int | None = Query(None, ge=1, le=INT32_MAX),
-                 limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0, le=INT32_MAX)) -> list[ReportOut]:
+                 limit: Limit = 100, cursor: Cursor = None) -> Page[ReportOut]:
     q = (select(EvaluationReport).join(Survey, Survey.id == EvaluationReport.survey_id)
          .join(Site, Site.id == Survey.site_id).where(Site.lab_id == key.lab_id))
     if survey_id is not None:
         q = q.where(EvaluationReport.survey_id == survey_id)
-    return [_out(r, settings.storage_dir) for r in session.scalars(q.order_by(EvaluationReport.id).limit(limit).offset(offset))]
+    rows, nxt = REPORTS.page(session, q, cursor, limit)
+    return Page[ReportOut](items=[_out(r, settings.storage_dir) for r in rows], next_cursor=nxt)
 
 
 @router.get("/reports/{job_id}", response_model=ReportOut, summary="The evaluation report of a job (JSON)")

@@ -2,18 +2,16 @@
 in doubt (core/review/confidence.py's `doubts`) and the review's progress."""
 from __future__ import annotations
 
-import base64
-import json
-import math
 from typing import Literal
 
-from fastapi import APIRouter, HTTPException, Query
-from sqlalchemy import and_, func, or_, select
+from fastapi import APIRouter, Query
+from sqlalchemy import func, select
 
 from services.api.colonies import colony_out
 from services.api.current import current_jobs
 from services.api.deps import ReadKey, SessionDep, SurveyId, load_survey
 from services.api.edit_schemas import ReviewPage, ReviewProgress
+from services.api.pages import Cursor, Key, Limit, Order, id_key
 from services.store.current import reviewed_result
 from services.store.edits import review_progress
 from services.store.models import Colony
@@ -25,23 +23,15 @@ router = APIRouter(tags=["review"])
 _NO_CONFIDENCE = 2.0
 
 
-def _bad_cursor() -> HTTPException:
-    return HTTPException(422, detail=[{"loc": ["query", "cursor"], "msg": "not a cursor from this API (or made for "
-                                       "another order)", "type": "value_error"}])
-
-
-def _encode(order: str, value: float, ident: int) -> str:
-    return base64.urlsafe_b64encode(json.dumps([order, value, ident]).encode()).decode().rstrip("=")
-
-
-def _decode(cursor: str, order: str) -> tuple[float, int]:
-    try:
-        o, v, i = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))
-        if o != order or not isinstance(i, int) or isinstance(v, bool) or not math.isfinite(float(v)):
-            raise ValueError
-        return float(v), i
-    except Exception:
-        raise _bad_cursor() from None
+def _order(order: str) -> Order:
+    if order == "confidence":
+        by = Key(func.coalesce(Colony.confidence, _NO_CONFIDENCE),
+                 lambda r: r.confidence if r.confidence is not None else _NO_CONFIDENCE)
+    elif order == "largest":
+        by = Key(Colony.planar_area, lambda r: r.planar_area, desc=True)
+    else:
+        return Order("review?order=id", [id_key(Colony.id)])
+    return Order(f"review?order={order}", [by, id_key(Colony.id)])
 
 
 @router.get("/surveys/{survey_id}/review", response_model=ReviewPage,
@@ -54,9 +44,11 @@ def review_queue(survey_id: SurveyId, session: SessionDep, key: ReadKey,
                  status: Literal["unreviewed", "all"] = "unreviewed",
                  class_name: str | None = Query(None, max_length=200),
                  min_area: float | None = Query(None, ge=0, allow_inf_nan=False),
-                 limit: int = Query(50, ge=1, le=500),
-                 cursor: str | None = Query(None, max_length=200)) -> ReviewPage:
+                 limit: Limit = 100, cursor: Cursor = None) -> ReviewPage:
     survey = load_survey(session, key, survey_id)
+    by = _order(order)
+    if cursor is not None:
+        by.decode(cursor)  # a bad cursor is the caller's mistake even when there is nothing to page through
     job_id = current_jobs(session, [survey.id])[survey.id]
     if job_id is None:
         return ReviewPage(items=[], next_cursor=None, progress=ReviewProgress(reviewed=0, total=0))
@@ -68,24 +60,6 @@ def review_queue(survey_id: SurveyId, session: SessionDep, key: ReadKey,
         q = q.where(Colony.class_name == class_name)
     if min_area is not None:
         q = q.where(Colony.planar_area >= (min_area / mpu**2 if mpu else min_area))
-    if order == "confidence":
-        col, desc = func.coalesce(Colony.confidence, _NO_CONFIDENCE), False
-    elif order == "largest":
-        col, desc = Colony.planar_area, True
-    else:
-        col, desc = Colony.id, False
-    if cursor is not None:
-        v, i = _decode(cursor, order)
-        past = col < v if desc else col > v
-        q = q.where(Colony.id > i if order == "id" else or_(past, and_(col == v, Colony.id > i)))
-    q = q.order_by(col.desc() if desc else col.asc(), Colony.id.asc()).limit(limit + 1)
-    rows = list(session.scalars(q))
-    nxt = None
-    if len(rows) > limit:
-        rows = rows[:limit]
-        last = rows[-1]
-        value = {"confidence": last.confidence if last.confidence is not None else _NO_CONFIDENCE,
-                 "largest": last.planar_area, "id": last.id}[order]
-        nxt = _encode(order, value, last.id)
+    rows, nxt = by.page(session, q, cursor, limit)
     return ReviewPage(items=[colony_out(r, mpu) for r in rows], next_cursor=nxt,
                       progress=ReviewProgress(**review_progress(session, job_id)))

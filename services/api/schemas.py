@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PlainSerializer, computed_field
 
 from core.units import MAX_METRES_PER_UNIT, MIN_METRES_PER_UNIT
+from services.api.pages import Page
 
 JobKind = Literal["pipeline", "detect", "train_detector", "train_fpointnet", "fpointnet", "evaluate", "compare"]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
@@ -252,9 +253,8 @@ class JobOut(_Out):
     finished_at: UtcDateTime | None
 
 
-class JobList(BaseModel):
-    items: list[JobOut]
-    next_offset: int | None
+class JobPage(Page[JobOut]):
+    """Jobs newest first."""
 
 
 # --------------------------------------------------------------------------------------- colonies
@@ -314,10 +314,8 @@ class ColonyOut(_Out):
     doubts: list[dict[str, str]] | None = Field(None, description='why it may be wrong: [{"code", "text"}]')
 
 
-class ColonyPage(BaseModel):
+class ColonyPage(Page[ColonyOut]):
     model_config = ConfigDict(json_schema_extra={"examples": [{"items": [], "next_cursor": None}]})
-    items: list[ColonyOut]
-    next_cursor: str | None = Field(description="pass as `cursor` for the next page; null on the last page")
 
 
 class SupportingDetection(BaseModel):

@@ -4,12 +4,16 @@ from __future__ import annotations
 from fastapi import APIRouter, HTTPException, Query, Response
 from sqlalchemy import delete, func, select
 
-from services.api.deps import INT32_MAX, DbDep, ReadKey, SessionDep, SiteId, StoreDep, WriteKey, load_site
+from services.api.deps import DbDep, ReadKey, SessionDep, SiteId, StoreDep, WriteKey, load_site
+from services.api.pages import Cursor, Key, Limit, Order, Page, date_value, id_key
 from services.api.schemas import SiteCreate, SiteOut, SiteUpdate, SurveyCreate, SurveyOut
 from services.api.surveys import collect_blobs, gc_blobs
 from services.store.models import Job, Site, Survey
 
 router = APIRouter(tags=["sites"])
+SITES = Order("sites", [id_key(Site.id)])
+SITE_SURVEYS = Order("site-surveys", [Key(Survey.date, lambda r: r.date.isoformat(), parse=date_value),
+                                      id_key(Survey.id)])
 
 
 def _name_taken(session, lab_id: int, name: str, exclude: int | None = None) -> bool:
@@ -30,15 +34,18 @@ def create_site(body: SiteCreate, session: SessionDep, key: WriteKey) -> Site:
     return site
 
 
-@router.get("/sites", response_model=list[SiteOut], summary="List the lab's sites")
+@router.get("/sites", response_model=Page[SiteOut], summary="List the lab's sites (by id)")
 async def list_sites(db: DbDep, key: ReadKey, region: str | None = Query(None, max_length=200),
-                     limit: int = Query(100, ge=1, le=1000),
-                     offset: int = Query(0, ge=0, le=INT32_MAX)) -> list[SiteOut]:
+                     limit: Limit = 100, cursor: Cursor = None) -> Page[SiteOut]:
     q = select(Site).where(Site.lab_id == key.lab_id)
     if region is not None:
         q = q.where(Site.region == region.replace("\x00", ""))
-    q = q.order_by(Site.id).limit(limit).offset(offset)
-    return await db.run(lambda session: [SiteOut.model_validate(r) for r in session.scalars(q)])
+
+    def run(session) -> Page[SiteOut]:
+        rows, nxt = SITES.page(session, q, cursor, limit)
+        return Page[SiteOut](items=[SiteOut.model_validate(r) for r in rows], next_cursor=nxt)
+
+    return await db.run(run)
 
 
 @router.get("/sites/{site_id}", response_model=SiteOut, summary="Get a site")
@@ -84,14 +91,15 @@ def create_survey(site_id: SiteId, body: SurveyCreate, session: SessionDep, key:
     return survey
 
 
-@router.get("/sites/{site_id}/surveys", response_model=list[SurveyOut], summary="List a site's surveys")
-async def list_site_surveys(site_id: SiteId, db: DbDep, key: ReadKey,
-                            include_archived: bool = False) -> list[SurveyOut]:
-    def run(session) -> list[SurveyOut]:
+@router.get("/sites/{site_id}/surveys", response_model=Page[SurveyOut], summary="List a site's surveys (by date)")
+async def list_site_surveys(site_id: SiteId, db: DbDep, key: ReadKey, include_archived: bool = False,
+                            limit: Limit = 100, cursor: Cursor = None) -> Page[SurveyOut]:
+    def run(session) -> Page[SurveyOut]:
         site = load_site(session, key, site_id)
         q = select(Survey).where(Survey.site_id == site.id)
         if not include_archived:
             q = q.where(Survey.archived.is_(False))
-        return [SurveyOut.model_validate(r) for r in session.scalars(q.order_by(Survey.date, Survey.id))]
+        rows, nxt = SITE_SURVEYS.page(session, q, cursor, limit)
+        return Page[SurveyOut](items=[SurveyOut.model_validate(r) for r in rows], next_cursor=nxt)
 
     return await db.run(run)

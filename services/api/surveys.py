@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 from core.units import units_name, unknown_scale_warning
 from services.api.changes import compare_problems, earlier_survey
 from services.api.deps import INT32_MAX, DbDep, ReadKey, SessionDep, StoreDep, SurveyId, WriteKey, load_survey
+from services.api.pages import Cursor, Limit, Order, Page, id_key
 from services.api.requirements import all_missing, survey_contents
 from services.api.schemas import SurveyDeleted, SurveyFileOut, SurveyOut, SurveySummary, SurveyUpdate
 from services.store.changes import recompute_tracks
@@ -18,6 +19,8 @@ from services.store.files import LocalFileStore
 from services.store.models import FILE_KINDS, Job, Site, Survey, SurveyFile
 
 router = APIRouter(tags=["surveys"])
+SURVEYS = Order("surveys", [id_key(Survey.id)])
+FILES = Order("files", [id_key(SurveyFile.id)])
 
 
 def collect_blobs(session: Session, survey_ids) -> set[str]:
@@ -36,13 +39,12 @@ def gc_blobs(session: Session, store: LocalFileStore, shas: set[str]) -> None:
         session.commit()
 
 
-@router.get("/surveys", response_model=list[SurveyOut], summary="List the lab's surveys")
+@router.get("/surveys", response_model=Page[SurveyOut], summary="List the lab's surveys (by id)")
 async def list_surveys(db: DbDep, key: ReadKey,
                        site_id: int | None = Query(None, ge=1, le=INT32_MAX),
                        date_from: dt.date | None = None, date_to: dt.date | None = None,
                        include_archived: bool = False,
-                       limit: int = Query(100, ge=1, le=1000),
-                       offset: int = Query(0, ge=0, le=INT32_MAX)) -> list[SurveyOut]:
+                       limit: Limit = 100, cursor: Cursor = None) -> Page[SurveyOut]:
     q = select(Survey).join(Site, Site.id == Survey.site_id).where(Site.lab_id == key.lab_id)
     if site_id is not None:
         q = q.where(Survey.site_id == site_id)
@@ -52,8 +54,12 @@ async def list_surveys(db: DbDep, key: ReadKey,
         q = q.where(Survey.date <= date_to)
     if not include_archived:
         q = q.where(Survey.archived.is_(False))
-    q = q.order_by(Survey.id).limit(limit).offset(offset)
-    return await db.run(lambda session: [SurveyOut.model_validate(r) for r in session.scalars(q)])
+
+    def run(session) -> Page[SurveyOut]:
+        rows, nxt = SURVEYS.page(session, q, cursor, limit)
+        return Page[SurveyOut](items=[SurveyOut.model_validate(r) for r in rows], next_cursor=nxt)
+
+    return await db.run(run)
 
 
 @router.get("/surveys/{survey_id}", response_model=SurveyOut, summary="Get a survey")
@@ -123,15 +129,17 @@ def survey_summary(survey_id: SurveyId, session: SessionDep, key: ReadKey) -> Su
         compare_from=earlier.id if earlier is not None else None)
 
 
-@router.get("/surveys/{survey_id}/files", response_model=list[SurveyFileOut], summary="The survey's uploaded files")
+@router.get("/surveys/{survey_id}/files", response_model=Page[SurveyFileOut],
+            summary="The survey's uploaded files (in upload order)")
 def list_files(survey_id: SurveyId, session: SessionDep, key: ReadKey,
                kind: str | None = Query(None, max_length=32),
-               limit: int = Query(1000, ge=1, le=10000), offset: int = Query(0, ge=0, le=INT32_MAX)) -> list[SurveyFile]:
+               limit: Limit = 100, cursor: Cursor = None) -> Page[SurveyFileOut]:
     survey = load_survey(session, key, survey_id)
     q = select(SurveyFile).where(SurveyFile.survey_id == survey.id)
     if kind is not None:
         q = q.where(SurveyFile.kind == kind.replace("\x00", ""))
-    return list(session.scalars(q.order_by(SurveyFile.id).limit(limit).offset(offset)))
+    rows, nxt = FILES.page(session, q, cursor, limit)
+    return Page[SurveyFileOut](items=[SurveyFileOut.model_validate(r) for r in rows], next_cursor=nxt)
 
 
 @router.get("/surveys/{survey_id}/files/{file_id}/content", summary="Download an uploaded file",

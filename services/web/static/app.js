@@ -1,6 +1,6 @@
 // reeflift's web page: a hash-routed single page over the API (/api/v1, Authorization: Bearer <key>).
 // Every request goes through `api()`; nothing here talks to any other origin.
-import { el, clear, fmt, degrees, unitOf, chart, scaleSentence } from "/static/ui.js";
+import { el, clear, fmt, degrees, unitOf, chart, scaleSentence, allPages } from "/static/ui.js";
 import { changeSteps, changesPage } from "/static/change.js";
 import { colonyCrops } from "/static/crops.js";
 import { reviewPage } from "/static/review.js";
@@ -182,7 +182,7 @@ function fieldForm(fields, values, submitLabel, onSubmit) {
 }
 
 async function sites() {
-  const rows = await api("/sites");
+  const rows = await allPages(api, "/sites");
   main.append(el("h1", {}, "Sites"));
   main.append(el("table", {}, el("thead", {}, el("tr", {}, ...["Site", "Region", "Latitude (°)", "Longitude (°)"].map((h) => el("th", {}, h)))),
     el("tbody", {}, ...rows.map((s) => el("tr", {}, el("td", {}, el("a", { href: `#/sites/${s.id}` }, s.name)),
@@ -194,7 +194,7 @@ async function sites() {
 }
 
 async function site(id) {
-  const [s, surveys, inv] = await Promise.all([api(`/sites/${id}`), api(`/sites/${id}/surveys`), api(`/sites/${id}/inventory`)]);
+  const [s, surveys, inv] = await Promise.all([api(`/sites/${id}`), allPages(api, `/sites/${id}/surveys`), api(`/sites/${id}/inventory`)]);
   main.append(el("h1", {}, s.name, el("span", { class: "muted" }, s.region ? ` · ${s.region}` : "")));
   main.append(el("details", {}, el("summary", {}, "Edit site"), fieldForm(
     [["name", "text", "Name"], ["region", "text", "Region"], ["latitude", "number", "Latitude (°)"], ["longitude", "number", "Longitude (°)"]],
@@ -307,7 +307,7 @@ function summaryView(summary) {
 }
 
 async function survey(id) {
-  const [v, summary, jobList] = await Promise.all([api(`/surveys/${id}`), api(`/surveys/${id}/summary`), api("/jobs", { query: { survey_id: id, limit: 20 } })]);
+  const [v, summary, jobList] = await Promise.all([api(`/surveys/${id}`), api(`/surveys/${id}/summary`), allPages(api, "/jobs", { survey_id: id })]);
   main.append(el("p", {}, el("a", { href: `#/sites/${v.site_id}` }, "← site")),
     el("h1", {}, v.name, el("span", { class: "muted" }, ` · ${v.date}`)),
     el("p", {}, "Scale: ", el("strong", { "data-testid": "scale" }, scaleSentence(v.metres_per_unit, v.metres_per_unit_source)), ".",
@@ -335,7 +335,7 @@ async function survey(id) {
 
   main.append(el("h2", {}, "Run a pipeline job"));
   main.append(await jobForm(ctx, id, summary));
-  main.append(el("h2", {}, "Jobs"), jobTable(jobList.items ?? jobList));
+  main.append(el("h2", {}, "Jobs"), jobTable(jobList));
 }
 
 function jobTable(list) {
@@ -347,8 +347,7 @@ function jobTable(list) {
 }
 
 async function jobs() {
-  const list = await api("/jobs", { query: { limit: 100 } });
-  main.append(el("h1", {}, "Jobs"), jobTable(list.items ?? list));
+  main.append(el("h1", {}, "Jobs"), jobTable(await allPages(api, "/jobs")));
 }
 
 async function job(id) {

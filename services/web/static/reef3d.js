@@ -4,6 +4,7 @@
 // Coordinates are shown in the survey's units: metres when its scale is known, model units if not.
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { allPages } from "/static/ui.js";
 
 export const HELP = "Drag to orbit, wheel to zoom, right-drag (or Shift+drag) to pan. Keyboard (click the view first): "
   + "arrow keys pan, Shift+arrow keys orbit, + and - zoom, 0 fits the reef, f fits the selected colony.";
@@ -276,8 +277,7 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
 
   const onResize = () => { camera.aspect = viewer.clientWidth / viewer.clientHeight; camera.updateProjectionMatrix(); renderer.setSize(viewer.clientWidth, viewer.clientHeight); requestRender(); };
   window.addEventListener("resize", onResize);
-  const page = await api("/colonies", { query: { survey_id: surveyId, limit: 1000 } });
-  setColonies(page.items);
+  setColonies(await allPages(api, "/colonies", { survey_id: surveyId }));
   renderer.render(scene, camera);
   viewer.dataset.ready = "1";
   viewer.dataset.faces = String(nf);
@@ -291,6 +291,6 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
   return Object.assign(stop, {
     setColonies, highlightFaces, fitReef: () => fit(reefBox),
     focus: (c) => select(c, { zoom: true }),
-    reloadColonies: async () => { setColonies((await api("/colonies", { query: { survey_id: surveyId, limit: 1000 } })).items); },
+    reloadColonies: async () => { setColonies(await allPages(api, "/colonies", { survey_id: surveyId })); },
   });
 }

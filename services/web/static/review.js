@@ -4,7 +4,7 @@
 // (POST /surveys/{id}/edits) made on the version the reviewer saw; the history lists them with undo.
 // Keys: c confirm, x reject, r reclassify, m merge with the chosen neighbour, s split along the cut line,
 // u undo the latest edit, a add (draw a box on a crop), j / k next / previous in the queue.
-import { el, clear, fmt, unitOf } from "/static/ui.js";
+import { el, clear, fmt, unitOf, allPages } from "/static/ui.js";
 import { colonyCrops, OUTLINE } from "/static/crops.js";
 
 const SVG = "http://www.w3.org/2000/svg";
@@ -110,15 +110,16 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
   })).then((r) => { reef = r; return r; }).catch((e) => { showError(info, e); });
 
   async function loadQueue() {
-    const [q, all] = await Promise.all([
-      api(`/surveys/${surveyId}/review`, { query: { order: state.order, status: state.status, limit: 500 } }),
-      api("/colonies", { query: { survey_id: surveyId, limit: 1000 } }),
+    let progress = null;
+    const [queue, all] = await Promise.all([
+      allPages(api, `/surveys/${surveyId}/review`, { order: state.order, status: state.status }, (p) => { progress = p.progress; }),
+      allPages(api, "/colonies", { survey_id: surveyId }),
     ]);
-    state.queue = q.items; state.all = all.items; state.progress = q.progress;
-    progressText.textContent = `${q.progress.reviewed} of ${q.progress.total} reviewed`;
-    bar.max = Math.max(1, q.progress.total); bar.value = q.progress.reviewed;
+    state.queue = queue; state.all = all; state.progress = progress;
+    progressText.textContent = `${progress.reviewed} of ${progress.total} reviewed`;
+    bar.max = Math.max(1, progress.total); bar.value = progress.reviewed;
     clear(queueList);
-    for (const c of q.items) {
+    for (const c of queue) {
       const b = el("button", { type: "button", class: "queue-item", "data-colony": c.id, "data-status": c.review_status },
         el("span", {}, `#${c.id} ${c.class_name}`), el("span", { class: "muted" },
           ` · ${fmt(c.planar_area, 3)} ${unitOf(c.units, 2)} · confidence ${c.confidence == null ? "?" : fmt(c.confidence, 2)}${c.review_status && c.review_status !== "unreviewed" ? ` · ${c.review_status}` : ""}${c.origin && c.origin !== "lifted" ? ` · ${c.origin}` : ""}`),
@@ -126,15 +127,14 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
       b.addEventListener("click", () => select(c));
       queueList.append(el("li", {}, b));
     }
-    if (!q.items.length) queueList.append(el("li", { class: "muted" }, "Nothing to review."));
-    queueList.dataset.count = String(q.items.length);
+    if (!queue.length) queueList.append(el("li", { class: "muted" }, "Nothing to review."));
+    queueList.dataset.count = String(queue.length);
   }
 
   async function loadHistory() {
-    const h = await api(`/surveys/${surveyId}/edits`);
-    state.history = h.items;
+    state.history = await allPages(api, `/surveys/${surveyId}/edits`);
     clear(historyList);
-    for (const e of h.items) {
+    for (const e of state.history) {
       const undo = ctx.writeOnly(el("button", { type: "button", class: "secondary" }, "Undo"));
       undo.disabled ||= !!e.undone_at;
       undo.addEventListener("click", () => undoEdit(e.id));
@@ -142,7 +142,7 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
       historyList.append(el("li", { class: e.undone_at ? "undone" : "", "data-edit": e.id, "data-kind": e.kind },
         el("span", {}, editLine(e)), " · open ", ...open(e.before), " → ", ...open(e.after), e.undone_at ? el("span", { class: "muted" }, ` · undone ${String(e.undone_at).slice(0, 19).replace("T", " ")}`) : "", " ", undo));
     }
-    if (!h.items.length) historyList.append(el("li", { class: "muted" }, "No edits yet."));
+    if (!state.history.length) historyList.append(el("li", { class: "muted" }, "No edits yet."));
   }
 
   // A colony out of the reviewed result (rejected, merged away) opens too: its crops are where a box adds it back.

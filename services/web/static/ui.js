@@ -72,3 +72,17 @@ export function chart(items, what) {
   });
   return canvas;
 }
+
+// Every item of a list. The API answers each list in pages, {items, next_cursor}: one page would silently stop at
+// its limit, so the cursor is followed to the last page. onPage(page) sees each page (the review queue's progress).
+export async function allPages(api, path, query = {}, onPage = () => {}) {
+  const items = [];
+  let cursor = null;
+  do {
+    const page = await api(path, { query: { ...query, limit: 1000, cursor } });
+    onPage(page);
+    items.push(...page.items);
+    cursor = page.next_cursor;
+  } while (cursor);
+  return items;
+}
