@@ -283,7 +283,8 @@ def test_reports(client, ar, keys, new_survey, session_factory, settings):
     assert client.get(f"{API}/reports/{jid}/plots/nope.png", headers=ar).status_code == 404
     assert client.get(f"{API}/reports/{other}", headers=ar).status_code == 404
     assert client.get(f"{API}/reports/{jid}", headers=H(keys["b_read"])).status_code == 404
-    assert [x["job_id"] for x in client.get(f"{API}/reports", params={"survey_id": sid}, headers=ar).json()] == [jid]
+    assert [x["job_id"] for x in client.get(f"{API}/reports", params={"survey_id": sid}, headers=ar).json()["items"]] \
+        == [jid]
 
 
 def _one(client, h, sid):

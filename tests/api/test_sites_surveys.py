@@ -24,7 +24,7 @@ def test_site_crud(client, aw, ar):
     assert site["id"] > 0 and site["name"] == "Looe Key"
     assert client.post(f"{API}/sites", json={"name": "Looe Key"}, headers=aw).status_code == 409
     assert client.get(f"{API}/sites/{site['id']}", headers=ar).json()["region"] == "Keys"
-    assert any(s["id"] == site["id"] for s in client.get(f"{API}/sites", headers=ar).json())
+    assert any(s["id"] == site["id"] for s in client.get(f"{API}/sites", headers=ar).json()["items"])
     r = client.patch(f"{API}/sites/{site['id']}", json={"region": "Lower Keys"}, headers=aw)
     assert r.status_code == 200 and r.json()["region"] == "Lower Keys"
     assert client.delete(f"{API}/sites/{site['id']}", headers=aw).status_code == 204
@@ -49,8 +49,9 @@ def test_survey_crud(client, aw, ar):
     bad = client.post(f"{API}/sites/{site['id']}/surveys", json={"name": "x", "date": "2024-13-01"}, headers=aw)
     assert bad.status_code == 422 and bad.json()["detail"][0]["loc"][-1] == "date"
     assert client.get(f"{API}/surveys/{sv['id']}", headers=ar).json()["name"] == "spring"
-    assert [s["id"] for s in client.get(f"{API}/sites/{site['id']}/surveys", headers=ar).json()] == [sv["id"]]
-    assert sv["id"] in [s["id"] for s in client.get(f"{API}/surveys", params={"site_id": site["id"]}, headers=ar).json()]
+    assert [s["id"] for s in client.get(f"{API}/sites/{site['id']}/surveys", headers=ar).json()["items"]] == [sv["id"]]
+    assert sv["id"] in [s["id"] for s in client.get(f"{API}/surveys", params={"site_id": site["id"]},
+                                                    headers=ar).json()["items"]]
     r = client.patch(f"{API}/surveys/{sv['id']}", json={"notes": "12 m", "plot": "plot 3"}, headers=aw)
     assert r.status_code == 200 and r.json()["notes"] == "12 m" and r.json()["plot"] == "plot 3"
     assert client.get(f"{API}/surveys/{sv['id']}", headers=ar).json()["plot"] == "plot 3"
@@ -71,8 +72,9 @@ def test_survey_with_finished_job_is_archived_not_destroyed(client, aw, ar, new_
     r = client.delete(f"{API}/surveys/{sid}", headers=aw)
     assert r.status_code == 200 and r.json()["archived"] and not r.json()["deleted"]
     assert client.get(f"{API}/surveys/{sid}", headers=ar).json()["archived"] is True
-    assert sid not in [s["id"] for s in client.get(f"{API}/surveys", headers=ar).json()]
-    assert sid in [s["id"] for s in client.get(f"{API}/surveys", params={"include_archived": True}, headers=ar).json()]
+    assert sid not in [s["id"] for s in client.get(f"{API}/surveys", params={"limit": 1000}, headers=ar).json()["items"]]
+    assert sid in [s["id"] for s in client.get(f"{API}/surveys", params={"include_archived": True, "limit": 1000},
+                                               headers=ar).json()["items"]]
     assert client.delete(f"{API}/sites/{site_id}", headers=aw).status_code == 409
     # archived surveys take no uploads or jobs; un-archive with PATCH
     assert client.post(f"{API}/surveys/{sid}/jobs", json={"kind": "detect"}, headers=aw).status_code == 409
@@ -101,7 +103,7 @@ def test_other_lab_sees_404(client, aw, bw, keys, new_survey):
                        headers=bw).status_code == 404
     assert client.put(f"{API}/surveys/{sid}/cameras", files={"file": ("c.xml", b"<document/>")},
                       headers=bw).status_code == 404
-    assert site_id not in [s["id"] for s in client.get(f"{API}/sites", headers=br).json()]
+    assert site_id not in [s["id"] for s in client.get(f"{API}/sites", headers=br).json()["items"]]
     # the same name is free in another lab
     name = client.get(f"{API}/sites/{site_id}", headers=aw).json()["name"]
     assert client.post(f"{API}/sites", json={"name": name}, headers=bw).status_code == 201
@@ -193,7 +195,7 @@ def test_client_lists_every_site_past_one_page(client, keys, aw, db_url):
         pytest.skip("about the client's paging, not the database: run once")
     from services.client import Client
 
-    have = {s["name"] for s in client.get(f"{API}/sites", params={"limit": 1000}, headers=aw).json()}
+    have = {s["name"] for s in client.get(f"{API}/sites", params={"limit": 1000}, headers=aw).json()["items"]}
     for k in range(105 - len(have)):
         assert client.post(f"{API}/sites", json={"name": f"paging site {k}"}, headers=aw).status_code == 201
     api = Client("http://testserver", keys["a_write"], transport=client._transport)

@@ -302,7 +302,7 @@ def test_site_never_compared_has_no_correspondences_and_says_so(client, keys, st
     assert small > 0 and f"outline parts under 1 px (a pixel: 20 x 20 mm) left out: {small}\n" in readme, readme
     # an archived survey leaves the site's project, as it leaves the site's chain
     aw = H(keys["a_write"])
-    sb2 = max(client.get(f"{API}/sites/{stored['site2']}/surveys", headers=aw).json(), key=lambda x: x["date"])
+    sb2 = max(client.get(f"{API}/sites/{stored['site2']}/surveys", headers=aw).json()["items"], key=lambda x: x["date"])
     assert client.patch(f"{API}/surveys/{sb2['id']}", json={"archived": True}, headers=aw).status_code == 200
     try:
         r, got, readme = _site_project(client, keys, stored["site2"], 20, tmp_path)

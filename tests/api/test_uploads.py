@@ -291,7 +291,7 @@ def test_annotations_detections_truth_checkpoints(client, aw, ar, new_survey, se
     assert summ["present"]["truth_face_colony"] == 1 and summ["present"]["detector_checkpoint"] == 1
     assert summ["missing"]["train_fpointnet"] == ["cameras"]
     assert set(summ["missing"]["pipeline"]) == {"cameras", "images"}
-    files = client.get(f"{API}/surveys/{sid}/files", headers=ar).json()
+    files = client.get(f"{API}/surveys/{sid}/files", headers=ar).json()["items"]
     assert {f["kind"] for f in files} >= {"mesh", "annotations", "detections", "truth_colonies"}
 
 
@@ -553,7 +553,7 @@ def test_client_sends_a_colmap_folder_as_an_archive(client, keys, new_survey, tm
             c.upload_cameras(sid, tmp_path)
 
 def _stored_images(client, h, sid) -> dict[str, bytes]:
-    files = client.get(f"{API}/surveys/{sid}/files", headers=h).json()
+    files = client.get(f"{API}/surveys/{sid}/files", params={"limit": 1000}, headers=h).json()["items"]
     return {f["name"]: client.get(f"{API}/surveys/{sid}/files/{f['id']}/content", headers=h).content
             for f in files if f["kind"] == "images"}
 

@@ -137,7 +137,7 @@ def test_a_survey_folder_s_psz_gives_its_mesh_and_cameras(client, keys, new_surv
         assert said[:3] == ["mesh survey.psz", "cameras survey.psz", "images"]
         summ = c.survey_summary(sid)
         assert summ["present"]["mesh"] == 1 and summ["present"]["cameras"] == 1 and summ["present"]["images"] == 6
-        assert [f["meta"]["chunk"] for f in c.get(f"/surveys/{sid}/files", kind="mesh")] == ["Chunk 1"]
+        assert [f["meta"]["chunk"] for f in c.files(sid, kind="mesh")] == ["Chunk 1"]
         assert summ["n_faces"] == 3 and not [w for w in summ["warnings"] if "no uploaded image" in w]
         with pytest.raises(ApiError) as exc:
             c.upload_survey(sid, root)  # the active chunk 'Other' has no mesh
@@ -147,7 +147,7 @@ def test_a_survey_folder_s_psz_gives_its_mesh_and_cameras(client, keys, new_surv
         said.clear()
         c.upload_survey(sid, root, chunk="Chunk 1", log=said.append)
         assert said[:2] == ["mesh mesh.ply", "cameras survey.psz"]
-        assert [f["original_name"] for f in c.get(f"/surveys/{sid}/files", kind="mesh")] == ["mesh.ply"]
+        assert [f["original_name"] for f in c.files(sid, kind="mesh")] == ["mesh.ply"]
         (root / "survey.psz").rename(root / "survey.psx")
         with pytest.raises(FileNotFoundError, match=r"no cameras .*survey\.psx is a \.psx project: save it as one "):
             c.upload_survey(sid, root)

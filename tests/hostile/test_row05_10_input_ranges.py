@@ -83,7 +83,7 @@ def test_row10_refused_before_anything_runs(sqlite_api):
     for body, element in ((nan_box, "colonies[0].aabb"), (object_id, "colonies[0].id")):
         r = http.put(f"/surveys/{sid}/truth", files={"colonies": ("colonies.json", body)})
         assert r.status_code == 422 and r.json()["detail"]["element"] == element, r.text
-    assert http.get(f"/surveys/{sid}/files").json() == []  # nothing stored
+    assert http.get(f"/surveys/{sid}/files").json() == {"items": [], "next_cursor": None}  # nothing stored
     # jobs: absurd options and missing inputs are refused at submission, no job is created
     r = http.post(f"/surveys/{sid}/jobs", json={"kind": "train_detector", "params": {"config": {"epochs": 1e12}}})
     assert r.status_code == 422 and "epochs" in r.text, r.text

@@ -44,4 +44,4 @@ def test_row08_tar_bomb_refused_fast(sqlite_api):
     assert r.status_code == 413, r.text
     assert r.json()["detail"]["file"] == "bomb.tar.gz"
     assert cpu < 1.0, f"{cpu:.2f} s of CPU"
-    assert sqlite_api.http.get(f"/surveys/{sid}/files").json() == []
+    assert sqlite_api.http.get(f"/surveys/{sid}/files").json() == {"items": [], "next_cursor": None}

@@ -35,7 +35,7 @@ def test_row11_job_errors_name_no_server_path(worker_api):
     assert http.put(f"/surveys/{sid}/annotations", files={"file": ("a.json", data.coco_annotations())}).status_code == 200
     r = http.post(f"/surveys/{sid}/detections", params={"name": "d"}, files={"file": ("d.json", data.coco_results())})
     assert r.status_code == 201, r.text
-    mesh = http.get(f"/surveys/{sid}/files", params={"kind": "mesh"}).json()[0]
+    mesh = http.get(f"/surveys/{sid}/files", params={"kind": "mesh"}).json()["items"][0]
     store = LocalFileStore(worker_api.stack.env["REEFLIFT_STORAGE_DIR"])
     blob = store.local_path(mesh["sha256"])
     blob.chmod(0o644)

@@ -157,7 +157,7 @@ def test_corrupt_input_fails_with_message(stack, tiny_survey, tmp_path):
     c.upload_cameras(sv["id"], tiny_survey["dir"] / "cameras.xml")
     c.upload_images(sv["id"], tiny_survey["dir"] / "images")
     c.upload_detections(sv["id"], "oracle", tiny_survey["detections"])
-    files = c.get(f"/surveys/{sv['id']}/files", kind="mesh")
+    files = c.files(sv["id"], kind="mesh")
     from services.store.files import LocalFileStore
 
     blob = LocalFileStore(stack.env["REEFLIFT_STORAGE_DIR"]).local_path(files[0]["sha256"])
