@@ -118,3 +118,28 @@ def test_job_id_for_colonies_inventory_and_current(served, client, aw, keys, new
     assert count(run_json("inventory", str(site), "--json")) == 3
     assert len(run_json("colonies", "list", "--survey-id", str(sid), "--json")) == 3
     assert run_json("surveys", "current", str(sid), "--latest")["job_id"] == second
+
+
+def test_lists_print_every_item(served, keys, new_survey, session_factory, db_url):
+    """Issue 23: `jobs list`, `surveys list` and `colonies list` print the whole list as one JSON list (the API
+    answers pages: the client follows them), and `--limit N` asks for no more than N."""
+    _one_backend(db_url)
+    from test_colonies import colony, result_job
+
+    site, sid = new_survey()
+    with session_factory() as s:
+        jobs = [result_job(s, sid) for _ in range(3)]
+        s.add_all([colony(sid, site, i, random.Random(i), job_id=jobs[-1]) for i in range(4)])
+        s.commit()
+
+    def run_json(*args):
+        r = cli(*args, url=served, key=keys["a_read"])
+        assert r.returncode == 0, r.stderr
+        return json.loads(r.stdout)
+
+    assert [j["id"] for j in run_json("jobs", "list", "--survey-id", str(sid))] == jobs[::-1]
+    assert [v["id"] for v in run_json("surveys", "list", "--site-id", str(site))] == [sid]
+    every = [c["id"] for c in run_json("colonies", "list", "--survey-id", str(sid), "--json")]
+    assert len(every) == 4 and every == sorted(every)
+    assert [c["id"] for c in run_json("colonies", "list", "--survey-id", str(sid), "--limit", "3", "--json")] \
+        == every[:3]
