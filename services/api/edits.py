@@ -85,10 +85,10 @@ def _before(cursor: str | None) -> int | None:
     return None if cursor is None else EDITS.decode(cursor)[0]
 
 
-def _page(session: Session, rows: list[ColonyEdit], more: int | None, mpu: float | None) -> EditPage:
+def _page(session: Session, rows: list[ColonyEdit], next_before: int | None, mpu: float | None) -> EditPage:
     # edits_page (services/store/edits.py) cuts the page itself: it filters a colony's edits in Python
     return EditPage(items=[edit_out(session, e, mpu) for e in rows],
-                    next_cursor=EDITS.encode(rows[-1]) if more and rows else None)
+                    next_cursor=EDITS.encode(rows[-1]) if next_before is not None and rows else None)
 
 
 @router.get("/surveys/{survey_id}/edits", response_model=EditPage, summary="The survey's edits, newest first")
