@@ -94,7 +94,7 @@ def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float
         from core.lifting.consensus import consensus_colonies
 
         found = consensus_colonies(mesh, caster, cameras, dets, consensus_params, scope_image_ids,
-                                   progress=lambda f, s: prog(0.9 * f, s), should_cancel=cancel)
+                                   progress=lambda f, s: prog(0.9 * f, s), should_cancel=cancel, up=upv)
         for c in found:
             colonies.append(Colony(id=0, class_id=c.class_id, class_name=name(c.class_id), score=c.score,
                                    box=c.box, face_ids=c.face_ids, detection_indices=det_index[c.detection_indices],

@@ -45,6 +45,7 @@ from core.lifting.canonical import content_order
 from core.lifting.consensus_params import ConsensusParams, consensus_params_from_dict  # noqa: F401 (re-exported)
 from core.lifting.lift import cast_box_samples, grid_offsets
 from core.lifting.refine import faces_aabb
+from core.lifting.relief import trim_to_relief
 from core.mesh import Mesh
 from core.raycast import RayCaster
 
@@ -153,9 +154,8 @@ def claim_facets(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], d
                 sel = slice(int(cstart[ks[0]]), int(cstart[ks[0]] + clen[ks[0]]))
             else:
                 sel = np.concatenate([np.arange(cstart[k], cstart[k] + clen[k]) for k in ks])
-            with np.errstate(invalid="ignore"):
-                q = (px[sel] - c) / h
-                inside = (q * q).sum(axis=1) <= 1.0
+            inside = in_claim_region(px[sel], b, c, h, border_cut(b, cam, params.border_px),
+                                     params.border_reach)
             got = np.concatenate([cand[sel][inside], fid[i][seed_ok[i]]])  # duplicates summed below
             rows.append(np.full(len(got), i, dtype=np.int64))
             cols.append(got)
@@ -168,6 +168,34 @@ def claim_facets(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], d
     out.sum_duplicates()
     out.data[:] = 1.0
     return out
+
+
+def border_cut(box: np.ndarray, cam: Camera, margin: float) -> np.ndarray:
+    """(4,) bool: which sides (x0, y0, x1, y1) of the pixel box lie within `margin` px of the image edge
+    (the detector saw only the part of the colony inside the frame)."""
+    return np.array([box[0] <= margin, box[1] <= margin, box[2] >= cam.width - margin,
+                     box[3] >= cam.height - margin])
+
+
+def in_claim_region(px: np.ndarray, box: np.ndarray, centre: np.ndarray, half: np.ndarray, cut: np.ndarray,
+                    reach: float) -> np.ndarray:
+    """(K,) bool: pixels px (K, 2) inside the claim region of a box: its inscribed ellipse (centre (2,),
+    half axes half (2,)), stretched beyond each side in `cut` (4,) by `reach` x the box's longer side
+    (a stadium: the box's full width runs up to the image border and on past it, then the ellipse closes).
+    A colony cut by the image border goes on outside the frame; the claim follows its same-label facets
+    there instead of stopping at the border, where a view that sees only the colony's edge would make it
+    a sliver. NaN pixels (behind the camera) are outside."""
+    off = np.asarray(px, dtype=np.float64) - centre
+    if reach > 0 and cut.any():
+        ext = reach * float(np.max(box[2:] - box[:2]))
+        for axis in (0, 1):
+            if cut[axis]:  # the low side (x0 or y0) touches the border
+                off[:, axis] = np.where(off[:, axis] < 0, np.minimum(off[:, axis] + ext, 0.0), off[:, axis])
+            if cut[2 + axis]:
+                off[:, axis] = np.where(off[:, axis] > 0, np.maximum(off[:, axis] - ext, 0.0), off[:, axis])
+    with np.errstate(invalid="ignore"):
+        q = off / half
+        return (q * q).sum(axis=1) <= 1.0
 
 
 def _geometry_claim(mesh: Mesh, cam: Camera, box: np.ndarray, seeds: np.ndarray, ellipse_scale: float,
@@ -376,9 +404,10 @@ def _contradicted(claims: sparse.csr_matrix, dets: Detections2D, pre: list) -> n
 def consensus_colonies(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], dets: Detections2D,
                        params: ConsensusParams | None = None, scope_image_ids=None,
                        progress: Callable[[float, str], None] | None = None,
-                       should_cancel: Callable[[], bool] | None = None) -> list[ConsensusColony]:
+                       should_cancel: Callable[[], bool] | None = None, up=None) -> list[ConsensusColony]:
     """Run steps 1-4 of the module docstring. scope_image_ids: images that could have produced
-    detections (default: every image with a camera among `cameras`).
+    detections (default: every image with a camera among `cameras`). up: (3,) the survey's up direction
+    for `trim_rings` (None: +z).
 
     The result depends on the set of detections only: they are processed in `content_order` (every
     index tie-break below, link order, cluster numbering, contested facets, follows it), and each
@@ -386,7 +415,7 @@ def consensus_colonies(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Came
     """
     perm = content_order(dets, cameras)
     found = _consensus(mesh, caster, cameras, dets.subset(perm), params or ConsensusParams(), scope_image_ids,
-                       progress, should_cancel)
+                       progress, should_cancel, np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up))
     for c in found:
         rows = perm[c.detection_indices]
         o = np.argsort(rows)
@@ -395,7 +424,7 @@ def consensus_colonies(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Came
 
 
 def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], dets: Detections2D,
-               params: ConsensusParams, scope_image_ids, progress, should_cancel) -> list[ConsensusColony]:
+               params: ConsensusParams, scope_image_ids, progress, should_cancel, up: np.ndarray) -> list[ConsensusColony]:
     prog = progress or (lambda f, s: None)
     cancel = should_cancel or (lambda: False)
 
@@ -456,7 +485,7 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
         glab = _group_components(counts > 0)
         for g in np.unique(glab):
             in_g = glab == g
-            cf = faces[in_g[clab]]
+            cf = trim_to_relief(mesh, faces[in_g[clab]], up, params.trim_height, params.trim_flat, params.trim_rings)
             if cf.size < params.min_faces:
                 continue
             # support: members with at least a quarter of their claim inside this colony

@@ -1,0 +1,91 @@
+"""Where a colony rises from the substrate: trimming a colony's facet set back to its relief.
+
+A segmenter's labels bleed: substrate facets next to a colony take its class (core/synth/labels.py models
+it; real multi-view CNN labels do it too), and a claim that follows same-label facets takes them in. The
+box is the aabb of the facets, so a rim of bled substrate a facet or two wide grows a 30 cm colony's box
+by a third and costs it its match at IoU 0.5. The mesh says where the colony ends: bled facets lie flat
+on the ground (normal near up) at the substrate's height, while a colony's surface stands above it or
+rises steeply from it. So facets that are low and flat are peeled from the colony's outline inwards, a
+few rings at most (an encrusting colony is low and flat all over: peeling stops at `rings`, and a colony
+that would lose everything keeps its facets).
+
+The ground height under a facet is the median height of the `K_GROUND` nearest substrate-labelled
+facets (label 0) in the horizontal plane; heights are along `up`.
+"""
+from __future__ import annotations
+
+import weakref
+
+import numpy as np
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from core.mesh import Mesh
+
+K_GROUND = 8  # substrate facets whose median height is the ground under a facet
+
+_CACHE: "weakref.WeakKeyDictionary[Mesh, dict]" = weakref.WeakKeyDictionary()
+
+
+def _frame(up: np.ndarray) -> np.ndarray:
+    """(3, 3) rows: two horizontal axes and up."""
+    u = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    a = np.eye(3)[int(np.argmin(np.abs(u)))]
+    e1 = np.cross(u, a)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(u, e1), u])
+
+
+def _prepared(mesh: Mesh, up: np.ndarray) -> dict:
+    """Per mesh and up: the symmetric facet adjacency (csr), facet heights above the ground (F,) and the
+    typical facet size (sqrt of twice the median area: an edge length)."""
+    key = tuple(np.round(np.asarray(up, dtype=np.float64), 9))
+    per = _CACHE.setdefault(mesh, {})
+    if key not in per:
+        f = mesh.n_faces
+        p = mesh.face_adjacency
+        adj = sparse.coo_matrix((np.ones(len(p), dtype=np.int8), (p[:, 0], p[:, 1])), shape=(f, f))
+        adj = (adj + adj.T).tocsr()
+        local = mesh.face_centroids @ _frame(up).T
+        labels = mesh.face_labels if mesh.face_labels is not None else np.zeros(f, dtype=np.int64)
+        sub = np.flatnonzero(labels == 0)
+        height = np.full(f, np.inf)  # no substrate facet known: nothing counts as low
+        if sub.size:
+            k = min(K_GROUND, sub.size)
+            _, j = cKDTree(local[sub, :2]).query(local[:, :2], k=k)
+            j = j.reshape(f, k)
+            height = local[:, 2] - np.median(local[sub][j][:, :, 2], axis=1)
+        per[key] = {"adj": adj, "height": height, "nup": mesh.face_normals @ _frame(up)[2],
+                    "size": float(np.sqrt(2.0 * np.median(mesh.face_areas))) if f else 0.0}
+    return per[key]
+
+
+def trim_to_relief(mesh: Mesh, faces: np.ndarray, up: np.ndarray, height: float, flat_cos: float,
+                   rings: int) -> np.ndarray:
+    """Sorted (K',) int64: `faces` (K,) sorted unique without the low flat facets reachable from its
+    outline within `rings` rings (low: less than `height` x the typical facet size above the ground;
+    flat: normal . up >= flat_cos). rings 0 or an empty result: `faces` unchanged."""
+    faces = np.asarray(faces, dtype=np.int64)
+    if rings <= 0 or faces.size == 0:
+        return faces
+    pre = _prepared(mesh, up)
+    adj, f = pre["adj"], mesh.n_faces
+    ground_like = (pre["height"][faces] < height * pre["size"]) & (pre["nup"][faces] >= flat_cos)
+    if not ground_like.any():
+        return faces
+    keep = np.zeros(f, dtype=bool)
+    keep[faces] = True
+    cand = np.zeros(f, dtype=bool)
+    cand[faces[ground_like]] = True
+    deg = np.diff(adj.indptr)
+    for _ in range(rings):
+        rows = np.flatnonzero(cand & keep)
+        if rows.size == 0:
+            break
+        inside = adj[rows] @ keep.astype(np.int64)
+        on_outline = inside < np.maximum(deg[rows], 3)  # a neighbour outside the set, or a mesh border edge
+        if not on_outline.any():
+            break
+        keep[rows[on_outline]] = False
+    out = np.flatnonzero(keep)
+    return out if out.size else faces
