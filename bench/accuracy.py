@@ -5,9 +5,11 @@ One survey (as before):
 Held-out seeds (mean +- sd over surveys never used for tuning):
     .venv/bin/python bench/accuracy.py --preset standard --seeds 3 [--root var] [--out OUT]
 
-Method parameters are frozen in code (core.lifting defaults; nothing here overrides them). The tuning
-seed is TUNING_SEED (consensus parameters were chosen on `standard` seed 0, the detector profiles
-calibrated on `small` seed 0): --seeds N uses seeds 1..N, and refuses the tuning seed. Surveys missing
+Method parameters are frozen in code (core.lifting defaults); `--param NAME=VALUE` (repeatable) overrides a
+consensus parameter, only to measure a before / after in one run (e.g. the defaults of an earlier version).
+The tuning seeds are TUNING_SEEDS[preset] (consensus parameters were chosen on `standard` seed 0 and, from
+issue 24 on, `small` seeds 0-2; the detector profiles calibrated on `small` seed 0): --seeds N uses the N
+seeds after the preset's last tuning seed, and a tuning seed is refused. Surveys missing
 under --root are generated with `reeflift synth`, detections with `reeflift synth detections` (seed =
 the survey's seed). A survey without a test split is refused (reeflift evaluate's rule).
 """
@@ -24,7 +26,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 PROFILES = ("oracle", "thesis-retinanet", "thesis-faster-rcnn")
-TUNING_SEED = 0
+TUNING_SEED = 0  # of `standard`
+TUNING_SEEDS = {"standard": (0,), "small": (0, 1, 2), "tiny": (0,)}
 # the figures the held-out table reports per row (percent, except counts)
 KEYS = ("map_2d", "map_3d", "map_3d_occl", "ap3d_iou25", "ap3d_iou50", "count_error", "n_pred", "n_true")
 
@@ -35,11 +38,11 @@ def _run(cmd: list[str]) -> None:
         raise SystemExit(f"{' '.join(cmd)} failed: {r.stderr.strip()[-400:]}")
 
 
-def detection_sets(survey, survey_dir: Path, out: Path, seed: int, errors: str) -> dict:
+def detection_sets(survey, survey_dir: Path, out: Path, seed: int, errors: str, profiles=PROFILES) -> dict:
     from core.io.coco import read_coco_results
 
     sets = {}
-    for prof in PROFILES:
+    for prof in profiles:
         f = out / f"{prof}.json"
         if not f.exists():
             _run([sys.executable, "-m", "reeflift", "synth", "detections", str(survey_dir), "--profile", prof,
@@ -48,14 +51,16 @@ def detection_sets(survey, survey_dir: Path, out: Path, seed: int, errors: str) 
     return sets
 
 
-def evaluate_one(survey_dir: Path, out: Path, seed: int, errors: str, taus, methods, plots: bool) -> dict:
+def evaluate_one(survey_dir: Path, out: Path, seed: int, errors: str, taus, methods, plots: bool,
+                 consensus_params=None, profiles=PROFILES) -> dict:
     from core.evaluation.evaluate import evaluate_survey
     from core.survey import load_survey
 
     out.mkdir(parents=True, exist_ok=True)
     survey = load_survey(survey_dir)
-    sets = detection_sets(survey, survey_dir, out, seed, errors)
-    return evaluate_survey(survey, sets, out, methods=methods, taus=taus, plots=plots, progress=print)
+    sets = detection_sets(survey, survey_dir, out, seed, errors, profiles)
+    return evaluate_survey(survey, sets, out, methods=methods, taus=taus, plots=plots, progress=print,
+                           consensus_params=consensus_params)
 
 
 def _key(row: dict) -> tuple:
@@ -85,9 +90,11 @@ def _pm(r: dict, key: str, nd: int = 1) -> str:
     return f"{r[key]:.{nd}f} +- {r[key + '_sd']:.{nd}f}"
 
 
-def summary_markdown(summary: list[dict], seeds: list[int], preset: str, errors: str) -> str:
-    lines = [f"Held-out seeds {', '.join(map(str, seeds))} of `{preset}` (tuning seed {TUNING_SEED} not among them), "
-             f"detector errors `{errors}`; mean +- sd over seeds.", "",
+def summary_markdown(summary: list[dict], seeds: list[int], preset: str, errors: str, params: dict | None = None) -> str:
+    tuning = ", ".join(map(str, TUNING_SEEDS[preset]))
+    over = f", consensus parameters {params}" if params else ""
+    lines = [f"Held-out seeds {', '.join(map(str, seeds))} of `{preset}` (tuning seeds {tuning} not among them), "
+             f"detector errors `{errors}`{over}; mean +- sd over seeds.", "",
              "| detections | method | tau | mAP_2D | mAP_3D | mAP_3D occl | AP3D@0.25 | AP3D@0.5 | count err % | n_pred / n_true |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in summary:
@@ -112,18 +119,28 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="base,refine1,refine2,consensus")
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--reuse", action="store_true", help="use a seed's existing report.json (seeds run in parallel)")
+    ap.add_argument("--param", action="append", default=[], help="override a consensus parameter NAME=VALUE")
+    ap.add_argument("--profiles", default=",".join(PROFILES), help="detection profiles, comma-separated")
     args = ap.parse_args(argv)
+    from core.lifting.consensus_params import consensus_params_from_dict
+
+    params = dict(p.split("=", 1) for p in args.param)
+    cparams = consensus_params_from_dict(params, "--param") if params else None
+    profiles = tuple(args.profiles.split(","))
     taus = tuple(float(t) for t in args.taus.split(","))
     methods = tuple(args.methods.split(","))
     if args.survey:
         survey_dir = Path(args.survey)
         out = Path(args.out or f"{survey_dir}-report")
-        evaluate_one(survey_dir, out, args.seed, args.errors, taus, methods, not args.no_plots)
+        evaluate_one(survey_dir, out, args.seed, args.errors, taus, methods, not args.no_plots, cparams, profiles)
         print((out / "report.md").read_text())
         return 0
-    seeds = [int(s) for s in args.seed_list.split(",")] if args.seed_list else list(range(1, (args.seeds or 3) + 1))
-    if TUNING_SEED in seeds:
-        print(f"seed {TUNING_SEED} is the tuning seed: held-out figures must not use it", file=sys.stderr)
+    first = max(TUNING_SEEDS[args.preset]) + 1
+    seeds = [int(s) for s in args.seed_list.split(",")] if args.seed_list else \
+        list(range(first, first + (args.seeds or 3)))
+    tuned = sorted(set(seeds) & set(TUNING_SEEDS[args.preset]))
+    if tuned:
+        print(f"seeds {tuned} are tuning seeds of `{args.preset}`: held-out figures must not use them", file=sys.stderr)
         return 2
     root = Path(args.root)
     out = Path(args.out or root / f"heldout-{args.preset}")
@@ -137,11 +154,14 @@ def main(argv=None) -> int:
         if args.reuse and done.exists():
             reports[s] = json.loads(done.read_text())
             continue
-        reports[s] = evaluate_one(survey_dir, out / f"seed{s}", s, args.errors, taus, methods, not args.no_plots)
+        reports[s] = evaluate_one(survey_dir, out / f"seed{s}", s, args.errors, taus, methods, not args.no_plots,
+                                  cparams, profiles)
     summary = summarize(reports)
-    md = summary_markdown(summary, seeds, args.preset, args.errors)
-    (out / "summary.json").write_text(json.dumps({"preset": args.preset, "seeds": seeds, "tuning_seed": TUNING_SEED,
-                                                  "errors": args.errors, "rows": summary}, indent=1))
+    md = summary_markdown(summary, seeds, args.preset, args.errors, params)
+    (out / "summary.json").write_text(json.dumps({"preset": args.preset, "seeds": seeds,
+                                                  "tuning_seeds": list(TUNING_SEEDS[args.preset]),
+                                                  "errors": args.errors, "consensus_params": params,
+                                                  "rows": summary}, indent=1))
     (out / "summary.md").write_text(md)
     print(md)
     return 0

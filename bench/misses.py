@@ -40,10 +40,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from bench.accuracy import _run, detection_sets  # noqa: E402
+from bench.accuracy import TUNING_SEEDS, _run, detection_sets  # noqa: E402
 
 PROFILES = ("oracle", "thesis-retinanet")
-TUNING_SEEDS = {"small": (0, 1, 2), "standard": (0,), "tiny": (0,)}
 THRESHOLD = 0.5
 CAUSES = ("missed", "class error", "fused neighbours", "fragments", "leak onto substrate", "leak onto a neighbour",
           "cut short (label)", "cut short (out of view)",
@@ -197,8 +196,8 @@ def classify(mesh, truth, colonies, in_scope: np.ndarray, in_frame=None, thresho
             "n_matched": len(matched_true), "n_dont_care": len(out_pairs)}
 
 
-def top_view(mesh, truth, colonies, rec: dict, path: Path, px: int = 360) -> None:
-    """PNG of one miss: the mesh from above around the true colony (grey relief, coral-labelled facets
+def top_view(mesh, truth, colonies, rec: dict, px: int = 360) -> np.ndarray:
+    """(px, px, 3) uint8 BGR image of one miss: the mesh from above around the true colony (grey relief, coral-labelled facets
     tinted), the true outline in green, the predictions holding its facets in red (the main one thick)."""
     import cv2
 
@@ -235,8 +234,7 @@ def top_view(mesh, truth, colonies, rec: dict, path: Path, px: int = 360) -> Non
             outline(c.face_ids, (40, 40, 255), 3 if rec.get("pred") == colonies.index(c) else 1)
     text = f"{rec['cause']}  IoU {rec['best_iou']:.2f}  {res * px:.2f} m wide"
     cv2.putText(img, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), img)
+    return img
 
 
 def run_seed(root: Path, preset: str, seed: int, params: dict) -> tuple[object, dict]:
@@ -259,7 +257,7 @@ def run_seed(root: Path, preset: str, seed: int, params: dict) -> tuple[object, 
         src = root / f"det{seed}-{prof}.json"
         if src.exists() and not (out / f"{prof}.json").exists():
             shutil.copy(src, out / f"{prof}.json")
-    sets = detection_sets(survey, survey_dir, out, seed, "realistic")
+    sets = detection_sets(survey, survey_dir, out, seed, "realistic", PROFILES)
     image_ids, _ = evaluation_images(survey)
     ids = survey.annotations.colony_ids(image_ids)
     scope_ids = set(np.unique(ids[ids >= 0]).tolist())
@@ -298,7 +296,8 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="small", choices=tuple(TUNING_SEEDS))
     ap.add_argument("--seeds", default=None, help="tuning seeds, comma-separated (default: all of the preset's)")
     ap.add_argument("--param", action="append", default=[], help="consensus parameter NAME=VALUE (repeatable)")
-    ap.add_argument("--overlays", default=None, help="folder for PNGs of the worst misses (3 per profile)")
+    ap.add_argument("--overlays", default=None, help="folder for a PNG per profile of its 3 largest misses")
+    ap.add_argument("--tag", default="", help="name part of the overlay PNGs (misses-TAG-PROFILE.png)")
     ap.add_argument("--out", default=None, help="JSON with every classified miss")
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else list(TUNING_SEEDS[args.preset])
@@ -331,9 +330,15 @@ def main(argv=None) -> int:
     md = table_markdown(counts, totals)
     print(md)
     if args.overlays:
+        import cv2
+
+        Path(args.overlays).mkdir(parents=True, exist_ok=True)
         for prof in PROFILES:
-            for k, (_, s, r, survey, cols) in enumerate(sorted(worst[prof], key=lambda w: -w[0])[:3]):
-                top_view(survey.mesh, survey.truth, cols, r, Path(args.overlays) / f"misses-{prof}-{k + 1}.png")
+            panels = [top_view(survey.mesh, survey.truth, cols, r)
+                      for _, s, r, survey, cols in sorted(worst[prof], key=lambda w: -w[0])[:3]]
+            if panels:
+                name = "-".join(x for x in ("misses", args.tag, prof) if x)
+                cv2.imwrite(str(Path(args.overlays) / f"{name}.png"), np.hstack(panels))
     if args.out:
         Path(args.out).write_text(json.dumps({"seeds": seeds, "preset": args.preset, "params": params,
                                               "counts": counts, "totals": totals, "runs": dump}, indent=1))

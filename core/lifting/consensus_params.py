@@ -40,12 +40,12 @@ class ConsensusParams:
         "a box side within this many pixels of the image edge is cut by the border")] = 2.0
     border_reach: Annotated[float, Ge(0.0), Doc(
         "beyond a border-cut side the claim follows the colony's same-label facets out of frame for this "
-        "x the box's longer side (0: stop at the ellipse)")] = 0.0
+        "x the box's longer side (0: stop at the ellipse)")] = 3.0
     trim_rings: Annotated[int, Ge(0), Le(64), Doc(
         "peel low flat facets (substrate the labels bled onto) from a colony's outline, at most this many "
-        "rings (0: off)")] = 0
+        "rings (0: off)")] = 8
     trim_height: Annotated[float, Ge(0.0), Doc(
-        "low: less than this x the typical facet edge above the ground (median of nearby substrate facets)")] = 0.4
+        "low: less than this x the typical facet edge above the ground (median of nearby substrate facets)")] = 0.5
     trim_flat: Annotated[float, Ge(0.0), Le(1.0), Doc(
         "flat: facet normal . up >= this (cosine)")] = 0.9
 

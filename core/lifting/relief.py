@@ -7,7 +7,7 @@ by a third and costs it its match at IoU 0.5. The mesh says where the colony end
 on the ground (normal near up) at the substrate's height, while a colony's surface stands above it or
 rises steeply from it. So facets that are low and flat are peeled from the colony's outline inwards, a
 few rings at most (an encrusting colony is low and flat all over: peeling stops at `rings`, and a colony
-that would lose everything keeps its facets).
+that would lose more than half of its facets keeps them all).
 
 The ground height under a facet is the median height of the `K_GROUND` nearest substrate-labelled
 facets (label 0) in the horizontal plane; heights are along `up`.
@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 from core.mesh import Mesh
 
 K_GROUND = 8  # substrate facets whose median height is the ground under a facet
+KEEP_AT_LEAST = 0.25  # a trim that would leave less than this fraction of the facets is not made
 
 _CACHE: "weakref.WeakKeyDictionary[Mesh, dict]" = weakref.WeakKeyDictionary()
 
@@ -64,7 +65,8 @@ def trim_to_relief(mesh: Mesh, faces: np.ndarray, up: np.ndarray, height: float,
                    rings: int) -> np.ndarray:
     """Sorted (K',) int64: `faces` (K,) sorted unique without the low flat facets reachable from its
     outline within `rings` rings (low: less than `height` x the typical facet size above the ground;
-    flat: normal . up >= flat_cos). rings 0 or an empty result: `faces` unchanged."""
+    flat: normal . up >= flat_cos). rings 0, or a trim leaving less than KEEP_AT_LEAST of the facets:
+    `faces` unchanged."""
     faces = np.asarray(faces, dtype=np.int64)
     if rings <= 0 or faces.size == 0:
         return faces
@@ -88,4 +90,5 @@ def trim_to_relief(mesh: Mesh, faces: np.ndarray, up: np.ndarray, height: float,
             break
         keep[rows[on_outline]] = False
     out = np.flatnonzero(keep)
-    return out if out.size else faces
+    # most of the colony low and flat: an encrusting colony, not a bled rim
+    return out if out.size >= KEEP_AT_LEAST * faces.size else faces

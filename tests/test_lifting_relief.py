@@ -1,0 +1,58 @@
+"""Mesh evidence over box edges in consensus: the relief trim (core/lifting/relief.py) and the claim region of
+a box cut by the image border (consensus.in_claim_region)."""
+import numpy as np
+
+from core.lifting.consensus import in_claim_region
+from core.lifting.relief import trim_to_relief
+from core.mesh import Mesh
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def grid_mesh(n: int = 20, h: float = 0.05, bump=None) -> Mesh:
+    """An n x n grid of 2n^2 triangles of edge h on z = 0; bump(x, y) -> z raises vertices."""
+    xs = np.arange(n + 1) * h
+    x, y = np.meshgrid(xs, xs, indexing="ij")
+    z = np.zeros_like(x) if bump is None else bump(x, y)
+    v = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    k = lambda i, j: i * (n + 1) + j  # noqa: E731
+    faces = []
+    for i in range(n):
+        for j in range(n):
+            faces += [[k(i, j), k(i + 1, j), k(i + 1, j + 1)], [k(i, j), k(i + 1, j + 1), k(i, j + 1)]]
+    return Mesh(v, np.array(faces))
+
+
+def test_trim_peels_a_bled_flat_rim_and_keeps_the_mound():
+    mound = lambda x, y: 0.4 * np.clip(1 - ((x - 0.5) ** 2 + (y - 0.5) ** 2) / 0.2 ** 2, 0, None)  # noqa: E731
+    m = grid_mesh(bump=mound)
+    r = np.linalg.norm(m.face_centroids[:, :2] - 0.5, axis=1)
+    raised = m.face_centroids[:, 2] > 0.02
+    labels = np.where(r < 0.26, 2, 0)  # the class bled 1-2 facets onto the flat ground around the mound
+    m.face_labels = labels
+    faces = np.flatnonzero(labels == 2)
+    assert (~raised[faces]).sum() > 20
+    kept = trim_to_relief(m, faces, UP, height=0.5, flat_cos=0.9, rings=8)
+    assert set(np.flatnonzero(raised & (labels == 2))) <= set(kept.tolist())  # the mound stays whole
+    assert (~raised[kept]).sum() < 0.2 * (~raised[faces]).sum()  # most of the bled rim is gone
+    assert np.array_equal(trim_to_relief(m, faces, UP, 0.5, 0.9, rings=0), faces)
+
+
+def test_trim_keeps_an_encrusting_colony_that_is_low_and_flat_all_over():
+    m = grid_mesh()
+    r = np.linalg.norm(m.face_centroids[:, :2] - 0.5, axis=1)
+    m.face_labels = np.where(r < 0.25, 3, 0)
+    faces = np.flatnonzero(m.face_labels == 3)
+    assert np.array_equal(trim_to_relief(m, faces, UP, 0.5, 0.9, rings=64), faces)
+
+
+def test_claim_region_runs_past_a_border_cut_side_only():
+    box = np.array([100.0, 900.0, 200.0, 1000.0])  # its bottom side lies on the border of a 1000 px image
+    centre, half = 0.5 * (box[:2] + box[2:]), 0.5 * (box[2:] - box[:2])
+    below, above = np.array([[150.0, 1150.0]]), np.array([[150.0, 760.0]])
+    cut = np.array([False, False, False, True])
+    assert not in_claim_region(below, box, centre, half, cut, 0.0)[0]
+    assert in_claim_region(below, box, centre, half, cut, 3.0)[0]
+    assert not in_claim_region(above, box, centre, half, cut, 3.0)[0]  # the uncut top side still ends there
+    assert not in_claim_region(np.array([[130.0, 1420.0]]), box, centre, half, cut, 3.0)[0]  # past the reach
+    assert not in_claim_region(np.array([[np.nan, np.nan]]), box, centre, half, cut, 3.0)[0]
