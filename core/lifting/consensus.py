@@ -6,6 +6,9 @@ Per detection (all detections of all images cast together):
    grows to every facet of the seeds' same-label connected components whose centroid projects into
    that ellipse in this view (region-growing within an elliptical frustum). The ellipse, not the box,
    because a coral's footprint fills the ellipse while the box corners are where neighbours intrude.
+   A box side on the image border (within `border_px`) did not end where the colony does: there the
+   region runs on out of frame for `border_reach` x the box's longer side (`in_claim_region`), so a view
+   that sees only a colony's edge claims the colony's same-label facets beyond it, not a sliver.
 2. association: detections of the same class in different views are linked when they share facets:
    shared / min(|claim_i in frame of view j|, |claim_j in frame of view i|) >= `min_share` (counting
    only what the other view could see, so a colony cut by the image border still links; the in-frame
@@ -19,7 +22,9 @@ Per detection (all detections of all images cast together):
    a facet claimed by several clusters goes to the one where it has the highest relative vote (ties: the
    most votes); each
    cluster is split into edge-connected components (a chain of links cannot join two separate colonies),
-   and components most of whose claiming detections claim both are regrouped (colonies of several parts).
+   and components most of whose claiming detections claim both are regrouped (colonies of several parts);
+   each colony's low flat facets are peeled from its outline (`trim_rings`, core/lifting/relief.py: the
+   substrate a segmenter's labels bled onto).
 4. view consensus: every image in scope that sees at least half of a colony's sampled facets (in frame,
    unoccluded by the mesh) is a view that could have detected it; a colony detected in fewer than
    `min_view_ratio` of those views is dropped (a detector's one-off false positive), unless
