@@ -1,4 +1,4 @@
-"""Property tests of the camera model (core/cameras.py): round trips, behind-camera, a worked example, OpenCV."""
+"""Property tests of the camera model (core/cameras/): round trips, behind-camera, a worked example, OpenCV."""
 from __future__ import annotations
 
 import numpy as np

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from core.cameras import Camera, CameraSet, Intrinsics, look_at
+from core.cameras import Camera, CameraSet, FileReference, Intrinsics, look_at
 from core.errors import InputError
 from core.io.camjson import read_camera_json, write_camera_json
 from core.io.cameras import load_cameras
@@ -135,7 +135,7 @@ def test_wkt2_length_unit_and_one_parser_for_reader_and_georeference(tmp_path):
 def _cameras(mpu=None) -> CameraSet:
     intr = Intrinsics(640, 480, 500.0, 500.0, 320.0, 240.0)
     cams = [Camera(n, intr, look_at([i, 0.0, 5.0], [i, 0.0, 0.0], up=[0, 1.0, 0])) for i, n in enumerate("AB")]
-    return CameraSet(cams, metres_per_unit=mpu, metres_per_unit_source="test" if mpu else "")
+    return CameraSet(cams, reference=FileReference(metres_per_unit=mpu, metres_per_unit_source="test" if mpu else ""))
 
 
 @pytest.mark.parametrize("mpu", [None, 1.0, 0.25])
@@ -190,4 +190,6 @@ def test_info_shows_scale_and_source(tmp_path, capsys):
 
 def test_camera_set_refuses_bad_scale():
     with pytest.raises(ValueError):
-        CameraSet([], metres_per_unit=0.0)
+        FileReference(metres_per_unit=0.0)
+    with pytest.raises(AttributeError):
+        CameraSet([]).metres_per_unit = 0.5  # the record is the one place a scale is given

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from core.cameras import Camera, CameraSet, Distortion, Intrinsics, look_at
+from core.cameras import Camera, CameraSet, Distortion, FileReference, Intrinsics, look_at
 from core.errors import InputError
 from core.io.camjson import read_camera_json, write_camera_json
 from core.io.cameras import load_cameras
@@ -57,7 +57,7 @@ def test_round_trip_is_exact(tmp_path):
     intr = Intrinsics(1920, 1080, 1500.123456789, 1499.9, 961.3, 538.7, -0.3,
                       Distortion(*rng.uniform(-0.01, 0.01, 11)))
     cams = [Camera(f"c{i}", intr, look_at(rng.uniform(-1e5, 1e5, 3), [0, 0, 0]), "s") for i in range(6)]
-    cs = CameraSet(cams, unaligned=["u"], disabled=["d"], up=[0, 0, 1],
+    cs = CameraSet(cams, unaligned=["u"], disabled=["d"], reference=FileReference(up=[0, 0, 1]),
                    sensors={"s": {"label": "Sensor S"}})
     path = tmp_path / "rt.json"
     write_camera_json(path, cs)

@@ -88,7 +88,7 @@ def test_v12_calibration_pose_and_unaligned(tmp_path):
 
 
 def _metashape_14_project(xc: np.ndarray, w, h, f, cx, cy, b1, b2, k, p) -> np.ndarray:
-    """Metashape 1.4+ manual's frame camera model, written out independently of core/cameras.py."""
+    """Metashape 1.4+ manual's frame camera model, written out independently of core/cameras/."""
     x, y = xc[:, 0] / xc[:, 2], xc[:, 1] / xc[:, 2]
     r2 = x * x + y * y
     rad = 1 + k[0] * r2 + k[1] * r2**2 + k[2] * r2**3 + k[3] * r2**4

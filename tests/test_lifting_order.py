@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from core.boxes import Detections2D
-from core.cameras import CameraSet
+from core.cameras import CameraSet, FileReference
 from core.lifting.canonical import canonical_detections, canonical_order, content_order
 from core.lifting.lift import survey_cameras
 from core.pipeline import METHODS, run_pipeline
@@ -27,7 +27,7 @@ def _renamed(survey: Survey, dets: Detections2D) -> tuple[Survey, Detections2D]:
     new_label = {im.camera_label: f"shot_{n - k:04d}" for k, im in enumerate(old)}
     new_id = {im.id: n - k for k, im in enumerate(old)}
     cams = CameraSet([dataclasses.replace(c, label=new_label[c.label]) for c in reversed(list(survey.cameras.values()))
-                      if c.label in new_label], up=survey.cameras.up)
+                      if c.label in new_label], reference=FileReference(up=survey.cameras.up))
     images = {new_id[im.id]: ImageInfo(new_id[im.id], new_label[im.camera_label] + ".jpg", im.path,
                                        new_label[im.camera_label], im.width, im.height) for im in old}
     renamed = Survey(root=survey.root, mesh=survey.mesh, cameras=cams, vocabulary=survey.vocabulary,

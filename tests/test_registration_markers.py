@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.cameras import Camera, CameraSet, Intrinsics, look_at
+from core.cameras import Camera, CameraSet, FileReference, Intrinsics, look_at
 from core.change.registration import apply, register_by_markers, register_surveys, transform_error
 from core.errors import InputError
 from core.io.mesh import save_mesh
@@ -52,8 +52,7 @@ def _write_survey(root, m, labels, moved=None):
     of a marker that stood elsewhere in this survey (knocked over, or another target under its label)."""
     mesh, cams, targets = _world()
     rot = m[:3, :3] / np.cbrt(np.linalg.det(m[:3, :3]))
-    cs = CameraSet([c.with_pose(np.block([[rot @ c.pose[:3, :3], apply(m, c.pose[:3, 3][None]).T],
-                                          [np.zeros((1, 3)), np.ones((1, 1))]])) for c in cams])
+    markers = {}
     for j, label in enumerate(labels):
         if label is None:
             continue
@@ -63,7 +62,10 @@ def _write_survey(root, m, labels, moved=None):
             uv = c.project(p[None])[0]
             if np.all(np.isfinite(uv)) and 0 <= uv[0] < INTR.width and 0 <= uv[1] < INTR.height:
                 proj.append(MarkerProjection(c.label, float(uv[0]), float(uv[1])))
-        cs.markers[j] = Marker(j, label, projections=proj)
+        markers[j] = Marker(j, label, projections=proj)
+    cs = CameraSet([c.with_pose(np.block([[rot @ c.pose[:3, :3], apply(m, c.pose[:3, 3][None]).T],
+                                          [np.zeros((1, 3)), np.ones((1, 1))]])) for c in cams],
+                   reference=FileReference(markers=markers))
     root.mkdir(parents=True)
     save_mesh(root / "mesh.ply", Mesh(apply(m, mesh.vertices), mesh.faces, face_labels=mesh.face_labels))
     write_metashape_xml(root / "cameras.xml", cs, version="1.7.0")

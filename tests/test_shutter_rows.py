@@ -1,4 +1,4 @@
-"""The fast rolling-shutter row solve (core/shutter_rows.py): exact to 1e-9 px, engaged for drone-like
+"""The fast rolling-shutter row solve (core/cameras/rolling_shutter.py): exact to 1e-9 px, engaged for drone-like
 readouts, handing what it cannot certify to the general solve."""
 from __future__ import annotations
 
@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core import shutter_rows
-from core.cameras import Camera, Distortion, Intrinsics, RollingShutter, _sin_versin, look_at
+from core.cameras import rolling_shutter
+from core.cameras import Camera, Distortion, Intrinsics, RollingShutter, look_at
+from core.cameras.rolling_shutter import _sin_versin
 
 FRAME = Intrinsics(4000, 3000, 2900.0, 2905.0, 2011.5, 1493.0, 0.4,
                    Distortion(k1=-0.12, k2=0.03, k3=-0.004, k4=0.0005, p1=0.0006, p2=-0.0004))
@@ -31,7 +32,7 @@ def _scene(n: int, seed: int) -> tuple[Camera, np.ndarray]:
 def _row_residual(cam: Camera, pts: np.ndarray, px: np.ndarray) -> np.ndarray:
     """|pixel through the pose of the output's own row - output| (N,): about the output's error."""
     pc = cam.world_to_camera(pts)
-    u, v = cam._rolling_pixels(*(np.ascontiguousarray(pc[:, i]) for i in range(3)), (px[:, 1] - 1500.0) / 1500.0)
+    u, v = rolling_shutter.rolling_pixels(cam, *(np.ascontiguousarray(pc[:, i]) for i in range(3)), (px[:, 1] - 1500.0) / 1500.0)
     return np.hypot(u - px[:, 0], v - px[:, 1])
 
 
@@ -39,7 +40,7 @@ def test_drone_readout_is_solved_fast_to_1e9_px():
     plain, pts = _scene(60_000, 0)
     cam = Camera("c", plain.intrinsics, plain.pose, rolling_shutter=DRONE)
     pc = cam.world_to_camera(pts)
-    u, v, bad = shutter_rows.solve_rows(cam, *(np.ascontiguousarray(pc[:, i]) for i in range(3)))
+    u, v, bad = rolling_shutter.solve_rows(cam, *(np.ascontiguousarray(pc[:, i]) for i in range(3)))
     seen = np.isfinite(plain.project(pts)[:, 0])
     assert seen.mean() > 0.5
     # The fast solve certifies practically every imaged point (the general one costs twice as much).
@@ -59,7 +60,7 @@ def test_fast_motions_are_solved_and_what_is_not_certified_falls_back(motion):
     plain, pts = _scene(20_000, 1)
     cam = Camera("c", plain.intrinsics, plain.pose, rolling_shutter=motion)
     pc = cam.world_to_camera(pts)
-    u, v, bad = shutter_rows.solve_rows(cam, *(np.ascontiguousarray(pc[:, i]) for i in range(3)))
+    u, v, bad = rolling_shutter.solve_rows(cam, *(np.ascontiguousarray(pc[:, i]) for i in range(3)))
     out = cam.project(pts)
     ok = np.isfinite(out[:, 0])
     assert ok.mean() > 0.5
@@ -89,7 +90,7 @@ def test_models_outside_the_fast_solve_still_project_on_their_row(intr):
     o, d = cam.pixel_rays(grid)
     back = cam.project(o + 2.5 * d)
     assert np.abs(back - grid).max() < 1e-6
-    assert shutter_rows.handles(intr) == (intr.projection == "perspective" and not intr.distortion.d1)
+    assert rolling_shutter.handles(intr) == (intr.projection == "perspective" and not intr.distortion.d1)
 
 
 def test_series_sine_and_versine_are_exact_to_the_last_bits():

@@ -136,14 +136,14 @@ def test_run_on_an_unlabelled_off_mesh_with_unscaled_cameras(tmp_path, capsys):
 def test_camera_file_scale_sets_the_survey_unless_the_user_set_one():
     """The survey follows the camera file's CameraSet.metres_per_unit (when the reader found one); a scale
     the user set is kept; new cameras without a scale drop a camera-derived one."""
-    from core.cameras import CameraSet
+    from core.cameras import CameraSet, FileReference
     from services.api.uploads import _take_camera_scale
     from services.store.models import Survey
-    from services.store.validation import UploadError, camera_scale
+    from services.store.validation import camera_scale
 
     cams = CameraSet()
     assert camera_scale(cams, "c.xml") == {"metres_per_unit": None, "metres_per_unit_source": None}
-    cams.metres_per_unit, cams.metres_per_unit_source = 0.02, "chunk transform"
+    cams = CameraSet(reference=FileReference(metres_per_unit=0.02, metres_per_unit_source="chunk transform"))
     meta = camera_scale(cams, "c.xml")
     assert meta == {"metres_per_unit": 0.02, "metres_per_unit_source": "cameras:chunk transform"}
     sv = Survey(metres_per_unit=None, metres_per_unit_source=None)
@@ -154,9 +154,9 @@ def test_camera_file_scale_sets_the_survey_unless_the_user_set_one():
     note = _take_camera_scale(user, meta, "c.xml")
     assert user.metres_per_unit == 0.5 and "keeps the 0.5" in note[0]
     assert _take_camera_scale(user, none, "d.xml") == [] and user.metres_per_unit == 0.5
-    cams.metres_per_unit = -1.0
-    with pytest.raises(UploadError, match="metres_per_unit"):
-        camera_scale(cams, "c.xml")
+    # A camera set cannot hold a bad scale (FileReference refuses it); camera_scale still checks what it reads.
+    with pytest.raises(ValueError, match="metres_per_unit"):
+        FileReference(metres_per_unit=-1.0)
 
 
 def test_scale_sentence_says_the_scale_and_where_it_came_from():

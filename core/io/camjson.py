@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.cameras import PROJECTIONS, Camera, CameraSet, Distortion, Intrinsics, RollingShutter
+from core.cameras import PROJECTIONS, Camera, CameraSet, Distortion, FileReference, Intrinsics, RollingShutter
 from core.errors import InputError
 
 FORMAT = "reeflift-cameras"
@@ -263,10 +263,9 @@ def cameras_from_json(data, source="") -> CameraSet:
         sid: sensor_description(sid, intr, label=str(sensors_data[sid].get("label", "")), cameras=counts[sid])
         for sid, intr in sensors.items()
     }
-    cs = CameraSet(cameras, unaligned=unaligned, disabled=disabled, sensors=descs, source=str(source), up=up,
-                   metres_per_unit=mpu, metres_per_unit_source=mpu_source)
-    cs.format, cs.format_version = FORMAT, str(VERSION)
-    return cs
+    return CameraSet(cameras, unaligned=unaligned, disabled=disabled, sensors=descs, reference=FileReference(
+        source=str(source), format=FORMAT, format_version=str(VERSION), up=up, metres_per_unit=mpu,
+        metres_per_unit_source=mpu_source))
 
 
 # -- file IO ---------------------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ used as written. Camera label = image NAME with its extension stripped (subfolde
 
 Supported models and their parameters (FULL_OPENCV's k4..k6 are the rational denominators d1..d3 of the
 internal model, its k3 the r^6 numerator term). The *_FISHEYE models are the internal model with the
-equidistant projection (core/cameras.py): COLMAP's radius theta is the internal radius, its k1..k4 the
+equidistant projection (core/cameras/intrinsics.py): COLMAP's radius theta is the internal radius, its k1..k4 the
 radial terms in theta^2, THIN_PRISM_FISHEYE's p1, p2 the internal p1, p2 (same order) and sx1, sy1 the
 thin-prism terms. COLMAP itself rejects points at or behind the camera plane; reeflift keeps the lens's
 rays beyond 90 degrees off-axis (the same formula in theta).
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.cameras import Camera, CameraSet, Distortion, Intrinsics
+from core.cameras import Camera, CameraSet, Distortion, FileReference, Intrinsics
 from core.errors import InputError
 from core.io.camjson import sensor_description
 
@@ -189,10 +189,8 @@ def _assemble(cams: dict[int, tuple[str, Intrinsics]], images: list[tuple[int, s
         out.append(Camera(label, cams[cid][1], pose_from_qt(q, t), str(cid)))
     descs = {str(cid): sensor_description(str(cid), intr, label=f"camera {cid}", cameras=usage[cid], model=model)
              for cid, (model, intr) in cams.items()}
-    cs = CameraSet(out, sensors=descs, source=str(source),
-                   metres_per_unit_source="unknown: COLMAP models carry no scale")
-    cs.format, cs.format_version = fmt, ""
-    return cs
+    return CameraSet(out, sensors=descs, reference=FileReference(
+        source=str(source), format=fmt, metres_per_unit_source="unknown: COLMAP models carry no scale"))
 
 
 # -- text ------------------------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 Reading rules (docs/interfaces.md, "Camera files"):
 - sensor types: `frame`, `fisheye` = `equidistant_fisheye`, `equisolid_fisheye` (the projection before the
-  frame distortion, core/cameras.py); others (`spherical`, `cylindrical`, `rpc`) are refused by name.
+  frame distortion, core/cameras/intrinsics.py); others (`spherical`, `cylindrical`, `rpc`) are refused by name.
 - calibration: `class="adjusted"` preferred over `initial`. Before 1.4: fx, fy, absolute cx, cy, skew,
   k1..k4, p1, p2 in OpenCV's order. 1.4 and later: f, cx/cy offsets from the image centre, b1, b2,
   k1..k4, p1..p4, where Metashape's P1 is the internal model's p2 and P2 is p1; fx = f + b1, fy = f,
@@ -18,8 +18,8 @@ Reading rules (docs/interfaces.md, "Camera files"):
 - `enabled="false"` or `"0"`: disabled; disabled cameras go to `.disabled` and not into the mapping.
   Enabled cameras without a pose go to `.unaligned`.
 - rolling shutter: a camera's `<rolling_shutter>` (`<rotation>` 3x3, `<translation>` in the camera frame,
-  chunk units, scaled to world units here) becomes `Camera.rolling_shutter` (core/cameras.py for the
-  per-row pose); a sensor whose `rolling_shutter` property is false ignores its cameras' blocks.
+  chunk units, scaled to world units here) becomes `Camera.rolling_shutter` (core/cameras/rolling_shutter.py
+  for the per-row pose); a sensor whose `rolling_shutter` property is false ignores its cameras' blocks.
 - `.metres_per_unit`: metres per unit of the world frame of the poses (= a mesh exported in the chunk's
   CRS). With a chunk/component transform the chunk is referenced or scaled and the world frame is metric
   (geocentric metres, or a local CRS's UNIT factor; metres when the file has no CRS); the transform's own
@@ -39,18 +39,20 @@ Reading rules (docs/interfaces.md, "Camera files"):
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from core.cameras import Camera, CameraSet, Distortion, Intrinsics, RollingShutter
+from core.cameras import Camera, CameraSet, Distortion, FileReference, Intrinsics, RollingShutter
 from core.errors import InputError
-from core.georef import crs_kind, crs_linear_unit, ellipsoid_up, geocentric_frame_georeference, georeference
+from core.georef import (Georeference, crs_kind, crs_linear_unit, ellipsoid_up, geocentric_frame_georeference,
+                         georeference)
 from core.markers import Marker, MarkerProjection, ScaleBar, scale_from_bars, triangulate_markers
 from core.io.camjson import assign_sensors, sensor_description
 from core.io.xmlsafe import parse_user_xml
 
-# Sensor / calibration type -> Intrinsics.projection (core/cameras.py). `fisheye` is the name before 2.3
+# Sensor / calibration type -> Intrinsics.projection (core/cameras/intrinsics.py). `fisheye` is the name before 2.3
 # of what 2.3 calls `equidistant_fisheye`. Spherical, cylindrical and RPC sensors are refused by name.
 SENSOR_PROJECTIONS = {"frame": "perspective", "fisheye": "equidistant", "equidistant_fisheye": "equidistant",
                       "equisolid_fisheye": "equisolid"}
@@ -446,7 +448,28 @@ def _scale_bars(chunk: ET.Element, source) -> list[ScaleBar]:
 
 # -- reader ----------------------------------------------------------------------------------------------
 def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
-    """Metashape XML text -> CameraSet (pure; `read_metashape_xml` adds the file handling)."""
+    """Metashape XML text -> CameraSet (pure; `read_metashape_xml` adds the file handling).
+
+    The steps run in the order below, which is also the order in which a file with several faults
+    reports them (the first one found).
+    """
+    chunk, new_style, version_text = _document_chunk(text, source)
+    # Cameras first: sensor checks need to know which sensors are used.
+    records, by_id = _camera_records(chunk, source)
+    sensors = _sensors(chunk, records, new_style, source)
+    transforms = _transforms(chunk, source)
+    local = _chunk_poses(records, by_id, sensors.elements, source)
+    cameras, unaligned, disabled, used_sims = _world_cameras(records, local, sensors, transforms, source)
+    reference = _frame_reference(chunk, cameras, used_sims, transforms, source, version_text)
+    reference = _marker_reference(chunk, records, cameras, reference, _scaled(used_sims), source)
+    reference = replace(reference, warnings=reference.warnings + _rolling_shutter_gaps(cameras, sensors.switches))
+    return CameraSet(cameras, unaligned=unaligned, disabled=disabled, sensors=sensors.descriptions,
+                     reference=reference)
+
+
+def _document_chunk(text: str | bytes, source) -> tuple[ET.Element, bool, str]:
+    """The root `<document>` and its one chunk -> (chunk, whether the calibration layout is 1.4+'s,
+    the version as the file writes it, or as the layout implies when it does not)."""
     root = parse_user_xml(text, source, "xml")
     if root.tag != "document":
         raise InputError(source, root.tag, "not a Metashape camera file (root element must be <document>)")
@@ -460,10 +483,12 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
     if version is None:
         # No version attribute: the calibration's own elements tell the layout.
         version = (1, 4, 0) if chunk.find("sensors/sensor/calibration/f") is not None else (1, 2, 0)
-    new_style = version >= (1, 4)
-    version_text = root.get("version") or ".".join(map(str, version))
+    return chunk, version >= (1, 4), root.get("version") or ".".join(map(str, version))
 
-    # Cameras first: sensor checks need to know which sensors are used.
+
+def _camera_records(chunk: ET.Element, source) -> tuple[list[dict], dict[int, dict]]:
+    """chunk/cameras//camera -> (one dict per camera in file order: element, label, where (for errors), id,
+    sensor_id, component_id, master_id, enabled; the same dicts by camera id). Labels and ids are unique."""
     cams_el = chunk.find("cameras")
     cam_els = list(cams_el.iter("camera")) if cams_el is not None else []
     records = []
@@ -487,8 +512,23 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
     by_id = {r["id"]: r for r in records}
     if len(by_id) != len(records):
         raise InputError(source, "cameras", "duplicate camera id")
+    return records, by_id
 
-    # Sensors.
+
+@dataclass(frozen=True)
+class _Sensors:
+    """The chunk's sensors by id: their elements, intrinsics (None: no calibration to go by), rolling-shutter
+    switches (None: the file does not say) and descriptions (by str(id), for `CameraSet.sensors`)."""
+
+    elements: dict[int, ET.Element]
+    intrinsics: dict[int, Intrinsics | None]
+    switches: dict[int, bool | None]
+    descriptions: dict[str, dict]
+
+
+def _sensors(chunk: ET.Element, records: list[dict], new_style: bool, source) -> _Sensors:
+    """chunk/sensors/sensor, each checked as far as the cameras use it (an unused sensor of an unsupported
+    type is no error)."""
     sensor_els = {}
     for i, s in enumerate(chunk.findall("sensors/sensor")):
         sid = _int_attr(s, "id", source, f"sensor[{i}]")
@@ -498,46 +538,76 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
         if r["sensor_id"] not in sensor_els:
             raise InputError(source, f"{r['where']}/@sensor_id", f"refers to missing sensor {r['sensor_id']}")
         usage[r["sensor_id"]] = usage.get(r["sensor_id"], 0) + 1
-    intrinsics: dict[int, Intrinsics | None] = {}
-    rs_switch: dict[int, bool | None] = {}
-    descs: dict[str, dict] = {}
+    out = _Sensors(sensor_els, {}, {}, {})
     for sid, s in sensor_els.items():
-        where = f"sensor[id={sid}]"
-        stype = s.get("type", "frame")
-        calib = _pick_calibration(s)
-        ctype = calib.get("type", stype) if calib is not None else stype
-        used = usage.get(sid, 0)
-        for t in (stype, ctype):
-            if t not in SUPPORTED_SENSOR_TYPES and used:
-                raise InputError(source, where, f"sensor type '{t}' is not supported (used by {used} "
-                                 f"camera(s)); reeflift reads {', '.join(SUPPORTED_SENSOR_TYPES)} sensors")
-        projection = SENSOR_PROJECTIONS.get(ctype, "perspective")
-        if used and SENSOR_PROJECTIONS.get(stype) != projection:
-            raise InputError(source, f"{where}/calibration/@type",
-                             f"calibration type '{ctype}' contradicts sensor type '{stype}'")
-        size = _resolution(s.find("resolution"), source, f"{where}/resolution")
-        intr = None
-        if calib is not None:
-            csize = _resolution(calib.find("resolution"), source, f"{where}/calibration/resolution") or size
-            if csize is None:
-                raise InputError(source, f"{where}/resolution", "missing")
-            if size is not None and csize != size:
-                raise InputError(source, f"{where}/calibration/resolution",
-                                 f"{csize[0]}x{csize[1]} differs from the sensor's {size[0]}x{size[1]}")
-            intr = _calibration(calib, csize, new_style, source, f"{where}/calibration", projection)
-        elif stype in SUPPORTED_SENSOR_TYPES:
-            intr = _sensor_without_calibration(s, size, source, where, projection)
-        intrinsics[sid] = intr
-        rs_switch[sid] = _sensor_rolling_shutter(s)
-        descs[str(sid)] = sensor_description(
-            str(sid), intr, label=s.get("label", ""), type=stype, cameras=usage.get(sid, 0),
-            calibration=(calib.get("class", "adjusted") if calib is not None else "none"),
-            **({"master_id": s.get("master_id")} if s.get("master_id") is not None else {}),
-            **({"rolling_shutter": rs_switch[sid]} if rs_switch[sid] is not None else {}),
-            **_rolling_shutter_flags(s),
-        )
+        out.intrinsics[sid], out.switches[sid], out.descriptions[str(sid)] = _sensor(
+            s, sid, usage.get(sid, 0), new_style, source)
+    return out
 
-    # Transforms: chunk, then components (a component's transform replaces the chunk's).
+
+def _sensor(s: ET.Element, sid: int, used: int, new_style: bool, source
+            ) -> tuple[Intrinsics | None, bool | None, dict]:
+    """One `<sensor>` used by `used` cameras -> (its intrinsics or None, its rolling-shutter switch, its
+    description)."""
+    where = f"sensor[id={sid}]"
+    stype = s.get("type", "frame")
+    calib = _pick_calibration(s)
+    ctype = calib.get("type", stype) if calib is not None else stype
+    for t in (stype, ctype):
+        if t not in SUPPORTED_SENSOR_TYPES and used:
+            raise InputError(source, where, f"sensor type '{t}' is not supported (used by {used} "
+                             f"camera(s)); reeflift reads {', '.join(SUPPORTED_SENSOR_TYPES)} sensors")
+    projection = SENSOR_PROJECTIONS.get(ctype, "perspective")
+    if used and SENSOR_PROJECTIONS.get(stype) != projection:
+        raise InputError(source, f"{where}/calibration/@type",
+                         f"calibration type '{ctype}' contradicts sensor type '{stype}'")
+    size = _resolution(s.find("resolution"), source, f"{where}/resolution")
+    intr = None
+    if calib is not None:
+        csize = _resolution(calib.find("resolution"), source, f"{where}/calibration/resolution") or size
+        if csize is None:
+            raise InputError(source, f"{where}/resolution", "missing")
+        if size is not None and csize != size:
+            raise InputError(source, f"{where}/calibration/resolution",
+                             f"{csize[0]}x{csize[1]} differs from the sensor's {size[0]}x{size[1]}")
+        intr = _calibration(calib, csize, new_style, source, f"{where}/calibration", projection)
+    elif stype in SUPPORTED_SENSOR_TYPES:
+        intr = _sensor_without_calibration(s, size, source, where, projection)
+    switch = _sensor_rolling_shutter(s)
+    desc = sensor_description(
+        str(sid), intr, label=s.get("label", ""), type=stype, cameras=used,
+        calibration=(calib.get("class", "adjusted") if calib is not None else "none"),
+        **({"master_id": s.get("master_id")} if s.get("master_id") is not None else {}),
+        **({"rolling_shutter": switch} if switch is not None else {}),
+        **_rolling_shutter_flags(s),
+    )
+    return intr, switch, desc
+
+
+@dataclass(frozen=True)
+class _Transforms:
+    """The chunk's similarity and its components' (id -> similarity or None), the component each camera
+    id is a member of, and the component cameras without one belong to (None: no default)."""
+
+    chunk: tuple | None
+    components: dict[int, tuple | None]
+    members: dict[int, int]
+    default: int | None
+
+    def for_camera(self, r: dict, source) -> tuple | None:
+        """The similarity camera record r's chunk coordinates go through (its component's, else the
+        chunk's; a component transform replaces the chunk's)."""
+        cid = r["component_id"]
+        if cid is None:
+            cid = self.members.get(r["id"], self.default)
+        elif cid not in self.components:
+            raise InputError(source, f"{r['where']}/@component_id", f"refers to missing component {cid}")
+        sim = self.components.get(cid) if cid is not None else None
+        return sim if sim is not None else self.chunk
+
+
+def _transforms(chunk: ET.Element, source) -> _Transforms:
+    """chunk/transform, then chunk/components/component (transform and partition/camera_ids)."""
     chunk_sim = _similarity(chunk.find("transform"), source, "chunk/transform")
     comp_sims: dict[int, tuple | None] = {}
     comp_members: dict[int, int] = {}
@@ -558,17 +628,13 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
         default_comp = _int_attr(comps_el, "active_id", source, "components", required=False)
     if default_comp is None and len(comp_sims) == 1:
         default_comp = next(iter(comp_sims))
+    return _Transforms(chunk_sim, comp_sims, comp_members, default_comp)
 
-    def similarity_for(r) -> tuple | None:
-        cid = r["component_id"]
-        if cid is None:
-            cid = comp_members.get(r["id"], default_comp)
-        elif cid not in comp_sims:
-            raise InputError(source, f"{r['where']}/@component_id", f"refers to missing component {cid}")
-        sim = comp_sims.get(cid) if cid is not None else None
-        return sim if sim is not None else chunk_sim
 
-    # Camera-to-chunk poses, then rig slaves from their masters.
+def _chunk_poses(records: list[dict], by_id: dict[int, dict], sensor_els: dict[int, ET.Element], source
+                 ) -> dict[int, np.ndarray | None]:
+    """Camera id -> camera-to-chunk (4, 4), None when not aligned: the cameras' own transforms, then rig
+    slaves from their masters (a slave without a component takes its master's)."""
     local: dict[int, np.ndarray | None] = {}
     for r in records:
         t_el = r["el"].find("transform")
@@ -583,21 +649,31 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
         master = local[mid]
         if master is None:
             continue  # master not aligned: the slave is not either
-        s = sensor_els[r["sensor_id"]]
-        offset = np.eye(4)
-        where = f"sensor[id={r['sensor_id']}]"
-        if s.find("rotation") is not None:
-            rot = _floats(s.find("rotation").text, 9, source, f"{where}/rotation").reshape(3, 3)
-            offset[:3, :3], scale = _polar(rot, source, f"{where}/rotation")
-            if abs(scale - 1.0) > _SIMILARITY_TOL:
-                raise InputError(source, f"{where}/rotation", f"scaled by {scale:.9g}, expected a rotation")
-        if s.find("location") is not None:
-            offset[:3, 3] = _floats(s.find("location").text, 3, source, f"{where}/location")
-        local[r["id"]] = master @ offset
+        local[r["id"]] = master @ _rig_offset(sensor_els[r["sensor_id"]], r["sensor_id"], source)
         if r["component_id"] is None:
             r["component_id"] = by_id[mid]["component_id"]
+    return local
 
-    cameras, unaligned, disabled, world_centres, used_sims = [], [], [], [], []
+
+def _rig_offset(s: ET.Element, sensor_id: int, source) -> np.ndarray:
+    """A slave sensor's offset from its master, (4, 4) [R | loc] (identity / zero where missing)."""
+    offset = np.eye(4)
+    where = f"sensor[id={sensor_id}]"
+    if s.find("rotation") is not None:
+        rot = _floats(s.find("rotation").text, 9, source, f"{where}/rotation").reshape(3, 3)
+        offset[:3, :3], scale = _polar(rot, source, f"{where}/rotation")
+        if abs(scale - 1.0) > _SIMILARITY_TOL:
+            raise InputError(source, f"{where}/rotation", f"scaled by {scale:.9g}, expected a rotation")
+    if s.find("location") is not None:
+        offset[:3, 3] = _floats(s.find("location").text, 3, source, f"{where}/location")
+    return offset
+
+
+def _world_cameras(records: list[dict], local: dict, sensors: _Sensors, transforms: _Transforms, source
+                   ) -> tuple[list[Camera], list[str], list[str], list]:
+    """The aligned, enabled cameras in world coordinates (with their rolling shutters), the unaligned and
+    the disabled labels, and the similarity each aligned camera went through (None: no transform)."""
+    cameras, unaligned, disabled, used_sims = [], [], [], []
     for r in records:
         if not r["enabled"]:
             disabled.append(r["label"])
@@ -605,68 +681,111 @@ def parse_metashape_xml(text: str | bytes, source="") -> CameraSet:
         if local[r["id"]] is None:
             unaligned.append(r["label"])
             continue
-        intr = intrinsics[r["sensor_id"]]
+        intr = sensors.intrinsics[r["sensor_id"]]
         if intr is None:
             raise InputError(source, f"sensor[id={r['sensor_id']}]/calibration",
                              f"missing, but aligned camera {r['label']} uses this sensor")
-        sim = similarity_for(r)
+        sim = transforms.for_camera(r, source)
         used_sims.append(sim)
         pose = _to_world(local[r["id"]], sim)
-        world_centres.append(pose[:3, 3])
         shutter = None
         motion = _rolling_shutter(r["el"].find("rolling_shutter"), source, f"{r['where']}/rolling_shutter")
         # A sensor switched off keeps stale per-camera values in some files: the switch wins.
-        if motion is not None and rs_switch[r["sensor_id"]] is not False:
+        if motion is not None and sensors.switches[r["sensor_id"]] is not False:
             # The motion is in the camera frame, so only its length takes the chunk's scale.
             shutter = RollingShutter(motion[0], motion[1] * (sim[1] if sim is not None else 1.0))
         cameras.append(Camera(r["label"], intr, pose, str(r["sensor_id"]), shutter))
-    centroid = np.mean(world_centres, axis=0) if world_centres else None
-    up = _up_vector(chunk.find("reference"), centroid if chunk_sim is not None or comp_sims else None)
-    scaled = bool(used_sims) and all(sim is not None for sim in used_sims)
+    return cameras, unaligned, disabled, used_sims
+
+
+def _frame_reference(chunk: ET.Element, cameras: list[Camera], used_sims: list, transforms: _Transforms, source,
+                     version_text: str) -> FileReference:
+    """The record of what the chunk's transforms and `<reference>` say: up, the scale and its source, the
+    CRS, the chunk-to-world transform, and the file's provenance (before markers and scale bars)."""
+    centroid = _centroid(cameras)
+    up = _up_vector(chunk.find("reference"),
+                    centroid if transforms.chunk is not None or transforms.components else None)
     scales = sorted({round(sim[1], 12) for sim in used_sims if sim is not None})
-    mpu, mpu_source = _metres_per_unit(scaled, scales[0] if len(scales) == 1 else None, chunk.find("reference"),
-                                       source)
-    markers = _markers(chunk, {r["id"]: r["label"] for r in records}, source)
-    by_label = {c.label: c for c in cameras}
-    triangulate_markers(markers, by_label)
-    bars = _scale_bars(chunk, source)
-    id_to_label = {r["id"]: r["label"] for r in records}
-    for bar in bars:  # camera endpoints by label, as everything else in a CameraSet
-        if bar.endpoints is not None and bar.endpoints[0][0] == "camera":
-            missing = [i for _, i in bar.endpoints if i not in id_to_label]
-            if missing:
-                raise InputError(source, f"scalebar[id={bar.id}]/@camera_ids", f"refers to missing camera {missing[0]}")
-            bar.endpoints = tuple(("camera", id_to_label[i]) for _, i in bar.endpoints)
-    centres = {c.label: c.center for c in cameras}
-    bar_mpu, bar_source, warnings = scale_from_bars(bars, markers, centres)
-    geo, geo_summary = georeference(markers, _crs_kind(chunk.find("reference"))[0])
-    crs_text, crs_word = _crs_kind(chunk.find("reference"))
-    if geo is None and crs_word in _EARTH_CRS_KINDS and scaled and centroid is not None \
-            and np.linalg.norm(centroid) > 1e6:
-        geo, geo_summary = geocentric_frame_georeference(crs_text, centroid)
+    mpu, mpu_source = _metres_per_unit(_scaled(used_sims), scales[0] if len(scales) == 1 else None,
+                                       chunk.find("reference"), source)
+    return FileReference(source=str(source), format="metashape", format_version=version_text, up=up,
+                         metres_per_unit=mpu, metres_per_unit_source=mpu_source,
+                         crs=_crs_kind(chunk.find("reference"))[0], chunk_to_world=_chunk_to_world(used_sims))
+
+
+def _centroid(cameras: list[Camera]) -> np.ndarray | None:
+    """(3,) mean of the aligned cameras' world centres, None without any."""
+    return np.mean([c.pose[:3, 3] for c in cameras], axis=0) if cameras else None
+
+
+def _scaled(used_sims: list) -> bool:
+    """Whether every aligned camera went through a transform (the chunk is referenced or scaled)."""
+    return bool(used_sims) and all(sim is not None for sim in used_sims)
+
+
+def _marker_reference(chunk: ET.Element, records: list[dict], cameras: list[Camera], reference: FileReference,
+                      scaled: bool, source) -> FileReference:
+    """`reference` with the chunk's markers and scale bars, the georeference the markers' references (or a
+    geocentric chunk transform) give, and the scale they give when the chunk's transforms do not."""
+    markers, bars = _markers_and_bars(chunk, records, cameras, source)
+    bar_mpu, bar_source, warnings = scale_from_bars(bars, markers, {c.label: c.center for c in cameras})
+    geo, geo_summary = _georeference(chunk, markers, cameras, scaled)
+    mpu, mpu_source = reference.metres_per_unit, reference.metres_per_unit_source
     if mpu is None and bar_mpu is not None:
         mpu, mpu_source = bar_mpu, bar_source
     elif mpu is None and geo is not None:
         mpu, mpu_source = geo.scale * geo.metres_per_target_unit, geo_summary
     elif mpu is not None:
-        warnings = []  # the chunk's scale rules; bars are checked against it instead
-        for bar in bars:
-            if bar.length is not None and bar.distance is not None and bar.enabled:
-                err = bar.length * mpu / bar.distance - 1.0
-                if abs(err) > 0.01:
-                    warnings.append(f"scale bar {bar.label!r} measures {bar.length * mpu:.6g} m with the chunk's "
-                                    f"scale, {100 * err:+.2f} % from its reference {bar.distance:.6g} m")
-    cs = CameraSet(cameras, unaligned=unaligned, disabled=disabled, sensors=descs, source=str(source), up=up,
-                   metres_per_unit=mpu, metres_per_unit_source=mpu_source)
-    cs.markers, cs.scale_bars, cs.warnings = markers, bars, warnings + _rolling_shutter_gaps(cameras, rs_switch)
-    cs.crs = _crs_kind(chunk.find("reference"))[0]
+        warnings = _bar_checks(bars, mpu)  # the chunk's scale rules; bars are checked against it instead
+    out = replace(reference, markers=markers, scale_bars=bars, warnings=warnings, metres_per_unit=mpu,
+                  metres_per_unit_source=mpu_source)
     if geo is not None:
         # The references' vertical is the survey's up: outlines then lie in the CRS's horizontal plane.
-        cs.georeference, cs.up = geo, geo.up
-        cs.georeference_summary = geo_summary
-    cs.chunk_to_world = _chunk_to_world(used_sims)
-    cs.format, cs.format_version = "metashape", version_text
-    return cs
+        out = replace(out, georeference=geo, georeference_summary=geo_summary, up=geo.up)
+    return out
+
+
+def _markers_and_bars(chunk: ET.Element, records: list[dict], cameras: list[Camera], source
+                      ) -> tuple[dict[int, Marker], list[ScaleBar]]:
+    """The chunk's markers, triangulated through the aligned cameras, and its scale bars, camera endpoints
+    by label (as everything else in a CameraSet)."""
+    id_to_label = {r["id"]: r["label"] for r in records}
+    markers = _markers(chunk, id_to_label, source)
+    triangulate_markers(markers, {c.label: c for c in cameras})
+    bars = _scale_bars(chunk, source)
+    for bar in bars:
+        if bar.endpoints is not None and bar.endpoints[0][0] == "camera":
+            missing = [i for _, i in bar.endpoints if i not in id_to_label]
+            if missing:
+                raise InputError(source, f"scalebar[id={bar.id}]/@camera_ids", f"refers to missing camera {missing[0]}")
+            bar.endpoints = tuple(("camera", id_to_label[i]) for _, i in bar.endpoints)
+    return markers, bars
+
+
+def _georeference(chunk: ET.Element, markers: dict[int, Marker], cameras: list[Camera], scaled: bool
+                  ) -> tuple[Georeference | None, str]:
+    """(the world -> CRS georeference or None, its summary): from the markers' references in the chunk's
+    CRS, else, for an earth CRS, from every camera's transform to geocentric coordinates (camera centroid
+    over 1000 km from the origin)."""
+    crs_text, crs_word = _crs_kind(chunk.find("reference"))
+    geo, geo_summary = georeference(markers, crs_text)
+    centroid = _centroid(cameras)
+    if geo is None and crs_word in _EARTH_CRS_KINDS and scaled and centroid is not None \
+            and np.linalg.norm(centroid) > 1e6:
+        geo, geo_summary = geocentric_frame_georeference(crs_text, centroid)
+    return geo, geo_summary
+
+
+def _bar_checks(bars: list[ScaleBar], mpu: float) -> list[str]:
+    """Warnings for the enabled scale bars that measure over 1 % from their reference with scale `mpu`."""
+    warnings = []
+    for bar in bars:
+        if bar.length is not None and bar.distance is not None and bar.enabled:
+            err = bar.length * mpu / bar.distance - 1.0
+            if abs(err) > 0.01:
+                warnings.append(f"scale bar {bar.label!r} measures {bar.length * mpu:.6g} m with the chunk's "
+                                f"scale, {100 * err:+.2f} % from its reference {bar.distance:.6g} m")
+    return warnings
 
 
 def _chunk_to_world(sims: list) -> np.ndarray | None:

@@ -29,6 +29,7 @@ import io
 import posixpath
 import xml.etree.ElementTree as ET
 import zipfile
+from dataclasses import replace
 from pathlib import Path
 
 from core.cameras import CameraSet
@@ -253,18 +254,16 @@ def read_metashape_project(path: str | Path, chunk_label: str | None = None, max
         if tree.archive is not None:
             tree.archive.close()
     labels = {int(c.get("id")): c.get("label") for c in chunk.iter("camera") if c.get("id") and c.get("label")}
-    cs.photos = {labels[i]: p for i, p in photos.items() if i in labels}
-    cs.mesh_member = mesh_member
-    cs.chunk_label = chunk.get("label")
-    cs.frame_id = int(picked.get("id")) if picked is not None and (picked.get("id") or "").isdigit() else None
-    cs.schema_version, cs.software_version = schema, software
-    cs.warnings = notes + list(cs.warnings)
-    cs.format = "metashape-project"
-    # The software's version where the project names it (what the layout followed), else the schema's.
-    cs.format_version = software or schema
-    cs.version_source = (f"from {from_prop}; project schema {schema}" if software
-                         else f"project schema {schema}; saving software not named")
-    return cs
+    return cs.with_reference(replace(
+        cs.reference, photos={labels[i]: p for i, p in photos.items() if i in labels}, mesh_member=mesh_member,
+        chunk_label=chunk.get("label"),
+        frame_id=int(picked.get("id")) if picked is not None and (picked.get("id") or "").isdigit() else None,
+        schema_version=schema, software_version=software, warnings=notes + list(cs.warnings),
+        format="metashape-project",
+        # The software's version where the project names it (what the layout followed), else the schema's.
+        format_version=software or schema,
+        version_source=(f"from {from_prop}; project schema {schema}" if software
+                        else f"project schema {schema}; saving software not named")))
 
 
 def read_project_mesh(path: str | Path, chunk_label: str | None = None, max_bytes: int | None = None,

@@ -13,7 +13,7 @@ def gopro_intrinsics(width: int, height: int, focal_fraction: float = 0.5,
                      ) -> Intrinsics:
     """Wide-angle action-camera intrinsics: fx = fy = focal_fraction * width, principal point a few px off
     centre (scaled with the width), Brown-Conrady k1..k3, p1, p2 (OpenCV order). `projection`
-    "equidistant" or "equisolid" makes a fisheye lens (core/cameras.py), the k terms then in theta^2."""
+    "equidistant" or "equisolid" makes a fisheye lens (core/cameras/intrinsics.py), the k terms then in theta^2."""
     k1, k2, k3, p1, p2 = distortion
     f = focal_fraction * width
     sc = width / 1352.0

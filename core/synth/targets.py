@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.cameras import Camera, CameraSet
+from core.cameras import Camera, CameraSet, FileReference
 from core.markers import Marker, MarkerProjection, ScaleBar
 from core.mesh import Mesh
 
@@ -107,14 +107,13 @@ def camera_set(xml_cams: list[Camera], world: np.ndarray, seen: list[list[tuple[
                ) -> CameraSet:
     """The cameras of cameras.xml with markers "target 1".."target N" (reference: `world` (N, 3), metres,
     enabled; pinned projections `seen`) and scale bars between targets 1-2, 3-4, ... (true lengths)."""
-    cs = CameraSet(xml_cams)
-    for k, (pos, obs) in enumerate(zip(world, seen)):
-        cs.markers[k] = Marker(k, f"target {k + 1}", np.asarray(pos, dtype=np.float64), True,
-                               [MarkerProjection(xml_cams[i].label, u, v, True) for i, u, v in obs])
-    cs.scale_bars = [ScaleBar(j, f"target {a + 1}_target {a + 2}", (("marker", a), ("marker", a + 1)),
-                              float(np.linalg.norm(world[a] - world[a + 1])), BAR_ACCURACY_M)
-                     for j, a in enumerate(range(0, len(world) - 1, 2))]
-    return cs
+    markers = {k: Marker(k, f"target {k + 1}", np.asarray(pos, dtype=np.float64), True,
+                         [MarkerProjection(xml_cams[i].label, u, v, True) for i, u, v in obs])
+               for k, (pos, obs) in enumerate(zip(world, seen))}
+    bars = [ScaleBar(j, f"target {a + 1}_target {a + 2}", (("marker", a), ("marker", a + 1)),
+                     float(np.linalg.norm(world[a] - world[a + 1])), BAR_ACCURACY_M)
+            for j, a in enumerate(range(0, len(world) - 1, 2))]
+    return CameraSet(xml_cams, reference=FileReference(markers=markers, scale_bars=bars))
 
 
 def with_targets(rng: np.random.Generator, xml_cams: list[Camera], true_cams: list[Camera], render_mesh: Mesh,

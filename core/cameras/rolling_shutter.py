@@ -1,11 +1,12 @@
-"""Fast row solve of a rolling-shutter projection (`Camera.project`), exact to 1e-9 px.
+"""Rolling shutter: the camera's motion while the sensor is read out (`RollingShutter`) and the row solve
+of a projection through it (`project_on_rows`, for `Camera.project`).
 
 A point seen by a rolling-shutter camera lands on the row v whose pose images it there: with
 sigma = (v - h/2) / (h/2), the camera-frame point of the middle row's pose p becomes q(s) = R_rs^s (p - s t_rs)
-at row pose s, and the solution is the s with sigma(v(q(s))) = s (core/cameras.py, `RollingShutter`).
+at row pose s, and the solution is the s with sigma(v(q(s))) = s.
 
-Cost is what this module is for (the general fixed-point/secant solve in float64, `Camera._project_rolling`,
-takes 5-6 full projections per point). Here:
+Two solves, exact to 1e-9 px. The general one (`_general_solve`: fixed-point then secant steps in float64)
+takes 5-6 full projections per point; the fast one (`solve_rows`) is what a drone's frame lens gets:
 1. float32, two Newton steps from the middle row (the first without trigonometry: R_rs^0 = I), the
    second also giving the exact derivatives of u and v along s. float32 trigonometry is vectorised
    (float64's is not), and float32 leaves the row good to ~1e-7 (~1e-4 px).
@@ -15,19 +16,29 @@ takes 5-6 full projections per point). Here:
    error: estimated per point from the curvature the float32 pixels show (a Taylor remainder), it must
    be under 1e-9 px / 4.
 3. Points it is not under take another float32 step from where they are, and an exact check (up to
-   _PASSES in all: rows far off the sensor, fast motions); what is left, and cameras this module does
-   not handle, go to the general solve. A drone's readout leaves none on the image and one image size
-   around it (tests/test_shutter_rows.py).
+   _PASSES in all: rows far off the sensor, fast motions); what is left, and cameras the fast solve
+   does not handle, go to the general solve. A drone's readout leaves none on the image and one image
+   size around it (tests/test_shutter_rows.py).
 
 All arithmetic is element-wise: a point's pixel does not depend on the other points in its block.
 
-Handled: the perspective projection with radial k1..k4 and tangential p1, p2 (Metashape's frame model;
-the sensors that write rolling shutters). Fisheye, rational and thin-prism terms take the general solver.
+The fast solve handles the perspective projection with radial k1..k4 and tangential p1, p2 (Metashape's
+frame model; the sensors that write rolling shutters). Fisheye, rational and thin-prism terms take the
+general solve.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+# Rodrigues turns of at most this angle use the Taylor series of sin and 1 - cos (exact in float64 to
+# the last bit there, and several times cheaper than numpy's float64 sin and cos). A quarter radian
+# covers the rows a perspective lens images for readouts of up to ~3 degrees.
+_SERIES_MAX_ANGLE = 0.25
+# Rolling-shutter projection: fixed-point then secant steps on the row until it moves less than this.
+_SHUTTER_TOL_PX = 1e-9
+_SHUTTER_MAX_ITER = 30
 # Error budget of the tangent step, in pixels (a quarter of the 1e-9 px contract).
 _TOL_PX = 2.5e-10
 # The float32 steps must have left the row this close; larger steps mean a motion too fast for two steps.
@@ -36,6 +47,187 @@ _MAX_STEP = 1e-5
 _PASSES = 3
 
 
+@dataclass(frozen=True, eq=False)
+class RollingShutter:
+    """The camera's motion while the sensor is read out, row by row (Metashape's `<rolling_shutter>`).
+
+    rotation : (3, 3) R_rs, translation : (3,) t_rs in the camera frame, world units. The pose of image
+    row v is pose @ [R_rs^(-sigma) | sigma t_rs] with sigma = (v - h/2) / (h/2): the middle row has the
+    camera's own pose, the first and last rows sigma = -1, +1.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+
+    def __post_init__(self) -> None:
+        r = np.asarray(self.rotation, dtype=np.float64)
+        t = np.asarray(self.translation, dtype=np.float64).reshape(-1)
+        if r.shape != (3, 3) or t.shape != (3,) or not (np.all(np.isfinite(r)) and np.all(np.isfinite(t))):
+            raise ValueError("rolling shutter needs a finite (3, 3) rotation and (3,) translation")
+        if np.abs(r.T @ r - np.eye(3)).max() > 1e-6 or np.linalg.det(r) < 0:
+            raise ValueError("rolling shutter rotation is not a rotation (orthonormal, det +1)")
+        object.__setattr__(self, "rotation", r)
+        object.__setattr__(self, "translation", t)
+        # Axis-angle of R_rs (the principal logarithm), for fractional powers R_rs^sigma.
+        # atan2 of (sin, cos) stays accurate for the small angles of a readout (arccos would not).
+        w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+        angle = float(np.arctan2(0.5 * np.linalg.norm(w), 0.5 * (np.trace(r) - 1.0)))
+        if angle == 0.0:
+            axis = np.zeros(3)
+        elif np.pi - angle < 1e-6:  # near 180 degrees w vanishes: the axis is the +1 eigenvector
+            vals, vecs = np.linalg.eigh(0.5 * (r + r.T))
+            axis = vecs[:, np.argmax(vals)]
+        else:
+            axis = w / np.linalg.norm(w)
+        object.__setattr__(self, "_axis", axis)
+        object.__setattr__(self, "_angle", angle)
+
+    def is_zero(self) -> bool:
+        return self._angle == 0.0 and not np.any(self.translation)
+
+    def rotate(self, v: np.ndarray, power: np.ndarray) -> np.ndarray:
+        """R_rs^power applied to each row: v (N, 3), power (N,) -> (N, 3) (Rodrigues, per row)."""
+        return np.stack(self.rotate_xyz(v[:, 0], v[:, 1], v[:, 2], power), axis=-1)
+
+    def to_row_frame(self, X: np.ndarray, Y: np.ndarray, Z: np.ndarray, sigma: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Middle-row camera-frame coordinates (N,) each -> the frame of row pose sigma (N,):
+        R_rs^sigma (p - sigma t_rs), the inverse of that row's [R_rs^(-sigma) | sigma t_rs]."""
+        x, y, z = (sigma * -t for t in self.translation)
+        x += X
+        y += Y
+        z += Z
+        return self.rotate_xyz(x, y, z, sigma)
+
+    def rotate_xyz(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, power: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`rotate` on coordinates as separate (N,) arrays (numpy is slow on a 3-long inner axis)."""
+        if self._angle == 0.0:
+            return x.copy(), y.copy(), z.copy()
+        a = np.asarray(power, dtype=np.float64) * self._angle
+        kx, ky, kz = self._axis
+        s, g = _sin_versin(a)
+        # Rodrigues, x c + (k x v) s + k (k . v)(1 - c), written in place (half the memory traffic).
+        along = kx * x
+        along += ky * y
+        along += kz * z
+        along *= g
+        c = np.subtract(1.0, g, out=g)
+        out = []
+        for v, cross, k in ((x, ky * z - kz * y, kx), (y, kz * x - kx * z, ky), (z, kx * y - ky * x, kz)):
+            cross *= s
+            cross += v * c
+            cross += k * along
+            out.append(cross)
+        return out[0], out[1], out[2]
+
+
+def _sin_versin(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """sin(a) and 1 - cos(a), a (N,) float64 radians: Taylor series up to a^11 / a^12 where |a| is at
+    most _SERIES_MAX_ANGLE (the first terms left out are below 1e-17 relative there), numpy's sin and
+    cos elsewhere (per element, so a value does not depend on its neighbours)."""
+    a = np.asarray(a, dtype=np.float64)
+    big = np.abs(a) > _SERIES_MAX_ANGLE  # NaN stays in the series: NaN either way
+    a2 = a * a
+    s, g = a2 * (-1 / 39916800), a2 * (-1 / 479001600)  # Horner in a^2, in place
+    for cs, cg in ((1 / 362880, 1 / 3628800), (-1 / 5040, -1 / 40320), (1 / 120, 1 / 720), (-1 / 6, -1 / 24)):
+        s += cs
+        s *= a2
+        g += cg
+        g *= a2
+    s += 1.0
+    s *= a
+    g += 0.5
+    g *= a2
+    if big.any():
+        s[big] = np.sin(a[big])
+        g[big] = 1.0 - np.cos(a[big])
+    return s, g
+
+
+def project_on_rows(camera, pc: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) float64 of camera-frame points pc (N, 3) of the middle row's pose, each on the row
+    whose pose images it (`camera.rolling_shutter` not None); NaN where no row images it."""
+    if not handles(camera.intrinsics):
+        return _general_solve(camera, pc, camera.intrinsics.project(pc))
+    # The fast solve; the points it cannot certify to 1e-9 px take the general one.
+    X, Y, Z = (np.ascontiguousarray(pc[:, i]) for i in range(3))
+    u, v, bad = solve_rows(camera, X, Y, Z)
+    out = np.empty((len(pc), 2))
+    out[:, 0], out[:, 1] = u, v
+    if bad.any():
+        # Points the middle row does not image stay NaN, as in the general solve (it starts there).
+        idx = np.flatnonzero(bad)
+        px0 = camera.intrinsics.project(pc[idx])
+        seen = np.isfinite(px0[:, 1])
+        idx, px0 = idx[seen], px0[seen]
+        if len(idx):
+            out[idx] = _general_solve(camera, pc[idx], px0)
+    return out
+
+
+def rolling_pixels(camera, X, Y, Z, sigma) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (u, v), each (N,), of middle-row camera-frame points (X, Y, Z) (N,) seen from row poses
+    sigma (N,)."""
+    intr = camera.intrinsics
+    x, y, z = camera.rolling_shutter.to_row_frame(X, Y, Z, sigma)
+    xn, yn, valid = intr.normalise_xyz(x, y, z)
+    with np.errstate(invalid="ignore", over="ignore"):
+        xd, yd = intr.distortion.apply(xn, yn)
+    u = intr.cx + intr.fx * xd + intr.skew * yd
+    v = intr.cy + intr.fy * yd
+    u[~valid] = np.nan
+    v[~valid] = np.nan
+    return u, v
+
+
+def _general_solve(camera, pc: np.ndarray, px0: np.ndarray) -> np.ndarray:
+    """Solve sigma = sigma(row of the point seen from the pose at sigma), per point, vectorised: the
+    general solve, for the lenses `solve_rows` does not handle and the points it leaves.
+
+    pc : (N, 3) camera-frame points of the middle row's pose; px0 : (N, 2) their projection there.
+    One fixed-point step from sigma = 0, then secant steps on r(sigma) = sigma(v(sigma)) - sigma. A point
+    is done when its pixel is within 1e-9 px of the solution, estimated as |d px / d sigma| times the
+    distance |r / (dr/dsigma)| to the root, both from the last two steps. A drone's readout needs three
+    evaluations for most points, so three run on every point before the first test (no bookkeeping),
+    and the rest only on the points that need more.
+    """
+    half = 0.5 * camera.height
+    X, Y, Z = (np.ascontiguousarray(pc[:, i]) for i in range(3))
+    s_prev, u_prev, v_prev = np.zeros(len(pc)), px0[:, 0], px0[:, 1]
+    r_prev = (v_prev - half) / half
+    s_cur = r_prev.copy()
+    out = np.full((len(pc), 2), np.nan)
+    idx = None  # indices of the points still iterating, once some are done
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for it in range(_SHUTTER_MAX_ITER):
+            u, v = rolling_pixels(camera, X, Y, Z, s_cur)
+            r_cur = (v - half) / half - s_cur
+            step = s_cur - s_prev
+            slope = (r_cur - r_prev) / step
+            if it >= 2:
+                motion = np.maximum(np.abs(u - u_prev), np.abs(v - v_prev)) / np.abs(step)
+                done = (motion * np.abs(r_cur / slope) < _SHUTTER_TOL_PX) | (r_cur == 0) | (step == 0)
+                done &= np.isfinite(v)
+                if idx is None:  # the first test, on every point: contiguous writes, no gathers
+                    out[:, 0], out[:, 1] = u, v
+                    out[~done] = np.nan  # filled again if those converge later
+                    idx = np.arange(len(pc))
+                else:
+                    out[idx[done], 0] = u[done]
+                    out[idx[done], 1] = v[done]
+                keep = np.flatnonzero(~done & np.isfinite(r_cur))
+                if keep.size == 0:
+                    break
+                idx, X, Y, Z = idx[keep], X[keep], Y[keep], Z[keep]
+                s_cur, r_cur, slope, u, v = s_cur[keep], r_cur[keep], slope[keep], u[keep], v[keep]
+            secant = s_cur - r_cur / slope
+            s_prev, r_prev, u_prev, v_prev = s_cur, r_cur, u, v
+            s_cur = np.where(np.isfinite(secant), secant, s_cur + r_cur)
+    return out
+
+
+# -- the fast solve -------------------------------------------------------------------------------------
 def handles(intrinsics) -> bool:
     """Whether this solve covers the lens: perspective, distortion terms k1..k4, p1, p2 only."""
     d = intrinsics.distortion
@@ -45,8 +237,8 @@ def handles(intrinsics) -> bool:
 
 class _Lens:
     """The frame model's distortion (`Distortion.apply`, its k1..k4, p1, p2 terms) in float32 or float64,
-    written in place (half the temporaries of the expressions in core/cameras.py: the row solve's cost
-    is mostly memory traffic)."""
+    written in place (half the temporaries of the expressions in core/cameras/distortion.py: the row
+    solve's cost is mostly memory traffic)."""
 
     def __init__(self, intr, dtype) -> None:
         d = intr.distortion
@@ -228,7 +420,7 @@ def _step(lens: _Lens, m: _Motion32, X, Y, Z, s, h32, ih):
 
 
 def _exact_pixels(camera, X, Y, Z, s):
-    """Pixels (u, v) (N,) float64 through the exact pose of row s (N,) (`Camera._rolling_pixels`, in
+    """Pixels (u, v) (N,) float64 through the exact pose of row s (N,) (`rolling_pixels`, in
     place); NaN where the row's camera does not image the point (perspective: behind, or beyond the
     lens's field)."""
     intr = camera.intrinsics
@@ -297,8 +489,8 @@ def _certify(camera, X, Y, Z, base, s, step, ih):
 
 def solve_rows(camera, X: np.ndarray, Y: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pixels (u, v), each (N,) float64, of middle-row camera-frame points X, Y, Z (N,) float64, and a
-    (N,) bool of the points this solve could not certify (their pixels are NaN; `Camera` solves them
-    the general way). NaN also where the point is not imaged (behind, outside the lens's field).
+    (N,) bool of the points this solve could not certify (their pixels are NaN; `project_on_rows` solves
+    them the general way). NaN also where the point is not imaged (behind, outside the lens's field).
 
     Points far outside the image (rows well beyond the sensor, |sigma| of several) may need more than
     one float32 step from where the first left them: up to _PASSES steps, each on what is left.
