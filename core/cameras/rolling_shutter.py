@@ -29,6 +29,7 @@ general solve.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -84,6 +85,11 @@ class RollingShutter:
 
     def is_zero(self) -> bool:
         return self._angle == 0.0 and not np.any(self.translation)
+
+    @cached_property
+    def _float32(self) -> _Motion32:
+        """The motion's constants for the fast solve (made once: a projection solves many blocks)."""
+        return _Motion32(self)
 
     def rotate(self, v: np.ndarray, power: np.ndarray) -> np.ndarray:
         """R_rs^power applied to each row: v (N, 3), power (N,) -> (N, 3) (Rodrigues, per row)."""
@@ -301,6 +307,13 @@ class _Lens:
         return dxd, dyd
 
 
+@lru_cache(maxsize=32)
+def _lens(intr, dtype) -> _Lens:
+    """`_Lens` of intrinsics `intr` (hashable: a frozen dataclass) in `dtype`, made once per lens (a
+    projection solves many blocks)."""
+    return _Lens(intr, dtype)
+
+
 def _distorted(a, sq, r2, rad, pa, pb, xy):
     """a rad + pa (r2 + 2 sq) + 2 pb xy, (N,) float32, in place."""
     out = sq * 2
@@ -429,7 +442,7 @@ def _exact_pixels(camera, X, Y, Z, s):
     np.divide(1.0, z, out=z)
     x *= z
     y *= z
-    u, v, r2 = _Lens(intr, np.float64).pixels(x, y)
+    u, v, r2 = _lens(intr, np.float64).pixels(x, y)
     if np.isfinite(intr.max_valid_r2):
         valid &= r2 <= intr.max_valid_r2
     u[~valid] = np.nan
@@ -495,7 +508,7 @@ def solve_rows(camera, X: np.ndarray, Y: np.ndarray, Z: np.ndarray) -> tuple[np.
     Points far outside the image (rows well beyond the sensor, |sigma| of several) may need more than
     one float32 step from where the first left them: up to _PASSES steps, each on what is left.
     """
-    lens, m = _Lens(camera.intrinsics, np.float32), _Motion32(camera.rolling_shutter)
+    lens, m = _lens(camera.intrinsics, np.float32), camera.rolling_shutter._float32
     half = 0.5 * camera.height
     h32, ih = np.float32(half), np.float32(1.0 / half)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
