@@ -1,5 +1,7 @@
 """`reeflift` entry point: discovers the command modules in `reeflift.commands`."""
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import argparse
 import importlib

@@ -1,5 +1,7 @@
 """`reeflift cameras info FILE [--json]`: what a camera file holds (format, sensors, camera counts)."""
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import argparse
 import json

@@ -22,6 +22,8 @@ unreachable, bad --params JSON, a missing file, a closed output pipe), in one li
     reeflift client report JOB_ID [--markdown]
 """
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import json
 import os

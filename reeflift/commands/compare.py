@@ -7,6 +7,8 @@ track ids over all surveys), DIR/overlay_<i>_<j>.png and, when a pair has synthe
 survey evolved from the first by `reeflift synth evolve`), DIR/report.json.
 """
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import argparse
 import json

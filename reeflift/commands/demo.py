@@ -9,6 +9,8 @@
 4. stops the service.
 """
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import argparse
 import json

@@ -9,6 +9,8 @@ RUN is an output folder of `reeflift run`; several runs (oldest first) need the 
 compared runs (one PLY of that survey with its track ids; several runs: OUT_0.ply, OUT_1.ply, ...).
 """
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import argparse
 import datetime

@@ -1,5 +1,7 @@
 """`reeflift fpointnet train|predict`: the Frustum PointNet v1 baseline of the thesis's chapter 4."""
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import argparse
 import json

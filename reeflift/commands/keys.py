@@ -7,6 +7,8 @@ than leave an empty file behind. A revocation holds from the API's next request 
 that share VAR/store, or REEFLIFT_STORAGE_DIR, to forget their cached keys).
 """
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import argparse
 import sys

@@ -1,5 +1,7 @@
 """`reeflift run` (colonies from detections) and `reeflift evaluate` (the thesis's tables and more)."""
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import csv
 import json

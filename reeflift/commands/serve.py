@@ -22,6 +22,8 @@ worker's pool processes get SIGKILL when the worker dies (services.worker.tasks)
 `running` with a stale heartbeat until the next serve's worker re-queues it (docs/jobs.md).
 """
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import argparse
 import os

@@ -4,6 +4,8 @@
     reeflift synth detections DIR --profile thesis-retinanet --seed 0 --out dets.json
 """
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import argparse
 import json

@@ -1,6 +1,8 @@
 """`reeflift worker [--queues cpu,gpu] [--concurrency N] [--pool prefork|solo|threads]`: a Celery worker
 for the job queue (services/worker). Broker and database come from REEFLIFT_BROKER_URL / REEFLIFT_DATABASE_URL."""
 from __future__ import annotations
+# Deferred imports: a command imports what it runs inside its function, so `reeflift --help` and every
+# other command start without loading torch, Open3D and the services.
 
 import argparse
 import socket
