@@ -16,6 +16,12 @@ from core.errors import InputError
 from core.io.coco import CocoDataset, read_coco
 from core.mesh import Mesh
 from core.vocabulary import Vocabulary, load_vocabulary
+from core.io.mesh import load_mesh
+from core.io.metashape_project import PROJECT_SUFFIXES
+from core.io.metashape_project import extract_project_mesh
+from core.names import image_name_keys
+from core.raycast import RayCaster
+from core.units import check_metres_per_unit
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 
@@ -68,7 +74,6 @@ class Survey:
             return sorted(self.images)
         if split not in self.split:
             raise InputError(self.root / "split.json", split, f"no '{split}' split in this survey")
-        from core.names import image_name_keys
 
         names = set(self.split[split])
         stems = {image_name_keys(n)[2] for n in names}
@@ -77,8 +82,6 @@ class Survey:
 
     @cached_property
     def caster(self):
-        from core.raycast import RayCaster
-
         return RayCaster(self.mesh)
 
 
@@ -165,7 +168,6 @@ def load_survey(root: str | Path, mesh_path: str | Path | None = None, cameras_p
             warnings.append(f"image {name}: no aligned camera")
             continue
         images[image_id] = ImageInfo(image_id, name, path, cam.label, int(w or cam.width), int(h or cam.height))
-    from core.units import check_metres_per_unit
 
     try:
         scale = check_metres_per_unit(metres_per_unit if metres_per_unit is not None
@@ -186,7 +188,6 @@ def _find_cameras(root: Path) -> Path:
     for n in _CAMERA_NAMES:
         if (root / n).exists():
             return root / n
-    from core.io.metashape_project import PROJECT_SUFFIXES
 
     projects = sorted(p for p in root.iterdir() if p.suffix.lower() in PROJECT_SUFFIXES and p.is_file())
     if len(projects) == 1:
@@ -199,8 +200,6 @@ def _find_cameras(root: Path) -> Path:
 
 def _load_survey_mesh(root: Path, mesh_path, cameras_path: Path, cameras: CameraSet, labels_path, vocab) -> Mesh:
     """The mesh file given or found in the folder, else a Metashape project's own mesh (world frame)."""
-    from core.io.mesh import load_mesh
-
     if mesh_path is None:
         found = [root / n for n in _MESH_NAMES if (root / n).exists()]
         mesh_path = found[0] if found else None
@@ -210,8 +209,6 @@ def _load_survey_mesh(root: Path, mesh_path, cameras_path: Path, cameras: Camera
         raise InputError(root, "mesh", f"not found (looked for {', '.join(_MESH_NAMES)})")
     import tempfile
 
-    from core.io.metashape_project import extract_project_mesh
-
     with tempfile.TemporaryDirectory(prefix="reeflift-project-mesh-") as tmp:
         extracted = Path(tmp) / "mesh.ply"
         extract_project_mesh(cameras_path, extracted, cameras.chunk_label, frame=getattr(cameras, "frame_id", None))
@@ -220,8 +217,6 @@ def _load_survey_mesh(root: Path, mesh_path, cameras_path: Path, cameras: Camera
 
 def _photo_index(cameras: CameraSet) -> dict[str, str]:
     """A project's photo base names and stems -> camera label (base names win over stems)."""
-    from core.names import image_name_keys
-
     index: dict[str, str] = {}
     for label, photo in getattr(cameras, "photos", {}).items():
         _, base, stem = image_name_keys(photo)
@@ -233,8 +228,6 @@ def _photo_index(cameras: CameraSet) -> dict[str, str]:
 
 def _camera_of(cameras: CameraSet, image_name: str, photo_index: dict[str, str]) -> Camera | None:
     """The camera of an image: by its project photo's file name first, else by label (CameraSet.find)."""
-    from core.names import image_name_keys
-
     for key in image_name_keys(image_name)[1:]:
         label = photo_index.get(key)
         if label is not None and label in cameras:

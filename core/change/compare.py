@@ -19,6 +19,7 @@ from core.change.rejoin import held_by_other, rejoin_held
 from core.change.surface_change import DELTA, SurfaceIndex, pair_change
 from core.change.registration import Registration, apply, register_surveys, transform_mesh
 from core.errors import InputError
+from core.synth.sfm import plot_scale
 
 
 def _area(mesh, colony) -> float:
@@ -108,8 +109,6 @@ def compare_colonies(survey_a, colonies_a, survey_b, colonies_b, threshold: floa
 def _survey_frame(root: Path):
     """A synthetic survey's frame as a map of world points (N, 3) -> survey points and back: each plot
     scaled about its centre by its SfM scale error, then (evolved surveys) the misregistration."""
-    from core.synth.sfm import plot_scale
-
     root = Path(root)
     mis = root / "truth" / "misregistration.json"
     meta = json.loads((root / "truth" / "synth.json").read_text())

@@ -28,6 +28,7 @@ from core.vocabulary import Vocabulary
 
 from .data import LabelMap
 from .models import ModelSpec, build_model
+from core.io.torchfile import read_torch_file
 
 FORMAT = "reeflift-detector"
 VERSION = 1
@@ -70,8 +71,6 @@ def save_checkpoint(path: str | Path, state: dict) -> None:
 def load_checkpoint(path: str | Path) -> dict:
     """The checkpoint dict (tensors on the CPU). InputError naming the file when it is missing, truncated,
     corrupt, or not a reeflift detector checkpoint."""
-    from core.io.torchfile import read_torch_file
-
     state = read_torch_file(path, "checkpoint")
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise InputError(path, "format", f"not a reeflift detector checkpoint (expected format {FORMAT!r})")

@@ -11,12 +11,11 @@ from pathlib import Path
 
 from core.boxes import Detections2D
 from .surveyview import SurveyLike
+from core.io.detections import ImageTable, read_detections
 
 
 def import_detections(path: str | Path, survey: SurveyLike) -> Detections2D:
     """Read and check a detections file against the survey's images and vocabulary -> Detections2D (xyxy).
 
     The one reader, core.io.detections.read_detections (its docstring lists what is refused)."""
-    from core.io.detections import ImageTable, read_detections
-
     return read_detections(path, ImageTable.from_survey(survey), survey.vocabulary.ids)

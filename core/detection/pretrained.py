@@ -30,6 +30,7 @@ from torch import nn
 from core.errors import InputError
 
 from .models import ARCHS
+from core.io.torchfile import read_torch_file
 
 SOURCES: tuple[str, ...] = ("coco", "imagenet", "none")
 
@@ -132,8 +133,6 @@ def missing_file_error(path: Path, source: str, arch: str) -> InputError:
 
 def read_weights_file(path: str | Path) -> dict:
     """The file's top-level object (tensors on the CPU), read with weights_only; InputError when unreadable."""
-    from core.io.torchfile import read_torch_file
-
     obj = read_torch_file(path, "weights file")
     if not isinstance(obj, dict):
         raise InputError(path, "file", f"holds a {type(obj).__name__}, not a state dict")

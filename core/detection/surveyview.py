@@ -14,6 +14,7 @@ from typing import Any, Protocol
 from core.errors import InputError
 from core.survey import Survey, load_survey
 from core.vocabulary import Vocabulary
+from core.names import image_name_keys
 
 
 class SurveyLike(Protocol):
@@ -39,8 +40,6 @@ def split_image_ids(survey: SurveyLike, split: str) -> list[int]:
 
     Raises InputError when the split is missing, empty, or names a file the survey has no image for.
     """
-    from core.names import image_name_keys
-
     by_key: dict[str, set[int]] = {}
     for image_id, info in survey.images.items():
         for key in image_name_keys(info.file_name):

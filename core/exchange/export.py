@@ -18,6 +18,9 @@ from core.exchange.ortho import cast_down, grid_for, image_loader
 from core.lifting.measure import estimate_up
 from core.lifting.outline import colony_outline
 from core.mesh import Mesh
+from core.cameras import RollingShutter
+from core.io.ply import write_ply
+from core.markers import similarity
 
 
 def chain_transforms(pair_transforms: list[np.ndarray]) -> list[np.ndarray]:
@@ -35,8 +38,6 @@ def align_by_links(mesh_a: Mesh, faces_a: dict[int, np.ndarray], mesh_b: Mesh, f
     -> (transform or None when fewer than 3 links or they are collinear, RMS centroid residual in a's
     units, links used). Colonies that grew move their centroids, so this is coarser than the ICP of
     `reeflift compare`; the residual says by how much."""
-    from core.markers import similarity
-
     def centroid(mesh, ids):
         w = mesh.face_areas[ids]
         return (mesh.triangles[ids].mean(axis=1) * w[:, None]).sum(axis=0) / max(float(w.sum()), 1e-300)
@@ -61,8 +62,6 @@ def _camera_in(cam, transform: np.ndarray):
     frame, world units) scales with it."""
     from dataclasses import replace
 
-    from core.cameras import RollingShutter
-
     s = float(np.cbrt(np.linalg.det(transform[:3, :3])))
     pose = cam.pose.copy()
     pose[:3, :3] = (transform[:3, :3] / s) @ cam.pose[:3, :3]
@@ -77,8 +76,6 @@ def write_mesh_ply(path: str | Path, mesh: Mesh, colonies, track_of: dict[int, i
                    comments: list[str] | None = None) -> None:
     """The survey's mesh with per-face properties label, colony_id and track_id (-1 none); `comments`: more
     header comments (the unit, say)."""
-    from core.io.ply import write_ply
-
     colony, track = face_ids_of(mesh.n_faces, colonies, track_of)
     props = {"colony_id": colony, "track_id": track}
     if mesh.face_labels is not None:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from core.mesh import Mesh
+from core.io.ply import write_ply
 
 
 def facet_submesh(mesh: Mesh, face_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -24,8 +25,6 @@ def facet_submesh(mesh: Mesh, face_ids: np.ndarray) -> tuple[np.ndarray, np.ndar
 def write_facets_ply(path: str | Path, mesh: Mesh, face_ids: np.ndarray, comments: list[str]) -> int:
     """Binary PLY of the facets with face properties `face_id` (id in the survey mesh) and `label` (when the
     mesh has labels). Returns the number of faces."""
-    from core.io.ply import write_ply
-
     verts, faces, ids = facet_submesh(mesh, face_ids)
     props = {"face_id": ids}
     if mesh.face_labels is not None:

@@ -31,6 +31,7 @@ from core.exchange.ortho import cast_down, image_loader
 from core.georef import WGS84_ECEF, Georeference, crs_linear_unit, horizontal_crs, parse_crs, transform_points
 from core.lifting.measure import up_frame
 from core.mesh import Mesh
+from core.lifting.measure import estimate_up
 
 COLONY_NODATA = -1
 
@@ -215,8 +216,6 @@ def survey_maps(survey, colonies, res_m: float, metres_per_unit: float | None = 
     """The maps of a loaded survey (core.survey.Survey: mesh, cameras, images) and its colonies at `res_m`
     ground metres per pixel: in its georeference's frame when its cameras carry one, else the local frame
     at `metres_per_unit` (default the survey's). images=False colours the ortho by label (faster)."""
-    from core.lifting.measure import estimate_up
-
     cams = survey.cameras
     geo = getattr(cams, "georeference", None)
     mpu = metres_per_unit if metres_per_unit is not None else survey.metres_per_unit
@@ -228,8 +227,6 @@ def survey_maps(survey, colonies, res_m: float, metres_per_unit: float | None = 
 
 def map_pixels(survey, res_m: float, metres_per_unit: float | None = None) -> int:
     """How many pixels `survey_maps` would draw (to refuse a resolution before rendering)."""
-    from core.lifting.measure import estimate_up
-
     cams = survey.cameras
     mpu = metres_per_unit if metres_per_unit is not None else survey.metres_per_unit
     frame = map_frame(estimate_up(cams.values(), camera_set_up=getattr(cams, "up", None)),

@@ -13,6 +13,8 @@ import numpy as np
 
 from core.lifting.measure import up_frame
 from core.mesh import Mesh
+from core.raycast import RayCaster
+from core.vocabulary import Vocabulary
 
 KNN_CAMERAS = 4
 
@@ -79,9 +81,6 @@ def cast_down(mesh: Mesh, ground: np.ndarray, up: np.ndarray, cameras=None, imag
               vocabulary=None) -> DownCast:
     """Cast a ray down (along -up (3,)) through each of `ground` (N, 3) world points onto the mesh and colour
     the hits (module docstring): the pixels of an orthographic map whatever its pixel grid."""
-    from core.raycast import RayCaster
-    from core.vocabulary import Vocabulary
-
     up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
     ground = np.asarray(ground, dtype=np.float64).reshape(-1, 3)
     f = up_frame(up)

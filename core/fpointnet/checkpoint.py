@@ -16,6 +16,7 @@ import torch
 from core.errors import InputError
 from core.fpointnet.frustum import FRAME_DEFINITION
 from core.fpointnet.model import FrustumPointNetV1, ModelConfig
+from core.io.torchfile import read_torch_file
 
 FORMAT = "reeflift-fpointnet-v1"
 
@@ -69,8 +70,6 @@ def save_checkpoint(path: str | Path, model: FrustumPointNetV1, meta: Checkpoint
 
 def read_checkpoint(path: str | Path) -> dict:
     """The raw checkpoint dict (on CPU)."""
-    from core.io.torchfile import read_torch_file
-
     state = read_torch_file(path, "Frustum PointNet checkpoint")
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise InputError(path, "format", f"not a Frustum PointNet checkpoint (expected format {FORMAT!r})")

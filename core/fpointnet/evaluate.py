@@ -16,6 +16,8 @@ from core.boxes import Detections2D
 from core.devices import resolve_device
 from core.fpointnet.checkpoint import load_checkpoint
 from core.fpointnet.predict import METHOD_NAME, mesh_scale, merge_frustum_boxes, predict_boxes
+from core.evaluation.protocol import refuse_training_overlap
+from core.evaluation.report import eval_image_ids, evaluate_colonies
 
 
 def fpointnet_rows(survey, detections: Detections2D, detections_name: str, checkpoint_path: str | Path,
@@ -28,9 +30,6 @@ def fpointnet_rows(survey, detections: Detections2D, detections_name: str, check
     An evaluation image the checkpoint was trained on raises InputError unless allow_in_sample; the
     rows then carry in_sample True and n_train_overlap.
     """
-    from core.evaluation.protocol import refuse_training_overlap
-    from core.evaluation.report import eval_image_ids, evaluate_colonies
-
     image_ids = eval_image_ids(survey)
     lift = detections.for_images(image_ids) if lift_scope == "test" else detections
     dev = resolve_device(device)

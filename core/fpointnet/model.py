@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 from torch import nn
+from core.fpointnet.encoding import class_to_angle
 
 
 @dataclass
@@ -202,8 +203,6 @@ def bn_momentum(samples_seen: int, init: float = 0.5, rate: float = 0.5, step: i
 def decode_boxes(out: dict[str, torch.Tensor], n_heading_bins: int, mean_sizes: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Network output -> centre (B, 3), heading (B,) in [-pi, pi), size (B, 3), from the argmax bins."""
-    from core.fpointnet.encoding import class_to_angle
-
     hc = out["heading_scores"].argmax(dim=1)
     hr = out["heading_residuals"].gather(1, hc[:, None])[:, 0]
     sc = out["size_scores"].argmax(dim=1)

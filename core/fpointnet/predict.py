@@ -24,6 +24,9 @@ from core.fpointnet.model import FrustumPointNetV1, decode_boxes
 from core.fpointnet.pointcloud import PointCloud, mesh_point_cloud
 from core.errors import Cancelled  # noqa: F401 - raised here, re-exported for callers
 from core.devices import resolve_device
+from core.fpointnet.encoding import wrap_angle
+from core.lifting.colony import Colony
+from core.lifting.merge import DEFAULT_OVERLAP, merge_boxes
 
 ProgressFn = Callable[[float, str], None]
 CancelFn = Callable[[], bool]
@@ -55,8 +58,6 @@ class FrustumBoxes:
 def frame_box_to_world(center: np.ndarray, heading: float, rotation: np.ndarray, origin: np.ndarray
                        ) -> tuple[np.ndarray, float]:
     """A gravity-aligned box in a frustum frame -> world centre (3,) and heading in [-pi, pi) (size is unchanged)."""
-    from core.fpointnet.encoding import wrap_angle
-
     return from_frame(np.asarray(center)[None], rotation, origin)[0], float(wrap_angle(heading + frame_azimuth(rotation)))
 
 
@@ -144,9 +145,6 @@ def merge_frustum_boxes(boxes: FrustumBoxes, vocabulary, tau_merge: float = 0.5,
                         scale: float | None = None) -> list:
     """Colonies (core.lifting.colony.Colony, box-only: face_ids None) from per-detection boxes, merged with
     the lifting stage's merge; score = the best member's 2D score; ids by descending score."""
-    from core.lifting.colony import Colony
-    from core.lifting.merge import DEFAULT_OVERLAP, merge_boxes
-
     merged, cls, groups = merge_boxes(boxes.aabb, boxes.class_ids, tau_merge, overlap or DEFAULT_OVERLAP, scale=scale)
     out = []
     for box, cid, g in zip(merged, cls, groups):

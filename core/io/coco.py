@@ -9,6 +9,8 @@ import numpy as np
 
 from core.boxes import Detections2D, xywh_to_xyxy, xyxy_to_xywh
 from core.errors import InputError
+from core.io.detections import ImageRef, ImageTable, load_detection_entries, check_detections
+from core.names import image_name_keys
 
 
 @dataclass
@@ -27,7 +29,6 @@ class CocoDataset:
     def image_id_by_name(self) -> dict[str, int]:
         """file_name -> id, also by base name and by stem, so `IMG_1.jpg`, `images/IMG_1.jpg` and `IMG_1` match."""
         out: dict[str, int] = {}
-        from core.names import image_name_keys
 
         for im in self.images:
             for key in reversed(image_name_keys(im["file_name"])):  # a full name wins over a shorter key
@@ -132,8 +133,6 @@ def read_coco_results(path: str | Path, dataset: CocoDataset | None = None) -> D
     With `dataset`: images resolve through its ids and file names, categories must be its categories, and
     boxes must lie inside their image. Without: integer image ids are taken as they are (nothing to check
     them against) and any category is accepted. Surveys should use `ImageTable.from_survey`."""
-    from core.io.detections import ImageRef, ImageTable, load_detection_entries, check_detections
-
     entries = load_detection_entries(path)
     if dataset is not None:
         table = ImageTable.from_coco_images(dataset.images)

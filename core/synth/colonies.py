@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from core.synth.terrain import Terrain
+from core.synth.terrain import grid_faces
 
 PALMATA, ORBICELLA, SIDERASTREA, ASTREOIDES, VENTALINA, SEA_RODS, ANTILLOGORGIA = range(1, 8)
 
@@ -257,7 +258,6 @@ def _fan(p: dict, e: float, coarse: bool) -> ColonyGeom:
     z = -0.03 + (H + 0.03) * t
     y = p["bend"] * x ** 2 + p["wave_amp"] * np.sin(2 * np.pi * x / 0.25 + p["wave_phase"]) * t
     sheet = np.stack(np.broadcast_arrays(x, y, z), axis=-1)
-    from core.synth.terrain import grid_faces
 
     faces = grid_faces(nv, nu)
     ground = np.zeros((nv, nu), bool)

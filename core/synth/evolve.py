@@ -50,6 +50,9 @@ from core.synth.truth import colony_records
 from core.synth.writer import (_DISTRACT, Reef, _dump, _rounded, build_reef, component_rng, distractors_record,
                                plan_survey, terrain_margin, write_true_motion)
 from core.vocabulary import Vocabulary
+from core.errors import InputError
+from core.io.mesh import save_mesh
+from core.io.metashape import write_metashape_xml
 
 # annual radial extension (m / year) by class id: branching A. palmata fast, massive corals slow,
 # gorgonians a few cm a year
@@ -123,8 +126,6 @@ def config_from_dict(d: dict) -> SynthConfig:
 def load_state(survey_dir: str | Path) -> ReefState:
     """The reef behind a synthetic survey: truth/evolve.json of an evolved one, else rebuilt from
     truth/synth.json (config and seed) of one `reeflift synth` wrote."""
-    from core.errors import InputError
-
     root = Path(survey_dir)
     ev = root / "truth" / "evolve.json"
     if ev.exists():
@@ -368,8 +369,6 @@ def _apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 def previous_targets(survey_dir: str | Path) -> np.ndarray:
     """(N, 3) world positions of the coded targets of a synthetic survey (its truth/markers.json)."""
-    from core.errors import InputError
-
     path = Path(survey_dir) / "truth" / "markers.json"
     try:
         return np.array([m["world"] for m in json.loads(path.read_text())["markers"]], dtype=np.float64).reshape(-1, 3)
@@ -382,9 +381,6 @@ def evolve_survey(survey_dir: str | Path, years: float, seed: int, out: str | Pa
                   vocabulary: Vocabulary | None = None) -> dict:
     """Write the survey `years` after `survey_dir` to `out` (layout of `reeflift synth`, plus
     truth/transitions.json, truth/misregistration.json and truth/evolve.json). Returns a summary."""
-    from core.io.mesh import save_mesh
-    from core.io.metashape import write_metashape_xml
-
     state = load_state(survey_dir)
     cfg = state.config
     vocab = vocabulary or Vocabulary.default()

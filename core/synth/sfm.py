@@ -13,12 +13,12 @@ from __future__ import annotations
 import numpy as np
 
 from core.mesh import Mesh
+from core.cameras import RollingShutter
+from core.raycast import RayCaster
 
 
 def view_counts(mesh: Mesh, cameras, step: int = 2) -> np.ndarray:
     """(F,) int64 number of cameras whose face-id render (every `step`-th pixel) shows each facet."""
-    from core.raycast import RayCaster
-
     caster = RayCaster(mesh)
     counts = np.zeros(mesh.n_faces, dtype=np.int64)
     for cam in cameras:
@@ -35,8 +35,6 @@ def holes_and_overhangs(mesh: Mesh, colony: np.ndarray, counts: np.ndarray, min_
     (colony (F,) < 0 on all its facets) with a colony facet straight above it within `reach` metres is
     raised by `fill` of that gap (an overhang filled in). Facets with a vertex neither seen nor raised
     are removed (holes). Returns (mesh with unused vertices dropped, (K,) kept facet indices, stats)."""
-    from core.raycast import RayCaster
-
     faces = mesh.faces
     v = mesh.vertices.copy()
     nv = len(v)
@@ -106,8 +104,6 @@ def scale_motion(camera, plot_bounds: list, scales: np.ndarray):
     if rs is None:
         return camera
     from dataclasses import replace
-
-    from core.cameras import RollingShutter
 
     k = plot_of_points(camera.pose[:3, 3][None, 0], plot_bounds)[0]
     return replace(camera, rolling_shutter=RollingShutter(rs.rotation, float(scales[k]) * rs.translation))

@@ -5,6 +5,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from core.cameras import Camera, Distortion, Intrinsics, look_at
+from core.cameras import RollingShutter
 
 
 def gopro_intrinsics(width: int, height: int, focal_fraction: float = 0.5,
@@ -121,8 +122,6 @@ def readout_motion(rng: np.random.Generator, cameras: list[Camera], readout_ms: 
     before the middle row, the last row as long after: t_rs is the camera-frame travel over that half and
     R_rs the inverse of the half's turn (the last row's pose is pose @ [R_rs^-1 | t_rs]).
     """
-    from core.cameras import RollingShutter
-
     half_s = 0.5e-3 * readout_ms
     out = []
     for cam in cameras:

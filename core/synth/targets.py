@@ -22,6 +22,7 @@ import numpy as np
 from core.cameras import Camera, CameraSet, FileReference
 from core.markers import Marker, MarkerProjection, ScaleBar
 from core.mesh import Mesh
+from core.raycast import RayCaster
 
 BAND = (-0.35, 0.05)      # target distance outside the plot edge (m): the edge strip every survey line covers
 EDGE_MARGIN_PX = 8.0      # a target this close to the image border is not detected (half a printed target)
@@ -35,8 +36,6 @@ def place_targets(rng: np.random.Generator, mesh: Mesh, colony: np.ndarray, plot
     """(n, 3) world positions on the substrate of `mesh` (F faces, colony (F,) < 0 on substrate): target k
     on plot k mod n_plots, at the k-th of that plot's equal stretches of perimeter, at a random place in it,
     BAND metres from the edge; a spot whose surface is a colony is drawn again."""
-    from core.raycast import RayCaster
-
     caster = RayCaster(mesh)
     top = float(mesh.bounds[1][2]) + 1.0
     out = np.zeros((n, 3))
@@ -76,8 +75,6 @@ def observe(rng: np.random.Generator, cameras: list[Camera], mesh: Mesh, points:
     points' projections through those cameras (a bundle-adjusted project: cameras and pinned projections
     agree, the error lies in the reconstruction's shape and scale), and a target whose written projection
     leaves the image is not seen. Which cameras see a target is still decided by the true camera."""
-    from core.raycast import RayCaster
-
     caster = RayCaster(mesh)
     seen: list[list[tuple[int, float, float]]] = [[] for _ in points]
     for i, cam in enumerate(cameras):

@@ -34,6 +34,8 @@ from core.synth.targets import place_targets, with_targets
 from core.synth.terrain import make_terrain
 from core.synth.truth import colony_records
 from core.vocabulary import Vocabulary
+from core.io.mesh import save_mesh
+from core.io.metashape import write_metashape_xml
 
 # component keys of the per-component random generators
 (_TERRAIN, _COLONIES, _CAMERAS, _LABELS, _APPEAR, _RENDER, _CHUNK, _POSE, _TEXTURE, _SCALE, _DISTRACT, _OBLIQUE,
@@ -231,9 +233,6 @@ def _progress(iterable, total: int, enabled: bool, desc: str):
 def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progress: bool = True,
                     vocabulary: Vocabulary | None = None) -> dict:
     """Write a synthetic survey folder. Returns a summary dict (also in truth/synth.json["stats"])."""
-    from core.io.mesh import save_mesh
-    from core.io.metashape import write_metashape_xml
-
     cfg = preset(config) if isinstance(config, str) else config
     vocab = vocabulary or Vocabulary.default()
     out = Path(out)

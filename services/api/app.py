@@ -17,6 +17,10 @@ from services.settings import Settings
 from services.store.db import make_engine, make_session_factory
 from services.store.files import LocalFileStore, TooLarge
 from services.store.validation import UploadError
+from core.errors import ExpansionLimit, InputError
+from services.api.guard import Guard
+from services.web import STATIC
+from services.web import mount_web
 
 API = "/api/v1"
 
@@ -100,8 +104,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.auth_cache = {}
     app.state.auth_revocation_stamp = 0  # see services/store/keys.py: REVOCATION_MARKER
 
-    from core.errors import ExpansionLimit, InputError
-
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_: Request, exc: RequestValidationError):
         return JSONResponse({"detail": json_safe(jsonable_encoder(exc.errors()))}, status_code=422)
@@ -137,7 +139,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     from services.api import (changes, colonies, colony_views, current, edits, exports, geotiff_exports, health,
                               jobs, param_forms, reports, results, review, sites, survey_exports, surveys, uploads,
                               views)
-    from services.web import mount_web
 
     app.include_router(health.router)
     app.include_router(health.router, prefix=API, include_in_schema=False)
@@ -145,9 +146,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                    exports, survey_exports, geotiff_exports, views, colony_views, edits, review):
         app.include_router(module.router, prefix=API)
     mount_web(app)
-    from services.api.guard import Guard
-    from services.web import STATIC
-
     app.add_middleware(Guard, api_prefix=API, max_json_bytes=settings.max_json_bytes, index_html=STATIC / "index.html")
     if settings.server_timing:
         app.add_middleware(ServerTiming)

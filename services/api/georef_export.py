@@ -13,13 +13,13 @@ import numpy as np
 from sqlalchemy import func, select
 
 from services.store.models import Colony, SurveyFile
+from core.georef import Georeference
+from core.lifting.measure import up_frame
 
 
 def survey_georeferences(session, conditions) -> tuple[dict[int, object], list[int]]:
     """({survey id: Georeference} for the surveys whose latest cameras upload has one, every survey id of
     the colonies matching `conditions`)."""
-    from core.georef import Georeference
-
     ids = sorted(session.scalars(select(Colony.survey_id).where(*conditions).distinct()))
     out: dict[int, object] = {}
     for i in range(0, len(ids), 500):
@@ -52,8 +52,6 @@ def crs_member(name: str) -> dict:
 
 def to_crs_geometry(geometry: dict, row: dict, geo) -> dict:
     """A Polygon/MultiPolygon of the output row (ground coordinates in the row's units) in `geo`'s CRS."""
-    from core.lifting.measure import up_frame
-
     scale = row.get("metres_per_unit") or 1.0
     frame = up_frame(geo.up)
     height = float(np.array([row["cx"], row["cy"], row["cz"]]) @ frame[2]) / scale

@@ -23,6 +23,7 @@ from pathlib import Path
 from fastapi import HTTPException
 from fastapi.security import HTTPAuthorizationCredentials
 from starlette.requests import Request
+from services.api.deps import current_key
 
 BODY_METHODS_EXEMPT = {"GET", "HEAD", "OPTIONS"}
 PRINCIPAL_SCOPE_KEY = "reeflift.principal"
@@ -127,8 +128,6 @@ class Guard:
         return await self.app(scope, replayed, guarded_send)
 
     async def _authenticate(self, scope):
-        from services.api.deps import current_key
-
         raw = dict(scope["headers"]).get(b"authorization", b"").decode("latin-1")
         scheme, _, token = raw.partition(" ")
         creds = HTTPAuthorizationCredentials(scheme=scheme, credentials=token.strip()) if raw else None

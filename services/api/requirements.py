@@ -9,6 +9,7 @@ from sqlalchemy.orm import Session
 
 from services.jobkinds import PUBLIC_KINDS, Need, job_kind
 from services.store.models import Detection, SurveyFile
+from services.store.validation import camera_for, camera_for_meta
 
 
 @dataclass
@@ -44,7 +45,6 @@ def survey_contents(session: Session, survey_id: int) -> SurveyContents:
         elif f.kind == "detections":
             c.detection_sets.append(f.name)
     cams = next((f for f in non_image if f.kind == "cameras"), None)
-    from services.store.validation import camera_for, camera_for_meta
 
     names = session.scalars(
         select(SurveyFile.name).where(SurveyFile.survey_id == survey_id, SurveyFile.kind == "images")

@@ -14,6 +14,9 @@ from services.api.views import latest_file
 from services.store.edits import Geometry, class_lookup  # noqa: F401 (re-exported)
 from services.store.files import LocalFileStore
 from services.store.models import SurveyFile
+from core.lifting.measure import estimate_up
+from core.vocabulary import Vocabulary, load_vocabulary
+from services.worker.materialize import load_materialized, materialize_survey, remove_scratch
 
 _geometry_lock = threading.Lock()
 _geometry_cache: OrderedDict[str, Geometry] = OrderedDict()
@@ -22,8 +25,6 @@ GEOMETRY_CACHE_SIZE = 2  # loaded surveys (mesh, cameras, ray caster) kept per A
 
 def survey_vocabulary(session: Session, store: LocalFileStore, survey_id: int):
     """The survey's uploaded vocabulary, else the default one (as the pipeline reads it)."""
-    from core.vocabulary import Vocabulary, load_vocabulary
-
     f = latest_file(session, survey_id, "vocabulary")
     if f is None:
         return Vocabulary.default()
@@ -35,9 +36,6 @@ def survey_geometry(session: Session, store: LocalFileStore, survey_id: int) -> 
     """The survey loaded as the worker loads it (services/worker/materialize.py: its folder of hard links, then
     core.survey.load_survey) with the up direction the pipeline measures with; kept for the next edit while the
     mesh, labels, cameras and vocabulary uploads stay the same."""
-    from core.lifting.measure import estimate_up
-    from services.worker.materialize import load_materialized, materialize_survey, remove_scratch
-
     files = [latest_file(session, survey_id, k) for k in ("mesh", "labels", "cameras", "vocabulary")]
     images = session.execute(select(func.count(), func.max(SurveyFile.id)).where(
         SurveyFile.survey_id == survey_id, SurveyFile.kind == "images")).one()  # an image uploaded: load again

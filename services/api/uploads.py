@@ -25,6 +25,8 @@ from services.store.files import LocalFileStore, TempBlob
 from services.store.projects import (extract_project_mesh, project_frame, project_kind, refuse_psx,
                                      validate_project_cameras)
 from services.store.models import Detection, DetectionLift, Survey, SurveyFile
+from core.units import unknown_scale_warning
+from services.api.schemas import SurveyFileOut
 
 router = APIRouter(tags=["uploads"])
 
@@ -99,8 +101,6 @@ def _concurrent(rows: list[tuple[dict, TempBlob]]) -> HTTPException:
 
 
 def _out(survey: Survey, objs: list[SurveyFile], replaced: int, warnings: list[str], skipped=()) -> UploadOut:
-    from services.api.schemas import SurveyFileOut
-
     return UploadOut(id=objs[0].id if objs else None, survey_id=survey.id,
                      files=[SurveyFileOut.model_validate(o) for o in objs], replaced=replaced,
                      skipped=list(skipped), warnings=warnings)
@@ -200,8 +200,6 @@ def _take_camera_scale(survey: Survey, meta: dict, filename: str) -> list[str]:
     """The survey's scale follows its camera file, unless the user set one (PATCH / POST metres_per_unit).
     New cameras without a scale drop a scale that came from the old camera file (a new alignment has its
     own frame)."""
-    from core.units import unknown_scale_warning
-
     scale = meta.get("metres_per_unit")
     if survey.metres_per_unit_source == "user":
         if scale is not None and scale != survey.metres_per_unit:

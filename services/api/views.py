@@ -19,6 +19,14 @@ from services.api.deps import (ColonyId, ReadKey, SessionDep, SettingsDep, Store
                                load_survey)
 from services.store.files import LocalFileStore, _suffix
 from services.store.models import Detection, DetectionLift, Lab, SurveyFile
+from core.io.cameras import load_cameras
+from core.io.mesh import load_mesh
+from core.io.viewmesh import MAGIC, pack_view_mesh
+from core.lifting.measure import estimate_up
+from core.meshview import decimate_for_view
+from core.vocabulary import Vocabulary, load_vocabulary
+from core.vocabulary import load_vocabulary
+from services.jobkinds import params_model
 
 router = APIRouter(tags=["views"])
 VIEW_FACES = 200_000
@@ -85,9 +93,6 @@ def whoami(session: SessionDep, key: ReadKey) -> dict:
 def load_stored_mesh(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile | None,
                      vocabulary: SurveyFile | None):
     """The stored mesh as a core Mesh, with its labels sidecar (read with the survey's vocabulary) when given."""
-    from core.io.mesh import load_mesh
-    from core.vocabulary import load_vocabulary
-
     with store.materialize(mesh.sha256, _suffix(mesh.original_name) or ".ply") as mesh_path:
         if labels is None:
             return load_mesh(mesh_path)
@@ -104,9 +109,6 @@ def _view_mesh_bytes(store: LocalFileStore, mesh: SurveyFile, labels: SurveyFile
     """The packed view mesh at budget `target` (a VIEW_LEVELS value), from the cache or built. A build holds
     its survey's lock (a second request for the same mesh waits for the file) and its lab's (one build at a
     time per lab), so one lab's builds never queue another lab's."""
-    from core.io.viewmesh import MAGIC, pack_view_mesh
-    from core.meshview import decimate_for_view
-
     tag = f"{MAGIC.decode()}-{mesh.sha256}-{labels.sha256 if labels else 'none'}-{target}"
     cache = store.root / "cache" / f"view-{tag}.bin"
     if cache.is_file() and (data := _read_touched(cache)) is not None:
@@ -152,9 +154,6 @@ def view_mesh(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: Re
                         "(`core.lifting.measure.estimate_up`: the camera file's reference system when it has one, "
                         "else the mean of the cameras' backward directions, else +z). The 3D view looks down it.")
 def view_cameras(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: ReadKey) -> dict:
-    from core.io.cameras import load_cameras
-    from core.lifting.measure import estimate_up
-
     survey = load_survey(session, key, survey_id)
     f = latest_file(session, survey.id, "cameras")
     if f is None:
@@ -208,8 +207,6 @@ def colony_crop(colony_id: ColonyId, detection_id: ColonyId, session: SessionDep
 
 @router.get("/surveys/{survey_id}/view/legend", summary="Class names and display colours of the survey's vocabulary")
 def view_legend(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: ReadKey) -> dict:
-    from core.vocabulary import Vocabulary, load_vocabulary
-
     survey = load_survey(session, key, survey_id)
     f = latest_file(session, survey.id, "vocabulary")
     if f is not None:
@@ -226,8 +223,6 @@ def view_legend(survey_id: SurveyId, session: SessionDep, store: StoreDep, key: 
 @router.get("/job-kinds/{kind}/params", summary="JSON schema of a job kind's typed parameters",
             description="The page builds its job form from it; the same model validates a submission.")
 def job_params_schema(kind: str, key: ReadKey) -> dict:
-    from services.jobkinds import params_model
-
     model = params_model(kind)
     if model is None:
         raise HTTPException(404, detail=f"no job kind {kind!r}")

@@ -8,6 +8,7 @@ from sqlalchemy.orm import Session
 
 from services.jobkinds import KINDS
 from services.store.models import Colony, Job, Survey
+from services.store.models import SurveyFile
 
 # The job kinds that write colonies (the 2D->3D pipeline, and the Frustum PointNet pipeline).
 RESULT_KINDS = tuple(name for name, kind in KINDS.items() if kind.result)
@@ -48,8 +49,6 @@ def mesh_newer_than(session: Session, survey_id: int, job_id: int):
     """The survey's latest mesh upload when it was stored after result job `job_id` was created (the job's
     colonies then index the facets of a mesh the survey no longer has), else None."""
     import datetime as dt
-
-    from services.store.models import SurveyFile
 
     def utc(t):
         return t if t.tzinfo is not None else t.replace(tzinfo=dt.timezone.utc)

@@ -27,6 +27,7 @@ from services.store.colony_rows import colony_row
 from services.store.current import reviewed_result
 from services.store.faces import core_colony, decode_face_ids, encode_face_ids
 from services.store.models import Colony, ColonyEdit, DetectionLift, utcnow
+from core.names import image_name_keys
 
 # Columns a snapshot keeps (all but the row's creation time); `face_ids` as a list of ints.
 _SKIP = {"created_at"}
@@ -288,8 +289,6 @@ def _geometric(session, ops, kind, params, rows, geo: Geometry, class_id, edit, 
 
 
 def _lift_box(ops, geo: Geometry, box: dict, class_id: int, class_name: str):
-    from core.names import image_name_keys
-
     survey, image = geo.survey, box["image"]
     stem = image_name_keys(image)[2]
     match = [i for i, im in survey.images.items() if im.file_name == image or image_name_keys(im.file_name)[2] == stem]

@@ -4,6 +4,7 @@ from __future__ import annotations
 import zlib
 
 import numpy as np
+from core.lifting.colony import Colony
 
 
 def encode_face_ids(face_ids) -> bytes | None:
@@ -26,8 +27,6 @@ def decode_face_ids(blob: bytes | None) -> np.ndarray | None:
 def core_colony(row, faces: np.ndarray | None = None):
     """A stored colony row (services.store.models.Colony) as a core Colony: id = colonies.id, mesh units, facets
     decoded (or `faces` when already decoded), no detections (the row keeps only their count of views)."""
-    from core.lifting.colony import Colony
-
     return Colony(id=int(row.id), class_id=int(row.class_id), class_name=row.class_name, score=float(row.score),
                   box=np.array([row.xmin, row.ymin, row.zmin, row.xmax, row.ymax, row.zmax]),
                   face_ids=decode_face_ids(row.face_ids) if faces is None else faces,

@@ -12,6 +12,7 @@ from services.worker import db
 from services.worker.materialize import load_materialized, materialize_survey
 from services.worker.progress import JobContext
 from services.worker.results import finish_job
+from core.io.detections import check_stored_detections
 
 
 def survey_site(job: Job) -> tuple[int, int]:
@@ -46,8 +47,6 @@ def load_detection_set(survey_id: int, set_name: str, survey):
 
     Rows are read in a canonical order (image name, score descending, box, class) so that the set, not the
     order in which its rows were written (fan-out chunks finish in any order), decides the result."""
-    from core.io.detections import check_stored_detections
-
     with db.session() as s:
         rows = s.execute(select(Detection.id, Detection.image_name, Detection.class_id, Detection.x0, Detection.y0,
                                 Detection.x1, Detection.y1, Detection.score)
