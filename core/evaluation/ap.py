@@ -20,11 +20,10 @@ def average_precision(recall: np.ndarray, precision: np.ndarray, method: str = "
     if recall.size == 0:
         return 0.0
     if method == "11point":
-        vals = []
-        for t in np.linspace(0.0, 1.0, 11):
-            mask = recall >= t - 1e-12
-            vals.append(precision[mask].max() if mask.any() else 0.0)
-        return float(np.mean(vals))
+        # the 11 thresholds at once: max precision at recall >= t, 0 where no point reaches t
+        mask = recall[None, :] >= np.linspace(0.0, 1.0, 11)[:, None] - 1e-12
+        best = np.where(mask, precision[None, :], -np.inf).max(axis=1)
+        return float(np.mean(np.where(mask.any(axis=1), best, 0.0)))
     if method == "all":
         r = np.concatenate([[0.0], recall, [1.0]])
         p = np.concatenate([[0.0], precision, [0.0]])
@@ -71,22 +70,55 @@ def match_ranked(
     overlap; it is a true positive when that overlap >= threshold. `overlap(pred_idx, gt_idx)` returns the
     (len(pred_idx), len(gt_idx)) overlap matrix. Returns (N,) bool true-positive flags in input order.
     """
-    order = np.argsort(-np.asarray(pred_scores), kind="stable")
-    tp = np.zeros(len(pred_scores), dtype=bool)
-    for g in np.unique(pred_groups):
-        p_idx = order[pred_groups[order] == g]
-        g_idx = np.flatnonzero(gt_groups == g)
-        if g_idx.size == 0 or p_idx.size == 0:
-            continue
-        ov = overlap(p_idx, g_idx)
-        taken = np.zeros(len(g_idx), dtype=bool)
-        for row, pi in enumerate(p_idx):
-            cand = np.where(taken, -1.0, ov[row])
-            j = int(np.argmax(cand))
-            if cand[j] >= threshold:
-                taken[j] = True
-                tp[pi] = True
+    scores = np.asarray(pred_scores)
+    pred_groups, gt_groups = np.asarray(pred_groups), np.asarray(gt_groups)
+    tp = np.zeros(len(scores), dtype=bool)
+    if len(scores) == 0 or len(gt_groups) == 0:
+        return tp
+    order = np.argsort(-scores, kind="stable")
+    order = order[np.argsort(pred_groups[order], kind="stable")]  # by group, in score order within each
+    g_order = np.argsort(gt_groups, kind="stable")
+    p_keys, p_start, p_n = np.unique(pred_groups[order], return_index=True, return_counts=True)
+    g_keys, g_start, g_n = np.unique(gt_groups[g_order], return_index=True, return_counts=True)
+    both = np.isin(p_keys, g_keys)
+    at = np.searchsorted(g_keys, p_keys[both])
+    groups = [(order[a:a + n], g_order[b:b + m])
+              for a, n, b, m in zip(p_start[both], p_n[both], g_start[at], g_n[at])]
+    # the groups are matched side by side, one rank at a time (the greedy order within a group is what
+    # matters, not the order between groups): padded overlap blocks, in chunks of bounded size
+    groups.sort(key=lambda pg: len(pg[0]))
+    k = 0
+    while k < len(groups):
+        end, cols = k + 1, len(groups[k][1])
+        while end < len(groups) and (end + 1 - k) * len(groups[end][0]) * max(cols, len(groups[end][1])) <= _MATCH_CELLS:
+            cols = max(cols, len(groups[end][1]))
+            end += 1
+        _match_block(groups[k:end], overlap, threshold, tp)
+        k = end
     return tp
+
+
+# Cells of one padded block of overlaps that match_ranked matches side by side.
+_MATCH_CELLS = 1 << 21
+
+
+def _match_block(groups: list, overlap: Callable, threshold: float, tp: np.ndarray) -> None:
+    """match_ranked's greedy matching of `groups` [(pred idx in rank order, gt idx)] together, into tp."""
+    rows = max(len(p) for p, _ in groups)
+    cols = max(len(g) for _, g in groups)
+    ov = np.full((len(groups), rows, cols), -2.0)  # padding: below any real overlap and below "taken" (-1)
+    who = np.full((len(groups), rows), -1, dtype=np.int64)
+    for i, (p_idx, g_idx) in enumerate(groups):
+        ov[i, :len(p_idx), :len(g_idx)] = overlap(p_idx, g_idx)
+        who[i, :len(p_idx)] = p_idx
+    taken = np.zeros((len(groups), cols), dtype=bool)
+    lane = np.arange(len(groups))
+    for r in range(rows):
+        cand = np.where(taken, -1.0, ov[:, r])
+        j = np.argmax(cand, axis=1)
+        hit = (cand[lane, j] >= threshold) & (who[:, r] >= 0)
+        taken[lane[hit], j[hit]] = True
+        tp[who[hit, r]] = True
 
 
 def _cached_iou_2d(cache: dict, class_id: int, groups: np.ndarray, pb: np.ndarray, gb: np.ndarray):
