@@ -30,21 +30,42 @@ def survey_up(survey) -> np.ndarray:
     return estimate_up(survey.cameras.values(), camera_set_up=getattr(survey.cameras, "up", None))
 
 
-def true_outlines(survey, up: np.ndarray) -> dict[int, tuple[float, float, int]]:
-    """{true colony id: (outline area u^2, perimeter u, n facets)}, cached per survey mesh and up."""
+class TrueOutlines:
+    """The true colonies' facet counts, and their outlines (area u^2, perimeter u) made on first use: a report
+    row needs only the true colonies some colony pairs with. One per survey mesh, up and scale (`true_outlines`)."""
+
+    def __init__(self, survey, up: np.ndarray):
+        self.survey, self.up = survey, up
+        fc = np.asarray(survey.truth.face_colony, dtype=np.int64)
+        self._order = np.argsort(fc, kind="stable")
+        sfc = fc[self._order]
+        ids = np.array([int(rec["id"]) for rec in survey.truth.colonies], dtype=np.int64)
+        lo, hi = np.searchsorted(sfc, ids, "left"), np.searchsorted(sfc, ids, "right")
+        self._span = {int(c): (int(a), int(b)) for c, a, b in zip(ids, lo, hi)}
+        self._outline: dict[int, tuple[float, float]] = {}
+
+    def __contains__(self, cid: int) -> bool:
+        return cid in self._span
+
+    def n_faces(self, cid: int) -> int:
+        a, b = self._span[cid]
+        return b - a
+
+    def outline(self, cid: int) -> tuple[float, float]:
+        """(outline area u^2, perimeter u) of true colony `cid`."""
+        if cid not in self._outline:
+            a, b = self._span[cid]
+            poly = colony_outline(self.survey.mesh, self._order[a:b], self.up, self.survey.metres_per_unit)
+            self._outline[cid] = (float(poly.area), float(poly.length))
+        return self._outline[cid]
+
+
+def true_outlines(survey, up: np.ndarray) -> TrueOutlines:
+    """The true colonies' outlines (`TrueOutlines`), cached per survey mesh, up and scale."""
     cache = _TRUE.setdefault(survey.mesh, {})
     key = (tuple(np.round(np.asarray(up, dtype=np.float64), 12)), survey.metres_per_unit)
     if key not in cache:
-        fc = np.asarray(survey.truth.face_colony, dtype=np.int64)
-        order = np.argsort(fc, kind="stable")
-        sfc = fc[order]
-        out = {}
-        for rec in survey.truth.colonies:
-            cid = int(rec["id"])
-            faces = order[np.searchsorted(sfc, cid, "left"):np.searchsorted(sfc, cid, "right")]
-            poly = colony_outline(survey.mesh, faces, up, survey.metres_per_unit)
-            out[cid] = (float(poly.area), float(poly.length), int(len(faces)))
-        cache[key] = out
+        cache[key] = TrueOutlines(survey, up)
     return cache[key]
 
 
@@ -70,9 +91,12 @@ def outline_pairs(survey, colonies, true_ids=None, up: np.ndarray | None = None)
         tid = int(ids[k])
         if tid not in truth or (keep is not None and tid not in keep):
             continue
-        t_area, t_per, t_n = truth[tid]
+        t_n = truth.n_faces(tid)
         iou = cnt[k] / (len(faces) + t_n - cnt[k])
-        if iou < PAIR_IOU or t_area <= 0 or t_per <= 0:
+        if iou < PAIR_IOU:
+            continue
+        t_area, t_per = truth.outline(tid)
+        if t_area <= 0 or t_per <= 0:
             continue
         m = c.measurements if c.measurements and "outline_area" in c.measurements else None
         if m is None:
