@@ -49,24 +49,27 @@ def raster_triangles(tri2d: np.ndarray, lo: np.ndarray, h: float, nx: int, ny: i
     tmax = np.minimum(np.floor(t.max(axis=1)).astype(np.int64), [nx - 1, ny - 1])
     cnt = np.clip(tmax - tmin + 1, 0, None)
     n_per = cnt[:, 0] * cnt[:, 1]
-    tri_idx = np.repeat(np.arange(len(t)), n_per)
-    if tri_idx.size == 0:
+    some = n_per > 0
+    t, tmin, cnt, n_per = t[some], tmin[some], cnt[some], n_per[some]
+    total = int(n_per.sum())
+    if total == 0:
         return grid.reshape(ny, nx)
+    # per candidate cell, its triangle's values by np.repeat (candidates are grouped by triangle)
+    rep = lambda v: np.repeat(v, n_per)  # noqa: E731
     start = np.r_[0, np.cumsum(n_per)[:-1]]
-    local = np.arange(tri_idx.size) - np.repeat(start, n_per)
-    w = cnt[tri_idx, 0]
-    cx = tmin[tri_idx, 0] + local % w
-    cy = tmin[tri_idx, 1] + local // w
+    local = np.arange(total) - rep(start)
+    w = rep(cnt[:, 0])
+    cy, cx = np.divmod(local, w)
+    cx += rep(tmin[:, 0])
+    cy += rep(tmin[:, 1])
     # Edge functions e(p) = A x + B y + C per triangle edge, evaluated at the candidate cell centres.
-    t0, t1, t2 = t[:, 0], t[:, 1], t[:, 2]
     px, py = cx.astype(np.float64), cy.astype(np.float64)
     eps = 1e-12
-    neg = np.zeros(tri_idx.size, dtype=bool)
-    pos = np.zeros(tri_idx.size, dtype=bool)
-    for u, v in ((t0, t1), (t1, t2), (t2, t0)):
-        ea = (v[:, 0] - u[:, 0])[tri_idx]
-        eb = (v[:, 1] - u[:, 1])[tri_idx]
-        d = ea * (py - u[tri_idx, 1]) - eb * (px - u[tri_idx, 0])
+    neg = np.zeros(total, dtype=bool)
+    pos = np.zeros(total, dtype=bool)
+    for i, k in ((0, 1), (1, 2), (2, 0)):
+        u, v = t[:, i], t[:, k]
+        d = rep(v[:, 0] - u[:, 0]) * (py - rep(u[:, 1])) - rep(v[:, 1] - u[:, 1]) * (px - rep(u[:, 0]))
         neg |= d < -eps
         pos |= d > eps
     inside = ~(neg & pos)
