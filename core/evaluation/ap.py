@@ -70,67 +70,77 @@ def match_ranked(
     overlap; it is a true positive when that overlap >= threshold. `overlap(pred_idx, gt_idx)` returns the
     (len(pred_idx), len(gt_idx)) overlap matrix. Returns (N,) bool true-positive flags in input order.
     """
-    scores = np.asarray(pred_scores)
-    pred_groups, gt_groups = np.asarray(pred_groups), np.asarray(gt_groups)
-    tp = np.zeros(len(scores), dtype=bool)
-    if len(scores) == 0 or len(gt_groups) == 0:
-        return tp
-    order = np.argsort(-scores, kind="stable")
-    order = order[np.argsort(pred_groups[order], kind="stable")]  # by group, in score order within each
-    g_order = np.argsort(gt_groups, kind="stable")
-    p_keys, p_start, p_n = np.unique(pred_groups[order], return_index=True, return_counts=True)
-    g_keys, g_start, g_n = np.unique(gt_groups[g_order], return_index=True, return_counts=True)
-    both = np.isin(p_keys, g_keys)
-    at = np.searchsorted(g_keys, p_keys[both])
-    groups = [(order[a:a + n], g_order[b:b + m])
-              for a, n, b, m in zip(p_start[both], p_n[both], g_start[at], g_n[at])]
-    # the groups are matched side by side, one rank at a time (the greedy order within a group is what
-    # matters, not the order between groups): padded overlap blocks, in chunks of bounded size
-    groups.sort(key=lambda pg: len(pg[0]))
-    k = 0
-    while k < len(groups):
-        end, cols = k + 1, len(groups[k][1])
-        while end < len(groups) and (end + 1 - k) * len(groups[end][0]) * max(cols, len(groups[end][1])) <= _MATCH_CELLS:
-            cols = max(cols, len(groups[end][1]))
-            end += 1
-        _match_block(groups[k:end], overlap, threshold, tp)
-        k = end
-    return tp
+    return RankedMatcher(pred_groups, gt_groups, overlap).match(pred_scores, threshold)
 
 
-# Cells of one padded block of overlaps that match_ranked matches side by side.
+# Cells of one padded block of overlaps that RankedMatcher matches side by side.
 _MATCH_CELLS = 1 << 21
 
 
-def _match_block(groups: list, overlap: Callable, threshold: float, tp: np.ndarray) -> None:
-    """match_ranked's greedy matching of `groups` [(pred idx in rank order, gt idx)] together, into tp."""
-    rows = max(len(p) for p, _ in groups)
-    cols = max(len(g) for _, g in groups)
-    ov = np.full((len(groups), rows, cols), -2.0)  # padding: below any real overlap and below "taken" (-1)
-    who = np.full((len(groups), rows), -1, dtype=np.int64)
-    for i, (p_idx, g_idx) in enumerate(groups):
-        ov[i, :len(p_idx), :len(g_idx)] = overlap(p_idx, g_idx)
-        who[i, :len(p_idx)] = p_idx
-    taken = np.zeros((len(groups), cols), dtype=bool)
-    lane = np.arange(len(groups))
-    for r in range(rows):
-        cand = np.where(taken, -1.0, ov[:, r])
-        j = np.argmax(cand, axis=1)
-        hit = (cand[lane, j] >= threshold) & (who[:, r] >= 0)
-        taken[lane[hit], j[hit]] = True
-        tp[who[hit, r]] = True
+class RankedMatcher:
+    """`match_ranked` with the groups and overlaps prepared once: `match(scores, threshold)` ranks and matches
+    the same predictions under any scores (the truth reference scores the same colonies 20 times).
 
+    The groups are matched side by side, one rank at a time (the greedy order within a group is what matters,
+    not the order between groups): each chunk of groups is a padded block of overlaps, of bounded size."""
 
-def _cached_iou_2d(cache: dict, class_id: int, groups: np.ndarray, pb: np.ndarray, gb: np.ndarray):
-    """overlap(pi, gi) for match_ranked that computes each image's IoU block once into `cache`."""
-    def overlap(pi: np.ndarray, gi: np.ndarray) -> np.ndarray:
-        key = (class_id, int(groups[pi[0]]))
-        if key not in cache:
-            members = np.flatnonzero(groups == groups[pi[0]])
-            cache[key] = (members, iou_2d(pb[members], gb[gi]))
-        members, block = cache[key]
-        return block[np.searchsorted(members, pi)]
-    return overlap
+    def __init__(self, pred_groups: np.ndarray, gt_groups: np.ndarray,
+                 overlap: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+        pred_groups, gt_groups = np.asarray(pred_groups), np.asarray(gt_groups)
+        self.n = len(pred_groups)
+        self.blocks: list[tuple[np.ndarray, np.ndarray]] = []  # (members (G, R) pred index or -1, overlaps (G, R, C))
+        if self.n == 0 or len(gt_groups) == 0:
+            return
+        p_order = np.argsort(pred_groups, kind="stable")
+        g_order = np.argsort(gt_groups, kind="stable")
+        p_keys, p_start, p_n = np.unique(pred_groups[p_order], return_index=True, return_counts=True)
+        g_keys, g_start, g_n = np.unique(gt_groups[g_order], return_index=True, return_counts=True)
+        both = np.isin(p_keys, g_keys)
+        at = np.searchsorted(g_keys, p_keys[both])
+        groups = sorted(((p_order[a:a + n], g_order[b:b + m])
+                         for a, n, b, m in zip(p_start[both], p_n[both], g_start[at], g_n[at])),
+                        key=lambda pg: len(pg[0]))
+        k = 0
+        while k < len(groups):
+            end, cols = k + 1, len(groups[k][1])
+            while end < len(groups) and (end + 1 - k) * len(groups[end][0]) * max(cols, len(groups[end][1])) <= _MATCH_CELLS:
+                cols = max(cols, len(groups[end][1]))
+                end += 1
+            self.blocks.append(self._block(groups[k:end], overlap))
+            k = end
+
+    @staticmethod
+    def _block(groups: list, overlap: Callable) -> tuple[np.ndarray, np.ndarray]:
+        rows = max(len(p) for p, _ in groups)
+        cols = max(len(g) for _, g in groups)
+        ov = np.full((len(groups), rows, cols), -2.0)  # padding: below any real overlap and below "taken" (-1)
+        members = np.full((len(groups), rows), -1, dtype=np.int64)
+        for i, (p_idx, g_idx) in enumerate(groups):
+            ov[i, :len(p_idx), :len(g_idx)] = overlap(p_idx, g_idx)
+            members[i, :len(p_idx)] = p_idx
+        return members, ov
+
+    def match(self, pred_scores: np.ndarray, threshold: float) -> np.ndarray:
+        """(N,) bool true-positive flags in input order for scores (N,) (ties: the earlier prediction first)."""
+        scores = np.asarray(pred_scores)
+        tp = np.zeros(self.n, dtype=bool)
+        if not self.blocks:
+            return tp
+        rank = np.empty(self.n, dtype=np.int64)
+        rank[np.argsort(-scores, kind="stable")] = np.arange(self.n)
+        for members, ov in self.blocks:
+            perm = np.argsort(np.where(members >= 0, rank[members], self.n), axis=1, kind="stable")
+            who = np.take_along_axis(members, perm, axis=1)
+            ranked = np.take_along_axis(ov, perm[:, :, None], axis=1)
+            taken = np.zeros((len(who), ov.shape[2]), dtype=bool)
+            lane = np.arange(len(who))
+            for r in range(who.shape[1]):
+                cand = np.where(taken, -1.0, ranked[:, r])
+                j = np.argmax(cand, axis=1)
+                hit = (cand[lane, j] >= threshold) & (who[:, r] >= 0)
+                taken[lane[hit], j[hit]] = True
+                tp[who[hit, r]] = True
+        return tp
 
 
 def class_curves_2d(pred: Detections2D, gt: Detections2D, iou_threshold: float, class_ids,
@@ -138,17 +148,19 @@ def class_curves_2d(pred: Detections2D, gt: Detections2D, iou_threshold: float, 
     """Per-class curves of 2D detections against 2D ground truth boxes (matched within each image).
 
     iou_cache: a dict kept between calls whose detections differ only in their scores (the truth
-    reference's draws): the IoUs of each image are computed once. The curves are the same either way."""
+    reference's draws): each class's matching is prepared once (`RankedMatcher`). The curves are the same
+    either way."""
     curves = {}
     for c in class_ids:
         pm = pred.class_ids == c
         gm = gt.class_ids == c
         pb, gb = pred.boxes[pm], gt.boxes[gm]
-        if iou_cache is None:
-            overlap = lambda pi, gi: iou_2d(pb[pi], gb[gi])  # noqa: E731
-        else:
-            overlap = _cached_iou_2d(iou_cache, int(c), pred.image_ids[pm], pb, gb)
-        tp = match_ranked(pred.image_ids[pm], pred.scores[pm], gt.image_ids[gm], overlap, iou_threshold)
+        matcher = None if iou_cache is None else iou_cache.get(("matcher", int(c)))
+        if matcher is None:
+            matcher = RankedMatcher(pred.image_ids[pm], gt.image_ids[gm], lambda pi, gi: iou_2d(pb[pi], gb[gi]))
+            if iou_cache is not None:
+                iou_cache[("matcher", int(c))] = matcher
+        tp = matcher.match(pred.scores[pm], iou_threshold)
         order = np.argsort(-pred.scores[pm], kind="stable")
         curves[int(c)] = ClassCurve(int(c), pred.scores[pm][order], tp[order], int(gm.sum()))
     return curves

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from core.boxes import iou_3d
-from core.evaluation.ap import ClassCurve, match_ranked, mean_ap
+from core.evaluation.ap import ClassCurve, RankedMatcher, match_ranked, mean_ap
 
 # Draws of random distinct scores for the truth reference: AP of tied scores depends on tie order.
 REFERENCE_DRAWS = 20
@@ -43,7 +43,7 @@ def evaluate_truth3d(colonies, truth, class_ids, thresholds=(0.25, 0.5), method:
     real colony this evaluation does not cover. One that merely touches such a colony (IoU below the
     threshold) stays a false positive. n_pred and count_error leave out the don't-care predictions at the
     lowest threshold. iou_cache: a dict kept between calls whose colonies differ only in their scores
-    (the truth reference's draws): each class's IoUs are computed once; the result is the same."""
+    (the truth reference's draws): each class's matching is prepared once; the result is the same."""
     tb, tc = truth_boxes(truth)
     pb = np.array([c.box for c in colonies], dtype=np.float64).reshape(-1, 6)
     pc = np.array([c.class_id for c in colonies], dtype=np.int64)
@@ -61,14 +61,13 @@ def evaluate_truth3d(colonies, truth, class_ids, thresholds=(0.25, 0.5), method:
         dc_all = np.zeros(len(pb), dtype=bool)
         for c in class_ids:
             pi, gi = np.flatnonzero(pc == c), np.flatnonzero(tc == c)
+            overlap = lambda a, b: iou_3d(pb[pi][a], tb[gi][b])  # noqa: E731
             if iou_cache is None:
-                overlap = lambda a, b: iou_3d(pb[pi][a], tb[gi][b])  # noqa: E731
+                tp = match_ranked(np.zeros(len(pi)), ps[pi], np.zeros(len(gi)), overlap, thr)
             else:
                 if ("truth", int(c)) not in iou_cache:
-                    iou_cache[("truth", int(c))] = iou_3d(pb[pi], tb[gi])
-                full = iou_cache[("truth", int(c))]
-                overlap = lambda a, b: full[a][:, b]  # noqa: E731
-            tp = match_ranked(np.zeros(len(pi)), ps[pi], np.zeros(len(gi)), overlap, thr)
+                    iou_cache[("truth", int(c))] = RankedMatcher(np.zeros(len(pi)), np.zeros(len(gi)), overlap)
+                tp = iou_cache[("truth", int(c))].match(ps[pi], thr)
             dc = dont_care_mask(pb[pi], pc[pi], tp, ob, oc, thr)
             dc_all[pi] = dc
             keep = ~dc
