@@ -15,6 +15,12 @@ def _plt():
     return plt
 
 
+def load_matplotlib() -> None:
+    """Import matplotlib (Agg backend) now: a long-lived process (the job worker) pays its second or so of
+    imports once at start instead of inside its first evaluation."""
+    _plt()
+
+
 def pr_curve_figures(curves: dict, survey, out_dir) -> list[Path]:
     """One PNG per (detections, tau): per-class PR curves of every method. curves: (name, method, tau) -> {cid: ClassCurve}."""
     plt = _plt()

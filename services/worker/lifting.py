@@ -14,6 +14,7 @@ import logging
 import shutil
 from pathlib import Path
 
+from core.evaluation.plots import load_matplotlib
 from services.job_params import EvaluateParams, LiftParams, PipelineParams, consensus_params
 from services.store.carry import carry_edits
 from services.store.changes import recompute_tracks
@@ -27,6 +28,8 @@ from services.worker.progress import JobContext
 from services.worker.results import Report, finish_job
 
 log = logging.getLogger("reeflift.worker")
+
+load_matplotlib()  # at worker start (this module is loaded with the tasks), not in the first job's `evaluate` stage
 
 WHOLE_SURVEY = "whole survey (every image's detections lifted)"
 
