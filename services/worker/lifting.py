@@ -77,6 +77,7 @@ def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_na
                                 progress=pipeline_progress(ctx, 0.15, 0.7), should_cancel=ctx.should_cancel)
         ctx.check()
         if survey.annotations is not None or survey.truth is not None:
+            ctx.stage("score whole survey", 0.7, 0.7)  # its own line in the job log (it was counted in "done")
             whole = evaluate_colonies(survey, colonies, set_name, method, row_tau, detections=dets,
                                       extra=dict(scope_of(survey, dets, "all"), protocol=WHOLE_SURVEY))
             extra_rows.append(whole)
