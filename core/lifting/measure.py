@@ -45,9 +45,10 @@ def raster_triangles(tri2d: np.ndarray, lo: np.ndarray, h: float, nx: int, ny: i
     if len(tri2d) == 0:
         return grid.reshape(ny, nx)
     t = (np.asarray(tri2d, dtype=np.float64) - lo) / h - 0.5  # cell (i, j) centre at integer coords
-    tmin = np.clip(np.ceil(t.min(axis=1)), 0, None).astype(np.int64)
-    tmax = np.minimum(np.floor(t.max(axis=1)).astype(np.int64), [nx - 1, ny - 1])
-    cnt = np.clip(tmax - tmin + 1, 0, None)
+    # min / max of the 3 corners pairwise: a reduction over an axis of length 3 costs several times more
+    tmin = np.maximum(np.ceil(np.minimum(np.minimum(t[:, 0], t[:, 1]), t[:, 2])), 0).astype(np.int64)
+    tmax = np.minimum(np.floor(np.maximum(np.maximum(t[:, 0], t[:, 1]), t[:, 2])).astype(np.int64), [nx - 1, ny - 1])
+    cnt = np.maximum(tmax - tmin + 1, 0)
     n_per = cnt[:, 0] * cnt[:, 1]
     some = n_per > 0
     t, tmin, cnt, n_per = t[some], tmin[some], cnt[some], n_per[some]
