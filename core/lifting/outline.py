@@ -92,7 +92,12 @@ def triangle_resolution(triangles: np.ndarray) -> float:
     tri = np.asarray(triangles, dtype=np.float64)
     if len(tri) == 0:
         return 0.0
-    return float(np.median(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2)))
+    d = tri - tri[:, [2, 0, 1]]
+    # the norm's sum of squares spelled out: a reduction over an axis of 2 or 3 costs several times more
+    sq = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
+    if d.shape[-1] == 3:
+        sq = sq + d[..., 2] * d[..., 2]
+    return float(np.median(np.sqrt(sq)))
 
 
 def min_hole_area(resolution: float, metres_per_unit: float | None = None) -> float:
@@ -164,7 +169,8 @@ def outline_polygon(triangles2d: np.ndarray, resolution: float | None = None,
     nx, ny = (np.ceil((hi - lo) / h).astype(np.int64) + pad)
     mask = raster_triangles(tri, lo, h, int(nx), int(ny))
     min_hole = min_hole_area(res) if min_hole is None else float(min_hole)
-    centre = np.clip(((tri.mean(axis=1) - lo) / h).astype(np.int64), 0, [nx - 1, ny - 1])
+    centroid = (tri[:, 0] + tri[:, 1] + tri[:, 2]) / 3  # tri.mean(axis=1), without its slow short reduction
+    centre = np.clip(((centroid - lo) / h).astype(np.int64), 0, [nx - 1, ny - 1])
     # a facet projected thinner than a cell may cover no cell centre: the cells its edges cross stand for it
     a, b = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     small = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) < 2 * h * h  # area under a cell
