@@ -25,7 +25,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests" / "worker"))
+sys.path.insert(0, str(ROOT / "tests"))  # tests/stack.py: the API + worker stack the tests run
 
 STANDARD_CANDIDATES = ("/tmp/reef-standard", "/tmp/syn_standard", str(ROOT / "var" / "bench" / "standard"))
 
@@ -188,7 +188,7 @@ def main() -> int:
     ap.add_argument("--method", default="consensus")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
     args = ap.parse_args()
-    from conftest import Stack, _pg_available
+    from stack import Stack, _pg_available
 
     backends = ["pg", "sqlite"] if args.backend == "both" else [args.backend]
     results: dict = {}
