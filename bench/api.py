@@ -151,6 +151,15 @@ def seed(url: str, n_colonies: int) -> dict:
     return {"token": token, "surveys": a_surveys, "sites": sorted({x[1] for x in a_surveys}), "classes": classes}
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds process `pid` has used (Linux /proc; 0 elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def start_server(env: dict, port: int, workers: int, extra: list[str] = ()) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "uvicorn", "--factory", "services.api.app:create_app", "--host", "127.0.0.1",
            "--port", str(port), "--log-level", "warning", "--no-access-log", *extra]
@@ -345,6 +354,7 @@ def main() -> int:
                                         "-o", args.profile, "-f", fmt, "-r", "100", "--subprocesses"])
                 time.sleep(1.0)
             t0 = time.perf_counter()
+            cpu0 = cpu_seconds(proc.pid)
             app_t: list[float] = []
             if args.client == "wrk":
                 report = load_wrk(port, headers, urls, args.clients, args.wrk_seconds, 2)
@@ -353,6 +363,7 @@ def main() -> int:
             else:
                 lat = asyncio.run(load(base, headers, urls, args.clients, args.requests))
             wall = time.perf_counter() - t0
+            cpu = cpu_seconds(proc.pid) - cpu0
             if spy is not None:
                 spy.send_signal(signal.SIGINT)
                 spy.wait(30)
@@ -363,6 +374,8 @@ def main() -> int:
             else:
                 print(f"  p50 {1000 * pct(lat, 50):.1f} ms, p99 {1000 * pct(lat, 99):.1f} ms, "
                       f"mean {1000 * statistics.mean(lat):.1f} ms, {len(lat) / wall:.0f} req/s")
+                if args.workers == 1:  # what a request costs the server, whatever else the machine runs
+                    print(f"  server CPU (user + system) per request: {1000 * cpu / max(len(lat), 1):.2f} ms")
             if app_t:
                 print(f"  server-side (Server-Timing, app entry to response start): p50 {1000 * pct(app_t, 50):.2f} ms, "
                       f"p99 {1000 * pct(app_t, 99):.2f} ms, mean {1000 * statistics.mean(app_t):.2f} ms")
