@@ -115,10 +115,11 @@ def visible_faces(survey, image_id: int, step: int | None = None) -> tuple[np.nd
     if key not in cache:
         flat = ids.ravel()
         pix = np.flatnonzero(flat >= 0)
-        order = np.argsort(flat[pix], kind="stable")
+        order = np.argsort(flat[pix])  # not stable: a facet keeps only its pixel count and extent
         faces = flat[pix][order]
         py, px = np.divmod(pix[order], ids.shape[1])
-        uniq, start = np.unique(faces, return_index=True)
+        start = np.flatnonzero(np.r_[True, faces[1:] != faces[:-1]]) if len(faces) else np.zeros(0, np.int64)
+        uniq = faces[start]
         cnt = np.diff(np.r_[start, len(faces)])
         red = lambda op, v: op.reduceat(v, start) if len(start) else v[:0]  # noqa: E731
         cache[key] = tuple(np.asarray(v, dtype=np.int32) for v in (
