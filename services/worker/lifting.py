@@ -14,6 +14,7 @@ import logging
 import shutil
 from pathlib import Path
 
+from core.evaluation.plots import load_matplotlib
 from services.job_params import EvaluateParams, LiftParams, PipelineParams, consensus_params
 from services.store.carry import carry_edits
 from services.store.changes import recompute_tracks
@@ -27,6 +28,8 @@ from services.worker.progress import JobContext
 from services.worker.results import Report, finish_job
 
 log = logging.getLogger("reeflift.worker")
+
+load_matplotlib()  # at worker start (this module is loaded with the tasks), not in the first job's `evaluate` stage
 
 WHOLE_SURVEY = "whole survey (every image's detections lifted)"
 
@@ -74,6 +77,7 @@ def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_na
                                 progress=pipeline_progress(ctx, 0.15, 0.7), should_cancel=ctx.should_cancel)
         ctx.check()
         if survey.annotations is not None or survey.truth is not None:
+            ctx.stage("score whole survey", 0.7, 0.7)  # its own line in the job log (it was counted in "done")
             whole = evaluate_colonies(survey, colonies, set_name, method, row_tau, detections=dets,
                                       extra=dict(scope_of(survey, dets, "all"), protocol=WHOLE_SURVEY))
             extra_rows.append(whole)
