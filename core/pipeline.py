@@ -2,6 +2,8 @@
 lift -> merge -> refine (thesis methods) or consensus -> measure.
 """
 from __future__ import annotations
+# Deferred imports: each lifting method's modules (Open3D's raycaster, shapely's outlines, the
+# review model) load when that method runs, so importing the pipeline's names costs nothing heavy.
 
 from typing import Callable
 

@@ -3,6 +3,7 @@
 Folder layout (what `reeflift synth` writes and what users upload): see docs/interfaces.md.
 """
 from __future__ import annotations
+# Deferred imports: the camera readers load only when a survey is read with its geometry.
 
 import json
 from dataclasses import dataclass, field

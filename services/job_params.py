@@ -7,6 +7,8 @@ agree on every name and default. Heavy core modules (torch) are imported only to
 those are given; the consensus parameters are a model built from core's own declaration (core/params.py).
 """
 from __future__ import annotations
+# Deferred imports: the training configs live in core beside torch; the API checks a training
+# job's params against them only when one is submitted, so it starts without torch.
 
 import dataclasses
 from typing import Annotated, Any, ClassVar, Literal

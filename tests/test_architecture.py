@@ -117,3 +117,49 @@ def test_interfaces_script_finds_packages_and_imports(tmp_path):
     assert "services_api --> core_io" in block and '| `core/b.py` | (no docstring) |' in block
     doc = f"intro\n{interfaces.BEGIN}\nold\n{interfaces.END}\nafter\n"
     assert interfaces.updated(doc, block) == f"intro\n{block}\nafter\n"
+
+
+OWN_PACKAGES = ("core", "services", "reeflift")
+
+
+def unexplained_function_imports(root: Path) -> list[str]:
+    """`path:line` of every import of the project's own modules inside a function that says nowhere why: neither a
+    comment on its line or the line above, nor a `# Deferred imports:` comment in its module giving the reason."""
+    import ast
+
+    found = []
+    for package in OWN_PACKAGES:
+        for path in sorted((root / package).rglob("*.py")):
+            text = path.read_text()
+            if "# Deferred imports:" in text:
+                continue
+            lines = text.splitlines()
+            for fn in ast.walk(ast.parse(text)):
+                if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    continue
+                for node in ast.walk(fn):
+                    if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                        names = [node.module]
+                    elif isinstance(node, ast.Import):
+                        names = [a.name for a in node.names]
+                    else:
+                        continue
+                    if not any(n.split(".")[0] in OWN_PACKAGES for n in names):
+                        continue
+                    above = lines[node.lineno - 2].strip() if node.lineno > 1 else ""
+                    if "#" not in lines[node.lineno - 1] and not above.startswith("#"):
+                        found.append(f"{path.relative_to(root)}:{node.lineno}")
+    return found
+
+
+def test_imports_inside_functions_say_why():
+    """Imports sit at the top of modules, where the graph can be read, unless a comment says why not (a heavy
+    library kept out of a light process, a cycle-free late import)."""
+    assert unexplained_function_imports(ROOT) == []
+
+
+def test_the_import_rule_finds_an_unexplained_import(tmp_path):
+    (tmp_path / "core").mkdir()
+    (tmp_path / "core" / "a.py").write_text("def f():\n    from core import b\n    return b\n")
+    (tmp_path / "core" / "c.py").write_text("def f():\n    # cycle: b imports c\n    from core import b\n")
+    assert unexplained_function_imports(tmp_path) == ["core/a.py:2"]

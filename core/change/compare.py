@@ -5,6 +5,7 @@ e.g. from `reeflift run`). Everything is expressed in the first survey's frame a
 of the second survey are rescaled by the registration's scale^2.
 """
 from __future__ import annotations
+# Deferred imports: the up estimate is needed only by surface comparisons given no up direction.
 
 import json
 from pathlib import Path

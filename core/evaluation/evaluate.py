@@ -7,6 +7,8 @@ every row: `lift_scope` ("test": only the evaluation images' detections were lif
 the split the scored images came from.
 """
 from __future__ import annotations
+# Deferred imports: the Frustum PointNet rows (torch), the truth reference and the
+# figures (matplotlib) load only when an evaluation asks for them.
 
 import json
 import time
@@ -18,6 +20,8 @@ import numpy as np
 from core.boxes import Detections2D
 from core.evaluation.report import eval_image_ids, evaluate_colonies, markdown_report
 from core.evaluation.thesis import thesis_tables
+from core.evaluation.protocol import IN_SAMPLE_WARNING, evaluation_images
+from core.pipeline import run_pipeline
 
 METHODS = ("base", "refine1", "refine2", "consensus")
 THESIS_TAUS = (0.4, 0.6, 0.8)
@@ -71,10 +75,6 @@ def evaluate_survey(survey, detection_sets: dict[str, Detections2D], out_dir, me
     consensus_params: core.lifting.consensus.ConsensusParams (None: defaults). extra_rows: rows scored
     elsewhere (e.g. the worker's whole-survey row), each naming its own scope, appended as they are.
     Returns the report dict (as written to report.json)."""
-    from core.pipeline import run_pipeline
-
-    from core.evaluation.protocol import IN_SAMPLE_WARNING, evaluation_images
-
     image_ids, in_sample = evaluation_images(survey, in_sample)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

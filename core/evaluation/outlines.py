@@ -15,6 +15,7 @@ import weakref
 import numpy as np
 
 from core.lifting.outline import colony_outline
+from core.lifting.measure import estimate_up
 
 # Facet-set IoU a colony and a true colony need to be compared (> 0.5: one partner each way).
 PAIR_IOU = 0.5
@@ -25,8 +26,6 @@ _TRUE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 def survey_up(survey) -> np.ndarray:
     """(3,) the up direction the pipeline measures with (core.lifting.measure.estimate_up)."""
-    from core.lifting.measure import estimate_up
-
     return estimate_up(survey.cameras.values(), camera_set_up=getattr(survey.cameras, "up", None))
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from core.evaluation.protocol import project_colonies
 
 
 def _plt():
@@ -74,8 +75,6 @@ def overlay_figures(survey, detection_sets: dict, colony_sets: dict, image_ids, 
                     tau: float = 0.6) -> list[Path]:
     """Per detection set, a grid: rows = a few test images, columns = 2D detections, then projected boxes
     of base, refine1, refine2 (at `tau`) and consensus (like the thesis's Figure 3.2)."""
-    from core.evaluation.protocol import project_colonies
-
     plt = _plt()
     out_dir = Path(out_dir)
     paths = []

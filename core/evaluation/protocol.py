@@ -22,6 +22,7 @@ import numpy as np
 from core.boxes import Detections2D
 from core.cameras import Camera
 from core.evaluation.ap import class_curves_2d, mean_ap
+from core.errors import InputError
 
 _EDGES = np.array([[0, 1], [0, 2], [0, 4], [1, 3], [1, 5], [2, 3], [2, 6], [3, 7], [4, 5], [4, 6], [5, 7], [6, 7]])
 _EDGE_SAMPLES = 9
@@ -244,8 +245,6 @@ def evaluation_images(survey, in_sample: bool = False) -> tuple[list[int], bool]
     The survey's test split when it has one (in_sample False). Without one, scoring all images would
     score what a detector trained on: that raises InputError naming split.json unless `in_sample` is
     True, in which case every image is scored and the result is flagged in-sample."""
-    from core.errors import InputError
-
     if survey.split.get("test"):
         return survey.image_ids("test"), False
     if not in_sample:
@@ -258,8 +257,6 @@ def evaluation_images(survey, in_sample: bool = False) -> tuple[list[int], bool]
 def refuse_training_overlap(train_images, eval_image_names, source: str, allow: bool = False) -> list[str]:
     """Names of evaluation images a model was trained on; raises InputError when there are some and
     `allow` is False. train_images: the image file names a checkpoint records (None: unknown, no check)."""
-    from core.errors import InputError
-
     if train_images is None:
         return []
     stem = lambda n: str(n).rsplit("/", 1)[-1].rsplit(".", 1)[0]

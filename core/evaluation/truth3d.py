@@ -7,6 +7,9 @@ import numpy as np
 
 from core.boxes import iou_3d
 from core.evaluation.ap import ClassCurve, RankedMatcher, match_ranked, mean_ap
+from core.evaluation.ap import class_curves_2d
+from core.evaluation.protocol import project_colony_modes
+from core.lifting.colony import Colony
 
 # Draws of random distinct scores for the truth reference: AP of tied scores depends on tie order.
 REFERENCE_DRAWS = 20
@@ -88,8 +91,6 @@ def truth_colonies(truth, true_ids=None, scores=None) -> list:
 
     scores: optional (T,) scores in the order of the kept colonies (default 1.0 each; tied scores make
     AP depend on tie order, see `truth_reference`). true_ids: optional scope."""
-    from core.lifting.colony import Colony
-
     fc = np.asarray(truth.face_colony, dtype=np.int64)
     order = np.argsort(fc, kind="stable")
     sfc = fc[order]
@@ -122,9 +123,6 @@ def truth_reference(survey, image_ids, n_draws: int = REFERENCE_DRAWS, seed: int
     the usual keys (map_3d, map_3d_allpoint, map_3d_occl, ap3d_iou25, ap3d_iou50, ap_3d per class) and
     the standard deviation under `<key>_sd`, plus n_draws, n_true, n_pred (= n_true), count_error (0)."""
     from dataclasses import replace
-
-    from core.evaluation.ap import class_curves_2d
-    from core.evaluation.protocol import project_colony_modes
 
     if survey.annotations is None or survey.truth is None:
         raise ValueError("the truth reference needs a survey with annotations and truth")

@@ -53,6 +53,7 @@ from core.lifting.refine import faces_aabb
 from core.lifting.relief import trim_to_relief
 from core.mesh import Mesh
 from core.raycast import RayCaster
+from core.lifting.refine import faces_in_box
 
 
 @dataclass
@@ -212,7 +213,6 @@ def _geometry_claim(mesh: Mesh, cam: Camera, box: np.ndarray, seeds: np.ndarray,
     stays near the hits)."""
     if seeds.size == 0:
         return seeds
-    from core.lifting.refine import faces_in_box
 
     cen = mesh.face_centroids
     lo, hi = cen[seeds].min(axis=0), cen[seeds].max(axis=0)

@@ -1,6 +1,8 @@
 """The reeflift HTTP API: `create_app(settings=None)`; run with
 `uvicorn --factory services.api.app:create_app`."""
 from __future__ import annotations
+# Deferred imports: the routers import the app's dependencies (services.api.deps), so they are
+# imported once the app exists.
 
 import math
 import re

@@ -5,6 +5,8 @@ near a point picked in the 3D view (the view mesh may be decimated; picks name t
 The survey (mesh, cameras, a ray caster) is the one the edits load (services/api/survey_geometry.py: once per set
 of stored files, kept for the next request): a 914K-facet mesh takes seconds to read, a crop must not."""
 from __future__ import annotations
+# Deferred imports: the image views (Open3D raycasts, shapely) load on the first colony
+# view asked for, so the API starts without them.
 
 import io
 import math

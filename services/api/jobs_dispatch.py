@@ -5,6 +5,8 @@ If the broker cannot be reached the job is marked `failed` with a readable error
 so a job never sits `queued` with no message behind it.
 """
 from __future__ import annotations
+# Deferred imports: the worker's Celery app and its database helpers load on the first
+# dispatch, so an API that never submits a job (tests, read-only deployments) starts without Celery.
 
 import logging
 

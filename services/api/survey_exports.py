@@ -6,6 +6,8 @@ Rendering and file writing are CPU-bound: the routes are sync (FastAPI runs them
 database transaction before the heavy part, and at most RENDERS_AT_ONCE run at a time. Files are written under
 the store's scratch folder and removed once sent."""
 from __future__ import annotations
+# Deferred imports: each export's writer (Open3D, rasterio, shapely) loads on its first
+# request, so the API starts without them.
 
 import shutil
 import tempfile

@@ -26,7 +26,7 @@ from core.errors import InputError
 from services.store.colony_rows import colony_row
 from services.store.current import reviewed_result
 from services.store.faces import core_colony, decode_face_ids, encode_face_ids
-from services.store.models import Colony, ColonyEdit, DetectionLift, utcnow
+from services.store.models import Colony, ColonyEdit, DetectionLift, Survey, utcnow
 from core.names import image_name_keys
 
 # Columns a snapshot keeps (all but the row's creation time); `face_ids` as a list of ints.
@@ -198,8 +198,6 @@ def apply_edit(session: Session, *, survey_id: int, job_id: int, key_id: int, la
     session.flush()  # its id: retired rows point at it
     template = before[0] if before else {"survey_id": survey_id, "site_id": None, "job_id": job_id}
     if template["site_id"] is None:
-        from services.store.models import Survey
-
         template["site_id"] = session.get(Survey, survey_id).site_id
     made: list[Colony] = []
     changed: list[Colony] = []

@@ -3,6 +3,8 @@ its images' detection rows (idempotently: delete that chunk's images' rows, inse
 `reeflift.detect_done` (cpu queue) finishes the job or continues the pipeline. Every write is fenced by
 the execution token of the job that fanned out."""
 from __future__ import annotations
+# Deferred imports: the detector (torch, torchvision) loads in the detection chunk tasks
+# only, so a worker that never detects does not load it.
 
 import json
 import traceback

@@ -9,6 +9,8 @@ colonies are scored too, in a row named as such. An evaluate job writes the repo
 The report's report.md and PNGs are kept under STORAGE/reports/job-<id>/.
 """
 from __future__ import annotations
+# Deferred imports: the pipeline and the evaluation (Open3D, shapely) load with the first
+# job that lifts, so a worker starts light.
 
 import logging
 import shutil

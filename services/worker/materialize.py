@@ -12,6 +12,8 @@ The folder is the layout `core.survey.load_survey` reads (docs/interfaces.md): h
     truth/face_labels.npy, truth/face_colony.npy, truth/colonies.json   when uploaded
 """
 from __future__ import annotations
+# Deferred imports: the survey reader (Open3D, the camera readers) loads with the first
+# job that needs a survey on disk.
 
 import os
 import shutil

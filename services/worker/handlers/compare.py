@@ -7,6 +7,8 @@ facets decoded), compared, and the transitions, a report (registration, counts) 
 ids written with the job's success in one transaction (services/worker/compare_results.py).
 """
 from __future__ import annotations
+# Deferred imports: the comparison (Open3D registration) loads with the first
+# compare job, so every worker starts light.
 
 from pathlib import Path
 

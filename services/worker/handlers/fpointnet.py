@@ -1,5 +1,6 @@
 """`fpointnet`: Frustum PointNet colonies from a stored detection set and checkpoint."""
 from __future__ import annotations
+# Deferred imports: scoring loads only for surveys with annotations or truth.
 
 from pathlib import Path
 

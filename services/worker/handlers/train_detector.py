@@ -1,5 +1,7 @@
 """`train_detector`: train a detector on the survey's annotated images; stores `detector_checkpoint`."""
 from __future__ import annotations
+# Deferred imports: torchvision's detectors load with the first training
+# job, so every worker starts light.
 
 import json
 from pathlib import Path
