@@ -321,6 +321,79 @@ def _auto_workers(device: torch.device) -> int:
     return max(0, min(4, (os.cpu_count() or 1) - 1))
 
 
+def _starting_config(survey: SurveyLike, config: TrainConfig, resume: str | Path | None,
+                     log: LogFn | None) -> tuple[TrainConfig, dict | None, dict | None]:
+    """The config a run trains with, the checkpoint state it resumes (None for a new run) and, for a new run,
+    the plan for its starting weights (`resolve_weights`). A resumed run takes its checkpoint's own config, so
+    the schedule is the one that was planned."""
+    if resume is None:
+        config, plan = resolve_weights(config, survey.vocabulary, log)
+        return config, None, plan
+    state = load_checkpoint(resume)
+    check_vocabulary(checkpoint_vocabulary(state, resume), survey.vocabulary, resume)
+    try:
+        config = TrainConfig.from_dict(state["train"]["config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(resume, "train.config", f"checkpoint has no resumable training state: {exc}") from exc
+    if config.norm is None:  # checkpoints from before the layouts were named
+        config.norm = str(state["spec"].get("norm", "group"))
+    if config.weights == "auto":
+        config.weights = str((state["train"].get("weights") or {}).get("source", "none"))
+    return config, state, None
+
+
+def plan_schedule(n_images: int, config: TrainConfig) -> tuple[int, int, int]:
+    """(iterations per epoch, total iterations, epochs) for `n_images` training images at `config.batch_size`."""
+    iters_per_epoch = math.ceil(n_images / config.batch_size)
+    total = iters_per_epoch * config.epochs
+    if config.max_iterations is not None:
+        # The whole schedule (warmup, cosine) is planned over the shortened run, not cut off mid-way.
+        total = max(1, min(total, int(config.max_iterations)))
+    return iters_per_epoch, total, math.ceil(total / iters_per_epoch)
+
+
+def _restore_training(state: dict, resume: str | Path, total: int, model: torch.nn.Module,
+                      optimizer: torch.optim.Optimizer, scheduler, scaler) -> tuple[int, list[dict]]:
+    """Load a checkpoint's model and optimiser state; returns (epochs done, loss history)."""
+    tr = state["train"]
+    try:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(tr["optimizer"])
+        scheduler.load_state_dict(tr["scheduler"])
+        if tr.get("scaler"):
+            scaler.load_state_dict(tr["scaler"])
+    except (KeyError, RuntimeError, ValueError) as exc:
+        raise InputError(resume, "train", f"cannot restore the training state: {exc}") from exc
+    if int(tr.get("total_iterations", total)) != total:
+        raise InputError(resume, "train", f"the checkpoint planned {tr['total_iterations']} iterations; this "
+                         f"survey's split gives {total}: resume on the survey it was trained on")
+    return int(tr["epochs_done"]), list(tr.get("history", []))
+
+
+def _optimisation_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler, scaler, images: list,
+                       targets: list[dict], dev: torch.device, use_amp: bool, grad_clip: float,
+                       where: str) -> tuple[dict, torch.Tensor, float]:
+    """One batch: forward, loss, backward, step. Returns (loss components, total loss, the learning rate used)."""
+    images = [im.to(dev, non_blocking=True) for im in images]
+    targets = [{k: v.to(dev) for k, v in t.items()} for t in targets]
+    with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp):
+        losses = model(images, targets)
+    loss = sum(losses.values())
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"loss became {loss.item()} at {where}: lower the learning rate "
+                                 f"(now {scheduler.get_last_lr()[0]:.3g})")
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    if grad_clip > 0:
+        scaler.unscale_(optimizer)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    scaler.step(optimizer)
+    scaler.update()
+    lr_now = scheduler.get_last_lr()[0]
+    scheduler.step()
+    return losses, loss, lr_now
+
+
 def train_detector(
     survey: SurveyLike,
     config: TrainConfig,
@@ -345,21 +418,7 @@ def train_detector(
     """
     t_start = time.perf_counter()
     out = Path(out)
-    state = None
-    plan: dict | None = None
-    if resume is not None:
-        state = load_checkpoint(resume)
-        check_vocabulary(checkpoint_vocabulary(state, resume), survey.vocabulary, resume)
-        try:
-            config = TrainConfig.from_dict(state["train"]["config"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(resume, "train.config", f"checkpoint has no resumable training state: {exc}") from exc
-        if config.norm is None:  # checkpoints from before the layouts were named
-            config.norm = str(state["spec"].get("norm", "group"))
-        if config.weights == "auto":
-            config.weights = str((state["train"].get("weights") or {}).get("source", "none"))
-    else:
-        config, plan = resolve_weights(config, survey.vocabulary, log)
+    config, state, plan = _starting_config(survey, config, resume, log)
     config.validate()
     dev = detector_device(device)
     use_amp = dev.type == "cuda" and config.amp is not False
@@ -391,12 +450,7 @@ def train_detector(
         config.batch_size = probe_batch_size(model, dataset, config.optimizer, dev, use_amp) if dev.type == "cuda" else 4
         if log is not None:
             log(f"batch size: {config.batch_size} images" + (" (fits the GPU's free memory)" if dev.type == "cuda" else ""))
-    iters_per_epoch = math.ceil(n / config.batch_size)
-    total = iters_per_epoch * config.epochs
-    if config.max_iterations is not None:
-        # The whole schedule (warmup, cosine) is planned over the shortened run, not cut off mid-way.
-        total = max(1, min(total, int(config.max_iterations)))
-    epochs = math.ceil(total / iters_per_epoch)
+    iters_per_epoch, total, epochs = plan_schedule(n, config)
 
     optimizer = make_optimizer(model, config)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda it: lr_factor(it, total, config))
@@ -407,20 +461,7 @@ def train_detector(
     history: list[dict] = []
     start_epoch = 0
     if state is not None:
-        tr = state["train"]
-        try:
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(tr["optimizer"])
-            scheduler.load_state_dict(tr["scheduler"])
-            if tr.get("scaler"):
-                scaler.load_state_dict(tr["scaler"])
-        except (KeyError, RuntimeError, ValueError) as exc:
-            raise InputError(resume, "train", f"cannot restore the training state: {exc}") from exc
-        if int(tr.get("total_iterations", total)) != total:
-            raise InputError(resume, "train", f"the checkpoint planned {tr['total_iterations']} iterations; this "
-                             f"survey's split gives {total}: resume on the survey it was trained on")
-        start_epoch = int(tr["epochs_done"])
-        history = list(tr.get("history", []))
+        start_epoch, history = _restore_training(state, resume, total, model, optimizer, scheduler, scaler)
     image_names = [str(survey.images[i].file_name) for i in image_ids]
 
     def checkpoint_state(epochs_done: int, finished: bool) -> dict:
@@ -477,24 +518,8 @@ def train_detector(
                 if should_cancel is not None and should_cancel():
                     raise Cancelled(f"training cancelled in epoch {epoch + 1}; {out} holds epoch {saved_epoch}")
                 images, tgts, _ = next(batches)
-                images = [im.to(dev, non_blocking=True) for im in images]
-                tgts = [{k: v.to(dev) for k, v in t.items()} for t in tgts]
-                with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp):
-                    losses = model(images, tgts)
-                loss = sum(losses.values())
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(
-                        f"loss became {loss.item()} at epoch {epoch + 1}, batch {b + 1}: lower the learning rate "
-                        f"(now {scheduler.get_last_lr()[0]:.3g})")
-                optimizer.zero_grad(set_to_none=True)
-                scaler.scale(loss).backward()
-                if config.grad_clip > 0:
-                    scaler.unscale_(optimizer)
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-                scaler.step(optimizer)
-                scaler.update()
-                lr_now = scheduler.get_last_lr()[0]
-                scheduler.step()
+                losses, loss, lr_now = _optimisation_step(model, optimizer, scheduler, scaler, images, tgts, dev,
+                                                          use_amp, config.grad_clip, f"epoch {epoch + 1}, batch {b + 1}")
                 for k, v in losses.items():
                     sums[k] = sums.get(k, 0.0) + float(v.detach())
                 sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
