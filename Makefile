@@ -20,9 +20,12 @@ $(STAMP): pyproject.toml services/web/package-lock.json
 	npm ci --prefix services/web --no-audit --no-fund --loglevel=error
 	@touch $(STAMP)
 
+# Two pytest workers, one test file each at a time (its module fixtures, a running stack, stay in one process):
+# most files wait on subprocesses, a database or a browser, so two fill two cores. TEST_JOBS=0 runs in one process.
+TEST_JOBS ?= 2
 test: install
 	bash scripts/services.sh
-	$(BIN)/python -m pytest -q -p no:cacheprovider
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder
 
 demo: install
 	$(BIN)/reeflift demo

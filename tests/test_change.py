@@ -102,13 +102,12 @@ def test_registration_recovers_a_known_similarity():
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def runs(tmp_path_factory, synth_cache, tiny_dir):
     from core.synth.evolve import evolve_survey
-    from core.synth import generate_survey
 
     root = tmp_path_factory.mktemp("change")
-    generate_survey("tiny", 0, root / "a", progress=False)
-    evolve_survey(root / "a", 2.0, 3, root / "b")
+    synth_cache.copy(tiny_dir, root / "a")  # a copy: the oracle run writes its detections into the survey
+    evolve_survey(root / "a", 2.0, 3, root / "b")  # from the copy: the truth report checks b's origin is a
     for s in ("a", "b"):
         oracle_run(root / s, root / f"run_{s}")
     return root

@@ -26,6 +26,8 @@ from core.detection.train import Cancelled, TrainConfig, train_detector  # noqa:
 from fixtures_detection import make_blob_survey  # noqa: E402
 from reeflift.cli import main as cli  # noqa: E402
 
+pytestmark = pytest.mark.slow  # one training of a few minutes
+
 # Small and fast on 2 CPU cores; the settings that let a from-scratch model memorise OVERFIT_N images of
 # the tiny survey (640x360 renders of textured colonies; 6 of the 7 classes in the two images) at 192x108.
 OVERFIT_N = 2
@@ -38,13 +40,10 @@ OVERFIT = dict(arch="fasterrcnn_r18", batch_size=OVERFIT_N, lr=1e-3, optimizer="
 
 
 @pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-    """The `tiny` synthetic survey (~6 s to generate), its train split cut to the OVERFIT_N training images
-    whose smallest box is largest (a colony a few pixels wide at 192x108 is not learnt in a minute)."""
-    from core.synth import generate_survey
-
-    root = tmp_path_factory.mktemp("det") / "tiny"
-    generate_survey("tiny", 0, root, progress=False)
+def tiny_root(tmp_path_factory, synth_cache, tiny_dir):
+    """A copy of the `tiny` synthetic survey, its train split cut to the OVERFIT_N training images whose smallest
+    box is largest (a colony a few pixels wide at 192x108 is not learnt in a minute)."""
+    root = synth_cache.copy(tiny_dir, tmp_path_factory.mktemp("det") / "tiny")
     survey = load_image_survey(root)
     smallest = {}
     for a in survey.annotations.annotations:

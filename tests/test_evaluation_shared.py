@@ -14,13 +14,10 @@ from core.evaluation.truth3d import evaluate_truth3d, truth_colonies, truth_refe
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
+def tiny(tiny_dir):
     from core.survey import load_survey
-    from core.synth import generate_survey
 
-    root = tmp_path_factory.mktemp("tiny")
-    generate_survey("tiny", 0, root, progress=False)
-    return load_survey(root)
+    return load_survey(tiny_dir)
 
 
 def _scope(survey, image_ids):

@@ -28,13 +28,10 @@ def _true_colonies(survey):
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    from core.synth import generate_survey
-    from core.synth.evolve import evolve_survey
-
+def exported(tmp_path_factory, synth_cache, tiny_dir):
     root = tmp_path_factory.mktemp("taglab")
-    generate_survey("tiny", 0, root / "a", progress=False)
-    evolve_survey(root / "a", 2.0, 3, root / "b")
+    (root / "a").symlink_to(tiny_dir)
+    (root / "b").symlink_to(synth_cache.evolved(tiny_dir, 2.0, 3))
     a, b = load_survey(root / "a"), load_survey(root / "b")
     m = np.array(json.loads((root / "b" / "truth" / "misregistration.json").read_text())["world_to_survey"])
     trans = json.loads((root / "b" / "truth" / "transitions.json").read_text())["transitions"]

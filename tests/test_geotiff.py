@@ -119,7 +119,7 @@ def test_projected_crs_maps_carry_the_crs_and_a_north_up_transform(tmp_path):
         assert np.nanmax(ds.read(1)) == pytest.approx(h + 0.5 * 0.3, abs=0.01)
 
 
-def test_cli_writes_the_three_maps_and_taglab_points_at_geotiffs(tmp_path):
+def test_cli_writes_the_three_maps_and_taglab_points_at_geotiffs(tmp_path, tiny_dir):
     """`reeflift export geotiff` on a run of the `tiny` survey (its true colonies as the run's colonies), and the
     TagLab project's channels: the ortho and DEM GeoTIFFs, on its map's pixel grid."""
     import json
@@ -129,16 +129,14 @@ def test_cli_writes_the_three_maps_and_taglab_points_at_geotiffs(tmp_path):
     from core.exchange.taglab import read_taglab_project
     from core.lifting.colony import colonies_to_json
     from core.survey import load_survey
-    from core.synth import generate_survey
     from reeflift.cli import main
     from tests.test_exchange import _true_colonies
 
-    generate_survey("tiny", 0, tmp_path / "reef", progress=False)
-    survey = load_survey(tmp_path / "reef")
+    survey = load_survey(tiny_dir)
     cols = _true_colonies(survey)
     run = tmp_path / "run"
     run.mkdir()
-    (run / "colonies.json").write_text(json.dumps({"survey": str(tmp_path / "reef"), "colonies": colonies_to_json(cols)}))
+    (run / "colonies.json").write_text(json.dumps({"survey": str(tiny_dir), "colonies": colonies_to_json(cols)}))
     assert main(["export", "geotiff", str(run), "--out", str(tmp_path / "maps"), "--res-mm", "20", "--no-images",
                  "--metres-per-unit", "1"]) == 0
     with rasterio.open(tmp_path / "maps" / "colonies.tif") as ds:

@@ -89,14 +89,11 @@ def _check_order_independence(survey: Survey, dets: Detections2D, method: str) -
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
+def tiny(tiny_dir):
     from core.survey import load_survey
-    from core.synth import generate_survey
     from core.synth.detections import simulate_detections
 
-    out = tmp_path_factory.mktemp("order") / "tiny"
-    generate_survey("tiny", 0, out, progress=False)
-    survey = load_survey(out)
+    survey = load_survey(tiny_dir)
     return survey, simulate_detections(survey, "thesis-faster-rcnn", 0)
 
 

@@ -98,13 +98,10 @@ def test_vertical_facets_have_no_footprint_and_add_outlines_fills_colonies():
     assert cols[0].measurements["outline_area"] > 0 and "outline" not in cols[1].measurements
 
 
-def test_synthetic_colonies_outline_area_agrees_with_rasterised_planar_area(tmp_path_factory):
+def test_synthetic_colonies_outline_area_agrees_with_rasterised_planar_area(tiny_dir):
     from core.survey import load_survey
-    from core.synth import generate_survey
 
-    root = tmp_path_factory.mktemp("tiny")
-    generate_survey("tiny", 0, root, progress=False)
-    survey = load_survey(root)
+    survey = load_survey(tiny_dir)
     fc = survey.truth.face_colony
     hard = {1, 2, 3, 4}  # stony corals; fans, rods and plumes are thinner than tiny's facets from above
     errors = []

@@ -14,11 +14,12 @@ from core.synth.evolve import TRANSITION_THRESHOLD, build_state_reef, evolve_sur
 
 
 @pytest.fixture(scope="module")
-def surveys(tmp_path_factory):
+def surveys(tmp_path_factory, synth_cache, tiny_dir):
+    """a, b two years later, c one year after b: links to cached surveys (synth_cache.evolved is evolve_survey)."""
     root = tmp_path_factory.mktemp("evolve")
-    generate_survey("tiny", 0, root / "a", progress=False)
-    evolve_survey(root / "a", 2.0, 3, root / "b")
-    evolve_survey(root / "b", 1.0, 5, root / "c")
+    b = synth_cache.evolved(tiny_dir, 2.0, 3)
+    for name, folder in (("a", tiny_dir), ("b", b), ("c", synth_cache.evolved(b, 1.0, 5))):
+        (root / name).symlink_to(folder)
     return root
 
 
@@ -90,7 +91,7 @@ def test_evolved_survey_is_a_survey_and_deterministic(surveys, tmp_path):
     assert b.annotations is not None and len(b.annotations.annotations) > 0
     ids = {c["id"] for c in b.truth.colonies}
     assert {a["colony_id"] for a in b.annotations.annotations} <= ids
-    evolve_survey(surveys / "a", 2.0, 3, tmp_path / "again")
+    evolve_survey((surveys / "a").resolve(), 2.0, 3, tmp_path / "again")  # b names its source folder
     for rel in ("truth/transitions.json", "truth/colonies.json", "mesh.ply", "annotations.json", "cameras.xml"):
         assert (tmp_path / "again" / rel).read_bytes() == (surveys / "b" / rel).read_bytes(), rel
 

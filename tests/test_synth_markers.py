@@ -13,6 +13,7 @@ from core.io.metashape import read_metashape_xml
 from fixtures_runs import oracle_run
 
 PY = [sys.executable, "-m", "reeflift"]
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,7 @@
-"""API integration fixtures: each test module runs against SQLite and against the real PostgreSQL server,
-with a fresh database built by the Alembic migrations, through HTTP requests to the app (TestClient)."""
+"""API integration fixtures: through HTTP requests to the app (TestClient), on a fresh database built by the
+Alembic migrations per module: SQLite (the embedded default, as `reeflift serve` runs), and the real PostgreSQL
+server as well for the modules marked `both_databases` (those about the database: SQL that differs, constraints,
+migrations, concurrency, what a column keeps). `pytest --all-databases` runs every module on both."""
 from __future__ import annotations
 
 from data import TEST_MAX_UPLOAD, H  # noqa: F401  (shared with the test modules)
@@ -58,8 +60,15 @@ def make_database(kind: str, tmp: Path) -> tuple[str, callable]:
     return url, drop
 
 
-@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def pytest_generate_tests(metafunc):
+    if "db_url" in metafunc.fixturenames:
+        both = metafunc.definition.get_closest_marker("both_databases") or metafunc.config.getoption("all_databases")
+        metafunc.parametrize("db_url", ["sqlite", "postgresql"] if both else ["sqlite"], indirect=True, scope="module")
+
+
+@pytest.fixture(scope="module")
 def db_url(request, tmp_path_factory):
+    """The database URL of the module's backend (parametrized by pytest_generate_tests)."""
     url, drop = make_database(request.param, tmp_path_factory.mktemp(f"db-{request.param}"))
     yield url
     drop()

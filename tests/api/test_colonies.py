@@ -8,6 +8,8 @@ import random
 import pytest
 from data import H
 
+pytestmark = pytest.mark.both_databases  # filters, sorting and keyset pagination are SQL that differs
+
 API = "/api/v1"
 CLASSES = ["Orbicella", "Siderastrea", "Porites astreoides"]
 

@@ -26,12 +26,8 @@ def settings(db_url, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def reef(tmp_path_factory):
-    from core.synth import generate_survey
-
-    root = tmp_path_factory.mktemp("reef") / "a"
-    generate_survey("tiny", 0, root, progress=False)
-    return root
+def reef(tiny_dir):
+    return tiny_dir
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ from data import H
 
 from test_colonies import result_job
 
+pytestmark = pytest.mark.slow
 API = "/api/v1"
 MPU = 2.0  # metres per mesh unit of the test survey: every length doubles, every area x4
 
@@ -31,12 +32,8 @@ def settings(db_url, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def reef(tmp_path_factory):
-    from core.synth import generate_survey
-
-    root = tmp_path_factory.mktemp("reef") / "a"
-    generate_survey("tiny", 0, root, progress=False)
-    return root
+def reef(tiny_dir):
+    return tiny_dir
 
 
 @pytest.fixture(scope="module")

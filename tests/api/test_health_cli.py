@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import pytest
 
+pytestmark = pytest.mark.both_databases  # /ready reaches the database
+
 API = "/api/v1"
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 import data
 import pytest
 
+pytestmark = pytest.mark.both_databases  # the job rows' state changes
+
 API = "/api/v1"
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import pytest
 
+pytestmark = pytest.mark.both_databases  # the CLI finds either database
+
 API = "/api/v1"
 
 

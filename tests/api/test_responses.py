@@ -5,6 +5,9 @@ import datetime as dt
 import re
 
 import data
+import pytest
+
+pytestmark = pytest.mark.both_databases  # SQLite keeps no time zone
 
 API = "/api/v1"
 ISO_Z = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d(\.\d+)?Z$")

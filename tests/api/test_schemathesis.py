@@ -14,6 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+pytestmark = pytest.mark.both_databases  # PostgreSQL refuses values SQLite keeps (NUL in text, integers past 64 bits)
+
 API = "/api/v1"
 EXAMPLES_PER_OPERATION = int(os.environ.get("REEFLIFT_FUZZ_EXAMPLES", "3"))
 NON_FINITE = (math.nan, math.inf, -math.inf)

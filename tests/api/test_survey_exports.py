@@ -32,13 +32,11 @@ def settings(db_url, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def reef(tmp_path_factory):
-    from core.synth import generate_survey
-    from core.synth.evolve import evolve_survey
-
+def reef(tmp_path_factory, synth_cache, tiny_dir):
+    """a: the tiny survey, b: a year later (links to the read-only cached surveys)."""
     root = tmp_path_factory.mktemp("reef")
-    generate_survey("tiny", 0, root / "a", progress=False)
-    evolve_survey(root / "a", 1.0, 3, root / "b")
+    (root / "a").symlink_to(tiny_dir)
+    (root / "b").symlink_to(synth_cache.evolved(tiny_dir, 1.0, 3))
     return root
 
 

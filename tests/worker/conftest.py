@@ -4,33 +4,20 @@ either the machine's PostgreSQL + Redis (fresh database, unique Redis key prefix
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from stack import ROOT, make_stack  # noqa: E402,F401  (make_stack: shared with tests/hostile)
+from stack import make_stack  # noqa: E402,F401  (make_stack: shared with tests/hostile)
 
 
 @pytest.fixture(scope="session")
-def tiny_survey(tmp_path_factory) -> dict:
-    """A `tiny` synthetic survey, oracle detections (the annotations, score 1) and the expected colonies."""
-    from core.synth.writer import generate_survey
-
-    import hashlib
-
-    # keyed on the generator's source, so a cache made by other code is never reused
-    src = hashlib.sha256(b"".join(p.read_bytes() for p in sorted((ROOT / "core" / "synth").glob("*.py")))).hexdigest()
-    cache = Path(os.environ.get("REEFLIFT_TEST_TINY", f"/tmp/reeflift-worker-tests/tiny-seed0-{src[:12]}"))
-    if not (cache / "annotations.json").exists():
-        tmp = cache.with_name(cache.name + f".tmp{os.getpid()}")
-        generate_survey("tiny", 0, tmp, progress=False)
-        if not cache.exists():
-            os.replace(tmp, cache)
-    dets_path, n = oracle_detections(cache, tmp_path_factory.mktemp("dets") / "oracle.json")
-    return {"dir": cache, "detections": dets_path, "n_results": n}
+def tiny_survey(tiny_dir, tmp_path_factory) -> dict:
+    """A `tiny` synthetic survey (read-only), oracle detections (the annotations, score 1), their count."""
+    dets_path, n = oracle_detections(tiny_dir, tmp_path_factory.mktemp("dets") / "oracle.json")
+    return {"dir": tiny_dir, "detections": dets_path, "n_results": n}
 
 
 def oracle_detections(survey_dir: Path, out: Path) -> tuple[Path, int]:
@@ -43,15 +30,12 @@ def oracle_detections(survey_dir: Path, out: Path) -> tuple[Path, int]:
 
 
 @pytest.fixture(scope="session")
-def tiny_evolved(tiny_survey, tmp_path_factory) -> list[dict]:
+def tiny_evolved(tiny_survey, synth_cache, tmp_path_factory) -> list[dict]:
     """`tiny_survey` and two later surveys of it (`synth evolve`: 2 years seed 3, then 1 year seed 7, as in
     docs/change.md's three-survey check), each with oracle detections; oldest first."""
-    from core.synth.evolve import evolve_survey
-
     out, chain = tmp_path_factory.mktemp("evolved"), [tiny_survey]
     for k, (years, seed) in enumerate(((2.0, 3), (1.0, 7))):
-        d = out / f"t{k + 1}"
-        evolve_survey(chain[-1]["dir"], years, seed, d)
+        d = synth_cache.evolved(chain[-1]["dir"], years, seed)
         dets, n = oracle_detections(d, out / f"oracle{k + 1}.json")
         chain.append({"dir": d, "detections": dets, "n_results": n})
     return chain

@@ -16,7 +16,7 @@ import pytest
 
 from services.client import ApiError
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
 
 PIPELINE = {"detections": "oracle", "method": "consensus", "tau_merge": 0.8}
 DATES = ("2024-05-01", "2026-05-01", "2027-05-01")  # the evolve steps: 2 years, then 1
