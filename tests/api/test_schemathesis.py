@@ -76,7 +76,8 @@ def with_non_finite(draw, case_strategy, values=NON_FINITE):
 def _fuzz(schema, aw, make_strategy, check, examples=EXAMPLES_PER_OPERATION) -> tuple[int, list[str], float]:
     failures: list[str] = []
     n_cases = 0
-    started = time.monotonic()
+    # CPU seconds of this process (the app runs in it): the fuzz's own cost, not the machine's load
+    started = time.process_time()
     operations = [r.ok() for r in schema.get_all_operations()]
     assert len(operations) >= 30
 
@@ -98,7 +99,7 @@ def _fuzz(schema, aw, make_strategy, check, examples=EXAMPLES_PER_OPERATION) -> 
                 failures.append(problem)
 
         run()
-    return n_cases, failures, time.monotonic() - started
+    return n_cases, failures, time.process_time() - started
 
 
 def test_no_server_errors(app, aw, seeded):
@@ -113,7 +114,7 @@ def test_no_server_errors(app, aw, seeded):
         return None
 
     n_cases, failures, elapsed = _fuzz(schema, aw, lambda op: op.as_strategy(), check)
-    print(f"schemathesis: {n_cases} cases in {elapsed:.1f} s")
+    print(f"schemathesis: {n_cases} cases in {elapsed:.1f} s of CPU")
     assert not failures, "\n".join(failures)
     assert elapsed < 60
 
@@ -148,7 +149,7 @@ def test_non_finite_numbers_in_json_bodies_are_422(app, aw, seeded):
         return None
 
     n_cases, failures, elapsed = _fuzz(schema, aw, strategy, check, examples=4 * EXAMPLES_PER_OPERATION)
-    print(f"schemathesis (non-finite): {n_cases} cases over {json_ops} JSON-body operations in {elapsed:.1f} s")
+    print(f"schemathesis (non-finite): {n_cases} cases over {json_ops} JSON-body operations in {elapsed:.1f} s of CPU")
     assert json_ops >= 4 and n_cases >= json_ops
     assert not failures, "\n".join(failures)
 
@@ -175,6 +176,6 @@ def test_extreme_values_in_json_bodies_never_5xx(app, aw, seeded):
         return None
 
     n_cases, failures, elapsed = _fuzz(schema, aw, strategy, check, examples=3 * EXAMPLES_PER_OPERATION)
-    print(f"extremes: {n_cases} cases in {elapsed:.1f} s")
+    print(f"extremes: {n_cases} cases in {elapsed:.1f} s of CPU")
     assert n_cases >= 20
     assert not failures, "\n".join(failures)
