@@ -12,6 +12,8 @@ import pytest
 from test_client_cli import served  # noqa: F401 (a fixture)
 from test_colonies import colony, result_job
 
+pytestmark = pytest.mark.both_databases  # concurrent edits race on row versions: the database's locking decides
+
 API = "/api/v1"
 
 

@@ -13,6 +13,8 @@ from data import H
 
 from test_colonies import colony, result_job
 
+pytestmark = pytest.mark.both_databases  # keyset pagination is SQL that differs
+
 API = "/api/v1"
 
 
