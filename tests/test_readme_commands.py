@@ -42,7 +42,8 @@ PLACEHOLDER = re.compile(r"(^|[\s/=])([A-Z][A-Z_]*\b(?![.:])|\{[^}]*,[^}]*\}|\[[
 
 
 def _blocks(text: str) -> list[str]:
-    return re.findall(r"^```[a-z]*\n(.*?)^```", text, re.S | re.M)
+    """The fenced code blocks of a document, but diagrams (a Mermaid graph's `reeflift --> core` is no command)."""
+    return [body for lang, body in re.findall(r"^```([a-z]*)\n(.*?)^```", text, re.S | re.M) if lang != "mermaid"]
 
 
 def commands(doc: str) -> list[tuple[str, str | None]]:
