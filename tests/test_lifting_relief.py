@@ -2,7 +2,7 @@
 a box cut by the image border (consensus.in_claim_region)."""
 import numpy as np
 
-from core.lifting.consensus import in_claim_region, nearer_to_others
+from core.lifting.consensus import in_claim_region
 from core.lifting.relief import trim_to_relief
 from core.mesh import Mesh
 
@@ -56,11 +56,3 @@ def test_claim_region_runs_past_a_border_cut_side_only():
     assert not in_claim_region(above, box, centre, half, cut, 3.0)[0]  # the uncut top side still ends there
     assert not in_claim_region(np.array([[130.0, 1420.0]]), box, centre, half, cut, 3.0)[0]  # past the reach
     assert not in_claim_region(np.array([[np.nan, np.nan]]), box, centre, half, cut, 3.0)[0]
-
-
-
-def test_a_stretch_facet_nearer_another_boxes_hits_is_theirs():
-    own, theirs = np.array([[0.0, 0.0, 0.0]]), np.array([[1.0, 0.0, 0.0]])
-    pts = np.array([[0.2, 0.0, 0.0], [0.9, 0.0, 0.0]])
-    assert nearer_to_others(pts, own, theirs).tolist() == [False, True]
-    assert not nearer_to_others(pts, own, np.zeros((0, 3))).any()

@@ -42,7 +42,6 @@ from typing import Callable, Mapping
 import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
-from scipy.spatial import cKDTree
 
 from core.boxes import Detections2D
 from core.cameras import Camera
@@ -50,7 +49,6 @@ from core.errors import Cancelled
 from core.lifting.canonical import content_order
 from core.lifting.consensus_params import ConsensusParams, consensus_params_from_dict  # noqa: F401 (re-exported)
 from core.lifting.lift import cast_box_samples, grid_offsets
-from core.lifting.mounds import split_mounds
 from core.lifting.refine import faces_aabb
 from core.lifting.relief import trim_to_relief
 from core.mesh import Mesh
@@ -162,14 +160,8 @@ def claim_facets(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], d
                 sel = slice(int(cstart[ks[0]]), int(cstart[ks[0]] + clen[ks[0]]))
             else:
                 sel = np.concatenate([np.arange(cstart[k], cstart[k] + clen[k]) for k in ks])
-            cut = border_cut(b, cam, params.border_px)
-            inside = in_claim_region(px[sel], b, c, h, cut, params.border_reach)
-            if params.border_yield and cut.any() and len(idx) > 1:
-                others = idx[(idx != i) & (dets.class_ids[idx] == dets.class_ids[i])]
-                stretch = np.flatnonzero(inside & ~in_claim_region(px[sel], b, c, h, cut, 0.0))
-                if others.size and stretch.size:
-                    theirs = cents[np.unique(fid[others][seed_ok[others]])]
-                    inside[stretch[nearer_to_others(cents[cand[sel][stretch]], cents[fid[i][seed_ok[i]]], theirs)]] = False
+            inside = in_claim_region(px[sel], b, c, h, border_cut(b, cam, params.border_px),
+                                     params.border_reach)
             got = np.concatenate([cand[sel][inside], fid[i][seed_ok[i]]])  # duplicates summed below
             rows.append(np.full(len(got), i, dtype=np.int64))
             cols.append(got)
@@ -210,20 +202,6 @@ def in_claim_region(px: np.ndarray, box: np.ndarray, centre: np.ndarray, half: n
     with np.errstate(invalid="ignore"):
         q = off / half
         return (q * q).sum(axis=1) <= 1.0
-
-
-def nearer_to_others(points: np.ndarray, own_seeds: np.ndarray, other_seeds: np.ndarray) -> np.ndarray:
-    """(K,) bool: points (K, 3) nearer to one of `other_seeds` (S2, 3) than to every one of `own_seeds` (S1, 3).
-    The seeds are where a box's rays hit its class inside its ellipse; a facet a border-cut claim reaches
-    only through its stretch, nearer to another same-class box's hits in the same image, is that
-    neighbour's, not the colony running on out of frame."""
-    if len(other_seeds) == 0 or len(points) == 0:
-        return np.zeros(len(points), dtype=bool)
-    if len(own_seeds) == 0:
-        return np.ones(len(points), dtype=bool)
-    d_own = cKDTree(own_seeds).query(points)[0]
-    d_other = cKDTree(other_seeds).query(points)[0]
-    return d_other < d_own
 
 
 def _geometry_claim(mesh: Mesh, cam: Camera, box: np.ndarray, seeds: np.ndarray, ellipse_scale: float,
@@ -512,20 +490,15 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
         glab = _group_components(counts > 0)
         for g in np.unique(glab):
             in_g = glab == g
-            mounds = split_mounds(mesh, faces[in_g[clab]], up, params.split_saddle, params.split_part)
-            for part in mounds:
-                cf = trim_to_relief(mesh, part, up, params.trim_height, params.trim_flat, params.trim_rings)
-                if cf.size < params.min_faces:
-                    continue
-                # support: members with at least a quarter of their claim inside this colony
-                if len(mounds) == 1:
-                    inside = counts[:, in_g].sum(axis=1)
-                else:
-                    inside = np.asarray(claims[members][:, part].sum(axis=1)).ravel()
-                sup = members[inside >= 0.25 * np.maximum(sizes[members], 1)]
-                if sup.size == 0:
-                    continue
-                pre.append((int(dets.class_ids[sup[0]]), cf, sup))
+            cf = trim_to_relief(mesh, faces[in_g[clab]], up, params.trim_height, params.trim_flat, params.trim_rings)
+            if cf.size < params.min_faces:
+                continue
+            # support: members with at least a quarter of their claim inside this colony
+            inside = counts[:, in_g].sum(axis=1)
+            sup = members[inside >= 0.25 * np.maximum(sizes[members], 1)]
+            if sup.size == 0:
+                continue
+            pre.append((int(dets.class_ids[sup[0]]), cf, sup))
     if cancel():
         raise Cancelled()
     prog(0.85, "view consensus")

@@ -41,13 +41,6 @@ class ConsensusParams:
     border_reach: Annotated[float, Ge(0.0), Doc(
         "beyond a border-cut side the claim follows the colony's same-label facets out of frame for this "
         "x the box's longer side (0: stop at the ellipse)")] = 3.0
-    border_yield: Annotated[bool, Doc(
-        "a border-cut claim's stretch stops where another box of its class in the same image lies")] = True
-    split_saddle: Annotated[float, Ge(0.0), Le(1.0), Doc(
-        "split a colony into mounds where the valley between two tops lies below this x the lower top's height "
-        "above the ground (0: off)")] = 0.0
-    split_part: Annotated[float, Ge(0.0), Le(0.5), Doc(
-        "a mound split off holds at least this fraction of the colony's facets above the valley")] = 0.15
     trim_rings: Annotated[int, Ge(0), Le(64), Doc(
         "peel low flat facets (substrate the labels bled onto) from a colony's outline, at most this many "
         "rings (0: off)")] = 8

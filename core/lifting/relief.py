@@ -37,7 +37,7 @@ def _frame(up: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(u, e1), u])
 
 
-def relief_fields(mesh: Mesh, up: np.ndarray) -> dict:
+def _prepared(mesh: Mesh, up: np.ndarray) -> dict:
     """Per mesh and up: the symmetric facet adjacency (csr), facet heights above the ground (F,) and the
     typical facet size (sqrt of twice the median area: an edge length)."""
     key = tuple(np.round(np.asarray(up, dtype=np.float64), 9))
@@ -70,7 +70,7 @@ def trim_to_relief(mesh: Mesh, faces: np.ndarray, up: np.ndarray, height: float,
     faces = np.asarray(faces, dtype=np.int64)
     if rings <= 0 or faces.size == 0:
         return faces
-    pre = relief_fields(mesh, up)
+    pre = _prepared(mesh, up)
     adj, f = pre["adj"], mesh.n_faces
     ground_like = (pre["height"][faces] < height * pre["size"]) & (pre["nup"][faces] >= flat_cos)
     if not ground_like.any():
