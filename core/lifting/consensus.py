@@ -97,6 +97,18 @@ def _label_components(mesh: Mesh) -> np.ndarray:
     return comp
 
 
+def _groups(keys: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """(key, ascending positions of key in keys) per distinct key, keys ascending: what
+    `[(v, np.flatnonzero(keys == v)) for v in np.unique(keys)]` gives, in one sort instead of one pass over
+    `keys` per key (that pass made the per-image loops quadratic in the survey's area)."""
+    keys = np.asarray(keys)
+    if keys.size == 0:
+        return []
+    order = np.argsort(keys, kind="stable")
+    cuts = np.flatnonzero(np.r_[True, keys[order][1:] != keys[order][:-1], True])
+    return [(keys[order[a]], order[a:b]) for a, b in zip(cuts[:-1], cuts[1:])]
+
+
 def _sample(ids: np.ndarray, k: int) -> np.ndarray:
     if len(ids) <= k:
         return ids
@@ -127,10 +139,9 @@ def claim_facets(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], d
     comp_sorted = comp[order]
     cents = mesh.face_centroids
     rows, cols = [], []
-    images = np.unique(dets.image_ids)
-    for k_img, image_id in enumerate(images):
+    groups = _groups(dets.image_ids)
+    for k_img, (image_id, idx) in enumerate(groups):
         cam = cameras.get(int(image_id))
-        idx = np.flatnonzero(dets.image_ids == image_id)
         if cam is None:
             continue
         for i in idx[by_geometry[idx]]:
@@ -166,7 +177,7 @@ def claim_facets(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], d
             rows.append(np.full(len(got), i, dtype=np.int64))
             cols.append(got)
         if progress is not None and (k_img % 32 == 0):
-            progress((k_img + 1) / len(images))
+            progress((k_img + 1) / len(groups))
     if not rows:
         return sparse.csr_matrix((n, f), dtype=np.float32)
     r, c = np.concatenate(rows), np.concatenate(cols)
@@ -244,9 +255,8 @@ def _in_frame_fraction(mesh: Mesh, cameras: Mapping[int, Camera], claims: sparse
     samples = [None] * claims.shape[0]
     for i in np.unique(pi):
         samples[i] = _sample(claims.indices[claims.indptr[i]:claims.indptr[i + 1]], k)
-    for image_id in np.unique(img_j):
+    for image_id, sel in _groups(img_j):
         cam = cameras[int(image_id)]
-        sel = np.flatnonzero(img_j == image_id)
         s_lists = [samples[i] for i in pi[sel]]
         lens = np.array([len(s) for s in s_lists])
         if lens.sum() == 0:
