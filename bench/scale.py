@@ -1,7 +1,7 @@
 """Time and peak memory of each stage against the survey's size, and the fitted growth exponent per stage.
 
 usage: .venv/bin/python bench/scale.py --root DIR [--sizes tiny small small-x3 standard standard-x2]
-           [--survey NAME=PATH ...] [--seed 5] [--keep] [--json OUT] [--png docs/img/scale.png]
+           [--survey NAME=PATH ...] [--seed 5] [--keep] [--pair A B] [--json OUT] [--png docs/img/scale.png]
 
 A size is a preset (`tiny`, `small`, `standard`) or `PRESET-xK`: K times the preset's plots side by side
 (`reeflift synth --plots`). Missing surveys are generated under --root with `--no-images` (the lift needs
@@ -124,7 +124,8 @@ def fit_exponent(n, t) -> float | None:
     return float(np.polyfit(np.log(n), np.log(t), 1)[0])
 
 
-def table(results: list[dict]) -> str:
+def table(results: list[dict], pair: tuple[str, str] | None = None) -> str:
+    """Markdown table; `pair`: two size names whose own exponent gets a row (default: the last two)."""
     head = "| size | facets | detections | colonies | " + " | ".join(f"{s} (s)" for s in STAGES) + \
            " | total (s) | peak RSS (MiB) | load avg (1 min) |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -139,12 +140,21 @@ def table(results: list[dict]) -> str:
         exps.append(fit_exponent(n, [sum(r["seconds"].values()) for r in results]))
         lines.append(f"| exponent vs {label} | | | | " + " | ".join("-" if e is None else f"{e:.2f}" for e in exps)
                      + " | | |")
+    by_name = {r["name"]: r for r in results}
+    two = [by_name[p] for p in pair if p in by_name] if pair else results[-2:]
+    if len(results) > 2 and len(two) == 2:  # e.g. one preset at 1x and 3x its plots: the same density
+        n = [r["n_faces"] for r in two]
+        exps = [fit_exponent(n, [r["seconds"][s] for r in two]) for s in STAGES]
+        exps.append(fit_exponent(n, [sum(r["seconds"].values()) for r in two]))
+        lines.append(f"| exponent vs facets, {two[0]['name']} to {two[1]['name']} | | | | "
+                     + " | ".join("-" if e is None else f"{e:.2f}" for e in exps) + " | | |")
     rise = "| peak rise (MiB), largest | | | | " + " | ".join(f"{results[-1]['peak_rise_mib'][s]:.0f}" for s in STAGES)
     return "\n".join(lines + [rise + " | | | |"])
 
 
 def plot(results: list[dict], path: Path) -> None:
     import matplotlib
+    import matplotlib.ticker
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -156,6 +166,7 @@ def plot(results: list[dict], path: Path) -> None:
         ax.loglog(n, np.maximum(t, 1e-3), "o-", label=f"{s} (n^{e:.2f})" if e is not None else s)
     ref = n / n[0] * max(sum(results[0]["seconds"].values()), 1e-3)
     ax.loglog(n, ref, "k:", label="linear (from the first size's total)")
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # minor labels overlap on a log axis
     ax.set_xlabel("mesh facets")
     ax.set_ylabel("stage time (s)")
     ax.set_title("reeflift stage time against survey size (consensus, simulated thesis-retinanet)")
@@ -176,6 +187,8 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", action="store_true",
                     help="reuse a size's measurement from an earlier run (ROOT/NAME-scale.json; the table keeps "
                          "that run's load average)")
+    ap.add_argument("--pair", nargs=2, metavar=("A", "B"), help="two sizes whose own exponent gets a row "
+                    "(default: the last two)")
     ap.add_argument("--json")
     ap.add_argument("--png")
     ap.add_argument("--one", nargs=2, metavar=("SURVEY", "DETECTIONS"), help=argparse.SUPPRESS)
@@ -215,7 +228,7 @@ def main(argv=None) -> int:
         print(f"{name}: {r['n_faces']:,} facets, {r['n_detections']:,} detections, "
               f"{sum(r['seconds'].values()):.1f} s, peak RSS {r['peak_rss_mib']:.0f} MiB", flush=True)
     print(f"\n{os.cpu_count()} cores; load average (1 min) before-after each size in the last column\n")
-    print(table(results))
+    print(table(results, args.pair))
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     if args.png:
