@@ -110,9 +110,10 @@ def measure_one(survey_dir: Path, dets_path: Path) -> dict:
     close("store")
     evaluate_colonies(s, cols, "thesis-retinanet", "consensus", None, detections=dets)
     close("evaluate")
-    return {"survey": str(survey_dir), "n_faces": int(mesh_meta["n_faces"]), "n_detections": int(det_meta["n_detections"]),
-            "n_images": len(s.images), "n_colonies": len(cols), "n_rows": len(rows),
-            "seconds": {k: round(v, 3) for k, v in sec.items()}, "peak_rise_mib": {k: round(v, 1) for k, v in mib.items()},
+    return {"survey": str(survey_dir), "n_faces": int(mesh_meta["n_faces"]),
+            "n_detections": int(det_meta["n_detections"]), "n_images": len(s.images), "n_colonies": len(cols),
+            "n_rows": len(rows), "seconds": {k: round(v, 3) for k, v in sec.items()},
+            "peak_rise_mib": {k: round(v, 1) for k, v in mib.items()},
             "peak_rss_mib": round(_rss_mib(), 1), "rss_before_mib": round(start_rss, 1)}
 
 

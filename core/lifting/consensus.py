@@ -98,7 +98,7 @@ def _label_components(mesh: Mesh) -> np.ndarray:
 
 
 def _groups(keys: np.ndarray) -> list[tuple[int, np.ndarray]]:
-    """(key, ascending positions of key in keys) per distinct key, keys ascending: what
+    """keys : (N,) int -> per distinct key, ascending: (key, its ascending positions (K,) int64 in keys), what
     `[(v, np.flatnonzero(keys == v)) for v in np.unique(keys)]` gives, in one sort instead of one pass over
     `keys` per key (that pass made the per-image loops quadratic in the survey's area)."""
     keys = np.asarray(keys)
