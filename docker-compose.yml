@@ -6,6 +6,7 @@ x-reeflift-env: &reeflift-env
   REEFLIFT_STORAGE_DIR: /data/store
   # REEFLIFT_VISIBILITY_TIMEOUT: "90600"     # default: longest hard time limit + 1 h
   # REEFLIFT_JOB_STALE_SECONDS: "120"        # dead-worker detection (heartbeat age)
+  # REEFLIFT_API_WORKERS: "4"                # API processes (default 1): more where the host has cores to spare
 
 services:
   postgres:
@@ -39,6 +40,7 @@ services:
   api:
     build: .
     environment: *reeflift-env
+    command: ["sh", "-c", "exec uvicorn --factory services.api.app:create_app --host 0.0.0.0 --port 8000 --workers \"$${REEFLIFT_API_WORKERS:-1}\""]
     ports: ["8000:8000"]
     volumes: [store:/data/store]
     depends_on:

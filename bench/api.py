@@ -152,12 +152,14 @@ def seed(url: str, n_colonies: int) -> dict:
 
 
 def cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds process `pid` has used (Linux /proc; 0 elsewhere)."""
+    """User + system CPU seconds process `pid` and its descendants (uvicorn's worker processes) have used (Linux
+    /proc; 0 elsewhere)."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        kids = [int(k) for t in Path(f"/proc/{pid}/task").iterdir() for k in (t / "children").read_text().split()]
     except OSError:
         return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK") + sum(cpu_seconds(k) for k in kids)
 
 
 def start_server(env: dict, port: int, workers: int, extra: list[str] = ()) -> subprocess.Popen:
@@ -374,8 +376,8 @@ def main() -> int:
             else:
                 print(f"  p50 {1000 * pct(lat, 50):.1f} ms, p99 {1000 * pct(lat, 99):.1f} ms, "
                       f"mean {1000 * statistics.mean(lat):.1f} ms, {len(lat) / wall:.0f} req/s")
-                if args.workers == 1:  # what a request costs the server, whatever else the machine runs
-                    print(f"  server CPU (user + system) per request: {1000 * cpu / max(len(lat), 1):.2f} ms")
+                # what a request costs the server (every worker process), whatever else the machine runs
+                print(f"  server CPU (user + system) per request: {1000 * cpu / max(len(lat), 1):.2f} ms")
             if app_t:
                 print(f"  server-side (Server-Timing, app entry to response start): p50 {1000 * pct(app_t, 50):.2f} ms, "
                       f"p99 {1000 * pct(app_t, 99):.2f} ms, mean {1000 * statistics.mean(app_t):.2f} ms")

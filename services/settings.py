@@ -9,6 +9,7 @@
     REEFLIFT_AUTH_CACHE_SECONDS 10                           in-process cache of resolved API keys (0: off)
     REEFLIFT_VIEW_CACHE_BYTES  2 GiB                         the 3D view's decimated meshes on disk (least recently used out)
     REEFLIFT_SERVER_TIMING     0                             1: `Server-Timing: app;dur=MS` (app entry to response start)
+    REEFLIFT_API_WORKERS       1                             uvicorn worker processes of `reeflift serve` and the compose API
   worker:
     REEFLIFT_SCRATCH_DIR       <storage dir>/scratch         per-job working folders
     REEFLIFT_JOB_STALE_SECONDS 60                            a running job whose heartbeat is older is re-queued
@@ -47,6 +48,9 @@ class Settings(BaseSettings):
     ready_timeout_seconds: float = 2.0
     server_timing: bool = False  # REEFLIFT_SERVER_TIMING=1: a `Server-Timing: app;dur=MS` header on every response
     view_cache_bytes: int = Field(2 * 1024**3, ge=0)
+    # Python runs one request at a time per process (the GIL): on a host with cores to spare, more processes serve
+    # more requests at once. Each has its own database pools (2 x db_pool_size connections) and key cache.
+    api_workers: int = Field(1, ge=1)
     # worker
     scratch_dir: Path | None = None
     job_stale_seconds: float = 60.0

@@ -95,9 +95,12 @@ def _serve(args: argparse.Namespace) -> int:
     log = (lambda *a: None) if args.quiet else (lambda *a: print("reeflift serve:", *a, file=sys.stderr, flush=True))
     log(f"database {env['REEFLIFT_DATABASE_URL']}, broker {env['REEFLIFT_BROKER_URL']}, store {env['REEFLIFT_STORAGE_DIR']}")
     out = open(var / "serve.log", "ab") if args.quiet else None
+    from services.settings import Settings
+
+    workers = args.api_workers or Settings().api_workers
     api = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "services.api.app:create_app",
                             "--host", args.host, "--port", str(args.port), "--log-level", "warning",
-                            "--timeout-graceful-shutdown", "3"],
+                            "--timeout-graceful-shutdown", "3", "--workers", str(workers)],
                            env=env, cwd=root, preexec_fn=_child_setup(signal.SIGTERM), stdout=out, stderr=out)
     wargs = [sys.executable, "-m", "celery", "-A", "services.worker.app", "worker", "-Q", "cpu,gpu",
              "-c", str(args.concurrency), "-n", f"embedded-{os.getpid()}@%h", "--without-gossip", "--without-mingle",
@@ -115,8 +118,8 @@ def _serve(args: argparse.Namespace) -> int:
         stopping["sig"] = signum
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    log(f"API on http://{args.host}:{args.port} (docs at /docs), worker with {args.concurrency} process(es); "
-        "Ctrl-C stops")
+    log(f"API on http://{args.host}:{args.port} (docs at /docs) with {workers} process(es), worker with "
+        f"{args.concurrency} process(es); Ctrl-C stops")
     rc = 0
     try:
         while stopping["sig"] is None:
@@ -153,12 +156,22 @@ def _serve(args: argparse.Namespace) -> int:
     return rc
 
 
+def _positive(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be 1 or more, not {n}")
+    return n
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("serve", help="run the API and a worker on SQLite + a file broker under ./var")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--var", default="./var", help="folder for the database, broker and file store (./var)")
     p.add_argument("--concurrency", type=int, default=2, help="worker processes (2)")
+    p.add_argument("--api-workers", type=_positive, default=None,
+                   help="API (uvicorn) processes (REEFLIFT_API_WORKERS, 1); more serve more requests at once where "
+                        "there are cores to spare")
     p.add_argument("--grace", type=float, default=20.0, help="seconds children get to stop before SIGKILL")
     p.add_argument("--quiet", action="store_true", help="children's output to VAR/serve.log")
     p.add_argument("--max-restarts", type=int, default=5, help="worker restarts allowed within a minute (5)")
