@@ -1,11 +1,11 @@
 """`fpointnet`: Frustum PointNet colonies from a stored detection set and checkpoint."""
 from __future__ import annotations
-# Deferred imports: scoring loads only for surveys with annotations or truth.
+# Deferred imports: scoring loads only for surveys with annotations or truth; the model (torch, ~3 s of CPU)
+# with the first fpointnet job, so every worker starts light.
 
 from pathlib import Path
 
 from core.errors import InputError
-from core.fpointnet.predict import predict_colonies
 from services.job_params import FpointnetParams
 from services.store.models import Job
 from services.worker import db
@@ -25,6 +25,8 @@ def run_fpointnet(ctx: JobContext, job: Job, params: FpointnetParams, scratch: P
         raise InputError("params", "detections", "name the detection set whose boxes are the proposals")
     dets, det_ids, _ = load_detection_set(job.survey_id, set_name, survey)
     p = ctx.stage("fpointnet", 0.15, 0.9)
+    from core.fpointnet.predict import predict_colonies
+
     with db.store().materialize(ckpt.sha256, ".pt") as path:
         colonies = predict_colonies(survey, dets, path, progress=p, should_cancel=ctx.should_cancel)
     report = None
