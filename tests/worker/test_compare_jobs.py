@@ -80,8 +80,9 @@ def _truth_score(stack, dir_a, dir_b, job_a: int, job_b: int, changes: dict) -> 
                             "_ib": [ib[x] for x in t["colonies_b"]]} for t in changes["transitions"]]}
     sa, sb = load_survey(dir_a), load_survey(dir_b)
     # the service's path (materialized folders, colonies rebuilt from rows) gives what core gives on the
-    # original folders: the same transitions, colony for colony
-    direct = compare_colonies(sa, ca, sb, cb)
+    # original folders: the same transitions, colony for colony, under the service's registration (its ICP is
+    # ~20 s of CPU on tiny; its accuracy is checked against the evolve's truth below, by truth_report)
+    direct = compare_colonies(sa, ca, sb, cb, registration=res["registration"])
     assert sorted((t["type"], t["a"], t["b"]) for t in direct["transitions"]) == sorted(
         (t["type"], t["colonies_a"], t["colonies_b"]) for t in changes["transitions"])
     return truth_report(sa, ca, sb, cb, res)
