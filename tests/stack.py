@@ -180,7 +180,9 @@ class Stack:
         c.upload_survey(survey["id"], tiny["dir"], detections={"oracle": tiny["detections"]})
         return {"site": site, "survey": survey}
 
-    def wait(self, job_id: int, timeout: float = 90, record: list | None = None, poll: float = 0.1) -> dict:
+    def wait(self, job_id: int, timeout: float = 90, record: list | None = None, poll: float = 0.25) -> dict:
+        """The job once finished. Each poll costs ~6 ms of CPU (API and client) while jobs run for seconds to
+        minutes: 0.25 s between polls keeps the waiting cheap and adds at most that to a test's time."""
         t0 = time.monotonic()
         while True:
             job = self.client.job(job_id)

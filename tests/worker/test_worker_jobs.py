@@ -279,7 +279,8 @@ def untrained_detector(tmp_path_factory):
     from core.vocabulary import Vocabulary
 
     torch.manual_seed(0)
-    spec = ModelSpec(arch="fasterrcnn_mobilenet_v3", num_classes=7, min_size=256, max_size=448)
+    # small inputs: the fan-out is under test, and a 640x360 render at 128x224 is a quarter of 256x448's CPU
+    spec = ModelSpec(arch="fasterrcnn_mobilenet_v3", num_classes=7, min_size=128, max_size=224)
     model = build_model(spec)
     path = tmp_path_factory.mktemp("ckpt") / "detector.pt"
     save_checkpoint(path, {"spec": spec.to_dict(), "vocabulary": vocabulary_dict(Vocabulary.default()),
