@@ -23,6 +23,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from core.evaluation.evaluate import evaluate_survey
+from core.io.coco import read_coco_results, write_coco_results
+from core.lifting.consensus_params import consensus_params_from_dict
+from core.survey import load_survey
+from core.synth.detections import simulate_detections
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -42,9 +47,6 @@ def _run(cmd: list[str]) -> None:
 
 
 def detection_sets(survey, survey_dir: Path, out: Path, seed: int, errors: str, profiles=PROFILES) -> dict:
-    from core.io.coco import read_coco_results, write_coco_results
-    from core.synth.detections import simulate_detections
-
     sets = {}
     for prof in profiles:
         f = out / f"{prof}.json"
@@ -56,9 +58,6 @@ def detection_sets(survey, survey_dir: Path, out: Path, seed: int, errors: str, 
 
 def evaluate_one(survey_dir: Path, out: Path, seed: int, errors: str, taus, methods, plots: bool,
                  consensus_params=None, profiles=PROFILES) -> dict:
-    from core.evaluation.evaluate import evaluate_survey
-    from core.survey import load_survey
-
     out.mkdir(parents=True, exist_ok=True)
     survey = load_survey(survey_dir)
     sets = detection_sets(survey, survey_dir, out, seed, errors, profiles)
@@ -126,7 +125,6 @@ def main(argv=None) -> int:
     ap.add_argument("--param", action="append", default=[], help="override a consensus parameter NAME=VALUE")
     ap.add_argument("--profiles", default=",".join(PROFILES), help="detection profiles, comma-separated")
     args = ap.parse_args(argv)
-    from core.lifting.consensus_params import consensus_params_from_dict
 
     params = dict(p.split("=", 1) for p in args.param)
     cparams = consensus_params_from_dict(params, "--param") if params else None

@@ -12,6 +12,7 @@ import json
 import sys
 from dataclasses import replace
 from pathlib import Path
+from core.synth.detections import THESIS_AP2D, ap_table, calibrate, calibration_fixture, fixture_holder
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -21,8 +22,6 @@ FIXTURE = ROOT / "tests" / "data" / "detector_calibration_small0_test.json.gz"
 
 
 def main(argv=None) -> int:
-    from core.synth.detections import THESIS_AP2D, ap_table, calibrate, calibration_fixture, fixture_holder
-
     ap = argparse.ArgumentParser()
     ap.add_argument("--survey", default=str(ROOT / "var" / "small0"))
     ap.add_argument("--write-fixture", action="store_true")

@@ -37,6 +37,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from core.boxes import iou_3d
+from core.evaluation.protocol import evaluation_images
+from core.evaluation.truth3d import evaluate_truth3d
+from core.lifting.consensus_params import consensus_params_from_dict
+from core.lifting.lift import survey_cameras
+from core.lifting.refine import faces_aabb
+from core.pipeline import run_pipeline
+from core.survey import load_survey
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -53,8 +61,6 @@ def greedy_pairs(pb: np.ndarray, ps: np.ndarray, pc: np.ndarray, tb: np.ndarray,
                  threshold: float) -> dict[int, int]:
     """{pred index: true index} of the truth3d matching (per class, greedy by score, IoU >= threshold).
     pb (N, 6), ps (N,), pc (N,), tb (M, 6), tc (M,)."""
-    from core.boxes import iou_3d
-
     out: dict[int, int] = {}
     iou = iou_3d(pb, tb) if len(pb) and len(tb) else np.zeros((len(pb), len(tb)))
     taken = np.zeros(len(tb), dtype=bool)
@@ -68,14 +74,10 @@ def greedy_pairs(pb: np.ndarray, ps: np.ndarray, pc: np.ndarray, tb: np.ndarray,
 
 
 def _aabb(mesh, faces: np.ndarray) -> np.ndarray:
-    from core.lifting.refine import faces_aabb
-
     return faces_aabb(mesh, faces) if len(faces) else np.full(6, np.nan)
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    from core.boxes import iou_3d
-
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
         return 0.0
     return float(iou_3d(a[None], b[None])[0, 0])
@@ -239,13 +241,6 @@ def top_view(mesh, truth, colonies, rec: dict, px: int = 360) -> np.ndarray:
 
 def run_seed(root: Path, preset: str, seed: int, params: dict) -> tuple[object, dict]:
     """(survey, {profile: (colonies, classification)}) for one tuning seed."""
-    from core.evaluation.protocol import evaluation_images
-    from core.evaluation.truth3d import evaluate_truth3d
-    from core.lifting.consensus_params import consensus_params_from_dict
-    from core.lifting.lift import survey_cameras
-    from core.pipeline import run_pipeline
-    from core.survey import load_survey
-
     survey_dir = root / f"{preset}{seed}"
     if not (survey_dir / "annotations.json").exists():
         _run([sys.executable, "-m", "reeflift", "synth", "--preset", preset, "--seed", str(seed), "--out",

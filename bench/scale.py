@@ -29,6 +29,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from core.evaluation.report import evaluate_colonies
+from core.io.coco import read_coco, read_coco_results, write_coco_results
+from core.pipeline import run_pipeline
+from core.survey import load_survey
+from core.synth.detections import simulate_detections
+from services.store.colony_rows import colony_row
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -64,12 +70,6 @@ def _survey_dir(root: Path, name: str, given: dict[str, Path], seed: int) -> Pat
 
 def measure_one(survey_dir: Path, dets_path: Path) -> dict:
     """Stage timings (s) and peak-RSS rises (MiB) of one survey, in this process."""
-    from core.evaluation.report import evaluate_colonies
-    from core.io.coco import read_coco, read_coco_results, write_coco_results
-    from core.pipeline import run_pipeline
-    from core.survey import load_survey
-    from core.synth.detections import simulate_detections
-    from services.store.colony_rows import colony_row
     from services.store.validation import (validate_annotations, validate_cameras, validate_detections,
                                            validate_mesh)
 

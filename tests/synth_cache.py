@@ -46,12 +46,14 @@ class SynthCache:
 
     def tiny(self, seed: int = 0) -> Path:
         """The `tiny` preset's survey of `seed`, as `reeflift synth --preset tiny --seed SEED` writes it."""
+        # deferred: conftest imports this module, and every pytest process would load Open3D at start
         from core.synth import generate_survey
 
         return self._get(f"tiny-seed{seed}", lambda out: generate_survey("tiny", seed, out, progress=False))
 
     def evolved(self, base: Path, years: float, seed: int) -> Path:
         """`reeflift synth evolve BASE --years YEARS --seed SEED` of a cached survey `base`."""
+        # deferred: as above, Open3D only when a survey is made
         from core.synth.evolve import evolve_survey
 
         return self._get(f"{base.name}-evolve{years:g}y-seed{seed}", lambda out: evolve_survey(base, years, seed, out))

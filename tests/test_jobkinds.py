@@ -10,6 +10,18 @@ import pytest
 from pydantic import BaseModel
 
 from services.jobkinds import KINDS, PUBLIC_KINDS, Need, job_kind
+from reeflift.cli import build_parser
+from services.api.app import create_app
+from services.api.requirements import CHECKS, SurveyContents, all_missing
+from services.api.schemas import JobOut
+from services.jobkinds import parse_params
+from services.settings import Settings
+from services.store.current import RESULT_KINDS
+from services.store.models import Job
+from services.worker.app import queue_for
+from services.worker.app import time_limits
+from services.worker.handlers import HANDLERS
+from services.worker.kind_handlers import handles
 
 # The kinds the API accepted (and wrote to jobs.kind) before the registry; the column has no check constraint
 # (migrations/), so the registry keeping exactly these values needs no migration.
@@ -18,8 +30,6 @@ KINDS_BEFORE_THE_REGISTRY = ("pipeline", "detect", "train_detector", "train_fpoi
 
 
 def test_the_public_kinds_are_todays_values_and_fit_the_column():
-    from services.store.models import Job
-
     assert sorted(PUBLIC_KINDS) == sorted(KINDS_BEFORE_THE_REGISTRY)
     assert set(KINDS) - set(PUBLIC_KINDS) == {"probe"}
     width = Job.__table__.c.kind.type.length
@@ -29,9 +39,6 @@ def test_the_public_kinds_are_todays_values_and_fit_the_column():
 
 @pytest.fixture(scope="module")
 def openapi(tmp_path_factory):
-    from services.api.app import create_app
-    from services.settings import Settings
-
     d = tmp_path_factory.mktemp("openapi")
     app = create_app(Settings(database_url=f"sqlite:///{d}/api.db", storage_dir=d / "store",
                               broker_url=f"sqla+sqlite:///{d}/broker.db"))
@@ -55,23 +62,15 @@ def test_openapi_has_one_submission_model_per_public_kind(openapi):
 
 
 def test_every_need_has_a_check_and_the_summary_covers_the_public_kinds():
-    from services.api.requirements import CHECKS, SurveyContents, all_missing
-
     assert set(CHECKS) == set(get_args(Need))
     assert list(all_missing(SurveyContents())) == list(PUBLIC_KINDS)
 
 
 def test_result_kinds_are_the_declared_ones():
-    from services.store.current import RESULT_KINDS
-
     assert RESULT_KINDS == ("pipeline", "fpointnet")
 
 
 def test_every_kind_has_exactly_one_handler_and_its_time_limits():
-    from services.worker.app import time_limits
-    from services.worker.handlers import HANDLERS
-    from services.worker.kind_handlers import handles
-
     assert set(HANDLERS) == set(KINDS)
     assert set(time_limits()) == set(KINDS)
     assert time_limits()["pipeline"] == (6 * 3600, 6 * 3600 + 300) and time_limits()["probe"] == (600, 660)
@@ -82,8 +81,6 @@ def test_every_kind_has_exactly_one_handler_and_its_time_limits():
 
 
 def test_the_cli_offers_the_public_kinds():
-    from reeflift.cli import build_parser
-
     def actions(parser):
         for a in parser._actions:
             yield a
@@ -111,15 +108,11 @@ def test_the_cli_offers_the_public_kinds():
     ("bogus", None, "cpu"),
 ])
 def test_queue_rule(kind, params, queue):
-    from services.worker.app import queue_for
-
     assert queue_for(kind, params) == queue
 
 
 def test_a_pipeline_detects_exactly_when_it_is_routed_to_the_gpu():
     """The queue rule and the handler's branch (services/worker/handlers/pipeline.py) read the same property."""
-    from services.jobkinds import parse_params
-
     for params in ({"detector": 3}, {"detector": 3, "detections": "yolo"}, {"detections": "yolo"}, {}):
         p = parse_params("pipeline", params)
         assert p.runs_detector == (job_kind("pipeline").queue_for(params) == "gpu")
@@ -128,8 +121,6 @@ def test_a_pipeline_detects_exactly_when_it_is_routed_to_the_gpu():
 
 def test_parse_params_locates_the_field_and_refuses_an_unknown_kind():
     from pydantic import ValidationError
-
-    from services.jobkinds import parse_params
 
     assert isinstance(parse_params("probe", None), BaseModel)
     with pytest.raises(ValidationError) as exc:
@@ -143,8 +134,6 @@ def test_job_out_says_which_kinds_store_colonies():
     """The web page links a job's result and colonies by `has_colonies`, derived from the registry, not a list
     of kinds of its own."""
     import datetime as dt
-
-    from services.api.schemas import JobOut
 
     base = dict(id=1, survey_id=1, params={}, state="succeeded", stage=None, progress=1.0, error=None, attempts=1,
                 cancel_requested=False, created_at=dt.datetime(2024, 5, 1), started_at=None, finished_at=None)

@@ -8,6 +8,16 @@ import pytest
 
 from core.units import POWERS, check_metres_per_unit, scale_fields, scale_value, unit_label, units_name
 from test_lifting_helpers import POSITIONS, TWO_BLOBS, make_survey
+from core.cameras import CameraSet, FileReference
+from core.io.coco import detections_to_coco_results
+from core.io.coco import write_coco, write_coco_results
+from core.io.mesh import save_mesh
+from core.io.metashape import write_metashape_xml
+from core.units import scale_sentence
+from reeflift.cli import main
+from services.api.uploads import _take_camera_scale
+from services.store.models import Survey
+from services.store.validation import camera_scale
 
 
 def test_scale_powers_by_kind():
@@ -34,10 +44,6 @@ def test_bad_scales_are_refused(bad):
 
 def write_survey_folder(root, dets_of=None):
     """The hand-built two-blob survey on disk (PLY with labels, Metashape XML without a scale, COCO)."""
-    from core.io.coco import write_coco, write_coco_results
-    from core.io.mesh import save_mesh
-    from core.io.metashape import write_metashape_xml
-
     survey, dets = make_survey(TWO_BLOBS, POSITIONS[:5])
     root.mkdir(parents=True)
     save_mesh(root / "mesh.ply", survey.mesh)
@@ -48,8 +54,6 @@ def write_survey_folder(root, dets_of=None):
 
 
 def _run(root, out, *extra):
-    from reeflift.cli import main
-
     return main(["run", str(root), "--detections", str(root / "dets.json"), "--method", "refine1",
                  "--out", str(out), *extra])
 
@@ -108,10 +112,6 @@ def _write_off(path, mesh) -> None:
 def test_run_on_an_unlabelled_off_mesh_with_unscaled_cameras(tmp_path, capsys):
     """A PhotoScan-style export: OFF mesh without facet labels, Metashape XML without a scale, images/ and
     detections naming images by file name (no annotations): colonies in model units, then x0.25 with a scale."""
-    from core.io.coco import detections_to_coco_results
-    from core.io.metashape import write_metashape_xml
-    from reeflift.cli import main
-
     survey, dets = make_survey(TWO_BLOBS, POSITIONS[:5])
     root = tmp_path / "reef"
     (root / "images").mkdir(parents=True)
@@ -136,11 +136,6 @@ def test_run_on_an_unlabelled_off_mesh_with_unscaled_cameras(tmp_path, capsys):
 def test_camera_file_scale_sets_the_survey_unless_the_user_set_one():
     """The survey follows the camera file's CameraSet.metres_per_unit (when the reader found one); a scale
     the user set is kept; new cameras without a scale drop a camera-derived one."""
-    from core.cameras import CameraSet, FileReference
-    from services.api.uploads import _take_camera_scale
-    from services.store.models import Survey
-    from services.store.validation import camera_scale
-
     cams = CameraSet()
     assert camera_scale(cams, "c.xml") == {"metres_per_unit": None, "metres_per_unit_source": None}
     cams = CameraSet(reference=FileReference(metres_per_unit=0.02, metres_per_unit_source="chunk transform"))
@@ -160,8 +155,6 @@ def test_camera_file_scale_sets_the_survey_unless_the_user_set_one():
 
 
 def test_scale_sentence_says_the_scale_and_where_it_came_from():
-    from core.units import scale_sentence
-
     assert scale_sentence(0.25, "user") == "0.25 m per model unit, set by the user"
     assert scale_sentence(1.0, "cameras:the chunk transform (scale 2.5) scales the model; the file names no "
                                "coordinate system, so metres are assumed") == (

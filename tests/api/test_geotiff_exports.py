@@ -12,6 +12,9 @@ from shapely.geometry import Point
 
 from test_colonies import result_job
 from test_survey_exports import _store_colonies, _truth, _upload, reef, settings  # noqa: F401 (fixtures)
+from core.lifting.measure import estimate_up
+from core.lifting.outline import facet_outline
+from core.survey import load_survey
 
 API = "/api/v1"
 
@@ -35,10 +38,6 @@ def _open(content: bytes):
 
 
 def test_colony_raster_pixels_fall_on_their_outlines(client, keys, survey, reef):
-    from core.lifting.measure import estimate_up
-    from core.lifting.outline import facet_outline
-    from core.survey import load_survey
-
     sid, ids = survey
     r = client.get(f"{API}/surveys/{sid}/exports/colonies.tif", params={"res_mm": 20}, headers=H(keys["a_read"]))
     assert r.status_code == 200, r.text

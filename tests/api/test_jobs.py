@@ -3,6 +3,11 @@ from __future__ import annotations
 
 import data
 import pytest
+from services.job_params import PipelineParams
+from services.jobkinds import parse_params
+from services.store.models import Job
+from services.store.models import SurveyFile
+from services.worker.app import queue_for
 
 pytestmark = pytest.mark.both_databases  # the job rows' state changes
 
@@ -78,8 +83,6 @@ def test_survey_lacking_inputs_is_422_naming_the_gap(client, aw, new_survey, dis
 
 
 def test_cancel_and_retry(client, aw, ar, ready_survey, session_factory, dispatched):
-    from services.store.models import Job
-
     job = client.post(f"{API}/surveys/{ready_survey}/jobs", json={"kind": "pipeline"}, headers=aw).json()
     assert client.post(f"{API}/jobs/{job['id']}/retry", headers=aw).status_code == 409  # queued: not retryable
     assert client.post(f"{API}/jobs/{job['id']}/cancel", headers=ar).status_code == 403
@@ -119,8 +122,6 @@ def test_other_lab_cannot_see_jobs(client, aw, bw, keys, ready_survey):
 
 def _add_checkpoint(session_factory, sid: int) -> int:
     """A detector_checkpoint row (submission checks read the row only; no worker runs here)."""
-    from services.store.models import SurveyFile
-
     with session_factory() as s:
         f = SurveyFile(survey_id=sid, kind="detector_checkpoint", name="detector_checkpoint",
                        original_name="det.pt", sha256="0" * 64, size=1, warnings=[], meta={})
@@ -152,9 +153,6 @@ def test_stored_params_are_the_typed_models(client, aw, ready_survey, dispatched
     p = r.json()["params"]
     assert p["method"] == "consensus" and p["tau_merge"] == 0.6 and p["consensus"] == {"grid": 8}
     assert p["detections"] == "yolo"
-    from services.job_params import PipelineParams
-    from services.jobkinds import parse_params
-
     assert isinstance(parse_params("pipeline", p), PipelineParams)
 
 
@@ -196,8 +194,6 @@ def test_detect_job_writes_a_new_set_and_refuses_an_existing_one(client, aw, rea
 
 def test_a_pipeline_that_detects_first_goes_to_the_gpu_queue(client, aw, ready_survey, session_factory, dispatched):
     """The queue rule reads the params the API stored: a detector named and no set to lift is GPU work."""
-    from services.worker.app import queue_for
-
     ckpt = _add_checkpoint(session_factory, ready_survey)
     queues = {}
     for label, params in (("detects", {"detector": ckpt}), ("lifts", {"detections": "yolo"}), ("default", {})):

@@ -12,6 +12,9 @@ import pytest
 from data import H
 
 from test_colonies import colony, result_job
+from services.client import Client
+from services.store.models import EvaluationReport
+from services.store.models import SurveyFile
 
 pytestmark = pytest.mark.both_databases  # keyset pagination is SQL that differs
 
@@ -42,8 +45,6 @@ def ids(items) -> list[int]:
 @pytest.fixture()
 def api(client, keys):
     """services.client over the test app."""
-    from services.client import Client
-
     with Client("http://testserver", keys["a_write"], transport=client._transport) as c:
         yield c
 
@@ -51,8 +52,6 @@ def api(client, keys):
 @pytest.fixture()
 def five_jobs(new_survey, session_factory):
     """A survey with 5 finished jobs, each with an evaluation report -> (survey id, [job ids])."""
-    from services.store.models import EvaluationReport
-
     _, sid = new_survey()
     with session_factory() as s:
         jobs = [result_job(s, sid, kind="evaluate") for _ in range(5)]
@@ -86,8 +85,6 @@ def test_surveys_are_walked_by_id_and_a_sites_by_date(client, aw, ar, api):
 
 
 def test_a_surveys_files_are_walked_in_upload_order(client, ar, api, new_survey, session_factory):
-    from services.store.models import SurveyFile
-
     _, sid = new_survey()
     with session_factory() as s:
         rows = [SurveyFile(survey_id=sid, kind="images", name=f"img{k}.jpg", original_name=f"img{k}.jpg",
