@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ import pytest
 from core.survey import load_survey
 from core.synth import generate_survey
 from core.synth.evolve import TRANSITION_THRESHOLD, build_state_reef, evolve_survey, load_state
+from core.synth.lineage import is_parent, parent_folder
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +97,18 @@ def test_evolved_survey_is_a_survey_and_deterministic(surveys, tmp_path):
     evolve_survey((surveys / "a").resolve(), 2.0, 3, tmp_path / "again")  # b names its source folder
     for rel in ("truth/transitions.json", "truth/colonies.json", "mesh.ply", "annotations.json", "cameras.xml"):
         assert (tmp_path / "again" / rel).read_bytes() == (surveys / "b" / rel).read_bytes(), rel
+
+
+def test_a_moved_pair_is_still_parent_and_child(surveys, tmp_path):
+    """The parent is recorded by its truth's fingerprint and a relative path: copies elsewhere (a cache entry, another
+    machine) keep the pair, and with it the transitions' truth report (core.change.compare.truth_report)."""
+    a, b, c = (surveys / n for n in "abc")
+    assert parent_folder(b).resolve() == a.resolve() and parent_folder(a) is None
+    assert not Path(json.loads((b / "truth" / "synth.json").read_text())["evolved_from"]).is_absolute()
+    a2 = shutil.copytree(a, tmp_path / "one" / "a")
+    b2 = shutil.copytree(b, tmp_path / "two" / "deeper" / "b")
+    assert is_parent(a2, b2) and is_parent(b, c)
+    assert not is_parent(b2, a2) and not is_parent(a2, c) and not is_parent(c, b)
 
 
 def test_cli_refuses_bad_input(tmp_path):

@@ -20,6 +20,7 @@ from core.change.rejoin import held_by_other, rejoin_held
 from core.change.surface_change import DELTA, SurfaceIndex, pair_change
 from core.change.registration import Registration, apply, register_surveys, transform_mesh
 from core.errors import InputError
+from core.synth.lineage import is_parent
 from core.synth.sfm import plot_scale
 
 
@@ -140,8 +141,7 @@ def truth_report(survey_a, colonies_a, survey_b, colonies_b, result: dict) -> di
     trans_b = Path(survey_b.root) / "truth" / "transitions.json"
     if survey_a.truth is None or survey_b.truth is None or not trans_b.exists() or not meta_b.exists():
         return None
-    origin = json.loads(meta_b.read_text()).get("evolved_from")
-    if origin is None or Path(origin).resolve() != Path(survey_a.root).resolve():
+    if not is_parent(survey_a.root, survey_b.root):
         return None
     truth = json.loads(trans_b.read_text())["transitions"]
 

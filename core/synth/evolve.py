@@ -40,6 +40,7 @@ from core.synth import colonies as colmod
 from core.synth.assembly import MeshParts
 from core.synth.distractors import patch_lut, place_distractors
 from core.synth.labels import noisy_labels
+from core.synth.lineage import parent_record
 from core.synth import sfm as sfmmod
 from core.synth.presets import SynthConfig, sfm_settings
 from core.synth.render import Renderer, encode_jpeg, face_appearance, instance_boxes
@@ -524,7 +525,7 @@ def evolve_survey(survey_dir: str | Path, years: float, seed: int, out: str | Pa
              "n_annotations": len(annotations), "transitions": counts, "labels": lstats,
              "sfm": {"mode": cfg.sfm, **sfm, **sfm_stats}}
     meta = {"seed": int(state.base_seed), "evolve_seed": int(seed), "years": years, "generation": gen,
-            "evolved_from": str(Path(survey_dir).resolve()), "config": cfg.to_dict(), "stats": _rounded(stats),
+            **parent_record(survey_dir, out), "config": cfg.to_dict(), "stats": _rounded(stats),
             "chunk_transform": T.tolist(), "plot_bounds": [list(b) for b in reef.plot_bounds]}
     _dump(out / "truth" / "synth.json", meta, indent=1, exact=True)
     return stats

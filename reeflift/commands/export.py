@@ -26,6 +26,8 @@ def _fail(msg: str) -> int:
 
 def _synthetic_date(root: Path) -> str | None:
     """Synthetic surveys: 2025-01-01 plus the years evolved since the first survey."""
+    from core.synth.lineage import parent_folder
+
     years, here = 0.0, root
     for _ in range(100):
         meta = here / "truth" / "synth.json"
@@ -35,7 +37,7 @@ def _synthetic_date(root: Path) -> str | None:
         if "evolved_from" not in m:
             return (datetime.date(2025, 1, 1) + datetime.timedelta(days=round(365.25 * years))).isoformat()
         years += float(m.get("years", 0.0))
-        here = Path(m["evolved_from"])
+        here = parent_folder(here)
     return None
 
 
