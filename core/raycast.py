@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
+import cv2
 import numpy as np
 import open3d as o3d
 
@@ -16,6 +17,10 @@ from core.cameras import Camera, Intrinsics
 from core.mesh import Mesh
 
 assert o3d.t.geometry.RaycastingScene.INVALID_ID == 2**32 - 1
+# Rays per Open3D call in RayCaster.cast (2^15-2^18 measured with bench/raycast.py's rays on the 2-core
+# machine: 2^16-2^17 fastest, and the ray buffer and Open3D's outputs are then reused pages).
+_CAST_BLOCK = 1 << 17
+_ZERO = (0.0, 0.0, 0.0, 0.0)  # an OpenCV scalar
 
 
 @dataclass
@@ -69,8 +74,6 @@ def rotate_directions(d: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     d = np.ascontiguousarray(d, dtype=np.float64)
     if len(d) == 0:
         return d @ rotation.T
-    import cv2
-
     return cv2.transform(d.reshape(-1, 1, 3), np.ascontiguousarray(rotation, dtype=np.float64)).reshape(-1, 3)
 
 
@@ -97,16 +100,37 @@ class RayCaster:
         directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
         n = len(directions)
         origins = np.asarray(origins, dtype=np.float64)
-        rays = np.empty((n, 6), dtype=np.float32)
-        np.subtract(origins, self.origin, out=rays[:, :3], casting="same_kind")
-        rays[:, 3:] = directions
-        ans = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
-        # A miss is t = inf and the invalid id 2**32 - 1, which reads as -1 in int32.
-        t = ans["t_hit"].numpy().astype(np.float64)
-        face_ids = ans["primitive_ids"].numpy().view(np.int32).astype(np.int64)
-        nrm = ans["primitive_normals"].numpy() if normals else None
-        if origins.ndim == 1:
+        t = np.empty(n)
+        face_ids = np.empty(n, dtype=np.int64)
+        nrm = np.empty((n, 3), dtype=np.float32) if normals else None
+        rays = np.empty((min(n, _CAST_BLOCK), 6), dtype=np.float32)
+        single = origins.shape != (n, 3)  # one origin for all rays
+        if single:
+            rays[:, :3] = origins - self.origin
             origins = np.broadcast_to(origins, (n, 3))
+        # Blocks of rays, not one call: the float32 rays, Open3D's answers and their float64 / int64
+        # copies stay in cache, and no call faults in fresh pages (one call over 2M rays faulted in ~60 MB
+        # for the float32 rays and the copies). Each ray's answer does not depend on its block.
+        local = (*self.origin, 0.0)  # an OpenCV scalar
+        for s in range(0, n, _CAST_BLOCK):
+            e = min(s + _CAST_BLOCK, n)
+            r = rays[:e - s]
+            # float64 - local origin, rounded to float32, straight into the interleaved rays: OpenCV
+            # computes mixed depths in the wider one, like numpy, at half numpy's time for this strided
+            # copy. Directions go through "- 0", which keeps -0.0 (Embree inverts directions: a zero's
+            # sign picks its infinity).
+            r2 = r.reshape(-1, 2, 3)
+            if not single:
+                cv2.subtract(np.ascontiguousarray(origins[s:e]).reshape(-1, 1, 3), local, dst=r2[:, :1],
+                             dtype=cv2.CV_32F)
+            cv2.subtract(np.ascontiguousarray(directions[s:e]).reshape(-1, 1, 3), _ZERO, dst=r2[:, 1:],
+                         dtype=cv2.CV_32F)
+            ans = self._scene.cast_rays(o3d.core.Tensor.from_numpy(r))
+            t[s:e] = ans["t_hit"].numpy()
+            # A miss is t = inf and the invalid id 2**32 - 1, which reads as -1 in int32.
+            face_ids[s:e] = ans["primitive_ids"].numpy().view(np.int32)
+            if normals:
+                nrm[s:e] = ans["primitive_normals"].numpy()
         return RayHits(face_ids=face_ids, _t=t, _origins=origins, _directions=directions, _normals=nrm)
 
     def camera_rays(self, camera: Camera, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
