@@ -7,6 +7,7 @@ import pytest
 
 from core.cameras import Camera, Distortion, Intrinsics, look_at
 from core.mesh import Mesh
+from core import raycast
 from core.raycast import RayCaster
 
 
@@ -123,3 +124,29 @@ def test_distances_are_metric_for_non_unit_directions():
     assert np.allclose(hits.distances[0], 3.0, atol=1e-6)
     assert np.allclose(hits.points[0], [1, 1, 2], atol=1e-6)
     assert hits.face_ids[1] == -1
+
+
+@pytest.mark.parametrize("one_origin", [False, True])
+def test_rays_cast_in_blocks_get_the_answers_of_one_open3d_call(one_origin):
+    """RayCaster.cast builds its float32 rays with OpenCV, block by block; the answers are those of one
+    Open3D call on the rays numpy rounds, across block edges, for misses, NaN, zero and -0.0 directions."""
+    offset = np.array([5e5, 8e6, 0.0])
+    mesh = wavy(tuple(offset), n=40)
+    rc = RayCaster(mesh)
+    n = raycast._CAST_BLOCK + 1234
+    rng = np.random.default_rng(3)
+    o = offset + np.column_stack([rng.uniform(-2, 12, n), rng.uniform(-2, 12, n), rng.uniform(1, 3, n)])
+    if one_origin:
+        o = offset + np.array([5.0, 5.0, 2.0])
+    d = np.column_stack([rng.normal(0, 0.3, n), rng.normal(0, 0.3, n), -np.ones(n)])
+    d[:50, :2] = -0.0
+    d[50:60] = np.nan
+    d[60:70] = 0.0
+    hits = rc.cast(o, d, normals=True)
+    rays = np.hstack([np.broadcast_to(o, (n, 3)) - rc.origin, d]).astype(np.float32)
+    ans = rc._scene.cast_rays(o3d.core.Tensor(rays))
+    assert hits.hit.mean() > 0.3 and (~hits.hit).sum() >= 20
+    np.testing.assert_array_equal(hits.face_ids, ans["primitive_ids"].numpy().view(np.int32).astype(np.int64))
+    np.testing.assert_array_equal(hits._t, ans["t_hit"].numpy().astype(np.float64))
+    np.testing.assert_array_equal(hits.normals, ans["primitive_normals"].numpy())
+    assert hits.face_ids.dtype == np.int64 and hits.distances.dtype == np.float64
