@@ -1,6 +1,6 @@
 """Rays per second of RayCaster.cast next to raw Open3D cast_rays, measured in the same run; then the
 cost of `Camera.project` with a rolling shutter next to the same camera's global shutter (same points,
-interleaved, best of N; goal: at most 3x).
+interleaved; best and median of N, wall and CPU time; goal: at most 3x).
 
     .venv/bin/python bench/raycast.py [--faces 300000] [--rays 2000000] [--repeat 5] [--points 1000000]
 
@@ -57,21 +57,25 @@ def main() -> None:
     raw_rays = o3d.core.Tensor(np.hstack([origins - caster.origin, dirs]).astype(np.float32))
     raw_scene.cast_rays(raw_rays[:1000])
 
-    raw_t, ours_t = [], []
-    for _ in range(args.repeat):  # interleaved, best of N, to be fair on a noisy machine
-        t0 = time.perf_counter()
+    # Interleaved, wall and CPU time; best and median of N (on a loaded machine the median is the figure).
+    raw_t, ours_t, raw_cpu, ours_cpu = [], [], [], []
+    for _ in range(args.repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
         ans = raw_scene.cast_rays(raw_rays)
         ans["t_hit"].numpy(), ans["primitive_ids"].numpy()
         raw_t.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        raw_cpu.append(time.process_time() - c0)
+        t0, c0 = time.perf_counter(), time.process_time()
         hits = caster.cast(origins, dirs)
         ours_t.append(time.perf_counter() - t0)
-    raw_rate = args.rays / min(raw_t)
-    ours_rate = args.rays / min(ours_t)
+        ours_cpu.append(time.process_time() - c0)
     print(f"mesh: {mesh.n_faces} faces at offset (5e5, 8e6, 0); rays: {args.rays}; hit fraction {hits.hit.mean():.3f}")
-    print(f"raw Open3D cast_rays : {raw_rate / 1e6:6.2f} M rays/s (best of {args.repeat})")
-    print(f"RayCaster.cast       : {ours_rate / 1e6:6.2f} M rays/s (best of {args.repeat})")
-    print(f"ratio                : {100 * ours_rate / raw_rate:5.1f} % of raw (goal >= 90 %)")
+    for name, t in (("raw Open3D cast_rays", raw_t), ("RayCaster.cast      ", ours_t)):
+        print(f"{name} : {args.rays / min(t) / 1e6:6.2f} M rays/s best, {args.rays / np.median(t) / 1e6:6.2f} median "
+              f"of {args.repeat}")
+    print(f"ratio                : {100 * min(raw_t) / min(ours_t):5.1f} % of raw best, "
+          f"{100 * np.median(raw_t) / np.median(ours_t):5.1f} % median, CPU time "
+          f"{100 * np.median(raw_cpu) / np.median(ours_cpu):5.1f} % median (goal >= 90 %)")
     rolling_shutter_row(args.points, args.repeat)
 
 
@@ -103,11 +107,14 @@ def rolling_shutter_row(n_points: int, repeat: int) -> None:
         r_t.append(time.perf_counter() - t0)
         r_cpu.append(time.process_time() - c0)
     inside = np.isfinite(px[:, 0]).mean()
-    print(f"project, {n_points} points ({100 * inside:.0f} % in front and in view), best of {repeat}, wall / CPU:")
-    print(f"  global shutter     : {min(g_t) * 1e3:8.1f} / {min(g_cpu) * 1e3:8.1f} ms")
-    print(f"  rolling shutter    : {min(r_t) * 1e3:8.1f} / {min(r_cpu) * 1e3:8.1f} ms  "
-          f"({min(r_t) / min(g_t):.2f}x / {min(r_cpu) / min(g_cpu):.2f}x global; goal <= 3x)")
-
+    print(f"project, {n_points} points ({100 * inside:.0f} % in front and in view), best / median of {repeat}, "
+          "wall / CPU:")
+    print(f"  global shutter     : {min(g_t) * 1e3:8.1f} / {min(g_cpu) * 1e3:8.1f} ms best, "
+          f"{np.median(g_t) * 1e3:8.1f} / {np.median(g_cpu) * 1e3:8.1f} ms median")
+    print(f"  rolling shutter    : {min(r_t) * 1e3:8.1f} / {min(r_cpu) * 1e3:8.1f} ms best, "
+          f"{np.median(r_t) * 1e3:8.1f} / {np.median(r_cpu) * 1e3:8.1f} ms median")
+    print(f"  ratio              : {min(r_t) / min(g_t):.2f}x / {min(r_cpu) / min(g_cpu):.2f}x best, "
+          f"{np.median(r_t) / np.median(g_t):.2f}x / {np.median(r_cpu) / np.median(g_cpu):.2f}x median (goal <= 3x)")
 
 if __name__ == "__main__":
     main()
