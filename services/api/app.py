@@ -7,8 +7,8 @@ from __future__ import annotations
 import math
 import re
 import time
+from concurrent.futures import ThreadPoolExecutor
 
-import anyio
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
@@ -20,6 +20,7 @@ from services.store.db import make_engine, make_session_factory
 from services.store.files import LocalFileStore, TooLarge
 from services.store.validation import UploadError
 from core.errors import ExpansionLimit, InputError
+from services.api.deps import Db
 from services.api.guard import Guard
 from services.web import STATIC
 from services.web import mount_web
@@ -99,9 +100,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.read_engine = make_engine(settings.database_url, pool_size=settings.db_pool_size, echo=settings.db_echo,
                                         autocommit=True)
     app.state.read_session_factory = make_session_factory(app.state.read_engine)
-    # at most as many threads doing `Db.run` work as the pool has connections: no overflow connections
-    # opened and closed under bursts, fewer threads fighting for the GIL
-    app.state.db_limiter = anyio.CapacityLimiter(settings.db_pool_size)
+    # at most as many threads doing `Db` work as the pool has connections: no overflow connections opened and
+    # closed under bursts, fewer threads fighting for the GIL
+    app.state.db = Db(app.state.read_session_factory, app.state.read_engine,
+                      ThreadPoolExecutor(settings.db_pool_size, thread_name_prefix="reeflift-db"))
     app.state.store = LocalFileStore(settings.storage_dir)
     app.state.auth_cache = {}
     app.state.auth_revocation_stamp = 0  # see services/store/keys.py: REVOCATION_MARKER

@@ -8,7 +8,8 @@ from sqlalchemy import select
 
 from services.api import jobs_dispatch
 from services.api.changes import check_compare
-from services.api.deps import INT32_MAX, DbDep, JobId, ReadKey, SessionDep, SurveyId, WriteKey, load_job, load_survey
+from services.api.deps import (INT32_MAX, DbDep, JobId, ReadKey, SessionDep, SurveyId, WriteKey, job_row, load_job,
+                               load_survey)
 from services.api.pages import Cursor, Limit, Order, id_key
 from services.api.requirements import missing_for, survey_contents
 from services.api.schemas import JobKind, JobOut, JobPage, JobState
@@ -133,7 +134,7 @@ def submit_job(survey_id: SurveyId, body: JobCreate, session: SessionDep, key: W
 
 @router.get("/jobs/{job_id}", response_model=JobOut, summary="Job status")
 async def get_job(job_id: JobId, db: DbDep, key: ReadKey) -> JobOut:
-    return await db.run(lambda session: JobOut.model_validate(load_job(session, key, job_id)))
+    return await db.core(lambda conn: JobOut.model_validate(job_row(conn, key, job_id)))
 
 
 @router.get("/jobs", response_model=JobPage, summary="List jobs (newest first)")
@@ -141,7 +142,7 @@ async def list_jobs(db: DbDep, key: ReadKey,
                     survey_id: int | None = Query(None, ge=1, le=INT32_MAX),
                     state: JobState | None = None, kind: JobKind | None = None,
                     limit: Limit = 100, cursor: Cursor = None) -> JobPage:
-    q = (select(Job).join(Survey, Survey.id == Job.survey_id).join(Site, Site.id == Survey.site_id)
+    q = (select(Job.__table__).join(Survey, Survey.id == Job.survey_id).join(Site, Site.id == Survey.site_id)
          .where(Site.lab_id == key.lab_id))
     if survey_id is not None:
         q = q.where(Job.survey_id == survey_id)
@@ -150,11 +151,11 @@ async def list_jobs(db: DbDep, key: ReadKey,
     if kind is not None:
         q = q.where(Job.kind == kind)
 
-    def run(session) -> JobPage:
-        rows, nxt = JOBS.page(session, q, cursor, limit)
+    def run(conn) -> JobPage:
+        rows, nxt = JOBS.page_rows(conn, q, cursor, limit)
         return JobPage(items=[JobOut.model_validate(r) for r in rows], next_cursor=nxt)
 
-    return await db.run(run)
+    return await db.core(run)
 
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobOut, summary="Cancel a job",

@@ -17,7 +17,7 @@ from typing import Annotated, Any, Callable, Generic, Sequence, TypeVar
 
 from fastapi import HTTPException, Query
 from pydantic import BaseModel, Field
-from sqlalchemy import Select, and_, or_, tuple_
+from sqlalchemy import Connection, Select, and_, or_, tuple_
 from sqlalchemy.orm import Session
 
 T = TypeVar("T")
@@ -116,6 +116,10 @@ class Order:
         """Up to `limit` rows of `q` past the cursor, and the cursor of the next page (None on the last)."""
         rows = list(session.scalars(self.after(q, cursor).limit(limit + 1)))
         return self.cut(rows, limit)
+
+    def page_rows(self, conn: Connection, q: Select, cursor: str | None, limit: int) -> tuple[list, str | None]:
+        """`page` for a Core select on a connection (`Db.core`): rows, not ORM objects."""
+        return self.cut(conn.execute(self.after(q, cursor).limit(limit + 1)).all(), limit)
 
     def cut(self, rows: list, limit: int) -> tuple[list, str | None]:
         """The first `limit` of `rows` (fetched `limit + 1`, in this order) and the next page's cursor."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 from fastapi import APIRouter, HTTPException, Query, Response
 from sqlalchemy import delete, func, select
 
-from services.api.deps import DbDep, ReadKey, SessionDep, SiteId, StoreDep, WriteKey, load_site
+from services.api.deps import DbDep, ReadKey, SessionDep, SiteId, StoreDep, WriteKey, load_site, site_row
 from services.api.pages import Cursor, Key, Limit, Order, Page, date_value, id_key
 from services.api.schemas import SiteCreate, SiteOut, SiteUpdate, SurveyCreate, SurveyOut
 from services.api.surveys import collect_blobs, gc_blobs
@@ -37,20 +37,20 @@ def create_site(body: SiteCreate, session: SessionDep, key: WriteKey) -> Site:
 @router.get("/sites", response_model=Page[SiteOut], summary="List the lab's sites (by id)")
 async def list_sites(db: DbDep, key: ReadKey, region: str | None = Query(None, max_length=200),
                      limit: Limit = 100, cursor: Cursor = None) -> Page[SiteOut]:
-    q = select(Site).where(Site.lab_id == key.lab_id)
+    q = select(Site.__table__).where(Site.lab_id == key.lab_id)
     if region is not None:
         q = q.where(Site.region == region.replace("\x00", ""))
 
-    def run(session) -> Page[SiteOut]:
-        rows, nxt = SITES.page(session, q, cursor, limit)
+    def run(conn) -> Page[SiteOut]:
+        rows, nxt = SITES.page_rows(conn, q, cursor, limit)
         return Page[SiteOut](items=[SiteOut.model_validate(r) for r in rows], next_cursor=nxt)
 
-    return await db.run(run)
+    return await db.core(run)
 
 
 @router.get("/sites/{site_id}", response_model=SiteOut, summary="Get a site")
 async def get_site(site_id: SiteId, db: DbDep, key: ReadKey) -> SiteOut:
-    return await db.run(lambda session: SiteOut.model_validate(load_site(session, key, site_id)))
+    return await db.core(lambda conn: SiteOut.model_validate(site_row(conn, key, site_id)))
 
 
 @router.patch("/sites/{site_id}", response_model=SiteOut, summary="Update a site")

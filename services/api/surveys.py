@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 
 from core.units import units_name, unknown_scale_warning
 from services.api.changes import compare_problems, earlier_survey
-from services.api.deps import INT32_MAX, DbDep, ReadKey, SessionDep, StoreDep, SurveyId, WriteKey, load_survey
+from services.api.deps import INT32_MAX, DbDep, ReadKey, SessionDep, StoreDep, SurveyId, WriteKey, load_survey, survey_row
 from services.api.pages import Cursor, Limit, Order, Page, id_key
 from services.api.requirements import all_missing, survey_contents
 from services.api.schemas import SurveyDeleted, SurveyFileOut, SurveyOut, SurveySummary, SurveyUpdate
@@ -45,7 +45,7 @@ async def list_surveys(db: DbDep, key: ReadKey,
                        date_from: dt.date | None = None, date_to: dt.date | None = None,
                        include_archived: bool = False,
                        limit: Limit = 100, cursor: Cursor = None) -> Page[SurveyOut]:
-    q = select(Survey).join(Site, Site.id == Survey.site_id).where(Site.lab_id == key.lab_id)
+    q = select(Survey.__table__).join(Site, Site.id == Survey.site_id).where(Site.lab_id == key.lab_id)
     if site_id is not None:
         q = q.where(Survey.site_id == site_id)
     if date_from is not None:
@@ -55,16 +55,16 @@ async def list_surveys(db: DbDep, key: ReadKey,
     if not include_archived:
         q = q.where(Survey.archived.is_(False))
 
-    def run(session) -> Page[SurveyOut]:
-        rows, nxt = SURVEYS.page(session, q, cursor, limit)
+    def run(conn) -> Page[SurveyOut]:
+        rows, nxt = SURVEYS.page_rows(conn, q, cursor, limit)
         return Page[SurveyOut](items=[SurveyOut.model_validate(r) for r in rows], next_cursor=nxt)
 
-    return await db.run(run)
+    return await db.core(run)
 
 
 @router.get("/surveys/{survey_id}", response_model=SurveyOut, summary="Get a survey")
 async def get_survey(survey_id: SurveyId, db: DbDep, key: ReadKey) -> SurveyOut:
-    return await db.run(lambda session: SurveyOut.model_validate(load_survey(session, key, survey_id)))
+    return await db.core(lambda conn: SurveyOut.model_validate(survey_row(conn, key, survey_id)))
 
 
 @router.patch("/surveys/{survey_id}", response_model=SurveyOut, summary="Update a survey (also un-archives)")
