@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import statistics
 import subprocess
@@ -157,7 +158,47 @@ def find_standard(explicit: str | None) -> Path | None:
     return None
 
 
-def pipeline_standard(stack, folder: Path, method: str) -> dict:
+def with_photos(folder: Path, tmp: Path) -> Path:
+    """`folder`, or for a survey written with `reeflift synth --no-images` a stand-in under `tmp`: its files
+    linked, and a plain grey JPEG of each annotated image's size (the API takes detections only on uploaded
+    images; lifting and scoring read no pixels, the report's overlays draw on grey as they do without photos)."""
+    photos = folder / "images"
+    if photos.is_dir() and any(photos.iterdir()):
+        return folder
+    from PIL import Image
+
+    out = tmp / folder.name
+    (out / "images").mkdir(parents=True)
+    for p in folder.iterdir():
+        if p.name != "images":
+            (out / p.name).symlink_to(p.resolve())
+    for im in json.loads((folder / "annotations.json").read_text())["images"]:
+        Image.new("RGB", (int(im["width"]), int(im["height"])), (40, 40, 40)).save(out / "images" / im["file_name"],
+                                                                                   quality=50)
+    return out
+
+
+def workers_cpu(stack) -> float | None:
+    """CPU seconds (user + system) used so far by the workers' processes (each worker's session: the Celery
+    main process and its pool child that runs the job); None where /proc is not there to read."""
+    groups = {p.pid for p in stack.workers}
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    try:
+        stats = [Path(d, "stat") for d in Path("/proc").iterdir() if d.name.isdigit()]
+    except OSError:
+        return None
+    for st in stats:
+        try:
+            fields = st.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # the process ended meanwhile
+        if int(fields[2]) in groups:  # pgrp (each worker starts its own session)
+            total += int(fields[11]) + int(fields[12])  # utime, stime
+    return total / tick
+
+
+def pipeline_standard(stack, folder: Path, method: str, tmp: Path) -> dict:
     dets = folder.parent / f"{folder.name}-thesis-faster-rcnn.json"
     if not dets.exists():
         subprocess.run([sys.executable, "-m", "reeflift", "synth", "detections", str(folder), "--profile",
@@ -165,17 +206,22 @@ def pipeline_standard(stack, folder: Path, method: str) -> dict:
     c = stack.client
     site = c.create_site(f"standard-{time.time()}")
     sv = c.create_survey(site["id"], "standard", "2024-05-01")
+    source = with_photos(folder, tmp)
     t = time.perf_counter()
-    c.upload_survey(sv["id"], folder, detections={"faster": dets})
+    c.upload_survey(sv["id"], source, detections={"faster": dets})
     upload = time.perf_counter() - t
+    cpu0 = workers_cpu(stack)
     t = time.perf_counter()
     job = c.submit_job(sv["id"], "pipeline", {"detections": "faster", "method": method, "tau_merge": 0.6})
     j = stack.wait(job["id"], timeout=3000, poll=0.5)
     wall = time.perf_counter() - t
+    cpu = workers_cpu(stack)
     started = (_aware(datetime.fromisoformat(j["started_at"])) - _aware(datetime.fromisoformat(j["created_at"]))).total_seconds()
     n = len(stack.colonies_of(job["id"]))
-    return {"survey": str(folder), "method": method, "state": j["state"], "upload_s": round(upload, 1),
+    return {"survey": str(folder), "method": method, "state": j["state"], "photos": source == folder,
+            "upload_s": round(upload, 1),
             "submit_to_succeeded_s": round(wall, 1), "submit_to_start_s": round(started, 2),
+            "workers_cpu_s": round(cpu - cpu0, 2) if cpu is not None and cpu0 is not None else None,
             "colonies": n, "stages_s": stage_times(j["log"]), "error": j["error"]}
 
 
@@ -210,7 +256,7 @@ def main() -> int:
                     if folder is None:
                         r["standard"] = "no complete standard survey found (pass --standard DIR)"
                     else:
-                        r["standard"] = pipeline_standard(stack, folder, args.method)
+                        r["standard"] = pipeline_standard(stack, folder, args.method, Path(tmp))
                 results[b] = r
             finally:
                 stack.stop()
