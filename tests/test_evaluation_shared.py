@@ -8,7 +8,9 @@ import pytest
 
 from core.evaluation.ap import class_curves_2d, mean_ap
 from core.evaluation.outlines import outline_errors, outline_pairs
-from core.evaluation.protocol import evaluate_protocol, evaluation_images, face_render, project_colonies, visible_boxes
+from core.evaluation.projection import ANYWHERE, IN_BBOX, NOWHERE, ON_RAYS, render_of
+from core.evaluation.protocol import (evaluate_protocol, evaluation_images, face_render, project_colonies,
+                                     project_colony_modes, visible_boxes)
 from core.evaluation.report import evaluate_colonies, markdown_report
 from core.evaluation.truth3d import evaluate_truth3d, truth_colonies, truth_reference
 
@@ -43,6 +45,33 @@ def test_visible_boxes_are_the_bbox_of_each_sets_pixels(tiny):
                 want = np.clip([xs.min() * step, ys.min() * step, (xs.max() + 1) * step, (ys.max() + 1) * step],
                                0, [cam.width, cam.height, cam.width, cam.height])
                 np.testing.assert_array_equal(xy[k], want)
+
+
+def test_occlusion_aware_projection_casts_only_where_colonies_reach(tiny_dir):
+    """The render cast where the colonies' facet boxes reach gives the projections of the full render."""
+    from core.survey import load_survey
+
+    partial, full = load_survey(tiny_dir), load_survey(tiny_dir)  # two meshes: two render caches
+    image_ids, _ = evaluation_images(partial, in_sample=True)
+    cols = truth_colonies(partial.truth)
+    # three colonies, one with a box that is not its facets' (the facet boxes are projected on their own)
+    few = [cols[0], cols[1], replace(cols[2], box=np.asarray(cols[2].box) + np.r_[-0.2, -0.1, 0, 0.3, 0.2, 0.1])]
+    for image_id in image_ids:
+        face_render(full, image_id)
+    for sets in ([few], [few, cols]):
+        for colonies in sets:
+            a = project_colony_modes(partial, colonies, image_ids)
+            b = project_colony_modes(full, colonies, image_ids)
+            for mode in (False, True):
+                np.testing.assert_array_equal(a[mode][1], b[mode][1])
+                for f in ("image_ids", "class_ids", "boxes", "scores"):
+                    np.testing.assert_array_equal(getattr(a[mode][0], f), getattr(b[mode][0], f))
+        renders = [render_of(partial, i) for i in image_ids]
+        cast = sum(int(r.cast.sum()) for r in renders) / sum(r.cast.size for r in renders)
+        if len(sets) == 1:
+            assert 0 < cast < 0.6, cast  # three colonies reach a fraction of the images
+    codes = np.concatenate([render_of(partial, i).box_reach(np.array([c.box for c in cols]))[2] for i in image_ids])
+    assert set(np.unique(codes)) <= {NOWHERE, IN_BBOX, ON_RAYS, ANYWHERE} and (codes == NOWHERE).any()
 
 
 def test_truth_reference_equals_its_draws_scored_afresh(tiny):

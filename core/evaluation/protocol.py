@@ -14,118 +14,15 @@ without facets fall back to the box projection.
 """
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
 
 from core.boxes import Detections2D
-from core.cameras import Camera
 from core.evaluation.ap import class_curves_2d, mean_ap
+from core.evaluation.projection import (  # noqa: F401 (project_boxes, face_render, _EDGES, _corners: re-exported)
+    _EDGES, _corners, box_reach, clip_to_image, face_render, facet_boxes, project_boxes, render_of, visible_faces)
 from core.errors import InputError
-
-_EDGES = np.array([[0, 1], [0, 2], [0, 4], [1, 3], [1, 5], [2, 3], [2, 6], [3, 7], [4, 5], [4, 6], [5, 7], [6, 7]])
-_EDGE_SAMPLES = 9
-# Near plane: fraction of the box-to-camera scale below which points count as behind the camera.
-_NEAR = 1e-3
-
-
-def _corners(boxes: np.ndarray) -> np.ndarray:
-    """(M, 6) -> (M, 8, 3), corner k has x from bit 2, y from bit 1, z from bit 0 (as core.boxes)."""
-    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 6)
-    k = np.arange(8)
-    x = np.where((k >> 2) & 1, b[:, None, 3], b[:, None, 0])
-    y = np.where((k >> 1) & 1, b[:, None, 4], b[:, None, 1])
-    z = np.where(k & 1, b[:, None, 5], b[:, None, 2])
-    return np.stack([x, y, z], axis=-1)
-
-
-def project_boxes(camera: Camera, boxes: np.ndarray, near: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Project axis-aligned 3D boxes into an image.
-
-    boxes : (M, 6) -> xyxy (M, 4) clipped to the image, valid (M,) bool (positive area in the image
-    with some of the box in front of the near plane z_cam >= near).
-    """
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 6)
-    m = len(boxes)
-    if m == 0:
-        return np.zeros((0, 4)), np.zeros(0, dtype=bool)
-    cor = _corners(boxes)
-    pc = camera.world_to_camera(cor.reshape(-1, 3)).reshape(m, 8, 3)
-    if near is None:
-        near = _NEAR * max(float(np.abs(pc).max()), 1e-9)
-    a, b = pc[:, _EDGES[:, 0]], pc[:, _EDGES[:, 1]]  # (M, 12, 3)
-    za, zb = a[..., 2], b[..., 2]
-    keep = (za >= near) | (zb >= near)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (near - za) / (zb - za)
-        # move the endpoint behind the near plane onto it
-        a2 = np.where(((za < near) & keep)[..., None], a + t[..., None] * (b - a), a)
-        b2 = np.where(((zb < near) & keep)[..., None], a + t[..., None] * (b - a), b)
-    s = np.linspace(0.0, 1.0, _EDGE_SAMPLES)
-    pts = a2[:, :, None, :] + s[None, None, :, None] * (b2 - a2)[:, :, None, :]  # (M, 12, S, 3)
-    ok = np.broadcast_to(keep[:, :, None], pts.shape[:3])
-    # back to world for Camera.project (which applies the distortion model)
-    world = pts.reshape(-1, 3) @ camera.rotation.T + camera.center
-    px = camera.project(world).reshape(m, -1, 2)
-    good = ok.reshape(m, -1) & np.isfinite(px).all(axis=2)
-    big = np.where(good[..., None], px, np.nan)
-    out = np.zeros((m, 4))
-    valid = good.any(axis=1)
-    if valid.any():
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            lo = np.nanmin(big[valid], axis=1)
-            hi = np.nanmax(big[valid], axis=1)
-        out[valid] = np.concatenate([lo, hi], axis=1)
-    out[:, [0, 2]] = out[:, [0, 2]].clip(0, camera.width)
-    out[:, [1, 3]] = out[:, [1, 3]].clip(0, camera.height)
-    valid &= (out[:, 2] > out[:, 0]) & (out[:, 3] > out[:, 1])
-    return out, valid
-
-
-_RENDERS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
-
-
-def render_step(camera: Camera, target_width: int = 480) -> int:
-    return max(1, int(round(camera.width / target_width)))
-
-
-def face_render(survey, image_id: int, step: int | None = None) -> tuple[np.ndarray, int]:
-    """(H', W') face-id render of a test image (cached per survey) and its pixel step."""
-    cache = _RENDERS.setdefault(survey.mesh, {})
-    cam = survey.camera(image_id)
-    step = step or render_step(cam)
-    key = (int(image_id), step)
-    if key not in cache:
-        cache[key] = survey.caster.render_face_ids(cam, step)
-    return cache[key], step
-
-
-_VISIBLE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
-
-
-def visible_faces(survey, image_id: int, step: int | None = None) -> tuple[np.ndarray, ...]:
-    """What a test image's face-id render shows, per facet (cached per survey): faces (U,) sorted ids
-    of the visible facets, and for each its pixel count and pixel bbox x0, y0, x1, y1 (U,) (render
-    pixels, inclusive), all int32. Every colony's visible box in that image is made from these."""
-    cache = _VISIBLE.setdefault(survey.mesh, {})
-    ids, step = face_render(survey, image_id, step)
-    key = (int(image_id), step)
-    if key not in cache:
-        flat = ids.ravel()
-        pix = np.flatnonzero(flat >= 0)
-        order = np.argsort(flat[pix])  # not stable: a facet keeps only its pixel count and extent
-        faces = flat[pix][order]
-        py, px = np.divmod(pix[order], ids.shape[1])
-        start = np.flatnonzero(np.r_[True, faces[1:] != faces[:-1]]) if len(faces) else np.zeros(0, np.int64)
-        uniq = faces[start]
-        cnt = np.diff(np.r_[start, len(faces)])
-        red = lambda op, v: op.reduceat(v, start) if len(start) else v[:0]  # noqa: E731
-        cache[key] = tuple(np.asarray(v, dtype=np.int32) for v in (
-            uniq, cnt, red(np.minimum, px), red(np.minimum, py), red(np.maximum, px), red(np.maximum, py)))
-    return cache[key]
 
 
 def visible_boxes(survey, image_id: int, face_sets: list[np.ndarray | None], min_pixels: int = 2,
@@ -134,8 +31,11 @@ def visible_boxes(survey, image_id: int, face_sets: list[np.ndarray | None], min
 
     Returns xyxy (M, 4) and valid (M,) bool (at least `min_pixels` render pixels; False for None sets).
     """
-    return _visible_boxes(survey, image_id, len(face_sets), *_colony_facets(face_sets, survey.mesh.n_faces),
-                          min_pixels, step)
+    k, col = _colony_facets(face_sets, survey.mesh.n_faces)
+    r = render_of(survey, image_id, step)
+    xy, _, reach, slope_box = r.box_reach(facet_boxes(survey.mesh, len(face_sets), k, col)[np.unique(k)])
+    return _visible_boxes(survey, image_id, len(face_sets), k, col, min_pixels, step,
+                          r.reach_mask(xy, reach, slope_box))
 
 
 def _colony_facets(face_sets: list[np.ndarray | None], n_faces: int) -> tuple[np.ndarray, np.ndarray]:
@@ -150,10 +50,11 @@ def _colony_facets(face_sets: list[np.ndarray | None], n_faces: int) -> tuple[np
 
 
 def _visible_boxes(survey, image_id: int, m: int, k: np.ndarray, col: np.ndarray, min_pixels: int = 2,
-                   step: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """visible_boxes of m facet sets given as their (colony, facet) pairs (`_colony_facets`)."""
-    _, step = face_render(survey, image_id, step)
-    faces, cnt, fx0, fy0, fx1, fy1 = visible_faces(survey, image_id, step)
+                   step: int | None = None, need: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """visible_boxes of m facet sets given as their (colony, facet) pairs (`_colony_facets`); need: render
+    pixels outside which none of their facets can show (`Render.reach_mask`; None: the whole image)."""
+    step = render_of(survey, image_id, step).step
+    faces, cnt, fx0, fy0, fx1, fy1 = visible_faces(survey, image_id, step, need)
     out = np.zeros((m, 4))
     valid = np.zeros(m, dtype=bool)
     if len(k) == 0 or len(faces) == 0:
@@ -179,20 +80,31 @@ def _visible_boxes(survey, image_id: int, m: int, k: np.ndarray, col: np.ndarray
 
 def project_colony_modes(survey, colonies, image_ids, modes=(False, True)) -> dict:
     """{occlusion_aware: (Detections2D, (K,) colony index)} for each mode in `modes`, projecting every
-    colony's box once per image for all of them (see `project_colonies`)."""
+    colony's box once per image for all of them (see `project_colonies`). The occlusion-aware mode casts a
+    test image's render only where some colony's facets can show (core/evaluation/projection.py)."""
     boxes = np.array([c.box for c in colonies]).reshape(-1, 6)
     cls = np.array([c.class_id for c in colonies], dtype=np.int64)
     scores = np.array([c.score for c in colonies], dtype=np.float64)
     has_faces = np.array([c.face_ids is not None and len(c.face_ids) > 0 for c in colonies], dtype=bool)
     pairs = _colony_facets([c.face_ids if h else None for c, h in zip(colonies, has_faces)], survey.mesh.n_faces)
+    occl = True in modes and has_faces.any()
+    fboxes = facet_boxes(survey.mesh, len(colonies), *pairs)[has_faces] if occl else None
+    own = occl and np.array_equal(fboxes, boxes[has_faces])  # each colony's box is its facets' (consensus)
     parts = {mode: ([], []) for mode in modes}
     for image_id in image_ids:
         cam = survey.camera(image_id)
-        xy, ok = project_boxes(cam, boxes)
+        render = render_of(survey, image_id) if occl else None
+        raw, some, reach, slope_box = render.box_reach(boxes) if occl else box_reach(cam, boxes)
+        xy, ok = clip_to_image(cam, raw, some)
         for mode in modes:
             mxy, mok = xy, ok
-            if mode and has_faces.any():
-                vxy, vok = _visible_boxes(survey, image_id, len(colonies), *pairs)
+            if mode and occl:
+                if own:
+                    need = render.reach_mask(raw[has_faces], reach[has_faces], slope_box[has_faces])
+                else:
+                    fxy, _, freach, fslope = render.box_reach(fboxes)
+                    need = render.reach_mask(fxy, freach, fslope)
+                vxy, vok = _visible_boxes(survey, image_id, len(colonies), *pairs, need=need)
                 mxy = np.where(has_faces[:, None], vxy, xy)
                 mok = np.where(has_faces, vok, ok)
             idx = np.flatnonzero(mok)

@@ -93,7 +93,7 @@ def write_colonies(out: Path, survey, colonies, metres_per_unit: float | None = 
             write_ply(out / "colonies.ply", np.concatenate(verts), np.concatenate(faces),
                       face_properties={"colony": np.concatenate(props)}, vertex_colors=np.concatenate(cols).astype(np.uint8))
             return
-    from core.evaluation.protocol import _EDGES, _corners
+    from core.evaluation.projection import _EDGES, _corners
 
     if colonies:
         cor = _corners(np.array([c.box for c in colonies])).reshape(-1, 3)
