@@ -30,10 +30,15 @@ def dont_care_mask(pb: np.ndarray, pc: np.ndarray, tp: np.ndarray, ob: np.ndarra
 
     pb : (N, 6) predicted aabbs, pc : (N,) classes, tp : (N,) bool true-positive flags against the in-scope
     truth, ob : (M, 6) / oc : (M,) out-of-scope true colonies. Returns (N,) bool."""
+    return ~tp & (_out_of_scope_overlap(pb, pc, ob, oc) >= threshold)
+
+
+def _out_of_scope_overlap(pb: np.ndarray, pc: np.ndarray, ob: np.ndarray, oc: np.ndarray) -> np.ndarray:
+    """(N,) each prediction's highest 3D IoU with an out-of-scope true colony of its class (0 if none of its
+    class; -1 when there is no out-of-scope colony at all); `dont_care_mask` is ~tp & (this >= threshold)."""
     if len(pb) == 0 or len(ob) == 0:
-        return np.zeros(len(pb), dtype=bool)
-    ov = np.where(pc[:, None] == oc[None, :], iou_3d(pb, ob), 0.0)
-    return ~tp & (ov.max(axis=1) >= threshold)
+        return np.full(len(pb), -1.0)
+    return np.where(pc[:, None] == oc[None, :], iou_3d(pb, ob), 0.0).max(axis=1)
 
 
 def evaluate_truth3d(colonies, truth, class_ids, thresholds=(0.25, 0.5), method: str = "11point",
@@ -71,7 +76,12 @@ def evaluate_truth3d(colonies, truth, class_ids, thresholds=(0.25, 0.5), method:
                 if ("truth", int(c)) not in iou_cache:
                     iou_cache[("truth", int(c))] = RankedMatcher(np.zeros(len(pi)), np.zeros(len(gi)), overlap)
                 tp = iou_cache[("truth", int(c))].match(ps[pi], thr)
-            dc = dont_care_mask(pb[pi], pc[pi], tp, ob, oc, thr)
+            if iou_cache is None:
+                dc = dont_care_mask(pb[pi], pc[pi], tp, ob, oc, thr)
+            else:  # the best overlap with an out-of-scope colony does not change with the scores either
+                if ("out of scope", int(c)) not in iou_cache:
+                    iou_cache[("out of scope", int(c))] = _out_of_scope_overlap(pb[pi], pc[pi], ob, oc)
+                dc = ~tp & (iou_cache[("out of scope", int(c))] >= thr)
             dc_all[pi] = dc
             keep = ~dc
             order = np.argsort(-ps[pi][keep], kind="stable")
