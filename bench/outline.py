@@ -79,7 +79,8 @@ def bench_outlines(survey, lifted: bool, repeat: int) -> None:
 
 
 def bench_evaluation(survey, rows_path: Path | None) -> None:
-    from core.evaluation.protocol import evaluation_images, face_render
+    from core.evaluation.projection import face_render
+    from core.evaluation.protocol import evaluation_images
     from core.evaluation.report import evaluate_colonies
     from core.evaluation.truth3d import truth_reference
 

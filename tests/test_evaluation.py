@@ -9,7 +9,8 @@ import pytest
 from core.boxes import Detections2D
 from core.cameras import Camera, Intrinsics, look_at
 from core.evaluation.ap import ClassCurve, average_precision, evaluate_2d
-from core.evaluation.protocol import evaluate_protocol, project_boxes, visible_boxes
+from core.evaluation.projection import project_boxes
+from core.evaluation.protocol import evaluate_protocol, visible_boxes
 from core.evaluation.evaluate import evaluate_survey
 from core.evaluation.report import evaluate_colonies, markdown_report
 from core.evaluation.truth3d import evaluate_truth3d

@@ -8,9 +8,9 @@ import pytest
 
 from core.evaluation.ap import class_curves_2d, mean_ap
 from core.evaluation.outlines import outline_errors, outline_pairs
-from core.evaluation.projection import ANYWHERE, IN_BBOX, NOWHERE, ON_RAYS, render_of
-from core.evaluation.protocol import (evaluate_protocol, evaluation_images, face_render, project_colonies,
-                                     project_colony_modes, visible_boxes)
+from core.evaluation.projection import ANYWHERE, IN_BBOX, NOWHERE, ON_RAYS, face_render, render_of
+from core.evaluation.protocol import (evaluate_protocol, evaluation_images, project_colonies, project_colony_modes,
+                                     visible_boxes)
 from core.evaluation.report import evaluate_colonies, markdown_report
 from core.evaluation.truth3d import evaluate_truth3d, truth_colonies, truth_reference
 

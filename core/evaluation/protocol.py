@@ -20,8 +20,7 @@ import numpy as np
 
 from core.boxes import Detections2D
 from core.evaluation.ap import class_curves_2d, mean_ap
-from core.evaluation.projection import (  # noqa: F401 (project_boxes, face_render, _EDGES, _corners: re-exported)
-    _EDGES, _corners, box_reach, clip_to_image, face_render, facet_boxes, project_boxes, render_of, visible_faces)
+from core.evaluation.projection import box_reach, clip_to_image, facet_boxes, render_of, visible_faces
 from core.errors import InputError
 
 
