@@ -3,6 +3,7 @@ no import cycles between the project's modules, imports inside functions include
 from __future__ import annotations
 
 import importlib.util
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -163,3 +164,16 @@ def test_the_import_rule_finds_an_unexplained_import(tmp_path):
     (tmp_path / "core" / "a.py").write_text("def f():\n    from core import b\n    return b\n")
     (tmp_path / "core" / "c.py").write_text("def f():\n    # cycle: b imports c\n    from core import b\n")
     assert unexplained_function_imports(tmp_path) == ["core/a.py:2"]
+
+
+def test_the_api_starts_without_the_heavy_libraries(tmp_path):
+    """The API's routes import core's file formats and exports, not its maths: an API process built by
+    `create_app` (all routers included) has loaded neither Open3D nor torch (each ~200 MB of RSS per API
+    process). core.exchange.geotiff once pulled Open3D in through its ortho renderer."""
+    code = ("import sys\nfrom services.api.app import create_app\nfrom services.settings import Settings\n"
+            f"create_app(Settings(database_url='sqlite:///{tmp_path}/db.sqlite', storage_dir='{tmp_path}/store'))\n"
+            "print(sorted(m for m in ('open3d', 'torch', 'torchvision', 'matplotlib') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == "[]"

@@ -16,6 +16,8 @@ orthomosaic, the DEM and the colony raster show the same top surface. A colony's
 facets are the topmost, so they lie within its outline (the projection of all its facets).
 """
 from __future__ import annotations
+# Deferred imports: core.exchange.ortho (Open3D's raycaster) loads with the first map rendered, so the API,
+# which imports this module for its routes, starts without Open3D (~200 MB of RSS).
 
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +29,6 @@ from rasterio.crs import CRS as RasterCRS
 from rasterio.transform import Affine
 
 from core.exchange.facets import face_ids_of
-from core.exchange.ortho import cast_down, image_loader
 from core.georef import WGS84_ECEF, Georeference, crs_linear_unit, horizontal_crs, parse_crs, transform_points
 from core.lifting.measure import up_frame
 from core.mesh import Mesh
@@ -161,6 +162,8 @@ def render_maps(mesh: Mesh, colonies, frame: MapFrame, res_m: float, cameras=Non
     grid, z0 = map_grid(mesh, frame, res_m)
     xy = grid.centres()
     ground = frame.map_to_world(np.column_stack([xy, np.full(len(xy), z0)]))
+    from core.exchange.ortho import cast_down
+
     cast = cast_down(mesh, ground, frame.up, cameras, image_loader, vocabulary)
     hit = cast.face_ids >= 0
     dem = np.full(len(xy), np.nan, np.float32)
@@ -216,6 +219,8 @@ def survey_maps(survey, colonies, res_m: float, metres_per_unit: float | None = 
     """The maps of a loaded survey (core.survey.Survey: mesh, cameras, images) and its colonies at `res_m`
     ground metres per pixel: in its georeference's frame when its cameras carry one, else the local frame
     at `metres_per_unit` (default the survey's). images=False colours the ortho by label (faster)."""
+    from core.exchange.ortho import image_loader
+
     cams = survey.cameras
     geo = getattr(cams, "georeference", None)
     mpu = metres_per_unit if metres_per_unit is not None else survey.metres_per_unit
