@@ -4,7 +4,8 @@
 
 1. Upload throughput of a large file (PUT /surveys/{id}/checkpoints, streamed multipart) to uvicorn in a
    subprocess, and the API process's peak RSS (VmHWM) after a small and after the large upload.
-2. p50/p99 latency of authenticated GETs under N concurrent clients.
+2. p50/p99 latency of authenticated GETs under N concurrent clients, next to the same load on a bare FastAPI app
+   (bench/api_floor.py) on the same uvicorn in the same run: the framework's floor.
 3. The filtered colony query (page of 100) over 1,000,000 colonies in PostgreSQL.
 
 Needs PostgreSQL at 127.0.0.1:5432 (user postgres); creates and drops database `reeflift_bench`.
@@ -162,8 +163,9 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK") + sum(cpu_seconds(k) for k in kids)
 
 
-def start_server(env: dict, port: int, workers: int, extra: list[str] = ()) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "uvicorn", "--factory", "services.api.app:create_app", "--host", "127.0.0.1",
+def start_server(env: dict, port: int, workers: int, extra: list[str] = (),
+                 app: tuple[str, ...] = ("--factory", "services.api.app:create_app")) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "uvicorn", *app, "--host", "127.0.0.1",
            "--port", str(port), "--log-level", "warning", "--no-access-log", *extra]
     if workers > 1:
         cmd += ["--workers", str(workers)]
@@ -299,6 +301,23 @@ def load_wrk(port: int, headers: dict, urls: list[str], clients: int, seconds: f
     return out
 
 
+def floor_get(env: dict, args) -> None:
+    """The same load on bench/api_floor.py (bare FastAPI, same uvicorn and workers): the framework's floor,
+    measured in the same run."""
+    port = free_port()
+    proc = start_server(env, port, args.workers, args.server_args.split(),
+                        app=("--app-dir", str(ROOT / "bench"), "api_floor:app"))
+    try:
+        t0, cpu0 = time.perf_counter(), cpu_seconds(proc.pid)
+        lat, _ = asyncio.run(load_raw(port, {}, ["/ping"], args.clients, args.requests))
+        wall, cpu = time.perf_counter() - t0, cpu_seconds(proc.pid) - cpu0
+    finally:
+        stop(proc)
+    print(f"  reference, bare FastAPI (bench/api_floor.py, same uvicorn and load): p50 {1000 * pct(lat, 50):.1f} ms, "
+          f"p99 {1000 * pct(lat, 99):.1f} ms, {len(lat) / wall:.0f} req/s; server CPU per request "
+          f"{1000 * cpu / max(len(lat), 1):.2f} ms")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--upload-mb", type=int, default=1024)
@@ -315,7 +334,7 @@ def main() -> int:
     ap.add_argument("--wrk-seconds", type=float, default=10)
     ap.add_argument("--server-args", default="", help="extra uvicorn arguments, e.g. '--http httptools --loop uvloop'")
     ap.add_argument("--profile", metavar="FILE", help="py-spy record the server during the GET load into FILE "
-                    "(.svg flame graph, or .txt for collapsed stacks)")
+                    "(.svg flame graph, or .txt for collapsed stacks; only samples holding the GIL: where the CPU goes)")
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="reeflift-bench-"))
@@ -353,7 +372,7 @@ def main() -> int:
             if args.profile:
                 fmt = "raw" if args.profile.endswith(".txt") else "flamegraph"
                 spy = subprocess.Popen([str(Path(sys.executable).with_name("py-spy")), "record", "-p", str(proc.pid),
-                                        "-o", args.profile, "-f", fmt, "-r", "100", "--subprocesses"])
+                                        "-o", args.profile, "-f", fmt, "-r", "200", "--gil", "--subprocesses"])
                 time.sleep(1.0)
             t0 = time.perf_counter()
             cpu0 = cpu_seconds(proc.pid)
@@ -381,6 +400,8 @@ def main() -> int:
             if app_t:
                 print(f"  server-side (Server-Timing, app entry to response start): p50 {1000 * pct(app_t, 50):.2f} ms, "
                       f"p99 {1000 * pct(app_t, 99):.2f} ms, mean {1000 * statistics.mean(app_t):.2f} ms")
+            if args.client == "raw":
+                floor_get(env, args)
         # ---------------------------------------------------------------------------- colony query
         if "colonies" in parts:
             print(f"\n[3] filtered colony query over {args.colonies:,} colonies (PostgreSQL), page of 100")
