@@ -49,14 +49,15 @@ def _check_refinable(survey, dets: Detections2D, method: str) -> None:
 def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float = 0.6, overlap: str | None = None,
                  progress: Callable[[float, str], None] | None = None,
                  should_cancel: Callable[[], bool] | None = None, measure: bool = True,
-                 up=None, consensus_params=None, scope_image_ids=None) -> list[Colony]:
+                 up=None, consensus_params=None, scope_image_ids=None, claims=None) -> list[Colony]:
     """Colonies from 2D detections on a survey.
 
     method: "base" (3D0), "refine1" (3D1), "refine2" (3D2) or "consensus"; tau_merge and overlap
     ("iou" default, or "ios") apply to the thesis methods. progress(fraction in [0, 1], stage name);
     should_cancel() is checked between stages and batches (raises Cancelled). `up` overrides the
     measurement up direction. scope_image_ids: images the detector ran on (consensus's view test).
-    refine1/refine2 raise `InputError` ("mesh labels") on a mesh without facet labels or when no facet
+    claims: consensus only, its step 1 done already (core/lifting/claim_parts.py combine_claims): (N, F) csr over
+    the rows of `detections`; None: claimed here. refine1/refine2 raise `InputError` ("mesh labels") on a mesh without facet labels or when no facet
     carries a detected class; base and consensus run on any mesh (consensus claims facets by geometry for
     classes no facet carries). With `measure`, every colony with facets also gets `review` (confidence and
     doubts, core/review/confidence.py).
@@ -96,7 +97,8 @@ def run_pipeline(survey, detections: Detections2D, method: str, tau_merge: float
         from core.lifting.consensus import consensus_colonies
 
         found = consensus_colonies(mesh, caster, cameras, dets, consensus_params, scope_image_ids,
-                                   progress=lambda f, s: prog(0.9 * f, s), should_cancel=cancel, up=upv)
+                                   progress=lambda f, s: prog(0.9 * f, s), should_cancel=cancel, up=upv,
+                                   claims=None if claims is None else claims[det_index])
         for c in found:
             colonies.append(Colony(id=0, class_id=c.class_id, class_name=name(c.class_id), score=c.score,
                                    box=c.box, face_ids=c.face_ids, detection_indices=det_index[c.detection_indices],

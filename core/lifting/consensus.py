@@ -419,10 +419,12 @@ def _contradicted(claims: sparse.csr_matrix, dets: Detections2D, pre: list) -> n
 def consensus_colonies(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], dets: Detections2D,
                        params: ConsensusParams | None = None, scope_image_ids=None,
                        progress: Callable[[float, str], None] | None = None,
-                       should_cancel: Callable[[], bool] | None = None, up=None) -> list[ConsensusColony]:
+                       should_cancel: Callable[[], bool] | None = None, up=None,
+                       claims: sparse.csr_matrix | None = None) -> list[ConsensusColony]:
     """Run steps 1-4 of the module docstring. scope_image_ids: images that could have produced
     detections (default: every image with a camera among `cameras`). up: (3,) the survey's up direction
-    for `trim_rings` (None: +z).
+    for `trim_rings` (None: +z). claims: (N, F) csr, step 1 already done over the rows of `dets` as given
+    (computed in parts, core/lifting/claim_parts.py); None: claimed here.
 
     The result depends on the set of detections only: they are processed in `content_order` (every
     index tie-break below, link order, cluster numbering, contested facets, follows it), and each
@@ -430,7 +432,8 @@ def consensus_colonies(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Came
     """
     perm = content_order(dets, cameras)
     found = _consensus(mesh, caster, cameras, dets.subset(perm), params or ConsensusParams(), scope_image_ids,
-                       progress, should_cancel, np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up))
+                       progress, should_cancel, np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up),
+                       None if claims is None else claims[perm])
     for c in found:
         rows = perm[c.detection_indices]
         o = np.argsort(rows)
@@ -439,15 +442,19 @@ def consensus_colonies(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Came
 
 
 def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], dets: Detections2D,
-               params: ConsensusParams, scope_image_ids, progress, should_cancel, up: np.ndarray) -> list[ConsensusColony]:
+               params: ConsensusParams, scope_image_ids, progress, should_cancel, up: np.ndarray,
+               claims: sparse.csr_matrix | None = None) -> list[ConsensusColony]:
     prog = progress or (lambda f, s: None)
     cancel = should_cancel or (lambda: False)
 
     n = len(dets)
     if n == 0:
         return []
-    comp = label_components(mesh)
-    claims = claim_facets(mesh, caster, cameras, dets, params, comp, progress=lambda f: prog(0.5 * f, "claims"))
+    if claims is None:
+        claims = claim_facets(mesh, caster, cameras, dets, params, label_components(mesh),
+                              progress=lambda f: prog(0.5 * f, "claims"))
+    elif claims.shape != (n, mesh.n_faces):
+        raise ValueError(f"claims of shape {claims.shape} for {n} detections on {mesh.n_faces} facets")
     if cancel():
         raise Cancelled()
     prog(0.5, "associate")
