@@ -15,6 +15,8 @@
     REEFLIFT_JOB_STALE_SECONDS 60                            a running job whose heartbeat is older is re-queued
     REEFLIFT_REAPER            1                             0: this worker runs no reaper thread
     REEFLIFT_DETECT_CHUNK      16                            images per detection task (detection fans out)
+    REEFLIFT_LIFT_CHUNK        3000                          detections per lift-claims task: a consensus pipeline
+                                                             over a larger set fans its claims out (0: never)
     REEFLIFT_TIME_LIMITS       (per kind, services/worker/app.py)  JSON {kind: [soft s, hard s]} overrides
     REEFLIFT_VISIBILITY_TIMEOUT longest hard limit + 1 h     Redis redelivery timeout of an unacknowledged task
     REEFLIFT_REDIS_PREFIX      (none)                        key prefix of every broker key (shared Redis)
@@ -56,6 +58,9 @@ class Settings(BaseSettings):
     job_stale_seconds: float = 60.0
     reaper: bool = True
     detect_chunk: int = Field(16, ge=1)
+    # Each lift chunk loads the survey and builds its ray-casting BVH (~1 s on `standard`): below a few thousand
+    # detections the claims take less than that overhead saves (docs/jobs.md, bench/lift_fanout.py).
+    lift_chunk: int = Field(3000, ge=0)
     time_limits: dict[str, tuple[int, int]] = Field(default_factory=dict)
     visibility_timeout: float | None = None
     redis_prefix: str | None = None

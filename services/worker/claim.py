@@ -19,6 +19,7 @@ import os
 import socket
 import traceback
 import uuid
+from pathlib import Path
 from typing import Callable
 
 from celery.exceptions import SoftTimeLimitExceeded
@@ -29,6 +30,7 @@ from services.store.files import without_paths_under
 from services.store.models import Job, utcnow
 from services.worker import db
 from services.worker.app import stale_seconds
+from services.worker.materialize import job_scratch, remove_scratch
 from services.worker.progress import JobContext, OwnershipLost, stamp
 
 log = logging.getLogger("reeflift.worker")
@@ -163,3 +165,42 @@ def run_guarded(job_id: int, token: str, fn: Callable[[JobContext], None], *, ct
         if cleanup is not None:
             cleanup()
     return outcome
+
+
+def fenced_job(job_id: int, token: str) -> Job | None:
+    """The job (detached) while execution `token` owns it and it runs; None otherwise: a fan-out task of a
+    superseded, cancelled or finished execution does nothing."""
+    with db.session() as s:
+        job = s.get(Job, job_id)
+        if job is None or job.worker_id != token or job.state != "running":
+            return None
+        s.expunge(job)
+    return job
+
+
+def run_chunk(job_id: int, token: str, index: int, what: str, fn: Callable[[JobContext, Job, Path], dict]) -> dict:
+    """One task of a fan-out (`what`, e.g. "lift chunk 2/5"): fn(ctx, job, scratch) in a scratch folder of its own
+    (removed after), fenced by token. A cancellation marks the job cancelled, an error fails it with `what` in
+    the error; the other chunks then find the job no longer theirs and skip, and the chord's last task does
+    nothing. Returns fn's dict with "index", or {"index", "skipped"} / {"index", "failed"}."""
+    job = fenced_job(job_id, token)
+    if job is None:
+        return {"index": index, "skipped": True}
+    ctx = new_context(job_id, token)
+    scratch = job_scratch(db.store().root, job_id).with_name(f"job-{job_id}-chunk-{index}-{uuid.uuid4().hex[:6]}")
+    try:
+        with ctx:
+            out = fn(ctx, job, scratch)
+    except OwnershipLost:
+        return {"index": index, "skipped": True}
+    except BaseException as exc:  # noqa: BLE001 - every failure must land in the job row
+        if is_cancel(exc) or ctx.cancel_seen:
+            mark_end(job_id, token, "cancelled", message=f"cancelled during {what}")
+        elif not ctx.lost:
+            mark_end(job_id, token, "failed", error=f"{what}: {error_text(exc)}", tb=public(traceback.format_exc()))
+        if not isinstance(exc, Exception):
+            raise
+        return {"index": index, "failed": True}
+    finally:
+        remove_scratch(scratch)
+    return {**out, "index": index}

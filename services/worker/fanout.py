@@ -7,24 +7,23 @@ from __future__ import annotations
 # only, so a worker that never detects does not load it.
 
 import json
-import traceback
-import uuid
 from pathlib import Path
 
 from celery import chord
-from sqlalchemy import delete, func, insert, select, update
+from sqlalchemy import delete, func, insert, select
 
 from core.errors import InputError
 from services.jobkinds import parse_params
 from services.settings import get_settings
-from services.store.models import Detection, Job, SurveyFile, utcnow
+from services.store.models import Detection, Job, SurveyFile
 from services.worker import db
 from services.worker.app import app
-from services.worker.claim import error_text, is_cancel, mark_end, new_context, run_guarded
+from services.worker.claim import fenced_job, run_guarded
+from services.worker.claim import run_chunk as run_fenced_chunk
 from services.worker.common import checkpoint_file, materialize, survey_site
 from services.worker.lifting import lift_and_store
 from services.worker.materialize import job_scratch, link_blob, load_materialized, materialize_survey, remove_scratch
-from services.worker.progress import JobContext, OwnershipLost, stamp
+from services.worker.progress import JobContext, add_chunk_progress
 from services.worker.results import finish_job
 
 
@@ -162,74 +161,46 @@ def finish_detection(ctx: JobContext, job: Job, params, survey, set_name: str, t
                    message=f"finished: {n} detections in set {set_name!r}")
 
 
-def _fenced_job(job_id: int, token: str) -> Job | None:
-    with db.session() as s:
-        job = s.get(Job, job_id)
-        if job is None or job.worker_id != token or job.state != "running":
-            return None
-        s.expunge(job)
-    return job
-
-
 def run_chunk(job_id: int, token: str, index: int, n_chunks: int, names: list[str], set_name: str,
               then: str) -> dict:
     """One chunk of a fanned-out detection: writes its images' detection rows. Fenced by token."""
-    job = _fenced_job(job_id, token)
-    if job is None:
-        return {"index": index, "skipped": True}
-    params = parse_params(job.kind, job.params)
-    ctx = new_context(job_id, token)
-    scratch = job_scratch(db.store().root, job_id).with_name(f"job-{job_id}-chunk-{index}-{uuid.uuid4().hex[:6]}")
-    out = {"index": index, "n": 0}
 
-    def body(c: JobContext) -> None:
+    def body(c: JobContext, job: Job, scratch: Path) -> dict:
+        params = parse_params(job.kind, job.params)
         with db.session() as s:
             m = materialize_survey(s, db.store(), job.survey_id, scratch / "survey")
         survey = load_materialized(m)
         ckpt = checkpoint_file(job, "detector_checkpoint", "detector", params.detector)
-        out["n"] = detect_images(job, ckpt, survey, names, set_name, params.score_threshold, scratch,
-                                 should_cancel=c.should_cancel)
+        n = detect_images(job, ckpt, survey, names, set_name, params.score_threshold, scratch,
+                          should_cancel=c.should_cancel)
         c.check()
-        span = _detect_end(then) - 0.1
-        with db.session() as s:  # atomic increment: monotonic, independent of chunk order
-            least = func.min if s.bind.dialect.name == "sqlite" else func.least
-            s.execute(update(Job).where(Job.id == job_id, Job.worker_id == token, Job.state == "running").values(
-                progress=least(Job.progress + span / n_chunks, 0.95), updated_at=utcnow(),
-                log=Job.log + f"{stamp()} chunk {index + 1}/{n_chunks}: {out['n']} detections\n"))
-            s.commit()
+        add_chunk_progress(job_id, token, (_detect_end(then) - 0.1) / n_chunks, 0.95,
+                           f"chunk {index + 1}/{n_chunks}: {n} detections")
+        return {"n": n}
 
-    try:
-        with ctx:
-            body(ctx)
-    except OwnershipLost:
-        return {"index": index, "skipped": True}
-    except BaseException as exc:  # noqa: BLE001
-        if is_cancel(exc) or ctx.cancel_seen:
-            mark_end(job_id, token, "cancelled", message=f"cancelled during detection chunk {index + 1}")
-        elif not ctx.lost:
-            mark_end(job_id, token, "failed", error=error_text(exc), tb=traceback.format_exc())
-        if not isinstance(exc, Exception):
-            raise
-        return {"index": index, "failed": True}
-    finally:
-        remove_scratch(scratch)
-    return out
+    return run_fenced_chunk(job_id, token, index, f"detection chunk {index + 1}/{n_chunks}", body)
 
 
 def run_done(job_id: int, token: str, set_name: str, then: str) -> str:
     """After every chunk: register the set, then finish the job or lift the set (pipeline)."""
-    job = _fenced_job(job_id, token)
+    job = fenced_job(job_id, token)
     if job is None:
         return "noop"
     scratch = job_scratch(db.store().root, job_id)
     params = parse_params(job.kind, job.params)
+    fanned_out = False
 
     def body(ctx: JobContext) -> None:
+        nonlocal fanned_out
         ctx.resume_at(job.progress or 0.0)
         ctx.log("detection chunks done")
         survey = None
         if then == "pipeline":
             _, survey = materialize(ctx, job, scratch)
-        finish_detection(ctx, job, params, survey, set_name, then)
+        fanned_out = finish_detection(ctx, job, params, survey, set_name, then) == "fanout"
 
-    return run_guarded(job_id, token, body, cleanup=lambda: remove_scratch(scratch))
+    def cleanup() -> None:
+        if not fanned_out:  # the pipeline's lift fanned out in turn: its chunks write their parts here
+            remove_scratch(scratch)
+
+    return run_guarded(job_id, token, body, cleanup=cleanup)

@@ -6,7 +6,8 @@ has annotations it also scores the thesis protocol exactly as `reeflift evaluate
 core.evaluation.evaluate.evaluate_survey with the same arguments (lift_scope "test": the test images'
 detections lifted, merged and projected into the test images), so the two figures agree; the whole-survey
 colonies are scored too, in a row named as such. An evaluate job writes the report only.
-The report's report.md and PNGs are kept under STORAGE/reports/job-<id>/.
+The report's report.md and PNGs are kept under STORAGE/reports/job-<id>/. A consensus pipeline over a large
+set fans its claims out over workers first (services/worker/lift_fanout.py); `run_lift_done` goes on from there.
 """
 from __future__ import annotations
 # Deferred imports: the pipeline and the evaluation (Open3D, shapely) load with the first
@@ -15,6 +16,9 @@ from __future__ import annotations
 import logging
 import shutil
 from pathlib import Path
+from typing import Callable
+
+import numpy as np
 
 from core.evaluation.plots import load_matplotlib
 from services.job_params import EvaluateParams, LiftParams, PipelineParams, consensus_params
@@ -24,8 +28,11 @@ from services.store.edits import Geometry, class_lookup
 from services.store.models import Job
 from services.store.models import Survey as SurveyRow
 from services.worker import db
-from services.worker.common import lifts, load_detection_set, pipeline_progress, survey_site
-from services.worker.materialize import job_scratch
+from services.jobkinds import parse_params
+from services.worker.claim import fenced_job, run_guarded
+from services.worker.common import lifts, load_detection_set, materialize, pipeline_progress, survey_site
+from services.worker.lift_fanout import fingerprint, lift_chunks, read_parts, start_lift_fanout
+from services.worker.materialize import job_scratch, remove_scratch
 from services.worker.progress import JobContext
 from services.worker.results import Report, finish_job
 
@@ -58,7 +65,11 @@ def _stored_report(job: Job, out: Path, report: dict, method: str, tau: float | 
                   md_path=str(md.relative_to(root)) if md.is_file() else None, png_paths=pngs)
 
 
-def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_name: str):
+def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_name: str,
+                   claims: Callable[[np.ndarray], object] | None = None):
+    """Lift the set, score it, store the colonies and finish the job; or, for a consensus pipeline over a large
+    set, fan the claims out (services/worker/lift_fanout.py) and return "fanout". claims(detection row ids)
+    -> (N, F) csr: the fan-out's combined claims (run_lift_done)."""
     from core.evaluation.evaluate import evaluate_survey, scope_of
     from core.evaluation.report import evaluate_colonies
     from core.pipeline import run_pipeline
@@ -73,10 +84,16 @@ def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_na
         ctx.log(f"warning: {unmatched} detections name images the survey does not have; ignored")
     ctx.log(f"{len(dets)} detections of set {set_name!r}; method {method}"
             + (f", tau_merge {tau}" if row_tau is not None else " (no merge threshold)"))
-    colonies, extra_rows = None, []
+    colonies, extra_rows, combined = None, [], None
+    if is_pipeline and method == "consensus":
+        if claims is not None:
+            combined = claims(det_ids)
+        elif (chunks := lift_chunks(dets)) is not None:
+            return start_lift_fanout(ctx, job, set_name, dets, chunks)
     if is_pipeline:
         colonies = run_pipeline(survey, dets, method, tau, overlap=params.overlap, consensus_params=cparams,
-                                progress=pipeline_progress(ctx, 0.15, 0.7), should_cancel=ctx.should_cancel)
+                                progress=pipeline_progress(ctx, 0.15, 0.7), should_cancel=ctx.should_cancel,
+                                claims=combined)
         ctx.check()
         if survey.annotations is not None or survey.truth is not None:
             ctx.stage("score whole survey", 0.7, 0.7)  # its own line in the job log (it was counted in "done")
@@ -112,6 +129,31 @@ def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_na
                                     + (f", thesis-protocol mAP_3D {report.map}" if report is not None and report.map is not None else ""))
     log.info("job %s: %s", job.id, counts)
     return counts
+
+
+def run_lift_done(job_id: int, token: str, set_name: str, n_chunks: int) -> str:
+    """After every lift chunk: combine their claims and lift, score and store as the unsplit job does."""
+    from core.lifting.claim_parts import combine_claims
+
+    job = fenced_job(job_id, token)
+    if job is None:
+        return "noop"
+    scratch = job_scratch(db.store().root, job_id)
+    params = parse_params(job.kind, job.params)
+
+    def body(ctx: JobContext) -> None:
+        ctx.resume_at(job.progress or 0.0)
+        ctx.log("lift chunks done")
+        m, survey = materialize(ctx, job, scratch)
+        n_faces = survey.mesh.n_faces
+
+        def claims(det_ids: np.ndarray):
+            parts = read_parts(job_id, token, n_chunks, fingerprint(m, det_ids, n_faces))
+            return combine_claims(parts, len(det_ids), n_faces)
+
+        lift_and_store(ctx, job, params, survey, set_name, claims=claims)
+
+    return run_guarded(job_id, token, body, cleanup=lambda: remove_scratch(scratch))
 
 
 def settle_edits(session, job_id: int, survey) -> str | None:

@@ -15,11 +15,14 @@ from services.store.models import Job, utcnow
 from services.worker import db
 from services.worker.app import enqueue, stale_seconds, time_limits
 from services.worker.claim import age_s
+from services.worker.lift_fanout import STAGE as LIFT_FANOUT_STAGE
 from services.worker.materialize import remove_scratch, scratch_root
 from services.worker.progress import stamp
 
 log = logging.getLogger("reeflift.worker")
 _SCRATCH = re.compile(r"job-(\d+)(?:-|$)")
+# a fan-out's chunks may wait behind other work with no heartbeat of their own yet: 10 x the stale time
+FANOUT_STAGES = ("detect", LIFT_FANOUT_STAGE)
 
 
 def reap_stale_jobs(max_recoveries: int = 3) -> list[int]:
@@ -36,7 +39,7 @@ def reap_stale_jobs(max_recoveries: int = 3) -> list[int]:
                                 Job.recoveries).where(Job.state == "running")).all()
         for r in rows:
             age = age_s(r.updated_at, now)
-            limit = stale * (10 if r.stage == "detect" else 1)
+            limit = stale * (10 if r.stage in FANOUT_STAGES else 1)
             if age < limit:
                 continue
             hard = limits.get(r.kind, limits["pipeline"])[1]

@@ -2,7 +2,8 @@
 (services.worker.handlers), which calls core stages and writes results (docs/jobs.md).
 
 `reeflift.run_job(job_id)` runs any job kind; `reeflift.detect_chunk` / `reeflift.detect_done` are the
-detection fan-out (services.worker.fanout). Every worker also runs the reaper (services.worker.reaper).
+detection fan-out (services.worker.fanout), `reeflift.lift_chunk` / `reeflift.lift_done` the lift's
+(services.worker.lift_fanout, services.worker.lifting). Every worker also runs the reaper (services.worker.reaper).
 """
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ from services.worker import db
 from services.worker.app import app, stale_seconds
 from services.worker.claim import claim, mark_end, run_guarded
 from services.worker.fanout import run_chunk, run_done
+from services.worker.lift_fanout import run_lift_chunk
+from services.worker.lifting import run_lift_done
 from services.worker.lifetime import die_with_parent
 from services.worker.handlers import HANDLERS
 from services.worker.materialize import job_scratch, remove_scratch
@@ -65,6 +68,16 @@ def detect_chunk(self, job_id: int, token: str, index: int, n_chunks: int, names
 @app.task(name="reeflift.detect_done", bind=True, acks_late=True, ignore_result=True)
 def detect_done(self, job_id: int, token: str, set_name: str, then: str) -> str:
     return run_done(job_id, token, set_name, then)
+
+
+@app.task(name="reeflift.lift_chunk", bind=True, acks_late=True, ignore_result=False)
+def lift_chunk(self, job_id: int, token: str, index: int, n_chunks: int, image_ids: list[int], set_name: str) -> dict:
+    return run_lift_chunk(job_id, token, index, n_chunks, image_ids, set_name)
+
+
+@app.task(name="reeflift.lift_done", bind=True, acks_late=True, ignore_result=True)
+def lift_done(self, job_id: int, token: str, set_name: str, n_chunks: int) -> str:
+    return run_lift_done(job_id, token, set_name, n_chunks)
 
 
 @signals.worker_ready.connect

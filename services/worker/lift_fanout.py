@@ -1,0 +1,134 @@
+"""A consensus pipeline over a large detection set fans its claims out (the per-image ray casting and region
+growing of consensus step 1, the job log's `claims` stage): a chord of `reeflift.lift_chunk` tasks (cpu
+queue), each over whole images (core.lifting.claim_parts.image_chunks, `REEFLIFT_LIFT_CHUNK` detections
+each), then `reeflift.lift_done` (services/worker/lifting.py run_lift_done), which combines the parts in
+detection order and runs association, measurement, scoring and storage exactly as the unsplit lift.
+
+Each chunk materialises and loads the survey itself and writes its part, `part-NNNN.npz` (rows, csr claims,
+the fingerprint of the survey files and detection rows it used), atomically (written aside, then renamed)
+under the job's scratch folder in a folder named after the execution token: a redelivered chunk rewrites
+the same file, a later execution of the job never reads an earlier one's parts. The done task checks
+every part is there and was claimed on the files it loads itself. The scratch folder must therefore be
+on storage every worker shares (`REEFLIFT_SCRATCH_DIR`; by default under `REEFLIFT_STORAGE_DIR`, which
+the workers share anyway). Every write is fenced by the token of the execution that fanned out.
+"""
+from __future__ import annotations
+# Deferred imports: the claims (Open3D's raycaster) load with the first lift chunk, so a worker starts light.
+
+import hashlib
+import json
+import os
+import uuid
+import zlib
+from pathlib import Path
+
+import numpy as np
+from celery import chord
+from scipy import sparse
+
+from core.errors import InputError
+from services.job_params import consensus_params
+from services.jobkinds import parse_params
+from services.settings import get_settings
+from services.store.models import Job
+from services.worker import db
+from services.worker.app import app
+from services.worker.claim import run_chunk
+from services.worker.common import load_detection_set
+from services.worker.materialize import Materialized, job_scratch, load_materialized, materialize_survey
+from services.worker.progress import JobContext, add_chunk_progress
+
+STAGE = "claim_chunks"  # not core's "claims": the reaper allows a fan-out stage 10 x the stale time
+# the job's fraction over the claims: the lift spans 0.15-0.7 (lifting.py), consensus's claims its first 0.45
+CLAIMS_START, CLAIMS_END = 0.15, 0.4
+
+
+def lift_chunks(dets) -> list[np.ndarray] | None:
+    """Image chunks of the set's claims when it is worth fanning out (more detections than
+    `REEFLIFT_LIFT_CHUNK`, on more than one image), else None."""
+    from core.lifting.claim_parts import image_chunks
+
+    per = get_settings().lift_chunk
+    if per <= 0 or len(dets) <= per:
+        return None
+    chunks = image_chunks(dets.image_ids, per)
+    return chunks if len(chunks) > 1 else None
+
+
+def parts_dir(job_id: int, token: str) -> Path:
+    return job_scratch(db.store().root, job_id) / f"claims-{hashlib.sha1(token.encode()).hexdigest()[:12]}"
+
+
+def fingerprint(m: Materialized, det_ids: np.ndarray, n_faces: int) -> dict:
+    """What a part was claimed on: the mesh, labels and cameras blobs, the facet count and the detection rows."""
+    return {**{k: (m.files[k].sha256 if k in m.files else None) for k in ("mesh", "labels", "cameras")},
+            "n_faces": int(n_faces), "n_detections": int(len(det_ids)),
+            "detections_crc32": zlib.crc32(np.ascontiguousarray(det_ids, dtype=np.int64).tobytes())}
+
+
+def start_lift_fanout(ctx: JobContext, job: Job, set_name: str, dets, chunks: list[np.ndarray]) -> str:
+    """Queue the chord of claim chunks and the done task; the job goes on in them."""
+    ctx.stage(STAGE, ctx.fraction, CLAIMS_END)
+    ctx.log(f"lift fan-out: claims of {len(dets)} detections on {sum(len(c) for c in chunks)} images in "
+            f"{len(chunks)} chunk tasks", flush=True)
+    header = [app.signature("reeflift.lift_chunk", args=(job.id, ctx.token, i, len(chunks), [int(x) for x in c],
+                                                         set_name), immutable=True, queue="cpu")
+              for i, c in enumerate(chunks)]
+    chord(header)(app.signature("reeflift.lift_done", args=(job.id, ctx.token, set_name, len(chunks)), immutable=True,
+                                queue="cpu"))
+    ctx.close()
+    return "fanout"
+
+
+def run_lift_chunk(job_id: int, token: str, index: int, n_chunks: int, image_ids: list[int], set_name: str) -> dict:
+    """One chunk: the claims of the set's detections on `image_ids`, written as part `index`."""
+    from core.lifting.claim_parts import claim_images
+    from core.lifting.consensus_params import ConsensusParams
+    from core.lifting.lift import survey_cameras
+
+    def body(c: JobContext, job: Job, scratch: Path) -> dict:
+        params = parse_params(job.kind, job.params)
+        with db.session() as s:
+            m = materialize_survey(s, db.store(), job.survey_id, scratch / "survey")
+        survey = load_materialized(m)
+        dets, det_ids, _ = load_detection_set(job.survey_id, set_name, survey)
+        c.check()
+        rows, claims = claim_images(survey.mesh, survey.caster, survey_cameras(survey), dets,
+                                    consensus_params(params.consensus) or ConsensusParams(),
+                                    np.asarray(image_ids, dtype=np.int64), progress=lambda f: c.check())
+        write_part(parts_dir(job_id, token) / f"part-{index:04d}.npz", rows, claims,
+                   fingerprint(m, det_ids, survey.mesh.n_faces))
+        add_chunk_progress(job_id, token, (CLAIMS_END - CLAIMS_START) / n_chunks, CLAIMS_END,
+                           f"lift chunk {index + 1}/{n_chunks}: {len(rows)} detections on {len(image_ids)} images")
+        return {"n": int(len(rows))}
+
+    return run_chunk(job_id, token, index, f"lift chunk {index + 1}/{n_chunks}", body)
+
+
+def write_part(path: Path, rows: np.ndarray, claims: sparse.csr_matrix, fp: dict) -> None:
+    """rows (R,) int64 and their claims (R, F) csr, atomically (a reader sees the whole file or none)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}-{uuid.uuid4().hex[:6]}.npz")
+    np.savez(tmp, rows=rows.astype(np.int64), indptr=claims.indptr, indices=claims.indices,
+             shape=np.array(claims.shape, dtype=np.int64), fingerprint=np.array(json.dumps(fp, sort_keys=True)))
+    os.replace(tmp, path)
+
+
+def read_parts(job_id: int, token: str, n_chunks: int, expected: dict) -> list[tuple[np.ndarray, sparse.csr_matrix]]:
+    """The chunks' parts; an error naming the chunk when one is missing or was claimed on other inputs."""
+    folder = parts_dir(job_id, token)
+    out = []
+    for k in range(n_chunks):
+        path = folder / f"part-{k:04d}.npz"
+        if not path.is_file():
+            raise RuntimeError(f"lift chunk {k + 1}/{n_chunks} left no claims in the job's scratch folder: every "
+                               "worker must share REEFLIFT_SCRATCH_DIR (by default under REEFLIFT_STORAGE_DIR)")
+        with np.load(path) as z:
+            if json.loads(str(z["fingerprint"])) != expected:
+                raise InputError("survey", "files", f"lift chunk {k + 1}/{n_chunks} claimed on other inputs: the "
+                                 "survey's mesh, labels, cameras or detection set changed while the job ran; submit it again")
+            shape = tuple(int(v) for v in z["shape"])
+            claims = sparse.csr_matrix((np.ones(len(z["indices"]), dtype=np.float32), z["indices"], z["indptr"]),
+                                       shape=shape)
+            out.append((z["rows"], claims))
+    return out
