@@ -3,7 +3,7 @@
 Configuration (environment, prefix `REEFLIFT_`; see docs/jobs.md):
 
     REEFLIFT_BROKER_URL            services.settings.Settings.broker_url (redis://... or sqla+sqlite:///...)
-    REEFLIFT_RESULT_BACKEND        only the detection fan-out (chord) uses results; default: the Redis broker
+    REEFLIFT_RESULT_BACKEND        only the fan-outs (chords) use results; default: the Redis broker
                                    URL, or db+sqlite:///<broker dir>/results.db for the SQLAlchemy broker
     REEFLIFT_VISIBILITY_TIMEOUT    Redis: seconds before an unacknowledged message is delivered again
                                    (default: the longest hard time limit + 1 h)
@@ -13,6 +13,7 @@ Configuration (environment, prefix `REEFLIFT_`; see docs/jobs.md):
                                    reaper looks every third of it, so a lost job is re-queued within 80 s)
     REEFLIFT_REDIS_PREFIX          global key prefix on Redis (tests use a unique one)
     REEFLIFT_DETECT_CHUNK          images per detection chunk task (16)
+    REEFLIFT_LIFT_CHUNK            detections per lift-claims chunk task; a larger consensus set fans out (3000; 0: never)
 """
 from __future__ import annotations
 

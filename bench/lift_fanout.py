@@ -1,0 +1,166 @@
+"""The lift's claims fanned out over Celery workers (services/worker/lift_fanout.py): the claims-stage time of one
+`pipeline` job (consensus, oracle detections: the survey's annotations, score 1) on one worker process, then
+on two, every worker process single-threaded (concurrency 1, OMP/BLAS threads 1, pinned to one core each),
+and whether the colonies are identical.
+
+    .venv/bin/python bench/lift_fanout.py [SURVEY] [--backend sqlite|pg] [--chunk N] [--workers 2]
+                                          [--fanout-on-one] [--out JSON]
+
+Runs, each on a fresh stack (tests/stack.py: API + workers, SQLite or PostgreSQL + Redis):
+  reference  1 worker, REEFLIFT_LIFT_CHUNK=0 (the unsplit lift, as before the fan-out)
+  one        1 worker, the fan-out on (its overhead: every chunk loads the survey), with --fanout-on-one
+  fanout     --workers workers, the fan-out on
+The claims stage is read from the job log: `stage claims` (unsplit) or `stage claim_chunks` (fan-out: queueing,
+each chunk's survey load and BVH, the claims, the done task's survey load and the parts' combination) to
+`stage associate`. The survey is uploaded without images, split and truth, so the job lifts and stores only (not scored).
+SURVEY: default /work/data/standard5, then var/bench/standard. The chunk size defaults to a quarter of the
+detections (four chunks: two each on two workers).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+import uuid
+from datetime import datetime
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # tests/stack.py: the API + worker stack the tests run
+
+from sqlalchemy import select  # noqa: E402
+from sqlalchemy.orm import undefer  # noqa: E402
+
+from services.store.models import Colony, DetectionLift  # noqa: E402
+from stack import Stack, _pg_available  # noqa: E402
+
+CANDIDATES = ("/work/data/standard5", str(ROOT / "var" / "bench" / "standard"))
+THREADS = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
+                            "VECLIB_MAXIMUM_THREADS", "TBB_NUM_THREADS")}
+SKIP = {"id", "job_id", "survey_id", "site_id", "created_at", "track_id"}
+
+
+def oracle_results(folder: Path, out: Path) -> int:
+    """COCO results by image name of the survey's annotations, score 1; the number of boxes."""
+    ann = json.loads((folder / "annotations.json").read_text())
+    names = {im["id"]: im["file_name"] for im in ann["images"]}
+    res = [{"image_name": names[a["image_id"]], "category_id": a["category_id"], "bbox": a["bbox"], "score": 1.0}
+           for a in ann["annotations"]]
+    out.write_text(json.dumps(res))
+    return len(res)
+
+
+def pin(p, cpu: int) -> None:
+    """The worker process and its pool processes on one core (Open3D's ray casting ignores OMP_NUM_THREADS)."""
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
+            try:
+                if os.getpgid(int(pid)) == p.pid:
+                    os.sched_setaffinity(int(pid), {cpu})
+            except (ProcessLookupError, PermissionError, OSError):
+                pass
+
+
+def claims_seconds(log: str) -> float | None:
+    """Seconds from `stage claims` / `stage claim_chunks` to `stage associate` in a job log."""
+    t = {}
+    for line in log.splitlines():
+        m = re.match(r"(\S+Z) stage (claims|claim_chunks|associate)$", line)
+        if m and m.group(2) not in t:
+            t["start" if m.group(2) != "associate" else "end"] = datetime.fromisoformat(m.group(1).replace("Z", "+00:00"))
+    return (t["end"] - t["start"]).total_seconds() if {"start", "end"} <= t.keys() else None
+
+
+def result(stack: Stack, job_id: int) -> tuple[list[dict], list[tuple]]:
+    """The job's colonies (every column but ids and times, facets included) and detection lifts, comparable
+    across stacks (detections by image and box)."""
+    from services.store.models import Detection
+
+    with stack.Session() as s:
+        rows = list(s.scalars(select(Colony).options(undefer(Colony.face_ids)).where(Colony.job_id == job_id)
+                              .order_by(Colony.id)))
+        rank = {r.id: k for k, r in enumerate(rows)}
+        cols = [{c.key: getattr(r, c.key) for c in Colony.__mapper__.column_attrs if c.key not in SKIP} for r in rows]
+        lifts = sorted((d.image_name, d.x0, d.y0, d.x1, d.y1, d.class_id, rank[lift.colony_id])
+                       for lift, d in s.execute(select(DetectionLift, Detection).join(
+                           Detection, Detection.id == DetectionLift.detection_id).where(DetectionLift.job_id == job_id)))
+    return cols, lifts
+
+
+def run(backend: str, folder: Path, dets: Path, workers: int, chunk: int) -> dict:
+    with tempfile.TemporaryDirectory(prefix="reeflift-bench-lift-", dir=ROOT / "var") as tmp:
+        stack = Stack(backend, Path(tmp))
+        stack.env.update(THREADS, REEFLIFT_JOB_STALE_SECONDS="120", REEFLIFT_LIFT_CHUNK=str(chunk))
+        try:
+            stack.start_api()
+            for k in range(workers):
+                pin(stack.start_worker(concurrency=1), k % os.cpu_count())
+            c = stack.client
+            site = c.create_site(f"bench-{uuid.uuid4().hex[:6]}")
+            sv = c.create_survey(site["id"], "s", "2024-05-01")
+            c.upload_mesh(sv["id"], folder / "mesh.ply", None)
+            c.upload_cameras(sv["id"], folder / "cameras.xml")
+            c.upload_annotations(sv["id"], folder / "annotations.json")  # the image table; no split: not scored
+            c.upload_detections(sv["id"], "oracle", dets)
+            t = time.perf_counter()
+            job = c.submit_job(sv["id"], "pipeline", {"detections": "oracle", "method": "consensus"})
+            j = stack.wait(job["id"], timeout=3000, poll=0.5)
+            wall = time.perf_counter() - t
+            if j["state"] != "succeeded":
+                raise SystemExit(f"job {j['state']}: {j['error']}\n{j['log'][-3000:]}")
+            return {"workers": workers, "lift_chunk": chunk, "claims_s": claims_seconds(j["log"]),
+                    "job_s": round(wall, 1), "chunks": len(re.findall(r"lift chunk \d+/\d+:", j["log"])),
+                    "result": result(stack, job["id"])}
+        finally:
+            stack.stop()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("survey", nargs="?")
+    ap.add_argument("--backend", default="sqlite", choices=["sqlite", "pg"])
+    ap.add_argument("--chunk", type=int, default=None, help="REEFLIFT_LIFT_CHUNK of the fan-out runs")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--fanout-on-one", action="store_true", help="also the fan-out on one worker")
+    ap.add_argument("--out")
+    args = ap.parse_args()
+    folder = next((Path(p) for p in ([args.survey] if args.survey else CANDIDATES)
+                   if (Path(p) / "annotations.json").is_file()), None)
+    if folder is None:
+        raise SystemExit("no survey: pass SURVEY (a `reeflift synth` folder)")
+    if args.backend == "pg" and not _pg_available():
+        raise SystemExit("PostgreSQL / Redis not reachable (scripts/services.sh)")
+    (ROOT / "var").mkdir(exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=ROOT / "var") as tmp:
+        dets = Path(tmp) / "oracle.json"
+        n = oracle_results(folder, dets)
+        chunk = args.chunk or -(-n // 4)
+        load = os.getloadavg()
+        print(f"{folder}: {n} detections; load average {load[0]:.1f}; {args.backend}", flush=True)
+        runs = {"reference": run(args.backend, folder, dets, 1, 0)}
+        if args.fanout_on_one:
+            runs["one"] = run(args.backend, folder, dets, 1, chunk)
+        runs["fanout"] = run(args.backend, folder, dets, args.workers, chunk)
+    ref = runs["reference"]
+    for name, r in runs.items():
+        r["identical"] = r.pop("result") == ref.get("result", None) if name != "reference" else True
+        print(f"{name:9s}: {r['workers']} worker(s), {r['chunks']} chunk(s): claims stage {r['claims_s']:.1f} s, "
+              f"job {r['job_s']:.1f} s" + ("" if name == "reference" else f", colonies identical: {r['identical']}"),
+              flush=True)
+    ref.pop("result", None)
+    fan = runs["fanout"]
+    print(f"claims stage, 1 worker unsplit / {fan['workers']} workers fanned out: "
+          f"{ref['claims_s'] / fan['claims_s']:.2f}x (goal >= 1.6x); load average now {os.getloadavg()[0]:.1f}")
+    if args.out:
+        Path(args.out).write_text(json.dumps({"survey": str(folder), "detections": n, "load": load, "runs": runs},
+                                             indent=1))
+    return 0 if all(r["identical"] for r in runs.values()) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
