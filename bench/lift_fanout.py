@@ -10,9 +10,10 @@ Runs, each on a fresh stack (tests/stack.py: API + workers, SQLite or PostgreSQL
   reference  1 worker, REEFLIFT_LIFT_CHUNK=0 (the unsplit lift, as before the fan-out)
   one        1 worker, the fan-out on (its overhead: every chunk loads the survey), with --fanout-on-one
   fanout     --workers workers, the fan-out on
-The claims stage is read from the job log: `stage claims` (unsplit) or `stage claim_chunks` (fan-out: queueing,
-each chunk's survey load and BVH, the claims, the done task's survey load and the parts' combination) to
-`stage associate`. The survey is uploaded without images, split and truth, so the job lifts and stores only (not scored).
+The lift stage is read from the job log: `stage lift` (unsplit: the rays, then core's `claims`) or `stage
+claim_chunks` (fan-out: queueing, each chunk's survey load and BVH, its rays and claims, the done task's survey
+load and the parts' combination) to `stage associate`. The survey is uploaded without split and truth, so the job lifts and stores only (not scored); a survey
+without images (`synth --no-images`) gets black placeholder images of its cameras' sizes.
 SURVEY: default /work/data/standard5, then var/bench/standard. The chunk size defaults to a quarter of the
 detections (four chunks: two each on two workers).
 """
@@ -55,6 +56,19 @@ def oracle_results(folder: Path, out: Path) -> int:
     return len(res)
 
 
+def placeholder_images(folder: Path, out: Path) -> Path:
+    """The survey's images, or (a `--no-images` synth survey) black JPEGs of the annotations' sizes: the lift
+    never reads pixels, a pipeline job needs the images uploaded."""
+    if any((folder / "images").glob("*.*")):
+        return folder / "images"
+    from PIL import Image
+
+    out.mkdir(parents=True, exist_ok=True)
+    for im in json.loads((folder / "annotations.json").read_text())["images"]:
+        Image.new("L", (im["width"], im["height"])).save(out / Path(im["file_name"]).name, quality=50)
+    return out
+
+
 def pin(p, cpu: int) -> None:
     """The worker process and its pool processes on one core (Open3D's ray casting ignores OMP_NUM_THREADS)."""
     for pid in os.listdir("/proc"):
@@ -66,13 +80,15 @@ def pin(p, cpu: int) -> None:
                 pass
 
 
-def claims_seconds(log: str) -> float | None:
-    """Seconds from `stage claims` / `stage claim_chunks` to `stage associate` in a job log."""
+def lift_seconds(log: str) -> float | None:
+    """Seconds from the first `stage lift` / `stage claim_chunks` to `stage associate` in a job log: the ray
+    casting and claims (core's `claims` stage starts after the rays are cast, in `lift`)."""
     t = {}
     for line in log.splitlines():
-        m = re.match(r"(\S+Z) stage (claims|claim_chunks|associate)$", line)
-        if m and m.group(2) not in t:
-            t["start" if m.group(2) != "associate" else "end"] = datetime.fromisoformat(m.group(1).replace("Z", "+00:00"))
+        m = re.match(r"(\S+Z) stage (lift|claim_chunks|associate)$", line)
+        key = m and ("end" if m.group(2) == "associate" else "start")
+        if m and key not in t:
+            t[key] = datetime.fromisoformat(m.group(1).replace("Z", "+00:00"))
     return (t["end"] - t["start"]).total_seconds() if {"start", "end"} <= t.keys() else None
 
 
@@ -92,7 +108,7 @@ def result(stack: Stack, job_id: int) -> tuple[list[dict], list[tuple]]:
     return cols, lifts
 
 
-def run(backend: str, folder: Path, dets: Path, workers: int, chunk: int) -> dict:
+def run(backend: str, folder: Path, images: Path, dets: Path, workers: int, chunk: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="reeflift-bench-lift-", dir=ROOT / "var") as tmp:
         stack = Stack(backend, Path(tmp))
         stack.env.update(THREADS, REEFLIFT_JOB_STALE_SECONDS="120", REEFLIFT_LIFT_CHUNK=str(chunk))
@@ -105,7 +121,8 @@ def run(backend: str, folder: Path, dets: Path, workers: int, chunk: int) -> dic
             sv = c.create_survey(site["id"], "s", "2024-05-01")
             c.upload_mesh(sv["id"], folder / "mesh.ply", None)
             c.upload_cameras(sv["id"], folder / "cameras.xml")
-            c.upload_annotations(sv["id"], folder / "annotations.json")  # the image table; no split: not scored
+            c.upload_images(sv["id"], images)
+            c.upload_annotations(sv["id"], folder / "annotations.json")  # no split: not scored
             c.upload_detections(sv["id"], "oracle", dets)
             t = time.perf_counter()
             job = c.submit_job(sv["id"], "pipeline", {"detections": "oracle", "method": "consensus"})
@@ -113,8 +130,9 @@ def run(backend: str, folder: Path, dets: Path, workers: int, chunk: int) -> dic
             wall = time.perf_counter() - t
             if j["state"] != "succeeded":
                 raise SystemExit(f"job {j['state']}: {j['error']}\n{j['log'][-3000:]}")
-            return {"workers": workers, "lift_chunk": chunk, "claims_s": claims_seconds(j["log"]),
+            return {"workers": workers, "lift_chunk": chunk, "lift_s": lift_seconds(j["log"]),
                     "job_s": round(wall, 1), "chunks": len(re.findall(r"lift chunk \d+/\d+:", j["log"])),
+                    "chunk_lines": re.findall(r"lift chunk \d+/\d+: .*", j["log"]), "log": j["log"],
                     "result": result(stack, job["id"])}
         finally:
             stack.stop()
@@ -139,23 +157,26 @@ def main() -> int:
     with tempfile.TemporaryDirectory(dir=ROOT / "var") as tmp:
         dets = Path(tmp) / "oracle.json"
         n = oracle_results(folder, dets)
+        images = placeholder_images(folder, Path(tmp) / "images")
         chunk = args.chunk or -(-n // 4)
         load = os.getloadavg()
         print(f"{folder}: {n} detections; load average {load[0]:.1f}; {args.backend}", flush=True)
-        runs = {"reference": run(args.backend, folder, dets, 1, 0)}
+        runs = {"reference": run(args.backend, folder, images, dets, 1, 0)}
         if args.fanout_on_one:
-            runs["one"] = run(args.backend, folder, dets, 1, chunk)
-        runs["fanout"] = run(args.backend, folder, dets, args.workers, chunk)
+            runs["one"] = run(args.backend, folder, images, dets, 1, chunk)
+        runs["fanout"] = run(args.backend, folder, images, dets, args.workers, chunk)
     ref = runs["reference"]
     for name, r in runs.items():
         r["identical"] = r.pop("result") == ref.get("result", None) if name != "reference" else True
-        print(f"{name:9s}: {r['workers']} worker(s), {r['chunks']} chunk(s): claims stage {r['claims_s']:.1f} s, "
+        print(f"{name:9s}: {r['workers']} worker(s), {r['chunks']} chunk(s): lift stage {r['lift_s']:.1f} s, "
               f"job {r['job_s']:.1f} s" + ("" if name == "reference" else f", colonies identical: {r['identical']}"),
               flush=True)
+        for line in r["chunk_lines"]:
+            print(f"           {line}")
     ref.pop("result", None)
     fan = runs["fanout"]
-    print(f"claims stage, 1 worker unsplit / {fan['workers']} workers fanned out: "
-          f"{ref['claims_s'] / fan['claims_s']:.2f}x (goal >= 1.6x); load average now {os.getloadavg()[0]:.1f}")
+    print(f"lift stage, 1 worker unsplit / {fan['workers']} workers fanned out: "
+          f"{ref['lift_s'] / fan['lift_s']:.2f}x (goal >= 1.6x); load average now {os.getloadavg()[0]:.1f}")
     if args.out:
         Path(args.out).write_text(json.dumps({"survey": str(folder), "detections": n, "load": load, "runs": runs},
                                              indent=1))

@@ -1,5 +1,5 @@
-"""A consensus pipeline over a large detection set fans its claims out (the per-image ray casting and region
-growing of consensus step 1, the job log's `claims` stage): a chord of `reeflift.lift_chunk` tasks (cpu
+"""A consensus pipeline over a large detection set fans its claims out (consensus step 1: each detection's rays,
+then the region it claims, image by image; the job log's `lift` and `claims` stages): a chord of `reeflift.lift_chunk` tasks (cpu
 queue), each over whole images (core.lifting.claim_parts.image_chunks, `REEFLIFT_LIFT_CHUNK` detections
 each), then `reeflift.lift_done` (services/worker/lifting.py run_lift_done), which combines the parts in
 detection order and runs association, measurement, scoring and storage exactly as the unsplit lift.
@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import time
 import uuid
 import zlib
 from pathlib import Path
@@ -87,19 +88,24 @@ def run_lift_chunk(job_id: int, token: str, index: int, n_chunks: int, image_ids
     from core.lifting.lift import survey_cameras
 
     def body(c: JobContext, job: Job, scratch: Path) -> dict:
+        t0 = time.perf_counter()
         params = parse_params(job.kind, job.params)
         with db.session() as s:
             m = materialize_survey(s, db.store(), job.survey_id, scratch / "survey")
         survey = load_materialized(m)
         dets, det_ids, _ = load_detection_set(job.survey_id, set_name, survey)
         c.check()
+        survey.caster.cast(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))  # the BVH, timed with the load
+        t1 = time.perf_counter()
         rows, claims = claim_images(survey.mesh, survey.caster, survey_cameras(survey), dets,
                                     consensus_params(params.consensus) or ConsensusParams(),
                                     np.asarray(image_ids, dtype=np.int64), progress=lambda f: c.check())
         write_part(parts_dir(job_id, token) / f"part-{index:04d}.npz", rows, claims,
                    fingerprint(m, det_ids, survey.mesh.n_faces))
+        t2 = time.perf_counter()
         add_chunk_progress(job_id, token, (CLAIMS_END - CLAIMS_START) / n_chunks, CLAIMS_END,
-                           f"lift chunk {index + 1}/{n_chunks}: {len(rows)} detections on {len(image_ids)} images")
+                           f"lift chunk {index + 1}/{n_chunks}: {len(rows)} detections on {len(image_ids)} images "
+                           f"(survey load and BVH {t1 - t0:.1f} s, claims {t2 - t1:.1f} s)")
         return {"n": int(len(rows))}
 
     return run_chunk(job_id, token, index, f"lift chunk {index + 1}/{n_chunks}", body)
