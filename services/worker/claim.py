@@ -26,6 +26,7 @@ from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy import update
 
 from core.errors import Cancelled, InputError
+from services.jobkinds import parse_params
 from services.store.files import without_paths_under
 from services.store.models import Job, utcnow
 from services.worker import db
@@ -204,3 +205,27 @@ def run_chunk(job_id: int, token: str, index: int, what: str, fn: Callable[[JobC
     finally:
         remove_scratch(scratch)
     return {**out, "index": index}
+
+
+def run_fan_in(job_id: int, token: str, what: str, fn: Callable[[JobContext, Job, object, Path], str | None]) -> str:
+    """The last task of a fan-out (the chord's callback): fn(ctx, job, params, scratch) goes on with the job from
+    the progress its chunks reached, under run_guarded. The job's scratch folder is removed after, unless fn
+    returns "fanout" (the job fanned out again: a pipeline's lift after its detection)."""
+    job = fenced_job(job_id, token)
+    if job is None:
+        return "noop"
+    scratch = job_scratch(db.store().root, job_id)
+    params = parse_params(job.kind, job.params)
+    fanned_out = False
+
+    def body(ctx: JobContext) -> None:
+        nonlocal fanned_out
+        ctx.resume_at(job.progress or 0.0)
+        ctx.log(f"{what} done")
+        fanned_out = fn(ctx, job, params, scratch) == "fanout"
+
+    def cleanup() -> None:
+        if not fanned_out:
+            remove_scratch(scratch)
+
+    return run_guarded(job_id, token, body, cleanup=cleanup)

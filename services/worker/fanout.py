@@ -18,11 +18,11 @@ from services.settings import get_settings
 from services.store.models import Detection, Job, SurveyFile
 from services.worker import db
 from services.worker.app import app
-from services.worker.claim import fenced_job, run_guarded
+from services.worker.claim import run_fan_in
 from services.worker.claim import run_chunk as run_fenced_chunk
 from services.worker.common import checkpoint_file, materialize, survey_site
 from services.worker.lifting import lift_and_store
-from services.worker.materialize import job_scratch, link_blob, load_materialized, materialize_survey, remove_scratch
+from services.worker.materialize import link_blob, load_materialized, materialize_survey
 from services.worker.progress import JobContext, add_chunk_progress
 from services.worker.results import finish_job
 
@@ -183,24 +183,9 @@ def run_chunk(job_id: int, token: str, index: int, n_chunks: int, names: list[st
 
 def run_done(job_id: int, token: str, set_name: str, then: str) -> str:
     """After every chunk: register the set, then finish the job or lift the set (pipeline)."""
-    job = fenced_job(job_id, token)
-    if job is None:
-        return "noop"
-    scratch = job_scratch(db.store().root, job_id)
-    params = parse_params(job.kind, job.params)
-    fanned_out = False
 
-    def body(ctx: JobContext) -> None:
-        nonlocal fanned_out
-        ctx.resume_at(job.progress or 0.0)
-        ctx.log("detection chunks done")
-        survey = None
-        if then == "pipeline":
-            _, survey = materialize(ctx, job, scratch)
-        fanned_out = finish_detection(ctx, job, params, survey, set_name, then) == "fanout"
+    def body(ctx: JobContext, job: Job, params, scratch: Path) -> str | None:
+        survey = materialize(ctx, job, scratch)[1] if then == "pipeline" else None
+        return finish_detection(ctx, job, params, survey, set_name, then)
 
-    def cleanup() -> None:
-        if not fanned_out:  # the pipeline's lift fanned out in turn: its chunks write their parts here
-            remove_scratch(scratch)
-
-    return run_guarded(job_id, token, body, cleanup=cleanup)
+    return run_fan_in(job_id, token, "detection chunks", body)

@@ -28,11 +28,10 @@ from services.store.edits import Geometry, class_lookup
 from services.store.models import Job
 from services.store.models import Survey as SurveyRow
 from services.worker import db
-from services.jobkinds import parse_params
-from services.worker.claim import fenced_job, run_guarded
+from services.worker.claim import run_fan_in
 from services.worker.common import lifts, load_detection_set, materialize, pipeline_progress, survey_site
 from services.worker.lift_fanout import fingerprint, lift_chunks, read_parts, start_lift_fanout
-from services.worker.materialize import job_scratch, remove_scratch
+from services.worker.materialize import job_scratch
 from services.worker.progress import JobContext
 from services.worker.results import Report, finish_job
 
@@ -135,15 +134,7 @@ def run_lift_done(job_id: int, token: str, set_name: str, n_chunks: int) -> str:
     """After every lift chunk: combine their claims and lift, score and store as the unsplit job does."""
     from core.lifting.claim_parts import combine_claims
 
-    job = fenced_job(job_id, token)
-    if job is None:
-        return "noop"
-    scratch = job_scratch(db.store().root, job_id)
-    params = parse_params(job.kind, job.params)
-
-    def body(ctx: JobContext) -> None:
-        ctx.resume_at(job.progress or 0.0)
-        ctx.log("lift chunks done")
+    def body(ctx: JobContext, job: Job, params, scratch: Path) -> None:
         m, survey = materialize(ctx, job, scratch)
         n_faces = survey.mesh.n_faces
 
@@ -153,7 +144,7 @@ def run_lift_done(job_id: int, token: str, set_name: str, n_chunks: int) -> str:
 
         lift_and_store(ctx, job, params, survey, set_name, claims=claims)
 
-    return run_guarded(job_id, token, body, cleanup=lambda: remove_scratch(scratch))
+    return run_fan_in(job_id, token, "lift chunks", body)
 
 
 def settle_edits(session, job_id: int, survey) -> str | None:
