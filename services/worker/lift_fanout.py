@@ -4,7 +4,8 @@ queue), each over whole images (core.lifting.claim_parts.image_chunks, `REEFLIFT
 each), then `reeflift.lift_done` (services/worker/lifting.py run_lift_done), which combines the parts in
 detection order and runs association, measurement, scoring and storage exactly as the unsplit lift.
 
-Each chunk materialises and loads the survey itself and writes its part, `part-NNNN.npz` (rows, csr claims,
+Each chunk materialises and loads the survey itself (once per worker process and execution: later chunks of it
+there reuse it) and writes its part, `part-NNNN.npz` (rows, csr claims,
 the fingerprint of the survey files and detection rows it used), atomically (written aside, then renamed)
 under the job's scratch folder in a folder named after the execution token: a redelivered chunk rewrites
 the same file, a later execution of the job never reads an earlier one's parts. The done task checks
@@ -81,6 +82,34 @@ def start_lift_fanout(ctx: JobContext, job: Job, set_name: str, dets, chunks: li
     return "fanout"
 
 
+# The survey the last lift chunk of this process loaded, for its execution's next chunks here:
+# (job id, token, set name) -> (survey, detections, their fingerprint, comp). One at a time; `drop_held` at
+# every other task's start and at the fan-in.
+_HELD: dict[tuple, tuple] = {}
+
+
+def drop_held() -> None:
+    _HELD.clear()
+
+
+def _held(job: Job, token: str, set_name: str, scratch: Path) -> tuple:
+    """(survey, dets, fingerprint, label components) of the execution, loaded once per worker process: the
+    survey folder, mesh, cameras, BVH and label components cost about a second on `standard`, which every chunk
+    would pay again."""
+    from core.lifting.consensus import label_components
+
+    key = (job.id, token, set_name)
+    if key not in _HELD:
+        drop_held()
+        with db.session() as s:
+            m = materialize_survey(s, db.store(), job.survey_id, scratch / "survey")
+        survey = load_materialized(m)
+        dets, det_ids, _ = load_detection_set(job.survey_id, set_name, survey)
+        survey.caster.cast(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))  # the BVH, built here once
+        _HELD[key] = (survey, dets, fingerprint(m, det_ids, survey.mesh.n_faces), label_components(survey.mesh))
+    return _HELD[key]
+
+
 def run_lift_chunk(job_id: int, token: str, index: int, n_chunks: int, image_ids: list[int], set_name: str) -> dict:
     """One chunk: the claims of the set's detections on `image_ids`, written as part `index`."""
     from core.lifting.claim_parts import claim_images
@@ -90,22 +119,17 @@ def run_lift_chunk(job_id: int, token: str, index: int, n_chunks: int, image_ids
     def body(c: JobContext, job: Job, scratch: Path) -> dict:
         t0 = time.perf_counter()
         params = parse_params(job.kind, job.params)
-        with db.session() as s:
-            m = materialize_survey(s, db.store(), job.survey_id, scratch / "survey")
-        survey = load_materialized(m)
-        dets, det_ids, _ = load_detection_set(job.survey_id, set_name, survey)
+        survey, dets, fp, comp = _held(job, token, set_name, scratch)
         c.check()
-        survey.caster.cast(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))  # the BVH, timed with the load
         t1 = time.perf_counter()
         rows, claims = claim_images(survey.mesh, survey.caster, survey_cameras(survey), dets,
                                     consensus_params(params.consensus) or ConsensusParams(),
-                                    np.asarray(image_ids, dtype=np.int64), progress=lambda f: c.check())
-        write_part(parts_dir(job_id, token) / f"part-{index:04d}.npz", rows, claims,
-                   fingerprint(m, det_ids, survey.mesh.n_faces))
+                                    np.asarray(image_ids, dtype=np.int64), comp=comp, progress=lambda f: c.check())
+        write_part(parts_dir(job_id, token) / f"part-{index:04d}.npz", rows, claims, fp)
         t2 = time.perf_counter()
         add_chunk_progress(job_id, token, (CLAIMS_END - CLAIMS_START) / n_chunks, CLAIMS_END,
                            f"lift chunk {index + 1}/{n_chunks}: {len(rows)} detections on {len(image_ids)} images "
-                           f"(survey load and BVH {t1 - t0:.1f} s, claims {t2 - t1:.1f} s)")
+                           f"(survey {t1 - t0:.1f} s, claims {t2 - t1:.1f} s)")
         return {"n": int(len(rows))}
 
     return run_chunk(job_id, token, index, f"lift chunk {index + 1}/{n_chunks}", body)

@@ -17,7 +17,7 @@ from services.worker import db
 from services.worker.app import app, stale_seconds
 from services.worker.claim import claim, mark_end, run_guarded
 from services.worker.fanout import run_chunk, run_done
-from services.worker.lift_fanout import run_lift_chunk
+from services.worker.lift_fanout import drop_held, run_lift_chunk
 from services.worker.lifting import run_lift_done
 from services.worker.lifetime import die_with_parent
 from services.worker.handlers import HANDLERS
@@ -28,6 +28,7 @@ from services.worker.reaper import clean_scratch, start_reaper
 
 @app.task(name="reeflift.run_job", bind=True, acks_late=True, ignore_result=True, max_retries=None)
 def run_job(self, job_id: int) -> str:
+    drop_held()  # a lift fan-out's survey, kept for its next chunk here, is not this job's
     status, token, job = claim(int(job_id), self.request.hostname)
     if status == "busy":
         raise self.retry(countdown=max(1.0, min(30.0, stale_seconds() / 2)))
@@ -62,11 +63,13 @@ def run_job(self, job_id: int) -> str:
 @app.task(name="reeflift.detect_chunk", bind=True, acks_late=True, ignore_result=False)
 def detect_chunk(self, job_id: int, token: str, index: int, n_chunks: int, names: list[str], set_name: str,
                  then: str) -> dict:
+    drop_held()
     return run_chunk(job_id, token, index, n_chunks, names, set_name, then)
 
 
 @app.task(name="reeflift.detect_done", bind=True, acks_late=True, ignore_result=True)
 def detect_done(self, job_id: int, token: str, set_name: str, then: str) -> str:
+    drop_held()
     return run_done(job_id, token, set_name, then)
 
 
@@ -77,6 +80,7 @@ def lift_chunk(self, job_id: int, token: str, index: int, n_chunks: int, image_i
 
 @app.task(name="reeflift.lift_done", bind=True, acks_late=True, ignore_result=True)
 def lift_done(self, job_id: int, token: str, set_name: str, n_chunks: int) -> str:
+    drop_held()
     return run_lift_done(job_id, token, set_name, n_chunks)
 
 
