@@ -1,7 +1,10 @@
 """The lift's claims fanned out over Celery workers (services/worker/lift_fanout.py): the claims-stage time of one
 `pipeline` job (consensus, oracle detections: the survey's annotations, score 1) on one worker process, then
 on two, every worker process single-threaded (concurrency 1, OMP/BLAS threads 1, pinned to one core each),
-and whether the colonies are identical.
+and whether the colonies are identical. Each run also says each worker's CPU seconds (user + sys of its processes,
+from submission to the job's end, read in /proc) and each chunk's log line (its survey load and claims, wall and
+CPU, and the worker process's pid), so on a shared machine the split of the work shows even when the wall
+times do not.
 
     .venv/bin/python bench/lift_fanout.py [SURVEY] [--backend sqlite|pg] [--chunk N] [--workers 2]
                                           [--fanout-on-one] [--out JSON]
@@ -14,7 +17,7 @@ The lift stage is read from the job log: `stage lift` (unsplit: the rays, then c
 claim_chunks` (fan-out: queueing, each chunk's survey load and BVH, its rays and claims, the done task's survey
 load and the parts' combination) to `stage associate`. The survey is uploaded without split and truth, so the job lifts and stores only (not scored); a survey
 without images (`synth --no-images`) gets black placeholder images of its cameras' sizes.
-SURVEY: default /work/data/standard5, then var/bench/standard. The chunk size defaults to a quarter of the
+SURVEY: default /work/data/standard1, then var/bench/standard. The chunk size defaults to a quarter of the
 detections (four chunks: two each on two workers).
 """
 from __future__ import annotations
@@ -40,7 +43,7 @@ from sqlalchemy.orm import undefer  # noqa: E402
 from services.store.models import Colony, DetectionLift  # noqa: E402
 from stack import Stack, _pg_available  # noqa: E402
 
-CANDIDATES = ("/work/data/standard5", str(ROOT / "var" / "bench" / "standard"))
+CANDIDATES = ("/work/data/standard1", str(ROOT / "var" / "bench" / "standard"))
 THREADS = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
                             "VECLIB_MAXIMUM_THREADS", "TBB_NUM_THREADS")}
 SKIP = {"id", "job_id", "survey_id", "site_id", "created_at", "track_id"}
@@ -80,6 +83,21 @@ def pin(p, cpu: int) -> None:
                 pass
 
 
+def cpu_seconds(p) -> float:
+    """user + sys CPU seconds so far of the worker's processes (its process group: the main process and its pool
+    child, which runs the tasks)."""
+    tick, total = os.sysconf("SC_CLK_TCK"), 0
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
+            try:
+                if os.getpgid(int(pid)) == p.pid:
+                    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                    total += int(fields[11]) + int(fields[12])  # utime, stime
+            except (ProcessLookupError, FileNotFoundError, PermissionError, OSError):
+                pass
+    return total / tick
+
+
 def lift_seconds(log: str) -> float | None:
     """Seconds from the first `stage lift` / `stage claim_chunks` to `stage associate` in a job log: the ray
     casting and claims (core's `claims` stage starts after the rays are cast, in `lift`)."""
@@ -114,8 +132,9 @@ def run(backend: str, folder: Path, images: Path, dets: Path, workers: int, chun
         stack.env.update(THREADS, REEFLIFT_JOB_STALE_SECONDS="120", REEFLIFT_LIFT_CHUNK=str(chunk))
         try:
             stack.start_api()
-            for k in range(workers):
-                pin(stack.start_worker(concurrency=1), k % os.cpu_count())
+            procs = [stack.start_worker(concurrency=1) for _ in range(workers)]
+            for k, p in enumerate(procs):
+                pin(p, k % os.cpu_count())
             c = stack.client
             site = c.create_site(f"bench-{uuid.uuid4().hex[:6]}")
             sv = c.create_survey(site["id"], "s", "2024-05-01")
@@ -124,14 +143,15 @@ def run(backend: str, folder: Path, images: Path, dets: Path, workers: int, chun
             c.upload_images(sv["id"], images)
             c.upload_annotations(sv["id"], folder / "annotations.json")  # no split: not scored
             c.upload_detections(sv["id"], "oracle", dets)
-            t = time.perf_counter()
+            t, cpu0 = time.perf_counter(), [cpu_seconds(p) for p in procs]
             job = c.submit_job(sv["id"], "pipeline", {"detections": "oracle", "method": "consensus"})
             j = stack.wait(job["id"], timeout=3000, poll=0.5)
             wall = time.perf_counter() - t
+            cpu = [round(cpu_seconds(p) - c0, 1) for p, c0 in zip(procs, cpu0)]
             if j["state"] != "succeeded":
                 raise SystemExit(f"job {j['state']}: {j['error']}\n{j['log'][-3000:]}")
             return {"workers": workers, "lift_chunk": chunk, "lift_s": lift_seconds(j["log"]),
-                    "job_s": round(wall, 1), "chunks": len(re.findall(r"lift chunk \d+/\d+:", j["log"])),
+                    "job_s": round(wall, 1), "worker_cpu_s": cpu, "chunks": len(re.findall(r"lift chunk \d+/\d+:", j["log"])),
                     "chunk_lines": re.findall(r"lift chunk \d+/\d+: .*", j["log"]), "log": j["log"],
                     "result": result(stack, job["id"])}
         finally:
@@ -169,7 +189,8 @@ def main() -> int:
     for name, r in runs.items():
         r["identical"] = r.pop("result") == ref.get("result", None) if name != "reference" else True
         print(f"{name:9s}: {r['workers']} worker(s), {r['chunks']} chunk(s): lift stage {r['lift_s']:.1f} s, "
-              f"job {r['job_s']:.1f} s" + ("" if name == "reference" else f", colonies identical: {r['identical']}"),
+              f"job {r['job_s']:.1f} s, CPU per worker {' + '.join(f'{x:.1f}' for x in r['worker_cpu_s'])} s"
+              + ("" if name == "reference" else f", colonies identical: {r['identical']}"),
               flush=True)
         for line in r["chunk_lines"]:
             print(f"           {line}")

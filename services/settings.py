@@ -58,8 +58,9 @@ class Settings(BaseSettings):
     job_stale_seconds: float = 60.0
     reaper: bool = True
     detect_chunk: int = Field(16, ge=1)
-    # Each lift chunk loads the survey and builds its ray-casting BVH (~1 s on `standard`): below a few thousand
-    # detections the claims take less than that overhead saves (docs/jobs.md, bench/lift_fanout.py).
+    # A worker's first lift chunk of a job loads the survey and builds its ray-casting BVH (~1 s on `standard`), and
+    # the done task loads it again: below a few thousand detections the claims cost less than that overhead
+    # (docs/jobs.md, bench/lift_fanout.py).
     lift_chunk: int = Field(3000, ge=0)
     time_limits: dict[str, tuple[int, int]] = Field(default_factory=dict)
     visibility_timeout: float | None = None

@@ -179,7 +179,7 @@ def fenced_job(job_id: int, token: str) -> Job | None:
     return job
 
 
-def run_chunk(job_id: int, token: str, index: int, what: str, fn: Callable[[JobContext, Job, Path], dict]) -> dict:
+def run_fenced_chunk(job_id: int, token: str, index: int, what: str, fn: Callable[[JobContext, Job, Path], dict]) -> dict:
     """One task of a fan-out (`what`, e.g. "lift chunk 2/5"): fn(ctx, job, scratch) in a scratch folder of its own
     (removed after), fenced by token. A cancellation marks the job cancelled, an error fails it with `what` in
     the error; the other chunks then find the job no longer theirs and skip, and the chord's last task does

@@ -18,8 +18,7 @@ from services.settings import get_settings
 from services.store.models import Detection, Job, SurveyFile
 from services.worker import db
 from services.worker.app import app
-from services.worker.claim import run_fan_in
-from services.worker.claim import run_chunk as run_fenced_chunk
+from services.worker.claim import run_fan_in, run_fenced_chunk
 from services.worker.common import checkpoint_file, materialize, survey_site
 from services.worker.lifting import lift_and_store
 from services.worker.materialize import link_blob, load_materialized, materialize_survey

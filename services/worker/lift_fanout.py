@@ -35,7 +35,7 @@ from services.settings import get_settings
 from services.store.models import Job
 from services.worker import db
 from services.worker.app import app
-from services.worker.claim import run_chunk
+from services.worker.claim import run_fenced_chunk
 from services.worker.common import load_detection_set
 from services.worker.materialize import Materialized, job_scratch, load_materialized, materialize_survey
 from services.worker.progress import JobContext, add_chunk_progress
@@ -70,7 +70,7 @@ def fingerprint(m: Materialized, det_ids: np.ndarray, n_faces: int) -> dict:
 
 def start_lift_fanout(ctx: JobContext, job: Job, set_name: str, dets, chunks: list[np.ndarray]) -> str:
     """Queue the chord of claim chunks and the done task; the job goes on in them."""
-    ctx.stage(STAGE, ctx.fraction, CLAIMS_END)
+    ctx.stage(STAGE, max(ctx.fraction, CLAIMS_START), CLAIMS_END)  # the chunks add CLAIMS_END - CLAIMS_START
     ctx.log(f"lift fan-out: claims of {len(dets)} detections on {sum(len(c) for c in chunks)} images in "
             f"{len(chunks)} chunk tasks", flush=True)
     header = [app.signature("reeflift.lift_chunk", args=(job.id, ctx.token, i, len(chunks), [int(x) for x in c],
@@ -117,22 +117,24 @@ def run_lift_chunk(job_id: int, token: str, index: int, n_chunks: int, image_ids
     from core.lifting.lift import survey_cameras
 
     def body(c: JobContext, job: Job, scratch: Path) -> dict:
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         params = parse_params(job.kind, job.params)
         survey, dets, fp, comp = _held(job, token, set_name, scratch)
         c.check()
-        t1 = time.perf_counter()
+        t1, cpu1 = time.perf_counter(), time.process_time()
         rows, claims = claim_images(survey.mesh, survey.caster, survey_cameras(survey), dets,
                                     consensus_params(params.consensus) or ConsensusParams(),
                                     np.asarray(image_ids, dtype=np.int64), comp=comp, progress=lambda f: c.check())
         write_part(parts_dir(job_id, token) / f"part-{index:04d}.npz", rows, claims, fp)
-        t2 = time.perf_counter()
+        t2, cpu2 = time.perf_counter(), time.process_time()
+        # process_time: this worker process's CPU (every thread), so a busy machine shows as wall > CPU
         add_chunk_progress(job_id, token, (CLAIMS_END - CLAIMS_START) / n_chunks, CLAIMS_END,
                            f"lift chunk {index + 1}/{n_chunks}: {len(rows)} detections on {len(image_ids)} images "
-                           f"(survey {t1 - t0:.1f} s, claims {t2 - t1:.1f} s)")
+                           f"(survey {t1 - t0:.1f} s, CPU {cpu1 - cpu0:.1f} s; claims {t2 - t1:.1f} s, "
+                           f"CPU {cpu2 - cpu1:.1f} s; pid {os.getpid()})")
         return {"n": int(len(rows))}
 
-    return run_chunk(job_id, token, index, f"lift chunk {index + 1}/{n_chunks}", body)
+    return run_fenced_chunk(job_id, token, index, f"lift chunk {index + 1}/{n_chunks}", body)
 
 
 def write_part(path: Path, rows: np.ndarray, claims: sparse.csr_matrix, fp: dict) -> None:

@@ -19,7 +19,7 @@ import threading
 import time
 from typing import Callable
 
-from sqlalchemy import func, select, update
+from sqlalchemy import case, func, select, update
 
 from core.errors import Cancelled
 from services.store.models import Job, utcnow
@@ -193,10 +193,12 @@ class JobContext:
 
 
 def add_chunk_progress(job_id: int, token: str, step: float, cap: float, line: str) -> None:
-    """A fan-out chunk's share of the job's progress, added in SQL (monotonic whatever order chunks finish in,
-    at most `cap`), with its log line; fenced by token."""
+    """A fan-out chunk's share of the job's progress, added in SQL (whatever order chunks finish in), up to
+    `cap`, never down (a pipeline that detected first is past a lift fan-out's cap already), with its log line;
+    fenced by token."""
     with db.session() as s:
         least = func.min if s.bind.dialect.name == "sqlite" else func.least
         s.execute(update(Job).where(Job.id == job_id, Job.worker_id == token, Job.state == "running").values(
-            progress=least(Job.progress + step, cap), updated_at=utcnow(), log=Job.log + f"{stamp()} {line}\n"))
+            progress=case((Job.progress >= cap, Job.progress), else_=least(Job.progress + step, cap)),
+            updated_at=utcnow(), log=Job.log + f"{stamp()} {line}\n"))
         s.commit()

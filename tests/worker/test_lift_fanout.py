@@ -3,17 +3,21 @@ the same colonies, facets, measurements and detection lifts as the unsplit lift 
 from __future__ import annotations
 
 import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import undefer
 
-from services.store.models import Colony, DetectionLift
+from services.store.models import Colony, DetectionLift, Job
 
 pytestmark = pytest.mark.timeout(600)
 
 PIPELINE = {"detections": "oracle", "method": "consensus", "tau_merge": 0.6}
 SKIP = {"id", "job_id", "created_at", "track_id"}
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module", params=["sqlite", "pg"])
@@ -44,12 +48,17 @@ def test_fanned_out_lift_equals_the_unsplit_lift(stack, tiny_survey):
     assert "lift fan-out" not in ref["log"] and "stage claims" in ref["log"]
 
     # two single-process workers that fan the claims out in chunks of a third of the detections
-    stack.kill(stack.workers.pop(), signal.SIGTERM)
+    # SIGKILL: the reference worker is idle; a warm shutdown of a worker that just finished a job sometimes waits
+    # past stack.kill's 30 s on a loaded machine (the pool child exits at once, the main process lingers)
+    stack.kill(stack.workers.pop(), signal.SIGKILL)
     stack.env["REEFLIFT_LIFT_CHUNK"] = str(tiny_survey["n_results"] // 3)
     stack.start_worker(concurrency=1)
     stack.start_worker(concurrency=1)
-    j = stack.wait(stack.client.submit_job(sid, "pipeline", PIPELINE)["id"], timeout=240)
+    record: list = []
+    j = stack.wait(stack.client.submit_job(sid, "pipeline", PIPELINE)["id"], timeout=240, record=record, poll=0.1)
     assert j["state"] == "succeeded", f"{j['error']}\n{j['log'][-3000:]}\n{stack.worker_logs()}"
+    progress = [p for _, _, p, _ in record]
+    assert all(b >= a for a, b in zip(progress, progress[1:])), record
     assert "in 3 chunk tasks" in j["log"], j["log"]
     assert all(f"lift chunk {k}/3: " in j["log"] for k in (1, 2, 3)), j["log"]
     assert "stage claims" not in j["log"] and j["progress"] == 1.0
@@ -60,3 +69,31 @@ def test_fanned_out_lift_equals_the_unsplit_lift(stack, tiny_survey):
     assert got[1] == want[1]  # which detection supports which colony
     # the scratch folder (survey, the chunks' parts) is gone with the job
     assert not list((stack.root / "store" / "scratch").glob(f"job-{j['id']}*"))
+
+
+def test_a_chunk_adds_its_share_up_to_the_cap_and_never_lowers_progress(stack, tiny_survey):
+    """services.worker.progress.add_chunk_progress in a worker's environment, on the stack's database: from 0.15
+    the lift chunks' shares add up to 0.4 and stop there; a pipeline that detected first (0.5) stays at 0.5; a
+    write of another execution's token changes nothing."""
+    sid = stack.seed_survey(tiny_survey, name="progress")["survey"]["id"]
+    with stack.Session() as s:
+        jobs = [Job(survey_id=sid, kind="pipeline", params=PIPELINE, state="running", worker_id="exec-a",
+                    progress=p) for p in (0.15, 0.5)]
+        s.add_all(jobs)
+        s.commit()
+        ids = [j.id for j in jobs]
+    code = ("from services.worker.progress import add_chunk_progress as add\n"
+            f"for job_id in {ids}:\n"
+            "    for k in range(3):\n"
+            "        add(job_id, 'exec-a', 0.1, 0.4, f'lift chunk {k + 1}/3')\n"
+            "    add(job_id, 'exec-b', 0.1, 0.9, 'a superseded execution')\n")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=stack.env, check=True, timeout=60)
+    with stack.Session() as s:
+        rows = list(s.scalars(select(Job).where(Job.id.in_(ids))))
+        got = {j.id: (j.progress, j.log) for j in rows}
+        for j in rows:  # not for the reaper to re-queue
+            j.state = "failed"
+        s.commit()
+    assert got[ids[0]][0] == pytest.approx(0.4) and got[ids[1]][0] == 0.5
+    for p, log in got.values():
+        assert log.count("lift chunk ") == 3 and "superseded" not in log
