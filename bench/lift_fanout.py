@@ -40,7 +40,9 @@ sys.path.insert(0, str(ROOT / "tests"))  # tests/stack.py: the API + worker stac
 from sqlalchemy import select  # noqa: E402
 from sqlalchemy.orm import undefer  # noqa: E402
 
-from services.store.models import Colony, DetectionLift  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from services.store.models import Colony, Detection, DetectionLift  # noqa: E402
 from stack import Stack, _pg_available  # noqa: E402
 
 CANDIDATES = ("/work/data/standard1", str(ROOT / "var" / "bench" / "standard"))
@@ -64,8 +66,6 @@ def placeholder_images(folder: Path, out: Path) -> Path:
     never reads pixels, a pipeline job needs the images uploaded."""
     if any((folder / "images").glob("*.*")):
         return folder / "images"
-    from PIL import Image
-
     out.mkdir(parents=True, exist_ok=True)
     for im in json.loads((folder / "annotations.json").read_text())["images"]:
         Image.new("L", (im["width"], im["height"])).save(out / Path(im["file_name"]).name, quality=50)
@@ -113,8 +113,6 @@ def lift_seconds(log: str) -> float | None:
 def result(stack: Stack, job_id: int) -> tuple[list[dict], list[tuple]]:
     """The job's colonies (every column but ids and times, facets included) and detection lifts, comparable
     across stacks (detections by image and box)."""
-    from services.store.models import Detection
-
     with stack.Session() as s:
         rows = list(s.scalars(select(Colony).options(undefer(Colony.face_ids)).where(Colony.job_id == job_id)
                               .order_by(Colony.id)))

@@ -191,6 +191,7 @@ def run_fenced_chunk(job_id: int, token: str, index: int, what: str, fn: Callabl
     scratch = job_scratch(db.store().root, job_id).with_name(f"job-{job_id}-chunk-{index}-{uuid.uuid4().hex[:6]}")
     try:
         with ctx:
+            ctx.check()  # a cancellation requested while the chunk was queued: before loading anything
             out = fn(ctx, job, scratch)
     except OwnershipLost:
         return {"index": index, "skipped": True}
