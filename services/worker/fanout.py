@@ -21,7 +21,7 @@ from services.worker.app import app
 from services.worker.claim import run_fan_in, run_fenced_chunk
 from services.worker.common import checkpoint_file, materialize, survey_site
 from services.worker.lifting import lift_and_store
-from services.worker.materialize import link_blob, load_materialized, materialize_survey
+from services.worker.materialize import Materialized, link_blob, load_materialized, materialize_survey
 from services.worker.progress import JobContext, add_chunk_progress
 from services.worker.results import finish_job
 
@@ -53,7 +53,7 @@ def start_detection(ctx: JobContext, job: Job, params, scratch: Path, then: str)
     params: DetectParams, or the LiftParams of a pipeline that detects first. then: "detect" (finish
     the job with the set) or "pipeline" (lift the new set)."""
     ckpt = checkpoint_file(job, "detector_checkpoint", "detector", params.detector)
-    _, survey = materialize(ctx, job, scratch)
+    m, survey = materialize(ctx, job, scratch)
     from core.detection.surveyview import split_image_ids
 
     split = params.split
@@ -72,7 +72,7 @@ def start_detection(ctx: JobContext, job: Job, params, scratch: Path, then: str)
         n = detect_images(job, ckpt, survey, names, set_name, params.score_threshold, scratch, progress=p,
                           should_cancel=ctx.should_cancel)
         ctx.log(f"{n} detections")
-        return finish_detection(ctx, job, params, survey, set_name, then)
+        return finish_detection(ctx, job, params, survey, set_name, then, m)
     ctx.flush(force=True)
     header = [app.signature("reeflift.detect_chunk", args=(job.id, ctx.token, i, len(chunks), chunk, set_name, then),
                             immutable=True, queue="gpu") for i, chunk in enumerate(chunks)]
@@ -143,14 +143,15 @@ def register_detection_set(s, job: Job, set_name: str) -> None:
                      sha256=sha, size=temp.size, warnings=[], meta={"n_detections": len(rows), "job_id": job.id}))
 
 
-def finish_detection(ctx: JobContext, job: Job, params, survey, set_name: str, then: str):
+def finish_detection(ctx: JobContext, job: Job, params, survey, set_name: str, then: str,
+                     m: Materialized | None = None):
     ctx.check()
     refuse_existing_set(job, set_name)
     if then == "pipeline":
         with db.session() as s:
             register_detection_set(s, job, set_name)
             s.commit()
-        return lift_and_store(ctx, job, params, survey, set_name)
+        return lift_and_store(ctx, job, params, survey, set_name, m=m)
     survey_id, site_id = survey_site(job)
     with db.session() as s:
         register_detection_set(s, job, set_name)
@@ -184,7 +185,7 @@ def run_done(job_id: int, token: str, set_name: str, then: str) -> str:
     """After every chunk: register the set, then finish the job or lift the set (pipeline)."""
 
     def body(ctx: JobContext, job: Job, params, scratch: Path) -> str | None:
-        survey = materialize(ctx, job, scratch)[1] if then == "pipeline" else None
-        return finish_detection(ctx, job, params, survey, set_name, then)
+        m, survey = materialize(ctx, job, scratch) if then == "pipeline" else (None, None)
+        return finish_detection(ctx, job, params, survey, set_name, then, m)
 
     return run_fan_in(job_id, token, "detection chunks", body)

@@ -4,12 +4,14 @@ queue), each over whole images (core.lifting.claim_parts.image_chunks, `REEFLIFT
 each), then `reeflift.lift_done` (services/worker/lifting.py run_lift_done), which combines the parts in
 detection order and runs association, measurement, scoring and storage exactly as the unsplit lift.
 
-Each chunk materialises and loads the survey itself (once per worker process and execution: later chunks of it
-there reuse it) and writes its part, `part-NNNN.npz` (rows, csr claims,
+A worker process loads the survey once per execution and keeps it (`Held`) from task to task of that execution:
+the process that fans out keeps the survey it lifted from, another process's first chunk materialises and loads
+it (into a folder of its own, removed with it), later chunks there and the done task reuse it. Each chunk
+writes its part, `part-NNNN.npz` (rows, csr claims,
 the fingerprint of the survey files and detection rows it used), atomically (written aside, then renamed)
 under the job's scratch folder in a folder named after the execution token: a redelivered chunk rewrites
 the same file, a later execution of the job never reads an earlier one's parts. The done task checks
-every part is there and was claimed on the files it loads itself. The scratch folder must therefore be
+every part is there and was claimed on the files of the survey it lifts. The scratch folder must therefore be
 on storage every worker shares (`REEFLIFT_SCRATCH_DIR`; by default under `REEFLIFT_STORAGE_DIR`, which
 the workers share anyway). Every write is fenced by the token of the execution that fanned out.
 """
@@ -22,6 +24,7 @@ import os
 import time
 import uuid
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +40,7 @@ from services.worker import db
 from services.worker.app import app
 from services.worker.claim import run_fenced_chunk
 from services.worker.common import load_detection_set
-from services.worker.materialize import Materialized, job_scratch, load_materialized, materialize_survey
+from services.worker.materialize import Materialized, job_scratch, load_materialized, materialize_survey, remove_scratch
 from services.worker.progress import JobContext, add_chunk_progress
 
 STAGE = "claim_chunks"  # not core's "claims": the reaper allows a fan-out stage 10 x the stale time
@@ -68,9 +71,13 @@ def fingerprint(m: Materialized, det_ids: np.ndarray, n_faces: int) -> dict:
             "detections_crc32": zlib.crc32(np.ascontiguousarray(det_ids, dtype=np.int64).tobytes())}
 
 
-def start_lift_fanout(ctx: JobContext, job: Job, set_name: str, dets, chunks: list[np.ndarray]) -> str:
-    """Queue the chord of claim chunks and the done task; the job goes on in them."""
+def start_lift_fanout(ctx: JobContext, job: Job, set_name: str, dets, det_ids: np.ndarray, chunks: list[np.ndarray],
+                      m: Materialized | None = None, survey=None) -> str:
+    """Queue the chord of claim chunks and the done task; the job goes on in them. With the survey this task
+    loaded (m, survey), this worker process keeps it for the chunks and the done task it runs next."""
     ctx.stage(STAGE, max(ctx.fraction, CLAIMS_START), CLAIMS_END)  # the chunks add CLAIMS_END - CLAIMS_START
+    if m is not None:
+        hold((job.id, ctx.token, set_name), Held(m, survey, dets, fingerprint(m, det_ids, survey.mesh.n_faces)))
     ctx.log(f"lift fan-out: claims of {len(dets)} detections on {sum(len(c) for c in chunks)} images in "
             f"{len(chunks)} chunk tasks", flush=True)
     header = [app.signature("reeflift.lift_chunk", args=(job.id, ctx.token, i, len(chunks), [int(x) for x in c],
@@ -82,32 +89,65 @@ def start_lift_fanout(ctx: JobContext, job: Job, set_name: str, dets, chunks: li
     return "fanout"
 
 
-# The survey the last lift chunk of this process loaded, for its execution's next chunks here:
-# (job id, token, set name) -> (survey, detections, their fingerprint, comp). One at a time; `drop_held` at
-# every other task's start and at the fan-in.
-_HELD: dict[tuple, tuple] = {}
+@dataclass
+class Held:
+    """An execution's survey kept in a worker process between its tasks: loading it (survey folder, mesh,
+    cameras, detections; then the BVH and label components) costs about 1.5 s of CPU on `standard`, which each
+    chunk, and the done task, would pay again."""
+    m: Materialized
+    survey: object
+    dets: object
+    fp: dict  # fingerprint(m, detection rows, facets)
+    comp: np.ndarray | None = None  # label components, with the BVH built, once a chunk needed them
+    folder: Path | None = None  # a chunk's own survey folder, removed with the entry (None: the job's scratch)
+
+
+# (job id, token, set name) -> Held: one at a time per process, kept from the task that fans out (or this process's
+# first chunk) through its chunks to the done task; `drop_held` at every other task's start and after the done task.
+_HELD: dict[tuple, Held] = {}
 
 
 def drop_held() -> None:
+    for h in _HELD.values():
+        if h.folder is not None:
+            remove_scratch(h.folder)
     _HELD.clear()
 
 
-def _held(job: Job, token: str, set_name: str, scratch: Path) -> tuple:
-    """(survey, dets, fingerprint, label components) of the execution, loaded once per worker process: the
-    survey folder, mesh, cameras, BVH and label components cost about a second on `standard`, which every chunk
-    would pay again."""
+def hold(key: tuple, held: Held) -> None:
+    drop_held()
+    _HELD[key] = held
+
+
+def held_survey(job_id: int, token: str, set_name: str) -> Held | None:
+    """The execution's survey held by this process, if its folder is still there (the lift's scoring may read it)."""
+    h = _HELD.get((job_id, token, set_name))
+    return h if h is not None and h.m.root.is_dir() else None
+
+
+def _held(job: Job, token: str, set_name: str) -> Held:
+    """The execution's survey, detections, fingerprint and label components, loaded once per worker process."""
     from core.lifting.consensus import label_components
 
     key = (job.id, token, set_name)
-    if key not in _HELD:
+    h = _HELD.get(key)
+    if h is None:
         drop_held()
-        with db.session() as s:
-            m = materialize_survey(s, db.store(), job.survey_id, scratch / "survey")
-        survey = load_materialized(m)
-        dets, det_ids, _ = load_detection_set(job.survey_id, set_name, survey)
-        survey.caster.cast(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))  # the BVH, built here once
-        _HELD[key] = (survey, dets, fingerprint(m, det_ids, survey.mesh.n_faces), label_components(survey.mesh))
-    return _HELD[key]
+        folder = job_scratch(db.store().root, job.id).with_name(f"job-{job.id}-held-{uuid.uuid4().hex[:6]}")
+        try:
+            with db.session() as s:
+                m = materialize_survey(s, db.store(), job.survey_id, folder / "survey")
+            survey = load_materialized(m)
+            dets, det_ids, _ = load_detection_set(job.survey_id, set_name, survey)
+        except BaseException:
+            remove_scratch(folder)
+            raise
+        h = Held(m, survey, dets, fingerprint(m, det_ids, survey.mesh.n_faces), folder=folder)
+        hold(key, h)
+    if h.comp is None:
+        h.survey.caster.cast(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))  # the BVH, built here once
+        h.comp = label_components(h.survey.mesh)
+    return h
 
 
 def run_lift_chunk(job_id: int, token: str, index: int, n_chunks: int, image_ids: list[int], set_name: str) -> dict:
@@ -119,7 +159,8 @@ def run_lift_chunk(job_id: int, token: str, index: int, n_chunks: int, image_ids
     def body(c: JobContext, job: Job, scratch: Path) -> dict:
         t0, cpu0 = time.perf_counter(), time.process_time()
         params = parse_params(job.kind, job.params)
-        survey, dets, fp, comp = _held(job, token, set_name, scratch)
+        h = _held(job, token, set_name)
+        survey, dets, fp, comp = h.survey, h.dets, h.fp, h.comp
         c.check()
         t1, cpu1 = time.perf_counter(), time.process_time()
         rows, claims = claim_images(survey.mesh, survey.caster, survey_cameras(survey), dets,

@@ -30,8 +30,8 @@ from services.store.models import Survey as SurveyRow
 from services.worker import db
 from services.worker.claim import run_fan_in
 from services.worker.common import lifts, load_detection_set, materialize, pipeline_progress, survey_site
-from services.worker.lift_fanout import fingerprint, lift_chunks, read_parts, start_lift_fanout
-from services.worker.materialize import job_scratch
+from services.worker.lift_fanout import drop_held, fingerprint, held_survey, lift_chunks, read_parts, start_lift_fanout
+from services.worker.materialize import Materialized, job_scratch
 from services.worker.progress import JobContext
 from services.worker.results import Report, finish_job
 
@@ -65,10 +65,11 @@ def _stored_report(job: Job, out: Path, report: dict, method: str, tau: float | 
 
 
 def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_name: str,
-                   claims: Callable[[np.ndarray], object] | None = None):
+                   claims: Callable[[np.ndarray], object] | None = None, m: Materialized | None = None):
     """Lift the set, score it, store the colonies and finish the job; or, for a consensus pipeline over a large
     set, fan the claims out (services/worker/lift_fanout.py) and return "fanout". claims(detection row ids)
-    -> (N, F) csr: the fan-out's combined claims (run_lift_done)."""
+    -> (N, F) csr: the fan-out's combined claims (run_lift_done). m: the survey's folder, for a fan-out to keep
+    the loaded survey in this worker process for its chunks."""
     from core.evaluation.evaluate import evaluate_survey, scope_of
     from core.evaluation.report import evaluate_colonies
     from core.pipeline import run_pipeline
@@ -88,7 +89,7 @@ def lift_and_store(ctx: JobContext, job: Job, params: LiftParams, survey, set_na
         if claims is not None:
             combined = claims(det_ids)
         elif (chunks := lift_chunks(dets)) is not None:
-            return start_lift_fanout(ctx, job, set_name, dets, chunks)
+            return start_lift_fanout(ctx, job, set_name, dets, det_ids, chunks, m, survey)
     if is_pipeline:
         colonies = run_pipeline(survey, dets, method, tau, overlap=params.overlap, consensus_params=cparams,
                                 progress=pipeline_progress(ctx, 0.15, 0.7), should_cancel=ctx.should_cancel,
@@ -135,7 +136,12 @@ def run_lift_done(job_id: int, token: str, set_name: str, n_chunks: int) -> str:
     from core.lifting.claim_parts import combine_claims
 
     def body(ctx: JobContext, job: Job, params, scratch: Path) -> None:
-        m, survey = materialize(ctx, job, scratch)
+        held = held_survey(job_id, token, set_name)
+        if held is not None:
+            m, survey = held.m, held.survey
+            ctx.log("survey: the one this worker process loaded for the lift chunks")
+        else:
+            m, survey = materialize(ctx, job, scratch)
         n_faces = survey.mesh.n_faces
 
         def claims(det_ids: np.ndarray):
@@ -144,7 +150,10 @@ def run_lift_done(job_id: int, token: str, set_name: str, n_chunks: int) -> str:
 
         lift_and_store(ctx, job, params, survey, set_name, claims=claims)
 
-    return run_fan_in(job_id, token, "lift chunks", body)
+    try:
+        return run_fan_in(job_id, token, "lift chunks", body)
+    finally:
+        drop_held()
 
 
 def settle_edits(session, job_id: int, survey) -> str | None:

@@ -80,7 +80,6 @@ def lift_chunk(self, job_id: int, token: str, index: int, n_chunks: int, image_i
 
 @app.task(name="reeflift.lift_done", bind=True, acks_late=True, ignore_result=True)
 def lift_done(self, job_id: int, token: str, set_name: str, n_chunks: int) -> str:
-    drop_held()
     return run_lift_done(job_id, token, set_name, n_chunks)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -67,8 +68,12 @@ def test_fanned_out_lift_equals_the_unsplit_lift(stack, tiny_survey):
     assert len(want[0]) > 0 and len(want[1]) > 0
     assert got[0] == want[0]  # colonies: class, score, box, facets, measurements, outline, review
     assert got[1] == want[1]  # which detection supports which colony
-    # the scratch folder (survey, the chunks' parts) is gone with the job
-    assert not list((stack.root / "store" / "scratch").glob(f"job-{j['id']}*"))
+    # the scratch folder (survey, the chunks' parts) is gone with the job; the other worker's survey folder, kept
+    # with its survey for a next task of the execution, at the reaper's next pass (every stale/3 s)
+    scratch, t0 = stack.root / "store" / "scratch", time.monotonic()
+    while (left := list(scratch.glob(f"job-{j['id']}*"))) and time.monotonic() - t0 < 20:
+        time.sleep(0.5)
+    assert not left
 
 
 def test_a_chunk_adds_its_share_up_to_the_cap_and_never_lowers_progress(stack, tiny_survey):

@@ -20,5 +20,5 @@ def run_pipeline_job(ctx: JobContext, job: Job, params: LiftParams, scratch: Pat
         return start_detection(ctx, job, params, scratch, then="pipeline")
     if params.detections is None:
         raise InputError("params", "detections", "name a detection set (`detections`) or a detector checkpoint (`detector`)")
-    _, survey = materialize(ctx, job, scratch)
-    return lift_and_store(ctx, job, params, survey, params.detections)
+    m, survey = materialize(ctx, job, scratch)
+    return lift_and_store(ctx, job, params, survey, params.detections, m=m)
