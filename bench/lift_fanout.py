@@ -17,8 +17,10 @@ The lift stage is read from the job log: `stage lift` (unsplit: the rays, then c
 claim_chunks` (fan-out: queueing, each chunk's survey load and BVH, its rays and claims, the done task's survey
 load and the parts' combination) to `stage associate`. The survey is uploaded without split and truth, so the job lifts and stores only (not scored); a survey
 without images (`synth --no-images`) gets black placeholder images of its cameras' sizes.
-SURVEY: default /work/data/standard1, then var/bench/standard. The chunk size defaults to a quarter of the
-detections (four chunks: two each on two workers).
+SURVEY: default /work/data/standard1, then var/bench/standard. The chunk size defaults to an eighth of the
+detections (eight chunks: a worker that is still loading the survey takes fewer).
+The CPU figures: each worker's user + sys CPU over the lift stage, sampled at 0.1 s polls (so +- 0.1 s of a
+worker's CPU at each end); their ratio is the speed-up on a machine where every worker has a core to itself.
 """
 from __future__ import annotations
 
@@ -98,6 +100,34 @@ def cpu_seconds(p) -> float:
     return total / tick
 
 
+# job stages up to the end of the lift stage (consensus's claims): the fan-out's done task passes through
+# materialize, load_detections and lift again before `associate`
+BEFORE_LIFT = {None, "queued", "restarting", "materialize", "load_detections"}
+IN_LIFT = {"lift", "claims", "claim_chunks"}
+
+
+def wait_sampling_cpu(stack: Stack, job_id: int, procs: list, timeout: float = 3000) -> tuple[dict, list[float]]:
+    """The finished job, and each worker's CPU seconds over its lift stage: sampled (/proc) at every poll
+    (0.1 s), from the first poll that sees the stage in IN_LIFT to the first that sees it past, once more
+    lifting only after BEFORE_LIFT stages (the done task). On a loaded machine these say what the
+    wall times cannot: how much work each worker did in the stage."""
+    t0, start, end = time.monotonic(), None, None
+    while True:
+        j = stack.client.job(job_id)
+        cpu = [cpu_seconds(p) for p in procs]
+        stage, state = j["stage"], j["state"]
+        if start is None and stage in IN_LIFT:
+            start = cpu
+        elif start is not None and end is None and stage not in IN_LIFT | BEFORE_LIFT:
+            end = cpu
+        if state in ("succeeded", "failed", "cancelled"):
+            end = end or cpu
+            return j, [round(b - a, 2) for a, b in zip(start or end, end)]
+        if time.monotonic() - t0 > timeout:
+            raise SystemExit(f"job {job_id} still {state} after {timeout} s")
+        time.sleep(0.1)
+
+
 def lift_seconds(log: str) -> float | None:
     """Seconds from the first `stage lift` / `stage claim_chunks` to `stage associate` in a job log: the ray
     casting and claims (core's `claims` stage starts after the rays are cast, in `lift`)."""
@@ -127,7 +157,9 @@ def result(stack: Stack, job_id: int) -> tuple[list[dict], list[tuple]]:
 def run(backend: str, folder: Path, images: Path, dets: Path, workers: int, chunk: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="reeflift-bench-lift-", dir=ROOT / "var") as tmp:
         stack = Stack(backend, Path(tmp))
-        stack.env.update(THREADS, REEFLIFT_JOB_STALE_SECONDS="120", REEFLIFT_LIFT_CHUNK=str(chunk))
+        # the tests' Redis visibility timeout (6 s) redelivers every task running longer: not what is measured here
+        stack.env.update(THREADS, REEFLIFT_JOB_STALE_SECONDS="120", REEFLIFT_LIFT_CHUNK=str(chunk),
+                         REEFLIFT_VISIBILITY_TIMEOUT="7200")
         try:
             stack.start_api()
             procs = [stack.start_worker(concurrency=1) for _ in range(workers)]
@@ -143,13 +175,13 @@ def run(backend: str, folder: Path, images: Path, dets: Path, workers: int, chun
             c.upload_detections(sv["id"], "oracle", dets)
             t, cpu0 = time.perf_counter(), [cpu_seconds(p) for p in procs]
             job = c.submit_job(sv["id"], "pipeline", {"detections": "oracle", "method": "consensus"})
-            j = stack.wait(job["id"], timeout=3000, poll=0.5)
+            j, lift_cpu = wait_sampling_cpu(stack, job["id"], procs)
             wall = time.perf_counter() - t
             cpu = [round(cpu_seconds(p) - c0, 1) for p, c0 in zip(procs, cpu0)]
             if j["state"] != "succeeded":
                 raise SystemExit(f"job {j['state']}: {j['error']}\n{j['log'][-3000:]}")
             return {"workers": workers, "lift_chunk": chunk, "lift_s": lift_seconds(j["log"]),
-                    "job_s": round(wall, 1), "worker_cpu_s": cpu, "chunks": len(re.findall(r"lift chunk \d+/\d+:", j["log"])),
+                    "job_s": round(wall, 1), "worker_cpu_s": cpu, "lift_cpu_s": lift_cpu, "chunks": len(re.findall(r"lift chunk \d+/\d+:", j["log"])),
                     "chunk_lines": re.findall(r"lift chunk \d+/\d+: .*", j["log"]), "log": j["log"],
                     "result": result(stack, job["id"])}
         finally:
@@ -176,7 +208,7 @@ def main() -> int:
         dets = Path(tmp) / "oracle.json"
         n = oracle_results(folder, dets)
         images = placeholder_images(folder, Path(tmp) / "images")
-        chunk = args.chunk or -(-n // 4)
+        chunk = args.chunk or -(-n // 8)
         load = os.getloadavg()
         print(f"{folder}: {n} detections; load average {load[0]:.1f}; {args.backend}", flush=True)
         runs = {"reference": run(args.backend, folder, images, dets, 1, 0)}
@@ -187,7 +219,8 @@ def main() -> int:
     for name, r in runs.items():
         r["identical"] = r.pop("result") == ref.get("result", None) if name != "reference" else True
         print(f"{name:9s}: {r['workers']} worker(s), {r['chunks']} chunk(s): lift stage {r['lift_s']:.1f} s, "
-              f"job {r['job_s']:.1f} s, CPU per worker {' + '.join(f'{x:.1f}' for x in r['worker_cpu_s'])} s"
+              f"job {r['job_s']:.1f} s; CPU per worker: lift stage {' + '.join(f'{x:.1f}' for x in r['lift_cpu_s'])} s, "
+              f"job {' + '.join(f'{x:.1f}' for x in r['worker_cpu_s'])} s"
               + ("" if name == "reference" else f", colonies identical: {r['identical']}"),
               flush=True)
         for line in r["chunk_lines"]:
@@ -196,6 +229,10 @@ def main() -> int:
     fan = runs["fanout"]
     print(f"lift stage, 1 worker unsplit / {fan['workers']} workers fanned out: "
           f"{ref['lift_s'] / fan['lift_s']:.2f}x (goal >= 1.6x); load average now {os.getloadavg()[0]:.1f}")
+    ref_cpu, fan_cpu = ref["lift_cpu_s"][0], fan["lift_cpu_s"]
+    print(f"lift stage CPU: 1 worker {ref_cpu:.1f} s; {fan['workers']} workers {sum(fan_cpu):.1f} s in all, the busiest "
+          f"{max(fan_cpu):.1f} s: {ref_cpu / max(fan_cpu):.2f}x if every worker had a core of its own "
+          f"({ref_cpu / (sum(fan_cpu) / len(fan_cpu)):.2f}x with the work evenly spread)")
     if args.out:
         Path(args.out).write_text(json.dumps({"survey": str(folder), "detections": n, "load": load, "runs": runs},
                                              indent=1))

@@ -208,12 +208,25 @@ def run_fenced_chunk(job_id: int, token: str, index: int, what: str, fn: Callabl
     return {**out, "index": index}
 
 
-def run_fan_in(job_id: int, token: str, what: str, fn: Callable[[JobContext, Job, object, Path], str | None]) -> str:
+def run_fan_in(job_id: int, token: str, what: str, stage: str,
+               fn: Callable[[JobContext, Job, object, Path], str | None]) -> str:
     """The last task of a fan-out (the chord's callback): fn(ctx, job, params, scratch) goes on with the job from
     the progress its chunks reached, under run_guarded. The job's scratch folder is removed after, unless fn
-    returns "fanout" (the job fanned out again: a pipeline's lift after its detection)."""
+    returns "fanout" (the job fanned out again: a pipeline's lift after its detection).
+
+    It runs once per execution: it takes the job over from the fan-out's `stage` with a compare-and-swap, so a
+    second delivery of it (Redis redelivers a message that stays unacknowledged past the visibility timeout,
+    with the same token) does nothing. If the worker running it dies, the job's heartbeat goes stale and the
+    reaper re-queues the job (a new execution)."""
     job = fenced_job(job_id, token)
     if job is None:
+        return "noop"
+    with db.session() as s:
+        res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == token, Job.state == "running",
+                                          Job.stage == stage).values(stage="fan_in", updated_at=utcnow()))
+        s.commit()
+    if res.rowcount != 1:
+        log.info("job %s: %s: the fan-in of this execution runs already", job_id, what)
         return "noop"
     scratch = job_scratch(db.store().root, job_id)
     params = parse_params(job.kind, job.params)

@@ -188,4 +188,4 @@ def run_done(job_id: int, token: str, set_name: str, then: str) -> str:
         m, survey = materialize(ctx, job, scratch) if then == "pipeline" else (None, None)
         return finish_detection(ctx, job, params, survey, set_name, then, m)
 
-    return run_fan_in(job_id, token, "detection chunks", body)
+    return run_fan_in(job_id, token, "detection chunks", "detect", body)

@@ -30,6 +30,7 @@ from services.store.models import Survey as SurveyRow
 from services.worker import db
 from services.worker.claim import run_fan_in
 from services.worker.common import lifts, load_detection_set, materialize, pipeline_progress, survey_site
+from services.worker.lift_fanout import STAGE as LIFT_FANOUT_STAGE
 from services.worker.lift_fanout import drop_held, fingerprint, held_survey, lift_chunks, read_parts, start_lift_fanout
 from services.worker.materialize import Materialized, job_scratch
 from services.worker.progress import JobContext
@@ -151,7 +152,7 @@ def run_lift_done(job_id: int, token: str, set_name: str, n_chunks: int) -> str:
         lift_and_store(ctx, job, params, survey, set_name, claims=claims)
 
     try:
-        return run_fan_in(job_id, token, "lift chunks", body)
+        return run_fan_in(job_id, token, "lift chunks", LIFT_FANOUT_STAGE, body)
     finally:
         drop_held()
 

@@ -2,6 +2,7 @@
 the same colonies, facets, measurements and detection lifts as the unsplit lift of the same job on `tiny`."""
 from __future__ import annotations
 
+import datetime as dt
 import signal
 import subprocess
 import sys
@@ -12,7 +13,7 @@ import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import undefer
 
-from services.store.models import Colony, DetectionLift, Job
+from services.store.models import Colony, DetectionLift, Job, utcnow
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -82,8 +83,9 @@ def test_a_chunk_adds_its_share_up_to_the_cap_and_never_lowers_progress(stack, t
     write of another execution's token changes nothing."""
     sid = stack.seed_survey(tiny_survey, name="progress")["survey"]["id"]
     with stack.Session() as s:
+        ahead = utcnow() + dt.timedelta(minutes=10)  # not for the workers' reaper (stale after 4 s) while the test runs
         jobs = [Job(survey_id=sid, kind="pipeline", params=PIPELINE, state="running", worker_id="exec-a",
-                    progress=p) for p in (0.15, 0.5)]
+                    progress=p, updated_at=ahead) for p in (0.15, 0.5)]
         s.add_all(jobs)
         s.commit()
         ids = [j.id for j in jobs]
@@ -102,3 +104,30 @@ def test_a_chunk_adds_its_share_up_to_the_cap_and_never_lowers_progress(stack, t
     assert got[ids[0]][0] == pytest.approx(0.4) and got[ids[1]][0] == 0.5
     for p, log in got.values():
         assert log.count("lift chunk ") == 3 and "superseded" not in log
+
+
+def test_the_done_task_runs_once_per_execution_and_names_a_missing_part(stack, tiny_survey):
+    """reeflift.lift_done's body (services.worker.lifting.run_lift_done) in a worker's environment: a second
+    delivery, once the first took the job over from `claim_chunks`, does nothing; a done task whose chunks left
+    no parts fails the job naming the chunk and the shared scratch folder."""
+    sid = stack.seed_survey(tiny_survey, name="fanin")["survey"]["id"]
+    with stack.Session() as s:
+        # a heartbeat 10 min ahead: the workers' reaper leaves these rows to the test (stale after 4 s otherwise)
+        ahead = utcnow() + dt.timedelta(minutes=10)
+        jobs = [Job(survey_id=sid, kind="pipeline", params=PIPELINE, state="running", worker_id="exec-a",
+                    stage=stage, progress=0.4, updated_at=ahead) for stage in ("fan_in", "claim_chunks")]
+        s.add_all(jobs)
+        s.commit()
+        ids = [j.id for j in jobs]
+    code = ("from services.worker.lifting import run_lift_done\n"
+            f"print([run_lift_done(i, 'exec-a', 'oracle', 2) for i in {ids}])\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=stack.env, check=True, timeout=120,
+                         capture_output=True, text=True).stdout
+    assert "['noop', 'failed']" in out, out
+    with stack.Session() as s:
+        again, missing = (s.get(Job, i) for i in ids)
+        assert (again.state, again.stage, again.log) == ("running", "fan_in", "")
+        assert missing.state == "failed" and "lift chunk 1/2 left no claims" in missing.error, missing.error
+        assert "REEFLIFT_SCRATCH_DIR" in missing.error and "/" + "tmp" not in missing.error  # no server path
+        again.state = "failed"  # not for the reaper to re-queue
+        s.commit()
