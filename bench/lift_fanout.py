@@ -7,7 +7,7 @@ CPU, and the worker process's pid), so on a shared machine the split of the work
 times do not.
 
     .venv/bin/python bench/lift_fanout.py [SURVEY] [--backend sqlite|pg] [--chunk N] [--workers 2]
-                                          [--fanout-on-one] [--out JSON]
+                                          [--fanout-on-one] [--repeat K] [--out JSON]
 
 Runs, each on a fresh stack (tests/stack.py: API + workers, SQLite or PostgreSQL + Redis):
   reference  1 worker, REEFLIFT_LIFT_CHUNK=0 (the unsplit lift, as before the fan-out)
@@ -53,12 +53,19 @@ THREADS = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_
 SKIP = {"id", "job_id", "survey_id", "site_id", "created_at", "track_id"}
 
 
-def oracle_results(folder: Path, out: Path) -> int:
-    """COCO results by image name of the survey's annotations, score 1; the number of boxes."""
+def oracle_results(folder: Path, out: Path, repeat: int = 1) -> int:
+    """COCO results by image name of the survey's annotations, score 1; the number of boxes. repeat K: each box
+    K times, copy k shrunk by k px a side and scored 1 - 0.01 k (a denser set, as a detector's boxes before
+    non-maximum suppression: more claims per mesh)."""
     ann = json.loads((folder / "annotations.json").read_text())
     names = {im["id"]: im["file_name"] for im in ann["images"]}
-    res = [{"image_name": names[a["image_id"]], "category_id": a["category_id"], "bbox": a["bbox"], "score": 1.0}
-           for a in ann["annotations"]]
+    res = []
+    for a in ann["annotations"]:
+        x, y, w, h = a["bbox"]
+        for k in range(repeat):
+            d = k if min(w, h) > 4 * k else 0
+            res.append({"image_name": names[a["image_id"]], "category_id": a["category_id"],
+                        "bbox": [x + d, y + d, w - 2 * d, h - 2 * d], "score": 1.0 - 0.01 * k})
     out.write_text(json.dumps(res))
     return len(res)
 
@@ -195,6 +202,7 @@ def main() -> int:
     ap.add_argument("--chunk", type=int, default=None, help="REEFLIFT_LIFT_CHUNK of the fan-out runs")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fanout-on-one", action="store_true", help="also the fan-out on one worker")
+    ap.add_argument("--repeat", type=int, default=1, help="each oracle box this many times (a denser set)")
     ap.add_argument("--out")
     args = ap.parse_args()
     folder = next((Path(p) for p in ([args.survey] if args.survey else CANDIDATES)
@@ -206,7 +214,7 @@ def main() -> int:
     (ROOT / "var").mkdir(exist_ok=True)
     with tempfile.TemporaryDirectory(dir=ROOT / "var") as tmp:
         dets = Path(tmp) / "oracle.json"
-        n = oracle_results(folder, dets)
+        n = oracle_results(folder, dets, args.repeat)
         images = placeholder_images(folder, Path(tmp) / "images")
         chunk = args.chunk or -(-n // 8)
         load = os.getloadavg()
