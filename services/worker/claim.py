@@ -19,16 +19,19 @@ import os
 import socket
 import traceback
 import uuid
+from pathlib import Path
 from typing import Callable
 
 from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy import update
 
 from core.errors import Cancelled, InputError
+from services.jobkinds import parse_params
 from services.store.files import without_paths_under
 from services.store.models import Job, utcnow
 from services.worker import db
 from services.worker.app import stale_seconds
+from services.worker.materialize import job_scratch, remove_scratch
 from services.worker.progress import JobContext, OwnershipLost, stamp
 
 log = logging.getLogger("reeflift.worker")
@@ -163,3 +166,80 @@ def run_guarded(job_id: int, token: str, fn: Callable[[JobContext], None], *, ct
         if cleanup is not None:
             cleanup()
     return outcome
+
+
+def fenced_job(job_id: int, token: str) -> Job | None:
+    """The job (detached) while execution `token` owns it and it runs; None otherwise: a fan-out task of a
+    superseded, cancelled or finished execution does nothing."""
+    with db.session() as s:
+        job = s.get(Job, job_id)
+        if job is None or job.worker_id != token or job.state != "running":
+            return None
+        s.expunge(job)
+    return job
+
+
+def run_fenced_chunk(job_id: int, token: str, index: int, what: str, fn: Callable[[JobContext, Job, Path], dict]) -> dict:
+    """One task of a fan-out (`what`, e.g. "lift chunk 2/5"): fn(ctx, job, scratch) in a scratch folder of its own
+    (removed after), fenced by token. A cancellation marks the job cancelled, an error fails it with `what` in
+    the error; the other chunks then find the job no longer theirs and skip, and the chord's last task does
+    nothing. Returns fn's dict with "index", or {"index", "skipped"} / {"index", "failed"}."""
+    job = fenced_job(job_id, token)
+    if job is None:
+        return {"index": index, "skipped": True}
+    ctx = new_context(job_id, token)
+    scratch = job_scratch(db.store().root, job_id).with_name(f"job-{job_id}-chunk-{index}-{uuid.uuid4().hex[:6]}")
+    try:
+        with ctx:
+            ctx.check()  # a cancellation requested while the chunk was queued: before loading anything
+            out = fn(ctx, job, scratch)
+    except OwnershipLost:
+        return {"index": index, "skipped": True}
+    except BaseException as exc:  # noqa: BLE001 - every failure must land in the job row
+        if is_cancel(exc) or ctx.cancel_seen:
+            mark_end(job_id, token, "cancelled", message=f"cancelled during {what}")
+        elif not ctx.lost:
+            mark_end(job_id, token, "failed", error=f"{what}: {error_text(exc)}", tb=public(traceback.format_exc()))
+        if not isinstance(exc, Exception):
+            raise
+        return {"index": index, "failed": True}
+    finally:
+        remove_scratch(scratch)
+    return {**out, "index": index}
+
+
+def run_fan_in(job_id: int, token: str, what: str, stage: str,
+               fn: Callable[[JobContext, Job, object, Path], str | None]) -> str:
+    """The last task of a fan-out (the chord's callback): fn(ctx, job, params, scratch) goes on with the job from
+    the progress its chunks reached, under run_guarded. The job's scratch folder is removed after, unless fn
+    returns "fanout" (the job fanned out again: a pipeline's lift after its detection).
+
+    It runs once per execution: it takes the job over from the fan-out's `stage` with a compare-and-swap, so a
+    second delivery of it (Redis redelivers a message that stays unacknowledged past the visibility timeout,
+    with the same token) does nothing. If the worker running it dies, the job's heartbeat goes stale and the
+    reaper re-queues the job (a new execution)."""
+    job = fenced_job(job_id, token)
+    if job is None:
+        return "noop"
+    with db.session() as s:
+        res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == token, Job.state == "running",
+                                          Job.stage == stage).values(stage="fan_in", updated_at=utcnow()))
+        s.commit()
+    if res.rowcount != 1:
+        log.info("job %s: %s: the fan-in of this execution runs already", job_id, what)
+        return "noop"
+    scratch = job_scratch(db.store().root, job_id)
+    params = parse_params(job.kind, job.params)
+    fanned_out = False
+
+    def body(ctx: JobContext) -> None:
+        nonlocal fanned_out
+        ctx.resume_at(job.progress or 0.0)
+        ctx.log(f"{what} done")
+        fanned_out = fn(ctx, job, params, scratch) == "fanout"
+
+    def cleanup() -> None:
+        if not fanned_out:
+            remove_scratch(scratch)
+
+    return run_guarded(job_id, token, body, cleanup=cleanup)
