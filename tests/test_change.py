@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -15,6 +13,7 @@ from core.change.registration import apply, register_meshes, transform_error
 from core.change.tracks import assign_tracks
 from core.mesh import Mesh
 from fixtures_runs import oracle_run
+from reeflift.cli import main as cli
 
 
 def test_classify_links_gives_every_kind():
@@ -113,17 +112,16 @@ def runs(tmp_path_factory, synth_cache, tiny_dir):
     return root
 
 
-def test_compare_cli_on_an_evolved_tiny_survey(runs, tmp_path):
+def test_compare_cli_on_an_evolved_tiny_survey(runs, tmp_path, capsys):
     out = tmp_path / "cmp"
-    r = subprocess.run([sys.executable, "-m", "reeflift", "compare", str(runs / "run_a"), str(runs / "run_b"),
-                        "--out", str(out)], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    assert cli(["compare", str(runs / "run_a"), str(runs / "run_b"), "--out", str(out)]) == 0  # in process
+    stdout = capsys.readouterr().out
     changes = json.loads((out / "changes.json").read_text())
     pair = changes["pairs"][0]
     assert pair["registration"]["residual_rms"] < 0.01 and changes["units"]["length"] == "m"
     # synthetic surveys carry no markers: auto registers by ICP and says why
     assert pair["registration"]["method"] == "icp" and "0 marker label(s)" in pair["registration"]["method_note"]
-    assert "registration (icp)" in r.stdout
+    assert "registration (icp)" in stdout
     kinds = {t["type"] for t in pair["transitions"]}
     assert {"born", "dead"} <= kinds
     report = json.loads((out / "report.json").read_text())
@@ -137,17 +135,17 @@ def test_compare_cli_on_an_evolved_tiny_survey(runs, tmp_path):
     assert set(map(int, changes["tracks"][0]["track_of_colony"])) == ids_a
 
 
-def test_compare_cli_refuses_bad_runs(runs, tmp_path):
-    py = [sys.executable, "-m", "reeflift", "compare"]
-    r = subprocess.run(py + [str(tmp_path), str(runs / "run_b"), "--out", str(tmp_path / "o")], capture_output=True,
-                       text=True)
-    assert r.returncode == 2 and "colonies.json" in r.stderr
-    r = subprocess.run(py + [str(runs / "run_a"), str(runs / "run_b"), "--survey", str(runs / "a"), "--out",
-                             str(tmp_path / "o")], capture_output=True, text=True)
-    assert r.returncode == 2 and "--survey" in r.stderr
-    r = subprocess.run(py + [str(runs / "run_a"), str(runs / "run_b"), "--registration", "markers", "--out",
-                             str(tmp_path / "o")], capture_output=True, text=True)
-    assert r.returncode == 2 and "markers" in r.stderr and "needs shared markers" in r.stderr
+def test_compare_cli_refuses_bad_runs(runs, tmp_path, capsys):
+    # in process: the refusals are the command's, not the interpreter's (a `reeflift` start is ~2 s of imports)
+    assert cli(["compare", str(tmp_path), str(runs / "run_b"), "--out", str(tmp_path / "o")]) == 2
+    assert "colonies.json" in capsys.readouterr().err
+    assert cli(["compare", str(runs / "run_a"), str(runs / "run_b"), "--survey", str(runs / "a"), "--out",
+                str(tmp_path / "o")]) == 2
+    assert "--survey" in capsys.readouterr().err
+    assert cli(["compare", str(runs / "run_a"), str(runs / "run_b"), "--registration", "markers", "--out",
+                str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "markers" in err and "needs shared markers" in err
 
 
 def test_small_fragments_do_not_make_a_fusion_or_fission():

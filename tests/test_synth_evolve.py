@@ -3,8 +3,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +12,7 @@ from core.survey import load_survey
 from core.synth import generate_survey
 from core.synth.evolve import TRANSITION_THRESHOLD, build_state_reef, evolve_survey, load_state
 from core.synth.lineage import is_parent, parent_folder
+from reeflift.cli import main as cli
 
 
 @pytest.fixture(scope="module")
@@ -111,12 +110,12 @@ def test_a_moved_pair_is_still_parent_and_child(surveys, tmp_path):
     assert not is_parent(b2, a2) and not is_parent(a2, c) and not is_parent(c, b)
 
 
-def test_cli_refuses_bad_input(tmp_path):
-    run = [sys.executable, "-m", "reeflift", "synth", "evolve", str(tmp_path), "--years", "1", "--out", str(tmp_path / "o")]
-    r = subprocess.run(run, capture_output=True, text=True)
-    assert r.returncode == 2 and "synth.json" in r.stderr
-    r = subprocess.run(run[:6] + ["-1"] + run[7:], capture_output=True, text=True)
-    assert r.returncode == 2 and "--years" in r.stderr
+def test_cli_refuses_bad_input(tmp_path, capsys):
+    run = ["synth", "evolve", str(tmp_path), "--years", "1", "--out", str(tmp_path / "o")]
+    assert cli(run) == 2  # in process: the refusal is the command's, not the interpreter's
+    assert "synth.json" in capsys.readouterr().err
+    assert cli(run[:4] + ["-1"] + run[5:]) == 2
+    assert "--years" in capsys.readouterr().err
 
 
 def test_evolved_survey_has_the_sfm_errors_and_look_alikes_of_its_predecessor(tmp_path):
@@ -144,6 +143,5 @@ def test_evolved_survey_has_the_sfm_errors_and_look_alikes_of_its_predecessor(tm
     dis = json.loads((tmp_path / "b" / "truth" / "distractors.json").read_text())
     assert dis["patches"] and dis["boxes"]                      # what the thesis detector profiles need
     assert not list((tmp_path / "b" / "images").glob("*.jpg"))  # a survey without images evolves without them
-    r = subprocess.run([sys.executable, "-m", "reeflift", "synth", "detections", str(tmp_path / "b"), "--profile",
-                        "thesis-retinanet", "--out", str(tmp_path / "dets.json")], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    assert cli(["synth", "detections", str(tmp_path / "b"), "--profile", "thesis-retinanet", "--out",
+                str(tmp_path / "dets.json")]) == 0

@@ -11,6 +11,7 @@ import pytest
 
 from core.io.metashape import read_metashape_xml
 from fixtures_runs import oracle_run
+from reeflift.cli import main as cli
 
 PY = [sys.executable, "-m", "reeflift"]
 pytestmark = pytest.mark.slow
@@ -105,15 +106,14 @@ def test_compare_registers_by_the_markers(pair, tmp_path):
     assert report["registration_error_rms_m"] < 0.005
 
 
-def test_no_markers_by_default(tmp_path):
+def test_no_markers_by_default(tmp_path, capsys):
     subprocess.run(PY + ["synth", "--preset", "tiny", "--seed", "1", "--no-images", "--quiet", "--out",
                          str(tmp_path / "s")], check=True, capture_output=True)
     assert not (tmp_path / "s" / "truth" / "markers.json").exists()
     assert "<markers" not in (tmp_path / "s" / "cameras.xml").read_text()
     assert "markers" not in json.loads((tmp_path / "s" / "truth" / "synth.json").read_text())["config"]
-    r = subprocess.run(PY + ["synth", "--preset", "tiny", "--markers", "-1", "--out", str(tmp_path / "t")],
-                       capture_output=True, text=True)
-    assert r.returncode == 2 and "--markers" in r.stderr
+    assert cli(["synth", "--preset", "tiny", "--markers", "-1", "--out", str(tmp_path / "t")]) == 2  # in process
+    assert "--markers" in capsys.readouterr().err
 
 
 def test_realistic_sfm_markers_agree_with_their_cameras_and_bars_reveal_the_plot_scale(tmp_path):
