@@ -1,6 +1,7 @@
 """Detector training: overfitting the project's `tiny` synthetic survey, checkpoint round trip, per-class
-thresholds, progress and cancel, and the CLI share one light model trained once per module on a few of
-the survey's training images; exact resume runs on the (cheaper) blob fixture."""
+thresholds, progress and cancel, and the CLI share one light model trained on a few of the survey's training
+images, once for the code and inputs that decide it (kept by tests/synth_cache.py, as the surveys are); exact
+resume runs on the (cheaper) blob fixture."""
 from __future__ import annotations
 
 import os
@@ -10,10 +11,12 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see core/detection/__init
 import json  # noqa: E402
 import shutil  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
+import torchvision  # noqa: E402
 
 from core.errors import InputError  # noqa: E402
 from core.detection.checkpoint import Detector, load_checkpoint, load_detector  # noqa: E402
@@ -24,9 +27,10 @@ from core.detection.predict import predict_survey, write_detections  # noqa: E40
 from core.detection.surveyview import load_image_survey, split_image_ids  # noqa: E402
 from core.detection.train import Cancelled, TrainConfig, train_detector  # noqa: E402
 from fixtures_detection import make_blob_survey  # noqa: E402
+from synth_cache import content_hash, core_closure, manifest  # noqa: E402
 from reeflift.cli import main as cli  # noqa: E402
 
-pytestmark = pytest.mark.slow  # one training of a few minutes
+pytestmark = pytest.mark.slow  # one training of a few minutes, when its code or inputs changed
 
 # Small and fast on 2 CPU cores; the settings that let a from-scratch model memorise OVERFIT_N images of
 # the tiny survey (640x360 renders of textured colonies; 6 of the 7 classes in the two images) at 192x108.
@@ -54,38 +58,62 @@ def tiny_root(tmp_path_factory, synth_cache, tiny_dir):
     return root
 
 
+# What decides the trained checkpoint's bytes: the core modules training and prediction run, the libraries, this
+# file (settings, the split above) and the survey's files. Made once for them and kept (tests/synth_cache.py).
+TRAINING_CODE = ("core.detection.train", "core.detection.predict", "core.detection.evaluate")
+PREDICTION_FIELDS = ("image_ids", "class_ids", "boxes", "scores")
+
+
 @pytest.fixture(scope="module")
-def trained(tiny_root):
+def trained(tiny_root, synth_cache):
+    """(survey, checkpoint, its stored training state, seconds the training took) of the OVERFIT training, and the
+    predictions the trained model made in memory before it was saved (for the round trip)."""
     survey = load_image_survey(tiny_root)
-    ckpt = tiny_root.parent / "model.pt"
-    t = time.perf_counter()
-    res = train_detector(survey, TrainConfig(epochs=OVERFIT_ITERS, **OVERFIT), ckpt, show_progress_bar=False)
-    return survey, ckpt, res, time.perf_counter() - t
+
+    def make(out):
+        out.mkdir(parents=True)
+        t = time.perf_counter()
+        res = train_detector(survey, TrainConfig(epochs=OVERFIT_ITERS, **OVERFIT), out / "model.pt",
+                             show_progress_bar=False)
+        seconds = time.perf_counter() - t
+        state = load_checkpoint(out / "model.pt")
+        in_memory = Detector(res.model.eval(), ModelSpec.from_dict(state["spec"]), survey.vocabulary,
+                             LabelMap(survey.vocabulary), state)
+        dets = predict_survey(survey, in_memory, split="train")
+        np.savez(out / "in_memory_predictions.npz", **{f: getattr(dets, f) for f in PREDICTION_FIELDS})
+        (out / "training.json").write_text(json.dumps({"seconds": seconds}))
+
+    digest = content_hash(core_closure(*TRAINING_CODE), f"torch {torch.__version__} torchvision "
+                          f"{torchvision.__version__} numpy {np.__version__}", Path(__file__).read_text(),
+                          json.dumps(manifest(tiny_root), sort_keys=True))
+    folder = synth_cache.made("overfit-detector", digest, make)
+    ckpt = folder / "model.pt"
+    seconds = json.loads((folder / "training.json").read_text())["seconds"]
+    return survey, ckpt, load_checkpoint(ckpt), seconds, dict(np.load(folder / "in_memory_predictions.npz"))
 
 
 def test_overfits_tiny_survey(trained):
-    survey, ckpt, res, seconds = trained
+    survey, ckpt, state, seconds, _ = trained
+    history = state["train"]["history"]
     dets = predict_survey(survey, ckpt, split="train")
     report = evaluate_survey(survey, dets, split="train")
-    print(f"overfit: mAP50 {report.map[0.5]:.1f} after {OVERFIT_ITERS} iterations in {seconds:.0f} s")  # -rP shows it
-    assert report.map[0.5] > 90.0, (report.map, res.history[-1], seconds)
-    assert res.history[-1]["loss"] < res.history[0]["loss"]
+    print(f"overfit: mAP50 {report.map[0.5]:.1f} after {OVERFIT_ITERS} iterations trained in {seconds:.0f} s (when "
+          "its code or inputs last changed)")  # -rP shows it
+    assert report.map[0.5] > 90.0, (report.map, history[-1], seconds)
+    assert history[-1]["loss"] < history[0]["loss"]
 
 
 def test_checkpoint_round_trip_identical_predictions(trained, tmp_path):
-    survey, ckpt, res, _ = trained
-    state = load_checkpoint(ckpt)
+    survey, ckpt, state, _, in_memory = trained
     assert state["spec"]["arch"] == OVERFIT["arch"] and state["spec"]["max_size"] == OVERFIT["max_size"]
     assert state["vocabulary"]["names"] == list(survey.vocabulary.names)
     assert state["train"]["epochs_done"] == OVERFIT_ITERS and state["train"]["finished"]
     assert {"optimizer", "scheduler", "history", "seed"} <= set(state["train"])
-    spec = ModelSpec.from_dict(state["spec"])
-    in_memory = Detector(res.model.eval(), spec, survey.vocabulary, LabelMap(survey.vocabulary), state)
-    a = predict_survey(survey, in_memory, split="train")
+    # the trained model's predictions in memory (made before it was saved) are the reloaded checkpoint's
     b = predict_survey(survey, ckpt, split="train")
-    assert len(a) > 0
-    for f in ("image_ids", "class_ids", "boxes", "scores"):
-        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    assert len(in_memory["scores"]) > 0
+    for f in PREDICTION_FIELDS:
+        np.testing.assert_array_equal(in_memory[f], getattr(b, f))
     out = tmp_path / "dets.json"
     write_detections(out, b)
     rows = json.loads(out.read_text())
@@ -93,7 +121,7 @@ def test_checkpoint_round_trip_identical_predictions(trained, tmp_path):
 
 
 def test_per_class_thresholds_and_cancel(trained):
-    survey, ckpt, _, _ = trained
+    survey, ckpt, _, _, _ = trained
     det = load_detector(ckpt, vocabulary=survey.vocabulary)
     base = predict_survey(survey, det, split="train", score_threshold=0.05)
     high = predict_survey(survey, det, split="train", score_threshold={"Acropora palmata": 1.01})
@@ -108,7 +136,7 @@ def test_per_class_thresholds_and_cancel(trained):
 
 
 def test_vocabulary_mismatch_on_predict(trained, tmp_path):
-    survey, ckpt, _, _ = trained
+    survey, ckpt, _, _, _ = trained
     other = tmp_path / "other"
     shutil.copytree(survey.root, other)
     names = list(survey.vocabulary.names)
@@ -156,7 +184,7 @@ def test_resume_continues_schedule_exactly(tmp_path):
 
 
 def test_cli_train_predict_evaluate(trained, tmp_path, capsys):
-    survey, ckpt, _, _ = trained
+    survey, ckpt, _, _, _ = trained
     root = survey.root
     out = tmp_path / "cli.pt"
     assert cli(["detector", "train", str(root), "--arch", "retinanet_r18", "--epochs", "1", "--out", str(out),
