@@ -102,11 +102,11 @@ def test_registration_recovers_a_known_similarity():
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory, synth_cache, tiny_dir):
-    from core.synth.evolve import evolve_survey
-
     root = tmp_path_factory.mktemp("change")
-    synth_cache.copy(tiny_dir, root / "a")  # a copy: the oracle run writes its detections into the survey
-    evolve_survey(root / "a", 2.0, 3, root / "b")  # from the copy: the truth report checks b's origin is a
+    # copies (the oracle run writes its detections into the survey) of the cached pair: b names its parent by
+    # the sha256 of a's truth (core.synth.lineage), so the truth report still knows the copies as parent and child
+    synth_cache.copy(tiny_dir, root / "a")
+    synth_cache.copy(synth_cache.evolved(tiny_dir, 2.0, 3), root / "b")
     for s in ("a", "b"):
         oracle_run(root / s, root / f"run_{s}")
     return root

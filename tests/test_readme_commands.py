@@ -4,11 +4,14 @@ and nobody writes) fails here, not on a new user's machine.
 
 Commands run in their document's order, in one folder per document (later blocks read what earlier ones wrote,
 as a reader following the page would). What is changed or left out, and why, is in SUBSTITUTE, SKIP and
-RUN_END_TO_END below. The README's run takes about 3-8 minutes on the 2-core project machine under load (compare
-and the TagLab export are most of it); every docs page's commands are also parsed by the real argument parser.
+RUN_END_TO_END below. The first command of each family (`synth`, `run`, `compare`, ...) runs in a real `reeflift`
+process, the later ones in this one (`_run`). The README's run takes about 50 CPU s (compare and the TagLab export are
+most of it); every docs page's commands are also parsed by the real argument parser.
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import re
 import shlex
@@ -18,6 +21,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from reeflift.cli import build_parser, main as cli
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ["README.md", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md"))]
@@ -69,7 +74,16 @@ def commands(doc: str) -> list[tuple[str, str | None]]:
 _synth_cache: dict[str, Path] = {}
 
 
+# The command families (`synth`, `run`, `compare`, ...) whose first command has run in a real `reeflift` process.
+_ran_as_a_process: set[str] = set()
+
+
 def _run(cmd: str, cwd: Path, cache_root: Path) -> subprocess.CompletedProcess:
+    """The command run in `cwd`: the first of each command family (`reeflift synth`, `reeflift run`, ...) in a real
+    `reeflift` process, as a reader's shell runs it; the later ones by the CLI's `main` in this process, since what
+    the document asks of them is the command's, not the interpreter's (a fresh `reeflift` start is ~3 s of CPU
+    importing torch and Open3D, most of this test when each of its commands paid it). An exception out of an
+    in-process command fails the test with its traceback."""
     for pat, rep in SUBSTITUTE:
         cmd = re.sub(pat, rep, cmd)
     words = shlex.split(cmd)
@@ -78,14 +92,32 @@ def _run(cmd: str, cwd: Path, cache_root: Path) -> subprocess.CompletedProcess:
     if cacheable and cmd in _synth_cache and not (cwd / out_dir).exists():
         shutil.copytree(_synth_cache[cmd], cwd / out_dir, symlinks=True)
         return subprocess.CompletedProcess(words, 0, "(copied from the same command of an earlier document)", "")
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
-    r = subprocess.run([sys.executable, "-m", "reeflift", *words[1:]], cwd=cwd, env=env, capture_output=True,
-                       text=True, timeout=400)
+    if words[1] not in _ran_as_a_process:
+        _ran_as_a_process.add(words[1])
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
+        r = subprocess.run([sys.executable, "-m", "reeflift", *words[1:]], cwd=cwd, env=env, capture_output=True,
+                           text=True, timeout=400)
+    else:
+        r = _run_in_process(words, cwd)
     if cacheable and r.returncode == 0:
         keep = cache_root / f"synth-{len(_synth_cache)}"
         shutil.copytree(cwd / out_dir, keep, symlinks=True)
         _synth_cache[cmd] = keep
     return r
+
+
+def _run_in_process(words: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    out, err, here = io.StringIO(), io.StringIO(), os.getcwd()
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = cli(words[1:])
+            except SystemExit as exc:  # argparse: --help, a usage error
+                code = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
+    finally:
+        os.chdir(here)
+    return subprocess.CompletedProcess(words, code, out.getvalue(), err.getvalue())
 
 
 def test_the_readme_has_commands_and_says_what_it_skips():
@@ -106,8 +138,6 @@ RUN_END_TO_END = ["README.md"]
 
 @pytest.mark.parametrize("doc", DOCS)
 def test_every_command_of_the_docs_parses(doc):
-    from reeflift.cli import build_parser
-
     parser = build_parser()
     for cmd, why in commands(doc):
         # a syntax line is no command, whatever else it is skipped for (a `client` line needs the stack too)
@@ -122,7 +152,8 @@ def test_every_command_of_the_docs_parses(doc):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("doc", RUN_END_TO_END)
-def test_every_command_of_the_document_runs_as_written(doc, tmp_path_factory):
+def test_every_command_of_the_document_runs_as_written(doc, tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("MPLBACKEND", "Agg")
     work = tmp_path_factory.mktemp(re.sub(r"\W", "_", doc))
     cache = tmp_path_factory.getbasetemp() / "synth-cache"
     cache.mkdir(exist_ok=True)
