@@ -82,7 +82,8 @@ def manifest(folder: Path) -> dict[str, str]:
 
 
 class SynthCache:
-    """`tiny(seed)` and `evolved(base, years, seed)`: paths of cached surveys, to be read, never written."""
+    """`tiny(seed)`, `survey(name, cfg, seed)` and `evolved(base, years, seed)`: paths of cached surveys, to be
+    read, never written."""
 
     def __init__(self, cache: Path = CACHE):
         self.cache = cache
@@ -96,12 +97,24 @@ class SynthCache:
 
         return self._get(f"tiny-seed{seed}", lambda out: generate_survey("tiny", seed, out, progress=False))
 
+    def survey(self, name: str, cfg, seed: int) -> Path:
+        """`generate_survey(cfg, seed)` of a config that is no bare preset (`preset("tiny", rolling_shutter=True)`),
+        in a folder called `name`; keyed by the config as well as the code."""
+        # deferred: as above, Open3D only when a survey is made
+        from core.synth import generate_survey
+
+        digest = content_hash([], self.hash, json.dumps(cfg.to_dict(), sort_keys=True))
+        return self._get(f"{name}-seed{seed}", lambda out: generate_survey(cfg, seed, out, progress=False), digest)
+
     def evolved(self, base: Path, years: float, seed: int) -> Path:
         """`reeflift synth evolve BASE --years YEARS --seed SEED` of a cached survey `base`."""
         # deferred: as above, Open3D only when a survey is made
         from core.synth.evolve import evolve_survey
 
-        return self._get(f"{base.name}-evolve{years:g}y-seed{seed}", lambda out: evolve_survey(base, years, seed, out))
+        # keyed by the base's cache entry (its name ends in the base's digest) as well as the code
+        digest = content_hash([], self.hash, base.parent.name)
+        return self._get(f"{base.name}-evolve{years:g}y-seed{seed}", lambda out: evolve_survey(base, years, seed, out),
+                         digest)
 
     def made(self, key: str, digest: str, make: Callable[[Path], None]) -> Path:
         """The folder `make(folder)` writes, made once for `digest` (`content_hash` of what decides its bytes) and

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from core.survey import load_survey
-from core.synth import generate_survey
 from core.synth.evolve import TRANSITION_THRESHOLD, build_state_reef, evolve_survey, load_state
 from core.synth.lineage import is_parent, parent_folder
 from reeflift.cli import main as cli
@@ -118,30 +117,30 @@ def test_cli_refuses_bad_input(tmp_path, capsys):
     assert "--years" in capsys.readouterr().err
 
 
-def test_evolved_survey_has_the_sfm_errors_and_look_alikes_of_its_predecessor(tmp_path):
+def test_evolved_survey_has_the_sfm_errors_and_look_alikes_of_its_predecessor(tmp_path, synth_cache):
     from scipy.spatial import cKDTree
 
     from core.change.compare import _survey_frame
     from core.synth import preset
 
     cfg = preset("tiny", sfm="realistic", images=False, distractor_density=2.0)
-    generate_survey(cfg, 1, tmp_path / "a", progress=False)
-    evolve_survey(tmp_path / "a", 1.0, 2, tmp_path / "b")
-    b = load_survey(tmp_path / "b")
-    world = build_state_reef(load_state(tmp_path / "b")).mesh
+    a = synth_cache.survey("tiny-realistic-d2", cfg, 1)  # generate_survey, evolve_survey: cached, read-only
+    folder = synth_cache.evolved(a, 1.0, 2)
+    b = load_survey(folder)
+    world = build_state_reef(load_state(folder)).mesh
     assert b.mesh.n_faces < world.n_faces                       # holes where its cameras saw too little
     assert len(b.truth.face_colony) == b.mesh.n_faces
-    mis = json.loads((tmp_path / "b" / "truth" / "misregistration.json").read_text())
+    mis = json.loads((folder / "truth" / "misregistration.json").read_text())
     assert mis["plot_scales"][0] != 1.0
     # the truth's frame map takes the mesh back onto the world reef (overhang vertices were raised)
-    _, back = _survey_frame(tmp_path / "b")
+    _, back = _survey_frame(folder)
     d, _ = cKDTree(world.vertices).query(back(b.mesh.vertices))
     assert np.median(d) < 1e-6
     m = np.array(mis["world_to_survey"])
     d_similarity_only, _ = cKDTree(world.vertices).query((b.mesh.vertices - m[:3, 3]) @ np.linalg.inv(m[:3, :3]).T)
     assert np.median(d_similarity_only) > 1e-3                  # the plot's scale error is part of the frame
-    dis = json.loads((tmp_path / "b" / "truth" / "distractors.json").read_text())
+    dis = json.loads((folder / "truth" / "distractors.json").read_text())
     assert dis["patches"] and dis["boxes"]                      # what the thesis detector profiles need
-    assert not list((tmp_path / "b" / "images").glob("*.jpg"))  # a survey without images evolves without them
-    assert cli(["synth", "detections", str(tmp_path / "b"), "--profile", "thesis-retinanet", "--out",
+    assert not list((folder / "images").glob("*.jpg"))          # a survey without images evolves without them
+    assert cli(["synth", "detections", str(folder), "--profile", "thesis-retinanet", "--out",
                 str(tmp_path / "dets.json")]) == 0

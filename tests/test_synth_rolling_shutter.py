@@ -3,22 +3,19 @@ each camera's motion, and the truth boxes consistent with both."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from core.synth import generate_survey, preset
+from core.synth import preset
 from tests.test_synth import check_boxes_equal_visible_extent, check_visible_truth_facets_inside_boxes
 
 
 @pytest.fixture(scope="module")
-def moving(tmp_path_factory):
-    out = tmp_path_factory.mktemp("synth_rs") / "tiny"
-    generate_survey(preset("tiny", rolling_shutter=True), 0, out, progress=False)
-    return out
+def moving(synth_cache):
+    """`tiny` of seed 0 with a rolling shutter (read-only, cached)."""
+    return synth_cache.survey("tiny-rs", preset("tiny", rolling_shutter=True), 0)
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +87,7 @@ def test_default_surveys_do_not_mention_it(tmp_path):
     assert preset("tiny", rolling_shutter=True).to_dict()["swim_speed"] == 0.4
 
 
-def test_cli_option_and_its_refusals(tmp_path, moving):
+def test_cli_option_and_its_refusals(tmp_path, moving, capsys):
     from reeflift.cli import main
 
     out = tmp_path / "cli"
@@ -100,9 +97,9 @@ def test_cli_option_and_its_refusals(tmp_path, moving):
     assert (out / "cameras.xml").read_bytes() == (moving / "cameras.xml").read_bytes()
     assert (out / "annotations.json").read_bytes() == (moving / "annotations.json").read_bytes()
     for bad in (["--readout-ms", "15"], ["--rolling-shutter", "--readout-ms", "-3"]):
-        run = subprocess.run([sys.executable, "-m", "reeflift", "synth", "--preset", "tiny",
-                              "--out", str(tmp_path / "s"), *bad], capture_output=True, text=True)
-        assert run.returncode == 2 and "--readout-ms" in run.stderr, run.stderr
+        # in process: the refusal is the command's (test_synth_markers runs `reeflift synth` as a process)
+        assert main(["synth", "--preset", "tiny", "--out", str(tmp_path / "s"), *bad]) == 2
+        assert "--readout-ms" in capsys.readouterr().err
         assert not (tmp_path / "s").exists()
 
 
@@ -123,12 +120,9 @@ def test_scale_error_scales_the_written_travel():
 
 
 @pytest.fixture(scope="module")
-def evolved(moving, tmp_path_factory):
-    from core.synth.evolve import evolve_survey
-
-    out = tmp_path_factory.mktemp("synth_rs_evolved") / "b"
-    evolve_survey(moving, 1.0, 3, out)
-    return out
+def evolved(moving, synth_cache):
+    """`moving` a year later (evolve seed 3; read-only, cached)."""
+    return synth_cache.evolved(moving, 1.0, 3)
 
 
 def test_evolved_survey_moves_its_own_way_and_its_truth_boxes_project(moving, evolved):
