@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from core.io.metashape import read_metashape_xml
+from core.synth import preset
 from fixtures_runs import oracle_run
 from reeflift.cli import main as cli
 
@@ -106,17 +107,16 @@ def test_compare_registers_by_the_markers(pair, tmp_path):
     assert report["registration_error_rms_m"] < 0.005
 
 
-def test_no_markers_by_default(tmp_path, capsys):
-    subprocess.run(PY + ["synth", "--preset", "tiny", "--seed", "1", "--no-images", "--quiet", "--out",
-                         str(tmp_path / "s")], check=True, capture_output=True)
-    assert not (tmp_path / "s" / "truth" / "markers.json").exists()
-    assert "<markers" not in (tmp_path / "s" / "cameras.xml").read_text()
-    assert "markers" not in json.loads((tmp_path / "s" / "truth" / "synth.json").read_text())["config"]
+def test_no_markers_by_default(tiny_dir, tmp_path, capsys):
+    # tiny_dir: `reeflift synth --preset tiny --seed 0`, cached (the module's fixture runs synth as a process)
+    assert not (tiny_dir / "truth" / "markers.json").exists()
+    assert "<markers" not in (tiny_dir / "cameras.xml").read_text()
+    assert "markers" not in json.loads((tiny_dir / "truth" / "synth.json").read_text())["config"]
     assert cli(["synth", "--preset", "tiny", "--markers", "-1", "--out", str(tmp_path / "t")]) == 2  # in process
     assert "--markers" in capsys.readouterr().err
 
 
-def test_realistic_sfm_markers_agree_with_their_cameras_and_bars_reveal_the_plot_scale(tmp_path):
+def test_realistic_sfm_markers_agree_with_their_cameras_and_bars_reveal_the_plot_scale(synth_cache):
     """`--sfm realistic`: the pinned projections are those a bundle-adjusted project holds (the targets'
     reconstruction positions through the written cameras), so they reproject at the pixel noise; the error
     lies in the reconstruction's scale, which the bars (true lengths) reveal."""
@@ -124,9 +124,9 @@ def test_realistic_sfm_markers_agree_with_their_cameras_and_bars_reveal_the_plot
 
     from core.io.metashape import parse_metashape_xml
 
-    s = tmp_path / "r"
-    subprocess.run(PY + ["synth", "--preset", "tiny", "--sfm", "realistic", "--seed", "4", "--rolling-shutter",
-                         "--markers", "8", "--no-images", "--quiet", "--out", str(s)], check=True, capture_output=True)
+    # `reeflift synth --preset tiny --sfm realistic --seed 4 --rolling-shutter --markers 8 --no-images`, cached
+    s = synth_cache.survey("tiny-realistic-rs-m8", preset("tiny", sfm="realistic", rolling_shutter=True, markers=8,
+                                                          images=False), 4)
     synth = json.loads((s / "truth" / "synth.json").read_text())
     (plot_scale,) = synth["stats"]["sfm"]["plot_scales"]  # tiny has one plot
     assert abs(plot_scale - 1) > 0.01  # seed 4's plot is 2 % large: a scale the bars must see
