@@ -1,10 +1,15 @@
 """Fixtures for the whole suite: the synthetic surveys that many modules read, made once (tests/synth_cache.py)."""
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 import pytest
+
+# Before any test module loads torch (test_fpointnet imports it at its top): OpenMP threads that spin-wait make
+# a shared CPU crawl (core/detection/__init__.py says why); the stack's API and worker processes inherit it.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from synth_cache import SynthCache  # noqa: E402
