@@ -2,6 +2,7 @@
 PostgreSQL + Redis and on the embedded default (SQLite + SQLAlchemy broker)."""
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -200,15 +201,10 @@ def test_worker_killed_mid_job_is_replaced(stack, survey, expected_colonies):
     assert not (store.root / "scratch" / f"job-{job['id']}").exists()
 
 
-def test_pipeline_report_equals_reeflift_evaluate(stack, survey, tiny_survey, tmp_path):
-    """Issue 17: the job's thesis-protocol row is `reeflift evaluate`'s (same survey, detections, method);
-    issue 12 row 12: the job stores report.md and its PNGs, served by the API."""
-    import json
-
-    stack.client.upload_truth(survey["survey"]["id"], tiny_survey["dir"] / "truth")  # true-3D rows too
-    job = stack.client.submit_job(survey["survey"]["id"], "pipeline", PIPELINE)
-    j = stack.wait(job["id"], timeout=180)
-    assert j["state"] == "succeeded", j["log"]
+@pytest.fixture(scope="module")
+def evaluate_cli_report(tiny_survey, tmp_path_factory) -> dict:
+    """`reeflift evaluate`'s report.json on the oracle detections (consensus, tau 0.6): one run for both backends,
+    whose jobs read the same survey and detections (run as the stack's worker runs: one OpenMP thread)."""
     # The worker reads a stored set in canonical order (image name, score desc, box); consensus still depends
     # on input order (issue 19), so the CLI gets the same set in that order until it sorts by itself.
     ann = json.loads((tiny_survey["dir"] / "annotations.json").read_text())
@@ -216,14 +212,25 @@ def test_pipeline_report_equals_reeflift_evaluate(stack, survey, tiny_survey, tm
     res = json.loads(Path(tiny_survey["detections"]).read_text())
     res.sort(key=lambda r: (names[r["image_id"]], -r["score"], r["bbox"][0], r["bbox"][1], r["bbox"][0] + r["bbox"][2],
                             r["bbox"][1] + r["bbox"][3], r["category_id"]))
-    dets = tmp_path / "oracle.json"
+    tmp = tmp_path_factory.mktemp("evaluate_cli")
+    dets = tmp / "oracle.json"
     dets.write_text(json.dumps(res))
-    out = tmp_path / "cli"
+    out = tmp / "cli"
     subprocess.run([PY, "-m", "reeflift", "evaluate", str(tiny_survey["dir"]), "--detections",
                     str(dets), "--methods", "consensus", "--tau-merge", "0.6", "--out", str(out)],
-                   cwd=ROOT, env=stack.env, check=True, timeout=300, capture_output=True)
-    cli = json.loads((out / "report.json").read_text())
-    cli_row = next(r for r in cli["rows"] if r["method"] == "consensus")
+                   cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}, check=True,
+                   timeout=300, capture_output=True)
+    return json.loads((out / "report.json").read_text())
+
+
+def test_pipeline_report_equals_reeflift_evaluate(stack, survey, tiny_survey, evaluate_cli_report):
+    """Issue 17: the job's thesis-protocol row is `reeflift evaluate`'s (same survey, detections, method);
+    issue 12 row 12: the job stores report.md and its PNGs, served by the API."""
+    stack.client.upload_truth(survey["survey"]["id"], tiny_survey["dir"] / "truth")  # true-3D rows too
+    job = stack.client.submit_job(survey["survey"]["id"], "pipeline", PIPELINE)
+    j = stack.wait(job["id"], timeout=180)
+    assert j["state"] == "succeeded", j["log"]
+    cli_row = next(r for r in evaluate_cli_report["rows"] if r["method"] == "consensus")
     rep = stack.client.report(job["id"])
     rows = rep["report"]["rows"]
     row = next(r for r in rows if r["method"] == "consensus" and r.get("protocol") is None)
