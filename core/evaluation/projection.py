@@ -17,6 +17,7 @@ from __future__ import annotations
 import warnings
 import weakref
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
@@ -30,6 +31,8 @@ _EDGE_SAMPLES = 9
 _NEAR = 1e-3
 # Render pixels added around a box's projected bbox (`Render.reach_mask`).
 _REACH_PAD = 2
+# Up to this many rectangles `Render.reach_mask` sets one by one, above it sums their corners.
+_FEW_RECTANGLES = 64
 # Slack of the tests in x/z, y/z (about radians): rays and facets are cast in float32.
 _RAY_SLACK = 1e-4
 
@@ -47,16 +50,43 @@ def _corners(boxes: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=-1)
 
 
+class RaySlopes(NamedTuple):
+    """x/z, y/z of the rays of every `step`-th pixel in the camera frame (the grid the render casts,
+    core.raycast), row-major: uv (H'*W', 2), u and v (H'*W',) contiguous copies of its columns, lo and hi (2,)
+    their extent, row_lo and row_hi (H', 2) each grid row's; width W'."""
+
+    uv: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    row_lo: np.ndarray
+    row_hi: np.ndarray
+    width: int
+
+    def within(self, lo: np.ndarray, hi: np.ndarray) -> tuple[int, int, np.ndarray]:
+        """The pixels whose x/z, y/z lie in [lo, hi] (2,), 2, as (a, b, flags (b - a,) bool of pixels a..b-1):
+        none outside the rows whose extent meets [lo, hi]."""
+        rows = np.flatnonzero((self.row_lo <= hi).all(axis=1) & (self.row_hi >= lo).all(axis=1))
+        if rows.size == 0:
+            return 0, 0, np.zeros(0, dtype=bool)
+        a, b = int(rows[0]) * self.width, (int(rows[-1]) + 1) * self.width
+        u, v = self.u[a:b], self.v[a:b]
+        return a, b, (u >= lo[0]) & (u <= hi[0]) & (v >= lo[1]) & (v <= hi[1])
+
+
 @lru_cache(maxsize=16)
-def _ray_slopes(intrinsics: Intrinsics, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(H'*W', 2) x/z, y/z of the rays of every `step`-th pixel in the camera frame (the grid the render
-    casts, core.raycast) and their (2,) min and max; None when some ray does not point forward (a lens wider
+def _ray_slopes(intrinsics: Intrinsics, step: int) -> RaySlopes | None:
+    """The render rays' x/z, y/z (`RaySlopes`); None when some ray does not point forward (a lens wider
     than 180 degrees)."""
     d = _camera_frame_grid(intrinsics, step)
     if len(d) == 0 or not (d[:, 2] > 0).all():
         return None
     uv = d[:, :2] / d[:, 2:]
-    return uv, uv.min(axis=0), uv.max(axis=0)
+    w = len(range(0, intrinsics.width, step))
+    rows = uv.reshape(-1, w, 2)
+    return RaySlopes(uv, uv.min(axis=0), uv.max(axis=0), np.ascontiguousarray(uv[:, 0]),
+                     np.ascontiguousarray(uv[:, 1]), rows.min(axis=1), rows.max(axis=1), w)
 
 
 def _slope_box(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -80,7 +110,7 @@ def box_reach(camera: Camera, boxes: np.ndarray, near: float | None = None,
     for a box with none), (M,) bool some sample, (M,) int8 reach code and (M, 4) x/z, y/z bbox lo, hi of the
     box's part in front of the camera. Reach: NOWHERE nothing inside the box can show in the image, IN_BBOX
     only inside that bbox, ON_RAYS only at pixels whose rays' x/z, y/z lie in the box's, ANYWHERE unknown.
-    slopes: the render rays' x/z, y/z and their extent (`_ray_slopes`; None: no ray test, rolling shutter)."""
+    slopes: the render rays' x/z, y/z (`RaySlopes`, `_ray_slopes`; None: no ray test, rolling shutter)."""
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 6)
     m = len(boxes)
     if m == 0:
@@ -120,7 +150,7 @@ def box_reach(camera: Camera, boxes: np.ndarray, near: float | None = None,
         ulo, uhi = _slope_box(a, b)
     if slopes is not None:
         reach[:] = ON_RAYS
-        _, frame_lo, frame_hi = slopes
+        frame_lo, frame_hi = slopes.lo, slopes.hi
         meets = ((ulo <= frame_hi + _RAY_SLACK) & (uhi >= frame_lo - _RAY_SLACK)).all(axis=1)
         reach[~meets] = NOWHERE
     sure = (z >= near).all(axis=1) & finite.all(axis=1)
@@ -202,16 +232,21 @@ class Render:
         hi = np.minimum(np.ceil((xy[sel, 2:] - 0.5) / self.step).astype(np.int64) + _REACH_PAD, [w - 1, h - 1])
         inside = (hi >= lo).all(axis=1)
         lo, hi = lo[inside], hi[inside]
-        # the union of the rectangles: +1 / -1 at their corners, summed along both axes
-        acc = np.zeros((h + 1, w + 1), dtype=np.int32)
-        np.add.at(acc, (lo[:, 1], lo[:, 0]), 1)
-        np.add.at(acc, (lo[:, 1], hi[:, 0] + 1), -1)
-        np.add.at(acc, (hi[:, 1] + 1, lo[:, 0]), -1)
-        np.add.at(acc, (hi[:, 1] + 1, hi[:, 0] + 1), 1)
-        mask = (acc.cumsum(axis=0).cumsum(axis=1)[:h, :w] > 0).ravel()
+        if len(lo) <= _FEW_RECTANGLES:  # set each rectangle: a few cost less than the sums over the grid
+            grid = np.zeros((h, w), dtype=bool)
+            for (x0, y0), (x1, y1) in zip(lo.tolist(), hi.tolist()):
+                grid[y0:y1 + 1, x0:x1 + 1] = True
+            mask = grid.ravel()
+        else:  # the union of the rectangles: +1 / -1 at their corners, summed along both axes
+            acc = np.zeros((h + 1, w + 1), dtype=np.int32)
+            np.add.at(acc, (lo[:, 1], lo[:, 0]), 1)
+            np.add.at(acc, (lo[:, 1], hi[:, 0] + 1), -1)
+            np.add.at(acc, (hi[:, 1] + 1, lo[:, 0]), -1)
+            np.add.at(acc, (hi[:, 1] + 1, hi[:, 0] + 1), 1)
+            mask = (acc.cumsum(axis=0).cumsum(axis=1)[:h, :w] > 0).ravel()
         for sb in slope_box[reach == ON_RAYS]:
-            lo_, hi_ = sb[:2] - _RAY_SLACK, sb[2:] + _RAY_SLACK
-            mask |= ((self.slopes[0] >= lo_) & (self.slopes[0] <= hi_)).all(axis=1)
+            a, b, flags = self.slopes.within(sb[:2] - _RAY_SLACK, sb[2:] + _RAY_SLACK)
+            mask[a:b] |= flags
         return mask
 
 
@@ -250,9 +285,11 @@ def visible_faces(survey, image_id: int, step: int | None = None, need: np.ndarr
     if r.stats is None:
         flat = r.ids
         pix = np.flatnonzero(flat >= 0)
-        order = np.argsort(flat[pix])  # not stable: a facet keeps only its pixel count and extent
-        faces = flat[pix][order]
-        py, px = np.divmod(pix[order], r.shape[1])
+        # the seen pixels by facet (then pixel): one sort of int64 keys, about half an argsort's time
+        n = np.int64(len(flat))
+        key = np.sort(flat[pix] * n + pix)
+        faces = key // n
+        py, px = np.divmod(key - faces * n, r.shape[1])
         start = np.flatnonzero(np.r_[True, faces[1:] != faces[:-1]]) if len(faces) else np.zeros(0, np.int64)
         uniq = faces[start]
         cnt = np.diff(np.r_[start, len(faces)])

@@ -49,17 +49,22 @@ def _colony_facets(face_sets: list[np.ndarray | None], n_faces: int) -> tuple[np
 
 
 def _visible_boxes(survey, image_id: int, m: int, k: np.ndarray, col: np.ndarray, min_pixels: int = 2,
-                   step: int | None = None, need: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   step: int | None = None, need: np.ndarray | None = None,
+                   lut: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """visible_boxes of m facet sets given as their (colony, facet) pairs (`_colony_facets`); need: render
-    pixels outside which none of their facets can show (`Render.reach_mask`; None: the whole image)."""
+    pixels outside which none of their facets can show (`Render.reach_mask`; None: the whole image).
+    lut: (F,) int32 all -1, scratch kept between images (left all -1; None: made here)."""
     step = render_of(survey, image_id, step).step
     faces, cnt, fx0, fy0, fx1, fy1 = visible_faces(survey, image_id, step, need)
     out = np.zeros((m, 4))
     valid = np.zeros(m, dtype=bool)
     if len(k) == 0 or len(faces) == 0:
         return out, valid
-    pos = np.minimum(np.searchsorted(faces, col), len(faces) - 1)
-    seen = faces[pos] == col
+    lut = np.full(survey.mesh.n_faces, -1, dtype=np.int32) if lut is None else lut
+    lut[faces] = np.arange(len(faces), dtype=np.int32)
+    pos = lut[col]  # where each pair's facet is in `faces`, -1 where it is not seen
+    lut[faces] = -1
+    seen = pos >= 0
     k, pos = k[seen], pos[seen]
     if len(k) == 0:
         return out, valid
@@ -90,6 +95,7 @@ def project_colony_modes(survey, colonies, image_ids, modes=(False, True)) -> di
     fboxes = facet_boxes(survey.mesh, len(colonies), *pairs)[has_faces] if occl else None
     own = occl and np.array_equal(fboxes, boxes[has_faces])  # each colony's box is its facets' (consensus)
     parts = {mode: ([], []) for mode in modes}
+    lut = np.full(survey.mesh.n_faces, -1, dtype=np.int32) if occl else None
     for image_id in image_ids:
         cam = survey.camera(image_id)
         render = render_of(survey, image_id) if occl else None
@@ -103,7 +109,7 @@ def project_colony_modes(survey, colonies, image_ids, modes=(False, True)) -> di
                 else:
                     fxy, _, freach, fslope = render.box_reach(fboxes)
                     need = render.reach_mask(fxy, freach, fslope)
-                vxy, vok = _visible_boxes(survey, image_id, len(colonies), *pairs, need=need)
+                vxy, vok = _visible_boxes(survey, image_id, len(colonies), *pairs, need=need, lut=lut)
                 mxy = np.where(has_faces[:, None], vxy, xy)
                 mok = np.where(has_faces, vok, ok)
             idx = np.flatnonzero(mok)
