@@ -70,24 +70,33 @@ class Distortion:
     def jacobian(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Partial derivatives (dxd/dx, dxd/dy, dyd/dx, dyd/dy) of `apply`, each (N,)."""
         r2 = x * x + y * y
-        num = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * (self.k3 + r2 * self.k4)))
-        dnum = self.k1 + r2 * (2.0 * self.k2 + r2 * (3.0 * self.k3 + r2 * 4.0 * self.k4))
-        den = 1.0 + r2 * (self.d1 + r2 * (self.d2 + r2 * self.d3))
-        dden = self.d1 + r2 * (2.0 * self.d2 + r2 * 3.0 * self.d3)
-        radial = num / den
-        dradial = (dnum * den - num * dden) / (den * den)  # d radial / d r2
-        scale = 1.0 + r2 * (self.p3 + r2 * self.p4)
-        dscale = self.p3 + 2.0 * self.p4 * r2
-        tx = 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
-        ty = self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
-        dtx_dx = 2.0 * self.p1 * y + 6.0 * self.p2 * x
-        dtx_dy = 2.0 * self.p1 * x + 2.0 * self.p2 * y
-        dty_dx = 2.0 * self.p1 * x + 2.0 * self.p2 * y
-        dty_dy = 6.0 * self.p1 * y + 2.0 * self.p2 * x
-        a = radial + 2.0 * x * x * dradial + dtx_dx * scale + 2.0 * x * tx * dscale
-        b = 2.0 * x * y * dradial + dtx_dy * scale + 2.0 * y * tx * dscale
-        c = 2.0 * x * y * dradial + dty_dx * scale + 2.0 * x * ty * dscale
-        d = radial + 2.0 * y * y * dradial + dty_dy * scale + 2.0 * y * ty * dscale
+        radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * (self.k3 + r2 * self.k4)))
+        dradial = self.k1 + r2 * (2.0 * self.k2 + r2 * (3.0 * self.k3 + r2 * 4.0 * self.k4))  # d radial / d r2
+        # Terms that are zero are skipped, as in `apply` (a denominator of 1, a scale of 1 with no slope).
+        if self.d1 or self.d2 or self.d3:
+            den = 1.0 + r2 * (self.d1 + r2 * (self.d2 + r2 * self.d3))
+            dden = self.d1 + r2 * (2.0 * self.d2 + r2 * 3.0 * self.d3)
+            radial, dradial = radial / den, (dradial * den - radial * dden) / (den * den)
+        xy2 = 2.0 * x * y * dradial
+        a = radial + 2.0 * x * x * dradial
+        b = xy2
+        c = xy2
+        d = radial + 2.0 * y * y * dradial
+        if self.p1 or self.p2:
+            dtx_dx = 2.0 * self.p1 * y + 6.0 * self.p2 * x
+            dtx_dy = 2.0 * self.p1 * x + 2.0 * self.p2 * y
+            dty_dy = 6.0 * self.p1 * y + 2.0 * self.p2 * x
+            if self.p3 or self.p4:
+                scale = 1.0 + r2 * (self.p3 + r2 * self.p4)
+                dscale = self.p3 + 2.0 * self.p4 * r2
+                tx = 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
+                ty = self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
+                a = a + dtx_dx * scale + 2.0 * x * tx * dscale
+                b = b + dtx_dy * scale + 2.0 * y * tx * dscale
+                c = c + dtx_dy * scale + 2.0 * x * ty * dscale  # dty/dx = dtx/dy
+                d = d + dty_dy * scale + 2.0 * y * ty * dscale
+            else:
+                a, b, c, d = a + dtx_dx, b + dtx_dy, c + dtx_dy, d + dty_dy
         if self.sx1 or self.sy1:
             a = a + 2.0 * self.sx1 * x
             b = b + 2.0 * self.sx1 * y

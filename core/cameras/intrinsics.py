@@ -16,7 +16,7 @@ stops growing (`Intrinsics.max_valid_r2`) or at 180 degrees.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -25,6 +25,10 @@ from core.cameras.distortion import Distortion
 # Newton undistortion stops when the pixel residual is below this (the contract is 1e-6 px).
 _UNDISTORT_TOL_PX = 1e-9
 _UNDISTORT_MAX_ITER = 60
+# Newton's start: the exact inverses on a grid of this many cells along the image's longer side (and a cell
+# beyond each edge), interpolated; a start a few 1e-5 off takes two Newton steps where the distorted pixel
+# takes five at k1 = -0.25.
+_START_GRID_CELLS = 128
 PROJECTIONS = ("perspective", "equidistant", "equisolid")
 # Largest normalised radius each projection reaches (theta -> 180 degrees); perspective scans to 4
 # (76 deg), as before, when it has distortion.
@@ -110,12 +114,17 @@ class Intrinsics:
         xd, yd = self.distortion.apply(xn, yn)
         return np.stack([self.cx + self.fx * xd + self.skew * yd, self.cy + self.fy * yd], axis=-1)
 
-    def undistort_pixels(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def undistort_pixels(self, pixels: np.ndarray, start: str = "grid") -> tuple[np.ndarray, np.ndarray]:
         """Pixels (N, 2) -> normalised undistorted (x, y), each (N,); NaN where Newton did not converge.
 
         Newton's method on the 2x2 Jacobian, iterated until the reprojection error is below 1e-9 px
-        (OpenCV's default 5 fixed-point iterations leave over a pixel at k1 = -0.3).
+        (OpenCV's default 5 fixed-point iterations leave over a pixel at k1 = -0.3). start "grid": Newton
+        starts from the lens's grid of exact inverses (`_start_grid`), interpolated, inside a grid cell whose
+        four corners have rays, elsewhere from the distorted point; "distorted": always from the distorted
+        point. Both meet the same 1e-9 px criterion.
         """
+        if start not in ("grid", "distorted"):
+            raise ValueError(f"start must be 'grid' or 'distorted', not {start!r}")
         pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
         yd = (pixels[:, 1] - self.cy) / self.fy
         xd = (pixels[:, 0] - self.cx - self.skew * yd) / self.fx
@@ -126,6 +135,9 @@ class Intrinsics:
                 xd[far], yd[far] = np.nan, np.nan
             return xd, yd
         x, y = xd.copy(), yd.copy()
+        grid = _start_grid(self) if start == "grid" else None
+        if grid is not None:
+            grid.start(pixels, x, y)
         tol = _UNDISTORT_TOL_PX / max(abs(self.fx), abs(self.fy))
         active = np.ones(len(x), dtype=bool)
         # Pixels with no physical ray can make Newton diverge; they end up NaN below, quietly.
@@ -147,25 +159,32 @@ class Intrinsics:
         return x, y
 
     def _newton(self, x, y, xd, yd, tol, active):
+        """Newton steps on the points still `active` until within `tol` (normalised): x, y (N,) the start,
+        updated in place; returns x, y and active (those that ran out of iterations). The points in play
+        are kept packed, so each step reads and writes only theirs."""
         dist = self.distortion
+        idx = np.flatnonzero(active)
+        xa, ya, xda, yda = x[idx], y[idx], xd[idx], yd[idx]
         for _ in range(_UNDISTORT_MAX_ITER):
-            idx = np.flatnonzero(active)
             if idx.size == 0:
                 break
-            xa, ya = x[idx], y[idx]
             fx_, fy_ = dist.apply(xa, ya)
-            ex, ey = fx_ - xd[idx], fy_ - yd[idx]
+            ex, ey = fx_ - xda, fy_ - yda
             done = np.hypot(ex, ey) < tol
-            active[idx[done]] = False
-            keep = ~done
-            idx, xa, ya, ex, ey = idx[keep], xa[keep], ya[keep], ex[keep], ey[keep]
+            if done.any():
+                x[idx[done]], y[idx[done]] = xa[done], ya[done]
+                keep = ~done
+                idx, xa, ya, xda, yda, ex, ey = (v[keep] for v in (idx, xa, ya, xda, yda, ex, ey))
             a, b, c, d = dist.jacobian(xa, ya)
             det = a * d - b * c
             with np.errstate(divide="ignore", invalid="ignore"):
                 sx = (d * ex - b * ey) / det
                 sy = (-c * ex + a * ey) / det
-            x[idx] = xa - sx
-            y[idx] = ya - sy
+            xa = xa - sx
+            ya = ya - sy
+        x[idx], y[idx] = xa, ya
+        active[:] = False
+        active[idx] = True
         return x, y, active
 
     @cached_property
@@ -183,3 +202,56 @@ class Intrinsics:
         rd, _ = Distortion(dist.k1, dist.k2, dist.k3, dist.k4, dist.d1, dist.d2, dist.d3).apply(r, np.zeros_like(r))
         decreasing = np.flatnonzero(np.diff(rd) <= 0)
         return float(r[decreasing[0]] ** 2) if decreasing.size else float(r[-1] ** 2)
+
+
+@dataclass(frozen=True)
+class _StartGrid:
+    """Exact undistorted x and y at pixels (u0 + i h, v0 + j h), i < nu, j < nv, as nodes (2, nv * nu) row-major
+    (NaN where a node has no ray), and which cells (nv - 1, nu - 1) have rays at all four corners."""
+
+    u0: float
+    v0: float
+    h: float
+    nodes: np.ndarray
+    cell_ok: np.ndarray
+
+    def start(self, pixels: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
+        """Overwrite x, y (N,) with the bilinear interpolation of the nodes at pixels (N, 2) inside a cell with
+        rays at its corners; other entries are left as they are."""
+        g = (pixels - (self.u0, self.v0)) / self.h  # (N, 2) in cells
+        nv, nu = self.cell_ok.shape
+        with np.errstate(invalid="ignore"):
+            inside = (g[:, 0] >= 0) & (g[:, 0] < nu) & (g[:, 1] >= 0) & (g[:, 1] < nv)  # False for NaN
+        if not inside.all():
+            idx = np.flatnonzero(inside)
+            g = g[idx]
+        cell = np.minimum(g.astype(np.int64), (nu - 1, nv - 1))
+        ok = self.cell_ok[cell[:, 1], cell[:, 0]]
+        if not ok.all():
+            idx = np.flatnonzero(inside)[ok] if inside.all() else idx[ok]
+            g, cell = g[ok], cell[ok]
+        elif inside.all():
+            idx = slice(None)
+        fu, fv = g[:, 0] - cell[:, 0], g[:, 1] - cell[:, 1]
+        flat = cell[:, 1] * (nu + 1) + cell[:, 0]
+        for nodes, out in zip(self.nodes, (x, y)):
+            c00, c01 = nodes.take(flat), nodes.take(flat + 1)
+            c10, c11 = nodes.take(flat + (nu + 1)), nodes.take(flat + (nu + 2))
+            top = c00 + fu * (c01 - c00)
+            out[idx] = top + fv * (c10 + fu * (c11 - c10) - top)
+
+
+@lru_cache(maxsize=16)
+def _start_grid(intrinsics: Intrinsics) -> _StartGrid:
+    """The lens's `_StartGrid`: `_START_GRID_CELLS` square cells along the image's longer side, one more
+    beyond each edge, its nodes undistorted from the distorted point (`Intrinsics.undistort_pixels`)."""
+    h = max(intrinsics.width, intrinsics.height, 1) / _START_GRID_CELLS
+    nu = int(np.ceil(intrinsics.width / h)) + 3
+    nv = int(np.ceil(intrinsics.height / h)) + 3
+    u = -h + h * np.arange(nu)
+    v = -h + h * np.arange(nv)
+    gu, gv = np.meshgrid(u, v)
+    x, y = intrinsics.undistort_pixels(np.stack([gu.ravel(), gv.ravel()], axis=1), start="distorted")
+    fin = (np.isfinite(x) & np.isfinite(y)).reshape(nv, nu)
+    cell_ok = fin[:-1, :-1] & fin[:-1, 1:] & fin[1:, :-1] & fin[1:, 1:]
+    return _StartGrid(float(u[0]), float(v[0]), float(h), np.stack([x, y]), cell_ok)
