@@ -8,7 +8,9 @@ import pytest
 
 from core.evaluation.ap import class_curves_2d, mean_ap
 from core.evaluation.outlines import outline_errors, outline_pairs
-from core.evaluation.projection import ANYWHERE, IN_BBOX, NOWHERE, ON_RAYS, face_render, render_of
+from core.cameras import Distortion, Intrinsics
+from core.evaluation.projection import (ANYWHERE, IN_BBOX, NOWHERE, ON_RAYS, _ray_slopes, face_render, render_of,
+                                        visible_faces)
 from core.evaluation.protocol import (evaluate_protocol, evaluation_images, project_colonies, project_colony_modes,
                                      visible_boxes)
 from core.evaluation.report import evaluate_colonies, markdown_report
@@ -122,3 +124,73 @@ def test_report_row_protocol_and_outline_errors(tiny):
     assert e["n_outline_pairs"] == 1 and e["outline_area_error"] > 0
     md = markdown_report([row], None, list(tiny.vocabulary.names))
     assert "## Outlines against the true outlines" in md
+
+
+def test_ray_slopes_within_is_the_test_on_every_ray():
+    """The rows' extents only skip rows that cannot hold a ray in the slope box: the same pixels as testing
+    every ray, on a strongly distorted lens (rows curve) for boxes inside, across and outside the frame."""
+    intr = Intrinsics(451, 254, 230.0, 231.0, 228.0, 125.0, 0.2,
+                      Distortion(k1=-0.25, k2=0.08, k3=-0.004, p1=0.0006, p2=-0.0004))
+    rays = _ray_slopes(intr, 3)
+    rng = np.random.default_rng(11)
+    n_some = 0
+    for _ in range(300):
+        c = rng.uniform(rays.lo - 0.2, rays.hi + 0.2)
+        half = rng.uniform(0.0, 0.6, 2) * (rays.hi - rays.lo)
+        lo, hi = c - half, c + half
+        a, b, flags = rays.within(lo, hi)
+        want = ((rays.uv >= lo) & (rays.uv <= hi)).all(axis=1)
+        got = np.zeros(len(want), dtype=bool)
+        got[a:b] = flags
+        np.testing.assert_array_equal(got, want)
+        n_some += bool(want.any())
+    assert 30 < n_some < 300
+
+
+def test_reach_mask_sets_few_rectangles_as_the_corner_sums_do(tiny):
+    """A few rectangles are set one by one, many through sums over the grid: the same union either way (the
+    rectangles repeated past the threshold give the same union)."""
+    image_ids, _ = evaluation_images(tiny, in_sample=True)
+    boxes = np.array([c.box for c in truth_colonies(tiny.truth)])
+    n_in = 0
+    for image_id in image_ids:
+        r = render_of(tiny, image_id)
+        xy, _, reach, sb = r.box_reach(boxes)
+        few = r.reach_mask(xy, reach, sb)
+        k = int((reach == IN_BBOX).sum())
+        if few is None or k == 0:
+            continue
+        n_in += k
+        reps = 65 // k + 1
+        many = r.reach_mask(np.tile(xy, (reps, 1)), np.tile(reach, reps), np.tile(sb, (reps, 1)))
+        np.testing.assert_array_equal(few, many)
+    assert n_in > 0
+
+
+def test_occlusion_aware_boxes_over_many_images_are_each_images_render(tiny_dir):
+    """The occlusion-aware boxes of project_colony_modes (one facet table kept between the images, the render
+    stats made from the cast pixels) are the bboxes of each colony's pixels in each image's full render."""
+    from core.survey import load_survey
+
+    survey = load_survey(tiny_dir)
+    image_ids, _ = evaluation_images(survey, in_sample=True)
+    cols = truth_colonies(survey.truth)
+    dets, owner = project_colony_modes(survey, cols, image_ids, (True,))[True]
+    n = 0
+    for image_id in image_ids:
+        ids, step = face_render(survey, image_id)
+        cam = survey.camera(image_id)
+        faces, cnt, x0, y0, x1, y1 = visible_faces(survey, image_id)
+        seen, counts = np.unique(ids[ids >= 0], return_counts=True)
+        np.testing.assert_array_equal(faces, seen)
+        np.testing.assert_array_equal(cnt, counts)
+        for k, c in enumerate(cols):
+            ys, xs = np.nonzero(np.isin(ids, c.face_ids))
+            sel = (dets.image_ids == image_id) & (owner == k)
+            assert sel.sum() == (len(xs) >= 2)
+            if len(xs) >= 2:
+                want = np.clip([xs.min() * step, ys.min() * step, (xs.max() + 1) * step, (ys.max() + 1) * step],
+                               0, [cam.width, cam.height, cam.width, cam.height])
+                np.testing.assert_array_equal(dets.boxes[sel][0], want)
+                n += 1
+    assert n > len(image_ids)
