@@ -14,7 +14,6 @@ rays' x/z, y/z fall in the box's. A pixel cast holds what a full render holds th
 """
 from __future__ import annotations
 
-import warnings
 import weakref
 from functools import lru_cache
 from typing import NamedTuple
@@ -122,28 +121,27 @@ def box_reach(camera: Camera, boxes: np.ndarray, near: float | None = None,
     a, b = pc[:, _EDGES[:, 0]], pc[:, _EDGES[:, 1]]  # (M, 12, 3)
     za, zb = a[..., 2], b[..., 2]
     keep = (za >= near) | (zb >= near)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (near - za) / (zb - za)
-        # move the endpoint behind the near plane onto it
-        a2 = np.where(((za < near) & keep)[..., None], a + t[..., None] * (b - a), a)
-        b2 = np.where(((zb < near) & keep)[..., None], a + t[..., None] * (b - a), b)
+    a2, b2 = a, b
+    if (za < near).any() or (zb < near).any():
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (near - za) / (zb - za)
+            # move the endpoint behind the near plane onto it
+            a2 = np.where(((za < near) & keep)[..., None], a + t[..., None] * (b - a), a)
+            b2 = np.where(((zb < near) & keep)[..., None], a + t[..., None] * (b - a), b)
     s = np.linspace(0.0, 1.0, _EDGE_SAMPLES)
     pts = a2[:, :, None, :] + s[None, None, :, None] * (b2 - a2)[:, :, None, :]  # (M, 12, S, 3)
-    ok = np.broadcast_to(keep[:, :, None], pts.shape[:3])
     # back to world for Camera.project (which applies the distortion model)
     world = pts.reshape(-1, 3) @ camera.rotation.T + camera.center
-    px = camera.project(world).reshape(m, -1, 2)
-    finite = np.isfinite(px).all(axis=2)
-    good = ok.reshape(m, -1) & finite
-    big = np.where(good[..., None], px, np.nan)
+    px = camera.project(world)
+    u, v = px[:, 0].reshape(m, -1), px[:, 1].reshape(m, -1)  # (M, 12 S) each
+    finite = np.isfinite(u) & np.isfinite(v)
+    good = np.repeat(keep, _EDGE_SAMPLES, axis=1) & finite
     out = np.zeros((m, 4))
     some = good.any(axis=1)
-    if some.any():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            lo = np.nanmin(big[some], axis=1)
-            hi = np.nanmax(big[some], axis=1)
-        out[some] = np.concatenate([lo, hi], axis=1)
+    if some.any():  # the extent of the good samples (a NaN-free min and max: the same values as nanmin, nanmax)
+        g, u, v = good[some], u[some], v[some]
+        out[some] = np.stack([np.where(g, u, np.inf).min(axis=1), np.where(g, v, np.inf).min(axis=1),
+                              np.where(g, u, -np.inf).max(axis=1), np.where(g, v, -np.inf).max(axis=1)], axis=1)
     z = pc[..., 2]
     reach = np.full(m, ANYWHERE, dtype=np.int8)
     with np.errstate(invalid="ignore"):
