@@ -1,6 +1,6 @@
-"""Newton's start for the undistortion (core/cameras/intrinsics.py): the lens's grid of exact inverses gives the
-rays Newton gives from the distorted pixel, within the 1e-9 px criterion, with NaN where there is no ray,
-near the fold of strong lenses included."""
+"""Newton's start for the undistortion (core/cameras/intrinsics.py): the lens's grid of exact inverses (start
+"grid", what the lift casts with) gives the rays Newton gives from the distorted pixel (the default), within the
+1e-9 px criterion, with NaN where there is no ray, near the fold of strong lenses included."""
 from __future__ import annotations
 
 import numpy as np
@@ -64,8 +64,8 @@ def _reprojection_px(intr: Intrinsics, x: np.ndarray, y: np.ndarray, px: np.ndar
 def test_grid_start_gives_the_rays_of_the_distorted_start(name):
     intr = LENSES[name]
     px = _pixels(intr)
-    x0, y0 = intr.undistort_pixels(px, start="distorted")
-    x1, y1 = intr.undistort_pixels(px)
+    x0, y0 = intr.undistort_pixels(px)
+    x1, y1 = intr.undistort_pixels(px, start="grid")
     nan0, nan1 = np.isnan(x0), np.isnan(x1)
     np.testing.assert_array_equal(nan0, nan1)
     np.testing.assert_array_equal(nan1, np.isnan(y1))
@@ -80,8 +80,9 @@ def test_grid_start_gives_the_rays_of_the_distorted_start(name):
     assert (diff * s_min <= 2 * TOL_PX * (1 + 1e-6) + 1e-15).all()
     cam = Camera("c", intr, np.eye(4))
     _, d0 = cam.pixel_rays(px[ok])
-    _, d1 = cam.pixel_rays(px[ok])
-    np.testing.assert_array_equal(d0, d1)  # deterministic
+    _, d1 = cam.pixel_rays(px[ok], start="grid")
+    np.testing.assert_array_equal(d1, cam.pixel_rays(px[ok], start="grid")[1])  # deterministic
+    assert np.abs(d1 - d0).max() < 1e-9  # unit directions: radians
     # past the fold there is no ray, whichever the start: pixels whose distorted radius is beyond the fold's
     # by more than the tangential and thin-prism terms can move a point there
     dist = intr.distortion
@@ -101,7 +102,7 @@ def test_folding_lenses_exercise_cells_without_rays(name):
     grid = _start_grid(intr)
     assert grid.cell_ok.any() and not grid.cell_ok.all()
     corners = np.array([[0.0, 0.0], [W, 0.0], [0.0, H], [W, H]])
-    assert np.isnan(intr.undistort_pixels(corners)[0]).all()  # the corners are past the fold
+    assert np.isnan(intr.undistort_pixels(corners, start="grid")[0]).all()  # the corners are past the fold
 
 
 @pytest.mark.parametrize("name", sorted(LENSES))
@@ -115,7 +116,7 @@ def test_grid_start_is_close_to_the_ray(name):
     px = rng.uniform([0, 0], [W, H], (5000, 2))
     x, y = np.full(len(px), np.nan), np.full(len(px), np.nan)
     grid.start(px, x, y)
-    xr, yr = intr.undistort_pixels(px)
+    xr, yr = intr.undistort_pixels(px, start="grid")
     both = np.isfinite(x) & np.isfinite(xr)
     assert both.sum() > 1000
     err = np.maximum(np.abs(x - xr), np.abs(y - yr))[both]

@@ -106,14 +106,14 @@ class Camera:
         t = self._sigma(v)[:, None] * self.rolling_shutter.translation
         return self.pose[:3, 3] + t @ self.pose[:3, :3].T
 
-    def pixel_rays(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def pixel_rays(self, pixels: np.ndarray, start: str = "distorted") -> tuple[np.ndarray, np.ndarray]:
         """Rays through pixels, undistorted exactly.
 
         pixels : (N, 2) float -> origins (N, 3) float64 (the camera centre; with a rolling shutter the
         centre at the pixel's row), directions (N, 3) float64 unit, in world coordinates. Directions are
-        NaN where the pixel has no valid ray.
+        NaN where the pixel has no valid ray. start: Newton's start (`Intrinsics.undistort_pixels`).
         """
-        xn, yn = self.intrinsics.undistort_pixels(pixels)
+        xn, yn = self.intrinsics.undistort_pixels(pixels, start=start)
         rot = self.pose[:3, :3]
         if self.rolling_shutter is not None:
             v = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)[:, 1]

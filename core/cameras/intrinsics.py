@@ -25,9 +25,9 @@ from core.cameras.distortion import Distortion
 # Newton undistortion stops when the pixel residual is below this (the contract is 1e-6 px).
 _UNDISTORT_TOL_PX = 1e-9
 _UNDISTORT_MAX_ITER = 60
-# Newton's start: the exact inverses on a grid of this many cells along the image's longer side (and a cell
-# beyond each edge), interpolated; a start a few 1e-5 off takes two Newton steps where the distorted pixel
-# takes five at k1 = -0.25.
+# Newton's start `undistort_pixels(start="grid")`: the exact inverses on a grid of this many cells along the
+# image's longer side (and a cell beyond each edge), interpolated; a start a few 1e-5 off takes two Newton
+# steps where the distorted pixel takes five at k1 = -0.25.
 _START_GRID_CELLS = 128
 PROJECTIONS = ("perspective", "equidistant", "equisolid")
 # Largest normalised radius each projection reaches (theta -> 180 degrees); perspective scans to 4
@@ -114,14 +114,16 @@ class Intrinsics:
         xd, yd = self.distortion.apply(xn, yn)
         return np.stack([self.cx + self.fx * xd + self.skew * yd, self.cy + self.fy * yd], axis=-1)
 
-    def undistort_pixels(self, pixels: np.ndarray, start: str = "grid") -> tuple[np.ndarray, np.ndarray]:
+    def undistort_pixels(self, pixels: np.ndarray, start: str = "distorted") -> tuple[np.ndarray, np.ndarray]:
         """Pixels (N, 2) -> normalised undistorted (x, y), each (N,); NaN where Newton did not converge.
 
         Newton's method on the 2x2 Jacobian, iterated until the reprojection error is below 1e-9 px
-        (OpenCV's default 5 fixed-point iterations leave over a pixel at k1 = -0.3). start "grid": Newton
-        starts from the lens's grid of exact inverses (`_start_grid`), interpolated, inside a grid cell whose
-        four corners have rays, elsewhere from the distorted point; "distorted": always from the distorted
-        point. Both meet the same 1e-9 px criterion.
+        (OpenCV's default 5 fixed-point iterations leave over a pixel at k1 = -0.3). start "distorted":
+        Newton starts from the distorted point. "grid": from the lens's grid of exact inverses (`_start_grid`),
+        interpolated, inside a grid cell whose four corners have rays (elsewhere from the distorted point):
+        about half the time for a batch of pixels on a strong lens, the same criterion, so the same rays to
+        within it, not bit for bit. The default stays "distorted" so that what is made from rays bit for bit
+        (synthetic surveys, renders) does not change; a caller that casts many pixels once asks for "grid".
         """
         if start not in ("grid", "distorted"):
             raise ValueError(f"start must be 'grid' or 'distorted', not {start!r}")

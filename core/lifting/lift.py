@@ -61,7 +61,7 @@ def cast_box_samples(caster: RayCaster, cameras: Mapping[int, Camera], dets: Det
         if cam is None:
             continue
         idx = np.flatnonzero(dets.image_ids == image_id)
-        o, d = cam.pixel_rays(pix[idx].reshape(-1, 2))
+        o, d = cam.pixel_rays(pix[idx].reshape(-1, 2), start="grid")  # the lens's grid start: half the time
         origins.append(o)
         dirs.append(d)
         rows.append(idx)
