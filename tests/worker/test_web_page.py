@@ -174,9 +174,15 @@ def test_a_lab_member_runs_a_survey_through_the_page(browser, stack, tiny_survey
     }""")
     assert drawn["fraction"] > 0.05 and drawn["colours"] > 10, drawn
     _shot(page, "06-reef3d")
+    # the colonies come after the first frame, all of them
+    page.wait_for_selector("#viewer[data-colonies]")
+    assert int(page.get_attribute("#viewer", "data-colonies")) == len(list(stack.client.colonies(survey_id=survey_id)))
+    page.evaluate("() => { window.__reefCanvas = document.querySelector('#viewer canvas'); }")
 
     page.go_back()  # the browser's back button returns to the colony table
     page.get_by_test_id("colonies").wait_for()
+    # leaving the view loses its WebGL context at once (a live one makes the next view's renderer wait seconds)
+    assert page.evaluate("() => window.__reefCanvas.getContext('webgl2').isContextLost()")
     assert errors == [], errors
     outside = [u for u in requests if not (u.startswith(url) or u.startswith("blob:") or u.startswith("data:"))]
     assert outside == []

@@ -19,8 +19,8 @@ function parseViewMesh(buf) {
   const nv = dv.getUint32(8, true), nf = dv.getUint32(12, true);
   const origin = [dv.getFloat64(16, true), dv.getFloat64(24, true), dv.getFloat64(32, true)];
   let off = 40;
-  const vertices = new Float32Array(buf.slice(off, off + nv * 12)); off += nv * 12;
-  const faces = new Uint32Array(buf.slice(off, off + nf * 12)); off += nf * 12;
+  const vertices = new Float32Array(buf, off, nv * 3); off += nv * 12;  // offsets 40 and 40 + 12 V: 4-byte aligned
+  const faces = new Uint32Array(buf, off, nf * 3); off += nf * 12;
   const cls = new Uint8Array(buf, off, nf); off += nf;
   const source = new Uint32Array(buf.slice(off, off + nf * 4));
   return { origin, vertices, faces, cls, source };
@@ -36,6 +36,9 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
   const t0 = performance.now();
   const scale = survey.metres_per_unit || 1;
   const units = survey.metres_per_unit ? "m" : "model units";
+  // The colonies are walked page by page while the mesh comes and is built; the first frame does not wait for them.
+  const coloniesReady = allPages(api, "/colonies", { survey_id: surveyId });
+  coloniesReady.catch(() => {});  // an error is reported where it is awaited, after the first frame
   const [buf, legend, cams] = await Promise.all([
     api(`/surveys/${surveyId}/view/mesh`, { as: "arraybuffer" }),
     api(`/surveys/${surveyId}/view/legend`),
@@ -46,23 +49,39 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
   const colours = new Map(legend.classes.map((c) => [c.id, c.colour.map((x) => x / 255)]));
   const nf = m.faces.length / 3;
   const pos = new Float32Array(nf * 9), col = new Float32Array(nf * 9);
-  const classColour = (f) => colours.get(m.cls[f]) || [0.55, 0.5, 0.42];
-  const paint = (f, c) => { for (let k = 0; k < 3; k++) for (let a = 0; a < 3; a++) col[9 * f + 3 * k + a] = c[a]; };
-  for (let f = 0; f < nf; f++) {
-    for (let k = 0; k < 3; k++) {
-      const vi = m.faces[3 * f + k];
-      for (let a = 0; a < 3; a++) pos[9 * f + 3 * k + a] = m.vertices[3 * vi + a] * scale;
+  // class id (uint8) -> its colour, looked up once per class rather than once per facet
+  const lut = new Float32Array(256 * 3);
+  for (let k = 0; k < 256; k++) lut.set(colours.get(k) || [0.55, 0.5, 0.42], 3 * k);
+  const { vertices: mv, faces: mf, cls } = m;
+  for (let f = 0, w = 0; f < nf; f++) {
+    const c = 3 * cls[f], r = lut[c], g = lut[c + 1], b = lut[c + 2];
+    for (let k = 0; k < 3; k++, w += 3) {
+      const vi = 3 * mf[3 * f + k];
+      pos[w] = mv[vi] * scale; pos[w + 1] = mv[vi + 1] * scale; pos[w + 2] = mv[vi + 2] * scale;
+      col[w] = r; col[w + 1] = g; col[w + 2] = b;
     }
-    paint(f, classColour(f));
   }
   const geo = new THREE.BufferGeometry();
   geo.setAttribute("position", new THREE.BufferAttribute(pos, 3));
   geo.setAttribute("color", new THREE.BufferAttribute(col, 3));
   geo.computeVertexNormals();
   geo.computeBoundingSphere();
-  // survey facet -> view facets standing for it (the view may be decimated)
-  const viewFacets = new Map();
-  for (let f = 0; f < nf; f++) { const s = m.source[f]; const l = viewFacets.get(s); if (l) l.push(f); else viewFacets.set(s, [f]); }
+  // survey facet -> view facets standing for it (the view may be decimated): view facets ordered by survey facet
+  // (a counting sort), built the first time a colony is highlighted, not before the first frame.
+  let bySource = null;
+  const viewFacets = (s) => {
+    if (!bySource) {
+      let n = 0;
+      for (let f = 0; f < nf; f++) n = Math.max(n, m.source[f] + 1);
+      const start = new Uint32Array(n + 1), order = new Uint32Array(nf);
+      for (let f = 0; f < nf; f++) start[m.source[f] + 1]++;
+      for (let k = 0; k < n; k++) start[k + 1] += start[k];
+      const fill = start.slice(0, n);
+      for (let f = 0; f < nf; f++) order[fill[m.source[f]]++] = f;
+      bySource = { start, order, n };
+    }
+    return s >= 0 && s < bySource.n ? bySource.order.subarray(bySource.start[s], bySource.start[s + 1]) : [];
+  };
 
   const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
   renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
@@ -215,7 +234,7 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
       layers.set(name, layer); scene.add(layer);
     }
     const lit = [];
-    for (const s of faceIds) for (const f of viewFacets.get(s) || []) lit.push(f);
+    for (const s of faceIds) for (const f of viewFacets(s)) lit.push(f);
     const p = new Float32Array(lit.length * 9);
     lit.forEach((f, i) => p.set(pos.subarray(9 * f, 9 * f + 9), 9 * i));
     layer.geometry.dispose();
@@ -277,16 +296,22 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
 
   const onResize = () => { camera.aspect = viewer.clientWidth / viewer.clientHeight; camera.updateProjectionMatrix(); renderer.setSize(viewer.clientWidth, viewer.clientHeight); requestRender(); };
   window.addEventListener("resize", onResize);
-  setColonies(await allPages(api, "/colonies", { survey_id: surveyId }));
   renderer.render(scene, camera);
   viewer.dataset.ready = "1";
   viewer.dataset.faces = String(nf);
   viewer.dataset.up = [up.x, up.y, up.z].map((v) => v.toFixed(3)).join(",");
   viewer.dataset.seconds = ((performance.now() - t0) / 1000).toFixed(2);
+  info.replaceChildren(`${nf.toLocaleString()} facets shown; loading the colonies…`);
+  setColonies(await coloniesReady);
+  viewer.dataset.colonies = String(colonies.length);
   const first = selected ? colonies.find((c) => c.id === selected) || null : null;
   await select(first, { zoom: !!first });
   requestRender();
-  const stop = () => { running = false; window.removeEventListener("resize", onResize); renderer.dispose(); };
+  const stop = () => { running = false; window.removeEventListener("resize", onResize); renderer.dispose();
+    // Lose the WebGL context now, not when it is collected: a context still alive makes the next view's
+    // WebGLRenderer wait seconds to start (4.1-4.3 s of an 8 s warm opening, chromium with SwiftShader).
+    renderer.forceContextLoss();
+  };
   // The review view drives the same view: refresh the colonies, focus one, paint picked facets.
   return Object.assign(stop, {
     setColonies, highlightFaces, fitReef: () => fit(reefBox),
