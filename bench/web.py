@@ -55,11 +55,16 @@ def main() -> int:
 
     import open3d as o3d
 
+    if not (ROOT / "services" / "web" / "node_modules" / "three").is_dir():
+        print("three.js is not installed in services/web/node_modules (make install): the page cannot draw", file=sys.stderr)
+        return 2
+
     from core.io.mesh import save_mesh
     from services.client import Client
 
     tmp = Path(tempfile.mkdtemp(prefix="reeflift-bench-web-"))
     try:
+        print(f"load average at start: {open('/proc/loadavg').read().split()[0]}")
         mesh = grid_mesh(args.faces)
         save_mesh(tmp / "mesh.ply", mesh)
         print(f"mesh: {mesh.n_faces:,} facets, {(tmp / 'mesh.ply').stat().st_size / 1e6:.1f} MB PLY")
@@ -114,6 +119,7 @@ def main() -> int:
                     faces = page.get_attribute("#viewer", "data-faces")
                     print(f"3D view {label}: interactive {wall:.2f} s after navigation, {int(faces):,} facets drawn")
                 b.close()
+            print(f"load average at end: {open('/proc/loadavg').read().split()[0]}")
             cache = list((tmp / "store" / "cache").glob("view-*.bin"))
             print(f"cached view mesh: {cache[0].stat().st_size / 1e6:.1f} MB" if cache else "no cache file")
         finally:
