@@ -32,12 +32,13 @@ function fitDistance(camera, hx, hy, hz) {
   return Math.max(hx / tx, hy / ty) * 1.08 + hz;
 }
 
-export async function showReef(viewer, info, { api, surveyId, survey, selected, onPick, pickActive, onColony }) {
+export async function showReef(viewer, info, { api, surveyId, survey, selected, onPick, pickActive, onColony, colonies: given }) {
   const t0 = performance.now();
   const scale = survey.metres_per_unit || 1;
   const units = survey.metres_per_unit ? "m" : "model units";
-  // The colonies are walked page by page while the mesh comes and is built; the first frame does not wait for them.
-  const coloniesReady = allPages(api, "/colonies", { survey_id: surveyId });
+  // The colonies (`given`: a promise of them from the caller, who walks them anyway) are walked page by page while
+  // the mesh comes and is built; the first frame does not wait for them.
+  const coloniesReady = given || allPages(api, "/colonies", { survey_id: surveyId });
   coloniesReady.catch(() => {});  // an error is reported where it is awaited, after the first frame
   const [buf, legend, cams] = await Promise.all([
     api(`/surveys/${surveyId}/view/mesh`, { as: "arraybuffer" }),
@@ -309,13 +310,12 @@ export async function showReef(viewer, info, { api, surveyId, survey, selected, 
   requestRender();
   const stop = () => { running = false; window.removeEventListener("resize", onResize); renderer.dispose();
     // Lose the WebGL context now, not when it is collected: a context still alive makes the next view's
-    // WebGLRenderer wait seconds to start (4.1-4.3 s of an 8 s warm opening, chromium with SwiftShader).
+    // WebGLRenderer wait seconds to start (2.4-4.3 s of a 6.7-11.4 s warm opening, chromium with SwiftShader).
     renderer.forceContextLoss();
   };
   // The review view drives the same view: refresh the colonies, focus one, paint picked facets.
   return Object.assign(stop, {
     setColonies, highlightFaces, fitReef: () => fit(reefBox),
     focus: (c) => select(c, { zoom: true }),
-    reloadColonies: async () => { setColonies(await allPages(api, "/colonies", { survey_id: surveyId })); },
   });
 }

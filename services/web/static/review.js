@@ -104,8 +104,11 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
   };
 
   let reef = null;
+  // One walk of the survey's colonies serves the queue's first load and the 3D view's boxes; after an edit the
+  // view gets the list the queue walked again.
+  let firstWalk = allPages(api, "/colonies", { survey_id: surveyId });
   const reefReady = import("/static/reef3d.js").then(({ showReef }) => showReef(viewer, info, {
-    api, surveyId, survey, pickActive: () => state.mode === "reshape",
+    api, surveyId, survey, colonies: firstWalk, pickActive: () => state.mode === "reshape",
     onPick: (p) => pickFacets(p), onColony: (c) => { if (c) selectById(c.id); },
   })).then((r) => { reef = r; return r; }).catch((e) => { showError(info, e); });
 
@@ -113,8 +116,9 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
     let progress = null;
     const [queue, all] = await Promise.all([
       allPages(api, `/surveys/${surveyId}/review`, { order: state.order, status: state.status }, (p) => { progress = p.progress; }),
-      allPages(api, "/colonies", { survey_id: surveyId }),
+      firstWalk || allPages(api, "/colonies", { survey_id: surveyId }),
     ]);
+    firstWalk = null;
     state.queue = queue; state.all = all; state.progress = progress;
     progressText.textContent = `${progress.reviewed} of ${progress.total} reviewed`;
     bar.max = Math.max(1, progress.total); bar.value = progress.reviewed;
@@ -266,7 +270,7 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
   async function afterEdit(e, kind) {
     const idx = state.queue.findIndex((k) => k.id === state.current?.id);
     await refresh(null);
-    reef?.reloadColonies();
+    reef?.setColonies(state.all);
     const produced = (e.after || []).find((k) => state.all.some((a) => a.id === k.id));
     if ((kind === "confirm" || kind === "reject" || kind === "reclassify") && state.queue.length) {
       const next = state.queue[Math.min(Math.max(idx + (state.status === "unreviewed" ? 0 : 1), 0), state.queue.length - 1)];
@@ -285,7 +289,7 @@ export async function reviewPage(ctx, main, surveyId, query = {}) {
       const e = await api(`/edits/${id}/undo`, { method: "POST" });
       say(`undid ${editLine(e)}`);
       await refresh(null);
-      reef?.reloadColonies();
+      reef?.setColonies(state.all);
       const back = (e.before || []).find((k) => state.all.some((a) => a.id === k.id));
       if (back) selectById(back.id); else if (state.queue.length) select(state.queue[0]);
     } catch (e) { fail(e); }
