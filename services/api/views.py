@@ -8,6 +8,7 @@ import math
 import os
 import tempfile
 import threading
+from collections import OrderedDict
 from pathlib import Path
 
 from fastapi import APIRouter, HTTPException, Query, Response
@@ -33,6 +34,11 @@ VIEW_FACES = 200_000
 # A facet budget is snapped up to one of these, so that a caller cannot make a cache file per integer.
 VIEW_LEVELS = (50_000, 200_000, 1_000_000, 2_000_000)
 
+# GET /view/cameras bodies by camera file (sha256, name, format, chunk): a stored file never changes, so its parse
+# is kept for the process's last few files (602 cameras: 0.16 s a parse, which the 3D view's first frame waits on).
+CAMERAS_CACHED = 8
+_cameras_bodies: OrderedDict[tuple, dict] = OrderedDict()
+_cameras_guard = threading.Lock()
 _locks_guard = threading.Lock()
 _tag_locks: dict[str, threading.Lock] = {}
 _lab_locks: dict[int, threading.Lock] = {}
@@ -158,6 +164,26 @@ def view_cameras(survey_id: SurveyId, session: SessionDep, store: StoreDep, key:
     f = latest_file(session, survey.id, "cameras")
     if f is None:
         return {"cameras": [], "up": [0.0, 0.0, 1.0]}
+    return _cameras_body(store, f)
+
+
+def _cameras_body(store: LocalFileStore, f: SurveyFile) -> dict:
+    """GET /view/cameras's body for camera file `f`, parsed once per file (see CAMERAS_CACHED)."""
+    meta = f.meta or {}
+    key = (f.sha256, f.original_name, repr(meta.get("format")), repr(meta.get("chunk")))
+    with _cameras_guard:
+        if key in _cameras_bodies:
+            _cameras_bodies.move_to_end(key)
+            return _cameras_bodies[key]
+    body = _parse_cameras_body(store, f)
+    with _cameras_guard:
+        _cameras_bodies[key] = body
+        while len(_cameras_bodies) > CAMERAS_CACHED:
+            _cameras_bodies.popitem(last=False)
+    return body
+
+
+def _parse_cameras_body(store: LocalFileStore, f: SurveyFile) -> dict:
     suffix = _suffix(f.original_name) or ".xml"
     if (f.meta or {}).get("format") == "colmap-archive":  # a zip/tar of a COLMAP model: read its folder
         with tempfile.TemporaryDirectory(dir=store.root) as tmp:

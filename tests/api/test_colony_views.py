@@ -138,3 +138,24 @@ def test_faces_pick_and_up(client, keys, stored, reef):
     assert np.allclose(cams["up"], estimate_up(cs.values(), camera_set_up=cs.up))
     assert re.fullmatch(r"RLVM0002", client.get(f"{API}/surveys/{stored['survey']}/view/mesh",
                                                 headers=H(keys["a_read"])).content[:8].decode())
+
+
+def test_view_cameras_follow_a_new_camera_file(client, keys, stored, reef):
+    """The cameras' body is kept per stored file: asked again it is the same, and a new camera file is read anew."""
+    url, h = f"{API}/surveys/{stored['survey']}/view/cameras", H(keys["a_read"])
+    first = client.get(url, headers=h)
+    assert first.status_code == 200 and client.get(url, headers=h).content == first.content
+    xml = (reef / "cameras.xml").read_text()
+    fewer = re.sub(r'\s*<camera id="0" .*?</camera>', "", xml, count=1, flags=re.S)
+    assert fewer != xml
+    try:
+        r = client.put(f"{API}/surveys/{stored['survey']}/cameras", files={"file": ("cameras.xml", fewer.encode())},
+                       headers=H(keys["a_write"]))
+        assert r.status_code == 200, r.text
+        labels = [c["label"] for c in client.get(url, headers=h).json()["cameras"]]
+        assert labels == [c["label"] for c in first.json()["cameras"]][1:]
+    finally:
+        r = client.put(f"{API}/surveys/{stored['survey']}/cameras", files={"file": ("cameras.xml", xml.encode())},
+                       headers=H(keys["a_write"]))
+        assert r.status_code == 200, r.text
+    assert client.get(url, headers=h).content == first.content
