@@ -45,6 +45,7 @@ from scipy.sparse import csgraph
 
 from core.boxes import Detections2D
 from core.cameras import Camera
+from core.cameras.view_cone import intrinsics_half_angle, may_image_spheres, view_cone
 from core.errors import Cancelled
 from core.lifting.canonical import content_order
 from core.lifting.consensus_params import ConsensusParams, consensus_params_from_dict  # noqa: F401 (re-exported)
@@ -339,9 +340,11 @@ def _constrained_union(n: int, image_ids: np.ndarray, i: np.ndarray, j: np.ndarr
 
 
 def seen_views(caster: RayCaster, cameras: Mapping[int, Camera], image_ids: np.ndarray,
-               face_sets: list[np.ndarray], k: int = 16, frac: float = 0.5) -> sparse.csr_matrix:
+               face_sets: list[np.ndarray], k: int = 16, frac: float = 0.5, prefilter: bool = True
+               ) -> sparse.csr_matrix:
     """(M, n_images) bool csr: image b sees colony m (>= frac of k sampled facet centroids in frame and
-    unoccluded). Columns follow `image_ids`."""
+    unoccluded). Columns follow `image_ids`. `prefilter` (the same result, faster): project only the
+    colonies whose samples' bounding sphere meets the camera's view cone (core/cameras/view_cone.py)."""
     mesh = caster.mesh
     samples = [_sample(fs, k) for fs in face_sets]
     lens = np.array([len(s) for s in samples])
@@ -351,13 +354,29 @@ def seen_views(caster: RayCaster, cameras: Mapping[int, Camera], image_ids: np.n
     # Lift points a hair along the facet normal so the facet itself does not occlude its centroid.
     sid = np.concatenate(samples)
     pts = mesh.face_centroids[sid] + mesh.face_normals[sid] * (1e-4 * caster.scale)
+    # Only colonies whose samples' bounding sphere meets the camera's view cone can be in frame: the exact
+    # test runs on their samples alone (points are tested one by one, so the result is the same).
+    center = np.stack([np.bincount(owner, pts[:, j], len(samples)) for j in range(3)], 1) / np.maximum(lens, 1)[:, None]
+    radius = np.zeros(len(samples))
+    np.maximum.at(radius, owner, np.linalg.norm(pts - center[owner], axis=1))
+    half_angles: dict[int, float] = {}
     rows, cols = [], []
     for col, image_id in enumerate(image_ids):
         cam = cameras.get(int(image_id))
         if cam is None:
             continue
-        vis = caster.visible(cam, pts).astype(np.float64)
-        cnt = np.bincount(owner, weights=vis, minlength=len(samples))
+        cnt = np.zeros(len(samples))
+        if prefilter and frac > 0:  # frac 0 counts colonies with no sample in frame too: every colony is tested
+            key = id(cam.intrinsics)
+            if key not in half_angles:
+                half_angles[key] = intrinsics_half_angle(cam.intrinsics)
+            near = may_image_spheres(view_cone(cam, half_angles[key]), center, radius)
+            idx = np.flatnonzero(near[owner])
+        else:
+            idx = np.arange(len(pts))
+        if idx.size:
+            vis = caster.visible(cam, pts[idx]).astype(np.float64)
+            cnt += np.bincount(owner[idx], weights=vis, minlength=len(samples))
         hit = np.flatnonzero(cnt >= frac * np.maximum(lens, 1))
         rows.append(hit)
         cols.append(np.full(len(hit), col))
