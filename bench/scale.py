@@ -1,9 +1,10 @@
 """Time and peak memory of each stage against the survey's size, and the fitted growth exponent per stage.
 
-usage: .venv/bin/python bench/scale.py --root DIR [--sizes tiny small small-x3 standard standard-x2]
-           [--survey NAME=PATH ...] [--seed 5] [--keep] [--pair A B] [--json OUT] [--png docs/img/scale.png]
+usage: .venv/bin/python bench/scale.py --root DIR [--sizes tiny small standard large]
+           [--survey NAME=PATH ...] [--seed 5] [--keep] [--pair A B] [--ref standard] [--json OUT]
+           [--png docs/img/scale.png]
 
-A size is a preset (`tiny`, `small`, `standard`) or `PRESET-xK`: K times the preset's plots side by side
+A size is a preset (`tiny`, `small`, `standard`, `large`) or `PRESET-xK`: K times the preset's plots side by side
 (`reeflift synth --plots`). Missing surveys are generated under --root with `--no-images` (the lift needs
 none when detections are simulated); --survey NAME=PATH reuses a folder instead. Detections: simulated
 `thesis-retinanet` (core.synth.detections, seed 0), cached under --root.
@@ -15,7 +16,11 @@ load (load_survey + the raycaster's BVH), lift (consensus's facet claims: the ra
 consensus), measure (measurements, outlines, review confidence), store (the colonies' database rows,
 services/store/colony_rows.py, without the database round trip) and evaluate (the whole-survey scoring
 row of core/evaluation/report.py). Memory per stage: how far the process's peak RSS rose during it.
-The exponent b of t = a * n^b is a least-squares line through (log n, log t) over the sizes.
+The exponent b of t = a * n^b is a least-squares line through (log n, log t) over the sizes. The
+"per Mfacet vs REF" row: each stage's seconds per million facets on the largest size over the same on
+--ref (the issue's goal on `large`: at most 1.2x `standard`'s). Memory: the peak RSS after validation (what
+an upload's API process holds at most, the imports of the whole pipeline included) and over all stages (a
+worker that runs the job).
 """
 from __future__ import annotations
 
@@ -43,7 +48,7 @@ STAGES = ("validate", "load", "lift", "associate", "measure", "store", "evaluate
 # consensus's progress stage names -> this benchmark's stage (the interval a name opens is charged to it)
 _PIPELINE_STAGE = {"lift": "lift", "claims": "lift", "associate": "associate", "facets": "associate",
                    "view consensus": "associate", "consensus done": "associate", "measure": "measure"}
-PRESET_PLOTS = {"tiny": 1, "small": 1, "standard": 3}
+PRESET_PLOTS = {"tiny": 1, "small": 1, "standard": 3, "large": 6}
 
 
 def _rss_mib() -> float:
@@ -94,6 +99,7 @@ def measure_one(survey_dir: Path, dets_path: Path) -> dict:
     validate_annotations(ann, "annotations.json", names)
     det_meta, _, _ = validate_detections(dets_path, dets_path.name, ann, names)
     close("validate")
+    rss_validate = _rss_mib()
     s = load_survey(survey_dir)
     s.caster.cast([[0, 0, 0]], [[0, 0, 1]])  # the BVH is built lazily: charge it to loading
     dets = read_coco_results(dets_path, s.annotations)
@@ -114,7 +120,8 @@ def measure_one(survey_dir: Path, dets_path: Path) -> dict:
             "n_detections": int(det_meta["n_detections"]), "n_images": len(s.images), "n_colonies": len(cols),
             "n_rows": len(rows), "seconds": {k: round(v, 3) for k, v in sec.items()},
             "peak_rise_mib": {k: round(v, 1) for k, v in mib.items()},
-            "peak_rss_mib": round(_rss_mib(), 1), "rss_before_mib": round(start_rss, 1)}
+            "peak_rss_mib": round(_rss_mib(), 1), "rss_before_mib": round(start_rss, 1),
+            "peak_rss_validate_mib": round(rss_validate, 1)}
 
 
 def fit_exponent(n, t) -> float | None:
@@ -125,8 +132,9 @@ def fit_exponent(n, t) -> float | None:
     return float(np.polyfit(np.log(n), np.log(t), 1)[0])
 
 
-def table(results: list[dict], pair: tuple[str, str] | None = None) -> str:
-    """Markdown table; `pair`: two size names whose own exponent gets a row (default: the last two)."""
+def table(results: list[dict], pair: tuple[str, str] | None = None, ref: str | None = "standard") -> str:
+    """Markdown table; `pair`: two size names whose own exponent gets a row (default: the last two); `ref`:
+    the size the largest's time per million facets is compared with (a row when both ran)."""
     head = "| size | facets | detections | colonies | " + " | ".join(f"{s} (s)" for s in STAGES) + \
            " | total (s) | peak RSS (MiB) | load avg (1 min) |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -149,6 +157,14 @@ def table(results: list[dict], pair: tuple[str, str] | None = None) -> str:
         exps.append(fit_exponent(n, [sum(r["seconds"].values()) for r in two]))
         lines.append(f"| exponent vs facets, {two[0]['name']} to {two[1]['name']} | | | | "
                      + " | ".join("-" if e is None else f"{e:.2f}" for e in exps) + " | | |")
+    last = results[-1]
+    if ref in by_name and by_name[ref] is not last:
+        base = by_name[ref]
+        per = [(last["seconds"][st] / last["n_faces"]) / (base["seconds"][st] / base["n_faces"])
+               if base["seconds"][st] > 0 else None for st in STAGES]
+        per.append((sum(last["seconds"].values()) / last["n_faces"]) / (sum(base["seconds"].values()) / base["n_faces"]))
+        lines.append(f"| per Mfacet, {last['name']} / {ref} (goal <= 1.2) | | | | "
+                     + " | ".join("-" if e is None else f"{e:.2f}" for e in per) + " | | |")
     rise = "| peak rise (MiB), largest | | | | " + " | ".join(f"{results[-1]['peak_rise_mib'][s]:.0f}" for s in STAGES)
     return "\n".join(lines + [rise + " | | | |"])
 
@@ -182,7 +198,7 @@ def plot(results: list[dict], path: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", required=True, help="folder for generated surveys and detections")
-    ap.add_argument("--sizes", nargs="+", default=["tiny", "small", "small-x3", "standard"])
+    ap.add_argument("--sizes", nargs="+", default=["tiny", "small", "standard", "large"])
     ap.add_argument("--survey", action="append", default=[], help="NAME=PATH: use this survey folder for a size")
     ap.add_argument("--seed", type=int, default=5, help="generator seed of surveys made here")
     ap.add_argument("--keep", action="store_true",
@@ -190,6 +206,7 @@ def main(argv=None) -> int:
                          "that run's load average)")
     ap.add_argument("--pair", nargs=2, metavar=("A", "B"), help="two sizes whose own exponent gets a row "
                     "(default: the last two)")
+    ap.add_argument("--ref", default="standard", help="size the largest's time per million facets is compared with")
     ap.add_argument("--json")
     ap.add_argument("--png")
     ap.add_argument("--one", nargs=2, metavar=("SURVEY", "DETECTIONS"), help=argparse.SUPPRESS)
@@ -229,7 +246,10 @@ def main(argv=None) -> int:
         print(f"{name}: {r['n_faces']:,} facets, {r['n_detections']:,} detections, "
               f"{sum(r['seconds'].values()):.1f} s, peak RSS {r['peak_rss_mib']:.0f} MiB", flush=True)
     print(f"\n{os.cpu_count()} cores; load average (1 min) before-after each size in the last column\n")
-    print(table(results, args.pair))
+    print(table(results, args.pair, args.ref))
+    last = results[-1]
+    print(f"\n{last['name']}: peak RSS {last.get('peak_rss_validate_mib', float('nan')):.0f} MiB after validation (API), "
+          f"{last['peak_rss_mib']:.0f} MiB over the job (worker); goal 6144 MiB each")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     if args.png:

@@ -1,4 +1,4 @@
-"""Synthetic survey configuration and the three presets (tiny, small, standard).
+"""Synthetic survey configuration and the four presets (tiny, small, standard, large).
 
 Every knob of the generator lives in `SynthConfig`; `preset(name, **overrides)` returns a preset with
 some fields replaced. Counts are per plot; class order is `Vocabulary.default()` (ids 1..7).
@@ -67,6 +67,7 @@ class SynthConfig:
     sensor_noise: float = 0.012                       # std of additive sensor noise (0..1 scale)
     min_box_pixels: int = 30
     min_box_side: int = 4
+    label_step: int = 1                               # instance maps (boxes) from every k-th pixel (k > 1: large)
     # -- bookkeeping -----------------------------------------------------------------------------------
     extra: dict = field(default_factory=dict)
 
@@ -78,6 +79,8 @@ class SynthConfig:
         if not self.markers:
             for k in _MARKER_FIELDS:
                 d.pop(k)
+        if self.label_step == 1:  # as above: the field is newer than the surveys that do not use it
+            d.pop("label_step")
         return d
 
 
@@ -116,6 +119,15 @@ PRESETS: dict[str, SynthConfig] = {
         name="standard", n_plots=3, plot_size=(14.0, 8.0), plot_gap=5.0, spacing=0.042, relief=0.18,
         colonies_per_class=(5, 7, 16, 16, 12, 11, 16), image_size=(1352, 762),
         forward_overlap=0.75, side_overlap=0.68, coarse=True, outer_stride=2,
+    ),
+    # A survey at real size: six plots at 2.3 cm, ~5M facets, ~2,200 images 5472x3648 (a 20 MP camera with a
+    # 24 mm-equivalent lens), no images by design (annotations, truth and simulated detections only); the
+    # instance maps that box the colonies (and count the views that make holes) sample every 8th pixel.
+    "large": SynthConfig(
+        name="large", n_plots=6, plot_size=(14.0, 8.0), plot_gap=5.0, spacing=0.023, relief=0.18,
+        colonies_per_class=(5, 7, 16, 16, 12, 11, 16), image_size=(5472, 3648), focal_fraction=0.62,
+        distortion=(-0.08, 0.02, 0.0, 0.0003, -0.0002), forward_overlap=0.75, side_overlap=0.68, outer_stride=2,
+        images=False, label_step=8, view_step=8,
     ),
 }
 

@@ -255,21 +255,27 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
     return buf.tobytes()
 
 
-def instance_boxes(colony_map: np.ndarray, min_pixels: int = 30, min_side: int = 4) -> list[tuple[int, tuple[int, int, int, int], int]]:
+def instance_boxes(colony_map: np.ndarray, min_pixels: int = 30, min_side: int = 4, step: int = 1,
+                   size: tuple[int, int] | None = None) -> list[tuple[int, tuple[int, int, int, int], int]]:
     """Visible extent of each colony in an instance map (H, W) int64 (colony id, -1 none).
 
     Returns [(colony_id, (x0, y0, x1, y1) pixel edges, pixel count)] sorted by colony id, for colonies with at
     least `min_pixels` pixels and both sides at least `min_side` px. A pixel at column i spans [i, i+1].
+    With `step` > 1 the map holds every step-th pixel of an image of `size` (width, height) px
+    (`RayCaster.render_face_ids`): each sample stands for a step x step block, edges and counts are in
+    the image's pixels (edges clipped to it; within `step` px of the full render's).
     """
     from scipy import ndimage
 
     ids = colony_map + 1
-    counts = np.bincount(ids.ravel())
+    counts = np.bincount(ids.ravel()) * (step * step)
+    w, h = size if size is not None else (colony_map.shape[1] * step, colony_map.shape[0] * step)
     out = []
     for k, sl in enumerate(ndimage.find_objects(ids.astype(np.int32)), start=1):
         if sl is None or counts[k] < min_pixels:
             continue
-        y0, y1, x0, x1 = sl[0].start, sl[0].stop, sl[1].start, sl[1].stop
+        y0, y1, x0, x1 = sl[0].start * step, sl[0].stop * step, sl[1].start * step, sl[1].stop * step
+        x1, y1 = min(x1, w), min(y1, h)
         if x1 - x0 < min_side or y1 - y0 < min_side:
             continue
         out.append((k - 1, (int(x0), int(y0), int(x1), int(y1)), int(counts[k])))

@@ -17,24 +17,32 @@ from core.cameras import RollingShutter
 from core.raycast import RayCaster
 
 
-def view_counts(mesh: Mesh, cameras, step: int = 2) -> np.ndarray:
+def view_counts(mesh: Mesh, cameras, step: int = 2, caster: RayCaster | None = None) -> np.ndarray:
     """(F,) int64 number of cameras whose face-id render (every `step`-th pixel) shows each facet."""
-    caster = RayCaster(mesh)
+    caster = caster or RayCaster(mesh)
     counts = np.zeros(mesh.n_faces, dtype=np.int64)
     for cam in cameras:
-        ids = caster.render_face_ids(cam, step).ravel()
-        counts += np.bincount(ids[ids >= 0], minlength=mesh.n_faces) > 0
+        count_views(counts, caster.render_face_ids(cam, step))
     return counts
 
 
+def count_views(counts: np.ndarray, face_ids: np.ndarray) -> None:
+    """Add one to counts (F,) int64 at every facet that face_ids (any shape, -1 none) shows."""
+    ids = face_ids.ravel()
+    # unique, not a bincount over all F facets: a render shows a few per cent of a large mesh
+    counts[np.unique(ids[ids >= 0])] += 1
+
+
 def holes_and_overhangs(mesh: Mesh, colony: np.ndarray, counts: np.ndarray, min_views: int = 2,
-                        fill: float = 0.6, reach: float = 1.5) -> tuple[Mesh, np.ndarray, dict]:
+                        fill: float = 0.6, reach: float = 1.5, caster: RayCaster | None = None
+                        ) -> tuple[Mesh, np.ndarray, dict]:
     """The reconstruction of a reef seen `counts` (F,) times per facet.
 
     A vertex is seen when a facet using it is seen by >= min_views cameras. An unseen substrate vertex
     (colony (F,) < 0 on all its facets) with a colony facet straight above it within `reach` metres is
     raised by `fill` of that gap (an overhang filled in). Facets with a vertex neither seen nor raised
-    are removed (holes). Returns (mesh with unused vertices dropped, (K,) kept facet indices, stats)."""
+    are removed (holes). Returns (mesh with unused vertices dropped, (K,) kept facet indices, stats).
+    `caster`: a RayCaster of `mesh` to reuse."""
     faces = mesh.faces
     v = mesh.vertices.copy()
     nv = len(v)
@@ -46,7 +54,7 @@ def holes_and_overhangs(mesh: Mesh, colony: np.ndarray, counts: np.ndarray, min_
     cand = np.flatnonzero(~v_seen & ~v_col)
     raised = np.zeros(nv, bool)
     if len(cand):
-        hits = RayCaster(mesh).cast(v[cand] + np.array([0.0, 0.0, 1e-4]), np.tile([0.0, 0.0, 1.0], (len(cand), 1)))
+        hits = (caster or RayCaster(mesh)).cast(v[cand] + np.array([0.0, 0.0, 1e-4]), np.tile([0.0, 0.0, 1.0], (len(cand), 1)))
         fid = hits.face_ids
         t = hits.distances
         ok = (fid >= 0) & np.isfinite(t) & (t < reach)
@@ -65,16 +73,22 @@ def holes_and_overhangs(mesh: Mesh, colony: np.ndarray, counts: np.ndarray, min_
 
 
 def reconstruct(mesh: Mesh, colony: np.ndarray, cameras, n_plots: int, rng: np.random.Generator,
-                hole_min_views: int, overhang_fill: float, scale_error: float, view_step: int = 2
+                hole_min_views: int, overhang_fill: float, scale_error: float, view_step: int = 2,
+                counts: np.ndarray | None = None, caster: RayCaster | None = None
                 ) -> tuple[Mesh, np.ndarray, dict, np.ndarray]:
     """The SfM reconstruction of the world `mesh` (F faces) as `cameras` saw it: holes and filled-in overhangs
     (`holes_and_overhangs`; none when hole_min_views is 0) and each plot's scale error (std `scale_error`,
     clipped at 2 std, drawn from `rng`). Returns (the reconstructed mesh, not yet scaled; kept (K,) int64 world
-    face ids; stats incl. "plot_scales"; scales (n_plots,) float64, to apply with `plot_scale`)."""
+    face ids; stats incl. "plot_scales"; scales (n_plots,) float64, to apply with `plot_scale`).
+    counts (F,): the `view_counts` of these cameras when the caller has them (its renders); caster: a
+    RayCaster of `mesh` to reuse."""
     rec_mesh, kept, stats = mesh, np.arange(mesh.n_faces), {}
     if hole_min_views > 0:
-        counts = view_counts(mesh, cameras, view_step)
-        rec_mesh, kept, stats = holes_and_overhangs(mesh, colony, counts, hole_min_views, overhang_fill)
+        caster = caster or RayCaster(mesh)
+        if counts is None:
+            counts = view_counts(mesh, cameras, view_step, caster)
+        rec_mesh, kept, stats = holes_and_overhangs(mesh, colony, counts, hole_min_views, overhang_fill,
+                                                    caster=caster)
     scales = np.ones(n_plots)
     if scale_error > 0:
         e = rng.normal(0.0, scale_error, n_plots)

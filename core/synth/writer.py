@@ -21,6 +21,7 @@ import numpy as np
 
 from core.cameras import Camera
 from core.mesh import Mesh
+from core.raycast import RayCaster
 from core.synth import colonies as colmod
 from core.synth.assembly import MeshParts
 from core.synth.labels import noisy_labels
@@ -230,6 +231,75 @@ def _progress(iterable, total: int, enabled: bool, desc: str):
         return iterable
 
 
+@dataclass
+class Views:
+    """What `render_views` gives: COCO images and annotations, per camera the ids (K,) of the colonies it
+    shows, the look-alike patches and their boxes, the view counts (F,) of the render mesh's facets (None
+    unless asked), the seconds spent rendering and the pixels rendered."""
+
+    images: list
+    annotations: list
+    seen: list
+    patches: list
+    distractor_boxes: list
+    counts: np.ndarray | None
+    render_s: float
+    pixels: int
+
+
+def render_views(cfg: SynthConfig, seed: int, out: Path, reef: Reef, cams: list[Camera], class_of: dict,
+                 caster: RayCaster, progress: bool, count_views: bool = False) -> Views:
+    """Render every camera (images/ with cfg.images, else the instance map only, every cfg.label_step-th
+    pixel) and box what it shows. count_views: also count, per facet, the renders that show it
+    (sfm.view_counts of these renders)."""
+    patches = place_distractors(component_rng(seed, _DISTRACT), reef.render_mesh.face_centroids, reef.render_colony,
+                                reef.plot_bounds, cfg.distractor_density)
+    renderer = None
+    if cfg.images:
+        app = face_appearance(component_rng(seed, _APPEAR), reef.render_mesh, reef.render_labels,
+                              reef.render_colony, reef.render_material)
+        renderer = Renderer(reef.render_mesh, app, component_rng(seed, _TEXTURE), cfg.sensor_noise, caster=caster)
+    colony_lut = np.append(reef.render_colony, -1)
+    dlut = patch_lut(reef.render_mesh.n_faces, patches)
+    counts = np.zeros(reef.render_mesh.n_faces, np.int64) if count_views else None
+    step = 1 if cfg.images else cfg.label_step
+    distractor_boxes, images, annotations, seen = [], [], [], []
+    render_s = 0.0
+    pixels = 0
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = []
+        for i, cam in enumerate(_progress(cams, len(cams), progress, f"synth {cfg.name}: rendering")):
+            image_id = i + 1
+            tr = time.perf_counter()
+            name = cam.label + ".jpg"
+            if renderer is not None:
+                rgb, fids = renderer.render(cam, component_rng(seed, _RENDER, i))
+                pending.append(pool.submit(lambda a, p: p.write_bytes(encode_jpeg(a, cfg.jpeg_quality)), rgb,
+                                           out / "images" / name))
+            else:  # the instance map only: the same rays as the renderer's
+                fids = caster.render_face_ids(cam, step)
+            render_s += time.perf_counter() - tr
+            pixels += fids.size
+            if counts is not None:
+                sfmmod.count_views(counts, fids)
+            images.append({"id": image_id, "file_name": name, "width": cam.width, "height": cam.height})
+            inst = colony_lut[fids].ravel()
+            seen.append(np.flatnonzero(np.bincount(inst[inst >= 0], minlength=1)))
+            size = (cam.width, cam.height)
+            for pid, (x0, y0, x1, y1), npx in instance_boxes(dlut[fids], cfg.min_box_pixels, cfg.min_box_side,
+                                                             step, size):
+                distractor_boxes.append({"image_id": image_id, "patch_id": int(pid), "bbox": [x0, y0, x1 - x0, y1 - y0],
+                                         "area": npx})
+            for cid, (x0, y0, x1, y1), npx in instance_boxes(colony_lut[fids], cfg.min_box_pixels, cfg.min_box_side,
+                                                             step, size):
+                annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": int(class_of[cid]),
+                                    "bbox": [x0, y0, x1 - x0, y1 - y0], "area": npx, "iscrowd": 0,
+                                    "colony_id": int(cid)})
+        for f in pending:
+            f.result()
+    return Views(images, annotations, seen, patches, distractor_boxes, counts, render_s, pixels)
+
+
 def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progress: bool = True,
                     vocabulary: Vocabulary | None = None) -> dict:
     """Write a synthetic survey folder. Returns a summary dict (also in truth/synth.json["stats"])."""
@@ -245,12 +315,24 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
 
     cams, split, plot_of = plan_survey(cfg, seed, reef)
     sfm = sfm_settings(cfg)
+    class_of = {c.id: c.class_id for c in reef.colonies}
+
+    # images and annotations (first: when the reconstruction's view counts need the same renders, one
+    # render per camera serves both)
+    t = time.perf_counter()
+    caster = RayCaster(reef.render_mesh)
+    share = sfm["hole_min_views"] > 0 and reef.mesh is reef.render_mesh and cfg.view_step == cfg.label_step \
+        and (cfg.label_step == 1 or not cfg.images)
+    views = render_views(cfg, seed, out, reef, cams, class_of, caster, progress, count_views=share)
+    timings["render_s"] = views.render_s
+    timings["images_s"] = time.perf_counter() - t
 
     # the reconstruction: holes and overhangs where the cameras saw little, a scale error per plot
     t = time.perf_counter()
     rec_mesh, kept, sfm_stats, scales = sfmmod.reconstruct(
         reef.mesh, reef.colony, cams, cfg.n_plots, component_rng(seed, _SCALE), sfm["hole_min_views"],
-        cfg.overhang_fill, sfm["scale_error"], cfg.view_step)
+        cfg.overhang_fill, sfm["scale_error"], cfg.view_step, counts=views.counts,
+        caster=caster if reef.mesh is reef.render_mesh else None)
     if sfm["scale_error"] > 0:
         rec_mesh = Mesh(sfmmod.plot_scale(rec_mesh.vertices, reef.plot_bounds, scales), rec_mesh.faces)
     timings["sfm_s"] = time.perf_counter() - t
@@ -264,7 +346,6 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     save_mesh(out / "mesh.ply", Mesh(rec_mesh.vertices, rec_mesh.faces, face_labels=pred))
     np.save(out / "truth" / "face_labels.npy", rec_labels.astype(np.int64))
     np.save(out / "truth" / "face_colony.npy", rec_colony.astype(np.int64))
-    class_of = {c.id: c.class_id for c in reef.colonies}
     names = {i: vocab.name(i) for i in vocab.ids}
     records = colony_records(reef.mesh, reef.colony, class_of, names)
     touching = {c.id: c.touching for c in reef.colonies}
@@ -299,46 +380,8 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     if cfg.rolling_shutter:
         write_true_motion(out / "truth" / "true_rolling_shutter.json", cams)
 
-    # images and annotations
-    t = time.perf_counter()
-    app = face_appearance(component_rng(seed, _APPEAR), reef.render_mesh, reef.render_labels, reef.render_colony,
-                          reef.render_material)
-    renderer = Renderer(reef.render_mesh, app, component_rng(seed, _TEXTURE), cfg.sensor_noise)
-    colony_lut = np.append(reef.render_colony, -1)
-    patches = place_distractors(component_rng(seed, _DISTRACT), reef.render_mesh.face_centroids, reef.render_colony,
-                                reef.plot_bounds, cfg.distractor_density)
-    dlut = patch_lut(reef.render_mesh.n_faces, patches)
-    distractor_boxes = []
-    images, annotations, seen = [], [], []
-    render_s = 0.0
-    pixels = 0
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        pending = []
-        for i, cam in enumerate(_progress(cams, len(cams), progress, f"synth {cfg.name}: rendering")):
-            image_id = i + 1
-            tr = time.perf_counter()
-            name = cam.label + ".jpg"
-            if cfg.images:
-                rgb, fids = renderer.render(cam, component_rng(seed, _RENDER, i))
-                pending.append(pool.submit(lambda a, p: p.write_bytes(encode_jpeg(a, cfg.jpeg_quality)), rgb,
-                                           out / "images" / name))
-            else:  # the instance map only: the same rays as the renderer's
-                fids = renderer.caster.render_face_ids(cam)
-            render_s += time.perf_counter() - tr
-            pixels += cam.width * cam.height
-            images.append({"id": image_id, "file_name": name, "width": cam.width, "height": cam.height})
-            inst = colony_lut[fids].ravel()
-            seen.append(np.flatnonzero(np.bincount(inst[inst >= 0], minlength=1)))
-            for pid, (x0, y0, x1, y1), npx in instance_boxes(dlut[fids], cfg.min_box_pixels, cfg.min_box_side):
-                distractor_boxes.append({"image_id": image_id, "patch_id": int(pid), "bbox": [x0, y0, x1 - x0, y1 - y0],
-                                         "area": npx})
-            for cid, (x0, y0, x1, y1), npx in instance_boxes(colony_lut[fids], cfg.min_box_pixels, cfg.min_box_side):
-                annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": int(class_of[cid]),
-                                    "bbox": [x0, y0, x1 - x0, y1 - y0], "area": npx, "iscrowd": 0,
-                                    "colony_id": int(cid)})
-        for f in pending:
-            f.result()
-    timings["render_s"] = render_s
+    images, annotations, seen = views.images, views.annotations, views.seen
+    patches, distractor_boxes = views.patches, views.distractor_boxes
     buffer: list[str] = []
     if cfg.split == "area":
         split, buffer = area_split(cams, seen, test_area(cfg, reef.plot_bounds))
@@ -348,7 +391,6 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     elif cfg.split != "portions":
         raise ValueError(f"split must be 'area' or 'portions', not {cfg.split!r}")
     _dump(out / "split.json", split, indent=1)
-    timings["images_s"] = time.perf_counter() - t
     coco = {"info": {"description": f"reeflift synthetic survey, preset {cfg.name}, seed {seed}"},
             "images": images, "categories": vocab.coco_categories(), "annotations": annotations}
     _dump(out / "annotations.json", coco)
@@ -372,7 +414,7 @@ def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progr
     # timings differ between runs: they are returned, not written (the folder must be byte-identical)
     _dump(out / "truth" / "synth.json", meta, indent=1, exact=True)
     stats_out = dict(stats)
-    timings["render_mpx_per_s"] = pixels / max(render_s, 1e-9) / 1e6
-    timings["pixels"] = pixels
+    timings["render_mpx_per_s"] = views.pixels / max(views.render_s, 1e-9) / 1e6
+    timings["pixels"] = views.pixels
     stats_out["timings"] = timings
     return stats_out

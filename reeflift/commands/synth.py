@@ -13,7 +13,7 @@ import sys
 
 
 def _add_generate_args(p: argparse.ArgumentParser, required: bool) -> None:
-    p.add_argument("--preset", default=None if not required else None, choices=("tiny", "small", "standard"),
+    p.add_argument("--preset", default=None if not required else None, choices=("tiny", "small", "standard", "large"),
                    required=required, help="size of the survey")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     p.add_argument("--out", required=required, default=None, help="output survey folder")
