@@ -16,8 +16,8 @@ def place_distractors(rng: np.random.Generator, centroids: np.ndarray, colony: n
     Returns [{"id", "center" (3,), "radius", "faces" (K,) int64}]."""
     if density <= 0:
         return []
-    sub = np.flatnonzero(colony < 0)
-    col = np.flatnonzero(colony >= 0)
+    is_sub = colony < 0
+    col = np.flatnonzero(~is_sub)
     tree_xy = cKDTree(centroids[:, :2])
     col_tree = cKDTree(centroids[col, :2]) if len(col) else None
     out = []
@@ -30,7 +30,9 @@ def place_distractors(rng: np.random.Generator, centroids: np.ndarray, colony: n
                 if col_tree is not None and col_tree.query_ball_point(xy, r + 0.1):
                     continue
                 near = np.asarray(tree_xy.query_ball_point(xy, r), dtype=np.int64)
-                near = np.intersect1d(near, sub)
+                # the sorted substrate facets among them (a mask, not np.intersect1d with every substrate
+                # facet: that made the placement quadratic in the reef's area)
+                near = np.sort(near[is_sub[near]])
                 if len(near) < 3:
                     continue
                 z = float(np.median(centroids[near, 2]))

@@ -20,17 +20,28 @@ from core.raycast import RayCaster
 def view_counts(mesh: Mesh, cameras, step: int = 2, caster: RayCaster | None = None) -> np.ndarray:
     """(F,) int64 number of cameras whose face-id render (every `step`-th pixel) shows each facet."""
     caster = caster or RayCaster(mesh)
-    counts = np.zeros(mesh.n_faces, dtype=np.int64)
+    counter = ViewCounter(mesh.n_faces)
     for cam in cameras:
-        count_views(counts, caster.render_face_ids(cam, step))
-    return counts
+        counter.add(caster.render_face_ids(cam, step))
+    return counter.counts
 
 
-def count_views(counts: np.ndarray, face_ids: np.ndarray) -> None:
-    """Add one to counts (F,) int64 at every facet that face_ids (any shape, -1 none) shows."""
-    ids = face_ids.ravel()
-    # unique, not a bincount over all F facets: a render shows a few per cent of a large mesh
-    counts[np.unique(ids[ids >= 0])] += 1
+class ViewCounter:
+    """Per facet, the number of renders that show it: `add(face_ids)` per render, then `counts` (F,) int64."""
+
+    def __init__(self, n_faces: int) -> None:
+        self.counts = np.zeros(n_faces, dtype=np.int64)
+        self._mark = np.zeros(n_faces, dtype=bool)  # kept all False between renders
+
+    def add(self, face_ids: np.ndarray) -> None:
+        """face_ids: any shape, -1 where nothing is hit."""
+        ids = face_ids.ravel()
+        ids = ids[ids >= 0]
+        # a mark per facet rather than np.unique (a sort of every sample) or a bincount over all F
+        self._mark[ids] = True
+        shown = np.flatnonzero(self._mark)
+        self.counts[shown] += 1
+        self._mark[shown] = False
 
 
 def holes_and_overhangs(mesh: Mesh, colony: np.ndarray, counts: np.ndarray, min_views: int = 2,

@@ -261,7 +261,7 @@ def render_views(cfg: SynthConfig, seed: int, out: Path, reef: Reef, cams: list[
         renderer = Renderer(reef.render_mesh, app, component_rng(seed, _TEXTURE), cfg.sensor_noise, caster=caster)
     colony_lut = np.append(reef.render_colony, -1)
     dlut = patch_lut(reef.render_mesh.n_faces, patches)
-    counts = np.zeros(reef.render_mesh.n_faces, np.int64) if count_views else None
+    counter = sfmmod.ViewCounter(reef.render_mesh.n_faces) if count_views else None
     step = 1 if cfg.images else cfg.label_step
     distractor_boxes, images, annotations, seen = [], [], [], []
     render_s = 0.0
@@ -280,8 +280,8 @@ def render_views(cfg: SynthConfig, seed: int, out: Path, reef: Reef, cams: list[
                 fids = caster.render_face_ids(cam, step)
             render_s += time.perf_counter() - tr
             pixels += fids.size
-            if counts is not None:
-                sfmmod.count_views(counts, fids)
+            if counter is not None:
+                counter.add(fids)
             images.append({"id": image_id, "file_name": name, "width": cam.width, "height": cam.height})
             inst = colony_lut[fids].ravel()
             seen.append(np.flatnonzero(np.bincount(inst[inst >= 0], minlength=1)))
@@ -297,7 +297,8 @@ def render_views(cfg: SynthConfig, seed: int, out: Path, reef: Reef, cams: list[
                                     "colony_id": int(cid)})
         for f in pending:
             f.result()
-    return Views(images, annotations, seen, patches, distractor_boxes, counts, render_s, pixels)
+    return Views(images, annotations, seen, patches, distractor_boxes, None if counter is None else counter.counts,
+                 render_s, pixels)
 
 
 def generate_survey(config: SynthConfig | str, seed: int, out: str | Path, progress: bool = True,
