@@ -15,7 +15,9 @@ validate (the upload checks of services/store/validation.py on mesh, cameras, an
 load (load_survey + the raycaster's BVH), lift (consensus's facet claims: the rays), associate (the rest of
 consensus), measure (measurements, outlines, review confidence), store (the colonies' database rows,
 services/store/colony_rows.py, without the database round trip) and evaluate (the whole-survey scoring
-row of core/evaluation/report.py). Memory per stage: how far the process's peak RSS rose during it.
+row of core/evaluation/report.py). Times: process CPU seconds (`time.process_time`, what the shared
+machine's load changes least; Open3D's ray casts count every thread) and wall seconds, a table each; the
+plot shows CPU seconds. Memory per stage: how far the process's peak RSS rose during it.
 The exponent b of t = a * n^b is a least-squares line through (log n, log t) over the sizes. The
 "per Mfacet vs REF" row: each stage's seconds per million facets on the largest size over the same on
 --ref (the issue's goal on `large`: at most 1.2x `standard`'s). Memory: the peak RSS after validation (what
@@ -81,19 +83,21 @@ def measure_one(survey_dir: Path, dets_path: Path) -> dict:
     if not dets_path.exists():
         write_coco_results(dets_path, simulate_detections(survey_dir, "thesis-retinanet", 0))
     sec: dict[str, float] = {s: 0.0 for s in STAGES}
+    cpu: dict[str, float] = {s: 0.0 for s in STAGES}
     mib: dict[str, float] = {s: 0.0 for s in STAGES}
     start_rss = _rss_mib()
-    mark = [time.perf_counter(), _rss_mib()]
+    mark = [time.perf_counter(), _rss_mib(), time.process_time()]
 
     def close(stage: str) -> None:
-        now, rss = time.perf_counter(), _rss_mib()
+        now, rss, c = time.perf_counter(), _rss_mib(), time.process_time()
         sec[stage] += now - mark[0]
         mib[stage] += rss - mark[1]
-        mark[0], mark[1] = now, rss
+        cpu[stage] += c - mark[2]
+        mark[0], mark[1], mark[2] = now, rss, c
 
     ann = survey_dir / "annotations.json"
     names = [im["file_name"] for im in read_coco(ann).images]  # the images an upload would carry
-    mark[0], mark[1] = time.perf_counter(), _rss_mib()
+    mark[0], mark[1], mark[2] = time.perf_counter(), _rss_mib(), time.process_time()
     mesh_meta, _ = validate_mesh(survey_dir / "mesh.ply", "mesh.ply")
     validate_cameras(survey_dir / "cameras.xml", "cameras.xml", names)
     validate_annotations(ann, "annotations.json", names)
@@ -119,6 +123,7 @@ def measure_one(survey_dir: Path, dets_path: Path) -> dict:
     return {"survey": str(survey_dir), "n_faces": int(mesh_meta["n_faces"]),
             "n_detections": int(det_meta["n_detections"]), "n_images": len(s.images), "n_colonies": len(cols),
             "n_rows": len(rows), "seconds": {k: round(v, 3) for k, v in sec.items()},
+            "cpu_seconds": {k: round(v, 3) for k, v in cpu.items()},
             "peak_rise_mib": {k: round(v, 1) for k, v in mib.items()},
             "peak_rss_mib": round(_rss_mib(), 1), "rss_before_mib": round(start_rss, 1),
             "peak_rss_validate_mib": round(rss_validate, 1)}
@@ -132,11 +137,16 @@ def fit_exponent(n, t) -> float | None:
     return float(np.polyfit(np.log(n), np.log(t), 1)[0])
 
 
-def table(results: list[dict], pair: tuple[str, str] | None = None, ref: str | None = "standard") -> str:
-    """Markdown table; `pair`: two size names whose own exponent gets a row (default: the last two); `ref`:
-    the size the largest's time per million facets is compared with (a row when both ran)."""
-    head = "| size | facets | detections | colonies | " + " | ".join(f"{s} (s)" for s in STAGES) + \
-           " | total (s) | peak RSS (MiB) | load avg (1 min) |"
+def table(results: list[dict], pair: tuple[str, str] | None = None, ref: str | None = "standard",
+          clock: str = "cpu") -> str:
+    """Markdown table of `clock` "cpu" (process CPU seconds) or "wall" seconds; `pair`: two size names whose
+    own exponent gets a row (default: the last two); `ref`: the size the largest's time per million facets
+    is compared with (a row when both ran)."""
+    key = "cpu_seconds" if clock == "cpu" else "seconds"
+    results = [dict(r, seconds=r[key]) for r in results]
+    unit = "CPU s" if clock == "cpu" else "s"
+    head = "| size | facets | detections | colonies | " + " | ".join(f"{s} ({unit})" for s in STAGES) + \
+           f" | total ({unit}) | peak RSS (MiB) | load avg (1 min) |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in results:
         tot = sum(r["seconds"].values())
@@ -169,7 +179,7 @@ def table(results: list[dict], pair: tuple[str, str] | None = None, ref: str | N
     return "\n".join(lines + [rise + " | | | |"])
 
 
-def plot(results: list[dict], path: Path) -> None:
+def plot(results: list[dict], path: Path, key: str = "cpu_seconds") -> None:
     import matplotlib
     import matplotlib.ticker
     matplotlib.use("Agg")
@@ -178,14 +188,14 @@ def plot(results: list[dict], path: Path) -> None:
     n = np.array([r["n_faces"] for r in results], float)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for s in STAGES:
-        t = np.array([r["seconds"][s] for r in results])
+        t = np.array([r[key][s] for r in results])
         e = fit_exponent(n, t)
         ax.loglog(n, np.maximum(t, 1e-3), "o-", label=f"{s} (n^{e:.2f})" if e is not None else s)
-    ref = n / n[0] * max(sum(results[0]["seconds"].values()), 1e-3)
+    ref = n / n[0] * max(sum(results[0][key].values()), 1e-3)
     ax.loglog(n, ref, "k:", label="linear (from the first size's total)")
     ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # minor labels overlap on a log axis
     ax.set_xlabel("mesh facets")
-    ax.set_ylabel("stage time (s)")
+    ax.set_ylabel("stage time (CPU s)" if key == "cpu_seconds" else "stage time (s)")
     ax.set_title("reeflift stage time against survey size (consensus, simulated thesis-retinanet)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
@@ -225,7 +235,9 @@ def main(argv=None) -> int:
         if not sep:
             raise SystemExit(f"--survey {item!r}: expected NAME=PATH")
         given[name] = Path(path)
-    results, warm = [], []
+    results = []
+    first = args.sizes[0]  # the warm-up pass is always over the smallest size, also when it was --keep'd
+    warm = ["--warmup", str(_survey_dir(root, first, given, args.seed)), str(root / f"{first}-dets-thesis-retinanet.json")]
     for name in args.sizes:
         cached = root / f"{name}-scale.json"
         if args.keep and cached.exists():
@@ -233,7 +245,6 @@ def main(argv=None) -> int:
             continue
         d = _survey_dir(root, name, given, args.seed)
         dets = root / f"{name}-dets-thesis-retinanet.json"
-        warm = warm or ["--warmup", str(d), str(dets)]  # the smallest size, run first in each subprocess
         load0 = os.getloadavg()[0]
         out = subprocess.run([sys.executable, __file__, "--root", str(root), "--one", str(d), str(dets)] + warm,
                              cwd=ROOT, capture_output=True, text=True)
@@ -246,7 +257,9 @@ def main(argv=None) -> int:
         print(f"{name}: {r['n_faces']:,} facets, {r['n_detections']:,} detections, "
               f"{sum(r['seconds'].values()):.1f} s, peak RSS {r['peak_rss_mib']:.0f} MiB", flush=True)
     print(f"\n{os.cpu_count()} cores; load average (1 min) before-after each size in the last column\n")
-    print(table(results, args.pair, args.ref))
+    print(table(results, args.pair, args.ref, "cpu"))
+    print("\nwall clock:\n")
+    print(table(results, args.pair, args.ref, "wall"))
     last = results[-1]
     print(f"\n{last['name']}: peak RSS {last.get('peak_rss_validate_mib', float('nan')):.0f} MiB after validation (API), "
           f"{last['peak_rss_mib']:.0f} MiB over the job (worker); goal 6144 MiB each")
