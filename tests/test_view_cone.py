@@ -83,3 +83,20 @@ def test_seen_views_is_the_same_with_the_prefilter_on_tiny(tiny_dir):
     got = seen_views(s.caster, cams, ids, sets).toarray()
     assert want.sum() > 10
     np.testing.assert_array_equal(got, want)
+
+
+# Tangential and thin-prism terms that fold the image where `max_valid_r2`'s radial scan does not see it:
+# the border's rays reach 0.97 rad off the axis, yet rays at 1.06 rad land inside the image.
+FOLDED = Intrinsics(640, 480, 300, 300, 320, 240, 0.0, Distortion(k1=0.262, k2=-0.07, p1=0.091, p2=0.07, sx1=-0.171))
+
+
+def test_a_fold_past_the_border_widens_the_cone_to_the_field_of_view():
+    rng = np.random.default_rng(5)
+    th, ph = rng.uniform(0.0, 0.5 * np.pi * 0.999, 200000), rng.uniform(0.0, 2.0 * np.pi, 200000)
+    rays = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1)
+    imaged = Camera("c", FOLDED, np.eye(4)).in_image(FOLDED.project(rays))
+    x, y = FOLDED.undistort_pixels(np.array([[0.0, 0.0], [640.0, 0.0], [0.0, 480.0], [640.0, 480.0]]))
+    assert np.isfinite(x).all() and th[imaged].max() > np.arctan(np.hypot(x, y)).max() + 0.05  # a real fold
+    cone = view_cone(Camera("c", FOLDED, np.eye(4)))
+    assert th[imaged].max() <= cone.half_angle
+    assert not (imaged & ~may_image_spheres(cone, rays, np.zeros(len(rays)))).any()

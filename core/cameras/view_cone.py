@@ -7,8 +7,10 @@ off the axis of the image border's rays (border pixels undistorted exactly, 64 p
 corners), widened by 1% + 1 mrad because the border is sampled, and never wider than the lens model's
 valid field of view (`Intrinsics.max_valid_r2`), past which `project` gives NaN whatever the pixel.
 That the border bounds the inside assumes the distortion is one-to-one up to `max_valid_r2` (the fold
-is what that radius marks); when a border pixel has no ray (the image reaches past the fold) only the
-valid field of view is used, and a pinhole or perspective lens with no such bound gets no cone.
+is what that radius marks); when a border pixel has no ray (the image reaches past the fold), or when one
+of a grid of rays past the cone projects into the image (a fold the radial scan misses: tangential or
+thin-prism terms), only the valid field of view is used, and a pinhole or perspective lens with no such
+bound gets no cone.
 
 Rolling shutter: row s in [-1, 1] sees from centre + R (s t_rs), turned by R_rs^(-s); the cone's apex
 therefore moves by up to |t_rs| (added to each sphere's radius) and its axis turns by up to the
@@ -26,6 +28,7 @@ from core.cameras.intrinsics import Intrinsics
 _BORDER_SAMPLES = 64      # pixels per image side whose rays bound the cone
 _REL_MARGIN = 0.01        # widen the sampled half-angle by 1% ...
 _ABS_MARGIN = 1e-3        # ... plus 1 mrad
+_FOLD_RINGS, _FOLD_AZIMUTHS = 64, 720  # rays past the cone that must not reach the image (else: no cone)
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,24 @@ def intrinsics_half_angle(intr: Intrinsics) -> float:
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         return cap
     sampled = float(np.max(_angle_of_radius(intr, np.hypot(x, y))))
-    return min(cap, sampled * (1.0 + _REL_MARGIN) + _ABS_MARGIN)
+    a = min(cap, sampled * (1.0 + _REL_MARGIN) + _ABS_MARGIN)
+    return a if a >= cap or not _folds_into_image(intr, a, cap) else cap
+
+
+def _folds_into_image(intr: Intrinsics, a: float, cap: float) -> bool:
+    """Whether a ray between a and cap rad off the axis (a grid of them) projects into the image: the
+    check of the border's assumption that the distortion is one-to-one (tangential and thin-prism
+    terms can fold the image where the radial scan of `max_valid_r2` does not see it)."""
+    top = min(cap, 0.5 * np.pi - 1e-6) if intr.projection == "perspective" else min(cap, np.pi - 1e-6)
+    if top <= a:
+        return False
+    theta, phi = np.meshgrid(np.linspace(a, top, _FOLD_RINGS), np.linspace(0.0, 2.0 * np.pi, _FOLD_AZIMUTHS,
+                                                                             endpoint=False))
+    rays = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1).reshape(-1, 3)
+    px = intr.project(rays)
+    with np.errstate(invalid="ignore"):
+        inside = (px[:, 0] >= 0) & (px[:, 0] <= intr.width) & (px[:, 1] >= 0) & (px[:, 1] <= intr.height)
+    return bool(inside.any())
 
 
 def view_cone(camera: Camera, half_angle: float | None = None) -> ViewCone:
