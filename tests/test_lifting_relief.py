@@ -3,7 +3,7 @@ a box cut by the image border (consensus.in_claim_region)."""
 import numpy as np
 
 from core.lifting.consensus import in_claim_region
-from core.lifting.relief import trim_to_relief
+from core.lifting.relief import _prepared, trim_to_relief
 from core.mesh import Mesh
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -36,6 +36,48 @@ def test_trim_peels_a_bled_flat_rim_and_keeps_the_mound():
     assert set(np.flatnonzero(raised & (labels == 2))) <= set(kept.tolist())  # the mound stays whole
     assert (~raised[kept]).sum() < 0.2 * (~raised[faces]).sum()  # most of the bled rim is gone
     assert np.array_equal(trim_to_relief(m, faces, UP, 0.5, 0.9, rings=0), faces)
+
+
+def _trim_over_the_whole_mesh(m, faces, up, height, flat_cos, rings):
+    """The trim as it was first written, on (F,) arrays of the whole mesh: the reference."""
+    pre = _prepared(m, up)
+    adj, f = pre["adj"], m.n_faces
+    ground_like = (pre["height"][faces] < height * pre["size"]) & (pre["nup"][faces] >= flat_cos)
+    if not ground_like.any():
+        return faces
+    keep = np.zeros(f, dtype=bool)
+    keep[faces] = True
+    cand = np.zeros(f, dtype=bool)
+    cand[faces[ground_like]] = True
+    deg = np.diff(adj.indptr)
+    for _ in range(rings):
+        rows = np.flatnonzero(cand & keep)
+        if rows.size == 0:
+            break
+        on_outline = adj[rows] @ keep.astype(np.int64) < np.maximum(deg[rows], 3)
+        if not on_outline.any():
+            break
+        keep[rows[on_outline]] = False
+    out = np.flatnonzero(keep)
+    return out if out.size >= 0.25 * faces.size else faces
+
+
+def test_the_trim_works_on_the_set_alone_and_matches_the_whole_mesh_version():
+    rng = np.random.default_rng(7)
+    bumps = lambda x, y: 0.15 * np.sin(9 * x) * np.cos(7 * y) + 0.02 * rng.normal(size=x.shape)  # noqa: E731
+    m = grid_mesh(40, bump=bumps)
+    m.face_labels = np.where(rng.random(m.n_faces) < 0.6, 0, 2)
+    changed = 0
+    for trial in range(60):
+        c = rng.uniform(0, 2.0, 2)
+        r = np.linalg.norm(m.face_centroids[:, :2] - c, axis=1)
+        faces = np.flatnonzero(r < rng.uniform(0.1, 0.8))  # sets that reach the mesh's border too
+        for rings in (1, 3, 8):
+            want = _trim_over_the_whole_mesh(m, faces, UP, 0.5, 0.6, rings)
+            got = trim_to_relief(m, faces, UP, 0.5, 0.6, rings)
+            np.testing.assert_array_equal(got, want)
+            changed += len(got) < len(faces)
+    assert changed > 30  # the trims compared do peel facets
 
 
 def test_trim_keeps_an_encrusting_colony_that_is_low_and_flat_all_over():

@@ -71,24 +71,29 @@ def trim_to_relief(mesh: Mesh, faces: np.ndarray, up: np.ndarray, height: float,
     if rings <= 0 or faces.size == 0:
         return faces
     pre = _prepared(mesh, up)
-    adj, f = pre["adj"], mesh.n_faces
+    adj = pre["adj"]
     ground_like = (pre["height"][faces] < height * pre["size"]) & (pre["nup"][faces] >= flat_cos)
     if not ground_like.any():
         return faces
-    keep = np.zeros(f, dtype=bool)
-    keep[faces] = True
-    cand = np.zeros(f, dtype=bool)
-    cand[faces[ground_like]] = True
-    deg = np.diff(adj.indptr)
+    # All work is on the set's own facets (positions in `ids`), never on arrays of all F: one colony's
+    # trim costs its size, not the mesh's (with a colony count that grows with the mesh, that was F^2).
+    ids, at = np.unique(faces, return_inverse=True)
+    keep = np.ones(len(ids), dtype=bool)
+    cand = np.zeros(len(ids), dtype=bool)
+    cand[at[ground_like]] = True
     for _ in range(rings):
         rows = np.flatnonzero(cand & keep)
         if rows.size == 0:
             break
-        inside = adj[rows] @ keep.astype(np.int64)
-        on_outline = inside < np.maximum(deg[rows], 3)  # a neighbour outside the set, or a mesh border edge
+        sub = adj[ids[rows]]  # the rows' neighbours: sub.indices, per row sub.indptr
+        pos = np.minimum(np.searchsorted(ids, sub.indices), len(ids) - 1)
+        kept = (ids[pos] == sub.indices) & keep[pos]
+        per_row = np.repeat(np.arange(len(rows)), np.diff(sub.indptr))
+        inside = np.bincount(per_row, weights=sub.data * kept, minlength=len(rows))
+        on_outline = inside < np.maximum(np.diff(sub.indptr), 3)  # a neighbour outside the set, or a mesh border edge
         if not on_outline.any():
             break
         keep[rows[on_outline]] = False
-    out = np.flatnonzero(keep)
+    out = ids[keep]
     # most of the colony low and flat: an encrusting colony, not a bled rim
     return out if out.size >= KEEP_AT_LEAST * faces.size else faces
