@@ -3,7 +3,7 @@ a box cut by the image border (consensus.in_claim_region)."""
 import numpy as np
 
 from core.lifting.consensus import in_claim_region
-from core.lifting.relief import _prepared, trim_to_relief
+from core.lifting.relief import _ground_heights, _prepared, trim_to_relief
 from core.mesh import Mesh
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -42,7 +42,7 @@ def _trim_over_the_whole_mesh(m, faces, up, height, flat_cos, rings):
     """The trim as it was first written, on (F,) arrays of the whole mesh: the reference."""
     pre = _prepared(m, up)
     adj, f = pre["adj"], m.n_faces
-    ground_like = (pre["height"][faces] < height * pre["size"]) & (pre["nup"][faces] >= flat_cos)
+    ground_like = (_ground_heights(pre, faces) < height * pre["size"]) & (pre["nup"][faces] >= flat_cos)
     if not ground_like.any():
         return faces
     keep = np.zeros(f, dtype=bool)
@@ -98,3 +98,19 @@ def test_claim_region_runs_past_a_border_cut_side_only():
     assert not in_claim_region(above, box, centre, half, cut, 3.0)[0]  # the uncut top side still ends there
     assert not in_claim_region(np.array([[130.0, 1420.0]]), box, centre, half, cut, 3.0)[0]  # past the reach
     assert not in_claim_region(np.array([[np.nan, np.nan]]), box, centre, half, cut, 3.0)[0]
+
+
+def test_ground_heights_asked_piecemeal_are_those_of_one_query_over_every_facet():
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(2)
+    m = grid_mesh(30, bump=lambda x, y: 0.1 * np.sin(8 * x + 3 * y))
+    m.face_labels = np.where(rng.random(m.n_faces) < 0.5, 0, 3)
+    sub = np.flatnonzero(m.face_labels == 0)
+    pre = _prepared(m, UP)
+    local = pre["local"]  # centroids in the (horizontal, horizontal, up) frame
+    _, j = cKDTree(local[sub, :2]).query(local[:, :2], k=8)
+    want = local[:, 2] - np.median(local[sub, 2][j], axis=1)
+    order = rng.permutation(m.n_faces)
+    got = np.concatenate([_ground_heights(pre, order[a:a + 97]) for a in range(0, m.n_faces, 97)])
+    np.testing.assert_array_equal(got, want[order])
+    assert np.isnan(pre["height"]).sum() == 0 and np.ptp(want) > 0.05

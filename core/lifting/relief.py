@@ -24,6 +24,7 @@ from core.mesh import Mesh
 
 K_GROUND = 8  # substrate facets whose median height is the ground under a facet
 KEEP_AT_LEAST = 0.25  # a trim that would leave less than this fraction of the facets is not made
+_BLOCK = 1 << 20  # facets per block of the ground-height query
 
 _CACHE: "weakref.WeakKeyDictionary[Mesh, dict]" = weakref.WeakKeyDictionary()
 
@@ -38,8 +39,8 @@ def _frame(up: np.ndarray) -> np.ndarray:
 
 
 def _prepared(mesh: Mesh, up: np.ndarray) -> dict:
-    """Per mesh and up: the symmetric facet adjacency (csr), facet heights above the ground (F,) and the
-    typical facet size (sqrt of twice the median area: an edge length)."""
+    """Per mesh and up: the symmetric facet adjacency (csr), what the facet heights above the ground are
+    made of (`_ground_heights`) and the typical facet size (sqrt of twice the median area: an edge length)."""
     key = tuple(np.round(np.asarray(up, dtype=np.float64), 9))
     per = _CACHE.setdefault(mesh, {})
     if key not in per:
@@ -50,15 +51,27 @@ def _prepared(mesh: Mesh, up: np.ndarray) -> dict:
         local = mesh.face_centroids @ _frame(up).T
         labels = mesh.face_labels if mesh.face_labels is not None else np.zeros(f, dtype=np.int64)
         sub = np.flatnonzero(labels == 0)
-        height = np.full(f, np.inf)  # no substrate facet known: nothing counts as low
-        if sub.size:
-            k = min(K_GROUND, sub.size)
-            _, j = cKDTree(local[sub, :2]).query(local[:, :2], k=k)
-            j = j.reshape(f, k)
-            height = local[:, 2] - np.median(local[sub][j][:, :, 2], axis=1)
-        per[key] = {"adj": adj, "height": height, "nup": mesh.face_normals @ _frame(up)[2],
+        # no substrate facet known: nothing counts as low (inf); else NaN until `_ground_heights` asks
+        height = np.full(f, np.nan if sub.size else np.inf)
+        tree = cKDTree(local[sub, :2]) if sub.size else None
+        per[key] = {"adj": adj, "height": height, "local": local, "tree": tree, "ground_z": local[sub, 2],
+                    "k": min(K_GROUND, sub.size), "nup": mesh.face_normals @ _frame(up)[2],
                     "size": float(np.sqrt(2.0 * np.median(mesh.face_areas))) if f else 0.0}
     return per[key]
+
+
+def _ground_heights(pre: dict, faces: np.ndarray) -> np.ndarray:
+    """(K,) float64 heights above the ground of facets `faces` (K,) int64: the facet's height less the
+    median height of its K_GROUND nearest substrate facets (horizontally). Made for the facets asked
+    (the trims' colonies), not all F: the neighbour query of 6M facets was most of consensus's facet step;
+    a query is per point, so the heights are those of one query over all facets."""
+    h = pre["height"]
+    todo = np.unique(faces[np.isnan(h[faces])])
+    for a in range(0, len(todo), _BLOCK):  # blocks bound the (n, k) neighbour arrays
+        b = todo[a:a + _BLOCK]
+        _, j = pre["tree"].query(pre["local"][b, :2], k=pre["k"])
+        h[b] = pre["local"][b, 2] - np.median(pre["ground_z"][j.reshape(len(b), -1)], axis=1)
+    return h[faces]
 
 
 def trim_to_relief(mesh: Mesh, faces: np.ndarray, up: np.ndarray, height: float, flat_cos: float,
@@ -72,7 +85,7 @@ def trim_to_relief(mesh: Mesh, faces: np.ndarray, up: np.ndarray, height: float,
         return faces
     pre = _prepared(mesh, up)
     adj = pre["adj"]
-    ground_like = (pre["height"][faces] < height * pre["size"]) & (pre["nup"][faces] >= flat_cos)
+    ground_like = (_ground_heights(pre, faces) < height * pre["size"]) & (pre["nup"][faces] >= flat_cos)
     if not ground_like.any():
         return faces
     # All work is on the set's own facets (positions in `ids`), never on arrays of all F: one colony's
