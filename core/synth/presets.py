@@ -120,9 +120,9 @@ PRESETS: dict[str, SynthConfig] = {
         colonies_per_class=(5, 7, 16, 16, 12, 11, 16), image_size=(1352, 762),
         forward_overlap=0.75, side_overlap=0.68, coarse=True, outer_stride=2,
     ),
-    # A survey at real size: six plots at 2 cm, ~6M facets, ~2,200 images 5472x3648 (a 20 MP camera with a
-    # 24 mm-equivalent lens), no images by design (annotations, truth and simulated detections only); the
-    # instance maps that box the colonies (and count the views that make holes) sample every 8th pixel.
+    # A survey at real size: six plots at 2 cm, ~6M facets, ~2,200 images 5472x3648 (a 20 MP camera, fx = 0.62 W:
+    # a ~22 mm-equivalent focal length), no images by design (annotations, truth and simulated detections only);
+    # the instance maps that box the colonies (and count the views that make holes) sample every 8th pixel.
     "large": SynthConfig(
         name="large", n_plots=6, plot_size=(14.0, 8.0), plot_gap=5.0, spacing=0.02, relief=0.18,
         colonies_per_class=(5, 7, 16, 16, 12, 11, 16), image_size=(5472, 3648), focal_fraction=0.62,
