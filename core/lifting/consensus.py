@@ -46,6 +46,7 @@ from scipy.sparse import csgraph
 from core.boxes import Detections2D
 from core.cameras import Camera
 from core.errors import Cancelled
+from core.lifting.apart import parts_kept_apart
 from core.lifting.canonical import content_order
 from core.lifting.consensus_params import ConsensusParams, consensus_params_from_dict  # noqa: F401 (re-exported)
 from core.lifting.lift import cast_box_samples, grid_offsets
@@ -380,11 +381,16 @@ def _member_comp_counts(claims: sparse.csr_matrix, members: np.ndarray, faces: n
     return out
 
 
-def _group_components(sup: np.ndarray) -> np.ndarray:
+def _group_components(sup: np.ndarray, apart: np.ndarray | None = None) -> np.ndarray:
     """Regroup a cluster's edge-connected components into colonies: two components belong together when
     most of the detections that claim either claim both (a colony built of separate parts is seen whole
     by each view; two colonies chained by one bad detection are not). sup: (D, C) bool member claims
-    component; returns (C,) group label."""
+    component; apart: (C, C) bool pairs the views keep apart (core/lifting/apart.py), or None; returns
+    (C,) group label.
+
+    With `apart`, links join groups strongest first (share of the smaller component's claimers that claim
+    both) and never join two groups holding a pair kept apart: a chain through a small bled patch between
+    two mounds must not undo what the views said about them."""
     c = sup.shape[1]
     if c == 1:
         return np.zeros(1, dtype=np.int64)
@@ -392,7 +398,18 @@ def _group_components(sup: np.ndarray) -> np.ndarray:
     cnt = np.diag(inter)
     small = np.minimum(cnt[:, None], cnt[None, :])
     link = (inter >= 0.5 * np.maximum(small, 1)) & (small > 0)
-    _, lab = csgraph.connected_components(sparse.csr_matrix(link), directed=False)
+    if apart is None or not apart.any():
+        _, lab = csgraph.connected_components(sparse.csr_matrix(link), directed=False)
+        return lab.astype(np.int64)
+    a, b = np.nonzero(np.triu(link, 1))
+    strength = inter[a, b] / np.maximum(small[a, b], 1)
+    group = np.arange(c)
+    for k in np.lexsort((b, a, -strength)):
+        ga, gb = group[a[k]], group[b[k]]
+        if ga == gb or apart[np.ix_(group == ga, group == gb)].any():
+            continue
+        group[group == gb] = ga
+    _, lab = np.unique(group, return_inverse=True)
     return lab.astype(np.int64)
 
 
@@ -490,6 +507,7 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
     members_sorted = np.argsort(clu_of_det, kind="stable")
     mcl = clu_of_det[members_sorted]
     pre: list[tuple[int, np.ndarray, np.ndarray]] = []
+    claims_csc = None  # column-compressed claims, made when the first cluster asks the views about its parts
     for k in range(len(uniq)):
         faces = np.sort(c[bounds[k]:bounds[k + 1]])
         if faces.size < params.min_faces or absorbed[k]:
@@ -497,7 +515,13 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
         members = members_sorted[np.searchsorted(mcl, k, "left"):np.searchsorted(mcl, k, "right")]
         n_comp, clab = mesh.component_labels(faces)
         counts = _member_comp_counts(claims, members, faces, clab, n_comp)
-        glab = _group_components(counts > 0)
+        apart = None
+        if params.apart_views > 0 and n_comp > 1:
+            if claims_csc is None:
+                claims_csc = claims.tocsc()
+            apart = parts_kept_apart(claims_csc, dets.class_ids, dets.image_ids, int(dets.class_ids[members[0]]),
+                                     faces, clab, n_comp, params.apart_views, params.apart_ratio, params.apart_hold)
+        glab = _group_components(counts > 0, apart)
         for g in np.unique(glab):
             in_g = glab == g
             cf = trim_to_relief(mesh, faces[in_g[clab]], up, params.trim_height, params.trim_flat, params.trim_rings)

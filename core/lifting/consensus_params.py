@@ -48,6 +48,13 @@ class ConsensusParams:
         "low: less than this x the typical facet edge above the ground (median of nearby substrate facets)")] = 0.5
     trim_flat: Annotated[float, Ge(0.0), Le(1.0), Doc(
         "flat: facet normal . up >= this (cosine)")] = 0.9
+    apart_views: Annotated[int, Ge(0), Doc(
+        "keep two parts of a cluster apart when at least this many images boxed them separately "
+        "(core/lifting/apart.py; 0: off)")] = 2
+    apart_ratio: Annotated[float, Ge(0.0), Doc(
+        "keep them apart only when those images are >= this x the images with one box holding both")] = 0.2
+    apart_hold: Annotated[float, Gt(0.0), Le(1.0), Doc(
+        "a box holds a part when it claims >= this fraction of its facets (and lacks it below half that)")] = 0.6
 
 
 def consensus_params_from_dict(values: Mapping[str, object], source: str = "params.consensus") -> ConsensusParams:
