@@ -124,8 +124,8 @@ def test_two_touching_mounds_boxed_as_one_in_most_views_are_kept_apart_by_the_vi
 def test_one_colony_of_two_parts_seen_whole_stays_one():
     """One colony of two separate parts (two blobs with one colony id). Seen whole by every view (a box
     over both parts), consensus makes it one colony. When one view's detector split it into a box per part,
-    that one image is not enough to keep the parts apart (the default asks for two images): the cluster of
-    the whole boxes regroups its parts into one colony, while asked for one image it would cut it."""
+    it stays one colony with both parts: that one image is not enough to keep the parts apart (the default
+    asks for two images; asked for one, the regrouping would cut it)."""
     blobs = ((1.55, 2.0, 0.35, 0.3, 1), (2.45, 2.0, 0.35, 0.3, 1))
     survey, _ = make_survey(blobs, POSITIONS)
     survey.mesh = _unwelded(survey.mesh)
@@ -149,6 +149,15 @@ def test_one_colony_of_two_parts_seen_whole_stays_one():
     ids = np.r_[np.arange(1, n + 1)[others], 5, 5]  # image 5 boxed each part instead
     both = Detections2D(ids, np.ones(len(ids), int), np.concatenate([np.array(whole)[others], split]),
                         np.full(len(ids), 0.9))
+    cols = run_pipeline(survey, both, "consensus", measure=False)
+    assert len(cols) == 1
+    assert min(np.isin(np.flatnonzero(part == k), cols[0].face_ids).mean() for k in (0, 1)) > 0.8
+    # the box over one part, a cluster of its own that the view test drops, would take that part's facets
+    # (relative vote 1 against the whole boxes' 8 of 9) and lose them with it, but for lone_yield
+    lost = run_pipeline(survey, both, "consensus", measure=False, consensus_params=ConsensusParams(lone_yield=False))
+    assert len(lost) == 1
+    assert min(np.isin(np.flatnonzero(part == k), lost[0].face_ids).mean() for k in (0, 1)) < 0.1
+
     params = ConsensusParams()
     claims = claim_facets(mesh, survey.caster, survey_cameras(survey), both, params)
     members = np.arange(n - 1)  # the whole boxes

@@ -19,7 +19,9 @@ OTHER = {"grid": (12, "12"), "inset": (0.1, "0.1"), "ellipse_scale": (0.9, "0.9"
          "facet_vote": (0.25, "0.25"), "min_faces": (5, "5"), "min_view_ratio": (0.2, "0.2"),
          "n_samples": (24, "24"), "one_per_view": (False, "false"), "min_kept": (0.5, "0.5"),
          "same_view_iou": (0.8, "0.8"), "keep_single_view": (True, "true"), "border_px": (4.0, "4"),
-         "border_reach": (0.0, "0"), "trim_rings": (0, "0"), "trim_height": (0.3, "0.3"), "trim_flat": (0.8, "0.8")}
+         "border_reach": (0.0, "0"), "trim_rings": (0, "0"), "trim_height": (0.3, "0.3"), "trim_flat": (0.8, "0.8"),
+         "lone_yield": (False, "false"), "apart_views": (3, "3"), "apart_ratio": (0.5, "0.5"),
+         "apart_hold": (0.7, "0.7")}
 
 
 def test_every_field_is_settable_from_json_values_and_strings():

@@ -413,6 +413,34 @@ def _group_components(sup: np.ndarray, apart: np.ndarray | None = None) -> np.nd
     return lab.astype(np.int64)
 
 
+def _lone_and_dropped(caster: RayCaster, cameras: Mapping[int, Camera], scope: np.ndarray, det_images: np.ndarray,
+                      det_cluster: np.ndarray, r: np.ndarray, c: np.ndarray, n_clusters: int,
+                      params: ConsensusParams) -> np.ndarray:
+    """(n_clusters,) bool: clusters of one image's detections that the view test (step 4) will drop, seen
+    by more views than `min_view_ratio` allows one detection. Such a lone box must not take part in the
+    facet contest: its facets all have relative vote 1, so it wins every facet a colony's many views voted
+    for with less than all of them (a box over one part of a colony, or a neighbour's edge), and the
+    facets go with it when it is dropped. det_images, det_cluster : (D,) image and cluster of each
+    detection with a claim; r, c : (V,) cluster and facet of each kept vote; scope : (B,) image ids."""
+    first = np.full(n_clusters, -1, dtype=np.int64)
+    n_img = np.zeros(n_clusters, dtype=np.int64)
+    for k, rows in _groups(det_cluster):
+        imgs = np.unique(det_images[rows])
+        n_img[k], first[k] = len(imgs), imgs[0]
+    lone = np.flatnonzero(n_img == 1)
+    out = np.zeros(n_clusters, dtype=bool)
+    if lone.size == 0:
+        return out
+    o = np.argsort(r, kind="stable")
+    bounds = np.searchsorted(r[o], np.arange(n_clusters + 1))
+    seen = seen_views(caster, cameras, scope, [c[o][bounds[k]:bounds[k + 1]] for k in lone], k=params.n_samples).tocsr()
+    col_of = {int(v): j for j, v in enumerate(scope)}
+    for m, k in enumerate(lone):
+        views = set(seen.indices[seen.indptr[m]:seen.indptr[m + 1]].tolist()) | {col_of.get(int(first[k]), -1)}
+        out[k] = 1.0 / max(len(views - {-1}), 1) < params.min_view_ratio
+    return out
+
+
 def _contradicted(claims: sparse.csr_matrix, dets: Detections2D, pre: list) -> np.ndarray:
     """(M,) bool: a detection of another image that does not support colony m claims at least a quarter of
     its facets (another view boxed the place and it went to a different colony or class)."""
@@ -489,6 +517,11 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
     keep = rel >= params.facet_vote
     r, c, rel, nv = vc.row[keep], vc.col[keep], rel[keep], vc.data[keep]
     raw_count = np.bincount(r, minlength=len(uniq))
+    scope = np.unique(dets.image_ids) if scope_image_ids is None else np.asarray(sorted(scope_image_ids), dtype=np.int64)
+    scope = np.array([i for i in scope if int(i) in cameras], dtype=np.int64)
+    if params.lone_yield and not params.keep_single_view:
+        doomed = _lone_and_dropped(caster, cameras, scope, dets.image_ids[det_rows], clu, r, c, len(uniq), params)
+        r, c, rel, nv = r[~doomed[r]], c[~doomed[r]], rel[~doomed[r]], nv[~doomed[r]]
     # A facet claimed by several clusters goes to its highest relative vote; ties go to the cluster with
     # more votes for it (a lone duplicate box must not take a colony's facets from its 9 views), then the
     # lowest cluster.
@@ -536,8 +569,6 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
     if cancel():
         raise Cancelled()
     prog(0.85, "view consensus")
-    scope = np.unique(dets.image_ids) if scope_image_ids is None else np.asarray(sorted(scope_image_ids), dtype=np.int64)
-    scope = np.array([i for i in scope if int(i) in cameras], dtype=np.int64)
     seen = seen_views(caster, cameras, scope, [p[1] for p in pre], k=params.n_samples).tocsr()
     col_of = {int(v): k for k, v in enumerate(scope)}
     contradicted = _contradicted(claims, dets, pre) if params.keep_single_view else None

@@ -48,6 +48,8 @@ class ConsensusParams:
         "low: less than this x the typical facet edge above the ground (median of nearby substrate facets)")] = 0.5
     trim_flat: Annotated[float, Ge(0.0), Le(1.0), Doc(
         "flat: facet normal . up >= this (cosine)")] = 0.9
+    lone_yield: Annotated[bool, Doc(
+        "a cluster of one image's boxes that the view test will drop takes no facets from the others")] = True
     apart_views: Annotated[int, Ge(0), Doc(
         "keep two parts of a cluster apart when at least this many images boxed them separately "
         "(core/lifting/apart.py; 0: off)")] = 2
