@@ -1,11 +1,13 @@
 """Change-detection benchmark: transition precision / recall and registration on evolved synthetic surveys.
 
     .venv/bin/python bench/change.py --preset small --seeds 0 1 2 [--years 1] [--root var/change] [--out OUT]
+                                     [--param NAME=VALUE ...]
 
 For each seed S: `reeflift synth --preset P --seed S --no-images` (the images play no part: the simulated
 detectors read the instance maps), `reeflift synth evolve --years Y --seed S+1` (seed 0 -> evolve seed 1,
 the pair docs/change.md reports), `reeflift synth detections` with each profile (seed S) on both surveys,
-`reeflift run --method consensus --tau-merge 0.8` on both, and `reeflift compare`. Surveys, detections and
+`reeflift run --method consensus --tau-merge 0.8` on both (`--param`: consensus parameters, e.g. the method
+before a change; such runs are cached in their own folders), and `reeflift compare`. Surveys, detections and
 runs are cached under --root (delete a folder to redo it); compare always reruns. Prints precision,
 recall, registration error per type and a confusion of what went wrong (report.json's `confusion` and
 `false_positives`), and writes the table to OUT/change_bench.json.
@@ -41,8 +43,15 @@ def _cached(path: Path, cmd: list[str], log) -> None:
         log(f"  {' '.join(cmd[:2])} -> {path.name} ({time.perf_counter() - t:.0f} s)")
 
 
-def prepare(root: Path, preset: str, seed: int, years: float, profiles, log) -> dict:
-    """Survey pair and runs for one seed (cached); returns {profile: (run_a, run_b)} and the folders."""
+def param_tag(params: list[str]) -> str:
+    """Folder-name suffix for consensus `--param NAME=VALUE`s ("" for none): runs with other parameters
+    are cached apart."""
+    return "".join(f"_{p.replace('=', '-')}" for p in params)
+
+
+def prepare(root: Path, preset: str, seed: int, years: float, profiles, log, params: list[str] = ()) -> dict:
+    """Survey pair and runs for one seed (cached); returns {profile: (run_a, run_b)} and the folders.
+    params: consensus `NAME=VALUE`s passed to `reeflift run --param`."""
     a = root / f"{preset}_s{seed}"
     b = root / f"{preset}_s{seed}_e{seed + 1}_y{years:g}"
     _cached(a / "truth" / "synth.json", ["synth", "--preset", preset, "--seed", str(seed), "--no-images", "--quiet",
@@ -55,9 +64,10 @@ def prepare(root: Path, preset: str, seed: int, years: float, profiles, log) -> 
         for s in (a, b):
             dets = s / f"{prof}.json"
             _cached(dets, ["synth", "detections", str(s), "--profile", prof, "--seed", str(seed), "--out", str(dets)], log)
-            run = root / f"run_{s.name}_{prof}"
+            run = root / f"run_{s.name}_{prof}{param_tag(params)}"
             _cached(run / "colonies.json", ["run", str(s), "--detections", str(dets), "--method", "consensus",
-                                            "--tau-merge", "0.8", "--out", str(run)], log)
+                                            "--tau-merge", "0.8", "--out", str(run),
+                                            *[x for p in params for x in ("--param", p)]], log)
             pair.append(run)
         runs[prof] = tuple(pair)
     return {"a": a, "b": b, "runs": runs}
@@ -75,6 +85,7 @@ def main(argv=None) -> int:
     ap.add_argument("--profiles", nargs="+", default=list(PROFILES))
     ap.add_argument("--root", default=str(ROOT / "var" / "change"), help="cache of surveys and runs")
     ap.add_argument("--out", default=str(ROOT / "bench" / "out"))
+    ap.add_argument("--param", action="append", default=[], help="consensus parameter NAME=VALUE (repeatable)")
     ap.add_argument("--compare-args", default="", help="extra `reeflift compare` arguments, e.g. '--change area'")
     args = ap.parse_args(argv)
     root, out = Path(args.root), Path(args.out)
@@ -84,14 +95,14 @@ def main(argv=None) -> int:
     for seed in args.seeds:
         tag = "tuning seed" if seed in TUNING_SEEDS else "held out"
         print(f"{args.preset} seed {seed} ({tag}), evolved {args.years:g} yr with seed {seed + 1}", flush=True)
-        prep = prepare(root, args.preset, seed, args.years, args.profiles, print)
+        prep = prepare(root, args.preset, seed, args.years, args.profiles, print, args.param)
         truth = json.loads((prep["b"] / "truth" / "transitions.json").read_text())["transitions"]
         counts = {}
         for t in truth:
             counts[t["type"]] = counts.get(t["type"], 0) + 1
         print(f"  truth: {_fmt_counts(counts)}")
         for prof, (ra, rb) in prep["runs"].items():
-            cmp_dir = root / f"cmp_{prep['b'].name}_{prof}"
+            cmp_dir = root / f"cmp_{prep['b'].name}_{prof}{param_tag(args.param)}"
             t0 = time.perf_counter()
             _run(["compare", str(ra), str(rb), "--out", str(cmp_dir), *args.compare_args.split()])
             secs = time.perf_counter() - t0
