@@ -37,7 +37,8 @@ PROFILES = ("oracle", "thesis-retinanet", "thesis-faster-rcnn")
 TUNING_SEED = 0  # of `standard`
 TUNING_SEEDS = {"standard": (0,), "small": (0, 1, 2), "tiny": (0,)}
 # the figures the held-out table reports per row (percent, except counts)
-KEYS = ("map_2d", "map_3d", "map_3d_occl", "ap3d_iou25", "ap3d_iou50", "count_error", "n_pred", "n_true")
+KEYS = ("map_2d", "map_3d", "map_3d_occl", "ap3d_iou25", "ap3d_iou50", "count_error", "n_pred", "n_true",
+        "outline_area_error", "perimeter_error", "perimeter_within_25")
 
 
 def _run(cmd: list[str]) -> None:
@@ -97,13 +98,15 @@ def summary_markdown(summary: list[dict], seeds: list[int], preset: str, errors:
     over = f", consensus parameters {params}" if params else ""
     lines = [f"Held-out seeds {', '.join(map(str, seeds))} of `{preset}` (tuning seeds {tuning} not among them), "
              f"detector errors `{errors}`{over}; mean +- sd over seeds.", "",
-             "| detections | method | tau | mAP_2D | mAP_3D | mAP_3D occl | AP3D@0.25 | AP3D@0.5 | count err % | n_pred / n_true |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| detections | method | tau | mAP_2D | mAP_3D | mAP_3D occl | AP3D@0.25 | AP3D@0.5 | count err % | n_pred / n_true "
+             "| area err % (median) | perimeter err % (median) | perimeter within 25 % (% of pairs) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in summary:
         tau = "-" if r["tau_merge"] is None else r["tau_merge"]
         lines.append(f"| {r['detections']} | {r['method']} | {tau} | {_pm(r, 'map_2d')} | {_pm(r, 'map_3d')} | "
                      f"{_pm(r, 'map_3d_occl')} | {_pm(r, 'ap3d_iou25')} | {_pm(r, 'ap3d_iou50')} | {_pm(r, 'count_error')} | "
-                     f"{r['n_pred']:.0f} / {r['n_true']:.0f} |")
+                     f"{r['n_pred']:.0f} / {r['n_true']:.0f} | {_pm(r, 'outline_area_error')} | {_pm(r, 'perimeter_error')} | "
+                     f"{_pm(r, 'perimeter_within_25')} |")
     return "\n".join(lines) + "\n"
 
 
