@@ -19,10 +19,13 @@ Per detection (all detections of all images cast together):
    Exception: two boxes of one image whose claims overlap by Jaccard >= `same_view_iou` (one colony boxed
    twice) are joined first and count as one detection of their image.
 3. colony facets: a cluster keeps the facets claimed by at least `facet_vote` x its best-voted facet;
+   a cluster of one image's boxes that step 4 will drop (seen by too many views for one detection) takes
+   no part in what follows (`lone_yield`: its facets all have relative vote 1 and would win the contest);
    a facet claimed by several clusters goes to the one where it has the highest relative vote (ties: the
    most votes); each
    cluster is split into edge-connected components (a chain of links cannot join two separate colonies),
-   and components most of whose claiming detections claim both are regrouped (colonies of several parts);
+   and components most of whose claiming detections claim both are regrouped (colonies of several parts),
+   except two components that at least `apart_views` images boxed separately (core/lifting/apart.py);
    each colony's low flat facets are peeled from its outline (`trim_rings`, core/lifting/relief.py: the
    substrate a segmenter's labels bled onto).
 4. view consensus: every image in scope that sees at least half of a colony's sampled facets (in frame,
