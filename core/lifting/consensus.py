@@ -19,10 +19,13 @@ Per detection (all detections of all images cast together):
    Exception: two boxes of one image whose claims overlap by Jaccard >= `same_view_iou` (one colony boxed
    twice) are joined first and count as one detection of their image.
 3. colony facets: a cluster keeps the facets claimed by at least `facet_vote` x its best-voted facet;
+   a cluster of one image's boxes that step 4 will drop (seen by too many views for one detection) takes
+   no part in what follows (`lone_yield`: its facets all have relative vote 1 and would win the contest);
    a facet claimed by several clusters goes to the one where it has the highest relative vote (ties: the
    most votes); each
    cluster is split into edge-connected components (a chain of links cannot join two separate colonies),
-   and components most of whose claiming detections claim both are regrouped (colonies of several parts);
+   and components most of whose claiming detections claim both are regrouped (colonies of several parts),
+   except two components that at least `apart_views` images boxed separately (core/lifting/apart.py);
    each colony's low flat facets are peeled from its outline (`trim_rings`, core/lifting/relief.py: the
    substrate a segmenter's labels bled onto).
 4. view consensus: every image in scope that sees at least half of a colony's sampled facets (in frame,
@@ -47,6 +50,7 @@ from core.boxes import Detections2D
 from core.cameras import Camera
 from core.cameras.view_cone import intrinsics_half_angle, may_image_spheres, view_cone
 from core.errors import Cancelled
+from core.lifting.apart import parts_kept_apart
 from core.lifting.canonical import content_order
 from core.lifting.consensus_params import ConsensusParams, consensus_params_from_dict  # noqa: F401 (re-exported)
 from core.lifting.lift import cast_box_samples, grid_offsets
@@ -399,11 +403,16 @@ def _member_comp_counts(claims: sparse.csr_matrix, members: np.ndarray, faces: n
     return out
 
 
-def _group_components(sup: np.ndarray) -> np.ndarray:
+def _group_components(sup: np.ndarray, apart: np.ndarray | None = None) -> np.ndarray:
     """Regroup a cluster's edge-connected components into colonies: two components belong together when
     most of the detections that claim either claim both (a colony built of separate parts is seen whole
     by each view; two colonies chained by one bad detection are not). sup: (D, C) bool member claims
-    component; returns (C,) group label."""
+    component; apart: (C, C) bool pairs the views keep apart (core/lifting/apart.py), or None; returns
+    (C,) group label.
+
+    With `apart`, links join groups strongest first (share of the smaller component's claimers that claim
+    both) and never join two groups holding a pair kept apart: a chain through a small bled patch between
+    two mounds must not undo what the views said about them."""
     c = sup.shape[1]
     if c == 1:
         return np.zeros(1, dtype=np.int64)
@@ -411,8 +420,47 @@ def _group_components(sup: np.ndarray) -> np.ndarray:
     cnt = np.diag(inter)
     small = np.minimum(cnt[:, None], cnt[None, :])
     link = (inter >= 0.5 * np.maximum(small, 1)) & (small > 0)
-    _, lab = csgraph.connected_components(sparse.csr_matrix(link), directed=False)
+    if apart is None or not apart.any():
+        _, lab = csgraph.connected_components(sparse.csr_matrix(link), directed=False)
+        return lab.astype(np.int64)
+    a, b = np.nonzero(np.triu(link, 1))
+    strength = inter[a, b] / np.maximum(small[a, b], 1)
+    group = np.arange(c)
+    for k in np.lexsort((b, a, -strength)):
+        ga, gb = group[a[k]], group[b[k]]
+        if ga == gb or apart[np.ix_(group == ga, group == gb)].any():
+            continue
+        group[group == gb] = ga
+    _, lab = np.unique(group, return_inverse=True)
     return lab.astype(np.int64)
+
+
+def _lone_and_dropped(caster: RayCaster, cameras: Mapping[int, Camera], scope: np.ndarray, det_images: np.ndarray,
+                      det_cluster: np.ndarray, r: np.ndarray, c: np.ndarray, n_clusters: int,
+                      params: ConsensusParams) -> np.ndarray:
+    """(n_clusters,) bool: clusters of one image's detections that the view test (step 4) will drop, seen
+    by more views than `min_view_ratio` allows one detection. Such a lone box must not take part in the
+    facet contest: its facets all have relative vote 1, so it wins every facet a colony's many views voted
+    for with less than all of them (a box over one part of a colony, or a neighbour's edge), and the
+    facets go with it when it is dropped. det_images, det_cluster : (D,) image and cluster of each
+    detection with a claim; r, c : (V,) cluster and facet of each kept vote; scope : (B,) image ids."""
+    first = np.full(n_clusters, -1, dtype=np.int64)
+    n_img = np.zeros(n_clusters, dtype=np.int64)
+    for k, rows in _groups(det_cluster):
+        imgs = np.unique(det_images[rows])
+        n_img[k], first[k] = len(imgs), imgs[0]
+    lone = np.flatnonzero(n_img == 1)
+    out = np.zeros(n_clusters, dtype=bool)
+    if lone.size == 0:
+        return out
+    o = np.argsort(r, kind="stable")
+    bounds = np.searchsorted(r[o], np.arange(n_clusters + 1))
+    seen = seen_views(caster, cameras, scope, [c[o][bounds[k]:bounds[k + 1]] for k in lone], k=params.n_samples).tocsr()
+    col_of = {int(v): j for j, v in enumerate(scope)}
+    for m, k in enumerate(lone):
+        views = set(seen.indices[seen.indptr[m]:seen.indptr[m + 1]].tolist()) | {col_of.get(int(first[k]), -1)}
+        out[k] = 1.0 / max(len(views - {-1}), 1) < params.min_view_ratio
+    return out
 
 
 def _contradicted(claims: sparse.csr_matrix, dets: Detections2D, pre: list) -> np.ndarray:
@@ -498,6 +546,11 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
     keep = rel >= params.facet_vote
     r, c, rel, nv = vc.row[keep], vc.col[keep], rel[keep], vc.data[keep]
     raw_count = np.bincount(r, minlength=len(uniq))
+    scope = np.unique(dets.image_ids) if scope_image_ids is None else np.asarray(sorted(scope_image_ids), dtype=np.int64)
+    scope = np.array([i for i in scope if int(i) in cameras], dtype=np.int64)
+    if params.lone_yield and not params.keep_single_view:
+        doomed = _lone_and_dropped(caster, cameras, scope, dets.image_ids[det_rows], clu, r, c, len(uniq), params)
+        r, c, rel, nv = r[~doomed[r]], c[~doomed[r]], rel[~doomed[r]], nv[~doomed[r]]
     # A facet claimed by several clusters goes to its highest relative vote; ties go to the cluster with
     # more votes for it (a lone duplicate box must not take a colony's facets from its 9 views), then the
     # lowest cluster.
@@ -516,6 +569,7 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
     members_sorted = np.argsort(clu_of_det, kind="stable")
     mcl = clu_of_det[members_sorted]
     pre: list[tuple[int, np.ndarray, np.ndarray]] = []
+    claims_csc = None  # column-compressed claims, made when the first cluster asks the views about its parts
     for k in range(len(uniq)):
         faces = np.sort(c[bounds[k]:bounds[k + 1]])
         if faces.size < params.min_faces or absorbed[k]:
@@ -523,7 +577,13 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
         members = members_sorted[np.searchsorted(mcl, k, "left"):np.searchsorted(mcl, k, "right")]
         n_comp, clab = mesh.component_labels(faces)
         counts = _member_comp_counts(claims, members, faces, clab, n_comp)
-        glab = _group_components(counts > 0)
+        apart = None
+        if params.apart_views > 0 and n_comp > 1:
+            if claims_csc is None:
+                claims_csc = claims.tocsc()
+            apart = parts_kept_apart(claims_csc, dets.class_ids, dets.image_ids, int(dets.class_ids[members[0]]),
+                                     faces, clab, n_comp, params.apart_views, params.apart_ratio, params.apart_hold)
+        glab = _group_components(counts > 0, apart)
         for g in np.unique(glab):
             in_g = glab == g
             cf = trim_to_relief(mesh, faces[in_g[clab]], up, params.trim_height, params.trim_flat, params.trim_rings)
@@ -538,8 +598,6 @@ def _consensus(mesh: Mesh, caster: RayCaster, cameras: Mapping[int, Camera], det
     if cancel():
         raise Cancelled()
     prog(0.85, "view consensus")
-    scope = np.unique(dets.image_ids) if scope_image_ids is None else np.asarray(sorted(scope_image_ids), dtype=np.int64)
-    scope = np.array([i for i in scope if int(i) in cameras], dtype=np.int64)
     seen = seen_views(caster, cameras, scope, [p[1] for p in pre], k=params.n_samples).tocsr()
     col_of = {int(v): k for k, v in enumerate(scope)}
     contradicted = _contradicted(claims, dets, pre) if params.keep_single_view else None
