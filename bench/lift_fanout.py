@@ -17,7 +17,7 @@ The lift stage is read from the job log: `stage lift` (unsplit: the rays, then c
 claim_chunks` (fan-out: queueing, each chunk's survey load and BVH, its rays and claims, the done task's survey
 load and the parts' combination) to `stage associate`. The survey is uploaded without split and truth, so the job lifts and stores only (not scored); a survey
 without images (`synth --no-images`) gets black placeholder images of its cameras' sizes.
-SURVEY: default /work/data/standard1, then var/bench/standard. The chunk size defaults to an eighth of the
+SURVEY: default var/standard1 (`reeflift synth --preset standard --seed 1 --no-images --out var/standard1`), then var/bench/standard. The chunk size defaults to an eighth of the
 detections (eight chunks: a worker that is still loading the survey takes fewer).
 The CPU figures: each worker's user + sys CPU over the lift stage, sampled at 0.1 s polls (so +- 0.1 s of a
 worker's CPU at each end); their ratio is the speed-up on a machine where every worker has a core to itself.
@@ -47,7 +47,7 @@ from PIL import Image  # noqa: E402
 from services.store.models import Colony, Detection, DetectionLift  # noqa: E402
 from stack import Stack, _pg_available  # noqa: E402
 
-CANDIDATES = ("/work/data/standard1", str(ROOT / "var" / "bench" / "standard"))
+CANDIDATES = (str(ROOT / "var" / "standard1"), str(ROOT / "var" / "bench" / "standard"))
 THREADS = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
                             "VECLIB_MAXIMUM_THREADS", "TBB_NUM_THREADS")}
 SKIP = {"id", "job_id", "survey_id", "site_id", "created_at", "track_id"}
