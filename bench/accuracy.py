@@ -110,6 +110,28 @@ def summary_markdown(summary: list[dict], seeds: list[int], preset: str, errors:
     return "\n".join(lines) + "\n"
 
 
+PER_SEED = (("ap3d_iou50", "AP3D@0.5"), ("ap3d_iou25", "AP3D@0.25"), ("map_3d", "mAP_3D"), ("count_error", "count err %"),
+            ("outline_area_error", "area err %"), ("perimeter_within_25", "perimeter within 25 %"))
+
+
+def per_seed_markdown(reports: dict[int, dict]) -> str:
+    """One row per (detections, method, tau) and figure, one column per seed: how far one survey is from the mean."""
+    seeds = sorted(reports)
+    rows: dict[tuple, dict[int, dict]] = {}
+    for s in seeds:
+        for r in reports[s]["rows"]:
+            rows.setdefault(_key(r), {})[s] = r
+    lines = ["| detections | method | figure | " + " | ".join(f"seed {s}" for s in seeds) + " |",
+             "|---|---|---|" + "---|" * len(seeds)]
+    for (det, method, _), by_seed in rows.items():
+        for key, name in PER_SEED:
+            vals = [by_seed.get(s, {}).get(key) for s in seeds]
+            if all(v is None for v in vals):
+                continue
+            lines.append(f"| {det} | {method} | {name} | " + " | ".join("-" if v is None else f"{v:.1f}" for v in vals) + " |")
+    return "Per seed:\n\n" + "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--survey", default=None, help="one survey folder (the single-survey report)")
@@ -162,7 +184,7 @@ def main(argv=None) -> int:
         reports[s] = evaluate_one(survey_dir, out / f"seed{s}", s, args.errors, taus, methods, not args.no_plots,
                                   cparams, profiles)
     summary = summarize(reports)
-    md = summary_markdown(summary, seeds, args.preset, args.errors, params)
+    md = summary_markdown(summary, seeds, args.preset, args.errors, params) + "\n" + per_seed_markdown(reports)
     (out / "summary.json").write_text(json.dumps({"preset": args.preset, "seeds": seeds,
                                                   "tuning_seeds": list(TUNING_SEEDS[args.preset]),
                                                   "errors": args.errors, "consensus_params": params,

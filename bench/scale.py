@@ -2,7 +2,7 @@
 
 usage: .venv/bin/python bench/scale.py --root DIR [--sizes tiny small standard large]
            [--survey NAME=PATH ...] [--seed 5] [--keep] [--pair A B] [--ref standard] [--json OUT]
-           [--png docs/img/scale.png]
+           [--png docs/img/scale-large.png]
 
 A size is a preset (`tiny`, `small`, `standard`, `large`) or `PRESET-xK`: K times the preset's plots side by side
 (`reeflift synth --plots`). Missing surveys are generated under --root with `--no-images` (the lift needs
