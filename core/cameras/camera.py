@@ -11,10 +11,10 @@ import numpy as np
 from core.cameras.intrinsics import Intrinsics
 from core.cameras.rolling_shutter import RollingShutter, project_on_rows
 
-# Points per block in Camera.project, global and rolling shutter (measured best on a 2-core Xeon with
-# bench/raycast.py: 2^16 and 2^14).
+# Points per block in Camera.project, global and rolling shutter (measured best with bench/raycast.py:
+# 2^16 on a 2-core Xeon; 2^15 on a 2-core AMD EPYC, 512 KiB L2 a core: 2^14 took ~7 % more, 2^13 ~30 %).
 _PROJECT_BLOCK = 1 << 16
-_ROLLING_BLOCK = 1 << 14
+_ROLLING_BLOCK = 1 << 15
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,16 +77,24 @@ class Camera:
         camera plane and for points outside the lens model's valid field of view. With a rolling shutter
         the row is solved for (the row whose pose images the point on that row, to 1e-9 px).
         """
+        if self.rolling_shutter is not None:
+            # The rolling-shutter solve has several times the temporaries: smaller blocks keep them in
+            # cache, and each block's camera frame is made there too (the whole array's two (N, 3)
+            # temporaries would leave the cache before the solve reads them; the same values per row).
+            pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+            out = np.empty((len(pts), 2))
+            for start in range(0, len(pts), _ROLLING_BLOCK):
+                blk = pts[start:start + _ROLLING_BLOCK]
+                out[start:start + len(blk)] = self._project_camera_frame(self.world_to_camera(blk))
+            return out
         pc = self.world_to_camera(points_world)
-        # The rolling-shutter solve has several times the temporaries: smaller blocks keep them in cache.
-        block = _PROJECT_BLOCK if self.rolling_shutter is None else _ROLLING_BLOCK
-        if len(pc) <= block:
+        if len(pc) <= _PROJECT_BLOCK:
             return self._project_camera_frame(pc)
         # Blocks keep the many temporaries in cache (whole-array temporaries cost page faults on a busy
         # machine); element-wise arithmetic gives the same values either way.
         out = np.empty((len(pc), 2))
-        for start in range(0, len(pc), block):
-            out[start:start + block] = self._project_camera_frame(pc[start:start + block])
+        for start in range(0, len(pc), _PROJECT_BLOCK):
+            out[start:start + _PROJECT_BLOCK] = self._project_camera_frame(pc[start:start + _PROJECT_BLOCK])
         return out
 
     def _project_camera_frame(self, pc: np.ndarray) -> np.ndarray:

@@ -119,11 +119,16 @@ class RollingShutter:
         along += kz * z
         along *= g
         c = np.subtract(1.0, g, out=g)
+        # Each product goes through one scratch array (it stays in cache; the same operations, in order).
+        tmp = np.empty_like(along)
         out = []
-        for v, cross, k in ((x, ky * z - kz * y, kx), (y, kz * x - kx * z, ky), (z, kx * y - ky * x, kz)):
+        for v, (ka, a), (kb, b), k in ((x, (ky, z), (kz, y), kx), (y, (kz, x), (kx, z), ky),
+                                       (z, (kx, y), (ky, x), kz)):
+            cross = ka * a
+            cross -= np.multiply(kb, b, out=tmp)
             cross *= s
-            cross += v * c
-            cross += k * along
+            cross += np.multiply(v, c, out=tmp)
+            cross += np.multiply(k, along, out=tmp)
             out.append(cross)
         return out[0], out[1], out[2]
 
@@ -148,6 +153,31 @@ def _sin_versin(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if big.any():
         s[big] = np.sin(a[big])
         g[big] = 1.0 - np.cos(a[big])
+    return s, g
+
+
+def _sin_versin32(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """sin(a) and 1 - cos(a), a (N,) float32 radians, for the float32 steps: Taylor
+    series up to a^7 / a^6 where |a| is at most _SERIES_MAX_ANGLE (the first terms left out are below
+    4e-11 and 2e-8 relative there, under float32's 6e-8), numpy's sin and cos elsewhere. A third of
+    numpy's float32 sin and cos's time, and 1 - cos without cancellation."""
+    big = np.abs(a) > _SERIES_MAX_ANGLE  # NaN stays in the series: NaN either way
+    a2 = a * a
+    s = a2 * np.float32(-1 / 5040)
+    s += np.float32(1 / 120)
+    s *= a2
+    s += np.float32(-1 / 6)
+    s *= a2
+    s += np.float32(1)
+    g = a2 * np.float32(1 / 720)
+    g += np.float32(-1 / 24)
+    g *= a2
+    g += np.float32(0.5)
+    g *= a2
+    s *= a
+    if big.any():
+        s[big] = np.sin(a[big])
+        g[big] = 1 - np.cos(a[big])
     return s, g
 
 
@@ -390,9 +420,8 @@ def _step(lens: _Lens, m: _Motion32, X, Y, Z, s, h32, ih):
     """A Newton step in float32 from the row pose s (N,): the pixels there, their derivatives along s and
     the next s -> u, v, du, dv, slope (d residual / ds), s_next, each (N,) float32."""
     (kx, ky, kz), (wx, wy, wz), (tx, ty, tz), (ktx, kty, ktz) = m.k, m.w, m.t, m.kt
-    a = s * m.th
-    c, sn = np.cos(a), np.sin(a)
-    g = np.subtract(1, c, out=a)
+    sn, g = _sin_versin32(s * m.th)
+    c = np.subtract(1, g)
     px, py, pz = s * -tx, s * -ty, s * -tz
     px += X
     py += Y
