@@ -94,7 +94,8 @@ class Mesh:
         return pairs[pairs[:, 0] != pairs[:, 1]]
 
     @cached_property
-    def _adjacency_matrix(self) -> sparse.csr_matrix:
+    def adjacency_matrix(self) -> sparse.csr_matrix:
+        """(F, F) int8 csr, symmetric: 1 where two faces share an edge (`face_adjacency` both ways)."""
         p = self.face_adjacency
         n = len(self.faces)
         m = sparse.coo_matrix((np.ones(len(p), dtype=np.int8), (p[:, 0], p[:, 1])), shape=(n, n))
@@ -111,7 +112,7 @@ class Mesh:
         k = face_ids.size
         if k <= 1:
             return k, np.zeros(k, dtype=np.int64)
-        sub = self._adjacency_matrix[face_ids]
+        sub = self.adjacency_matrix[face_ids]
         cols = sub.indices
         pos = np.minimum(np.searchsorted(face_ids, cols), k - 1)
         ok = face_ids[pos] == cols

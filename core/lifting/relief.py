@@ -17,7 +17,6 @@ from __future__ import annotations
 import weakref
 
 import numpy as np
-from scipy import sparse
 from scipy.spatial import cKDTree
 
 from core.mesh import Mesh
@@ -45,9 +44,7 @@ def _prepared(mesh: Mesh, up: np.ndarray) -> dict:
     per = _CACHE.setdefault(mesh, {})
     if key not in per:
         f = mesh.n_faces
-        p = mesh.face_adjacency
-        adj = sparse.coo_matrix((np.ones(len(p), dtype=np.int8), (p[:, 0], p[:, 1])), shape=(f, f))
-        adj = (adj + adj.T).tocsr()
+        adj = mesh.adjacency_matrix  # the mesh's own (component_labels builds it too): one copy per mesh
         local = mesh.face_centroids @ _frame(up).T
         labels = mesh.face_labels if mesh.face_labels is not None else np.zeros(f, dtype=np.int64)
         sub = np.flatnonzero(labels == 0)
@@ -85,7 +82,11 @@ def trim_to_relief(mesh: Mesh, faces: np.ndarray, up: np.ndarray, height: float,
         return faces
     pre = _prepared(mesh, up)
     adj = pre["adj"]
-    ground_like = (_ground_heights(pre, faces) < height * pre["size"]) & (pre["nup"][faces] >= flat_cos)
+    # heights only where the facet is flat: the neighbour query is most of a trim's time and a steep
+    # facet is never ground-like whatever its height (one query per point: the same heights either way)
+    ground_like = pre["nup"][faces] >= flat_cos
+    if ground_like.any():
+        ground_like[ground_like] = _ground_heights(pre, faces[ground_like]) < height * pre["size"]
     if not ground_like.any():
         return faces
     # All work is on the set's own facets (positions in `ids`), never on arrays of all F: one colony's

@@ -139,10 +139,17 @@ def colony_evidence(mesh: Mesh, colonies: Sequence[Colony], detections: Detectio
     ious: list[list] = [[] for _ in range(m)]
     cont: list[list] = [[] for _ in range(m)]
     other_w: list[list] = [[] for _ in range(m)]
-    supported = np.flatnonzero(owner >= 0)
-    for iid in np.unique(detections.image_ids[supported]):
-        rows = np.flatnonzero(detections.image_ids == iid)
+    # the detections of each image by one stable sort (ascending rows per image, as a per-image
+    # flatnonzero gives them): one pass over all N per image made this loop quadratic in the survey's area
+    order = np.argsort(detections.image_ids, kind="stable")
+    keys = detections.image_ids[order]
+    cuts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1], True])
+    for a0, b0 in zip(cuts[:-1].tolist(), cuts[1:].tolist()):
+        rows = order[a0:b0]
         mine = rows[owner[rows] >= 0]
+        if mine.size == 0:  # an image that detected none of these colonies
+            continue
+        iid = keys[a0]
         cam = cameras.get(int(iid))
         ks = owner[mine]
         # other-class boxes at the same place
