@@ -101,6 +101,17 @@ class Mesh:
         m = sparse.coo_matrix((np.ones(len(p), dtype=np.int8), (p[:, 0], p[:, 1])), shape=(n, n))
         return (m + m.T).tocsr()
 
+    def adjacency_rows(self, face_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rows `face_ids` (K,) int64 of `adjacency_matrix`: ((K,) int64 neighbour count per row, (E,) int32
+        neighbour faces row after row, (E,) int8 entries), what slicing the csr gives, gathered with numpy
+        (the sparse slice's overhead was most of a small colony's trim and component labelling)."""
+        a = self.adjacency_matrix
+        rows = np.asarray(face_ids, dtype=np.int64)
+        start = a.indptr[rows].astype(np.int64)
+        cnt = a.indptr[rows + 1] - start
+        at = np.repeat(start - np.r_[0, np.cumsum(cnt)[:-1]], cnt) + np.arange(int(cnt.sum()))
+        return cnt, a.indices[at], a.data[at]
+
     def component_labels(self, face_ids: np.ndarray) -> tuple[int, np.ndarray]:
         """Edge-connected components of a sorted unique face subset.
 
@@ -112,12 +123,13 @@ class Mesh:
         k = face_ids.size
         if k <= 1:
             return k, np.zeros(k, dtype=np.int64)
-        sub = self.adjacency_matrix[face_ids]
-        cols = sub.indices
+        cnt, cols, _ = self.adjacency_rows(face_ids)
         pos = np.minimum(np.searchsorted(face_ids, cols), k - 1)
         ok = face_ids[pos] == cols
-        rows = np.repeat(np.arange(k), np.diff(sub.indptr))
-        g = sparse.csr_matrix((np.ones(int(ok.sum()), dtype=np.int8), (rows[ok], pos[ok])), shape=(k, k))
+        rows = np.repeat(np.arange(k), cnt)
+        # csr straight from the kept entries (grouped by row already, no duplicates): no coo round trip
+        indptr = np.r_[0, np.cumsum(np.bincount(rows[ok], minlength=k))]
+        g = sparse.csr_matrix((np.ones(int(ok.sum()), dtype=np.int8), pos[ok], indptr), shape=(k, k))
         n, lab = csgraph.connected_components(g, directed=False)
         return int(n), lab.astype(np.int64)
 

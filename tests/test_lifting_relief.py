@@ -1,6 +1,7 @@
 """Mesh evidence over box edges in consensus: the relief trim (core/lifting/relief.py) and the claim region of
 a box cut by the image border (consensus.in_claim_region)."""
 import numpy as np
+from scipy.sparse import csgraph
 
 from core.lifting.consensus import in_claim_region
 from core.lifting.relief import _ground_heights, _prepared, trim_to_relief
@@ -41,7 +42,7 @@ def test_trim_peels_a_bled_flat_rim_and_keeps_the_mound():
 def _trim_over_the_whole_mesh(m, faces, up, height, flat_cos, rings):
     """The trim as it was first written, on (F,) arrays of the whole mesh: the reference."""
     pre = _prepared(m, up)
-    adj, f = pre["adj"], m.n_faces
+    adj, f = m.adjacency_matrix, m.n_faces
     ground_like = (_ground_heights(pre, faces) < height * pre["size"]) & (pre["nup"][faces] >= flat_cos)
     if not ground_like.any():
         return faces
@@ -60,6 +61,23 @@ def _trim_over_the_whole_mesh(m, faces, up, height, flat_cos, rings):
         keep[rows[on_outline]] = False
     out = np.flatnonzero(keep)
     return out if out.size >= 0.25 * faces.size else faces
+
+
+def test_adjacency_rows_and_component_labels_match_the_sparse_slices():
+    rng = np.random.default_rng(3)
+    m = grid_mesh(12)
+    for trial in range(20):
+        faces = np.unique(rng.choice(m.n_faces, size=int(rng.integers(2, 120)), replace=False))
+        cnt, nb, w = m.adjacency_rows(faces)
+        sub = m.adjacency_matrix[faces]
+        np.testing.assert_array_equal(cnt, np.diff(sub.indptr))
+        np.testing.assert_array_equal(nb, sub.indices)
+        np.testing.assert_array_equal(w, sub.data)
+        # the components by scipy on the (K, K) sub-graph sliced both ways: the reference labelling
+        ref_n, ref = csgraph.connected_components(m.adjacency_matrix[faces][:, faces], directed=False)
+        n, lab = m.component_labels(faces)
+        assert n == ref_n and np.array_equal(lab, ref)
+    assert n > 1  # the random sets do fall apart
 
 
 def test_the_trim_works_on_the_set_alone_and_matches_the_whole_mesh_version():

@@ -38,20 +38,19 @@ def _frame(up: np.ndarray) -> np.ndarray:
 
 
 def _prepared(mesh: Mesh, up: np.ndarray) -> dict:
-    """Per mesh and up: the symmetric facet adjacency (csr), what the facet heights above the ground are
-    made of (`_ground_heights`) and the typical facet size (sqrt of twice the median area: an edge length)."""
+    """Per mesh and up: what the facet heights above the ground are made of (`_ground_heights`) and the
+    typical facet size (sqrt of twice the median area: an edge length)."""
     key = tuple(np.round(np.asarray(up, dtype=np.float64), 9))
     per = _CACHE.setdefault(mesh, {})
     if key not in per:
         f = mesh.n_faces
-        adj = mesh.adjacency_matrix  # the mesh's own (component_labels builds it too): one copy per mesh
         local = mesh.face_centroids @ _frame(up).T
         labels = mesh.face_labels if mesh.face_labels is not None else np.zeros(f, dtype=np.int64)
         sub = np.flatnonzero(labels == 0)
         # no substrate facet known: nothing counts as low (inf); else NaN until `_ground_heights` asks
         height = np.full(f, np.nan if sub.size else np.inf)
         tree = cKDTree(local[sub, :2]) if sub.size else None
-        per[key] = {"adj": adj, "height": height, "local": local, "tree": tree, "ground_z": local[sub, 2],
+        per[key] = {"height": height, "local": local, "tree": tree, "ground_z": local[sub, 2],
                     "k": min(K_GROUND, sub.size), "nup": mesh.face_normals @ _frame(up)[2],
                     "size": float(np.sqrt(2.0 * np.median(mesh.face_areas))) if f else 0.0}
     return per[key]
@@ -81,7 +80,6 @@ def trim_to_relief(mesh: Mesh, faces: np.ndarray, up: np.ndarray, height: float,
     if rings <= 0 or faces.size == 0:
         return faces
     pre = _prepared(mesh, up)
-    adj = pre["adj"]
     # heights only where the facet is flat: the neighbour query is most of a trim's time and a steep
     # facet is never ground-like whatever its height (one query per point: the same heights either way)
     ground_like = pre["nup"][faces] >= flat_cos
@@ -99,12 +97,12 @@ def trim_to_relief(mesh: Mesh, faces: np.ndarray, up: np.ndarray, height: float,
         rows = np.flatnonzero(cand & keep)
         if rows.size == 0:
             break
-        sub = adj[ids[rows]]  # the rows' neighbours: sub.indices, per row sub.indptr
-        pos = np.minimum(np.searchsorted(ids, sub.indices), len(ids) - 1)
-        kept = (ids[pos] == sub.indices) & keep[pos]
-        per_row = np.repeat(np.arange(len(rows)), np.diff(sub.indptr))
-        inside = np.bincount(per_row, weights=sub.data * kept, minlength=len(rows))
-        on_outline = inside < np.maximum(np.diff(sub.indptr), 3)  # a neighbour outside the set, or a mesh border edge
+        cnt, nb, w = mesh.adjacency_rows(ids[rows])  # the rows' neighbours, row after row
+        pos = np.minimum(np.searchsorted(ids, nb), len(ids) - 1)
+        kept = (ids[pos] == nb) & keep[pos]
+        per_row = np.repeat(np.arange(len(rows)), cnt)
+        inside = np.bincount(per_row, weights=w * kept, minlength=len(rows))
+        on_outline = inside < np.maximum(cnt, 3)  # a neighbour outside the set, or a mesh border edge
         if not on_outline.any():
             break
         keep[rows[on_outline]] = False
