@@ -2,9 +2,11 @@
 the commit that creates or re-queues one."""
 from __future__ import annotations
 
+import functools
+
 from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 
 from services.api import jobs_dispatch
 from services.api.changes import check_compare
@@ -137,22 +139,31 @@ async def get_job(job_id: JobId, db: DbDep, key: ReadKey) -> JobOut:
     return await db.core(lambda conn: JobOut.model_validate(job_row(conn, key, job_id)))
 
 
+@functools.cache
+def _jobs_stmt(survey: bool, state: bool, kind: bool, cursor: bool):
+    """The job list's statement for one combination of its filters, built once (bind parameters: lab, survey_id,
+    state, kind)."""
+    q = (select(Job.__table__).join(Survey, Survey.id == Job.survey_id).join(Site, Site.id == Survey.site_id)
+         .where(Site.lab_id == bindparam("lab")))
+    if survey:
+        q = q.where(Job.survey_id == bindparam("survey_id"))
+    if state:
+        q = q.where(Job.state == bindparam("state"))
+    if kind:
+        q = q.where(Job.kind == bindparam("kind"))
+    return JOBS.statement(q, cursor)
+
+
 @router.get("/jobs", response_model=JobPage, summary="List jobs (newest first)")
 async def list_jobs(db: DbDep, key: ReadKey,
                     survey_id: int | None = Query(None, ge=1, le=INT32_MAX),
                     state: JobState | None = None, kind: JobKind | None = None,
                     limit: Limit = 100, cursor: Cursor = None) -> JobPage:
-    q = (select(Job.__table__).join(Survey, Survey.id == Job.survey_id).join(Site, Site.id == Survey.site_id)
-         .where(Site.lab_id == key.lab_id))
-    if survey_id is not None:
-        q = q.where(Job.survey_id == survey_id)
-    if state is not None:
-        q = q.where(Job.state == state)
-    if kind is not None:
-        q = q.where(Job.kind == kind)
+    stmt = _jobs_stmt(survey_id is not None, state is not None, kind is not None, cursor is not None)
+    params = {"lab": key.lab_id, "survey_id": survey_id, "state": state, "kind": kind}
 
     def run(conn) -> JobPage:
-        rows, nxt = JOBS.page_rows(conn, q, cursor, limit)
+        rows, nxt = JOBS.page_built(conn, stmt, params, cursor, limit)
         return JobPage(items=[JobOut.model_validate(r) for r in rows], next_cursor=nxt)
 
     return await db.core(run)

@@ -17,7 +17,7 @@ from typing import Annotated, Any, Callable, Generic, Sequence, TypeVar
 
 from fastapi import HTTPException, Query
 from pydantic import BaseModel, Field
-from sqlalchemy import Connection, Select, and_, or_, tuple_
+from sqlalchemy import Connection, Select, and_, bindparam, or_, tuple_
 from sqlalchemy.orm import Session
 
 T = TypeVar("T")
@@ -100,26 +100,46 @@ class Order:
     def after(self, q: Select, cursor: str | None) -> Select:
         """`q` ordered, and past the cursor's row when there is one."""
         if cursor is not None:
-            values = self.decode(cursor)
-            if len({k.desc for k in self.keys}) == 1:  # one direction: a row comparison, which an index serves
-                cols, vals = tuple_(*(k.column for k in self.keys)), tuple_(*values)
-                q = q.where(cols < vals if self.keys[0].desc else cols > vals)
-            else:  # mixed directions: past on the first key that differs
-                past = []
-                for i, k in enumerate(self.keys):
-                    same = [self.keys[j].column == values[j] for j in range(i)]
-                    past.append(and_(*same, k.column < values[i] if k.desc else k.column > values[i]))
-                q = q.where(or_(*past))
+            q = self._past(q, self.decode(cursor))
+        return self._ordered(q)
+
+    def _past(self, q: Select, values: Sequence) -> Select:
+        """`q` past the row whose sort key is `values` (literal values, or bind parameters)."""
+        if len({k.desc for k in self.keys}) == 1:  # one direction: a row comparison, which an index serves
+            cols, vals = tuple_(*(k.column for k in self.keys)), tuple_(*values)
+            return q.where(cols < vals if self.keys[0].desc else cols > vals)
+        past = []  # mixed directions: past on the first key that differs
+        for i, k in enumerate(self.keys):
+            same = [self.keys[j].column == values[j] for j in range(i)]
+            past.append(and_(*same, k.column < values[i] if k.desc else k.column > values[i]))
+        return q.where(or_(*past))
+
+    def _ordered(self, q: Select) -> Select:
         return q.order_by(*(k.column.desc() if k.desc else k.column.asc() for k in self.keys))
+
+    def statement(self, q: Select, with_cursor: bool) -> Select:
+        """`after` and the page's limit as one statement with bind parameters, for a hot list to build once (per
+        combination of its filters) and run with `params(cursor, limit)`: no statement built, no cache key
+        computed per request. `q`'s own filters take bind parameters too."""
+        if with_cursor:
+            q = self._past(q, [bindparam(f"after_{i}") for i in range(len(self.keys))])
+        return self._ordered(q).limit(bindparam("page_limit"))
+
+    def params(self, cursor: str | None, limit: int) -> dict:
+        """The bind parameters of `statement(q, cursor is not None)`: a page of `limit` + 1 rows (see `cut`)."""
+        values = self.decode(cursor) if cursor is not None else ()
+        return {"page_limit": limit + 1, **{f"after_{i}": v for i, v in enumerate(values)}}
 
     def page(self, session: Session, q: Select, cursor: str | None, limit: int) -> tuple[list, str | None]:
         """Up to `limit` rows of `q` past the cursor, and the cursor of the next page (None on the last)."""
         rows = list(session.scalars(self.after(q, cursor).limit(limit + 1)))
         return self.cut(rows, limit)
 
-    def page_rows(self, conn: Connection, q: Select, cursor: str | None, limit: int) -> tuple[list, str | None]:
-        """`page` for a Core select on a connection (`Db.core`): rows, not ORM objects."""
-        return self.cut(conn.execute(self.after(q, cursor).limit(limit + 1)).all(), limit)
+    def page_built(self, conn: Connection, stmt: Select, params: dict, cursor: str | None,
+                   limit: int) -> tuple[list, str | None]:
+        """`page` for a Core statement from `statement` on a connection (`Db.core`): rows, not ORM objects
+        (`params`: the bind parameters of its filters)."""
+        return self.cut(conn.execute(stmt, {**params, **self.params(cursor, limit)}).all(), limit)
 
     def cut(self, rows: list, limit: int) -> tuple[list, str | None]:
         """The first `limit` of `rows` (fetched `limit + 1`, in this order) and the next page's cursor."""

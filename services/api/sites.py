@@ -1,8 +1,10 @@
 """Sites: create, list, get, update, delete; per-site inventory and survey comparison live in colonies.py."""
 from __future__ import annotations
 
+import functools
+
 from fastapi import APIRouter, HTTPException, Query, Response
-from sqlalchemy import delete, func, select
+from sqlalchemy import bindparam, delete, func, select
 
 from services.api.deps import DbDep, ReadKey, SessionDep, SiteId, StoreDep, WriteKey, load_site, site_row
 from services.api.pages import Cursor, Key, Limit, Order, Page, date_value, id_key
@@ -34,15 +36,23 @@ def create_site(body: SiteCreate, session: SessionDep, key: WriteKey) -> Site:
     return site
 
 
+@functools.cache
+def _sites_stmt(region: bool, cursor: bool):
+    """The site list's statement for one combination of its filters, built once (bind parameters: lab, region)."""
+    q = select(Site.__table__).where(Site.lab_id == bindparam("lab"))
+    if region:
+        q = q.where(Site.region == bindparam("region"))
+    return SITES.statement(q, cursor)
+
+
 @router.get("/sites", response_model=Page[SiteOut], summary="List the lab's sites (by id)")
 async def list_sites(db: DbDep, key: ReadKey, region: str | None = Query(None, max_length=200),
                      limit: Limit = 100, cursor: Cursor = None) -> Page[SiteOut]:
-    q = select(Site.__table__).where(Site.lab_id == key.lab_id)
-    if region is not None:
-        q = q.where(Site.region == region.replace("\x00", ""))
+    stmt = _sites_stmt(region is not None, cursor is not None)
+    params = {"lab": key.lab_id, "region": region.replace("\x00", "") if region is not None else None}
 
     def run(conn) -> Page[SiteOut]:
-        rows, nxt = SITES.page_rows(conn, q, cursor, limit)
+        rows, nxt = SITES.page_built(conn, stmt, params, cursor, limit)
         return Page[SiteOut](items=[SiteOut.model_validate(r) for r in rows], next_cursor=nxt)
 
     return await db.core(run)

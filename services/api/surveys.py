@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 import datetime as dt
+import functools
 
 from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import FileResponse
-from sqlalchemy import delete, select
+from sqlalchemy import bindparam, delete, select
 from sqlalchemy.orm import Session
 
 from core.units import units_name, unknown_scale_warning
@@ -39,24 +40,34 @@ def gc_blobs(session: Session, store: LocalFileStore, shas: set[str]) -> None:
         session.commit()
 
 
+@functools.cache
+def _surveys_stmt(site: bool, date_from: bool, date_to: bool, include_archived: bool, cursor: bool):
+    """The survey list's statement for one combination of its filters, built once (bind parameters: lab,
+    site_id, date_from, date_to)."""
+    q = select(Survey.__table__).join(Site, Site.id == Survey.site_id).where(Site.lab_id == bindparam("lab"))
+    if site:
+        q = q.where(Survey.site_id == bindparam("site_id"))
+    if date_from:
+        q = q.where(Survey.date >= bindparam("date_from"))
+    if date_to:
+        q = q.where(Survey.date <= bindparam("date_to"))
+    if not include_archived:
+        q = q.where(Survey.archived.is_(False))
+    return SURVEYS.statement(q, cursor)
+
+
 @router.get("/surveys", response_model=Page[SurveyOut], summary="List the lab's surveys (by id)")
 async def list_surveys(db: DbDep, key: ReadKey,
                        site_id: int | None = Query(None, ge=1, le=INT32_MAX),
                        date_from: dt.date | None = None, date_to: dt.date | None = None,
                        include_archived: bool = False,
                        limit: Limit = 100, cursor: Cursor = None) -> Page[SurveyOut]:
-    q = select(Survey.__table__).join(Site, Site.id == Survey.site_id).where(Site.lab_id == key.lab_id)
-    if site_id is not None:
-        q = q.where(Survey.site_id == site_id)
-    if date_from is not None:
-        q = q.where(Survey.date >= date_from)
-    if date_to is not None:
-        q = q.where(Survey.date <= date_to)
-    if not include_archived:
-        q = q.where(Survey.archived.is_(False))
+    stmt = _surveys_stmt(site_id is not None, date_from is not None, date_to is not None, include_archived,
+                         cursor is not None)
+    params = {"lab": key.lab_id, "site_id": site_id, "date_from": date_from, "date_to": date_to}
 
     def run(conn) -> Page[SurveyOut]:
-        rows, nxt = SURVEYS.page_rows(conn, q, cursor, limit)
+        rows, nxt = SURVEYS.page_built(conn, stmt, params, cursor, limit)
         return Page[SurveyOut](items=[SurveyOut.model_validate(r) for r in rows], next_cursor=nxt)
 
     return await db.core(run)
