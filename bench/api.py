@@ -371,7 +371,11 @@ def main() -> int:
             spy = None
             if args.profile:
                 fmt = "raw" if args.profile.endswith(".txt") else "flamegraph"
-                spy = subprocess.Popen([str(Path(sys.executable).with_name("py-spy")), "record", "-p", str(proc.pid),
+                py_spy = Path(sys.executable).with_name("py-spy")
+                if not py_spy.exists():
+                    raise SystemExit(f"--profile needs py-spy beside {sys.executable}: {py_spy} is missing "
+                                     "(.venv/bin/pip install py-spy)")
+                spy = subprocess.Popen([str(py_spy), "record", "-p", str(proc.pid),
                                         "-o", args.profile, "-f", fmt, "-r", "200", "--gil", "--subprocesses"])
                 time.sleep(1.0)
             t0 = time.perf_counter()
