@@ -59,16 +59,31 @@ def pr_curve_figures(curves: dict, survey, out_dir) -> list[Path]:
     return paths
 
 
-def _background(survey, image_id):
+# Least longest side of an overlay's background in pixels: a panel is drawn about 256 px wide (3.2 in at 80 dpi),
+# so this keeps every detail the PNG can show, and a 20-megapixel photo is decoded at a fraction of its size
+# (JPEG's draft mode) instead of whole and then resampled by matplotlib.
+_OVERLAY_SIDE = 640
+
+
+def _background(survey, image_id) -> np.ndarray:
+    """(h, w, 3) uint8: the image reduced by a whole factor to a longest side of _OVERLAY_SIDE to twice that (the
+    image as it is when smaller; drawn over the image's own pixel extent, so boxes stay in image pixels), or a
+    grey stand-in of that size if it cannot be read."""
     info = survey.images[int(image_id)]
+    factor = max(1, max(info.width, info.height) // _OVERLAY_SIDE)
     if info.path is not None and Path(info.path).exists():
         try:
             from PIL import Image
 
-            return np.asarray(Image.open(info.path).convert("RGB"))
+            with Image.open(info.path) as im:
+                im.draft("RGB", (max(1, im.width // factor), max(1, im.height // factor)))
+                im = im.convert("RGB")
+                k = max(1, max(im.width, im.height) // _OVERLAY_SIDE)  # what the draft left to reduce
+                return np.asarray(im.reduce(k) if k > 1 else im)
         except Exception:
             pass
-    return np.full((info.height, info.width, 3), 40, dtype=np.uint8)
+    h, w = max(1, -(-info.height // factor)), max(1, -(-info.width // factor))
+    return np.full((h, w, 3), 40, dtype=np.uint8)
 
 
 def overlay_figures(survey, detection_sets: dict, colony_sets: dict, image_ids, out_dir, n_images: int = 3,
@@ -91,9 +106,10 @@ def overlay_figures(survey, detection_sets: dict, colony_sets: dict, image_ids, 
         fig, axes = plt.subplots(len(pick), len(cols), figsize=(3.2 * len(cols), 2.4 * len(pick)), squeeze=False)
         for r, iid in enumerate(pick):
             bg = _background(survey, iid)
+            info = survey.images[int(iid)]
             for k, (title, colonies) in enumerate(cols):
                 ax = axes[r][k]
-                ax.imshow(bg)
+                ax.imshow(bg, extent=(0, info.width, info.height, 0))  # axes in the image's own pixels
                 ax.set_axis_off()
                 if colonies is None:
                     d = dets.subset(dets.image_ids == iid)
