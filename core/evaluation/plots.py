@@ -4,7 +4,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from core.evaluation.protocol import project_colonies
+from core.io.photo import read_reduced
 
 
 def _plt():
@@ -70,18 +72,12 @@ def _background(survey, image_id) -> np.ndarray:
     image as it is when smaller; drawn over the image's own pixel extent, so boxes stay in image pixels), or a
     grey stand-in of that size if it cannot be read."""
     info = survey.images[int(image_id)]
-    factor = max(1, max(info.width, info.height) // _OVERLAY_SIDE)
     if info.path is not None and Path(info.path).exists():
         try:
-            from PIL import Image
-
-            with Image.open(info.path) as im:
-                im.draft("RGB", (max(1, im.width // factor), max(1, im.height // factor)))
-                im = im.convert("RGB")
-                k = max(1, max(im.width, im.height) // _OVERLAY_SIDE)  # what the draft left to reduce
-                return np.asarray(im.reduce(k) if k > 1 else im)
+            return np.asarray(read_reduced(info.path, _OVERLAY_SIDE))
         except Exception:
             pass
+    factor = max(1, max(info.width, info.height) // _OVERLAY_SIDE)
     h, w = max(1, -(-info.height // factor)), max(1, -(-info.width // factor))
     return np.full((h, w, 3), 40, dtype=np.uint8)
 

@@ -165,8 +165,7 @@ def colony_view_crop(colony_id: ColonyId, session: SessionDep, store: StoreDep, 
                      image: str = Query(..., min_length=1, max_length=500, description="image file name"),
                      margin: float = Query(0.2, ge=0, le=2, description="as in /views"),
                      size: int = Query(384, ge=32, le=2048, description="longest side of the returned image, pixels")):
-    from PIL import Image
-
+    from core.io.photo import read_region
     from services.api.views import latest_file
 
     row = load_colony(session, key, colony_id)
@@ -180,9 +179,7 @@ def colony_view_crop(colony_id: ColonyId, session: SessionDep, store: StoreDep, 
     f = latest_file(session, row.survey_id, "images", image)
     if f is None or not store.exists(f.sha256):
         raise HTTPException(404, detail=f"image {image!r} is not uploaded")
-    with Image.open(store.local_path(f.sha256)) as im:
-        crop = im.convert("RGB").crop(tuple(v["crop"]))
-    crop.thumbnail((size, size))
+    crop = read_region(store.local_path(f.sha256), tuple(v["crop"]), size)
     buf = io.BytesIO()
     crop.save(buf, "JPEG", quality=85)
     return Response(buf.getvalue(), media_type="image/jpeg",

@@ -208,6 +208,8 @@ def colony_crop(colony_id: ColonyId, detection_id: ColonyId, session: SessionDep
                 size: int = Query(384, ge=32, le=2048, description="longest side of the returned image, pixels")):
     from PIL import Image
 
+    from core.io.photo import read_region
+
     colony = load_colony(session, key, colony_id)
     det = session.execute(
         select(Detection).join(DetectionLift, DetectionLift.detection_id == Detection.id)
@@ -217,14 +219,15 @@ def colony_crop(colony_id: ColonyId, detection_id: ColonyId, session: SessionDep
     img = latest_file(session, colony.survey_id, "images", det.image_name)
     if img is None or not store.exists(img.sha256):
         raise HTTPException(404, detail=f"image {det.image_name!r} is not uploaded")
-    with Image.open(store.local_path(img.sha256)) as im:
-        w, h = det.x1 - det.x0, det.y1 - det.y0
-        box = (max(0, math.floor(det.x0 - margin * w)), max(0, math.floor(det.y0 - margin * h)),
-               min(im.width, math.ceil(det.x1 + margin * w)), min(im.height, math.ceil(det.y1 + margin * h)))
-        if box[2] <= box[0] or box[3] <= box[1]:
-            raise HTTPException(422, detail=f"detection {detection_id}'s box lies outside {det.image_name!r}")
-        crop = im.convert("RGB").crop(box)
-    crop.thumbnail((size, size))
+    path = store.local_path(img.sha256)
+    with Image.open(path) as im:  # the header: the image's size
+        width, height = im.size
+    w, h = det.x1 - det.x0, det.y1 - det.y0
+    box = (max(0, math.floor(det.x0 - margin * w)), max(0, math.floor(det.y0 - margin * h)),
+           min(width, math.ceil(det.x1 + margin * w)), min(height, math.ceil(det.y1 + margin * h)))
+    if box[2] <= box[0] or box[3] <= box[1]:
+        raise HTTPException(422, detail=f"detection {detection_id}'s box lies outside {det.image_name!r}")
+    crop = read_region(path, box, size)
     buf = io.BytesIO()
     crop.save(buf, "JPEG", quality=85)
     return Response(buf.getvalue(), media_type="image/jpeg",
