@@ -208,7 +208,7 @@ def colony_crop(colony_id: ColonyId, detection_id: ColonyId, session: SessionDep
                 size: int = Query(384, ge=32, le=2048, description="longest side of the returned image, pixels")):
     from PIL import Image
 
-    from core.io.photo import read_region
+    from core.io.photo import read_region  # PIL is imported with the first crop, not at the API's start
 
     colony = load_colony(session, key, colony_id)
     det = session.execute(
