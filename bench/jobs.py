@@ -218,11 +218,48 @@ def pipeline_standard(stack, folder: Path, method: str, tmp: Path) -> dict:
     cpu = workers_cpu(stack)
     started = (_aware(datetime.fromisoformat(j["started_at"])) - _aware(datetime.fromisoformat(j["created_at"]))).total_seconds()
     n = len(stack.colonies_of(job["id"]))
+    ref = core_reference(folder, dets, method)
+    print(f"pipeline job on {folder.name}: {wall:.1f} s submit to succeeded; reference, the same core work in one "
+          f"fresh process in the same run: {ref['wall_s']:.1f} s ({', '.join(f'{k} {v}' for k, v in ref['stages_s'].items())})",
+          flush=True)
     return {"survey": str(folder), "method": method, "state": j["state"], "photos": source == folder,
+            "reference_core_in_one_process": ref,
             "upload_s": round(upload, 1),
             "submit_to_succeeded_s": round(wall, 1), "submit_to_start_s": round(started, 2),
             "workers_cpu_s": round(cpu - cpu0, 2) if cpu is not None and cpu0 is not None else None,
             "colonies": n, "stages_s": stage_times(j["log"]), "error": j["error"]}
+
+
+_CORE_WORK = """
+import json, sys, tempfile, time
+t0 = time.perf_counter()
+from core.evaluation.evaluate import evaluate_survey, scope_of
+from core.evaluation.report import evaluate_colonies
+from core.io.coco import read_coco_results
+from core.pipeline import run_pipeline
+from core.survey import load_survey
+t = {"imports": time.perf_counter() - t0}
+t0 = time.perf_counter(); s = load_survey(sys.argv[1]); t["load"] = time.perf_counter() - t0
+dets = read_coco_results(sys.argv[2], s.annotations)
+t0 = time.perf_counter(); cols = run_pipeline(s, dets, sys.argv[3], 0.6, measure=True); t["pipeline"] = time.perf_counter() - t0
+t0 = time.perf_counter()
+whole = evaluate_colonies(s, cols, "faster", sys.argv[3], None, detections=dets, extra=dict(scope_of(s, dets, "all")))
+t["score whole survey"] = time.perf_counter() - t0
+t0 = time.perf_counter()
+evaluate_survey(s, {"faster": dets}, tempfile.mkdtemp(), methods=(sys.argv[3],), taus=(0.6,), extra_rows=[whole])
+t["evaluate"] = time.perf_counter() - t0
+print(json.dumps({k: round(v, 2) for k, v in t.items()}))
+"""
+
+
+def core_reference(folder: Path, dets: Path, method: str) -> dict:
+    """The job's core work in one fresh process, as `reeflift run` + `evaluate` would do it (load the survey,
+    the pipeline with measurements, the whole-survey row, the test split's thesis protocol): what the service
+    adds shows as the job's time less this, measured in the same run."""
+    t = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", _CORE_WORK, str(folder), str(dets), method], cwd=ROOT,
+                         capture_output=True, text=True, check=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    return {"wall_s": round(time.perf_counter() - t, 1), "stages_s": json.loads(out.stdout.strip().splitlines()[-1])}
 
 
 def main() -> int:
