@@ -45,6 +45,20 @@ class Detections2D:
         return Detections2D(*(np.concatenate([getattr(p, f) for p in parts])
                               for f in ("image_ids", "class_ids", "boxes", "scores")))
 
+# The 12 edges of a box's 8 corners as `aabb_corners` numbers them (corner pairs differing in one bit).
+AABB_EDGES = np.array([[0, 1], [0, 2], [0, 4], [1, 3], [1, 5], [2, 3], [2, 6], [3, 7], [4, 5], [4, 6], [5, 7], [6, 7]])
+
+
+def aabb_corners(boxes: np.ndarray) -> np.ndarray:
+    """Axis-aligned boxes (M, 6) [x0, y0, z0, x1, y1, z1] -> corners (M, 8, 3) float64; corner k takes x from bit 2,
+    y from bit 1, z from bit 0 (the max side where the bit is set)."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 6)
+    k = np.arange(8)
+    x = np.where((k >> 2) & 1, b[:, None, 3], b[:, None, 0])
+    y = np.where((k >> 1) & 1, b[:, None, 4], b[:, None, 1])
+    z = np.where(k & 1, b[:, None, 5], b[:, None, 2])
+    return np.stack([x, y, z], axis=-1)
+
 
 def xywh_to_xyxy(b: np.ndarray) -> np.ndarray:
     """(N, 4) [x, y, w, h] -> (N, 4) [x0, y0, x1, y1]."""

@@ -20,11 +20,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from core.boxes import AABB_EDGES, aabb_corners
 from core.cameras import Camera
 from core.cameras.intrinsics import Intrinsics
 from core.raycast import _camera_frame_grid
 
-_EDGES = np.array([[0, 1], [0, 2], [0, 4], [1, 3], [1, 5], [2, 3], [2, 6], [3, 7], [4, 5], [4, 6], [5, 7], [6, 7]])
 _EDGE_SAMPLES = 9
 # Near plane: fraction of the box-to-camera scale below which points count as behind the camera.
 _NEAR = 1e-3
@@ -37,16 +37,6 @@ _RAY_SLACK = 1e-4
 
 # box_reach codes
 NOWHERE, IN_BBOX, ON_RAYS, ANYWHERE = 0, 1, 2, 3
-
-
-def _corners(boxes: np.ndarray) -> np.ndarray:
-    """(M, 6) -> (M, 8, 3), corner k has x from bit 2, y from bit 1, z from bit 0 (as core.boxes)."""
-    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 6)
-    k = np.arange(8)
-    x = np.where((k >> 2) & 1, b[:, None, 3], b[:, None, 0])
-    y = np.where((k >> 1) & 1, b[:, None, 4], b[:, None, 1])
-    z = np.where(k & 1, b[:, None, 5], b[:, None, 2])
-    return np.stack([x, y, z], axis=-1)
 
 
 class RaySlopes(NamedTuple):
@@ -114,11 +104,11 @@ def box_reach(camera: Camera, boxes: np.ndarray, near: float | None = None,
     m = len(boxes)
     if m == 0:
         return np.zeros((0, 4)), np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int8), np.zeros((0, 4))
-    cor = _corners(boxes)
+    cor = aabb_corners(boxes)
     pc = camera.world_to_camera(cor.reshape(-1, 3)).reshape(m, 8, 3)
     if near is None:
         near = _NEAR * max(float(np.abs(pc).max()), 1e-9)
-    a, b = pc[:, _EDGES[:, 0]], pc[:, _EDGES[:, 1]]  # (M, 12, 3)
+    a, b = pc[:, AABB_EDGES[:, 0]], pc[:, AABB_EDGES[:, 1]]  # (M, 12, 3)
     za, zb = a[..., 2], b[..., 2]
     keep = (za >= near) | (zb >= near)
     a2, b2 = a, b

@@ -93,11 +93,11 @@ def write_colonies(out: Path, survey, colonies, metres_per_unit: float | None = 
             write_ply(out / "colonies.ply", np.concatenate(verts), np.concatenate(faces),
                       face_properties={"colony": np.concatenate(props)}, vertex_colors=np.concatenate(cols).astype(np.uint8))
             return
-    from core.evaluation.projection import _EDGES, _corners
+    from core.boxes import AABB_EDGES, aabb_corners
 
     if colonies:
-        cor = _corners(np.array([c.box for c in colonies])).reshape(-1, 3)
-        edges = np.concatenate([_EDGES + 8 * k for k in range(len(colonies))])
+        cor = aabb_corners(np.array([c.box for c in colonies])).reshape(-1, 3)
+        edges = np.concatenate([AABB_EDGES + 8 * k for k in range(len(colonies))])
         colours = np.repeat(rng.integers(40, 256, (len(colonies), 3)), 8, axis=0).astype(np.uint8)
         write_ply(out / "colonies.ply", cor, np.zeros((0, 3), dtype=np.int64), vertex_colors=colours, edges=edges)
 
