@@ -133,48 +133,34 @@ class RollingShutter:
         return out[0], out[1], out[2]
 
 
-def _sin_versin(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """sin(a) and 1 - cos(a), a (N,) float64 radians: Taylor series up to a^11 / a^12 where |a| is at
-    most _SERIES_MAX_ANGLE (the first terms left out are below 1e-17 relative there), numpy's sin and
-    cos elsewhere (per element, so a value does not depend on its neighbours)."""
-    a = np.asarray(a, dtype=np.float64)
+# Taylor coefficients of sin(a) / a and of (1 - cos(a)) / a^2 in powers of a^2.
+_SIN_SERIES = (1.0, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880, -1 / 39916800)
+_VERSIN_SERIES = (0.5, -1 / 24, 1 / 720, -1 / 40320, 1 / 3628800, -1 / 479001600)
+
+
+def _sin_versin(a: np.ndarray, n_sin: int = 6, n_versin: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """sin(a) and 1 - cos(a) of radians a (N,), in a's float type: Taylor series of n_sin / n_versin terms (Horner in
+    a^2, in place) where |a| is at most _SERIES_MAX_ANGLE, numpy's sin and cos elsewhere (per element, so a value
+    does not depend on its neighbours). The defaults (to a^11 / a^12) leave out terms below 1e-17 relative there:
+    float64's; 4 / 3 terms (to a^7 / a^6) leave out 4e-11 / 2e-8, under float32's 6e-8, at a third of numpy's
+    float32 sin and cos's time. 1 - cos comes without cancellation either way."""
+    a = np.asarray(a)
+    if a.dtype != np.float32:
+        a = a.astype(np.float64, copy=False)
+    c = a.dtype.type
     big = np.abs(a) > _SERIES_MAX_ANGLE  # NaN stays in the series: NaN either way
     a2 = a * a
-    s, g = a2 * (-1 / 39916800), a2 * (-1 / 479001600)  # Horner in a^2, in place
-    for cs, cg in ((1 / 362880, 1 / 3628800), (-1 / 5040, -1 / 40320), (1 / 120, 1 / 720), (-1 / 6, -1 / 24)):
-        s += cs
+    s, g = a2 * c(_SIN_SERIES[n_sin - 1]), a2 * c(_VERSIN_SERIES[n_versin - 1])
+    for k in range(n_sin - 2, 0, -1):
+        s += c(_SIN_SERIES[k])
         s *= a2
-        g += cg
+    for k in range(n_versin - 2, 0, -1):
+        g += c(_VERSIN_SERIES[k])
         g *= a2
-    s += 1.0
+    s += c(1.0)
     s *= a
-    g += 0.5
+    g += c(0.5)
     g *= a2
-    if big.any():
-        s[big] = np.sin(a[big])
-        g[big] = 1.0 - np.cos(a[big])
-    return s, g
-
-
-def _sin_versin32(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """sin(a) and 1 - cos(a), a (N,) float32 radians, for the float32 steps: Taylor
-    series up to a^7 / a^6 where |a| is at most _SERIES_MAX_ANGLE (the first terms left out are below
-    4e-11 and 2e-8 relative there, under float32's 6e-8), numpy's sin and cos elsewhere. A third of
-    numpy's float32 sin and cos's time, and 1 - cos without cancellation."""
-    big = np.abs(a) > _SERIES_MAX_ANGLE  # NaN stays in the series: NaN either way
-    a2 = a * a
-    s = a2 * np.float32(-1 / 5040)
-    s += np.float32(1 / 120)
-    s *= a2
-    s += np.float32(-1 / 6)
-    s *= a2
-    s += np.float32(1)
-    g = a2 * np.float32(1 / 720)
-    g += np.float32(-1 / 24)
-    g *= a2
-    g += np.float32(0.5)
-    g *= a2
-    s *= a
     if big.any():
         s[big] = np.sin(a[big])
         g[big] = 1 - np.cos(a[big])
@@ -420,7 +406,7 @@ def _step(lens: _Lens, m: _Motion32, X, Y, Z, s, h32, ih):
     """A Newton step in float32 from the row pose s (N,): the pixels there, their derivatives along s and
     the next s -> u, v, du, dv, slope (d residual / ds), s_next, each (N,) float32."""
     (kx, ky, kz), (wx, wy, wz), (tx, ty, tz), (ktx, kty, ktz) = m.k, m.w, m.t, m.kt
-    sn, g = _sin_versin32(s * m.th)
+    sn, g = _sin_versin(s * m.th, 4, 3)
     c = np.subtract(1, g)
     px, py, pz = s * -tx, s * -ty, s * -tz
     px += X
