@@ -31,14 +31,18 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from core.evaluation.outlines import PAIR_IOU, outline_pairs, survey_up  # noqa: E402
+from core.evaluation.projection import face_render  # noqa: E402
+from core.evaluation.protocol import evaluation_images  # noqa: E402
+from core.evaluation.report import evaluate_colonies  # noqa: E402
+from core.evaluation.truth3d import truth_reference  # noqa: E402
 from core.lifting.outline import colony_outline, facet_union, ground_coordinates  # noqa: E402
+from core.pipeline import run_pipeline  # noqa: E402
 from core.survey import load_survey  # noqa: E402
+from core.synth.detections import simulate_detections  # noqa: E402
 
 
 def _oracle_consensus(survey, image_ids=None):
-    from core.pipeline import run_pipeline
-    from core.synth.detections import simulate_detections
-
     dets = simulate_detections(survey, "oracle", seed=0)
     if image_ids is not None:
         dets = dets.for_images(image_ids)
@@ -46,8 +50,6 @@ def _oracle_consensus(survey, image_ids=None):
 
 
 def bench_outlines(survey, lifted: bool, repeat: int) -> None:
-    from core.evaluation.outlines import survey_up
-
     up = survey_up(survey)
     fc = np.asarray(survey.truth.face_colony)
     sets = {"true": [np.flatnonzero(fc == rec["id"]) for rec in survey.truth.colonies]}
@@ -79,11 +81,6 @@ def bench_outlines(survey, lifted: bool, repeat: int) -> None:
 
 
 def bench_evaluation(survey, rows_path: Path | None) -> None:
-    from core.evaluation.projection import face_render
-    from core.evaluation.protocol import evaluation_images
-    from core.evaluation.report import evaluate_colonies
-    from core.evaluation.truth3d import truth_reference
-
     image_ids, _ = evaluation_images(survey)
     dets, cols = _oracle_consensus(survey, image_ids)
     for i in image_ids:  # the renders a job already made while lifting
@@ -100,8 +97,6 @@ def bench_evaluation(survey, rows_path: Path | None) -> None:
 
 
 def bench_errors(surveys: list) -> None:
-    from core.evaluation.outlines import PAIR_IOU, outline_pairs, survey_up
-
     true_rows, pairs = [], []
     for survey in surveys:
         up = survey_up(survey)

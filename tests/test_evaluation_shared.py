@@ -15,12 +15,11 @@ from core.evaluation.protocol import (evaluate_protocol, evaluation_images, proj
                                      visible_boxes)
 from core.evaluation.report import evaluate_colonies, markdown_report
 from core.evaluation.truth3d import evaluate_truth3d, truth_colonies, truth_reference
+from core.survey import load_survey
 
 
 @pytest.fixture(scope="module")
 def tiny(tiny_dir):
-    from core.survey import load_survey
-
     return load_survey(tiny_dir)
 
 
@@ -51,8 +50,6 @@ def test_visible_boxes_are_the_bbox_of_each_sets_pixels(tiny):
 
 def test_occlusion_aware_projection_casts_only_where_colonies_reach(tiny_dir):
     """The render cast where the colonies' facet boxes reach gives the projections of the full render."""
-    from core.survey import load_survey
-
     partial, full = load_survey(tiny_dir), load_survey(tiny_dir)  # two meshes: two render caches
     image_ids, _ = evaluation_images(partial, in_sample=True)
     cols = truth_colonies(partial.truth)
@@ -170,8 +167,6 @@ def test_reach_mask_sets_few_rectangles_as_the_corner_sums_do(tiny):
 def test_occlusion_aware_boxes_over_many_images_are_each_images_render(tiny_dir):
     """The occlusion-aware boxes of project_colony_modes (one facet table kept between the images, the render
     stats made from the cast pixels) are the bboxes of each colony's pixels in each image's full render."""
-    from core.survey import load_survey
-
     survey = load_survey(tiny_dir)
     image_ids, _ = evaluation_images(survey, in_sample=True)
     cols = truth_colonies(survey.truth)
